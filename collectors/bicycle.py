@@ -1,0 +1,206 @@
+"""The dynamically extended kinematic bicycle: dynamics, RK4 step and a gymnasium env.
+
+State x = (p_x, p_y, ψ, V, β), input u = (a, β̇)::
+
+    ṗ_x = V cos(ψ+β)    ṗ_y = V sin(ψ+β)    ψ̇ = (V / l_r) sin β
+    V̇ = k_a·a − c_d·V    β̇ = k_b·β̇_cmd
+
+Beyond the paper, the plant has an input gain on each channel (k_a, k_b) and a linear speed drag c_d,
+so a model can be wrong in more than l_r. Every function here takes arrays of shape (..., 5), so one
+call steps a whole batch of episodes; the env steps one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+ENV_ID = "lfbl/Bicycle-v0"
+
+
+@dataclass(frozen=True)
+class BicycleParams:
+    """Physical parameters of a bicycle, used both for the plant and for the controller's model."""
+
+    l_r: float = 1.0
+    """distance from the centre of gravity to the rear axle [m]"""
+    l_f: float = 1.0
+    """distance from the centre of gravity to the front axle [m]; only the steering angle uses it"""
+    accel_gain: float = 1.0
+    """k_a: the plant's acceleration per unit of commanded acceleration"""
+    slip_rate_gain: float = 1.0
+    """k_b: the plant's slip rate per unit of commanded slip rate"""
+    drag: float = 0.0
+    """c_d: linear speed drag [1/s], V̇ = k_a·a − c_d·V"""
+
+    def __post_init__(self) -> None:
+        if not self.l_r > 0 or not self.l_f >= 0:
+            raise ValueError(f"l_r must be > 0 and l_f >= 0, got l_r={self.l_r}, l_f={self.l_f}")
+        if self.accel_gain == 0 or self.slip_rate_gain == 0:
+            raise ValueError("input gains must be non-zero: a zero gain makes the car uncontrollable")
+
+
+BETA_LIMIT = 0.5 * np.pi - 1e-3
+"""The plant keeps |β| below π/2, where the kinematic bicycle stops being physical."""
+
+
+def dynamics(x: np.ndarray, u: np.ndarray, p: BicycleParams) -> np.ndarray:
+    """ẋ = f(x) + g(x) u for arrays of shape (..., 5) and (..., 2)."""
+    psi, speed, beta = x[..., 2], x[..., 3], x[..., 4]
+    heading = psi + beta
+    return np.stack(
+        [
+            speed * np.cos(heading),
+            speed * np.sin(heading),
+            speed / p.l_r * np.sin(beta),
+            p.accel_gain * u[..., 0] - p.drag * speed,
+            p.slip_rate_gain * u[..., 1],
+        ],
+        axis=-1,
+    )
+
+
+def rk4_step(x: np.ndarray, u: np.ndarray, p: BicycleParams, dt: float) -> np.ndarray:
+    """One classical Runge-Kutta step with u held over the step; β is then kept inside ±BETA_LIMIT."""
+    k1 = dynamics(x, u, p)
+    k2 = dynamics(x + 0.5 * dt * k1, u, p)
+    k3 = dynamics(x + 0.5 * dt * k2, u, p)
+    k4 = dynamics(x + dt * k3, u, p)
+    out = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out[..., 4] = np.clip(out[..., 4], -BETA_LIMIT, BETA_LIMIT)
+    return out
+
+
+def outputs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """y = (p_x, p_y) and ẏ = V (cos(ψ+β), sin(ψ+β))."""
+    heading = x[..., 2] + x[..., 4]
+    ydot = x[..., 3, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    return x[..., :2].copy(), ydot
+
+
+def steering_angle(beta: np.ndarray, p: BicycleParams) -> np.ndarray:
+    """Front wheel angle δ_f = atan((l_f + l_r)/l_r · tan β) that produces slip angle β."""
+    return np.arctan((p.l_f + p.l_r) / p.l_r * np.tan(beta))
+
+
+@dataclass(frozen=True)
+class InitialStateBox:
+    """Initial states are drawn uniformly from this box (one interval per state variable)."""
+
+    p_x: tuple[float, float] = (-1.0, 1.0)
+    """initial x position range [m]"""
+    p_y: tuple[float, float] = (-1.0, 1.0)
+    """initial y position range [m]"""
+    psi: tuple[float, float] = (-np.pi, np.pi)
+    """initial heading range [rad]"""
+    V: tuple[float, float] = (0.5, 3.0)
+    """initial speed range [m/s]; keep it above the controller's speed floor"""
+    beta: tuple[float, float] = (-0.3, 0.3)
+    """initial slip angle range [rad]"""
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        rows = np.array([self.p_x, self.p_y, self.psi, self.V, self.beta], dtype=float)
+        return rows[:, 0], rows[:, 1]
+
+    def sample(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+        low, high = self.bounds()
+        return rng.uniform(low, high, size=(5,) if n is None else (n, 5))
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """Bounds on the applied input u; both the plant and the controller clip to them."""
+
+    accel: float = 10.0
+    """|a| bound [m/s²]"""
+    slip_rate: float = 5.0
+    """|β̇| bound [rad/s]"""
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        bound = np.array([self.accel, self.slip_rate])
+        return np.clip(u, -bound, bound)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Where an episode terminates: the car left the region any experiment uses."""
+
+    position: float = 1e3
+    """|p_x|, |p_y| bound [m]"""
+    speed: float = 100.0
+    """|V| bound [m/s]"""
+
+    def violated(self, x: np.ndarray) -> np.ndarray:
+        return (
+            ~np.isfinite(x).all(axis=-1)
+            | (np.abs(x[..., :2]).max(axis=-1) > self.position)
+            | (np.abs(x[..., 3]) > self.speed)
+        )
+
+
+class BicycleEnv(gym.Env):
+    """The bicycle plant as a gymnasium env.
+
+    Observation: x = (p_x, p_y, ψ, V, β). Action: u = (a, β̇), clipped to ``limits``. The plant has no
+    task of its own, so the reward is 0; the LFBL learning problems wrap it with their reward. An
+    episode terminates when the state leaves ``position_limit`` or the speed limit (the car left the
+    region any experiment uses, ``bounds``) and is truncated after ``max_steps``. ``info`` holds y and ẏ.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+
+    def __init__(
+        self,
+        params: BicycleParams | None = None,
+        dt: float = 0.02,
+        max_steps: int = 250,
+        initial_states: InitialStateBox | None = None,
+        limits: InputLimits | None = None,
+        bounds: Bounds | None = None,
+    ) -> None:
+        self.params = params or BicycleParams()
+        self.dt = dt
+        self.max_steps = max_steps
+        self.initial_states = initial_states or InitialStateBox()
+        self.limits = limits or InputLimits()
+        self.bounds = bounds or Bounds()
+        high = np.array([np.inf, np.inf, np.inf, np.inf, BETA_LIMIT])
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        bound = np.array([self.limits.accel, self.limits.slip_rate])
+        self.action_space = gym.spaces.Box(-bound, bound, dtype=np.float64)
+        self._x = np.zeros(5)
+        self._steps = 0
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._x.copy()
+
+    def _info(self) -> dict:
+        y, ydot = outputs(self._x)
+        return {"y": y, "ydot": ydot}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset to a state from the initial-state box, or to ``options["state"]`` when given."""
+        super().reset(seed=seed)
+        if options and "state" in options:
+            self._x = np.asarray(options["state"], dtype=np.float64).copy()
+        else:
+            self._x = self.initial_states.sample(self.np_random)
+        self._steps = 0
+        return self._x.copy(), self._info()
+
+    def step(self, action):
+        u = self.limits.clip(np.asarray(action, dtype=np.float64))
+        self._x = rk4_step(self._x, u, self.params, self.dt)
+        self._steps += 1
+        terminated = bool(self.bounds.violated(self._x))
+        truncated = self._steps >= self.max_steps
+        return self._x.copy(), 0.0, terminated, truncated, self._info()
+
+
+def register() -> None:
+    """Register ``lfbl/Bicycle-v0`` with gymnasium (idempotent)."""
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="collectors.bicycle:BicycleEnv")

@@ -1,0 +1,81 @@
+"""``lfbl-collect``: record plant episodes to MCAP logs, and repair logs a crash cut short."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from lfbl_data.cli import add_config_arguments, run_command
+from lfbl_data.config import describe, load_config
+from lfbl_data.reader import recover
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lfbl-collect",
+        description="Record plant episodes to MCAP logs (one /lfbl/step message per step).",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    bicycle = commands.add_parser(
+        "bicycle",
+        help="roll out the kinematic bicycle under the nominal linearizing controller and random v",
+        description=(
+            "Roll out the extended kinematic bicycle (RK4) under the feedback-linearizing controller "
+            "of a (wrong) model, driven by a random virtual input v on a disc, and log every step."
+        ),
+        epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
+        + "\n".join(describe(BicycleCollectConfig())),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bicycle.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
+    bicycle.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
+    bicycle.add_argument("--seed", type=int, help="run seed (overrides the config)")
+    bicycle.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(bicycle)
+
+    fix = commands.add_parser(
+        "recover",
+        help="rewrite a log cut short by a crash (e.g. NAME.mcap.part) as a complete, indexed file",
+        description="Copy every complete record of a cut log into a new, complete MCAP file.",
+    )
+    fix.add_argument("source", type=Path, help="the cut log")
+    fix.add_argument("target", type=Path, help="the complete log to write")
+    return parser
+
+
+def _collect_bicycle(args: argparse.Namespace) -> None:
+    overrides = list(args.overrides)
+    if args.episodes is not None:
+        overrides.append(f"episodes={args.episodes}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    config = load_config(BicycleCollectConfig, args.config, overrides)
+    if args.out.suffix != ".mcap":
+        raise FileNotFoundError(f"--out must name an .mcap file, got '{args.out}'")
+    summary = collect_bicycle(config, args.out, progress=not args.quiet)
+    rate = summary["steps"] / summary["seconds"]
+    print(
+        f"wrote {summary['episodes']} episodes, {summary['steps']} steps to {summary['path']} "
+        f"in {summary['seconds']:.2f} s ({rate:,.0f} steps/s); config in "
+        f"{args.out.with_suffix('.config.toml')}"
+    )
+
+
+def _recover(args: argparse.Namespace) -> None:
+    if not args.source.is_file():
+        raise FileNotFoundError(f"log file '{args.source}' does not exist")
+    report = recover(args.source, args.target)
+    state = "was complete" if report.complete else f"was cut after byte {report.bytes_read} of {report.file_size}"
+    print(f"{args.source} {state}; wrote {report.records} records to {args.target}")
+
+
+def main() -> int:
+    args = _parser().parse_args()
+    handlers = {"bicycle": _collect_bicycle, "recover": _recover}
+    return run_command("lfbl-collect", lambda: handlers[args.command](args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

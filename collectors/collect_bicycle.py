@@ -1,0 +1,112 @@
+"""Collect bicycle episodes under the linearizing controller and an exploratory policy into an MCAP log."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
+from collectors.controller import ControllerConfig, LinearizingController
+from collectors.policies import RandomBallPolicy
+from collectors.rollout import episode_seeds, rollout
+from lfbl_data.config import to_toml
+from lfbl_data.writer import LogWriter
+
+
+@dataclass(frozen=True)
+class ExplorationConfig:
+    """How the exploratory policy excites the plant."""
+
+    v_max: float = 1.0
+    """radius of the disc the virtual input v is drawn from [m/s²]"""
+    hold_steps: int = 1
+    """steps each draw of v is held for"""
+    input_noise: tuple[float, ...] = (0.0, 0.0)
+    """standard deviation of Gaussian noise on the applied (a, β̇), per channel"""
+
+    def __post_init__(self) -> None:
+        if len(self.input_noise) != 2 or min(self.input_noise) < 0:
+            raise ValueError("input_noise needs two standard deviations >= 0, e.g. [0.1, 0.1]")
+        if self.hold_steps < 1 or self.v_max < 0:
+            raise ValueError("hold_steps must be >= 1 and v_max >= 0")
+
+
+@dataclass(frozen=True)
+class BicycleCollectConfig:
+    """``lfbl-collect bicycle``: the plant, the controller's (wrong) model, and how to explore."""
+
+    episodes: int = 20
+    """number of episodes to record"""
+    seed: int = 0
+    """run seed; episode e's seed is derived from it and logged, so any episode can be replayed"""
+    steps: int = 250
+    """steps per episode (250 × 0.02 s = the paper's 5 s)"""
+    dt: float = 0.02
+    """plant step [s]; the controller's input is held over it"""
+    batch: int = 64
+    """episodes simulated together (speed only: the log is the same for any batch)"""
+    pose_every: int = 5
+    """write a Foxglove pose every this many steps"""
+    plant: BicycleParams = BicycleParams(l_r=1.0)
+    """the real car"""
+    model: BicycleParams = BicycleParams(l_r=0.5)
+    """what the nominal controller believes (E1: l_r = 0.5 against the plant's 1.0)"""
+    controller: ControllerConfig = ControllerConfig()
+    limits: InputLimits = InputLimits()
+    initial: InitialStateBox = InitialStateBox()
+    bounds: Bounds = Bounds()
+    exploration: ExplorationConfig = ExplorationConfig()
+
+
+def run_metadata(config: BicycleCollectConfig, command: str) -> dict[str, dict[str, str]]:
+    return {
+        "lfbl.run": {
+            "command": command,
+            "plant_kind": "bicycle",
+            "seed": str(config.seed),
+            "dt": repr(config.dt),
+            "config": to_toml(config),
+            "plant": json.dumps(asdict(config.plant)),
+            "model": json.dumps(asdict(config.model)),
+        }
+    }
+
+
+def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = True) -> dict:
+    """Record ``config.episodes`` episodes to ``out``; write the resolved config beside it.
+
+    Returns a short summary (episodes, steps, seconds, path). A failure leaves ``out.part``: a
+    complete MCAP file with every episode finished before it.
+    """
+    out = Path(out)
+    controller = LinearizingController(config.model, config.controller)
+    policy = RandomBallPolicy(config.exploration.v_max, config.exploration.hold_steps)
+    seeds = episode_seeds(config.seed, 0, config.episodes)
+    start = time.perf_counter()
+    bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
+    with LogWriter(out, run_metadata(config, "lfbl-collect bicycle"), pose_every=config.pose_every) as log:
+        for first in range(0, config.episodes, config.batch):
+            batch = rollout(
+                config.plant,
+                controller,
+                policy,
+                seeds[first : first + config.batch],
+                config.steps,
+                config.dt,
+                config.initial,
+                config.limits,
+                config.exploration.input_noise,
+                config.bounds,
+            )
+            log.write(batch)
+            bar.update(batch.n_episodes)
+    bar.close()
+    out.with_suffix(".config.toml").write_text(to_toml(config))
+    seconds = time.perf_counter() - start
+    return {"path": str(out), "episodes": log.episodes_written, "steps": log.steps_written, "seconds": seconds}
+

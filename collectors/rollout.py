@@ -1,0 +1,90 @@
+"""Batched rollouts of the bicycle plant under a linearizing controller and a virtual-input policy.
+
+All episodes of a batch step together through the same vectorized RK4 step the gymnasium env uses,
+so simulating costs far less than logging. Each episode draws its initial state, its policy's
+randomness and its input noise from its own generator, seeded by its logged seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
+from collectors.controller import LinearizingController, clip_input
+from collectors.policies import VirtualInputPolicy
+from lfbl_data.writer import EpisodeBatch
+
+
+def episode_seeds(seed: int, first: int, count: int) -> np.ndarray:
+    """Seeds of episodes first … first+count−1 of a run seeded ``seed`` (independent of batching)."""
+    words = np.random.SeedSequence(seed).generate_state(first + count, dtype=np.uint32)
+    return words[first:].astype(np.int64)
+
+
+def rollout(
+    plant: BicycleParams,
+    controller: LinearizingController,
+    policy: VirtualInputPolicy,
+    seeds: np.ndarray,
+    steps: int,
+    dt: float,
+    initial_states: InitialStateBox,
+    limits: InputLimits,
+    input_noise: tuple[float, float] = (0.0, 0.0),
+    bounds: Bounds | None = None,
+    x0: np.ndarray | None = None,
+) -> EpisodeBatch:
+    """Run one episode per seed, ``steps`` steps each unless the state leaves ``bounds``.
+
+    Args:
+        x0: initial states (n, 5); drawn from ``initial_states`` with each episode's generator if None.
+        input_noise: standard deviation of the Gaussian noise added to each input channel before
+            clipping (exploration on the applied input).
+    """
+    bounds = bounds or Bounds()
+    n = len(seeds)
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    starts = np.stack([initial_states.sample(rng) for rng in rngs])
+    x = starts if x0 is None else np.asarray(x0, dtype=float).copy()
+    drawn = np.stack([policy.draw(rng, steps) for rng in rngs], axis=1)  # (steps, n, 2)
+    noise = np.stack([rng.normal(size=(steps, 2)) for rng in rngs], axis=1) * np.asarray(input_noise)
+
+    record = {name: np.zeros((n, steps, width)) for name, width in
+              (("x", 5), ("u", 2), ("u_cmd", 2), ("v", 2), ("y", 2), ("ydot", 2))}
+    clipped = np.zeros((n, steps), dtype=bool)
+    guard = np.zeros((n, steps), dtype=bool)
+    length = np.full(n, steps)
+    terminated = np.zeros(n, dtype=bool)
+    active = np.ones(n, dtype=bool)
+    beta_max = controller.config.beta_max
+    for k in range(steps):
+        v = policy(k, x, drawn[k])
+        out = controller(x, v)
+        u, clipped[:, k] = clip_input(out.u_cmd + noise[k], x, limits, beta_max, dt)
+        y, ydot = outputs(x)
+        for name, value in (("x", x), ("u", u), ("u_cmd", out.u_cmd), ("v", v), ("y", y), ("ydot", ydot)):
+            record[name][:, k] = value
+        guard[:, k] = out.speed_guard
+        x_next = rk4_step(x, u, plant, dt)
+        ended = active & bounds.violated(x_next)
+        terminated |= ended
+        length[ended] = k + 1
+        # An ended episode keeps its final state; its later (padding) steps are never logged.
+        x = np.where(active[:, None], x_next, x)
+        active &= ~ended
+        if not active.any():
+            break
+    final_y, final_ydot = outputs(x)
+    return EpisodeBatch(
+        **record,
+        clipped=clipped,
+        speed_guard=guard,
+        length=length,
+        terminated=terminated,
+        truncated=~terminated,
+        seed=np.asarray(seeds),
+        final_x=x,
+        final_y=final_y,
+        final_ydot=final_ydot,
+        dt=dt,
+    )

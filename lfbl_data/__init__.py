@@ -1,0 +1,22 @@
+"""lfbl_data: the log format every lfbl stage shares (schema, MCAP writer and reader, polars frames,
+the linear reference model and the discrete LFBL loss). It imports nothing else of the project."""
+
+from lfbl_data.config import ConfigError, load_config
+from lfbl_data.linear import discrete_reference, lfbl_loss, xi
+from lfbl_data.reader import Log, LogFormatError, LogSalvageWarning, read_log, recover
+from lfbl_data.writer import EpisodeBatch, LogWriter
+
+__all__ = [
+    "ConfigError",
+    "EpisodeBatch",
+    "Log",
+    "LogFormatError",
+    "LogSalvageWarning",
+    "LogWriter",
+    "discrete_reference",
+    "lfbl_loss",
+    "load_config",
+    "read_log",
+    "recover",
+    "xi",
+]

@@ -1,0 +1,36 @@
+"""What every lfbl command shares: one clear error line instead of a traceback, and argument helpers."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+from lfbl_data.config import ConfigError
+from lfbl_data.reader import LogFormatError
+
+USER_ERRORS = (ConfigError, LogFormatError, FileNotFoundError, FileExistsError)
+
+
+def run_command(prog: str, main: Callable[[], int | None]) -> int:
+    """Run a command's body; a user error becomes ``prog: error: message`` and exit status 2."""
+    try:
+        return main() or 0
+    except USER_ERRORS as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE.toml", help="load settings from a TOML file")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        help="override one setting, e.g. --set plant.l_r=1.0 (repeatable; applied after --config)",
+    )

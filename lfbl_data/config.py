@@ -1,0 +1,188 @@
+"""Dataclass configs: load from TOML, override with ``key=value``, write back, describe for ``--help``.
+
+Every stage's config is a tree of dataclasses. A field's documentation is the string literal written
+right under it (an attribute docstring, as CleanRL and tyro read them), so the help a command prints
+is the source itself::
+
+    @dataclass
+    class PlantConfig:
+        l_r: float = 1.0
+        \"\"\"distance from the centre of gravity to the rear axle [m]\"\"\"
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import textwrap
+import tomllib
+import types
+import typing
+from functools import cache
+from pathlib import Path
+from typing import Any, TypeVar
+
+import tomli_w
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config file or override that cannot be used; the message names the key and the fix."""
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Attribute docstrings of a dataclass, read from its source (empty when the source is unavailable)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, after in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, kind: Any, key: str, base: Any = None) -> Any:
+    """Check ``value`` against the annotation ``kind``; int → float is the only silent conversion."""
+    origin = typing.get_origin(kind)
+    if dataclasses.is_dataclass(kind):
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}' is a table of settings, got {value!r}; write it as [{key}]")
+        return from_dict(kind, value, prefix=f"{key}.", base=base)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(kind)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], key)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"config key '{key}' needs a list, got {value!r}; write e.g. {key}=[1.0, 2.0]")
+        item = typing.get_args(kind)[0]
+        return tuple(_coerce(v, item, f"{key}[]") for v in value)
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"config key '{key}' needs a number, got {value!r}")
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key '{key}' needs a whole number, got {value!r}")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key '{key}' needs true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}' needs a string, got {value!r}")
+        return value
+    if typing.get_origin(kind) is typing.Literal:
+        choices = typing.get_args(kind)
+        if value not in choices:
+            raise ConfigError(f"config key '{key}' must be one of {list(choices)}, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config field type {kind!r} for '{key}'")
+
+
+def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "", base: T | None = None) -> T:
+    """Build a dataclass tree from nested dicts laid over ``base`` (default: ``cls()``), refusing
+    unknown keys, wrong types and values the dataclass itself rejects."""
+    base = cls() if base is None else base
+    kinds = _field_types(cls)
+    unknown = sorted(set(data) - set(kinds))
+    if unknown:
+        known = ", ".join(sorted(kinds))
+        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}'; known keys here: {known}")
+    values = {
+        name: _coerce(value, kinds[name], prefix + name, getattr(base, name)) for name, value in data.items()
+    }
+    try:
+        return dataclasses.replace(base, **values)
+    except ValueError as err:  # a dataclass's own __post_init__ check
+        raise ConfigError(f"config '{prefix.rstrip('.') or 'top level'}': {err}") from None
+
+
+def _parse_value(text: str) -> Any:
+    """A TOML value (number, bool, list, quoted string); anything else is taken as a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(data: dict[str, Any], override: str) -> None:
+    """Apply one ``dotted.key=value`` override to a nested dict in place."""
+    key, sep, text = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"override '{override}' is not of the form key=value (e.g. --set plant.l_r=1.0)")
+    *parents, leaf = key.split(".")
+    node = data
+    for part in parents:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override '{override}': '{part}' is a value, not a table of settings")
+    node[leaf] = _parse_value(text.strip())
+
+
+def load_config(cls: type[T], path: Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> T:
+    """Defaults ← TOML file ← ``key=value`` overrides, checked against the dataclass ``cls``."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file '{path}' does not exist") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"config file '{path}' is not valid TOML: {err}") from None
+    for override in overrides:
+        apply_override(data, override)
+    return from_dict(cls, data)
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """The config as plain nested dicts (tuples become lists, None values are left out for TOML)."""
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items() if v is not None}
+        if isinstance(value, tuple | list):
+            return [clean(v) for v in value]
+        return value
+
+    return clean(dataclasses.asdict(config))
+
+
+def to_toml(config: Any) -> str:
+    """The resolved config as TOML text, loadable again with :func:`load_config`."""
+    return tomli_w.dumps(to_dict(config))
+
+
+def describe(config: Any, prefix: str = "") -> list[str]:
+    """One line per settable key of a config instance: ``key = value  doc``, for ``--help``."""
+    lines: list[str] = []
+    cls = type(config)
+    docs = field_docs(cls)
+    for field in dataclasses.fields(cls):
+        value = getattr(config, field.name)
+        if dataclasses.is_dataclass(value):
+            lines.extend(describe(value, f"{prefix}{field.name}."))
+            continue
+        shown = list(value) if isinstance(value, tuple) else value
+        lines.append(f"  {prefix}{field.name} = {shown!r}  {docs.get(field.name, '')}".rstrip())
+    return lines

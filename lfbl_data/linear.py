@@ -1,0 +1,85 @@
+"""The linear reference model and the discrete LFBL loss (DESIGN.md §3).
+
+The linearized car is two decoupled double integrators with state ξ = (p_x, ṗ_x, p_y, ṗ_y) and input
+v = (ÿ_x, ÿ_y). Discretized exactly with a zero-order hold on v over Δt, ξ⁺ = Ā ξ + B̄ v with, per
+axis, Ā = [[1, Δt], [0, 1]] and B̄ = (Δt²/2, Δt). From a log, H_k = ξ_{k+1} − Ā ξ_k is what the plant
+did beyond the free motion, and the point-wise loss ℓ_k = ‖B̄ v_k − H_k‖² is zero exactly when the plant
+answered v_k like the reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from lfbl_data.schema import columns
+
+
+def continuous_reference() -> tuple[np.ndarray, np.ndarray]:
+    """(A′, B′) of ξ̇ = A′ξ + B′v."""
+    a = np.zeros((4, 4))
+    a[0, 1] = a[2, 3] = 1.0
+    b = np.zeros((4, 2))
+    b[1, 0] = b[3, 1] = 1.0
+    return a, b
+
+
+def discrete_reference(dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Ā, B̄): the exact zero-order-hold discretization of (A′, B′) with step ``dt``."""
+    axis_a = np.array([[1.0, dt], [0.0, 1.0]])
+    axis_b = np.array([0.5 * dt * dt, dt])
+    a = np.zeros((4, 4))
+    b = np.zeros((4, 2))
+    a[:2, :2] = a[2:, 2:] = axis_a
+    b[:2, 0] = b[2:, 1] = axis_b
+    return a, b
+
+
+def xi_from_outputs(y: np.ndarray, ydot: np.ndarray) -> np.ndarray:
+    """ξ = (p_x, ṗ_x, p_y, ṗ_y) from y = (p_x, p_y) and ẏ, for arrays of shape (..., 2)."""
+    return np.stack([y[..., 0], ydot[..., 0], y[..., 1], ydot[..., 1]], axis=-1)
+
+
+def xi(steps: pl.DataFrame) -> np.ndarray:
+    """ξ_k of every row of a step frame, shape (rows, 4)."""
+    return xi_from_outputs(steps.select(columns("y")).to_numpy(), steps.select(columns("ydot")).to_numpy())
+
+
+def next_xi(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
+    """ξ_{k+1} of every row: the next row of the same episode, or the episode's final state after its
+    last step. NaN where neither is in the log (the cut end of a partial episode)."""
+    y_cols, ydot_cols = columns("y"), columns("ydot")
+    final = episodes.select(
+        "episode",
+        (pl.col("steps") - 1).alias("step"),
+        *[pl.col(f"final.{c}").alias(f"next.{c}") for c in (*y_cols, *ydot_cols)],
+    )
+    shifted = steps.select(
+        "episode",
+        "step",
+        *[
+            pl.when(pl.col("step").shift(-1).over("episode") == pl.col("step") + 1)
+            .then(pl.col(c).shift(-1).over("episode"))
+            .alias(f"next.{c}")
+            for c in (*y_cols, *ydot_cols)
+        ],
+    )
+    merged = shifted.join(final, on=["episode", "step"], how="left", maintain_order="left", suffix="_final")
+    filled = merged.select(
+        *[pl.coalesce(f"next.{c}", f"next.{c}_final").alias(c) for c in (*y_cols, *ydot_cols)]
+    ).fill_null(float("nan"))
+    return xi_from_outputs(filled.select(y_cols).to_numpy(), filled.select(ydot_cols).to_numpy())
+
+
+def residual(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
+    """B̄ v_k − H_k per row, shape (rows, 4): how the plant's step differed from the reference's."""
+    a_bar, b_bar = discrete_reference(dt)
+    xi_k = xi(steps)
+    h = next_xi(steps, episodes) - xi_k @ a_bar.T
+    v = steps.select(columns("v")).to_numpy()
+    return v @ b_bar.T - h
+
+
+def lfbl_loss(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
+    """The point-wise discrete LFBL loss ℓ_k = ‖B̄ v_k − H_k‖² per row (NaN where ξ_{k+1} is unknown)."""
+    return np.sum(residual(steps, episodes, dt) ** 2, axis=1)

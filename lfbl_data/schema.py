@@ -1,0 +1,181 @@
+"""The log contract: topic names, message fields and their JSON schemas.
+
+One ``/lfbl/step`` message per plant step holds the whole step as named sub-objects with flat numeric
+fields, so Foxglove can plot ``/lfbl/step.x.V`` and the reader turns one message into one frame row.
+The letters follow DESIGN.md §3 but every quantity has its own name: the slip angle is ``x.beta``,
+the slip-rate input is ``u.slip_rate``; the paper's drift b(x) and offset β(x) never appear in a log.
+"""
+
+from __future__ import annotations
+
+import json
+
+import polars as pl
+
+FORMAT_VERSION = "1"
+"""Bumped when a field changes meaning; the reader refuses logs of another version."""
+
+STEP_TOPIC = "/lfbl/step"
+EPISODE_TOPIC = "/lfbl/episode"
+POSE_TOPIC = "/lfbl/pose"
+PATH_TOPIC = "/lfbl/path"
+
+STATE_FIELDS = ("p_x", "p_y", "psi", "V", "beta")
+"""x: position [m], heading ψ [rad], speed V [m/s], slip angle β [rad]."""
+INPUT_FIELDS = ("accel", "slip_rate")
+"""u: commanded acceleration a [m/s²] (V̇ = a on the model) and slip rate β̇ [rad/s]."""
+VIRTUAL_FIELDS = ("a_x", "a_y")
+"""v: the virtual input, the output acceleration ÿ the linear reference asks for [m/s²]."""
+OUTPUT_FIELDS = ("p_x", "p_y")
+"""y: the position [m]."""
+OUTPUT_RATE_FIELDS = ("v_x", "v_y")
+"""ẏ: the velocity of the position [m/s]."""
+
+STEP_GROUPS: dict[str, tuple[str, ...]] = {
+    "x": STATE_FIELDS,
+    "u": INPUT_FIELDS,
+    "u_cmd": INPUT_FIELDS,
+    "v": VIRTUAL_FIELDS,
+    "y": OUTPUT_FIELDS,
+    "ydot": OUTPUT_RATE_FIELDS,
+}
+"""Sub-objects of a step. ``u`` is what the plant received (after exploration noise and clipping);
+``u_cmd`` is what the linearizing controller asked for, so the residual Δu = u − u_m(x, v) and the
+effect of the limits can both be read from a log."""
+
+STEP_SCALARS: dict[str, pl.DataType] = {
+    "episode": pl.Int64(),
+    "step": pl.Int64(),
+    "t": pl.Float64(),
+    "clipped": pl.Boolean(),
+    "speed_guard": pl.Boolean(),
+}
+"""``clipped``: a limit changed u; ``speed_guard``: |V| was under the controller's speed floor."""
+
+FINAL_GROUPS: dict[str, tuple[str, ...]] = {"x": STATE_FIELDS, "y": OUTPUT_FIELDS, "ydot": OUTPUT_RATE_FIELDS}
+"""The state after an episode's last step, carried by its ``/lfbl/episode`` message."""
+
+
+def _number_object(fields: tuple[str, ...]) -> dict:
+    return {
+        "type": "object",
+        "properties": {f: {"type": "number"} for f in fields},
+        "required": list(fields),
+    }
+
+
+STEP_SCHEMA = {
+    "title": "lfbl.Step",
+    "description": "One plant step: state, inputs and outputs before the step is applied.",
+    "type": "object",
+    "properties": {
+        "episode": {"type": "integer"},
+        "step": {"type": "integer"},
+        "t": {"type": "number", "description": "time since the episode's start [s]"},
+        **{group: _number_object(fields) for group, fields in STEP_GROUPS.items()},
+        "clipped": {"type": "boolean"},
+        "speed_guard": {"type": "boolean"},
+    },
+    "required": [*STEP_SCALARS, *STEP_GROUPS],
+}
+
+EPISODE_SCHEMA = {
+    "title": "lfbl.Episode",
+    "description": "The end of an episode: how it ended and the state after its last step.",
+    "type": "object",
+    "properties": {
+        "episode": {"type": "integer"},
+        "seed": {"type": "integer"},
+        "steps": {"type": "integer"},
+        "terminated": {"type": "boolean"},
+        "truncated": {"type": "boolean"},
+        "final": {
+            "type": "object",
+            "properties": {group: _number_object(fields) for group, fields in FINAL_GROUPS.items()},
+        },
+    },
+    "required": ["episode", "seed", "steps", "terminated", "truncated", "final"],
+}
+
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+}
+_VEC3 = _number_object(("x", "y", "z"))
+_POSE = {
+    "type": "object",
+    "properties": {"position": _VEC3, "orientation": _number_object(("x", "y", "z", "w"))},
+}
+
+# Foxglove well-known schemas (JSON encoding); the app recognises them by name.
+POSE_SCHEMA = {
+    "title": "foxglove.PoseInFrame",
+    "type": "object",
+    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE},
+}
+SCENE_SCHEMA = {
+    "title": "foxglove.SceneUpdate",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "frame_id": {"type": "string"},
+                    "id": {"type": "string"},
+                    "lines": {"type": "array", "items": {"type": "object"}},
+                },
+            },
+        },
+    },
+}
+
+TOPIC_SCHEMAS: dict[str, dict] = {
+    STEP_TOPIC: STEP_SCHEMA,
+    EPISODE_TOPIC: EPISODE_SCHEMA,
+    POSE_TOPIC: POSE_SCHEMA,
+    PATH_TOPIC: SCENE_SCHEMA,
+}
+"""Every topic an lfbl log may hold, with its schema; the reader refuses any other."""
+
+
+def schema_bytes(schema: dict) -> bytes:
+    return json.dumps(schema, separators=(",", ":")).encode()
+
+
+def step_polars_schema() -> pl.Schema:
+    """The polars schema of a decoded ``/lfbl/step`` message, so parsing never has to guess types."""
+    columns: dict[str, pl.DataType] = {k: v for k, v in STEP_SCALARS.items() if k in ("episode", "step", "t")}
+    for group, fields in STEP_GROUPS.items():
+        columns[group] = pl.Struct({f: pl.Float64() for f in fields})
+    columns["clipped"] = pl.Boolean()
+    columns["speed_guard"] = pl.Boolean()
+    return pl.Schema(columns)
+
+
+def episode_polars_schema() -> pl.Schema:
+    final = pl.Struct(
+        {group: pl.Struct({f: pl.Float64() for f in fields}) for group, fields in FINAL_GROUPS.items()}
+    )
+    return pl.Schema(
+        {
+            "episode": pl.Int64(),
+            "seed": pl.Int64(),
+            "steps": pl.Int64(),
+            "terminated": pl.Boolean(),
+            "truncated": pl.Boolean(),
+            "final": final,
+        }
+    )
+
+
+def column(group: str, field: str) -> str:
+    """Frame column name of a message field: the Foxglove message path without the topic (``x.V``)."""
+    return f"{group}.{field}"
+
+
+def columns(group: str) -> list[str]:
+    return [column(group, f) for f in STEP_GROUPS.get(group) or FINAL_GROUPS[group]]

@@ -1,0 +1,282 @@
+"""MCAP writer for lfbl logs: crash-safe, episode by episode.
+
+Rules (DESIGN.md §5): zstd chunks small enough that a crash loses little, the chunk in progress is
+flushed at every episode end (so a SIGKILL loses at most the episode being written), and the file is
+written under ``NAME.part`` and renamed to ``NAME`` only when it is complete.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import dataclass
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import orjson
+import polars as pl
+from mcap.writer import CompressionType, Writer
+
+from lfbl_data import schema
+
+NS = 1_000_000_000
+
+
+@dataclass
+class EpisodeBatch:
+    """Episodes of one plant, padded to a common length ``T``; arrays are indexed [episode, step, ...].
+
+    Steps at or past ``length[e]`` are padding and are never written. ``final_*`` hold the state after
+    each episode's last step.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    u_cmd: np.ndarray
+    v: np.ndarray
+    y: np.ndarray
+    ydot: np.ndarray
+    clipped: np.ndarray
+    speed_guard: np.ndarray
+    length: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    seed: np.ndarray
+    final_x: np.ndarray
+    final_y: np.ndarray
+    final_ydot: np.ndarray
+    dt: float
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.x.shape[0])
+
+
+def package_versions() -> dict[str, str]:
+    names = ("lfbl", "numpy", "mcap", "polars", "gymnasium", "torch", "d3rlpy")
+    versions = {"python": platform.python_version()}
+    for name in names:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def _struct(names: tuple[str, ...], values: np.ndarray) -> pl.Series:
+    return pl.DataFrame({n: values[:, i] for i, n in enumerate(names)}).to_struct()
+
+
+def _ndjson_lines(frame: pl.DataFrame) -> list[bytes]:
+    # polars writes nested structs as JSON objects in Rust, with shortest round-trip floats:
+    # about 1 µs a message, where building and dumping a dict per step costs several.
+    return frame.write_ndjson().encode().splitlines()
+
+
+def _timestamp(ns: np.ndarray) -> pl.Series:
+    return pl.DataFrame({"sec": ns // NS, "nsec": ns % NS}).to_struct()
+
+
+class LogWriter:
+    """Write lfbl episodes to an MCAP file.
+
+    Args:
+        path: the final file name; the file is written as ``path + ".part"`` until :meth:`close`.
+        metadata: MCAP metadata records to write first, name → {key: value} (config, seed, parameters).
+        chunk_size: uncompressed bytes per zstd chunk; smaller loses less on a crash, compresses less.
+        pose_every: write a Foxglove pose every this many steps (5 at Δt = 0.02 is 10 Hz).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, dict[str, str]] | None = None,
+        chunk_size: int = 64 * 1024,
+        pose_every: int = 5,
+    ) -> None:
+        self.path = Path(path)
+        self.part_path = self.path.with_name(self.path.name + ".part")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.part_path, "wb")  # noqa: SIM115 - closed in close()
+        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._mcap.start(profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
+        self._channels = {}
+        for topic, topic_schema in schema.TOPIC_SCHEMAS.items():
+            schema_id = self._mcap.register_schema(
+                topic_schema["title"], "jsonschema", schema.schema_bytes(topic_schema)
+            )
+            self._channels[topic] = self._mcap.register_channel(topic, "json", schema_id)
+        self._mcap.add_metadata(
+            "lfbl.format", {"version": schema.FORMAT_VERSION, **package_versions()}
+        )
+        for name, record in (metadata or {}).items():
+            self._mcap.add_metadata(name, record)
+        self._mcap.flush()
+        self.pose_every = pose_every
+        self.episodes_written = 0
+        self.steps_written = 0
+        self._clock_ns = 0
+        self._closed = False
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(complete=exc_type is None)
+
+    def write(self, batch: EpisodeBatch) -> None:
+        """Append every episode of ``batch``, each followed by a flush."""
+        n, horizon = batch.x.shape[:2]
+        valid = np.arange(horizon)[None, :] < batch.length[:, None]
+        for name in ("x", "u", "u_cmd", "v", "y", "ydot"):
+            check_finite(name, getattr(batch, name)[valid])
+        dt_ns = round(batch.dt * NS)
+        starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
+        steps = np.broadcast_to(np.arange(horizon), (n, horizon))[valid]
+        episode_ids = np.broadcast_to(
+            self.episodes_written + np.arange(n)[:, None], (n, horizon)
+        )[valid]
+        log_times = (starts[:, None] + np.arange(horizon)[None, :] * dt_ns)[valid]
+
+        columns = {
+            "episode": episode_ids,
+            "step": steps,
+            "t": steps * batch.dt,
+        }
+        for group, fields in schema.STEP_GROUPS.items():
+            columns[group] = _struct(fields, getattr(batch, group)[valid])
+        columns["clipped"] = batch.clipped[valid]
+        columns["speed_guard"] = batch.speed_guard[valid]
+        step_lines = _ndjson_lines(pl.DataFrame(columns))
+
+        x_flat = batch.x[valid]
+        pose_rows = steps % self.pose_every == 0
+        half_yaw = 0.5 * x_flat[pose_rows, 2]
+        zeros = np.zeros(int(pose_rows.sum()))
+        pose = pl.DataFrame(
+            {
+                "position": _struct(("x", "y", "z"), np.c_[x_flat[pose_rows, :2], zeros]),
+                "orientation": _struct(
+                    ("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]
+                ),
+            }
+        ).to_struct("pose")
+        pose_lines = _ndjson_lines(
+            pl.DataFrame(
+                {"timestamp": _timestamp(log_times[pose_rows]), "frame_id": "world", "pose": pose}
+            )
+        )
+        pose_index = np.cumsum(pose_rows) - 1
+
+        bounds = np.concatenate(([0], np.cumsum(batch.length)))
+        channel = self._channels
+        for e in range(n):
+            lo, hi = int(bounds[e]), int(bounds[e + 1])
+            for i in range(lo, hi):
+                t_ns = int(log_times[i])
+                self._mcap.add_message(channel[schema.STEP_TOPIC], t_ns, step_lines[i], t_ns, i - lo)
+                if pose_rows[i]:
+                    self._mcap.add_message(
+                        channel[schema.POSE_TOPIC], t_ns, pose_lines[pose_index[i]], t_ns, i - lo
+                    )
+            end_ns = int(starts[e] + batch.length[e] * dt_ns)
+            episode = self.episodes_written
+            self._write_json(schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode))
+            self._write_json(
+                schema.PATH_TOPIC,
+                end_ns,
+                _path_message(end_ns, episode, np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])),
+            )
+            self._mcap.flush()
+            self.episodes_written += 1
+            self.steps_written += hi - lo
+        self._clock_ns = int(starts[-1] + (batch.length[-1] + 1) * dt_ns)
+
+    def _episode_message(self, batch: EpisodeBatch, e: int, episode: int) -> dict:
+        final = {
+            group: dict(zip(fields, getattr(batch, f"final_{group}")[e].tolist(), strict=True))
+            for group, fields in schema.FINAL_GROUPS.items()
+        }
+        return {
+            "episode": episode,
+            "seed": int(batch.seed[e]),
+            "steps": int(batch.length[e]),
+            "terminated": bool(batch.terminated[e]),
+            "truncated": bool(batch.truncated[e]),
+            "final": final,
+        }
+
+    def _write_json(self, topic: str, t_ns: int, message: dict) -> None:
+        self._mcap.add_message(self._channels[topic], t_ns, orjson.dumps(message), t_ns, 0)
+
+    def close(self, complete: bool = True) -> Path:
+        """Finish the file. A complete file is renamed to its final name; an incomplete one keeps
+        ``.part`` (it is still a valid, indexed MCAP file holding every episode written)."""
+        if self._closed:
+            return self.path if complete else self.part_path
+        self._closed = True
+        self._mcap.add_metadata(
+            "lfbl.end",
+            {
+                "complete": str(complete).lower(),
+                "episodes": str(self.episodes_written),
+                "steps": str(self.steps_written),
+            },
+        )
+        self._mcap.finish()
+        self._file.close()
+        if complete:
+            os.replace(self.part_path, self.path)
+            return self.path
+        return self.part_path
+
+
+def _path_message(t_ns: int, episode: int, points: np.ndarray) -> dict:
+    """A Foxglove SceneUpdate with the driven path as one line strip (type 0)."""
+    stamp = {"sec": t_ns // NS, "nsec": t_ns % NS}
+    finite = points[np.isfinite(points).all(axis=1)]
+    return {
+        "deletions": [],
+        "entities": [
+            {
+                "timestamp": stamp,
+                "frame_id": "world",
+                "id": f"episode-{episode}",
+                "lifetime": {"sec": 0, "nsec": 0},
+                "frame_locked": False,
+                "metadata": [],
+                "arrows": [],
+                "cubes": [],
+                "spheres": [],
+                "cylinders": [],
+                "lines": [
+                    {
+                        "type": 0,
+                        "pose": {
+                            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                        },
+                        "thickness": 0.05,
+                        "scale_invariant": False,
+                        "points": [{"x": px, "y": py, "z": 0.0} for px, py in finite.tolist()],
+                        "color": {"r": 0.1, "g": 0.4, "b": 0.9, "a": 1.0},
+                        "colors": [],
+                        "indices": [],
+                    }
+                ],
+                "triangles": [],
+                "texts": [],
+                "models": [],
+            }
+        ],
+    }
+
+
+def check_finite(name: str, values: np.ndarray) -> None:
+    """Refuse to log NaN or inf: a silent NaN in a log poisons every stage after it."""
+    if not np.isfinite(values).all():
+        bad = np.argwhere(~np.isfinite(values))[0]
+        raise ValueError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+
+
