@@ -63,12 +63,17 @@ def dynamics(x: np.ndarray, u: np.ndarray, p: BicycleParams) -> np.ndarray:
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, p: BicycleParams, dt: float) -> np.ndarray:
-    """One classical Runge-Kutta step with u held over the step; β is then kept inside ±BETA_LIMIT."""
+    """One classical Runge-Kutta step with u held over the step.
+
+    Afterwards ψ is wrapped to [−π, π) (the dynamics only see cos and sin of it) and β is kept inside
+    ±BETA_LIMIT.
+    """
     k1 = dynamics(x, u, p)
     k2 = dynamics(x + 0.5 * dt * k1, u, p)
     k3 = dynamics(x + 0.5 * dt * k2, u, p)
     k4 = dynamics(x + dt * k3, u, p)
     out = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out[..., 2] = np.mod(out[..., 2] + np.pi, 2 * np.pi) - np.pi
     out[..., 4] = np.clip(out[..., 4], -BETA_LIMIT, BETA_LIMIT)
     return out
 
@@ -143,7 +148,8 @@ class Bounds:
 class BicycleEnv(gym.Env):
     """The bicycle plant as a gymnasium env.
 
-    Observation: x = (p_x, p_y, ψ, V, β). Action: u = (a, β̇), clipped to ``limits``. The plant has no
+    Observation: x = (p_x, p_y, ψ, V, β). Action: u = (a, β̇) scaled to [−1, 1] by ``limits``
+    (action (1, −1) applies a = limits.accel, β̇ = −limits.slip_rate). The plant has no
     task of its own, so the reward is 0; the LFBL learning problems wrap it with their reward. An
     episode terminates when the state leaves ``position_limit`` or the speed limit (the car left the
     region any experiment uses, ``bounds``) and is truncated after ``max_steps``. ``info`` holds y and ẏ.
@@ -166,10 +172,11 @@ class BicycleEnv(gym.Env):
         self.initial_states = initial_states or InitialStateBox()
         self.limits = limits or InputLimits()
         self.bounds = bounds or Bounds()
-        high = np.array([np.inf, np.inf, np.inf, np.inf, BETA_LIMIT])
+        b = self.bounds
+        high = np.array([b.position, b.position, np.pi, b.speed, BETA_LIMIT])
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
-        bound = np.array([self.limits.accel, self.limits.slip_rate])
-        self.action_space = gym.spaces.Box(-bound, bound, dtype=np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+        self._input_scale = np.array([self.limits.accel, self.limits.slip_rate])
         self._x = np.zeros(5)
         self._steps = 0
 
@@ -192,7 +199,7 @@ class BicycleEnv(gym.Env):
         return self._x.copy(), self._info()
 
     def step(self, action):
-        u = self.limits.clip(np.asarray(action, dtype=np.float64))
+        u = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self._input_scale
         self._x = rk4_step(self._x, u, self.params, self.dt)
         self._steps += 1
         terminated = bool(self.bounds.violated(self._x))

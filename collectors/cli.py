@@ -67,7 +67,9 @@ def _recover(args: argparse.Namespace) -> None:
     if not args.source.is_file():
         raise FileNotFoundError(f"log file '{args.source}' does not exist")
     report = recover(args.source, args.target)
-    state = "was complete" if report.complete else f"was cut after byte {report.bytes_read} of {report.file_size}"
+    state = (
+        "was complete" if report.complete else f"was cut after byte {report.bytes_read} of {report.file_size}"
+    )
     print(f"{args.source} {state}; wrote {report.records} records to {args.target}")
 
 

@@ -108,5 +108,9 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
     seconds = time.perf_counter() - start
-    return {"path": str(out), "episodes": log.episodes_written, "steps": log.steps_written, "seconds": seconds}
-
+    return {
+        "path": str(out),
+        "episodes": log.episodes_written,
+        "steps": log.steps_written,
+        "seconds": seconds,
+    }

@@ -49,8 +49,10 @@ def rollout(
     drawn = np.stack([policy.draw(rng, steps) for rng in rngs], axis=1)  # (steps, n, 2)
     noise = np.stack([rng.normal(size=(steps, 2)) for rng in rngs], axis=1) * np.asarray(input_noise)
 
-    record = {name: np.zeros((n, steps, width)) for name, width in
-              (("x", 5), ("u", 2), ("u_cmd", 2), ("v", 2), ("y", 2), ("ydot", 2))}
+    record = {
+        name: np.zeros((n, steps, width))
+        for name, width in (("x", 5), ("u", 2), ("u_cmd", 2), ("v", 2), ("y", 2), ("ydot", 2))
+    }
     clipped = np.zeros((n, steps), dtype=bool)
     guard = np.zeros((n, steps), dtype=bool)
     length = np.full(n, steps)

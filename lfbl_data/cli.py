@@ -22,6 +22,9 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. head, which closed early
+        sys.stderr.close()
+        return 0
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import itertools
 import textwrap
 import tomllib
 import types
@@ -41,7 +42,7 @@ def field_docs(cls: type) -> dict[str, str]:
         return {}
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for node, after in zip(body, body[1:], strict=False):
+    for node, after in itertools.pairwise(body):
         if (
             isinstance(node, ast.AnnAssign)
             and isinstance(node.target, ast.Name)
@@ -62,7 +63,9 @@ def _coerce(value: Any, kind: Any, key: str, base: Any = None) -> Any:
     origin = typing.get_origin(kind)
     if dataclasses.is_dataclass(kind):
         if not isinstance(value, dict):
-            raise ConfigError(f"config key '{key}' is a table of settings, got {value!r}; write it as [{key}]")
+            raise ConfigError(
+                f"config key '{key}' is a table of settings, got {value!r}; write it as [{key}]"
+            )
         return from_dict(kind, value, prefix=f"{key}.", base=base)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(kind)

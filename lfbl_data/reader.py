@@ -17,8 +17,8 @@ from pathlib import Path
 import polars as pl
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
@@ -76,8 +76,16 @@ class Log:
     metadata: dict[str, dict[str, str]]
     salvage: SalvageReport
 
+    @property
+    def dt(self) -> float:
+        """The plant step [s] the collector recorded in the ``lfbl.run`` metadata."""
+        try:
+            return float(self.metadata["lfbl.run"]["dt"])
+        except (KeyError, ValueError):
+            raise LogFormatError("the log's 'lfbl.run' metadata has no plant step 'dt'") from None
 
-_READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, ValueError, EOFError)
+
+_READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, CRCValidationError, EOFError)
 
 
 def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> None:
@@ -114,15 +122,13 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
                     topic_of[record.id] = record.topic
                 elif isinstance(record, Metadata):
                     metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Footer):
-                    report.complete = True
                 report.records += 1
                 report.bytes_read = stream.tell()
+            # The reader stops after the footer and the closing magic: the file is whole.
+            report.complete = True
         except _READ_ERRORS as err:
             if report.records == 0:
                 raise LogFormatError(f"{path} is not an MCAP file or is empty ({err})") from None
-    if report.complete:
-        report.bytes_read = size
     return payloads, metadata, report
 
 
@@ -146,13 +152,10 @@ def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFram
         "terminated",
         "truncated",
     )
-    steps = (
-        steps.join(ends, on=["episode", "step"], how="left", maintain_order="left")
-        .with_columns(
-            pl.col("terminated").fill_null(False),
-            pl.col("truncated").fill_null(False),
-            pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
-        )
+    steps = steps.join(ends, on=["episode", "step"], how="left", maintain_order="left").with_columns(
+        pl.col("terminated").fill_null(False),
+        pl.col("truncated").fill_null(False),
+        pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
     )
     return steps, episodes
 
@@ -188,9 +191,7 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     payloads, metadata, report = _scan(path)
     _check_format(path, metadata)
     steps, episodes = _decode(payloads)
-    report.partial_episodes = sorted(
-        set(steps.filter(~pl.col("complete"))["episode"].unique().to_list())
-    )
+    report.partial_episodes = sorted(set(steps.filter(~pl.col("complete"))["episode"].unique().to_list()))
     if not report.complete:
         warnings.warn(report.describe(path), LogSalvageWarning, stacklevel=2)
     log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report)
@@ -265,10 +266,9 @@ def recover(source: str | Path, target: str | Path) -> SalvageReport:
                     )
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, dict(record.metadata))
-                elif isinstance(record, Footer):
-                    report.complete = True
                 report.records += 1
                 report.bytes_read = stream.tell()
+            report.complete = True
         except _READ_ERRORS:
             pass
         writer.add_metadata("lfbl.recovered", {"source": str(source), "bytes_kept": str(report.bytes_read)})

@@ -98,7 +98,7 @@ class LogWriter:
         self.path = Path(path)
         self.part_path = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.part_path, "wb")  # noqa: SIM115 - closed in close()
+        self._file = open(self.part_path, "wb")
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._mcap.start(profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
         self._channels = {}
@@ -107,9 +107,7 @@ class LogWriter:
                 topic_schema["title"], "jsonschema", schema.schema_bytes(topic_schema)
             )
             self._channels[topic] = self._mcap.register_channel(topic, "json", schema_id)
-        self._mcap.add_metadata(
-            "lfbl.format", {"version": schema.FORMAT_VERSION, **package_versions()}
-        )
+        self._mcap.add_metadata("lfbl.format", {"version": schema.FORMAT_VERSION, **package_versions()})
         for name, record in (metadata or {}).items():
             self._mcap.add_metadata(name, record)
         self._mcap.flush()
@@ -134,9 +132,7 @@ class LogWriter:
         dt_ns = round(batch.dt * NS)
         starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
         steps = np.broadcast_to(np.arange(horizon), (n, horizon))[valid]
-        episode_ids = np.broadcast_to(
-            self.episodes_written + np.arange(n)[:, None], (n, horizon)
-        )[valid]
+        episode_ids = np.broadcast_to(self.episodes_written + np.arange(n)[:, None], (n, horizon))[valid]
         log_times = (starts[:, None] + np.arange(horizon)[None, :] * dt_ns)[valid]
 
         columns = {
@@ -163,9 +159,7 @@ class LogWriter:
             }
         ).to_struct("pose")
         pose_lines = _ndjson_lines(
-            pl.DataFrame(
-                {"timestamp": _timestamp(log_times[pose_rows]), "frame_id": "world", "pose": pose}
-            )
+            pl.DataFrame({"timestamp": _timestamp(log_times[pose_rows]), "frame_id": "world", "pose": pose})
         )
         pose_index = np.cumsum(pose_rows) - 1
 
@@ -186,7 +180,9 @@ class LogWriter:
             self._write_json(
                 schema.PATH_TOPIC,
                 end_ns,
-                _path_message(end_ns, episode, np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])),
+                _path_message(
+                    end_ns, episode, np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
+                ),
             )
             self._mcap.flush()
             self.episodes_written += 1
@@ -278,5 +274,3 @@ def check_finite(name: str, values: np.ndarray) -> None:
     if not np.isfinite(values).all():
         bad = np.argwhere(~np.isfinite(values))[0]
         raise ValueError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
-
-

@@ -1,0 +1,62 @@
+"""A summary of one log: what was recorded and how far the plant was from the linear reference."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from lfbl_data import Log, lfbl_loss
+
+
+def summarize(log: Log) -> dict:
+    """Counts, flags and the discrete LFBL loss of a log, as plain numbers (stable keys)."""
+    steps = log.steps
+    loss = lfbl_loss(steps, log.episodes, log.dt)
+    known = loss[np.isfinite(loss)]
+    per_episode = (
+        steps.with_columns(pl.Series("loss", loss))
+        .filter(pl.col("loss").is_not_nan())
+        .group_by("episode")
+        .agg(pl.col("loss").mean())
+    )["loss"].to_numpy()
+    run = log.metadata.get("lfbl.run", {})
+    return {
+        "plant_kind": run.get("plant_kind", "unknown"),
+        "plant": json.loads(run.get("plant", "{}")),
+        "model": json.loads(run.get("model", "{}")),
+        "dt": log.dt,
+        "complete_file": log.salvage.complete,
+        "episodes": int(log.episodes.height),
+        "partial_episodes": len(log.salvage.partial_episodes),
+        "steps": int(steps.height),
+        "terminated": int(log.episodes["terminated"].sum()),
+        "truncated": int(log.episodes["truncated"].sum()),
+        "clipped_fraction": float(steps["clipped"].mean() or 0.0),
+        "speed_guard_fraction": float(steps["speed_guard"].mean() or 0.0),
+        "loss_mean": float(known.mean()) if known.size else float("nan"),
+        "loss_median": float(np.median(known)) if known.size else float("nan"),
+        "loss_p95": float(np.percentile(known, 95)) if known.size else float("nan"),
+        "episode_loss_min": float(per_episode.min()) if per_episode.size else float("nan"),
+        "episode_loss_max": float(per_episode.max()) if per_episode.size else float("nan"),
+    }
+
+
+def format_summary(path: Path, s: dict) -> str:
+    params = ", ".join(f"{k}={v:g}" for k, v in s["plant"].items())
+    model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items() if s["plant"].get(k) != v)
+    lines = [
+        f"log       {path}" + ("" if s["complete_file"] else "  (cut short: salvaged)"),
+        f"plant     {s['plant_kind']}: {params}",
+        f"model     differs in: {model or 'nothing (model = plant)'}",
+        f"episodes  {s['episodes']} finished ({s['truncated']} ran to the time limit, "
+        f"{s['terminated']} left the bounds), {s['partial_episodes']} partial",
+        f"steps     {s['steps']:,} at dt = {s['dt']:g} s; clipped {100 * s['clipped_fraction']:.2f} %, "
+        f"speed guard {100 * s['speed_guard_fraction']:.2f} %",
+        f"LFBL loss per step ‖B̄v − H‖²: mean {s['loss_mean']:.3e}, median {s['loss_median']:.3e}, "
+        f"95th percentile {s['loss_p95']:.3e}",
+        f"          per-episode mean from {s['episode_loss_min']:.3e} to {s['episode_loss_max']:.3e}",
+    ]
+    return "\n".join(lines)

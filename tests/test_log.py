@@ -1,0 +1,211 @@
+"""The log contract: round trip, salvage of cut files, SIGKILL, recover, cache, refusals."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import Writer
+from numpy.testing import assert_array_equal
+from polars.testing import assert_frame_equal
+
+from collectors.bicycle import BicycleParams
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from lfbl_data import LogFormatError, LogSalvageWarning, LogWriter, read_log, recover
+from lfbl_data.config import load_config
+from lfbl_data.schema import STEP_TOPIC, columns
+from tests.conftest import run_batch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write(path: Path, batch, **kw) -> Path:
+    with LogWriter(path, {"lfbl.run": {"dt": "0.02"}}, **kw) as writer:
+        writer.write(batch)
+    return path
+
+
+def test_round_trip_keeps_every_value(tmp_path):
+    batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=3, steps=40)
+    log = read_log(write(tmp_path / "a.mcap", batch))
+    assert log.salvage.complete and log.steps.height == 120
+    for group in ("x", "u", "u_cmd", "v", "y", "ydot"):
+        assert_array_equal(
+            log.steps.select(columns(group)).to_numpy(), getattr(batch, group).reshape(120, -1)
+        )
+    assert_array_equal(log.steps["clipped"].to_numpy(), batch.clipped.ravel())
+    assert_array_equal(log.episodes["seed"].to_numpy(), batch.seed)
+    assert_array_equal(log.episodes.select([f"final.{c}" for c in columns("x")]).to_numpy(), batch.final_x)
+    assert log.steps["truncated"].sum() == 3 and not log.steps["terminated"].any()
+    assert log.steps.filter(pl.col("truncated"))["step"].to_list() == [39, 39, 39]
+    assert log.metadata["lfbl.run"] == {"dt": "0.02"}
+
+
+def test_terminated_episodes_are_flagged_and_shorter(tmp_path):
+    from collectors.bicycle import Bounds, InitialStateBox
+    from collectors.controller import LinearizingController
+    from collectors.policies import RandomBallPolicy
+    from collectors.rollout import episode_seeds, rollout
+
+    p = BicycleParams()
+    batch = rollout(
+        p,
+        LinearizingController(p),
+        RandomBallPolicy(),
+        episode_seeds(0, 0, 4),
+        100,
+        0.02,
+        InitialStateBox(p_x=(4.0, 5.5)),
+        __import__("collectors.bicycle").bicycle.InputLimits(),
+        bounds=Bounds(position=5.5),
+    )
+    log = read_log(write(tmp_path / "t.mcap", batch))
+    ended = log.episodes.filter(pl.col("terminated"))
+    assert ended.height >= 1
+    assert (ended["steps"] < 100).all()
+    assert log.steps["terminated"].sum() == ended.height
+
+
+def chunk_ends(path: Path) -> list[tuple[int, int]]:
+    """(end offset, step messages) of every chunk, found with mcap's own parser."""
+    out = []
+    with open(path, "rb") as f:
+        reader = StreamReader(f, emit_chunks=True)
+        channels = {}
+        for record in reader.records:
+            if isinstance(record, Chunk):
+                inner = breakup_chunk(record)
+                for r in inner:
+                    if type(r).__name__ == "Channel":
+                        channels[r.id] = r.topic
+                steps = sum(isinstance(r, Message) and channels[r.channel_id] == STEP_TOPIC for r in inner)
+                out.append((f.tell(), steps))
+    return out
+
+
+def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
+    batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=4, steps=60)
+    full = write(tmp_path / "full.mcap", batch, chunk_size=4096)
+    whole = read_log(full).steps
+    data = full.read_bytes()
+    ends = chunk_ends(full)
+    assert len(ends) > 8
+    offsets = sorted({*np.linspace(ends[0][0], len(data) - 1, 60).astype(int), *(e for e, _ in ends)})
+    for offset in offsets:
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[:offset])
+        with pytest.warns(LogSalvageWarning, match="lost the last"):
+            log = read_log(cut)
+        expected = sum(steps for end, steps in ends if end <= offset)
+        assert log.steps.height == expected, offset
+        assert_frame_equal(
+            log.steps.drop("terminated", "truncated", "complete"),
+            whole.head(expected).drop("terminated", "truncated", "complete"),
+        )
+        assert log.salvage.bytes_read <= offset
+
+
+def test_killed_collector_leaves_every_finished_episode(tmp_path):
+    out = tmp_path / "killed.mcap"
+    part = out.with_name(out.name + ".part")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "collectors.cli",
+            "bicycle",
+            "--out",
+            str(out),
+            "--episodes",
+            "100000",
+            "--seed",
+            "5",
+            "--quiet",
+            "--set",
+            "batch=8",
+        ],
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 60
+    while (not part.exists() or part.stat().st_size < 200_000) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists() and part.exists()
+    with pytest.warns(LogSalvageWarning):
+        log = read_log(part)
+    finished = log.episodes.height
+    assert finished >= 8
+    complete = log.steps.filter(pl.col("complete"))
+    assert complete["episode"].n_unique() == finished
+    # Every finished episode is exactly what an uninterrupted run with the same seed records.
+    config = load_config(BicycleCollectConfig, overrides=[f"episodes={finished}", "seed=5", "batch=8"])
+    reference = read_log(Path(collect_bicycle(config, tmp_path / "ref.mcap", progress=False)["path"]))
+    assert_frame_equal(complete, reference.steps)
+    assert_frame_equal(log.episodes, reference.episodes)
+
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(part, fixed)
+    assert not report.complete
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = read_log(fixed)
+    assert again.salvage.complete
+    assert_frame_equal(again.steps, log.steps)
+
+
+def test_fixed_seed_gives_an_identical_log(tmp_path):
+    config = load_config(BicycleCollectConfig, overrides=["episodes=3", "steps=30", "seed=11"])
+    a = collect_bicycle(config, tmp_path / "a.mcap", progress=False)["path"]
+    b = collect_bicycle(config, tmp_path / "b.mcap", progress=False)["path"]
+    assert Path(a).read_bytes() == Path(b).read_bytes()
+
+
+def test_unknown_topic_is_refused_with_its_name(tmp_path):
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        writer.add_metadata("lfbl.format", {"version": "1"})
+        schema = writer.register_schema("acme.Odometry", "jsonschema", b"{}")
+        channel = writer.register_channel("/odom", "json", schema)
+        writer.add_message(channel, 0, b"{}", 0)
+        writer.finish()
+    with pytest.raises(LogFormatError, match=r"topic '/odom' with schema 'acme\.Odometry'"):
+        read_log(path)
+
+
+def test_non_mcap_file_is_refused(tmp_path):
+    path = tmp_path / "notes.mcap"
+    path.write_text("not a log")
+    with pytest.raises(LogFormatError, match="not an MCAP file"):
+        read_log(path)
+
+
+def test_parquet_cache_is_used_and_rebuilt_when_the_log_changes(tmp_path, fixture_log):
+    log_path = tmp_path / "log.mcap"
+    log_path.write_bytes(fixture_log.read_bytes())
+    cache = tmp_path / "cache"
+    first = read_log(log_path, cache_dir=cache)
+    assert (cache / "log.mcap.steps.parquet").is_file()
+    assert_frame_equal(read_log(log_path, cache_dir=cache).steps, first.steps)
+    batch = run_batch(BicycleParams(), BicycleParams(), n=1, steps=10)
+    write(log_path, batch)
+    assert read_log(log_path, cache_dir=cache).steps.height == 10
+
+
+def test_fixture_log_reads_back(fixture_log):
+    log = read_log(fixture_log)
+    assert log.steps.height == 600 and log.episodes.height == 6
+    assert log.metadata["lfbl.run"]["seed"] == "7"
+    assert "plant" in log.metadata["lfbl.run"] and "config" in log.metadata["lfbl.run"]
