@@ -15,9 +15,12 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e ".[dev]"
 	touch $@
 
+# E1's mismatch: the nominal controller believes l_r = 0.5 on a plant with l_r = 1.0; the oracle
+# controller knows the plant. Their LFBL losses bracket what a learner can close.
 demo: $(BIN)/.installed
-	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/bicycle.mcap --episodes 200 --seed $(SEED)
-	$(BIN)/lfbl-report $(RUN)/logs/bicycle.mcap --cache $(RUN)/cache
+	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/nominal.mcap --episodes 200 --seed $(SEED)
+	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/oracle.mcap --episodes 200 --seed $(SEED) --set model.l_r=1.0
+	$(BIN)/lfbl-report $(RUN)/logs/nominal.mcap $(RUN)/logs/oracle.mcap --cache $(RUN)/cache
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

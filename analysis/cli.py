@@ -28,7 +28,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def _report(args: argparse.Namespace) -> None:
     results = {}
-    for path in args.logs:
+    for i, path in enumerate(args.logs):
+        if i and not args.json:
+            print()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             log = read_log(path, cache_dir=args.cache)

@@ -48,10 +48,10 @@ class BicycleCollectConfig:
     """steps per episode (250 × 0.02 s = the paper's 5 s)"""
     dt: float = 0.02
     """plant step [s]; the controller's input is held over it"""
-    batch: int = 64
+    batch: int = 256
     """episodes simulated together (speed only: the log is the same for any batch)"""
-    pose_every: int = 5
-    """write a Foxglove pose every this many steps"""
+    pose_every: int = 10
+    """write a Foxglove pose every this many steps (10 at dt = 0.02 s is 5 Hz)"""
     plant: BicycleParams = BicycleParams(l_r=1.0)
     """the real car"""
     model: BicycleParams = BicycleParams(l_r=0.5)
@@ -103,8 +103,7 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
                 config.exploration.input_noise,
                 config.bounds,
             )
-            log.write(batch)
-            bar.update(batch.n_episodes)
+            log.write(batch, on_episode=bar.update)
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
     seconds = time.perf_counter() - start

@@ -110,7 +110,7 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
     size = path.stat().st_size
     report = SalvageReport(file_size=size, bytes_read=0, complete=False)
     with open(path, "rb") as stream:
-        reader = StreamReader(stream, validate_crcs=True)
+        reader = StreamReader(stream)
         try:
             for record in reader.records:
                 if isinstance(record, Message):
@@ -249,7 +249,7 @@ def recover(source: str | Path, target: str | Path) -> SalvageReport:
         writer = Writer(out, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
         writer.start(profile="lfbl", library="lfbl recover")
         try:
-            for record in StreamReader(stream, validate_crcs=True).records:
+            for record in StreamReader(stream).records:
                 if isinstance(record, Schema):
                     schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel):

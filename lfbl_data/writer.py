@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -85,7 +86,7 @@ class LogWriter:
         path: the final file name; the file is written as ``path + ".part"`` until :meth:`close`.
         metadata: MCAP metadata records to write first, name → {key: value} (config, seed, parameters).
         chunk_size: uncompressed bytes per zstd chunk; smaller loses less on a crash, compresses less.
-        pose_every: write a Foxglove pose every this many steps (5 at Δt = 0.02 is 10 Hz).
+        pose_every: write a Foxglove pose every this many steps (10 at Δt = 0.02 is 5 Hz).
     """
 
     def __init__(
@@ -93,7 +94,7 @@ class LogWriter:
         path: str | Path,
         metadata: dict[str, dict[str, str]] | None = None,
         chunk_size: int = 64 * 1024,
-        pose_every: int = 5,
+        pose_every: int = 10,
     ) -> None:
         self.path = Path(path)
         self.part_path = self.path.with_name(self.path.name + ".part")
@@ -123,8 +124,8 @@ class LogWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(complete=exc_type is None)
 
-    def write(self, batch: EpisodeBatch) -> None:
-        """Append every episode of ``batch``, each followed by a flush."""
+    def write(self, batch: EpisodeBatch, on_episode: Callable[[], object] | None = None) -> None:
+        """Append every episode of ``batch``, each followed by a flush (and a call of ``on_episode``)."""
         n, horizon = batch.x.shape[:2]
         valid = np.arange(horizon)[None, :] < batch.length[:, None]
         for name in ("x", "u", "u_cmd", "v", "y", "ydot"):
@@ -187,6 +188,8 @@ class LogWriter:
             self._mcap.flush()
             self.episodes_written += 1
             self.steps_written += hi - lo
+            if on_episode is not None:
+                on_episode()
         self._clock_ns = int(starts[-1] + (batch.length[-1] + 1) * dt_ns)
 
     def _episode_message(self, batch: EpisodeBatch, e: int, episode: int) -> dict:

@@ -1,0 +1,91 @@
+"""Bicycle collection throughput with logging, beside baselines measured in the same run.
+
+- gymnasium loop: the plain ``env.step`` loop of BicycleEnv with a fixed action, no controller, no log;
+- batched rollout: plant + linearizing controller + random v, all episodes stepping together, no log;
+- mcap writer floor: mcap's Writer re-writing this log's own messages, already encoded (nothing else);
+- lfbl-collect: the whole collector, rollout + encoding + MCAP writing.
+
+    python benchmarks/bench_collect.py [--episodes 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import NonSeekingReader
+from mcap.writer import Writer
+
+from collectors.bicycle import BicycleEnv
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.controller import LinearizingController
+from collectors.policies import RandomBallPolicy
+from collectors.rollout import episode_seeds, rollout
+from lfbl_data.config import load_config
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=256, help="episodes of 250 steps")
+    args = parser.parse_args()
+    config = load_config(BicycleCollectConfig, overrides=[f"episodes={args.episodes}"])
+    steps = args.episodes * config.steps
+
+    env = BicycleEnv(params=config.plant)
+    env.reset(seed=0)
+    gym_steps = 20_000
+    action = np.array([0.01, 0.0])
+    gym_time = timed(lambda: [env.step(action) for _ in range(gym_steps)])
+
+    controller = LinearizingController(config.model, config.controller)
+    policy = RandomBallPolicy(config.exploration.v_max)
+    seeds = episode_seeds(0, 0, args.episodes)
+
+    def batched():
+        for first in range(0, args.episodes, config.batch):
+            rollout(config.plant, controller, policy, seeds[first : first + config.batch], config.steps,
+                    config.dt, config.initial, config.limits)
+
+    rollout_time = timed(batched)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        collect_time = timed(lambda: collect_bicycle(config, path, progress=False))
+        with open(path, "rb") as f:
+            messages = [(c.topic, m) for _, c, m in NonSeekingReader(f).iter_messages(log_time_order=False)]
+
+    def writer_floor():
+        writer = Writer(io.BytesIO(), chunk_size=64 * 1024)
+        writer.start()
+        schema = writer.register_schema("s", "jsonschema", b"{}")
+        channels = {t: writer.register_channel(t, "json", schema) for t in {t for t, _ in messages}}
+        for topic, m in messages:
+            writer.add_message(channels[topic], m.log_time, m.data, m.publish_time, m.sequence)
+        writer.finish()
+
+    floor_time = timed(writer_floor)
+    print(f"{args.episodes} episodes × {config.steps} steps = {steps:,} steps")
+    rows = [
+        ("gymnasium env.step loop, no log (baseline)", gym_steps / gym_time),
+        ("batched rollout (plant + controller), no log", steps / rollout_time),
+        ("mcap Writer alone, pre-encoded messages (floor)", steps / floor_time),
+        ("lfbl-collect bicycle (rollout + encode + MCAP)", steps / collect_time),
+    ]
+    base = rows[0][1]
+    for name, rate in rows:
+        print(f"{name:<50} {rate:>12,.0f} steps/s  {rate / base:6.2f}× baseline")
+    print(f"collector at {floor_time / collect_time:.0%} of the mcap writer's own rate")
+
+
+if __name__ == "__main__":
+    main()
