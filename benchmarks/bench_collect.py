@@ -53,8 +53,16 @@ def main() -> None:
 
     def batched():
         for first in range(0, args.episodes, config.batch):
-            rollout(config.plant, controller, policy, seeds[first : first + config.batch], config.steps,
-                    config.dt, config.initial, config.limits)
+            rollout(
+                config.plant,
+                controller,
+                policy,
+                seeds[first : first + config.batch],
+                config.steps,
+                config.dt,
+                config.initial,
+                config.limits,
+            )
 
     rollout_time = timed(batched)
 

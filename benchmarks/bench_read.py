@@ -51,10 +51,14 @@ def main() -> None:
         size = path.stat().st_size / 1e6
         print(f"log: {steps:,} steps, {size:.1f} MB")
         print(f"mcap NonSeekingReader, iterate only (baseline): {steps / floor:>12,.0f} steps/s")
-        print(f"read_log cold (MCAP → polars):                   {steps / cold:>12,.0f} steps/s  "
-              f"({floor / cold:.2f}× the baseline's rate)")
-        print(f"read_log warm (Parquet cache):                   {steps / warm:>12,.0f} steps/s  "
-              f"({floor / warm:.1f}× the baseline's rate)")
+        print(
+            f"read_log cold (MCAP → polars):                   {steps / cold:>12,.0f} steps/s  "
+            f"({floor / cold:.2f}× the baseline's rate)"
+        )
+        print(
+            f"read_log warm (Parquet cache):                   {steps / warm:>12,.0f} steps/s  "
+            f"({floor / warm:.1f}× the baseline's rate)"
+        )
 
 
 if __name__ == "__main__":
