@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test lint bench fixtures clean
+.PHONY: demo test lint bench e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,17 @@ lint: $(BIN)/.installed
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_collect.py
 	$(BIN)/python benchmarks/bench_read.py
+	$(BIN)/python benchmarks/bench_planner.py
+
+# E1 baselines: one noise-free episode per controller (nominal: model l_r = 0.5; oracle: model = plant)
+# and per way of following the plan; the report prints each tracking return.
+E1_POLICIES := planner tracked receding receding-tracked
+e1: $(BIN)/.installed
+	@for policy in $(E1_POLICIES); do \
+	  $(BIN)/lfbl-collect bicycle --quiet --policy $$policy --episodes 1 --out $(RUN)/e1/nominal-$$policy.mcap && \
+	  $(BIN)/lfbl-collect bicycle --quiet --policy $$policy --episodes 1 --out $(RUN)/e1/oracle-$$policy.mcap --set model.l_r=1.0 \
+	  || exit 1; done
+	$(BIN)/lfbl-report $(addprefix $(RUN)/e1/,$(foreach p,$(E1_POLICIES),nominal-$(p).mcap oracle-$(p).mcap))
 
 fixtures: $(BIN)/.installed
 	$(BIN)/python tests/fixtures/make_fixtures.py

@@ -9,6 +9,7 @@ import numpy as np
 import polars as pl
 
 from lfbl_data import Log, lfbl_loss
+from lfbl_data.tracking import episode_tracking
 
 
 def summarize(log: Log) -> dict:
@@ -23,6 +24,7 @@ def summarize(log: Log) -> dict:
         .agg(pl.col("loss").mean())
     )["loss"].to_numpy()
     run = log.metadata.get("lfbl.run", {})
+    tracking = episode_tracking(steps, log.episodes)
     return {
         "plant_kind": run.get("plant_kind", "unknown"),
         "plant": json.loads(run.get("plant", "{}")),
@@ -41,6 +43,12 @@ def summarize(log: Log) -> dict:
         "loss_p95": float(np.percentile(known, 95)) if known.size else float("nan"),
         "episode_loss_min": float(per_episode.min()) if per_episode.size else float("nan"),
         "episode_loss_max": float(per_episode.max()) if per_episode.size else float("nan"),
+        "policy": run.get("policy", "unknown"),
+        "planned_episodes": int(tracking.height),
+        "tracking_return_mean": float(tracking["tracking_return"].mean()) if tracking.height else None,
+        "final_position_error_mean": float(tracking["final_position_error"].mean())
+        if tracking.height
+        else None,
     }
 
 
@@ -59,4 +67,10 @@ def format_summary(path: Path, s: dict) -> str:
         f"95th percentile {s['loss_p95']:.3e}",
         f"          per-episode mean from {s['episode_loss_min']:.3e} to {s['episode_loss_max']:.3e}",
     ]
+    if s["planned_episodes"]:
+        lines.append(
+            f"tracking  policy {s['policy']}, {s['planned_episodes']} planned episode(s): return "
+            f"−Σ‖ξ − ξ_ref‖ = {s['tracking_return_mean']:.2f}, final position error "
+            f"{s['final_position_error_mean']:.4f} m (means)"
+        )
     return "\n".join(lines)

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import typing
 from pathlib import Path
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
 from lfbl_data.cli import add_config_arguments, run_command
 from lfbl_data.config import describe, load_config
 from lfbl_data.reader import recover
@@ -23,13 +24,20 @@ def _parser() -> argparse.ArgumentParser:
         help="roll out the kinematic bicycle under the nominal linearizing controller and random v",
         description=(
             "Roll out the extended kinematic bicycle (RK4) under the feedback-linearizing controller "
-            "of a (wrong) model, driven by a random virtual input v on a disc, and log every step."
+            "of a (wrong) model, driven by a random virtual input v on a disc or by the linear "
+            "planner (open loop, tracked, receding horizon) on a task (E1 by default), and log every "
+            "step with the planner's references."
         ),
         epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
         + "\n".join(describe(BicycleCollectConfig())),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bicycle.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
+    bicycle.add_argument(
+        "--policy",
+        choices=typing.get_args(PolicyName),
+        help="virtual-input policy (overrides the config; see 'policy' below)",
+    )
     bicycle.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
     bicycle.add_argument("--seed", type=int, help="run seed (overrides the config)")
     bicycle.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -47,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def _collect_bicycle(args: argparse.Namespace) -> None:
     overrides = list(args.overrides)
+    if args.policy is not None:
+        overrides.append(f'policy="{args.policy}"')
     if args.episodes is not None:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:

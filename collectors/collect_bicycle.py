@@ -7,12 +7,21 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
+import numpy as np
 from tqdm import tqdm
 
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
 from collectors.controller import ControllerConfig, LinearizingController
-from collectors.policies import RandomBallPolicy
+from collectors.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from collectors.policies import (
+    PlanPolicy,
+    RandomBallPolicy,
+    RecedingPolicy,
+    VirtualInputPolicy,
+    xi_of_state,
+)
 from collectors.rollout import episode_seeds, rollout
 from lfbl_data.config import to_toml
 from lfbl_data.writer import LogWriter
@@ -37,9 +46,44 @@ class ExplorationConfig:
 
 
 @dataclass(frozen=True)
+class TaskConfig:
+    """The planning task the planner policies drive (E1 of DESIGN.md §4 by default)."""
+
+    start: tuple[float, ...] = (0.0, 0.0, 0.5 * np.pi, 1.0, 0.0)
+    """initial state x = (p_x, p_y, ψ, V, β): the origin, heading +y at 1 m/s"""
+    goal: tuple[float, ...] = (5.0, 5.0)
+    """goal position (p_x, p_y) [m]"""
+    goal_velocity: tuple[float, ...] = (0.0, 0.0)
+    """velocity at the goal (ṗ_x, ṗ_y) [m/s]: at rest"""
+    waypoints: tuple[tuple[float, ...], ...] = ()
+    """(step, p_x, p_y) positions to pass, e.g. [[125, 4.0, 1.0]]"""
+    replan_every: int = 25
+    """receding policy: steps between re-plans from the measured state"""
+
+    def __post_init__(self) -> None:
+        if len(self.start) != 5 or len(self.goal) != 2 or len(self.goal_velocity) != 2:
+            raise ValueError("task.start needs 5 numbers, task.goal and task.goal_velocity 2 each")
+        if any(len(w) != 3 for w in self.waypoints):
+            raise ValueError("each task waypoint is [step, p_x, p_y]")
+
+    def goal_xi(self) -> np.ndarray:
+        return np.array([self.goal[0], self.goal_velocity[0], self.goal[1], self.goal_velocity[1]])
+
+    def waypoint_list(self) -> tuple[Waypoint, ...]:
+        return tuple(Waypoint(int(step), (px, py)) for step, px, py in self.waypoints)
+
+
+PolicyName = Literal["random", "planner", "tracked", "receding", "receding-tracked"]
+
+
+@dataclass(frozen=True)
 class BicycleCollectConfig:
     """``lfbl-collect bicycle``: the plant, the controller's (wrong) model, and how to explore."""
 
+    policy: PolicyName = "random"
+    """random: v uniform on a disc; planner: the task's plan open loop (the paper's way); tracked:
+    the plan through the CARE tracker; receding, receding-tracked: re-planned every
+    task.replan_every steps from the measured state"""
     episodes: int = 20
     """number of episodes to record"""
     seed: int = 0
@@ -61,12 +105,30 @@ class BicycleCollectConfig:
     initial: InitialStateBox = InitialStateBox()
     bounds: Bounds = Bounds()
     exploration: ExplorationConfig = ExplorationConfig()
+    task: TaskConfig = TaskConfig()
+    planner: PlannerConfig = PlannerConfig()
+    tracker: TrackerConfig = TrackerConfig()
+
+
+def make_policy(config: BicycleCollectConfig) -> VirtualInputPolicy:
+    """The virtual-input policy the config names; planner policies plan the task once, here."""
+    if config.policy == "random":
+        return RandomBallPolicy(config.exploration.v_max, config.exploration.hold_steps)
+    planner = Planner(config.planner, config.dt, config.steps)
+    gain = tracker_gain(config.tracker) if config.policy.endswith("tracked") else None
+    task = config.task
+    if config.policy.startswith("receding"):
+        return RecedingPolicy(planner, task.goal_xi(), task.replan_every, task.waypoint_list(), gain)
+    start = xi_of_state(np.asarray(task.start))
+    plan = planner.plan(start, task.goal_xi(), task.waypoint_list())
+    return PlanPolicy(plan.xi, plan.v, gain)
 
 
 def run_metadata(config: BicycleCollectConfig, command: str) -> dict[str, dict[str, str]]:
     return {
         "lfbl.run": {
             "command": command,
+            "policy": config.policy,
             "plant_kind": "bicycle",
             "seed": str(config.seed),
             "dt": repr(config.dt),
@@ -85,7 +147,9 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
     """
     out = Path(out)
     controller = LinearizingController(config.model, config.controller)
-    policy = RandomBallPolicy(config.exploration.v_max, config.exploration.hold_steps)
+    policy = make_policy(config)
+    # Planned episodes start where the task does; random ones from the initial-state box.
+    x0 = None if config.policy == "random" else np.tile(config.task.start, (config.episodes, 1))
     seeds = episode_seeds(config.seed, 0, config.episodes)
     start = time.perf_counter()
     bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
@@ -102,6 +166,7 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
                 config.limits,
                 config.exploration.input_noise,
                 config.bounds,
+                x0=None if x0 is None else x0[first : first + config.batch],
             )
             log.write(batch, on_episode=bar.update)
     bar.close()

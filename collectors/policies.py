@@ -12,6 +12,10 @@ from typing import Protocol
 
 import numpy as np
 
+from collectors.bicycle import outputs
+from collectors.planner import PlanInfeasible, Planner, Waypoint
+from lfbl_data.linear import xi_from_outputs
+
 
 class VirtualInputPolicy(Protocol):
     def draw(self, rng: np.random.Generator, steps: int) -> np.ndarray:
@@ -43,3 +47,88 @@ class RandomBallPolicy:
 
     def __call__(self, k: int, x: np.ndarray, drawn: np.ndarray) -> np.ndarray:
         return drawn
+
+
+class PlanPolicy:
+    """Follow a plan: open loop (v = v_ref, the paper's way) or tracked (v = v_ref − K (ξ − ξ_ref)).
+
+    Args:
+        xi_ref: planned ξ_0 … ξ_N, shape (N+1, 4) shared by every episode, or (n, N+1, 4).
+        v_ref: planned v_0 … v_{N−1}, shape (N, 2) or (n, N, 2).
+        gain: the tracker's K (2, 4); None executes the plan open loop.
+
+    Past the plan's end the reference stays at ξ_N with v_ref = 0.
+    """
+
+    def __init__(self, xi_ref: np.ndarray, v_ref: np.ndarray, gain: np.ndarray | None = None) -> None:
+        self.xi_ref = np.asarray(xi_ref, dtype=float)
+        self.v_ref = np.asarray(v_ref, dtype=float)
+        self.gain = gain
+
+    def draw(self, rng: np.random.Generator, steps: int) -> np.ndarray:
+        return np.zeros((steps, 2))
+
+    @property
+    def goal(self) -> np.ndarray:
+        return self.xi_ref[..., -1, :]
+
+    def reference(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ξ_ref,k, v_ref,k) in force at step k."""
+        if k >= self.v_ref.shape[-2]:
+            return self.goal, np.zeros_like(self.v_ref[..., 0, :])
+        return self.xi_ref[..., k, :], self.v_ref[..., k, :]
+
+    def __call__(self, k: int, x: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+        xi_ref, v_ref = self.reference(k)
+        v = np.broadcast_to(v_ref, drawn.shape).copy()
+        if self.gain is not None:
+            v -= (xi_of_state(x) - xi_ref) @ self.gain.T
+        return v
+
+
+def xi_of_state(x: np.ndarray) -> np.ndarray:
+    """ξ = (p_x, ṗ_x, p_y, ṗ_y) of bicycle states (..., 5)."""
+    return xi_from_outputs(*outputs(x))
+
+
+class RecedingPolicy(PlanPolicy):
+    """Re-plan every ``replan_every`` steps from the measured ξ to the goal over the remaining horizon
+    (the paper's "MPC-like" future work), following each plan open loop or tracked in between.
+
+    A re-plan that the bound makes infeasible keeps the plan in force (counted in ``failed_replans``).
+    """
+
+    def __init__(
+        self,
+        planner: Planner,
+        goal: np.ndarray,
+        replan_every: int,
+        waypoints: tuple[Waypoint, ...] = (),
+        gain: np.ndarray | None = None,
+    ) -> None:
+        if replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {replan_every}")
+        horizon = planner.horizon
+        super().__init__(np.tile(np.asarray(goal, float), (horizon + 1, 1)), np.zeros((horizon, 2)), gain)
+        self.planner = planner
+        self.goal_state = np.asarray(goal, dtype=float)
+        self.replan_every = replan_every
+        self.waypoints = waypoints
+        self.failed_replans = 0
+
+    def __call__(self, k: int, x: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+        remaining = self.planner.horizon - k
+        if k % self.replan_every == 0 and remaining >= 2:
+            if k == 0:  # a new batch: one reference per episode
+                self.xi_ref = np.tile(self.goal_state, (len(x), self.planner.horizon + 1, 1))
+                self.v_ref = np.zeros((len(x), self.planner.horizon, 2))
+            ahead = tuple(Waypoint(w.step - k, w.position) for w in self.waypoints if w.step > k)
+            for i, start in enumerate(xi_of_state(x)):
+                try:
+                    plan = self.planner.plan(start, self.goal_state, ahead, remaining)
+                except PlanInfeasible:
+                    self.failed_replans += 1
+                    continue
+                self.xi_ref[i, k:] = plan.xi
+                self.v_ref[i, k:] = plan.v
+        return super().__call__(k, x, drawn)

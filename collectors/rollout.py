@@ -55,6 +55,9 @@ def rollout(
     }
     clipped = np.zeros((n, steps), dtype=bool)
     guard = np.zeros((n, steps), dtype=bool)
+    follows_plan = hasattr(policy, "reference")
+    xi_ref = np.zeros((n, steps, 4)) if follows_plan else None
+    v_ref = np.zeros((n, steps, 2)) if follows_plan else None
     length = np.full(n, steps)
     terminated = np.zeros(n, dtype=bool)
     active = np.ones(n, dtype=bool)
@@ -67,6 +70,8 @@ def rollout(
         for name, value in (("x", x), ("u", u), ("u_cmd", out.u_cmd), ("v", v), ("y", y), ("ydot", ydot)):
             record[name][:, k] = value
         guard[:, k] = out.speed_guard
+        if follows_plan:
+            xi_ref[:, k], v_ref[:, k] = policy.reference(k)
         x_next = rk4_step(x, u, plant, dt)
         ended = active & bounds.violated(x_next)
         terminated |= ended
@@ -89,4 +94,7 @@ def rollout(
         final_y=final_y,
         final_ydot=final_ydot,
         dt=dt,
+        xi_ref=xi_ref,
+        v_ref=v_ref,
+        goal=np.broadcast_to(policy.goal, (n, 4)).copy() if follows_plan else None,
     )

@@ -62,11 +62,13 @@ class Log:
 
     Attributes:
         steps: one row per step: ``episode, step, t``, one column per message field named by its
-            Foxglove path (``x.V``, ``u.accel``, ``ydot.v_x``, ...), ``clipped, speed_guard``, and
-            ``terminated, truncated`` (set on an episode's last step) and ``complete`` (the
+            Foxglove path (``x.V``, ``u.accel``, ``ydot.v_x``, ...), ``clipped, speed_guard``,
+            ``terminated, truncated`` (set on an episode's last step), the planner's reference
+            ``xi_ref.*, v_ref.*`` (null where no plan was followed) and ``complete`` (the
             episode's end is in the log).
-        episodes: one row per finished episode: ``episode, seed, steps, terminated, truncated``
-            and the state after its last step as ``final.x.*, final.y.*, final.ydot.*``.
+        episodes: one row per finished episode: ``episode, seed, steps, terminated, truncated``,
+            the state after its last step as ``final.x.*, final.y.*, final.ydot.*`` and the end of
+            the plan followed as ``goal.*`` (null without a plan).
         metadata: the MCAP metadata records, name → {key: value}.
         salvage: what was read and lost.
     """
@@ -143,19 +145,22 @@ def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFram
         list(schema.STEP_GROUPS), separator="."
     )
     episodes = _frame(payloads[schema.EPISODE_TOPIC], schema.episode_polars_schema())
-    episodes = episodes.unnest("final", separator=".").unnest(
+    episodes = episodes.unnest("final", "goal", separator=".").unnest(
         [f"final.{g}" for g in schema.FINAL_GROUPS], separator="."
     )
-    ends = episodes.select(
-        "episode",
-        (pl.col("steps") - 1).alias("step"),
-        "terminated",
-        "truncated",
+    references = _frame(payloads[schema.REFERENCE_TOPIC], schema.reference_polars_schema()).unnest(
+        list(schema.REFERENCE_GROUPS), separator="."
     )
-    steps = steps.join(ends, on=["episode", "step"], how="left", maintain_order="left").with_columns(
-        pl.col("terminated").fill_null(False),
-        pl.col("truncated").fill_null(False),
-        pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
+    ends = episodes.select("episode", (pl.col("steps") - 1).alias("step"), "terminated", "truncated")
+    keys = ["episode", "step"]
+    steps = (
+        steps.join(ends, on=keys, how="left", maintain_order="left")
+        .join(references, on=keys, how="left", maintain_order="left")
+        .with_columns(
+            pl.col("terminated").fill_null(False),
+            pl.col("truncated").fill_null(False),
+            pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
+        )
     )
     return steps, episodes
 

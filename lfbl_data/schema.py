@@ -17,8 +17,10 @@ FORMAT_VERSION = "1"
 
 STEP_TOPIC = "/lfbl/step"
 EPISODE_TOPIC = "/lfbl/episode"
+REFERENCE_TOPIC = "/lfbl/reference"
 POSE_TOPIC = "/lfbl/pose"
 PATH_TOPIC = "/lfbl/path"
+PLAN_TOPIC = "/lfbl/plan"
 
 STATE_FIELDS = ("p_x", "p_y", "psi", "V", "beta")
 """x: position [m], heading ψ [rad], speed V [m/s], slip angle β [rad]."""
@@ -51,6 +53,12 @@ STEP_SCALARS: dict[str, pl.DataType] = {
     "speed_guard": pl.Boolean(),
 }
 """``clipped``: a limit changed u; ``speed_guard``: |V| was under the controller's speed floor."""
+
+XI_FIELDS = ("p_x", "v_x", "p_y", "v_y")
+"""ξ = (p_x, ṗ_x, p_y, ṗ_y), the state of the linear reference model."""
+
+REFERENCE_GROUPS: dict[str, tuple[str, ...]] = {"xi_ref": XI_FIELDS, "v_ref": VIRTUAL_FIELDS}
+"""A planner's reference at a step: ξ_ref,k and v_ref,k, on ``/lfbl/reference`` when a plan is followed."""
 
 FINAL_GROUPS: dict[str, tuple[str, ...]] = {"x": STATE_FIELDS, "y": OUTPUT_FIELDS, "ydot": OUTPUT_RATE_FIELDS}
 """The state after an episode's last step, carried by its ``/lfbl/episode`` message."""
@@ -93,8 +101,24 @@ EPISODE_SCHEMA = {
             "type": "object",
             "properties": {group: _number_object(fields) for group, fields in FINAL_GROUPS.items()},
         },
+        "goal": {
+            **_number_object(XI_FIELDS),
+            "description": "ξ_ref,N, the end of the plan followed (absent without a plan)",
+        },
     },
     "required": ["episode", "seed", "steps", "terminated", "truncated", "final"],
+}
+
+REFERENCE_SCHEMA = {
+    "title": "lfbl.Reference",
+    "description": "The planner's reference in force at a step.",
+    "type": "object",
+    "properties": {
+        "episode": {"type": "integer"},
+        "step": {"type": "integer"},
+        **{group: _number_object(fields) for group, fields in REFERENCE_GROUPS.items()},
+    },
+    "required": ["episode", "step", *REFERENCE_GROUPS],
 }
 
 _TIME = {
@@ -136,8 +160,10 @@ SCENE_SCHEMA = {
 TOPIC_SCHEMAS: dict[str, dict] = {
     STEP_TOPIC: STEP_SCHEMA,
     EPISODE_TOPIC: EPISODE_SCHEMA,
+    REFERENCE_TOPIC: REFERENCE_SCHEMA,
     POSE_TOPIC: POSE_SCHEMA,
     PATH_TOPIC: SCENE_SCHEMA,
+    PLAN_TOPIC: SCENE_SCHEMA,
 }
 """Every topic an lfbl log may hold, with its schema; the reader refuses any other."""
 
@@ -150,16 +176,18 @@ def step_polars_schema() -> pl.Schema:
     """The polars schema of a decoded ``/lfbl/step`` message, so parsing never has to guess types."""
     columns: dict[str, pl.DataType] = {k: v for k, v in STEP_SCALARS.items() if k in ("episode", "step", "t")}
     for group, fields in STEP_GROUPS.items():
-        columns[group] = pl.Struct({f: pl.Float64() for f in fields})
+        columns[group] = _float_struct(fields)
     columns["clipped"] = pl.Boolean()
     columns["speed_guard"] = pl.Boolean()
     return pl.Schema(columns)
 
 
+def _float_struct(fields: tuple[str, ...]) -> pl.Struct:
+    return pl.Struct({f: pl.Float64() for f in fields})
+
+
 def episode_polars_schema() -> pl.Schema:
-    final = pl.Struct(
-        {group: pl.Struct({f: pl.Float64() for f in fields}) for group, fields in FINAL_GROUPS.items()}
-    )
+    final = pl.Struct({group: _float_struct(fields) for group, fields in FINAL_GROUPS.items()})
     return pl.Schema(
         {
             "episode": pl.Int64(),
@@ -168,6 +196,17 @@ def episode_polars_schema() -> pl.Schema:
             "terminated": pl.Boolean(),
             "truncated": pl.Boolean(),
             "final": final,
+            "goal": _float_struct(XI_FIELDS),
+        }
+    )
+
+
+def reference_polars_schema() -> pl.Schema:
+    return pl.Schema(
+        {
+            "episode": pl.Int64(),
+            "step": pl.Int64(),
+            **{group: _float_struct(fields) for group, fields in REFERENCE_GROUPS.items()},
         }
     )
 
@@ -178,4 +217,6 @@ def column(group: str, field: str) -> str:
 
 
 def columns(group: str) -> list[str]:
-    return [column(group, f) for f in STEP_GROUPS.get(group) or FINAL_GROUPS[group]]
+    """Frame columns of a message group (``x``, ``u``, ``xi_ref``, ...), in field order."""
+    fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **STEP_GROUPS}[group]
+    return [column(group, f) for f in fields]

@@ -48,6 +48,12 @@ class EpisodeBatch:
     final_y: np.ndarray
     final_ydot: np.ndarray
     dt: float
+    xi_ref: np.ndarray | None = None
+    """the planner's ξ_ref,k at each step (n, T, 4), when a plan is followed"""
+    v_ref: np.ndarray | None = None
+    """the planner's v_ref,k (n, T, 2)"""
+    goal: np.ndarray | None = None
+    """ξ_ref,N, where each plan ends (n, 4)"""
 
     @property
     def n_episodes(self) -> int:
@@ -163,6 +169,18 @@ class LogWriter:
             pl.DataFrame({"timestamp": _timestamp(log_times[pose_rows]), "frame_id": "world", "pose": pose})
         )
         pose_index = np.cumsum(pose_rows) - 1
+        reference_lines = None
+        if batch.xi_ref is not None:
+            reference_lines = _ndjson_lines(
+                pl.DataFrame(
+                    {
+                        "episode": episode_ids,
+                        "step": steps,
+                        "xi_ref": _struct(schema.XI_FIELDS, batch.xi_ref[valid]),
+                        "v_ref": _struct(schema.VIRTUAL_FIELDS, batch.v_ref[valid]),
+                    }
+                )
+            )
 
         bounds = np.concatenate(([0], np.cumsum(batch.length)))
         channel = self._channels
@@ -171,6 +189,10 @@ class LogWriter:
             for i in range(lo, hi):
                 t_ns = int(log_times[i])
                 self._mcap.add_message(channel[schema.STEP_TOPIC], t_ns, step_lines[i], t_ns, i - lo)
+                if reference_lines is not None:
+                    self._mcap.add_message(
+                        channel[schema.REFERENCE_TOPIC], t_ns, reference_lines[i], t_ns, i - lo
+                    )
                 if pose_rows[i]:
                     self._mcap.add_message(
                         channel[schema.POSE_TOPIC], t_ns, pose_lines[pose_index[i]], t_ns, i - lo
@@ -178,13 +200,15 @@ class LogWriter:
             end_ns = int(starts[e] + batch.length[e] * dt_ns)
             episode = self.episodes_written
             self._write_json(schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode))
+            driven = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
             self._write_json(
-                schema.PATH_TOPIC,
-                end_ns,
-                _path_message(
-                    end_ns, episode, np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
-                ),
+                schema.PATH_TOPIC, end_ns, _line_strip(end_ns, f"driven-{episode}", driven, DRIVEN)
             )
+            if batch.xi_ref is not None:
+                planned = np.vstack([batch.xi_ref[e, : batch.length[e]][:, [0, 2]], batch.goal[e, [0, 2]]])
+                self._write_json(
+                    schema.PLAN_TOPIC, end_ns, _line_strip(end_ns, f"plan-{episode}", planned, PLANNED)
+                )
             self._mcap.flush()
             self.episodes_written += 1
             self.steps_written += hi - lo
@@ -197,7 +221,7 @@ class LogWriter:
             group: dict(zip(fields, getattr(batch, f"final_{group}")[e].tolist(), strict=True))
             for group, fields in schema.FINAL_GROUPS.items()
         }
-        return {
+        message = {
             "episode": episode,
             "seed": int(batch.seed[e]),
             "steps": int(batch.length[e]),
@@ -205,6 +229,9 @@ class LogWriter:
             "truncated": bool(batch.truncated[e]),
             "final": final,
         }
+        if batch.goal is not None:
+            message["goal"] = dict(zip(schema.XI_FIELDS, batch.goal[e].tolist(), strict=True))
+        return message
 
     def _write_json(self, topic: str, t_ns: int, message: dict) -> None:
         self._mcap.add_message(self._channels[topic], t_ns, orjson.dumps(message), t_ns, 0)
@@ -231,8 +258,12 @@ class LogWriter:
         return self.part_path
 
 
-def _path_message(t_ns: int, episode: int, points: np.ndarray) -> dict:
-    """A Foxglove SceneUpdate with the driven path as one line strip (type 0)."""
+DRIVEN = {"r": 0.1, "g": 0.4, "b": 0.9, "a": 1.0}
+PLANNED = {"r": 0.9, "g": 0.5, "b": 0.1, "a": 1.0}
+
+
+def _line_strip(t_ns: int, entity: str, points: np.ndarray, color: dict) -> dict:
+    """A Foxglove SceneUpdate holding one line strip (type 0) through ``points`` (k, 2)."""
     stamp = {"sec": t_ns // NS, "nsec": t_ns % NS}
     finite = points[np.isfinite(points).all(axis=1)]
     return {
@@ -241,7 +272,7 @@ def _path_message(t_ns: int, episode: int, points: np.ndarray) -> dict:
             {
                 "timestamp": stamp,
                 "frame_id": "world",
-                "id": f"episode-{episode}",
+                "id": entity,
                 "lifetime": {"sec": 0, "nsec": 0},
                 "frame_locked": False,
                 "metadata": [],
@@ -259,7 +290,7 @@ def _path_message(t_ns: int, episode: int, points: np.ndarray) -> dict:
                         "thickness": 0.05,
                         "scale_invariant": False,
                         "points": [{"x": px, "y": py, "z": 0.0} for px, py in finite.tolist()],
-                        "color": {"r": 0.1, "g": 0.4, "b": 0.9, "a": 1.0},
+                        "color": color,
                         "colors": [],
                         "indices": [],
                     }
