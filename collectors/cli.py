@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import typing
 from pathlib import Path
 
@@ -38,6 +39,11 @@ def _parser() -> argparse.ArgumentParser:
         choices=typing.get_args(PolicyName),
         help="virtual-input policy (overrides the config; see 'policy' below)",
     )
+    bicycle.add_argument(
+        "--controller",
+        metavar="PATH",
+        help="add the learned correction in PATH (a correction.json or its folder, from lfbl-learn)",
+    )
     bicycle.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
     bicycle.add_argument("--seed", type=int, help="run seed (overrides the config)")
     bicycle.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -57,6 +63,8 @@ def _collect_bicycle(args: argparse.Namespace) -> None:
     overrides = list(args.overrides)
     if args.policy is not None:
         overrides.append(f'policy="{args.policy}"')
+    if args.controller is not None:
+        overrides.append(f"correction={json.dumps(str(args.controller))}")
     if args.episodes is not None:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:

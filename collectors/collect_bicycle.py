@@ -13,7 +13,8 @@ import numpy as np
 from tqdm import tqdm
 
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig, LinearizingController
+from collectors.controller import ControllerConfig
+from collectors.corrections import correction_path, learned_controller
 from collectors.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from collectors.policies import (
     PlanPolicy,
@@ -84,6 +85,8 @@ class BicycleCollectConfig:
     """random: v uniform on a disc; planner: the task's plan open loop (the paper's way); tracked:
     the plan through the CARE tracker; receding, receding-tracked: re-planned every
     task.replan_every steps from the measured state"""
+    correction: str = ""
+    """a correction.json from lfbl-learn to add to the controller (empty: the nominal controller)"""
     episodes: int = 20
     """number of episodes to record"""
     seed: int = 0
@@ -135,6 +138,7 @@ def run_metadata(config: BicycleCollectConfig, command: str) -> dict[str, dict[s
             "config": to_toml(config),
             "plant": json.dumps(asdict(config.plant)),
             "model": json.dumps(asdict(config.model)),
+            "correction": correction_path(config.correction).read_text() if config.correction else "",
         }
     }
 
@@ -146,7 +150,7 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
     complete MCAP file with every episode finished before it.
     """
     out = Path(out)
-    controller = LinearizingController(config.model, config.controller)
+    controller = learned_controller(config.model, config.controller, config.correction or None)
     policy = make_policy(config)
     # Planned episodes start where the task does; random ones from the initial-state box.
     x0 = None if config.policy == "random" else np.tile(config.task.start, (config.episodes, 1))

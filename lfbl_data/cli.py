@@ -6,10 +6,9 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from lfbl_data.config import ConfigError
-from lfbl_data.reader import LogFormatError
+from lfbl_data.errors import LfblError
 
-USER_ERRORS = (ConfigError, LogFormatError, FileNotFoundError, FileExistsError)
+USER_ERRORS = (LfblError, FileNotFoundError, FileExistsError)
 
 
 def run_command(prog: str, main: Callable[[], int | None]) -> int:

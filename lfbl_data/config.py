@@ -26,10 +26,12 @@ from typing import Any, TypeVar
 
 import tomli_w
 
+from lfbl_data.errors import LfblError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(LfblError, ValueError):
     """A config file or override that cannot be used; the message names the key and the fix."""
 
 

@@ -22,9 +22,10 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
+from lfbl_data.errors import LfblError
 
 
-class LogFormatError(ValueError):
+class LogFormatError(LfblError, ValueError):
     """A file that is not an lfbl log of a format this version reads."""
 
 

@@ -1,0 +1,160 @@
+"""Learned corrections as files: named features of (x, v) and the loader behind ``--controller PATH``.
+
+A learner writes ``correction.json``; this module turns it back into the controller's hook without
+any learner code:
+
+- ``{"kind": "structured-linear", "features": [...], "offset": [[...], [...]], "gain": [[[...]]]}``:
+  Δβ(x) = W_β φ(x) (W_β: 2 × F) and Δα(x) = W_α φ(x) (W_α: 2 × 2 × F), the least-squares form;
+- ``{"kind": "residual-torchscript", "features": [...], "policy": "policy.pt", "action_scale": [...]}``:
+  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (a SAC actor's mean action).
+
+Features are written by name, so the file says exactly what the coefficients multiply.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from collectors.bicycle import BicycleParams
+from collectors.controller import (
+    ControllerConfig,
+    LinearizingController,
+    ResidualCorrection,
+    StructuredCorrection,
+    guarded_speed,
+)
+from lfbl_data.errors import LfblError
+
+SPEED_FLOOR = ControllerConfig().speed_floor
+
+
+class CorrectionFileError(LfblError):
+    """A ``--controller`` file that is not a correction lfbl-learn wrote."""
+
+
+def _theta(x: np.ndarray) -> np.ndarray:
+    return x[..., 2] + x[..., 4]
+
+
+def _inverse_speed(x: np.ndarray) -> np.ndarray:
+    return 1.0 / guarded_speed(x[..., 3], SPEED_FLOOR)[0]
+
+
+FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "one": lambda x, v: np.ones(x.shape[:-1]),
+    "V": lambda x, v: x[..., 3],
+    "V_sin_beta": lambda x, v: x[..., 3] * np.sin(x[..., 4]),
+    "sin_beta": lambda x, v: np.sin(x[..., 4]),
+    "cos_beta": lambda x, v: np.cos(x[..., 4]),
+    "cos_theta": lambda x, v: np.cos(_theta(x)),
+    "sin_theta": lambda x, v: np.sin(_theta(x)),
+    "cos_theta_over_V": lambda x, v: np.cos(_theta(x)) * _inverse_speed(x),
+    "sin_theta_over_V": lambda x, v: np.sin(_theta(x)) * _inverse_speed(x),
+    "v_1": lambda x, v: v[..., 0],
+    "v_2": lambda x, v: v[..., 1],
+}
+"""Features by name; ``…_over_V`` use the controller's guarded speed, so they stay finite at V = 0."""
+
+STRUCTURED_FEATURES = (
+    "one",
+    "V",
+    "V_sin_beta",
+    "cos_theta",
+    "sin_theta",
+    "cos_theta_over_V",
+    "sin_theta_over_V",
+)
+"""Spans β_p − β_m and α_p − α_m exactly for bicycles that differ in l_r, input gains and drag:
+β = (c_d V / k_a, −(V/l_r) sin β / k_b) and α = [[cos θ, sin θ]/k_a, [−sin θ, cos θ]/(k_b V)]."""
+
+RESIDUAL_FEATURES = ("V", "sin_beta", "cos_beta", "cos_theta", "sin_theta", "v_1", "v_2")
+"""Observation of the residual framing: enough to express Δu = Δβ(x) + Δα(x) v."""
+
+
+def features(names: tuple[str, ...] | list[str], x: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+    """φ(x, v) stacked on the last axis, shape (..., len(names))."""
+    unknown = [n for n in names if n not in FEATURES]
+    if unknown:
+        raise CorrectionFileError(f"unknown feature(s) {unknown}; known: {sorted(FEATURES)}")
+    v = np.zeros((*x.shape[:-1], 2)) if v is None else v
+    return np.stack([np.broadcast_to(FEATURES[n](x, v), x.shape[:-1]) for n in names], axis=-1)
+
+
+class LinearStructuredCorrection:
+    """Δβ = W_β φ(x), Δα = W_α φ(x) (implements StructuredCorrection)."""
+
+    def __init__(self, names: tuple[str, ...], offset: np.ndarray, gain: np.ndarray) -> None:
+        self.names = tuple(names)
+        self.offset = np.asarray(offset, dtype=float)  # (2, F)
+        self.gain = np.asarray(gain, dtype=float)  # (2, 2, F)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi = features(self.names, x)
+        return phi @ self.offset.T, np.einsum("...f,ijf->...ij", phi, self.gain)
+
+    def to_json(self) -> dict:
+        return {
+            "kind": "structured-linear",
+            "features": list(self.names),
+            "offset": self.offset.tolist(),
+            "gain": self.gain.tolist(),
+        }
+
+
+class TorchScriptResidual:
+    """Δu = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (implements ResidualCorrection)."""
+
+    def __init__(self, names: tuple[str, ...], policy_path: Path, action_scale: np.ndarray) -> None:
+        import torch  # only a TorchScript correction needs torch
+
+        self.names = tuple(names)
+        self.policy = torch.jit.load(str(policy_path), map_location="cpu")
+        self.action_scale = np.asarray(action_scale, dtype=float)
+        self._torch = torch
+
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        phi = features(self.names, x, v)
+        flat = phi.reshape(-1, phi.shape[-1])
+        with self._torch.no_grad():
+            action = self.policy(self._torch.as_tensor(flat, dtype=self._torch.float32)).numpy()
+        return (action.astype(float) * self.action_scale).reshape(*phi.shape[:-1], 2)
+
+
+def correction_path(path: str | Path) -> Path:
+    path = Path(path)
+    return path / "correction.json" if path.is_dir() else path
+
+
+def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrection:
+    """Load a ``correction.json`` (or the folder holding it) written by ``lfbl-learn``."""
+    path = correction_path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no learned correction at '{path}': pass a correction.json from lfbl-learn")
+    try:
+        spec = json.loads(path.read_text())
+        kind = spec["kind"]
+        if kind == "structured-linear":
+            return LinearStructuredCorrection(tuple(spec["features"]), spec["offset"], spec["gain"])
+        if kind == "residual-torchscript":
+            return TorchScriptResidual(
+                tuple(spec["features"]), path.parent / spec["policy"], spec["action_scale"]
+            )
+    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        raise CorrectionFileError(f"'{path}' is not a valid correction file ({err!r})") from None
+    raise CorrectionFileError(f"'{path}' has unknown correction kind '{kind}'")
+
+
+def learned_controller(
+    model: BicycleParams, config: ControllerConfig, path: str | Path | None
+) -> LinearizingController:
+    """The linearizing controller of ``model`` with the correction at ``path`` (none if None)."""
+    if path is None:
+        return LinearizingController(model, config)
+    correction = load_correction(path)
+    if isinstance(correction, LinearStructuredCorrection):
+        return LinearizingController(model, config, correction=correction)
+    return LinearizingController(model, config, residual=correction)

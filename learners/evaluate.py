@@ -1,0 +1,127 @@
+"""How good a controller is: held-out one-step LFBL loss and the E1 open-loop tracking return.
+
+Both use the simulated plant whose parameters the log's metadata records (the evaluator, never the
+learner, sees the plant): the held-out loss replays one plant step from each held-out logged state
+with the controller's input for the logged v; the E1 return rolls out the task's plan open loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+from collectors.bicycle import BicycleParams, InputLimits, outputs, rk4_step
+from collectors.collect_bicycle import BicycleCollectConfig, make_policy
+from collectors.controller import LinearizingController, clip_input
+from collectors.rollout import episode_seeds, rollout
+from lfbl_data import Log
+from lfbl_data.config import load_config
+from lfbl_data.linear import discrete_reference, xi_from_outputs
+from lfbl_data.schema import columns
+
+
+def plant_of(log: Log) -> BicycleParams:
+    """The plant the log was recorded on (from its ``lfbl.run`` metadata)."""
+    return BicycleParams(**json.loads(log.metadata["lfbl.run"]["plant"]))
+
+
+def model_of(log: Log) -> BicycleParams:
+    return BicycleParams(**json.loads(log.metadata["lfbl.run"]["model"]))
+
+
+def split_episodes(log: Log, holdout: float, seed: int) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(training steps, held-out steps): a seeded random ``holdout`` fraction of whole episodes."""
+    episodes = log.steps["episode"].unique().sort().to_numpy()
+    rng = np.random.default_rng(seed)
+    count = max(1, round(holdout * len(episodes))) if holdout > 0 else 0
+    held = rng.choice(episodes, size=count, replace=False) if count else np.array([], dtype=int)
+    is_held = pl.col("episode").is_in(held.tolist())
+    return log.steps.filter(~is_held), log.steps.filter(is_held)
+
+
+def one_step_loss(
+    controller: LinearizingController,
+    plant: BicycleParams,
+    steps: pl.DataFrame,
+    dt: float,
+    limits: InputLimits | None = None,
+) -> np.ndarray:
+    """ℓ = ‖B̄v − H‖² of ``controller`` from each logged state x_k for its logged v_k, one plant step."""
+    x = steps.select(columns("x")).to_numpy()
+    v = steps.select(columns("v")).to_numpy()
+    u, _ = clip_input(controller(x, v).u_cmd, x, limits or InputLimits(), controller.config.beta_max, dt)
+    a_bar, b_bar = discrete_reference(dt)
+    xi_now = xi_from_outputs(*outputs(x))
+    xi_next = xi_from_outputs(*outputs(rk4_step(x, u, plant, dt)))
+    h = xi_next - xi_now @ a_bar.T
+    return np.sum((v @ b_bar.T - h) ** 2, axis=1)
+
+
+@dataclass
+class Comparison:
+    """Nominal, learned and oracle controllers on the same held-out states and the same E1 task."""
+
+    heldout_loss: dict[str, float]
+    e1_return: dict[str, float]
+    e1_final_error: dict[str, float]
+
+    def gap_closed(self, metric: str = "e1_return") -> float:
+        """(learned − nominal) / (oracle − nominal): 1 closes the gap, > 1 beats the oracle."""
+        values = getattr(self, metric)
+        return (values["learned"] - values["nominal"]) / (values["oracle"] - values["nominal"])
+
+    def as_dict(self) -> dict:
+        return {
+            "heldout_loss": self.heldout_loss,
+            "e1_return": self.e1_return,
+            "e1_final_position_error": self.e1_final_error,
+            "gap_closed_e1_return": self.gap_closed("e1_return"),
+            "gap_closed_heldout_loss": self.gap_closed("heldout_loss"),
+        }
+
+
+def e1_episode(controller: LinearizingController, plant: BicycleParams, policy: str = "planner") -> dict:
+    """One noise-free E1 episode (the task's plan, open loop by default): return and final error."""
+    config = load_config(BicycleCollectConfig, overrides=[f'policy="{policy}"', "episodes=1"])
+    config = dataclasses.replace(config, plant=plant)
+    batch = rollout(
+        plant,
+        controller,
+        make_policy(config),
+        episode_seeds(0, 0, 1),
+        config.steps,
+        config.dt,
+        config.initial,
+        config.limits,
+        x0=np.asarray(config.task.start)[None],
+    )
+    xi_steps = xi_from_outputs(batch.y[0], batch.ydot[0])
+    xi_final = xi_from_outputs(batch.final_y[0], batch.final_ydot[0])
+    goal = batch.goal[0]
+    # The E1 return of lfbl_data.tracking: every state of the episode against the reference.
+    tracking_return = -(
+        np.linalg.norm(xi_steps - batch.xi_ref[0], axis=1).sum() + np.linalg.norm(xi_final - goal)
+    )
+    final_error = float(np.linalg.norm((xi_final - goal)[[0, 2]]))
+    return {"return": float(tracking_return), "final_position_error": final_error}
+
+
+def compare(learned: LinearizingController, log: Log, heldout: pl.DataFrame) -> Comparison:
+    """Score nominal (the log's model), ``learned`` and the oracle (model = plant)."""
+    plant, model = plant_of(log), model_of(log)
+    controllers = {
+        "nominal": LinearizingController(model, learned.config),
+        "learned": learned,
+        "oracle": LinearizingController(plant, learned.config),
+    }
+    loss = {k: float(np.mean(one_step_loss(c, plant, heldout, log.dt))) for k, c in controllers.items()}
+    episodes = {k: e1_episode(c, plant) for k, c in controllers.items()}
+    return Comparison(
+        heldout_loss=loss,
+        e1_return={k: e["return"] for k, e in episodes.items()},
+        e1_final_error={k: e["final_position_error"] for k, e in episodes.items()},
+    )

@@ -1,0 +1,46 @@
+"""A learner's output folder: resolved config, metrics.csv, evaluation and the exported correction."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+from lfbl_data.config import to_toml
+
+
+class RunDir:
+    """``learn/<learner>/`` with ``config.toml``, ``metrics.csv``, ``evaluation.json`` and
+    ``correction.json`` (what ``lfbl-collect bicycle --controller`` loads)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    def write_config(self, config: Any, **extra: Any) -> None:
+        text = to_toml(config)
+        if extra:
+            text += "\n# inputs\n" + "".join(f"# {k} = {v}\n" for k, v in extra.items())
+        (self.path / "config.toml").write_text(text)
+
+    def append_metrics(self, row: dict[str, float | int]) -> None:
+        """Append one row to metrics.csv (the header is written with the first row)."""
+        path = self.path / "metrics.csv"
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def write_json(self, name: str, data: dict) -> Path:
+        path = self.path / name
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2))
+        tmp.replace(path)
+        return path
+
+    @property
+    def correction(self) -> Path:
+        return self.path / "correction.json"
