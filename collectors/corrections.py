@@ -6,7 +6,8 @@ any learner code:
 - ``{"kind": "structured-linear", "features": [...], "offset": [[...], [...]], "gain": [[[...]]]}``:
   Δβ(x) = W_β φ(x) (W_β: 2 × F) and Δα(x) = W_α φ(x) (W_α: 2 × 2 × F), the least-squares form;
 - ``{"kind": "residual-torchscript", "features": [...], "policy": "policy.pt", "action_scale": [...]}``:
-  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (a SAC actor's mean action).
+  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (a SAC actor's mean action);
+- ``{"kind": "structured-torchscript", ...}``: (Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers.
 
 Features are written by name, so the file says exactly what the coefficients multiply.
 """
@@ -105,8 +106,8 @@ class LinearStructuredCorrection:
         }
 
 
-class TorchScriptResidual:
-    """Δu = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (implements ResidualCorrection)."""
+class TorchScriptPolicy:
+    """A TorchScript policy π on named features, its action scaled by ``action_scale``."""
 
     def __init__(self, names: tuple[str, ...], policy_path: Path, action_scale: np.ndarray) -> None:
         import torch  # only a TorchScript correction needs torch
@@ -116,12 +117,32 @@ class TorchScriptResidual:
         self.action_scale = np.asarray(action_scale, dtype=float)
         self._torch = torch
 
-    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        phi = features(self.names, x, v)
+    def act(self, phi: np.ndarray) -> np.ndarray:
         flat = phi.reshape(-1, phi.shape[-1])
         with self._torch.no_grad():
             action = self.policy(self._torch.as_tensor(flat, dtype=self._torch.float32)).numpy()
-        return (action.astype(float) * self.action_scale).reshape(*phi.shape[:-1], 2)
+        return (action.astype(float) * self.action_scale).reshape(*phi.shape[:-1], -1)
+
+
+class TorchScriptResidual(TorchScriptPolicy):
+    """Δu = action_scale ⊙ π(φ(x, v)) (implements ResidualCorrection)."""
+
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return self.act(features(self.names, x, v))
+
+
+class TorchScriptStructured(TorchScriptPolicy):
+    """(Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers (implements StructuredCorrection)."""
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = self.act(features(self.names, x))
+        return a[..., :2], a[..., 2:].reshape(*a.shape[:-1], 2, 2)
+
+
+TORCHSCRIPT_KINDS = {
+    "residual-torchscript": TorchScriptResidual,
+    "structured-torchscript": TorchScriptStructured,
+}
 
 
 def correction_path(path: str | Path) -> Path:
@@ -139,8 +160,8 @@ def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrecti
         kind = spec["kind"]
         if kind == "structured-linear":
             return LinearStructuredCorrection(tuple(spec["features"]), spec["offset"], spec["gain"])
-        if kind == "residual-torchscript":
-            return TorchScriptResidual(
+        if kind in TORCHSCRIPT_KINDS:
+            return TORCHSCRIPT_KINDS[kind](
                 tuple(spec["features"]), path.parent / spec["policy"], spec["action_scale"]
             )
     except (KeyError, TypeError, json.JSONDecodeError) as err:
@@ -155,6 +176,6 @@ def learned_controller(
     if path is None:
         return LinearizingController(model, config)
     correction = load_correction(path)
-    if isinstance(correction, LinearStructuredCorrection):
+    if isinstance(correction, LinearStructuredCorrection | TorchScriptStructured):
         return LinearizingController(model, config, correction=correction)
     return LinearizingController(model, config, residual=correction)

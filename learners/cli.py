@@ -34,6 +34,26 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_common(lstsq)
+
+    from learners.sac import SACConfig
+
+    sac = commands.add_parser(
+        "sac",
+        help="soft actor-critic (d3rlpy), offline from the log or online on the simulated plant",
+        description="Learn the LFBL correction with SAC: offline from the log's transitions (residual "
+        "framing) or online on the plant the log was recorded on. Writes metrics.csv, checkpoints, "
+        "policy.pt and correction.json; --resume continues a run from its last checkpoint.",
+        epilog="settings (--set KEY=VALUE):\n" + "\n".join(describe(SACConfig())),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sac.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
+    sac.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
+    sac.add_argument("--mode", choices=("offline", "online"), help="overrides the config's mode")
+    sac.add_argument("--seed", type=int, help="overrides the config's seed")
+    sac.add_argument("--steps", type=int, help="gradient steps in all (with --resume: the new total)")
+    sac.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    sac.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(sac)
     return parser
 
 
@@ -55,8 +75,10 @@ def print_comparison(comparison) -> None:
     print(f"held-out loss   {loss['nominal']:.3e}   {loss['learned']:.3e}   {loss['oracle']:.3e}")
     ret = d["e1_return"]
     print(f"E1 return       {ret['nominal']:9.2f}    {ret['learned']:9.2f}    {ret['oracle']:9.2f}")
-    print(f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, "
-          f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %")
+    print(
+        f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, "
+        f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %"
+    )
 
 
 def _lstsq(args: argparse.Namespace) -> None:
@@ -73,19 +95,68 @@ def _lstsq(args: argparse.Namespace) -> None:
     run = RunDir(args.out)
     run.write_config(config, log=str(args.log))
     run.write_json("correction.json", correction.to_json())
-    comparison = compare(LinearizingController(model, ControllerConfig(), correction=correction), log, heldout)
+    comparison = compare(
+        LinearizingController(model, ControllerConfig(), correction=correction), log, heldout
+    )
     run.write_json("evaluation.json", {**comparison.as_dict(), "fit": stats})
     run.append_metrics(
         {"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": comparison.heldout_loss["learned"]}
     )
-    print(f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "
-          f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}")
+    print(
+        f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "
+        f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
+    )
+    print_comparison(comparison)
+
+
+def _sac(args: argparse.Namespace) -> None:
+    import json
+
+    from collectors.controller import ControllerConfig
+    from collectors.corrections import learned_controller
+    from learners.evaluate import compare, model_of
+    from learners.sac import SACConfig, Trainer
+
+    overrides = list(args.overrides)
+    for name in ("mode", "seed", "steps"):
+        if getattr(args, name) is not None:
+            value = getattr(args, name)
+            overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
+    if args.resume is not None:
+        if args.log or args.out or args.config:
+            raise FileExistsError(
+                "--resume DIR takes its log and config from DIR: drop --log, --out, --config"
+            )
+        out = args.resume
+        inputs = out / "inputs.json"
+        if not inputs.is_file():
+            raise FileNotFoundError(f"cannot resume: {inputs} does not exist (not an lfbl-learn sac folder?)")
+        log_path = Path(json.loads(inputs.read_text())["log"])
+        config = load_config(SACConfig, out / "config.toml", overrides)
+    else:
+        if args.log is None or args.out is None:
+            raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
+        out, log_path = args.out, args.log
+        config = load_config(SACConfig, args.config, overrides)
+    log = _read(log_path)
+    trainer = Trainer(config, log, out)
+    if args.resume is None:
+        trainer.run_dir.write_json("inputs.json", {"log": str(log_path.resolve())})
+    result = trainer.run(resume=args.resume is not None, progress=not args.quiet)
+    print(
+        f"trained {result['steps']} steps in {result['wall_seconds']:.0f} s; held-out LFBL loss "
+        f"{result['heldout_loss']:.3e}; wrote {trainer.run_dir.correction}"
+    )
+    _, heldout = trainer.train_steps, trainer.heldout
+    learned = learned_controller(model_of(log), ControllerConfig(), trainer.run_dir.correction)
+    comparison = compare(learned, log, heldout)
+    trainer.run_dir.write_json("evaluation.json", {**comparison.as_dict(), "training": result})
     print_comparison(comparison)
 
 
 def main() -> int:
     args = _parser().parse_args()
-    handlers = {"lstsq": _lstsq}
+    handlers = {"lstsq": _lstsq, "sac": _sac}
     return run_command("lfbl-learn", lambda: handlers[args.command](args))
 
 

@@ -102,7 +102,7 @@ def fit_lstsq(
     w_gain = np.stack([weights[f : 2 * f].T, weights[2 * f :].T], axis=1)  # (2 rows i, 2 cols j, F)
     residual = target - design @ weights
     stats = {
-        "rows": int(len(x)),
+        "rows": len(x),
         "fit_seconds": time.perf_counter() - began,
         "residual_rms": float(np.sqrt(np.mean(residual**2))),
     }

@@ -45,30 +45,33 @@ def xi(steps: pl.DataFrame) -> np.ndarray:
     return xi_from_outputs(steps.select(columns("y")).to_numpy(), steps.select(columns("ydot")).to_numpy())
 
 
-def next_xi(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
-    """ξ_{k+1} of every row: the next row of the same episode, or the episode's final state after its
-    last step. NaN where neither is in the log (the cut end of a partial episode)."""
-    y_cols, ydot_cols = columns("y"), columns("ydot")
+def next_values(steps: pl.DataFrame, episodes: pl.DataFrame, names: list[str]) -> np.ndarray:
+    """Columns ``names`` (of x, y or ẏ) one step later, per row: from the next row of the same
+    episode, or from the episode's final state after its last step. NaN where neither is in the log
+    (the cut end of a partial episode)."""
     final = episodes.select(
         "episode",
         (pl.col("steps") - 1).alias("step"),
-        *[pl.col(f"final.{c}").alias(f"next.{c}") for c in (*y_cols, *ydot_cols)],
+        *[pl.col(f"final.{c}").alias(f"next.{c}") for c in names],
     )
+    follows = pl.col("step").shift(-1).over("episode") == pl.col("step") + 1
     shifted = steps.select(
         "episode",
         "step",
-        *[
-            pl.when(pl.col("step").shift(-1).over("episode") == pl.col("step") + 1)
-            .then(pl.col(c).shift(-1).over("episode"))
-            .alias(f"next.{c}")
-            for c in (*y_cols, *ydot_cols)
-        ],
+        *[pl.when(follows).then(pl.col(c).shift(-1).over("episode")).alias(f"next.{c}") for c in names],
     )
     merged = shifted.join(final, on=["episode", "step"], how="left", maintain_order="left", suffix="_final")
-    filled = merged.select(
-        *[pl.coalesce(f"next.{c}", f"next.{c}_final").alias(c) for c in (*y_cols, *ydot_cols)]
-    ).fill_null(float("nan"))
-    return xi_from_outputs(filled.select(y_cols).to_numpy(), filled.select(ydot_cols).to_numpy())
+    return (
+        merged.select(*[pl.coalesce(f"next.{c}", f"next.{c}_final").alias(c) for c in names])
+        .fill_null(float("nan"))
+        .to_numpy()
+    )
+
+
+def next_xi(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
+    """ξ_{k+1} of every row (see :func:`next_values`)."""
+    values = next_values(steps, episodes, [*columns("y"), *columns("ydot")])
+    return xi_from_outputs(values[:, :2], values[:, 2:])
 
 
 def residual(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:

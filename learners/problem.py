@@ -1,0 +1,232 @@
+"""The LFBL learning problem for RL (DESIGN.md §3): offline datasets from logs and an online env.
+
+Two framings:
+
+- residual: the action is Δu ∈ ℝ² given features of (x, v); from a log, Δu_k = u_k − u_m(x_k, v_k)
+  with u_m the nominal law of the log's model, so any logged exploration is a logged action;
+- structured: the action is the six numbers (Δβ, Δα) given features of x alone; the env applies
+  û = (β_m + Δβ) + (α_m + Δα) v for a v drawn after the action (online only: a log does not identify
+  six numbers from two applied inputs).
+
+Actions are normalized to [−1, 1] and scaled by ``action_scale``. The reward is r_k = −reward_scale·ℓ_k
+with ℓ_k = ‖B̄ v_k − H_k‖²: at Δt = 0.02 ℓ runs from ~1e-8 (the zero-order-hold floor) to ~1e-5 (the
+nominal E1 controller, ‖v‖ ≤ 1), so the default scale 1e5 puts the nominal reward near −1, the scale
+at which SAC's entropy term (temperature ≤ 1, two action dimensions) neither swamps nor ignores it.
+The problem is one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the
+planned E1 path (``reward = "tracking"``), is there to compare against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import d3rlpy
+import gymnasium as gym
+import numpy as np
+import polars as pl
+
+from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
+from collectors.controller import ControllerConfig, clip_input, nominal_terms
+from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, features
+from collectors.planner import Planner
+from collectors.policies import sample_ball, xi_of_state
+from lfbl_data.errors import LfblError
+from lfbl_data.linear import discrete_reference, lfbl_loss, next_values
+from lfbl_data.schema import columns
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    """The RL problem: framing, reward and scales."""
+
+    framing: Literal["residual", "structured"] = "residual"
+    """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
+    reward: Literal["lfbl", "tracking"] = "lfbl"
+    """lfbl: −reward_scale·‖B̄v − H‖² on random v; tracking: the paper's −‖ξ − ξ_ref‖ on E1's plan"""
+    reward_scale: float = 1e5
+    """r = −reward_scale·ℓ (lfbl reward, linear transform)"""
+    reward_transform: Literal["linear", "log"] = "log"
+    """linear: r = −reward_scale·ℓ; log: r = −log(1 + reward_scale·ℓ) (same maximizer, since ℓ is
+    a deterministic function of the action given (x, v), but a range the critic can fit)"""
+    residual_scale: tuple[float, ...] = (1.0, 2.0)
+    """Δu = residual_scale ⊙ a for a ∈ [−1, 1]² (residual framing) [m/s², rad/s]"""
+    structured_scale: float = 1.0
+    """Δβ, Δα = structured_scale·a for a ∈ [−1, 1]⁶ (structured framing)"""
+    v_max: float = 1.0
+    """online: radius of the disc v is drawn from [m/s²]"""
+    episode_steps: int = 250
+    """online: steps per episode"""
+
+
+def lfbl_reward(loss: np.ndarray, config: ProblemConfig) -> np.ndarray:
+    """The reward of LFBL loss values (see ``ProblemConfig.reward_transform``)."""
+    scaled = config.reward_scale * np.asarray(loss)
+    return -np.log1p(scaled) if config.reward_transform == "log" else -scaled
+
+
+def observation_features(config: ProblemConfig) -> tuple[str, ...]:
+    return RESIDUAL_FEATURES if config.framing == "residual" else STRUCTURED_FEATURES
+
+
+def residual_transitions(
+    steps: pl.DataFrame, episodes: pl.DataFrame, model: BicycleParams, dt: float, config: ProblemConfig
+) -> dict[str, np.ndarray]:
+    """Arrays of the residual framing, one row per logged step whose next state is in the log:
+    observations, actions, rewards, next observations (at an episode's end, the final state's with
+    v = 0: the next v was never drawn) and the episode-end flags (``terminals`` where it terminated,
+    ``timeouts`` where it was truncated or where a cut log ends)."""
+    loss = lfbl_loss(steps, episodes, dt)
+    x_next = next_values(steps, episodes, columns("x"))
+    keep = np.isfinite(loss)
+    steps, loss, x_next = steps.filter(pl.Series(keep)), loss[keep], x_next[keep]
+    x = steps.select(columns("x")).to_numpy()
+    v = steps.select(columns("v")).to_numpy()
+    u = steps.select(columns("u")).to_numpy()
+    offset, gain, _ = nominal_terms(x, model, ControllerConfig().speed_floor)
+    nominal = offset + np.einsum("nij,nj->ni", gain, v)
+    actions = np.clip((u - nominal) / np.asarray(config.residual_scale), -1.0, 1.0)
+    episode = steps["episode"].to_numpy()
+    episode_end = np.append(episode[1:] != episode[:-1], True)
+    v_next = np.where(episode_end[:, None], 0.0, np.roll(v, -1, axis=0))
+    terminals = steps["terminated"].to_numpy()
+    return {
+        "observations": features(RESIDUAL_FEATURES, x, v).astype(np.float32),
+        "next_observations": features(RESIDUAL_FEATURES, x_next, v_next).astype(np.float32),
+        "actions": actions.astype(np.float32),
+        "rewards": lfbl_reward(loss, config).astype(np.float32),
+        "terminals": terminals.astype(np.float32),
+        "timeouts": (episode_end & ~terminals).astype(np.float32),
+    }
+
+
+def check_finite_arrays(arrays: dict[str, np.ndarray]) -> None:
+    """Refuse a dataset with NaN or inf, naming the array and the row."""
+    for name, values in arrays.items():
+        bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
+        if bad.any():
+            raise LfblError(f"dataset {name} holds a non-finite value at row {int(np.argmax(bad))}")
+
+
+def to_mdp_dataset(arrays: dict[str, np.ndarray]) -> d3rlpy.dataset.MDPDataset:
+    """A d3rlpy dataset of every transition (for d3rlpy's own ``fit`` and its other offline
+    algorithms), and a non-finite value refused with the row that holds it.
+
+    d3rlpy reads a truncated episode's last row as its final observation only, not as a transition,
+    and drops steps after the last flag; so after each truncated episode the next observation is
+    appended as its own row (action and reward 0) carrying the timeout flag.
+    """
+    check_finite_arrays(arrays)
+    timeouts = arrays["timeouts"].astype(bool)
+    if not (arrays["terminals"][-1] or timeouts[-1]):
+        raise LfblError("the last transition carries no terminal or timeout flag")
+    ends = np.flatnonzero(timeouts) + 1
+    rows = {
+        "observations": np.insert(
+            arrays["observations"], ends, arrays["next_observations"][ends - 1], axis=0
+        ),
+        "actions": np.insert(arrays["actions"], ends, 0.0, axis=0),
+        "rewards": np.insert(arrays["rewards"], ends, 0.0),
+        "terminals": np.insert(arrays["terminals"], ends, 0.0),
+        "timeouts": np.insert(np.zeros_like(arrays["timeouts"]), ends, 1.0),
+    }
+    return d3rlpy.dataset.MDPDataset(
+        **rows,
+        action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,
+    )
+
+
+class LFBLEnv(gym.Env):
+    """The bicycle plant under the nominal controller of ``model``, corrected by the agent's action.
+
+    lfbl reward: each step draws v on the disc and random initial states come from ``initial``;
+    tracking reward (the paper's): each episode follows E1's plan open loop from its start.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+
+    def __init__(
+        self,
+        plant: BicycleParams,
+        model: BicycleParams,
+        config: ProblemConfig | None = None,
+        dt: float = 0.02,
+        initial: InitialStateBox | None = None,
+        limits: InputLimits | None = None,
+        controller: ControllerConfig | None = None,
+        plan: tuple[np.ndarray, np.ndarray] | None = None,
+        start: np.ndarray | None = None,
+    ) -> None:
+        self.plant, self.model = plant, model
+        self.config = config or ProblemConfig()
+        self.dt = dt
+        self.initial = initial or InitialStateBox()
+        self.limits = limits or InputLimits()
+        self.controller = controller or ControllerConfig()
+        self.bounds = Bounds()
+        self.a_bar, self.b_bar = discrete_reference(dt)
+        self.names = observation_features(self.config)
+        structured = self.config.framing == "structured"
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(6 if structured else 2,), dtype=np.float32)
+        # Every feature is bounded: |V| ≤ bounds.speed, 1/V ≤ 1/speed_floor, |v| ≤ v_max, sin and cos.
+        bound = max(self.bounds.speed, 1.0 / self.controller.speed_floor, self.config.v_max, 1.0)
+        self.observation_space = gym.spaces.Box(-bound, bound, shape=(len(self.names),), dtype=np.float32)
+        if self.config.reward == "tracking" and (plan is None or start is None):
+            raise ValueError("the tracking reward needs the plan (xi, v) and the start state")
+        self.plan, self.start = plan, start
+        self._x = np.zeros(5)
+        self._v = np.zeros(2)
+        self._k = 0
+
+    def _draw_v(self) -> np.ndarray:
+        if self.config.reward == "tracking":
+            v_plan = self.plan[1]
+            return v_plan[min(self._k, len(v_plan) - 1)]
+        return sample_ball(self.np_random, 1, self.config.v_max)[0]
+
+    def _observe(self) -> np.ndarray:
+        v = self._v if self.config.framing == "residual" else None
+        return features(self.names, self._x, v).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._x = (
+            np.array(self.start, float)
+            if self.config.reward == "tracking"
+            else self.initial.sample(self.np_random)
+        )
+        self._k = 0
+        self._v = self._draw_v()
+        return self._observe(), {}
+
+    def control(self, action: np.ndarray) -> np.ndarray:
+        """The input the corrected controller applies for the current x, v and ``action``."""
+        offset, gain, _ = nominal_terms(self._x, self.model, self.controller.speed_floor)
+        a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        if self.config.framing == "residual":
+            u = offset + gain @ self._v + np.asarray(self.config.residual_scale) * a
+        else:
+            s = self.config.structured_scale
+            u = offset + s * a[:2] + (gain + s * a[2:].reshape(2, 2)) @ self._v
+        return clip_input(u, self._x, self.limits, self.controller.beta_max, self.dt)[0]
+
+    def step(self, action):
+        u = self.control(action)
+        xi_now = xi_of_state(self._x)
+        self._x = rk4_step(self._x, u, self.plant, self.dt)
+        xi_next = xi_of_state(self._x)
+        self._k += 1
+        if self.config.reward == "tracking":
+            reward = -float(np.linalg.norm(xi_next - self.plan[0][min(self._k, len(self.plan[0]) - 1)]))
+        else:
+            h = xi_next - self.a_bar @ xi_now
+            reward = float(lfbl_reward(np.sum((self.b_bar @ self._v - h) ** 2), self.config))
+        terminated = bool(self.bounds.violated(self._x))
+        truncated = self._k >= self.config.episode_steps
+        self._v = self._draw_v()
+        return self._observe(), reward, terminated, truncated, {"y": outputs(self._x)[0]}
+
+
+def e1_plan(dt: float, steps: int, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    plan = Planner(dt=dt, horizon=steps).plan(xi_of_state(start), goal)
+    return plan.xi, plan.v

@@ -1,0 +1,356 @@
+"""Soft actor-critic on the LFBL problem, offline from a log or online on the plant, with d3rlpy.
+
+d3rlpy supplies the algorithm (networks, losses, optimizers: ``SAC.update``); the loop is written
+out here (rather than ``fit``/``fit_online``) for what d3rlpy does not do: stop on a non-finite loss
+or weight (d3rlpy has no NaN check, and under ``python -O`` trains on with NaN), checkpoint
+*everything* a resumed run needs to take the same next update as an uninterrupted one (networks and
+optimizers with d3rlpy's ``save_model``, the step counter, the torch RNG and the minibatch sampler's
+state, online also the replay buffer and the env), and sample minibatches in one vectorized draw
+(:mod:`learners.buffer`).
+
+Output folder: ``config.toml``, ``metrics.csv`` (step, wall time, losses, held-out LFBL loss),
+``checkpoints/latest/`` (replaced atomically, so a crash keeps the last good one), ``policy.pt`` (the
+actor's mean action as TorchScript) and ``correction.json`` for ``lfbl-collect --controller``.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import d3rlpy
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from collectors.controller import ControllerConfig, LinearizingController
+from collectors.corrections import features
+from learners.buffer import TransitionBuffer
+from learners.evaluate import model_of, one_step_loss, plant_of, split_episodes
+from learners.problem import (
+    LFBLEnv,
+    ProblemConfig,
+    check_finite_arrays,
+    e1_plan,
+    observation_features,
+    residual_transitions,
+)
+from learners.run_dir import RunDir
+from lfbl_data import Log
+from lfbl_data.config import load_config
+from lfbl_data.errors import LfblError
+from lfbl_data.schema import columns
+
+LOSSES = ("critic_loss", "actor_loss", "temp", "temp_loss")
+"""What d3rlpy's SAC.update reports, in metrics.csv's column order."""
+
+
+class TrainingDiverged(LfblError):
+    """A loss or weight became NaN or inf; the last good checkpoint is kept."""
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """``lfbl-learn sac``: the algorithm's settings and the problem it learns."""
+
+    mode: Literal["offline", "online"] = "offline"
+    """offline: learn from the log's transitions; online: learn on the simulated plant"""
+    preset: Literal["lfbl", "paper"] = "lfbl"
+    """paper: the Spinning Up SAC defaults the paper used (lr 1e-3, fixed entropy weight 0.2, batch
+    100, 10k random start steps, γ 0.99, an evaluation every 4000 steps); overrides the fields below"""
+    steps: int = 5000
+    """gradient steps (online: also environment steps)"""
+    batch_size: int = 256
+    actor_learning_rate: float = 3e-4
+    critic_learning_rate: float = 3e-4
+    temp_learning_rate: float = 3e-4
+    """0 keeps the entropy weight fixed at initial_temperature"""
+    initial_temperature: float = 0.1
+    gamma: float = 0.0
+    """discount; 0 is natural for the one-step LFBL reward"""
+    hidden_units: tuple[int, ...] = (256, 256)
+    random_steps: int = 1000
+    """online: uniform random actions before the first update"""
+    buffer_size: int = 1_000_000
+    """online: replay buffer capacity"""
+    eval_every: int = 500
+    """steps between held-out evaluations (a metrics.csv row)"""
+    checkpoint_every: int = 1000
+    holdout: float = 0.2
+    """fraction of the log's episodes held out for evaluation"""
+    eval_states: int = 4000
+    """held-out states scored per evaluation"""
+    seed: int = 0
+    problem: ProblemConfig = ProblemConfig()
+
+    def resolved(self) -> SACConfig:
+        if self.preset != "paper":
+            return self
+        return replace(
+            self,
+            actor_learning_rate=1e-3,
+            critic_learning_rate=1e-3,
+            temp_learning_rate=0.0,
+            initial_temperature=0.2,
+            batch_size=100,
+            random_steps=10_000,
+            gamma=0.99,
+            eval_every=4000,
+            preset="lfbl",  # resolved: the fields now hold the preset's values
+        )
+
+
+def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.algos.SAC:
+    """d3rlpy's SAC with observations standardized by the given (fixed) mean and std."""
+    encoder = d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(config.hidden_units))
+    return d3rlpy.algos.SACConfig(
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        actor_learning_rate=config.actor_learning_rate,
+        critic_learning_rate=config.critic_learning_rate,
+        temp_learning_rate=config.temp_learning_rate,
+        initial_temperature=config.initial_temperature,
+        actor_encoder_factory=encoder,
+        critic_encoder_factory=encoder,
+        observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=mean, std=std),
+    ).create(device="cpu")
+
+
+class _AlgoCorrection:
+    """The algorithm's deterministic action as a controller correction, for evaluation in training."""
+
+    def __init__(self, algo: d3rlpy.algos.SAC, problem: ProblemConfig) -> None:
+        self.algo, self.problem = algo, problem
+        self.names = observation_features(problem)
+
+    def residual(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        a = self.algo.predict(features(self.names, x, v).astype(np.float32))
+        return a.astype(float) * np.asarray(self.problem.residual_scale)
+
+    def structured(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = self.algo.predict(features(self.names, x).astype(np.float32)).astype(float)
+        a = a * self.problem.structured_scale
+        return a[:, :2], a[:, 2:].reshape(-1, 2, 2)
+
+    def controller(self, log: Log) -> LinearizingController:
+        model = model_of(log)
+        if self.problem.framing == "residual":
+            return LinearizingController(model, ControllerConfig(), residual=self.residual)
+        return LinearizingController(model, ControllerConfig(), correction=self.structured)
+
+
+def _finite(metrics: dict[str, float]) -> str | None:
+    for name, value in metrics.items():
+        if not np.isfinite(value):
+            return name
+    return None
+
+
+def _weights_finite(algo: d3rlpy.algos.SAC) -> bool:
+    return all(torch.isfinite(p).all() for p in algo.impl.modules.policy.parameters()) and all(
+        torch.isfinite(p).all() for q in algo.impl.modules.q_funcs for p in q.parameters()
+    )
+
+
+class Trainer:
+    """One SAC run in one folder; :meth:`run` trains from step 0 or from the folder's checkpoint."""
+
+    def __init__(self, config: SACConfig, log: Log, out: Path) -> None:
+        self.config = config.resolved()
+        self.log = log
+        self.run_dir = RunDir(out)
+        self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
+        self.train_steps, heldout = split_episodes(log, self.config.holdout, self.config.seed)
+        rng = np.random.default_rng(self.config.seed)
+        pick = rng.choice(heldout.height, size=min(self.config.eval_states, heldout.height), replace=False)
+        self.heldout = heldout[np.sort(pick)]
+        # One fixed observation scaler from the log's states serves offline and online alike, and
+        # is the same again on resume.
+        x = self.train_steps.select(columns("x")).to_numpy()
+        v = self.train_steps.select(columns("v")).to_numpy()
+        phi = features(observation_features(self.config.problem), x, v)
+        std = phi.std(axis=0)
+        std[std < 1e-8] = 1.0
+        self.algo = make_algo(self.config, phi.mean(axis=0), std)
+        self.env: LFBLEnv | None = None
+        self.step = 0
+        self.wall = 0.0
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def _offline_buffer(self) -> TransitionBuffer:
+        if self.config.problem.framing != "residual":
+            raise LfblError('offline SAC learns the residual framing only (set problem.framing="residual")')
+        arrays = residual_transitions(
+            self.train_steps, self.log.episodes, model_of(self.log), self.log.dt, self.config.problem
+        )
+        check_finite_arrays(arrays)
+        return TransitionBuffer.from_arrays(arrays, seed=self.config.seed)
+
+    def _online_env(self) -> LFBLEnv:
+        problem = self.config.problem
+        plan = start = None
+        if problem.reward == "tracking":
+            from collectors.collect_bicycle import BicycleCollectConfig
+
+            task = BicycleCollectConfig().task
+            start = np.asarray(task.start)
+            plan = e1_plan(self.log.dt, problem.episode_steps, start, task.goal_xi())
+        return LFBLEnv(plant_of(self.log), model_of(self.log), problem, self.log.dt, plan=plan, start=start)
+
+    def _seed_everything(self) -> None:
+        torch.manual_seed(self.config.seed)  # SAC's action sampling and network initialization
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def _save(self) -> None:
+        if not _weights_finite(self.algo):
+            raise TrainingDiverged(
+                f"a network weight is NaN or inf at step {self.step}; the last good checkpoint "
+                f"({self.checkpoint}) is kept"
+            )
+        tmp = self.checkpoint.with_name("incoming")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        self.algo.save_model(str(tmp / "model.pt"))
+        torch.save({"torch": torch.get_rng_state()}, tmp / "rng.pt")
+        self.buffer.save(tmp / "buffer.npz", contents=self.env is not None)
+        state = {"step": self.step, "grad_step": self.algo.grad_step, "wall_seconds": self.wall}
+        if self.env is not None:
+            with open(tmp / "env.pkl", "wb") as f:
+                pickle.dump({"env": self.env, "obs": self.obs}, f)
+        (tmp / "state.json").write_text(json.dumps(state))
+        old = self.checkpoint.with_name("previous")
+        shutil.rmtree(old, ignore_errors=True)
+        if self.checkpoint.exists():
+            self.checkpoint.rename(old)
+        tmp.rename(self.checkpoint)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def _restore(self) -> None:
+        state = json.loads((self.checkpoint / "state.json").read_text())
+        self.algo.load_model(str(self.checkpoint / "model.pt"))
+        torch.set_rng_state(torch.load(self.checkpoint / "rng.pt")["torch"])
+        self.buffer.load(self.checkpoint / "buffer.npz")
+        self.step, self.wall = state["step"], state["wall_seconds"]
+        self.algo.set_grad_step(state["grad_step"])
+        if self.env is not None:
+            with open(self.checkpoint / "env.pkl", "rb") as f:
+                saved = pickle.load(f)
+            self.env, self.obs = saved["env"], saved["obs"]
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self, resume: bool = False, progress: bool = True) -> dict:
+        c = self.config
+        if resume and not (self.checkpoint / "state.json").is_file():
+            raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.checkpoint}")
+        self._seed_everything()
+        if c.mode == "offline":
+            self.buffer = self._offline_buffer()
+            action_size = self.buffer.data["actions"].shape[1]
+        else:
+            self.env = self._online_env()
+            action_size = self.env.action_space.shape[0]
+            self.buffer = TransitionBuffer(
+                self.env.observation_space.shape[0], action_size, c.buffer_size, seed=c.seed
+            )
+            self.obs, _ = self.env.reset(seed=c.seed)
+            self.env.action_space.seed(c.seed)  # the random start steps' actions
+        self.algo.create_impl((self.buffer.data["observations"].shape[1],), action_size)
+        if resume:
+            self._restore()
+        else:
+            self.run_dir.write_config(c)
+            self.run_dir.append_metrics(
+                {
+                    "step": 0,
+                    "wall_seconds": 0.0,
+                    **dict.fromkeys(LOSSES, float("nan")),
+                    "heldout_loss": self.heldout_loss(),
+                }
+            )
+        bar = tqdm(
+            total=c.steps,
+            initial=self.step,
+            unit="step",
+            disable=not progress,
+            file=sys.stderr,
+            mininterval=1.0,
+        )
+        began = time.perf_counter() - self.wall
+        metrics: dict[str, float] = {}
+        while self.step < c.steps:
+            if self.env is not None:
+                self._act()
+                if self.step < c.random_steps:
+                    self.step += 1
+                    bar.update()
+                    continue
+            batch = self.buffer.sample(c.batch_size)
+            metrics = self.algo.update(batch)
+            self.step += 1
+            bar.update()
+            bad = _finite(metrics)
+            if bad is not None:
+                raise TrainingDiverged(
+                    f"{bad} became {metrics[bad]} at step {self.step}; the last good checkpoint "
+                    f"({self.checkpoint}) is kept"
+                )
+            self.wall = time.perf_counter() - began
+            if self.step % c.eval_every == 0 or self.step == c.steps:
+                row = {
+                    "step": self.step,
+                    "wall_seconds": round(self.wall, 3),
+                    **{k: metrics[k] for k in LOSSES},
+                }
+                row["heldout_loss"] = self.heldout_loss()
+                self.run_dir.append_metrics(row)
+                bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
+            if self.step % c.checkpoint_every == 0 or self.step == c.steps:
+                self._save()
+        bar.close()
+        return self.export()
+
+    def _act(self) -> None:
+        c = self.config
+        if self.step < c.random_steps:
+            action = self.env.action_space.sample()
+        else:
+            action = self.algo.sample_action(self.obs[None])[0]
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.buffer.add(self.obs, action, reward, next_obs, terminated)
+        if terminated or truncated:
+            next_obs, _ = self.env.reset()
+        self.obs = next_obs
+
+    def heldout_loss(self) -> float:
+        controller = _AlgoCorrection(self.algo, self.config.problem).controller(self.log)
+        return float(np.mean(one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt)))
+
+    def export(self) -> dict:
+        """Write policy.pt and correction.json; return the final numbers."""
+        problem = self.config.problem
+        self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
+        structured = problem.framing == "structured"
+        scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
+        self.run_dir.write_json(
+            "correction.json",
+            {
+                "kind": "structured-torchscript" if structured else "residual-torchscript",
+                "features": list(observation_features(problem)),
+                "policy": "policy.pt",
+                "action_scale": scale,
+            },
+        )
+        return {"steps": self.step, "wall_seconds": self.wall, "heldout_loss": self.heldout_loss()}
+
+
+def load_resumed_config(out: Path) -> SACConfig:
+    path = out / "config.toml"
+    if not path.is_file():
+        raise FileNotFoundError(f"cannot resume: {path} does not exist")
+    return load_config(SACConfig, path)

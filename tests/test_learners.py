@@ -1,0 +1,180 @@
+"""Learners: dataset conversion, least squares against the exact correction, SAC (tiny) runs,
+NaN stops, resume equality."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from numpy.testing import assert_allclose
+
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.controller import ControllerConfig, LinearizingController
+from collectors.corrections import STRUCTURED_FEATURES, learned_controller, load_correction
+from learners.evaluate import compare, model_of, one_step_loss, plant_of, split_episodes
+from learners.lstsq import LstsqConfig, fit_lstsq
+from learners.problem import LFBLEnv, ProblemConfig, residual_transitions, to_mdp_dataset
+from learners.sac import SACConfig, Trainer, TrainingDiverged
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from lfbl_data.errors import LfblError
+
+
+@pytest.fixture(scope="module")
+def explored_log(tmp_path_factory) -> Path:
+    """E1's mismatch with wide exploration on the applied input: 40 episodes, 10,000 steps."""
+    config = load_config(
+        BicycleCollectConfig, overrides=["episodes=40", "seed=3", "exploration.input_noise=[0.3, 0.6]"]
+    )
+    return Path(
+        collect_bicycle(config, tmp_path_factory.mktemp("logs") / "explored.mcap", progress=False)["path"]
+    )
+
+
+def test_dataset_conversion_keeps_every_transition_and_flag(fixture_log):
+    log = read_log(fixture_log)
+    arrays = residual_transitions(log.steps, log.episodes, model_of(log), log.dt, ProblemConfig())
+    assert len(arrays["observations"]) == log.steps.height == 600
+    assert arrays["timeouts"].sum() == 6 and arrays["terminals"].sum() == 0
+    assert np.flatnonzero(arrays["timeouts"]).tolist() == [99, 199, 299, 399, 499, 599]
+    dataset = to_mdp_dataset(arrays)
+    assert dataset.transition_count == 600
+    assert [e.transition_count for e in dataset.episodes] == [100] * 6
+    # The logged exploration is the logged action: u − u_m(x, v), here the input noise (σ = 0.05).
+    assert 0.02 < arrays["actions"][:, 0].std() < 0.08
+
+
+def test_dataset_refuses_non_finite_values(fixture_log):
+    log = read_log(fixture_log)
+    arrays = residual_transitions(log.steps, log.episodes, model_of(log), log.dt, ProblemConfig())
+    arrays["rewards"][17] = np.nan
+    with pytest.raises(LfblError, match="rewards holds a non-finite value at row 17"):
+        to_mdp_dataset(arrays)
+
+
+def test_lstsq_recovers_the_exact_l_r_correction(explored_log):
+    log = read_log(explored_log)
+    correction, _ = fit_lstsq(
+        log.steps, log.episodes, model_of(log), log.dt, LstsqConfig(target="continuous")
+    )
+    expected_offset = np.zeros((2, len(STRUCTURED_FEATURES)))
+    expected_offset[1, STRUCTURED_FEATURES.index("V_sin_beta")] = 1 / 0.5 - 1 / 1.0
+    assert_allclose(correction.offset, expected_offset, atol=2e-3)
+    assert_allclose(correction.gain, 0.0, atol=2e-3)
+
+
+def test_lstsq_discrete_target_beats_the_continuous_oracle(explored_log):
+    log = read_log(explored_log)
+    train, heldout = split_episodes(log, 0.25, seed=0)
+    correction, _ = fit_lstsq(train, log.episodes, model_of(log), log.dt, LstsqConfig(target="discrete"))
+    learned = LinearizingController(model_of(log), ControllerConfig(), correction=correction)
+    oracle = LinearizingController(plant_of(log), ControllerConfig())
+    plant = plant_of(log)
+    assert (
+        one_step_loss(learned, plant, heldout, log.dt).mean()
+        < 0.8 * one_step_loss(oracle, plant, heldout, log.dt).mean()
+    )
+
+
+def test_lstsq_file_drives_the_collector(tmp_path, explored_log):
+    log = read_log(explored_log)
+    correction, _ = fit_lstsq(log.steps, log.episodes, model_of(log), log.dt, LstsqConfig())
+    path = tmp_path / "correction.json"
+    path.write_text(__import__("json").dumps(correction.to_json()))
+    loaded = load_correction(path)
+    x = log.steps.select("x.p_x", "x.p_y", "x.psi", "x.V", "x.beta").to_numpy()[:50]
+    for a, b in zip(loaded(x), correction(x), strict=True):
+        assert_allclose(a, b)
+    comparison = compare(learned_controller(model_of(log), ControllerConfig(), path), log, log.steps[:2000])
+    assert comparison.gap_closed("e1_return") > 0.99
+
+
+def metrics(out: Path) -> list[dict]:
+    with open(out / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def tiny(mode: str, **extra) -> SACConfig:
+    overrides = [f'mode="{mode}"', "hidden_units=[32, 32]", "batch_size=128", "eval_states=1000"]
+    overrides += [f"{k}={v}" for k, v in extra.items()]
+    return load_config(SACConfig, overrides=overrides)
+
+
+def test_tiny_offline_sac_lowers_the_heldout_loss(tmp_path, explored_log):
+    log = read_log(explored_log)
+    result = Trainer(tiny("offline", steps=2500, eval_every=500), log, tmp_path / "sac").run(progress=False)
+    rows = metrics(tmp_path / "sac")
+    assert float(rows[-1]["heldout_loss"]) < 0.5 * float(rows[0]["heldout_loss"])
+    assert np.isfinite(result["heldout_loss"])
+    assert (tmp_path / "sac" / "policy.pt").is_file() and (tmp_path / "sac" / "correction.json").is_file()
+
+
+def test_tiny_online_sac_lowers_the_heldout_loss(tmp_path, explored_log):
+    log = read_log(explored_log)
+    Trainer(tiny("online", steps=3000, random_steps=500, eval_every=500), log, tmp_path / "on").run(
+        progress=False
+    )
+    rows = metrics(tmp_path / "on")
+    assert float(rows[-1]["heldout_loss"]) < 0.5 * float(rows[0]["heldout_loss"])
+
+
+def test_online_env_passes_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    from collectors.bicycle import BicycleParams
+
+    for framing in ("residual", "structured"):
+        env = LFBLEnv(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), ProblemConfig(framing=framing))
+        check_env(env, skip_render_check=True)
+
+
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, explored_log, monkeypatch):
+    log = read_log(explored_log)
+    trainer = Trainer(tiny("offline", steps=60, checkpoint_every=20, eval_every=20), log, tmp_path / "nan")
+    update = trainer.algo.update
+
+    def poisoned(batch):
+        out = update(batch)
+        if trainer.step >= 44:
+            out["critic_loss"] = float("nan")
+        return out
+
+    monkeypatch.setattr(trainer.algo, "update", poisoned)
+    with pytest.raises(TrainingDiverged, match="critic_loss became nan at step 45"):
+        trainer.run(progress=False)
+    state = (tmp_path / "nan" / "checkpoints" / "latest" / "state.json").read_text()
+    assert '"step": 40' in state
+
+
+def test_nan_weight_is_caught_before_it_is_checkpointed(tmp_path, explored_log):
+    log = read_log(explored_log)
+    trainer = Trainer(tiny("offline", steps=20, checkpoint_every=10, eval_every=100), log, tmp_path / "w")
+    trainer.run(progress=False)
+    with torch.no_grad():
+        next(trainer.algo.impl.modules.policy.parameters()).fill_(float("nan"))
+    with pytest.raises(TrainingDiverged, match="weight is NaN"):
+        trainer._save()
+
+
+@pytest.mark.parametrize("mode", ["offline", "online"])
+def test_resumed_run_takes_the_same_updates(tmp_path, explored_log, mode):
+    log = read_log(explored_log)
+    extra = {"checkpoint_every": 15, "eval_every": 15, "random_steps": 10}
+    whole = Trainer(tiny(mode, steps=45, **extra), log, tmp_path / "whole")
+    whole.run(progress=False)
+    Trainer(tiny(mode, steps=30, **extra), log, tmp_path / "cut").run(progress=False)
+    resumed = Trainer(tiny(mode, steps=45, **extra), log, tmp_path / "cut")
+    resumed.run(resume=True, progress=False)
+    for a, b in zip(metrics(tmp_path / "whole"), metrics(tmp_path / "cut"), strict=True):
+        assert {k: v for k, v in a.items() if k != "wall_seconds"} == {
+            k: v for k, v in b.items() if k != "wall_seconds"
+        }
+    for p, q in zip(
+        whole.algo.impl.modules.policy.parameters(),
+        resumed.algo.impl.modules.policy.parameters(),
+        strict=True,
+    ):
+        assert torch.equal(p, q)
