@@ -15,12 +15,17 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e ".[dev]"
 	touch $@
 
-# E1's mismatch: the nominal controller believes l_r = 0.5 on a plant with l_r = 1.0; the oracle
-# controller knows the plant. Their LFBL losses bracket what a learner can close.
+# The main job on a small default config: collect exploration data on E1's mismatch (the nominal
+# controller believes l_r = 0.5 on a plant with l_r = 1.0), learn the correction by least squares
+# and by offline SAC, then replay nominal, learned and oracle controllers and write the report.
+SAC_STEPS ?= 3000
 demo: $(BIN)/.installed
-	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/nominal.mcap --episodes 200 --seed $(SEED)
-	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/oracle.mcap --episodes 200 --seed $(SEED) --set model.l_r=1.0
-	$(BIN)/lfbl-report $(RUN)/logs/nominal.mcap $(RUN)/logs/oracle.mcap --cache $(RUN)/cache
+	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/train.mcap --episodes 200 --seed $(SEED) \
+	  --set exploration.input_noise=[0.3,0.6]
+	$(BIN)/lfbl-learn lstsq --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
+	$(BIN)/lfbl-learn sac --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
+	  --steps $(SAC_STEPS) --set hidden_units=[64,64] --set problem.reward_scale=1e7
+	$(BIN)/lfbl-report $(RUN)
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

@@ -1,4 +1,4 @@
-"""``lfbl-report``: summarize recorded logs (figures and run reports grow here)."""
+"""``lfbl-report``: a run folder's report (figures, metrics.json, report.md), or log summaries."""
 
 from __future__ import annotations
 
@@ -16,19 +16,41 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lfbl-report",
         description=(
-            "Summarize lfbl MCAP logs: episodes, steps, clipping, the V → 0 guard and the discrete "
-            "LFBL loss ‖B̄v − H‖² per step. Figures and run-folder reports are not built yet."
+            "Given a run folder (logs/, learn/): replay nominal, oracle and every learned controller "
+            "on E1, and write RUN/report/ with PNG figures, metrics.json and report.md. Given .mcap "
+            "logs: print a summary of each (episodes, steps, clipping, the V → 0 guard, the discrete "
+            "LFBL loss ‖B̄v − H‖² per step, tracking for planned episodes)."
         ),
     )
-    parser.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="logs to summarize")
+    parser.add_argument("paths", nargs="+", type=Path, metavar="RUN_DIR|LOG.mcap", help="run folder or logs")
     parser.add_argument("--cache", type=Path, metavar="DIR", help="keep a Parquet copy of each log here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
     return parser
 
 
+def _run_report(run: Path) -> None:
+    from analysis.report import build_report
+
+    print(f"lfbl-report: replaying controllers and drawing figures for {run} ...", flush=True)
+    report = build_report(run)
+    metrics = json.loads((report.parent / "metrics.json").read_text())
+    for line in metrics["missing"] + metrics["warnings"]:
+        print(f"lfbl-report: missing: {line}")
+    for name, r in metrics.get("controllers", {}).items():
+        closed = 100 * r["gap_closed"]["e1_planner_return"]
+        print(
+            f"  {name:<16} held-out loss {r['heldout_loss']:.3e}   E1 open-loop return "
+            f"{r['e1_planner']['tracking_return']:9.2f}   gap closed {closed:6.1f} %"
+        )
+    print(f"report: {report} (figures and metrics.json beside it)")
+
+
 def _report(args: argparse.Namespace) -> None:
+    runs = [p for p in args.paths if p.is_dir()]
+    for run in runs:
+        _run_report(run)
     results = {}
-    for i, path in enumerate(args.logs):
+    for i, path in enumerate(p for p in args.paths if not p.is_dir()):
         if i and not args.json:
             print()
         with warnings.catch_warnings(record=True) as caught:

@@ -127,9 +127,12 @@ def make_policy(config: BicycleCollectConfig) -> VirtualInputPolicy:
     return PlanPolicy(plan.xi, plan.v, gain)
 
 
-def run_metadata(config: BicycleCollectConfig, command: str) -> dict[str, dict[str, str]]:
+def run_metadata(
+    config: BicycleCollectConfig, command: str, extra: dict[str, str] | None = None
+) -> dict[str, dict[str, str]]:
     return {
         "lfbl.run": {
+            **(extra or {}),
             "command": command,
             "policy": config.policy,
             "plant_kind": "bicycle",
@@ -143,7 +146,12 @@ def run_metadata(config: BicycleCollectConfig, command: str) -> dict[str, dict[s
     }
 
 
-def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = True) -> dict:
+def collect_bicycle(
+    config: BicycleCollectConfig,
+    out: Path,
+    progress: bool = True,
+    extra_metadata: dict[str, str] | None = None,
+) -> dict:
     """Record ``config.episodes`` episodes to ``out``; write the resolved config beside it.
 
     Returns a short summary (episodes, steps, seconds, path). A failure leaves ``out.part``: a
@@ -157,7 +165,9 @@ def collect_bicycle(config: BicycleCollectConfig, out: Path, progress: bool = Tr
     seeds = episode_seeds(config.seed, 0, config.episodes)
     start = time.perf_counter()
     bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with LogWriter(out, run_metadata(config, "lfbl-collect bicycle"), pose_every=config.pose_every) as log:
+    with LogWriter(
+        out, run_metadata(config, "lfbl-collect bicycle", extra_metadata), pose_every=config.pose_every
+    ) as log:
         for first in range(0, config.episodes, config.batch):
             batch = rollout(
                 config.plant,

@@ -15,6 +15,7 @@ Features are written by name, so the file says exactly what the coefficients mul
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -113,7 +114,9 @@ class TorchScriptPolicy:
         import torch  # only a TorchScript correction needs torch
 
         self.names = tuple(names)
-        self.policy = torch.jit.load(str(policy_path), map_location="cpu")
+        with warnings.catch_warnings():  # torch.jit.load's deprecation note
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.policy = torch.jit.load(str(policy_path), map_location="cpu")
         self.action_scale = np.asarray(action_scale, dtype=float)
         self._torch = torch
 

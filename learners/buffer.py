@@ -11,7 +11,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from d3rlpy.dataset import TransitionMiniBatch
+
+from learners.quiet_d3rlpy import d3rlpy
 
 FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
@@ -50,10 +51,10 @@ class TransitionBuffer:
         self.cursor += 1
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, batch_size: int) -> TransitionMiniBatch:
+    def sample(self, batch_size: int) -> d3rlpy.dataset.TransitionMiniBatch:
         index = self.rng.integers(self.size, size=batch_size)
         picked = {name: self.data[name][index] for name in FIELDS}
-        return TransitionMiniBatch(
+        return d3rlpy.dataset.TransitionMiniBatch(
             observations=picked["observations"],
             actions=picked["actions"],
             rewards=picked["rewards"],

@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import d3rlpy
 import gymnasium as gym
 import numpy as np
 import polars as pl
@@ -31,6 +30,7 @@ from collectors.controller import ControllerConfig, clip_input, nominal_terms
 from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, features
 from collectors.planner import Planner
 from collectors.policies import sample_ball, xi_of_state
+from learners.quiet_d3rlpy import d3rlpy
 from lfbl_data.errors import LfblError
 from lfbl_data.linear import discrete_reference, lfbl_loss, next_values
 from lfbl_data.schema import columns

@@ -20,11 +20,11 @@ import pickle
 import shutil
 import sys
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import d3rlpy
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -41,6 +41,7 @@ from learners.problem import (
     observation_features,
     residual_transitions,
 )
+from learners.quiet_d3rlpy import d3rlpy
 from learners.run_dir import RunDir
 from lfbl_data import Log
 from lfbl_data.config import load_config
@@ -334,7 +335,9 @@ class Trainer:
     def export(self) -> dict:
         """Write policy.pt and correction.json; return the final numbers."""
         problem = self.config.problem
-        self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
+        with warnings.catch_warnings():  # torch.jit.trace's deprecation and tracer notes
+            warnings.simplefilter("ignore")
+            self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
         self.run_dir.write_json(

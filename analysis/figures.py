@@ -1,0 +1,124 @@
+"""The report's figures (matplotlib, Agg): one function per figure, each writing one PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import polars as pl
+
+from lfbl_data import Log, lfbl_loss
+from lfbl_data.schema import columns
+
+COLORS = {"plan": "0.35", "nominal": "tab:red", "oracle": "tab:green"}
+# The oracle is drawn wide and pale underneath, so a learner that matches it stays visible on top.
+STYLE = {"oracle": {"lw": 4.0, "alpha": 0.45, "zorder": 1}}
+LEARNED = ["tab:blue", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:cyan", "tab:olive"]
+
+
+def color_of(name: str, order: list[str]) -> str:
+    if name in COLORS:
+        return COLORS[name]
+    return LEARNED[order.index(name) % len(LEARNED)] if name in order else "tab:gray"
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def paths_figure(replays: dict[str, Log], out: Path, title: str) -> Path:
+    """The paper's Fig. 2/3: the planned path and each controller's driven path, start and goal."""
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    learned = [n for n in replays if n not in COLORS]
+    first = next(iter(replays.values()))
+    plan = first.steps.select("xi_ref.p_x", "xi_ref.p_y").to_numpy()
+    goal = first.episodes.select("goal.p_x", "goal.p_y").to_numpy()[0]
+    ax.plot(*np.vstack([plan, goal]).T, "--", color=COLORS["plan"], lw=2, label="planned")
+    for name, log in replays.items():
+        driven = np.vstack(
+            [
+                log.steps.select("x.p_x", "x.p_y").to_numpy(),
+                log.episodes.select("final.x.p_x", "final.x.p_y").to_numpy(),
+            ]
+        )
+        ax.plot(*driven.T, color=color_of(name, learned), label=name, **{"lw": 1.6, **STYLE.get(name, {})})
+    x0 = first.steps.select(columns("x")).to_numpy()[0]
+    ax.plot(*x0[:2], "ko", ms=7, label="start")
+    heading = x0[2] + x0[4]
+    ax.annotate(
+        "",
+        xy=x0[:2] + 0.6 * np.array([np.cos(heading), np.sin(heading)]),
+        xytext=x0[:2],
+        arrowprops={"arrowstyle": "->", "lw": 1.8},
+    )
+    ax.plot(*goal, marker="*", color="gold", mec="k", ms=15, ls="none", label="goal")
+    ax.set_xlabel("p_x [m]")
+    ax.set_ylabel("p_y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    return _save(fig, out)
+
+
+def step_loss_figure(replays: dict[str, Log], out: Path, title: str) -> Path:
+    """Per-step LFBL loss ‖B̄v − H‖² along the replayed episode, per controller (log scale)."""
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    learned = [n for n in replays if n not in COLORS]
+    for name, log in replays.items():
+        loss = lfbl_loss(log.steps, log.episodes, log.dt)
+        style = {"lw": 1.3, **STYLE.get(name, {})}
+        ax.semilogy(log.steps["t"].to_numpy(), loss, color=color_of(name, learned), label=name, **style)
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("LFBL loss ‖B̄v − H‖² per step [m², m²/s²]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, out)
+
+
+def learning_curves_figure(curves: dict[str, pl.DataFrame], nominal: float, oracle: float, out: Path) -> Path:
+    """Held-out LFBL loss against gradient steps and against wall time, with nominal and oracle."""
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0), sharey=True)
+    names = list(curves)
+    for ax, x_name, label in (
+        (axes[0], "step", "gradient steps"),
+        (axes[1], "wall_seconds", "wall time [s]"),
+    ):
+        for name, frame in curves.items():
+            ax.semilogy(
+                frame[x_name], frame["heldout_loss"], "o-", ms=3, color=color_of(name, names), label=name
+            )
+        ax.axhline(nominal, color=COLORS["nominal"], ls=":", label="nominal")
+        ax.axhline(oracle, color=COLORS["oracle"], ls=":", label="oracle")
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("held-out LFBL loss (mean per step)")
+    axes[1].legend(fontsize=8, loc="upper right")
+    fig.suptitle("Learning curves")
+    return _save(fig, out)
+
+
+def seed_spread_figure(rows: list[dict], out: Path) -> Path:
+    """Gap closed on E1 per learner kind, one point per seed, with the mean."""
+    kinds = sorted({r["kind"] for r in rows})
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(kinds), 4.0))
+    for i, kind in enumerate(kinds):
+        values = [100 * r["gap_closed"] for r in rows if r["kind"] == kind]
+        ax.plot(
+            np.full(len(values), i) + np.linspace(-0.08, 0.08, len(values)), values, "o", color=LEARNED[i % 7]
+        )
+        ax.hlines(np.mean(values), i - 0.25, i + 0.25, color="k")
+    ax.axhline(100, color=COLORS["oracle"], ls=":", label="oracle")
+    ax.set_xticks(range(len(kinds)), kinds)
+    ax.set_ylabel("nominal-to-oracle gap closed, E1 return [%]")
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("Seed spread")
+    return _save(fig, out)

@@ -1,0 +1,42 @@
+"""Replay controllers on the planner's E1 task and log each replay as an lfbl MCAP log.
+
+A replay is an ordinary ``lfbl-collect bicycle`` run (one noise-free episode following the task's
+plan) with the controller under test, so its log has the same schema as any other and names the
+controller in its ``lfbl.run`` metadata (``controller`` and the correction file's content).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+from collectors.bicycle import BicycleParams
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from lfbl_data import Log, read_log
+
+
+@dataclass(frozen=True)
+class Controller:
+    """A controller to replay: a name, the model it believes, and an optional learned correction."""
+
+    name: str
+    model: BicycleParams
+    correction: Path | None = None
+
+
+def replay(controller: Controller, plant: BicycleParams, policy: str, out_dir: Path) -> Log:
+    """One noise-free E1 episode of ``controller`` following the plan ``policy`` (planner = open
+    loop, tracked, receding, receding-tracked), logged to ``out_dir/<name>-<policy>.mcap``."""
+    config = dataclasses.replace(
+        BicycleCollectConfig(),
+        policy=policy,
+        episodes=1,
+        plant=plant,
+        model=controller.model,
+        correction=str(controller.correction or ""),
+    )
+    path = out_dir / f"{controller.name}-{policy}.mcap"
+    collect_bicycle(config, path, progress=False, extra_metadata={"controller": controller.name})
+    path.with_suffix(".config.toml").unlink()  # the config is in the replay's metadata
+    return read_log(path)

@@ -1,0 +1,225 @@
+"""``lfbl-report RUN_DIR``: turn a run folder into figures, metrics.json and report.md.
+
+A run folder (DESIGN.md §1) holds ``logs/*.mcap`` from lfbl-collect and ``learn/<learner>/`` from
+lfbl-learn. The report replays nominal, oracle and every learned controller on E1 (open loop, the
+paper's way, and tracked), logs each replay under ``report/replays/``, and computes every number it
+states from those logs and from the training log's held-out states. Whatever is missing is named in
+the report and in ``metrics.json["missing"]``; the rest is still reported.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from analysis.figures import learning_curves_figure, paths_figure, seed_spread_figure, step_loss_figure
+from analysis.replay import Controller, replay
+from analysis.summary import summarize
+from collectors.controller import ControllerConfig
+from collectors.corrections import learned_controller
+from learners.evaluate import model_of, one_step_loss, plant_of, split_episodes
+from lfbl_data import Log, lfbl_loss, read_log
+from lfbl_data.tracking import episode_tracking
+
+POLICIES = {"planner": "open loop", "tracked": "tracked"}
+"""How each replay follows E1's plan: open loop (the paper's way) and through the CARE tracker."""
+
+
+@dataclass
+class RunContents:
+    logs: dict[str, Log] = field(default_factory=dict)
+    learners: dict[str, Path] = field(default_factory=dict)
+    curves: dict[str, pl.DataFrame] = field(default_factory=dict)
+    kinds: dict[str, tuple[str, int]] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _learner_kind(folder: Path) -> tuple[str, int]:
+    """(kind, seed) of a learner folder, from its config.toml (sac-offline, sac-online, lstsq)."""
+    try:
+        config = tomllib.loads((folder / "config.toml").read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        return folder.name, 0
+    kind = f"sac-{config['mode']}" if "mode" in config else "lstsq"
+    return kind, int(config.get("seed", 0))
+
+
+def discover(run: Path, cache: Path) -> RunContents:
+    found = RunContents()
+    paths = sorted((run / "logs").glob("*.mcap")) + sorted((run / "logs").glob("*.mcap.part"))
+    if not paths:
+        found.missing.append("no logs in logs/ (run lfbl-collect bicycle --out RUN/logs/NAME.mcap)")
+    for path in paths:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                found.logs[path.name] = read_log(path, cache_dir=cache)
+            except Exception as err:  # a broken log is reported, the others still are
+                found.missing.append(f"logs/{path.name} could not be read: {err}")
+        found.warnings += [f"logs/{path.name}: {w.message}" for w in caught]
+    learn = run / "learn"
+    folders = sorted(p for p in learn.iterdir() if p.is_dir()) if learn.is_dir() else []
+    if not folders:
+        found.missing.append("no learners in learn/ (run lfbl-learn lstsq|sac --out RUN/learn/NAME)")
+    for folder in folders:
+        if (folder / "correction.json").is_file():
+            found.learners[folder.name] = folder / "correction.json"
+            found.kinds[folder.name] = _learner_kind(folder)
+        else:
+            found.missing.append(f"learn/{folder.name} has no correction.json (unfinished or failed run)")
+        if (folder / "metrics.csv").is_file():
+            curve = pl.read_csv(folder / "metrics.csv").filter(pl.col("heldout_loss").is_not_nan())
+            if curve.height > 1:
+                found.curves[folder.name] = curve
+    return found
+
+
+def training_log(found: RunContents) -> tuple[str, Log] | None:
+    """The log learners learn from: the first with random exploration, else the first of any."""
+    for name, log in found.logs.items():
+        if log.metadata.get("lfbl.run", {}).get("policy") == "random":
+            return name, log
+    return next(iter(found.logs.items()), None)
+
+
+def replay_metrics(log: Log) -> dict:
+    row = episode_tracking(log.steps, log.episodes).row(0, named=True)
+    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    return {
+        "tracking_return": row["tracking_return"],
+        "final_position_error": row["final_position_error"],
+        "mean_step_loss": float(np.nanmean(loss)),
+    }
+
+
+def gap_closed(value: float, nominal: float, oracle: float) -> float:
+    return (value - nominal) / (oracle - nominal)
+
+
+def build_report(run: Path) -> Path:
+    """Write ``run/report/`` and return the path of report.md."""
+    run = Path(run)
+    if not run.is_dir():
+        raise FileNotFoundError(f"run folder '{run}' does not exist")
+    out = run / "report"
+    (out / "replays").mkdir(parents=True, exist_ok=True)
+    found = discover(run, run / "cache")
+    metrics: dict = {"run": str(run), "missing": found.missing, "warnings": found.warnings, "logs": {}}
+    figures: dict[str, Path] = {}
+    for name, log in found.logs.items():
+        metrics["logs"][name] = summarize(log)
+
+    chosen = training_log(found)
+    if chosen is not None:
+        log_name, log = chosen
+        plant, model = plant_of(log), model_of(log)
+        controllers = [Controller("nominal", model), Controller("oracle", plant)]
+        controllers += [Controller(name, model, path) for name, path in found.learners.items()]
+        _, heldout = split_episodes(log, 0.2, seed=0)
+        results: dict[str, dict] = {}
+        replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
+        for c in controllers:
+            controller = learned_controller(c.model, ControllerConfig(), c.correction)
+            results[c.name] = {
+                "heldout_loss": float(np.mean(one_step_loss(controller, plant, heldout, log.dt)))
+            }
+            for policy in POLICIES:
+                replays[policy][c.name] = replay(c, plant, policy, out / "replays")
+                results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
+        for c in controllers:
+            r = results[c.name]
+            r["gap_closed"] = {
+                "heldout_loss": gap_closed(
+                    r["heldout_loss"], results["nominal"]["heldout_loss"], results["oracle"]["heldout_loss"]
+                ),
+                **{
+                    f"e1_{p}_return": gap_closed(
+                        r[f"e1_{p}"]["tracking_return"],
+                        results["nominal"][f"e1_{p}"]["tracking_return"],
+                        results["oracle"][f"e1_{p}"]["tracking_return"],
+                    )
+                    for p in POLICIES
+                },
+            }
+        metrics["training_log"] = log_name
+        metrics["controllers"] = results
+        for policy, label in POLICIES.items():
+            figures[f"paths_{policy}"] = paths_figure(
+                replays[policy], out / f"paths_{policy}.png", f"E1, plan followed {label}"
+            )
+        figures["step_loss"] = step_loss_figure(
+            replays["planner"], out / "step_loss.png", "LFBL loss along the E1 episode (open loop)"
+        )
+        if found.curves:
+            figures["learning_curves"] = learning_curves_figure(
+                found.curves,
+                results["nominal"]["heldout_loss"],
+                results["oracle"]["heldout_loss"],
+                out / "learning_curves.png",
+            )
+        spread = [
+            {
+                "kind": found.kinds[n][0],
+                "seed": found.kinds[n][1],
+                "gap_closed": results[n]["gap_closed"]["e1_planner_return"],
+            }
+            for n in found.learners
+        ]
+        if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
+            figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
+    else:
+        found.missing.append("no readable log, so no replay: nothing to compare controllers on")
+    metrics["figures"] = {k: v.name for k, v in figures.items()}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    report = out / "report.md"
+    report.write_text(_markdown(metrics))
+    return report
+
+
+def _markdown(m: dict) -> str:
+    lines = [f"# lfbl report: {m['run']}", ""]
+    if m["missing"] or m["warnings"]:
+        lines += ["## Missing or damaged", ""] + [f"- {x}" for x in m["missing"] + m["warnings"]] + [""]
+    if "controllers" in m:
+        lines += [
+            f"## E1: nominal, learned and oracle controllers (training log `{m['training_log']}`)",
+            "",
+            "| controller | held-out LFBL loss | E1 open-loop return | final error [m] | E1 tracked return "
+            "| gap closed (open loop) | gap closed (held-out loss) |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, r in m["controllers"].items():
+            lines.append(
+                f"| {name} | {r['heldout_loss']:.3e} | {r['e1_planner']['tracking_return']:.2f} | "
+                f"{r['e1_planner']['final_position_error']:.4f} | {r['e1_tracked']['tracking_return']:.2f} | "
+                f"{100 * r['gap_closed']['e1_planner_return']:.1f} % | "
+                f"{100 * r['gap_closed']['heldout_loss']:.1f} % |"
+            )
+        lines += [
+            "",
+            "Return: −Σ‖ξ_k − ξ_ref,k‖ over the episode. Gap closed: (controller − nominal) / (oracle − "
+            "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error).",
+            "",
+        ]
+    for key, name in m["figures"].items():
+        lines += [f"![{key}]({name})", ""]
+    if m["logs"]:
+        lines += [
+            "## Logs",
+            "",
+            "| log | episodes | steps | mean LFBL loss | clipped |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for name, s in m["logs"].items():
+            lines.append(
+                f"| {name} | {s['episodes']} | {s['steps']:,} | {s['loss_mean']:.3e} | "
+                f"{100 * s['clipped_fraction']:.2f} % |"
+            )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,118 @@
+"""lfbl-report on run folders: figures, metrics.json against the replay logs, partial runs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from analysis.report import build_report
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from learners.evaluate import model_of, split_episodes
+from learners.lstsq import LstsqConfig, fit_lstsq
+from learners.run_dir import RunDir
+from learners.sac import SACConfig, Trainer
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from lfbl_data.tracking import episode_tracking
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def collect(path: Path, episodes: int = 20) -> Path:
+    config = load_config(
+        BicycleCollectConfig, overrides=[f"episodes={episodes}", "exploration.input_noise=[0.3, 0.6]"]
+    )
+    return Path(collect_bicycle(config, path, progress=False)["path"])
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("run")
+    log = read_log(collect(run / "logs" / "train.mcap"))
+    train, _ = split_episodes(log, 0.2, 0)
+    correction, _ = fit_lstsq(train, log.episodes, model_of(log), log.dt, LstsqConfig())
+    lstsq = RunDir(run / "learn" / "lstsq")
+    lstsq.write_config(LstsqConfig())
+    lstsq.write_json("correction.json", correction.to_json())
+    for seed in (0, 1):
+        config = load_config(
+            SACConfig, overrides=[f"seed={seed}", "steps=150", "eval_every=50", "hidden_units=[16, 16]"]
+        )
+        Trainer(config, log, run / "learn" / f"sac-{seed}").run(progress=False)
+    build_report(run)
+    return run
+
+
+def test_every_figure_is_written_and_not_empty(full_run):
+    report = full_run / "report"
+    for name in ("paths_planner", "paths_tracked", "step_loss", "learning_curves", "seed_spread"):
+        path = report / f"{name}.png"
+        assert path.is_file() and path.stat().st_size > 10_000, name
+        assert f"({name}.png)" in (report / "report.md").read_text()
+
+
+def test_metrics_equal_a_direct_computation_from_the_replay_logs(full_run):
+    metrics = json.loads((full_run / "report" / "metrics.json").read_text())
+    assert set(metrics["controllers"]) == {"nominal", "oracle", "lstsq", "sac-0", "sac-1"}
+    for name, result in metrics["controllers"].items():
+        for policy in ("planner", "tracked"):
+            log = read_log(full_run / "report" / "replays" / f"{name}-{policy}.mcap")
+            assert log.metadata["lfbl.run"]["controller"] == name
+            row = episode_tracking(log.steps, log.episodes).row(0, named=True)
+            assert result[f"e1_{policy}"]["tracking_return"] == pytest.approx(
+                row["tracking_return"], rel=1e-12
+            )
+            assert result[f"e1_{policy}"]["final_position_error"] == pytest.approx(
+                row["final_position_error"]
+            )
+    nominal, oracle = metrics["controllers"]["nominal"], metrics["controllers"]["oracle"]
+    lstsq = metrics["controllers"]["lstsq"]
+    expected = (lstsq["e1_planner"]["tracking_return"] - nominal["e1_planner"]["tracking_return"]) / (
+        oracle["e1_planner"]["tracking_return"] - nominal["e1_planner"]["tracking_return"]
+    )
+    assert lstsq["gap_closed"]["e1_planner_return"] == pytest.approx(expected)
+    assert metrics["missing"] == []
+
+
+def test_a_partial_run_reports_what_is_there_and_names_what_is_missing(tmp_path, full_run):
+    run = tmp_path / "partial"
+    (run / "logs").mkdir(parents=True)
+    data = (full_run / "logs" / "train.mcap").read_bytes()
+    (run / "logs" / "cut.mcap.part").write_bytes(data[: len(data) // 2])  # a killed collector's file
+    (run / "learn" / "broken").mkdir(parents=True)
+    report = build_report(run)
+    metrics = json.loads((run / "report" / "metrics.json").read_text())
+    assert any("no correction.json" in m for m in metrics["missing"])
+    assert any("cut short" in w for w in metrics["warnings"])
+    assert set(metrics["controllers"]) == {"nominal", "oracle"}
+    text = report.read_text()
+    assert "## Missing or damaged" in text and "learn/broken has no correction.json" in text
+
+
+def test_an_empty_run_folder_says_what_is_missing(tmp_path):
+    run = tmp_path / "empty"
+    run.mkdir()
+    build_report(run)
+    metrics = json.loads((run / "report" / "metrics.json").read_text())
+    assert any("no logs in logs/" in m for m in metrics["missing"])
+    assert any("no learners in learn/" in m for m in metrics["missing"])
+
+
+def test_cli_prints_where_the_report_is(tmp_path, full_run):
+    run = tmp_path / "copy"
+    shutil.copytree(full_run, run, ignore=shutil.ignore_patterns("report", "cache"))
+    result = subprocess.run(
+        [sys.executable, "-m", "analysis.cli", str(run)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert f"report: {run / 'report' / 'report.md'}" in result.stdout
+    assert "lstsq" in result.stdout
