@@ -40,7 +40,7 @@ def paths_figure(replays: dict[str, Log], out: Path, title: str) -> Path:
     first = next(iter(replays.values()))
     plan = first.steps.select("xi_ref.p_x", "xi_ref.p_y").to_numpy()
     goal = first.episodes.select("goal.p_x", "goal.p_y").to_numpy()[0]
-    ax.plot(*np.vstack([plan, goal]).T, "--", color=COLORS["plan"], lw=2, label="planned")
+    ax.plot(*np.vstack([plan, goal]).T, "--", color=COLORS["plan"], lw=1.8, label="planned", zorder=5)
     for name, log in replays.items():
         driven = np.vstack(
             [

@@ -100,7 +100,7 @@ def replay_metrics(log: Log) -> dict:
 
 
 def gap_closed(value: float, nominal: float, oracle: float) -> float:
-    return (value - nominal) / (oracle - nominal)
+    return (value - nominal) / (oracle - nominal) + 0.0  # + 0.0: no "-0.0 %" for the nominal itself
 
 
 def build_report(run: Path) -> Path:

@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     sac.add_argument("--seed", type=int, help="overrides the config's seed")
     sac.add_argument("--steps", type=int, help="gradient steps in all (with --resume: the new total)")
     sac.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    sac.add_argument(
+        "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
+    )
     sac.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(sac)
     return parser
@@ -115,7 +118,7 @@ def _sac(args: argparse.Namespace) -> None:
     from collectors.controller import ControllerConfig
     from collectors.corrections import learned_controller
     from learners.evaluate import compare, model_of
-    from learners.sac import SACConfig, Trainer
+    from learners.sac import PRESETS, SACConfig, Trainer
 
     overrides = list(args.overrides)
     for name in ("mode", "seed", "steps"):
@@ -137,7 +140,8 @@ def _sac(args: argparse.Namespace) -> None:
         if args.log is None or args.out is None:
             raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
         out, log_path = args.out, args.log
-        config = load_config(SACConfig, args.config, overrides)
+        files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
+        config = load_config(SACConfig, files, overrides)
     log = _read(log_path)
     trainer = Trainer(config, log, out)
     if args.resume is None:

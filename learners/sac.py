@@ -21,7 +21,7 @@ import shutil
 import sys
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -44,7 +44,6 @@ from learners.problem import (
 from learners.quiet_d3rlpy import d3rlpy
 from learners.run_dir import RunDir
 from lfbl_data import Log
-from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
 from lfbl_data.schema import columns
 
@@ -58,13 +57,11 @@ class TrainingDiverged(LfblError):
 
 @dataclass(frozen=True)
 class SACConfig:
-    """``lfbl-learn sac``: the algorithm's settings and the problem it learns."""
+    """``lfbl-learn sac``: the algorithm's settings and the problem it learns (``--preset paper``
+    loads learners/presets/paper.toml, the paper's own settings, under --config and --set)."""
 
     mode: Literal["offline", "online"] = "offline"
     """offline: learn from the log's transitions; online: learn on the simulated plant"""
-    preset: Literal["lfbl", "paper"] = "lfbl"
-    """paper: the Spinning Up SAC defaults the paper used (lr 1e-3, fixed entropy weight 0.2, batch
-    100, 10k random start steps, γ 0.99, an evaluation every 4000 steps); overrides the fields below"""
     steps: int = 5000
     """gradient steps (online: also environment steps)"""
     batch_size: int = 256
@@ -89,22 +86,6 @@ class SACConfig:
     """held-out states scored per evaluation"""
     seed: int = 0
     problem: ProblemConfig = ProblemConfig()
-
-    def resolved(self) -> SACConfig:
-        if self.preset != "paper":
-            return self
-        return replace(
-            self,
-            actor_learning_rate=1e-3,
-            critic_learning_rate=1e-3,
-            temp_learning_rate=0.0,
-            initial_temperature=0.2,
-            batch_size=100,
-            random_steps=10_000,
-            gamma=0.99,
-            eval_every=4000,
-            preset="lfbl",  # resolved: the fields now hold the preset's values
-        )
 
 
 def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.algos.SAC:
@@ -163,7 +144,7 @@ class Trainer:
     """One SAC run in one folder; :meth:`run` trains from step 0 or from the folder's checkpoint."""
 
     def __init__(self, config: SACConfig, log: Log, out: Path) -> None:
-        self.config = config.resolved()
+        self.config = config
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
@@ -352,8 +333,4 @@ class Trainer:
         return {"steps": self.step, "wall_seconds": self.wall, "heldout_loss": self.heldout_loss()}
 
 
-def load_resumed_config(out: Path) -> SACConfig:
-    path = out / "config.toml"
-    if not path.is_file():
-        raise FileNotFoundError(f"cannot resume: {path} does not exist")
-    return load_config(SACConfig, path)
+PRESETS = {"paper": Path(__file__).parent / "presets" / "paper.toml"}

@@ -145,19 +145,32 @@ def apply_override(data: dict[str, Any], override: str) -> None:
     node[leaf] = _parse_value(text.strip())
 
 
-def load_config(cls: type[T], path: Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> T:
-    """Defaults ← TOML file ← ``key=value`` overrides, checked against the dataclass ``cls``."""
+def load_config(
+    cls: type[T],
+    path: Path | str | list[Path | str] | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> T:
+    """Defaults ← TOML file(s), in order ← ``key=value`` overrides, checked against ``cls``."""
     data: dict[str, Any] = {}
-    if path is not None:
+    paths = path if isinstance(path, list) else [] if path is None else [path]
+    for one in paths:
         try:
-            data = tomllib.loads(Path(path).read_text())
+            _merge(data, tomllib.loads(Path(one).read_text()))
         except FileNotFoundError:
-            raise ConfigError(f"config file '{path}' does not exist") from None
+            raise ConfigError(f"config file '{one}' does not exist") from None
         except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"config file '{path}' is not valid TOML: {err}") from None
+            raise ConfigError(f"config file '{one}' is not valid TOML: {err}") from None
     for override in overrides:
         apply_override(data, override)
     return from_dict(cls, data)
+
+
+def _merge(into: dict[str, Any], data: dict[str, Any]) -> None:
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
 
 
 def to_dict(config: Any) -> dict[str, Any]:

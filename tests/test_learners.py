@@ -178,3 +178,15 @@ def test_resumed_run_takes_the_same_updates(tmp_path, explored_log, mode):
         strict=True,
     ):
         assert torch.equal(p, q)
+
+
+def test_paper_preset_runs_online_with_its_tracking_reward(tmp_path, explored_log):
+    from learners.sac import PRESETS
+
+    config = load_config(SACConfig, [PRESETS["paper"]], ["steps=40", "random_steps=20", "eval_every=20"])
+    assert (config.gamma, config.batch_size, config.temp_learning_rate) == (0.99, 100, 0.0)
+    assert (config.problem.framing, config.problem.reward) == ("structured", "tracking")
+    Trainer(config, read_log(explored_log), tmp_path / "paper").run(progress=False)
+    correction = load_correction(tmp_path / "paper")
+    dbeta, dalpha = correction(np.zeros((3, 5)) + [0, 0, 0, 1.0, 0])
+    assert dbeta.shape == (3, 2) and dalpha.shape == (3, 2, 2)
