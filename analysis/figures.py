@@ -122,3 +122,26 @@ def seed_spread_figure(rows: list[dict], out: Path) -> Path:
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Seed spread")
     return _save(fig, out)
+
+
+def preprocess_figure(curve: pl.DataFrame, tracking: pl.DataFrame, out: Path) -> Path:
+    """The preprocessing net: its learning curve, and desired vs achieved acceleration in closed loop."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.0, 4.0))
+    left.semilogy(curve["epoch"], curve["train_mse"], color="tab:blue", label="training")
+    left.semilogy(curve["epoch"], curve["heldout_mse"], color="tab:orange", label="held out")
+    left.axhline(curve["constant_mse"][0], color="0.4", ls=":", label="best constant predictor")
+    left.set_xlabel("epoch")
+    left.set_ylabel("pedal MSE (gas − brake)")
+    left.set_title("Preprocessing net: learning curve")
+    left.grid(alpha=0.3, which="both")
+    left.legend(fontsize=8)
+    t = np.append(tracking["hold"].to_numpy(), tracking.height) * 0.2  # the last hold's end too
+    for name, color, width in (("desired", "0.3", 2.0), ("achieved", "tab:blue", 1.3)):
+        values = tracking[name].to_numpy()
+        right.step(t, np.append(values, values[-1]), where="post", color=color, lw=width, label=name)
+    right.set_xlabel("time [s] (holds of 0.2 s, straight road)")
+    right.set_ylabel("acceleration [Box2D units/s²]")
+    right.set_title("Closed loop: commanded through the net")
+    right.grid(alpha=0.3)
+    right.legend(fontsize=8)
+    return _save(fig, out)

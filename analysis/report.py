@@ -18,7 +18,13 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from analysis.figures import learning_curves_figure, paths_figure, seed_spread_figure, step_loss_figure
+from analysis.figures import (
+    learning_curves_figure,
+    paths_figure,
+    preprocess_figure,
+    seed_spread_figure,
+    step_loss_figure,
+)
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.controller import ControllerConfig
@@ -37,6 +43,7 @@ class RunContents:
     learners: dict[str, Path] = field(default_factory=dict)
     curves: dict[str, pl.DataFrame] = field(default_factory=dict)
     kinds: dict[str, tuple[str, int]] = field(default_factory=dict)
+    preprocess: dict[str, Path] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
@@ -69,12 +76,14 @@ def discover(run: Path, cache: Path) -> RunContents:
     if not folders:
         found.missing.append("no learners in learn/ (run lfbl-learn lstsq|sac --out RUN/learn/NAME)")
     for folder in folders:
-        if (folder / "correction.json").is_file():
+        if (folder / "tracking.csv").is_file() and (folder / "evaluation.json").is_file():
+            found.preprocess[folder.name] = folder
+        elif (folder / "correction.json").is_file():
             found.learners[folder.name] = folder / "correction.json"
             found.kinds[folder.name] = _learner_kind(folder)
         else:
             found.missing.append(f"learn/{folder.name} has no correction.json (unfinished or failed run)")
-        if (folder / "metrics.csv").is_file():
+        if (folder / "metrics.csv").is_file() and folder.name not in found.preprocess:
             curve = pl.read_csv(folder / "metrics.csv").filter(pl.col("heldout_loss").is_not_nan())
             if curve.height > 1:
                 found.curves[folder.name] = curve
@@ -82,11 +91,16 @@ def discover(run: Path, cache: Path) -> RunContents:
 
 
 def training_log(found: RunContents) -> tuple[str, Log] | None:
-    """The log learners learn from: the first with random exploration, else the first of any."""
-    for name, log in found.logs.items():
-        if log.metadata.get("lfbl.run", {}).get("policy") == "random":
+    """The bicycle log learners learn from: the first with random exploration, else the first."""
+    bicycle = {
+        n: log
+        for n, log in found.logs.items()
+        if log.metadata.get("lfbl.run", {}).get("plant_kind") == "bicycle"
+    }
+    for name, log in bicycle.items():
+        if log.metadata["lfbl.run"].get("policy") == "random":
             return name, log
-    return next(iter(found.logs.items()), None)
+    return next(iter(bicycle.items()), None)
 
 
 def replay_metrics(log: Log) -> dict:
@@ -175,7 +189,14 @@ def build_report(run: Path) -> Path:
         if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
     else:
-        found.missing.append("no readable log, so no replay: nothing to compare controllers on")
+        found.missing.append("no readable bicycle log, so no replay: nothing to compare controllers on")
+    for name, folder in found.preprocess.items():
+        figures[f"preprocess_{name}"] = preprocess_figure(
+            pl.read_csv(folder / "metrics.csv"),
+            pl.read_csv(folder / "tracking.csv"),
+            out / f"preprocess_{name}.png",
+        )
+        metrics.setdefault("preprocess", {})[name] = json.loads((folder / "evaluation.json").read_text())
     metrics["figures"] = {k: v.name for k, v in figures.items()}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     report = out / "report.md"
@@ -206,6 +227,15 @@ def _markdown(m: dict) -> str:
             "",
             "Return: −Σ‖ξ_k − ξ_ref,k‖ over the episode. Gap closed: (controller − nominal) / (oracle − "
             "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error).",
+            "",
+        ]
+    for name, p in m.get("preprocess", {}).items():
+        lines += [
+            f"## Preprocessing net `{name}` (CarRacing)",
+            "",
+            f"Held-out pedal RMSE {p['heldout_rmse']:.4f} on {p['heldout_holds']} holds (best constant "
+            f"predictor {p['constant_mse'] ** 0.5:.4f}); closed-loop acceleration tracking RMSE "
+            f"{p['tracking_rmse']:.2f} units/s² on a straight.",
             "",
         ]
     for key, name in m["figures"].items():

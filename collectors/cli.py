@@ -1,4 +1,4 @@
-"""``lfbl-collect``: record plant episodes to MCAP logs, and repair logs a crash cut short."""
+"""``lfbl-collect``: record bicycle and CarRacing episodes to MCAP logs, and repair cut logs."""
 
 from __future__ import annotations
 
@@ -49,6 +49,25 @@ def _parser() -> argparse.ArgumentParser:
     bicycle.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(bicycle)
 
+    from collectors.collect_carracing import CarRacingCollectConfig
+
+    racing = commands.add_parser(
+        "carracing",
+        help="drive gymnasium's CarRacing (fast state mode) with random held commands (E2)",
+        description="Drive CarRacing with a random pedal held for hold_steps steps (steer: pure pursuit "
+        "of the centreline, zero, or random) and log the car's bicycle-equivalent state, the raw "
+        "command and the track.",
+        epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
+        + "\n".join(describe(CarRacingCollectConfig())),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    racing.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
+    racing.add_argument("--policy", choices=("hold-random",), help="command policy (overrides the config)")
+    racing.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
+    racing.add_argument("--seed", type=int, help="run seed (overrides the config)")
+    racing.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(racing)
+
     fix = commands.add_parser(
         "recover",
         help="rewrite a log cut short by a crash (e.g. NAME.mcap.part) as a complete, indexed file",
@@ -59,26 +78,41 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _collect_bicycle(args: argparse.Namespace) -> None:
+def _overrides(args: argparse.Namespace) -> list[str]:
+    """--set overrides plus the shortcut flags every collector shares."""
     overrides = list(args.overrides)
     if args.policy is not None:
         overrides.append(f'policy="{args.policy}"')
-    if args.controller is not None:
+    if getattr(args, "controller", None) is not None:
         overrides.append(f"correction={json.dumps(str(args.controller))}")
     if args.episodes is not None:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    config = load_config(BicycleCollectConfig, args.config, overrides)
     if args.out.suffix != ".mcap":
         raise FileNotFoundError(f"--out must name an .mcap file, got '{args.out}'")
-    summary = collect_bicycle(config, args.out, progress=not args.quiet)
+    return overrides
+
+
+def _print_summary(summary: dict, out: Path) -> None:
     rate = summary["steps"] / summary["seconds"]
     print(
         f"wrote {summary['episodes']} episodes, {summary['steps']} steps to {summary['path']} "
-        f"in {summary['seconds']:.2f} s ({rate:,.0f} steps/s); config in "
-        f"{args.out.with_suffix('.config.toml')}"
+        f"in {summary['seconds']:.2f} s ({rate:,.0f} steps/s); config in {out.with_suffix('.config.toml')}"
     )
+
+
+def _collect_carracing(args: argparse.Namespace) -> None:
+    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+
+    config = load_config(CarRacingCollectConfig, args.config, _overrides(args))
+    _print_summary(collect_carracing(config, args.out, progress=not args.quiet), args.out)
+
+
+def _collect_bicycle(args: argparse.Namespace) -> None:
+    config = load_config(BicycleCollectConfig, args.config, _overrides(args))
+    summary = collect_bicycle(config, args.out, progress=not args.quiet)
+    _print_summary(summary, args.out)
 
 
 def _recover(args: argparse.Namespace) -> None:
@@ -93,7 +127,7 @@ def _recover(args: argparse.Namespace) -> None:
 
 def main() -> int:
     args = _parser().parse_args()
-    handlers = {"bicycle": _collect_bicycle, "recover": _recover}
+    handlers = {"bicycle": _collect_bicycle, "carracing": _collect_carracing, "recover": _recover}
     return run_command("lfbl-collect", lambda: handlers[args.command](args))
 
 

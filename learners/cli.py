@@ -35,6 +35,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_common(lstsq)
 
+    from learners.preprocess import PreprocessConfig
+
+    pre = commands.add_parser(
+        "preprocess",
+        help="the CarRacing preprocessing net: (desired acceleration, speed) → (gas, brake)",
+        description="Fit the preprocessing net on the holds of a 'lfbl-collect carracing' log; write "
+        "metrics.csv (learning curve), model.pt (TorchScript), evaluation.json (held-out error, the "
+        "best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
+        epilog="settings (--set KEY=VALUE):\n" + "\n".join(describe(PreprocessConfig())),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_common(pre)
+
     from learners.sac import SACConfig
 
     sac = commands.add_parser(
@@ -158,9 +171,38 @@ def _sac(args: argparse.Namespace) -> None:
     print_comparison(comparison)
 
 
+def _preprocess(args: argparse.Namespace) -> None:
+    from learners.preprocess import (
+        TEST_PROFILE,
+        PreprocessConfig,
+        fit_preprocess,
+        track_acceleration,
+        training_samples,
+        write_results,
+    )
+    from learners.run_dir import RunDir
+    from lfbl_data import LogFormatError
+
+    config = load_config(PreprocessConfig, args.config, args.overrides)
+    log = _read(args.log)
+    if log.metadata.get("lfbl.run", {}).get("plant_kind") != "carracing":
+        raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
+    samples = training_samples(log)
+    run = RunDir(args.out)
+    run.write_config(config, log=str(args.log))
+    print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)
+    net, stats = fit_preprocess(samples, config, run.path)
+    results = write_results(run.path, stats, track_acceleration(net, TEST_PROFILE))
+    print(
+        f"held-out pedal RMSE {results['heldout_rmse']:.4f} (best constant predictor "
+        f"{results['constant_mse'] ** 0.5:.4f}); closed-loop acceleration tracking RMSE "
+        f"{results['tracking_rmse']:.2f} units/s²; wrote {run.path / 'model.pt'}"
+    )
+
+
 def main() -> int:
     args = _parser().parse_args()
-    handlers = {"lstsq": _lstsq, "sac": _sac}
+    handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess}
     return run_command("lfbl-learn", lambda: handlers[args.command](args))
 
 

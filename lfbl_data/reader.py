@@ -65,7 +65,8 @@ class Log:
         steps: one row per step: ``episode, step, t``, one column per message field named by its
             Foxglove path (``x.V``, ``u.accel``, ``ydot.v_x``, ...), ``clipped, speed_guard``,
             ``terminated, truncated`` (set on an episode's last step), the planner's reference
-            ``xi_ref.*, v_ref.*`` (null where no plan was followed) and ``complete`` (the
+            ``xi_ref.*, v_ref.*`` (null where no plan was followed), CarRacing's ``command.*``,
+            ``extra.*``, ``reward`` and ``tiles`` (null for the bicycle) and ``complete`` (the
             episode's end is in the log).
         episodes: one row per finished episode: ``episode, seed, steps, terminated, truncated``,
             the state after its last step as ``final.x.*, final.y.*, final.ydot.*`` and the end of
@@ -78,6 +79,8 @@ class Log:
     episodes: pl.DataFrame
     metadata: dict[str, dict[str, str]]
     salvage: SalvageReport
+    tracks: pl.DataFrame = field(default_factory=lambda: pl.DataFrame(schema=schema.track_polars_schema()))
+    """CarRacing logs: one row per episode with its track (``episode, half_width, tiles, centerline``)."""
 
     @property
     def dt(self) -> float:
@@ -141,7 +144,7 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
     return pl.read_ndjson(b"\n".join(lines), schema=polars_schema)
 
 
-def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFrame]:
+def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
     steps = _frame(payloads[schema.STEP_TOPIC], schema.step_polars_schema()).unnest(
         list(schema.STEP_GROUPS), separator="."
     )
@@ -152,18 +155,23 @@ def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFram
     references = _frame(payloads[schema.REFERENCE_TOPIC], schema.reference_polars_schema()).unnest(
         list(schema.REFERENCE_GROUPS), separator="."
     )
+    carracing = _frame(payloads[schema.CARRACING_TOPIC], schema.carracing_polars_schema()).unnest(
+        list(schema.CARRACING_GROUPS), separator="."
+    )
     ends = episodes.select("episode", (pl.col("steps") - 1).alias("step"), "terminated", "truncated")
     keys = ["episode", "step"]
     steps = (
         steps.join(ends, on=keys, how="left", maintain_order="left")
         .join(references, on=keys, how="left", maintain_order="left")
+        .join(carracing, on=keys, how="left", maintain_order="left")
         .with_columns(
             pl.col("terminated").fill_null(False),
             pl.col("truncated").fill_null(False),
             pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
         )
     )
-    return steps, episodes
+    tracks = _frame(payloads[schema.TRACK_TOPIC], schema.track_polars_schema())
+    return steps, episodes, tracks
 
 
 def _check_format(path: Path, metadata: dict[str, dict[str, str]]) -> None:
@@ -196,11 +204,11 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
         return log
     payloads, metadata, report = _scan(path)
     _check_format(path, metadata)
-    steps, episodes = _decode(payloads)
+    steps, episodes, tracks = _decode(payloads)
     report.partial_episodes = sorted(set(steps.filter(~pl.col("complete"))["episode"].unique().to_list()))
     if not report.complete:
         warnings.warn(report.describe(path), LogSalvageWarning, stacklevel=2)
-    log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report)
+    log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report, tracks=tracks)
     if cached is not None and report.complete:
         _store_cache(path, cached, log)
     return log
@@ -216,6 +224,7 @@ def _cache_paths(path: Path, cache_dir: str | Path) -> dict[str, Path]:
     return {
         "steps": base.with_name(base.name + ".steps.parquet"),
         "episodes": base.with_name(base.name + ".episodes.parquet"),
+        "tracks": base.with_name(base.name + ".tracks.parquet"),
         "meta": base.with_name(base.name + ".meta.json"),
     }
 
@@ -227,15 +236,17 @@ def _load_cache(path: Path, cached: dict[str, Path]) -> Log | None:
             return None
         steps = pl.read_parquet(cached["steps"])
         episodes = pl.read_parquet(cached["episodes"])
+        tracks = pl.read_parquet(cached["tracks"])
     except (OSError, ValueError, KeyError, pl.exceptions.PolarsError):
         return None
-    return Log(steps, episodes, meta["metadata"], SalvageReport(**meta["salvage"]))
+    return Log(steps, episodes, meta["metadata"], SalvageReport(**meta["salvage"]), tracks)
 
 
 def _store_cache(path: Path, cached: dict[str, Path], log: Log) -> None:
     cached["meta"].parent.mkdir(parents=True, exist_ok=True)
     log.steps.write_parquet(cached["steps"])
     log.episodes.write_parquet(cached["episodes"])
+    log.tracks.write_parquet(cached["tracks"])
     meta = {"fingerprint": _fingerprint(path), "metadata": log.metadata, "salvage": log.salvage.__dict__}
     # Written last: a cache interrupted before this point is simply not found next time.
     cached["meta"].write_text(json.dumps(meta))

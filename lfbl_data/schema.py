@@ -21,6 +21,9 @@ REFERENCE_TOPIC = "/lfbl/reference"
 POSE_TOPIC = "/lfbl/pose"
 PATH_TOPIC = "/lfbl/path"
 PLAN_TOPIC = "/lfbl/plan"
+CARRACING_TOPIC = "/lfbl/carracing"
+TRACK_TOPIC = "/lfbl/track"
+TRACK_SCENE_TOPIC = "/lfbl/track/scene"
 
 STATE_FIELDS = ("p_x", "p_y", "psi", "V", "beta")
 """x: position [m], heading ψ [rad], speed V [m/s], slip angle β [rad]."""
@@ -59,6 +62,12 @@ XI_FIELDS = ("p_x", "v_x", "p_y", "v_y")
 
 REFERENCE_GROUPS: dict[str, tuple[str, ...]] = {"xi_ref": XI_FIELDS, "v_ref": VIRTUAL_FIELDS}
 """A planner's reference at a step: ξ_ref,k and v_ref,k, on ``/lfbl/reference`` when a plan is followed."""
+
+CARRACING_GROUPS: dict[str, tuple[str, ...]] = {
+    "command": ("steer", "gas", "brake"),
+    "extra": ("yaw_rate", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "steer_angle", "on_road"),
+}
+"""CarRacing's raw command and the car state beyond x, on ``/lfbl/carracing`` every step."""
 
 FINAL_GROUPS: dict[str, tuple[str, ...]] = {"x": STATE_FIELDS, "y": OUTPUT_FIELDS, "ydot": OUTPUT_RATE_FIELDS}
 """The state after an episode's last step, carried by its ``/lfbl/episode`` message."""
@@ -121,6 +130,33 @@ REFERENCE_SCHEMA = {
     "required": ["episode", "step", *REFERENCE_GROUPS],
 }
 
+CARRACING_SCHEMA = {
+    "title": "lfbl.CarRacing",
+    "description": "CarRacing's raw command, the car beyond x, and the env's own reward at a step.",
+    "type": "object",
+    "properties": {
+        "episode": {"type": "integer"},
+        "step": {"type": "integer"},
+        **{group: _number_object(fields) for group, fields in CARRACING_GROUPS.items()},
+        "reward": {"type": "number"},
+        "tiles": {"type": "integer", "description": "track tiles visited so far"},
+    },
+    "required": ["episode", "step", *CARRACING_GROUPS, "reward", "tiles"],
+}
+
+TRACK_SCHEMA = {
+    "title": "lfbl.Track",
+    "description": "A CarRacing track: its centreline in driving order and its half width.",
+    "type": "object",
+    "properties": {
+        "episode": {"type": "integer"},
+        "half_width": {"type": "number"},
+        "tiles": {"type": "integer"},
+        "centerline": {"type": "array", "items": _number_object(("x", "y"))},
+    },
+    "required": ["episode", "half_width", "tiles", "centerline"],
+}
+
 _TIME = {
     "type": "object",
     "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
@@ -164,6 +200,9 @@ TOPIC_SCHEMAS: dict[str, dict] = {
     POSE_TOPIC: POSE_SCHEMA,
     PATH_TOPIC: SCENE_SCHEMA,
     PLAN_TOPIC: SCENE_SCHEMA,
+    CARRACING_TOPIC: CARRACING_SCHEMA,
+    TRACK_TOPIC: TRACK_SCHEMA,
+    TRACK_SCENE_TOPIC: SCENE_SCHEMA,
 }
 """Every topic an lfbl log may hold, with its schema; the reader refuses any other."""
 
@@ -211,6 +250,25 @@ def reference_polars_schema() -> pl.Schema:
     )
 
 
+def carracing_polars_schema() -> pl.Schema:
+    return pl.Schema(
+        {
+            "episode": pl.Int64(),
+            "step": pl.Int64(),
+            **{group: _float_struct(fields) for group, fields in CARRACING_GROUPS.items()},
+            "reward": pl.Float64(),
+            "tiles": pl.Int64(),
+        }
+    )
+
+
+def track_polars_schema() -> pl.Schema:
+    point = pl.Struct({"x": pl.Float64(), "y": pl.Float64()})
+    return pl.Schema(
+        {"episode": pl.Int64(), "half_width": pl.Float64(), "tiles": pl.Int64(), "centerline": pl.List(point)}
+    )
+
+
 def column(group: str, field: str) -> str:
     """Frame column name of a message field: the Foxglove message path without the topic (``x.V``)."""
     return f"{group}.{field}"
@@ -218,5 +276,5 @@ def column(group: str, field: str) -> str:
 
 def columns(group: str) -> list[str]:
     """Frame columns of a message group (``x``, ``u``, ``xi_ref``, ...), in field order."""
-    fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **STEP_GROUPS}[group]
+    fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **CARRACING_GROUPS, **STEP_GROUPS}[group]
     return [column(group, f) for f in fields]

@@ -54,6 +54,10 @@ class EpisodeBatch:
     """the planner's v_ref,k (n, T, 2)"""
     goal: np.ndarray | None = None
     """ξ_ref,N, where each plan ends (n, 4)"""
+    carracing: dict[str, np.ndarray] | None = None
+    """CarRacing only: ``command`` (n, T, 3), ``extra`` (n, T, 7), ``reward`` (n, T), ``tiles`` (n, T)"""
+    tracks: list[tuple[np.ndarray, float]] | None = None
+    """CarRacing only: per episode its track's centreline (k, 2) and half width"""
 
     @property
     def n_episodes(self) -> int:
@@ -182,6 +186,21 @@ class LogWriter:
                 )
             )
 
+        carracing_lines = None
+        if batch.carracing is not None:
+            c = batch.carracing
+            carracing_lines = _ndjson_lines(
+                pl.DataFrame(
+                    {
+                        "episode": episode_ids,
+                        "step": steps,
+                        **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
+                        "reward": c["reward"][valid],
+                        "tiles": c["tiles"][valid].astype(np.int64),
+                    }
+                )
+            )
+
         bounds = np.concatenate(([0], np.cumsum(batch.length)))
         channel = self._channels
         for e in range(n):
@@ -193,12 +212,30 @@ class LogWriter:
                     self._mcap.add_message(
                         channel[schema.REFERENCE_TOPIC], t_ns, reference_lines[i], t_ns, i - lo
                     )
+                if carracing_lines is not None:
+                    self._mcap.add_message(
+                        channel[schema.CARRACING_TOPIC], t_ns, carracing_lines[i], t_ns, i - lo
+                    )
                 if pose_rows[i]:
                     self._mcap.add_message(
                         channel[schema.POSE_TOPIC], t_ns, pose_lines[pose_index[i]], t_ns, i - lo
                     )
             end_ns = int(starts[e] + batch.length[e] * dt_ns)
             episode = self.episodes_written
+            if batch.tracks is not None:
+                centerline, half_width = batch.tracks[e]
+                track = {
+                    "episode": episode,
+                    "half_width": float(half_width),
+                    "tiles": len(centerline),
+                    "centerline": [{"x": px, "y": py} for px, py in np.asarray(centerline).tolist()],
+                }
+                start_ns = int(starts[e])
+                self._write_json(schema.TRACK_TOPIC, start_ns, track)
+                loop = np.vstack([centerline, centerline[:1]])
+                self._write_json(
+                    schema.PLAN_TOPIC, start_ns, _line_strip(start_ns, f"track-{episode}", loop, TRACK)
+                )
             self._write_json(schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode))
             driven = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
             self._write_json(
@@ -260,6 +297,7 @@ class LogWriter:
 
 DRIVEN = {"r": 0.1, "g": 0.4, "b": 0.9, "a": 1.0}
 PLANNED = {"r": 0.9, "g": 0.5, "b": 0.1, "a": 1.0}
+TRACK = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
 
 
 def _line_strip(t_ns: int, entity: str, points: np.ndarray, color: dict) -> dict:

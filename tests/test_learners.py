@@ -188,5 +188,5 @@ def test_paper_preset_runs_online_with_its_tracking_reward(tmp_path, explored_lo
     assert (config.problem.framing, config.problem.reward) == ("structured", "tracking")
     Trainer(config, read_log(explored_log), tmp_path / "paper").run(progress=False)
     correction = load_correction(tmp_path / "paper")
-    dbeta, dalpha = correction(np.zeros((3, 5)) + [0, 0, 0, 1.0, 0])
+    dbeta, dalpha = correction(np.tile([0, 0, 0, 1.0, 0], (3, 1)))
     assert dbeta.shape == (3, 2) and dalpha.shape == (3, 2, 2)

@@ -1,0 +1,102 @@
+"""gymnasium's CarRacing as an lfbl plant: the bicycle-equivalent state of the Box2D car, and a fast
+mode that skips the 96×96 pixel render every step takes.
+
+CarRacing renders its pixel observation inside ``step()`` (about 6 ms of a 6.1 ms step here); the
+physics and the reward never read it. :class:`StateCarRacing` overrides that one render and returns
+the car's state instead, so physics and rewards are bit-identical to the default env's (tested over
+1,000 seeded random steps); ``pixels=True`` keeps the pixel observation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.box2d.car_dynamics import SIZE, WHEELPOS
+from gymnasium.envs.box2d.car_racing import FPS, TRACK_WIDTH, CarRacing
+
+
+@dataclass(frozen=True)
+class CarRacingGeometry:
+    """What lfbl relies on about gymnasium's car, in one place (each checked by a test)."""
+
+    front_axle: float = WHEELPOS[0][1] * SIZE
+    """front axle, forward of the hull's origin [Box2D units]"""
+    rear_axle: float = WHEELPOS[2][1] * SIZE
+    """rear axle (negative: behind the origin)"""
+    dt: float = 1.0 / FPS
+    """50 FPS"""
+    steer_max: float = 0.4
+    """the front wheels' joint limit [rad]; wheel angle ≈ −steer·steer_max, rate-limited"""
+    gas_rate: float = 0.1
+    """gas rises at most this much per step (and drops at once)"""
+    brake_lock: float = 0.9
+    """brake at or above this locks the wheels"""
+    track_half_width: float = TRACK_WIDTH
+    """half the road's width [Box2D units]"""
+
+    @property
+    def wheelbase(self) -> float:
+        return self.front_axle - self.rear_axle
+
+
+GEOMETRY = CarRacingGeometry()
+
+EXTRA_FIELDS = ("yaw_rate", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "steer_angle", "on_road")
+"""Beyond x: yaw rate [rad/s], wheel speeds [rad/s], front wheel angle [rad], wheels on the road [0–1]."""
+COMMAND_FIELDS = ("steer", "gas", "brake")
+
+
+def wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def car_state(env: CarRacing) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, ẏ, extra) of the car: x = (p_x, p_y, ψ, V, β) at the hull's centre of mass, with ψ the
+    heading of the car's nose (Box2D's body +y axis, so ψ = angle + π/2) and β the angle from the
+    nose to the velocity (0 at rest); ẏ the centre of mass's velocity; extra as EXTRA_FIELDS."""
+    hull = env.car.hull
+    centre = hull.worldCenter
+    velocity = hull.linearVelocity
+    psi = wrap(hull.angle + 0.5 * math.pi)
+    speed = math.hypot(velocity[0], velocity[1])
+    beta = wrap(math.atan2(velocity[1], velocity[0]) - psi) if speed > 1e-9 else 0.0
+    wheels = env.car.wheels
+    on_road = sum(bool(w.tiles) for w in wheels) / len(wheels)
+    extra = [hull.angularVelocity, *(w.omega for w in wheels), wheels[0].joint.angle, on_road]
+    return (
+        np.array([centre[0], centre[1], psi, speed, beta]),
+        np.array([velocity[0], velocity[1]]),
+        np.array(extra, dtype=float),
+    )
+
+
+def track_centerline(env: CarRacing) -> np.ndarray:
+    """The track's centreline points (n, 2), in driving order."""
+    return np.array([(x, y) for _, _, x, y in env.track])
+
+
+class StateCarRacing(CarRacing):
+    """CarRacing that skips the per-step pixel render unless ``pixels=True``.
+
+    Without pixels the observation is (x, ẏ, extra) flattened: 5 + 2 + 7 numbers.
+    """
+
+    def __init__(self, pixels: bool = False, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.pixels = pixels
+        if not pixels:
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(14,), dtype=np.float64)
+
+    def _render(self, mode: str):
+        if mode == "state_pixels" and not self.pixels:
+            return None
+        return super()._render(mode)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if not self.pixels:
+            obs = np.concatenate(car_state(self))
+        return obs, reward, terminated, truncated, info

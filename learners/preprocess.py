@@ -1,0 +1,163 @@
+"""The preprocessing network (the paper's §III-C, E2): from a desired acceleration and the speed to
+CarRacing's (gas, brake).
+
+Data: the holds of a ``lfbl-collect carracing --policy hold-random`` log (:func:`lfbl_data.holds.
+hold_samples`): each hold's measured acceleration and starting speed are the input, its held command
+the target. Holds with a wheel off the road (grass has other friction) and holds at rest with the
+brake on (the car cannot slow down further, so the command is not identifiable) are left out.
+
+Net: the paper's shape, one hidden layer of 200 LeakyReLU units, Adam, MSE, with one change: it
+outputs a single pedal p = tanh(·) ∈ (−1, 1) and gas = max(p, 0), brake = max(−p, 0). So the outputs
+always lie in [0, 1] and gas and brake are never pressed together (the collector draws commands the
+same way), where two free outputs would need a penalty to stay apart.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+from torch import nn
+
+from collectors.carracing import GEOMETRY, StateCarRacing, car_state
+from lfbl_data import Log
+from lfbl_data.holds import hold_samples
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """``lfbl-learn preprocess``: the net and its training."""
+
+    hidden: int = 200
+    """hidden units (one layer, LeakyReLU)"""
+    epochs: int = 400
+    """passes over the training holds"""
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    holdout: float = 0.2
+    """fraction of holds held out"""
+    seed: int = 0
+
+
+class PedalNet(nn.Module):
+    """(desired acceleration, speed) → (gas, brake) through one pedal; inputs standardized inside."""
+
+    def __init__(self, hidden: int, mean: torch.Tensor, std: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", std)
+        self.body = nn.Sequential(nn.Linear(2, hidden), nn.LeakyReLU(), nn.Linear(hidden, 1))
+
+    def pedal(self, inputs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.body((inputs - self.mean) / self.std)).squeeze(-1)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        p = self.pedal(inputs)
+        return torch.stack([torch.relu(p), torch.relu(-p)], dim=-1)
+
+
+def training_samples(log: Log) -> pl.DataFrame:
+    hold_steps = int(log.metadata["lfbl.run"]["hold_steps"])
+    holds = hold_samples(log.steps, log.episodes, hold_steps, log.dt)
+    stopped_braking = (pl.col("speed") < 0.5) & (pl.col("command.brake") > 0)
+    return holds.filter((pl.col("on_road") == 1.0) & ~stopped_braking)
+
+
+def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -> tuple[PedalNet, dict]:
+    """Train on a seeded split of ``samples``; write metrics.csv (the learning curve) and model.pt."""
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    inputs = samples.select("accel", "speed").to_numpy().astype(np.float32)
+    targets = (samples["command.gas"] - samples["command.brake"]).to_numpy().astype(np.float32)
+    order = rng.permutation(len(inputs))
+    n_held = max(1, round(config.holdout * len(inputs)))
+    held, train = order[:n_held], order[n_held:]
+    x = torch.as_tensor(inputs)
+    p = torch.as_tensor(targets)
+    net = PedalNet(config.hidden, x[train].mean(0), x[train].std(0))
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
+    out.mkdir(parents=True, exist_ok=True)
+    constant = float(((p[held] - p[train].mean()) ** 2).mean())  # the best constant predictor's MSE
+    began = time.perf_counter()
+    with open(out / "metrics.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["epoch", "wall_seconds", "train_mse", "heldout_mse", "constant_mse"])
+        for epoch in range(1, config.epochs + 1):
+            shuffled = train[rng.permutation(len(train))]
+            for start in range(0, len(shuffled), config.batch_size):
+                batch = shuffled[start : start + config.batch_size]
+                loss = ((net.pedal(x[batch]) - p[batch]) ** 2).mean()
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"the preprocessing loss became {loss.item()} in epoch {epoch}")
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+            with torch.no_grad():
+                train_mse = float(((net.pedal(x[train]) - p[train]) ** 2).mean())
+                held_mse = float(((net.pedal(x[held]) - p[held]) ** 2).mean())
+            writer.writerow([epoch, round(time.perf_counter() - began, 3), train_mse, held_mse, constant])
+    torch.jit.script(net).save(str(out / "model.pt"))
+    stats = {
+        "train_holds": len(train),
+        "heldout_holds": len(held),
+        "heldout_mse": held_mse,
+        "heldout_rmse": held_mse**0.5,
+        "constant_mse": constant,
+        "seconds": time.perf_counter() - began,
+    }
+    return net, stats
+
+
+def track_acceleration(
+    net: PedalNet, profile: np.ndarray, hold_steps: int = 10, seed: int = 0
+) -> pl.DataFrame:
+    """Closed-loop check on a straight: for each desired acceleration in ``profile`` (one per hold),
+    command net(a, V) for a hold and measure the acceleration achieved (speed difference per
+    second). Rows: hold, desired, achieved, speed, gas, brake."""
+    env = StateCarRacing()
+    env.reset(seed=seed)
+    rows = []
+    for i, desired in enumerate(profile):
+        x, _, _ = car_state(env)
+        with torch.no_grad():
+            gas, brake = net(torch.tensor([[desired, x[3]]], dtype=torch.float32))[0].tolist()
+        for _ in range(hold_steps):
+            env.step(np.array([0.0, gas, brake], dtype=np.float32))
+        after, _, _ = car_state(env)
+        achieved = (after[3] - x[3]) / (hold_steps * GEOMETRY.dt)
+        rows.append(
+            {
+                "hold": i,
+                "desired": float(desired),
+                "achieved": achieved,
+                "speed": x[3],
+                "gas": gas,
+                "brake": brake,
+            }
+        )
+    env.close()
+    return pl.DataFrame(rows)
+
+
+TEST_PROFILE = np.concatenate(
+    [np.full(5, 20.0), np.full(5, 5.0), np.full(5, -10.0), np.full(5, 10.0), np.full(5, -20.0)]
+)
+"""The closed-loop check's desired accelerations, one per hold of 0.2 s [Box2D units/s²]."""
+
+
+def write_results(out: Path, stats: dict, tracking: pl.DataFrame) -> dict:
+    tracking.write_csv(out / "tracking.csv")
+    error = (tracking["achieved"] - tracking["desired"]).to_numpy()
+    results = {
+        **stats,
+        "tracking_rmse": float(np.sqrt(np.mean(error**2))),
+        "tracking_mean_abs_error": float(np.mean(np.abs(error))),
+    }
+    (out / "evaluation.json").write_text(json.dumps(results, indent=2))
+    return results
