@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test lint bench e1 fixtures clean
+.PHONY: demo test lint bench e1 e2 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,16 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_collect.py
 	$(BIN)/python benchmarks/bench_read.py
 	$(BIN)/python benchmarks/bench_planner.py
+	$(BIN)/python benchmarks/bench_carracing.py
+	$(BIN)/python benchmarks/bench_report.py
+	$(BIN)/python benchmarks/bench_learners.py
+
+# E2: CarRacing random-hold data (70 tracks, over 5,000 usable holds) and the preprocessing net.
+E2 ?= runs/e2
+e2: $(BIN)/.installed
+	$(BIN)/lfbl-collect carracing --out $(E2)/logs/carracing.mcap --seed $(SEED)
+	$(BIN)/lfbl-learn preprocess --log $(E2)/logs/carracing.mcap --out $(E2)/learn/preprocess --set seed=$(SEED)
+	$(BIN)/lfbl-report $(E2)
 
 # E1 baselines: one noise-free episode per controller (nominal: model l_r = 0.5; oracle: model = plant)
 # and per way of following the plan; the report prints each tracking return.

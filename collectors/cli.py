@@ -8,8 +8,8 @@ import typing
 from pathlib import Path
 
 from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
-from lfbl_data.cli import add_config_arguments, run_command
-from lfbl_data.config import describe, load_config
+from lfbl_data.cli import add_config_command, run_command
+from lfbl_data.config import load_config
 from lfbl_data.reader import recover
 
 
@@ -20,7 +20,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    bicycle = commands.add_parser(
+    bicycle = add_config_command(
+        commands,
         "bicycle",
         help="roll out the kinematic bicycle under the nominal linearizing controller and random v",
         description=(
@@ -29,11 +30,8 @@ def _parser() -> argparse.ArgumentParser:
             "planner (open loop, tracked, receding horizon) on a task (E1 by default), and log every "
             "step with the planner's references."
         ),
-        epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
-        + "\n".join(describe(BicycleCollectConfig())),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        config=BicycleCollectConfig(),
     )
-    bicycle.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
     bicycle.add_argument(
         "--policy",
         choices=typing.get_args(PolicyName),
@@ -44,29 +42,21 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="add the learned correction in PATH (a correction.json or its folder, from lfbl-learn)",
     )
-    bicycle.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
-    bicycle.add_argument("--seed", type=int, help="run seed (overrides the config)")
-    bicycle.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(bicycle)
+    _add_run_arguments(bicycle)
 
     from collectors.collect_carracing import CarRacingCollectConfig
 
-    racing = commands.add_parser(
+    racing = add_config_command(
+        commands,
         "carracing",
         help="drive gymnasium's CarRacing (fast state mode) with random held commands (E2)",
         description="Drive CarRacing with a random pedal held for hold_steps steps (steer: pure pursuit "
         "of the centreline, zero, or random) and log the car's bicycle-equivalent state, the raw "
         "command and the track.",
-        epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
-        + "\n".join(describe(CarRacingCollectConfig())),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        config=CarRacingCollectConfig(),
     )
-    racing.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
     racing.add_argument("--policy", choices=("hold-random",), help="command policy (overrides the config)")
-    racing.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
-    racing.add_argument("--seed", type=int, help="run seed (overrides the config)")
-    racing.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(racing)
+    _add_run_arguments(racing)
 
     fix = commands.add_parser(
         "recover",
@@ -76,6 +66,13 @@ def _parser() -> argparse.ArgumentParser:
     fix.add_argument("source", type=Path, help="the cut log")
     fix.add_argument("target", type=Path, help="the complete log to write")
     return parser
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
+    parser.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
+    parser.add_argument("--seed", type=int, help="run seed (overrides the config)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:

@@ -6,14 +6,13 @@ import argparse
 import warnings
 from pathlib import Path
 
-from lfbl_data.cli import add_config_arguments, run_command
-from lfbl_data.config import describe, load_config
+from lfbl_data.cli import add_config_command, run_command
+from lfbl_data.config import load_config
 
 
-def _add_common(parser: argparse.ArgumentParser) -> None:
+def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to learn from")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
-    add_config_arguments(parser)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,39 +24,39 @@ def _parser() -> argparse.ArgumentParser:
         "that 'lfbl-collect bicycle --controller' loads.",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    lstsq = commands.add_parser(
+    lstsq = add_config_command(
+        commands,
         "lstsq",
         help="least-squares fit of Δβ, Δα linear in physics features (seconds)",
         description="Fit Δβ(x) = W_β φ(x), Δα(x) = W_α φ(x) by least squares from a log, then score "
         "nominal, learned and oracle controllers on held-out states and on E1.",
-        epilog="settings (--set KEY=VALUE):\n" + "\n".join(describe(LstsqConfig())),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        config=LstsqConfig(),
     )
-    _add_common(lstsq)
+    _add_log_and_out(lstsq)
 
     from learners.preprocess import PreprocessConfig
 
-    pre = commands.add_parser(
+    pre = add_config_command(
+        commands,
         "preprocess",
         help="the CarRacing preprocessing net: (desired acceleration, speed) → (gas, brake)",
         description="Fit the preprocessing net on the holds of a 'lfbl-collect carracing' log; write "
         "metrics.csv (learning curve), model.pt (TorchScript), evaluation.json (held-out error, the "
         "best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
-        epilog="settings (--set KEY=VALUE):\n" + "\n".join(describe(PreprocessConfig())),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        config=PreprocessConfig(),
     )
-    _add_common(pre)
+    _add_log_and_out(pre)
 
     from learners.sac import SACConfig
 
-    sac = commands.add_parser(
+    sac = add_config_command(
+        commands,
         "sac",
         help="soft actor-critic (d3rlpy), offline from the log or online on the simulated plant",
         description="Learn the LFBL correction with SAC: offline from the log's transitions (residual "
         "framing) or online on the plant the log was recorded on. Writes metrics.csv, checkpoints, "
         "policy.pt and correction.json; --resume continues a run from its last checkpoint.",
-        epilog="settings (--set KEY=VALUE):\n" + "\n".join(describe(SACConfig())),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        config=SACConfig(),
     )
     sac.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
     sac.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
@@ -69,7 +68,6 @@ def _parser() -> argparse.ArgumentParser:
         "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
     )
     sac.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(sac)
     return parser
 
 

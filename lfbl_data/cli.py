@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from typing import Any
 
+from lfbl_data.config import describe
 from lfbl_data.errors import LfblError
 
 USER_ERRORS = (LfblError, FileNotFoundError, FileExistsError)
@@ -24,6 +26,23 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     except BrokenPipeError:  # output piped into e.g. head, which closed early
         sys.stderr.close()
         return 0
+
+
+def add_config_command(
+    commands: argparse._SubParsersAction, name: str, help: str, description: str, config: Any
+) -> argparse.ArgumentParser:
+    """A subcommand whose --help lists every setting of ``config`` (from its field docstrings), with
+    --config and --set."""
+    parser = commands.add_parser(
+        name,
+        help=help,
+        description=description,
+        epilog="settings (--set KEY=VALUE, or the same keys in --config FILE.toml):\n"
+        + "\n".join(describe(config)),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_config_arguments(parser)
+    return parser
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:

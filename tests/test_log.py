@@ -171,18 +171,23 @@ def test_fixed_seed_gives_an_identical_log(tmp_path):
     assert Path(a).read_bytes() == Path(b).read_bytes()
 
 
-def test_unknown_topic_is_refused_with_its_name(tmp_path):
-    path = tmp_path / "foreign.mcap"
+def write_foreign_log(path: Path) -> Path:
+    """An MCAP file with lfbl's format metadata but a topic lfbl does not know."""
     with open(path, "wb") as f:
         writer = Writer(f)
         writer.start()
         writer.add_metadata("lfbl.format", {"version": "1"})
-        schema = writer.register_schema("acme.Odometry", "jsonschema", b"{}")
-        channel = writer.register_channel("/odom", "json", schema)
+        channel = writer.register_channel(
+            "/odom", "json", writer.register_schema("acme.Odometry", "jsonschema", b"{}")
+        )
         writer.add_message(channel, 0, b"{}", 0)
         writer.finish()
+    return path
+
+
+def test_unknown_topic_is_refused_with_its_name(tmp_path):
     with pytest.raises(LogFormatError, match=r"topic '/odom' with schema 'acme\.Odometry'"):
-        read_log(path)
+        read_log(write_foreign_log(tmp_path / "foreign.mcap"))
 
 
 def test_non_mcap_file_is_refused(tmp_path):
@@ -209,3 +214,17 @@ def test_fixture_log_reads_back(fixture_log):
     assert log.steps.height == 600 and log.episodes.height == 6
     assert log.metadata["lfbl.run"]["seed"] == "7"
     assert "plant" in log.metadata["lfbl.run"] and "config" in log.metadata["lfbl.run"]
+
+
+def test_cli_names_an_unknown_topic_in_one_line(tmp_path):
+    path = write_foreign_log(tmp_path / "foreign.mcap")
+    result = subprocess.run(
+        [sys.executable, "-m", "analysis.cli", str(path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("lfbl-report: error: ") and "topic '/odom'" in lines[0]
