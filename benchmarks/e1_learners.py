@@ -90,7 +90,8 @@ def run_mismatch(name: str, overrides: list[str], args, tmp: Path) -> list[dict]
             r = rows[-1]
             print(
                 f"  {name} sac-{mode} seed {seed}: {seconds:.0f} s, gap closed: E1 return "
-                f"{100 * r['gap_closed_e1_return']:.1f} %, held-out loss {100 * r['gap_closed_heldout_loss']:.1f} %",
+                f"{100 * r['gap_closed_e1_return']:.1f} %, "
+                f"held-out loss {100 * r['gap_closed_heldout_loss']:.1f} %",
                 flush=True,
             )
     return rows
