@@ -117,6 +117,8 @@ def seed_spread_figure(rows: list[dict], out: Path) -> Path:
         )
         ax.hlines(np.mean(values), i - 0.25, i + 0.25, color="k")
     ax.axhline(100, color=COLORS["oracle"], ls=":", label="oracle")
+    ax.plot([], [], "k-", label="mean over seeds")
+    ax.legend(fontsize=8, loc="lower left")
     ax.set_xticks(range(len(kinds)), kinds)
     ax.set_ylabel("nominal-to-oracle gap closed, E1 return [%]")
     ax.grid(alpha=0.3, axis="y")
