@@ -21,10 +21,8 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import Writer
 
 from collectors.bicycle import BicycleEnv
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle, rollout_batches
 from collectors.controller import LinearizingController
-from collectors.policies import RandomBallPolicy
-from collectors.rollout import episode_seeds, rollout
 from lfbl_data.config import load_config
 
 
@@ -48,21 +46,10 @@ def main() -> None:
     gym_time = timed(lambda: [env.step(action) for _ in range(gym_steps)])
 
     controller = LinearizingController(config.model, config.controller)
-    policy = RandomBallPolicy(config.exploration.v_max)
-    seeds = episode_seeds(0, 0, args.episodes)
 
     def batched():
-        for first in range(0, args.episodes, config.batch):
-            rollout(
-                config.plant,
-                controller,
-                policy,
-                seeds[first : first + config.batch],
-                config.steps,
-                config.dt,
-                config.initial,
-                config.limits,
-            )
+        for _ in rollout_batches(config, controller):
+            pass
 
     rollout_time = timed(batched)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -13,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig
+from collectors.controller import ControllerConfig, LinearizingController
 from collectors.corrections import correction_path, learned_controller
 from collectors.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from collectors.policies import (
@@ -25,7 +26,7 @@ from collectors.policies import (
 )
 from collectors.rollout import episode_seeds, rollout
 from lfbl_data.config import to_toml
-from lfbl_data.writer import LogWriter
+from lfbl_data.writer import EpisodeBatch, LogWriter
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,30 @@ def run_metadata(
     }
 
 
+def rollout_batches(
+    config: BicycleCollectConfig, controller: LinearizingController
+) -> Iterator[EpisodeBatch]:
+    """The run's episodes, ``config.batch`` at a time, under ``controller`` and the config's policy."""
+    policy = make_policy(config)
+    # Planned episodes start where the task does; random ones from the initial-state box.
+    x0 = None if config.policy == "random" else np.tile(config.task.start, (config.episodes, 1))
+    seeds = episode_seeds(config.seed, 0, config.episodes)
+    for first in range(0, config.episodes, config.batch):
+        yield rollout(
+            config.plant,
+            controller,
+            policy,
+            seeds[first : first + config.batch],
+            config.steps,
+            config.dt,
+            config.initial,
+            config.limits,
+            config.exploration.input_noise,
+            config.bounds,
+            x0=None if x0 is None else x0[first : first + config.batch],
+        )
+
+
 def collect_bicycle(
     config: BicycleCollectConfig,
     out: Path,
@@ -159,29 +184,12 @@ def collect_bicycle(
     """
     out = Path(out)
     controller = learned_controller(config.model, config.controller, config.correction or None)
-    policy = make_policy(config)
-    # Planned episodes start where the task does; random ones from the initial-state box.
-    x0 = None if config.policy == "random" else np.tile(config.task.start, (config.episodes, 1))
-    seeds = episode_seeds(config.seed, 0, config.episodes)
     start = time.perf_counter()
     bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     with LogWriter(
         out, run_metadata(config, "lfbl-collect bicycle", extra_metadata), pose_every=config.pose_every
     ) as log:
-        for first in range(0, config.episodes, config.batch):
-            batch = rollout(
-                config.plant,
-                controller,
-                policy,
-                seeds[first : first + config.batch],
-                config.steps,
-                config.dt,
-                config.initial,
-                config.limits,
-                config.exploration.input_noise,
-                config.bounds,
-                x0=None if x0 is None else x0[first : first + config.batch],
-            )
+        for batch in rollout_batches(config, controller):
             log.write(batch, on_episode=bar.update)
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
