@@ -24,7 +24,7 @@ demo: $(BIN)/.installed
 	  --set exploration.input_noise=[0.3,0.6]
 	$(BIN)/lfbl-learn lstsq --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
-	  --steps $(SAC_STEPS) --set hidden_units=[64,64] --set problem.reward_scale=1e7
+	  --steps $(SAC_STEPS)
 	$(BIN)/lfbl-report $(RUN)
 
 test: $(BIN)/.installed

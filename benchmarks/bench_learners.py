@@ -41,8 +41,6 @@ def main() -> None:
             overrides=[
                 f"steps={args.steps}",
                 f"eval_every={args.eval_every}",
-                "hidden_units=[64, 64]",
-                "problem.reward_scale=1e7",
             ],
         )
         trainer = Trainer(sac, log, Path(tmp) / "sac")

@@ -65,8 +65,6 @@ def run_mismatch(name: str, overrides: list[str], args, tmp: Path) -> list[dict]
                     f'mode="{mode}"',
                     f"seed={seed}",
                     f"steps={steps}",
-                    "hidden_units=[64, 64]",
-                    "problem.reward_scale=1e7",
                     f"eval_every={max(steps // 10, 1)}",
                 ],
             )

@@ -8,10 +8,13 @@ Two framings:
   û = (β_m + Δβ) + (α_m + Δα) v for a v drawn after the action (online only: a log does not identify
   six numbers from two applied inputs).
 
-Actions are normalized to [−1, 1] and scaled by ``action_scale``. The reward is r_k = −reward_scale·ℓ_k
-with ℓ_k = ‖B̄ v_k − H_k‖²: at Δt = 0.02 ℓ runs from ~1e-8 (the zero-order-hold floor) to ~1e-5 (the
-nominal E1 controller, ‖v‖ ≤ 1), so the default scale 1e5 puts the nominal reward near −1, the scale
-at which SAC's entropy term (temperature ≤ 1, two action dimensions) neither swamps nor ignores it.
+Actions are normalized to [−1, 1] and scaled (``residual_scale``, ``structured_scale``). The reward
+is r_k = −log(1 + s·ℓ_k) with ℓ_k = ‖B̄ v_k − H_k‖² and s = ``reward_scale`` = 1e7: at Δt = 0.02, ℓ runs
+from ~1e-8 (the zero-order-hold floor, r ≈ −0.1) to ~1e-5 (the nominal E1 controller with ‖v‖ ≤ 1,
+r ≈ −4.6), a range SAC's critic fits and its entropy term (temperature ≤ 1, two action dimensions)
+neither swamps nor ignores. The log keeps the maximizer, since ℓ is a deterministic function of the
+action given (x, v). Measured on the same data and seed: the linear r = −1e5·ℓ left the critic loss
+in the thousands and the policy worse than nominal after 3,000 steps; the log reached 3.5e-6.
 The problem is one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the
 planned E1 path (``reward = "tracking"``), is there to compare against.
 """
@@ -44,8 +47,8 @@ class ProblemConfig:
     """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
     reward: Literal["lfbl", "tracking"] = "lfbl"
     """lfbl: −reward_scale·‖B̄v − H‖² on random v; tracking: the paper's −‖ξ − ξ_ref‖ on E1's plan"""
-    reward_scale: float = 1e5
-    """r = −reward_scale·ℓ (lfbl reward, linear transform)"""
+    reward_scale: float = 1e7
+    """s in r = −log(1 + s·ℓ) (or r = −s·ℓ with the linear transform)"""
     reward_transform: Literal["linear", "log"] = "log"
     """linear: r = −reward_scale·ℓ; log: r = −log(1 + reward_scale·ℓ) (same maximizer, since ℓ is
     a deterministic function of the action given (x, v), but a range the critic can fit)"""

@@ -72,7 +72,9 @@ class SACConfig:
     initial_temperature: float = 0.1
     gamma: float = 0.0
     """discount; 0 is natural for the one-step LFBL reward"""
-    hidden_units: tuple[int, ...] = (256, 256)
+    hidden_units: tuple[int, ...] = (64, 64)
+    """actor and critic MLP sizes: the README's results used 64×64, cheaper per update than d3rlpy's
+    256×256 default (14 against 24 ms an update, measured here with d3rlpy's sampler)"""
     random_steps: int = 1000
     """online: uniform random actions before the first update"""
     buffer_size: int = 1_000_000

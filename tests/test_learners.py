@@ -114,7 +114,8 @@ def test_tiny_offline_sac_lowers_the_heldout_loss(tmp_path, explored_log):
 
 def test_tiny_online_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     log = read_log(explored_log)
-    Trainer(tiny("online", steps=3000, random_steps=500, eval_every=500), log, tmp_path / "on").run(
+    # Online starts from an empty buffer: it first gets worse, then passes its start by ~4,000 steps.
+    Trainer(tiny("online", steps=5000, random_steps=500, eval_every=500), log, tmp_path / "on").run(
         progress=False
     )
     rows = metrics(tmp_path / "on")
