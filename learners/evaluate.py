@@ -22,6 +22,7 @@ from lfbl_data import Log
 from lfbl_data.config import load_config
 from lfbl_data.linear import discrete_reference, xi_from_outputs
 from lfbl_data.schema import columns
+from lfbl_data.tracking import episode_return
 
 
 def plant_of(log: Log) -> BicycleParams:
@@ -99,15 +100,13 @@ def e1_episode(controller: LinearizingController, plant: BicycleParams, policy: 
         config.limits,
         x0=np.asarray(config.task.start)[None],
     )
-    xi_steps = xi_from_outputs(batch.y[0], batch.ydot[0])
-    xi_final = xi_from_outputs(batch.final_y[0], batch.final_ydot[0])
-    goal = batch.goal[0]
-    # The E1 return of lfbl_data.tracking: every state of the episode against the reference.
-    tracking_return = -(
-        np.linalg.norm(xi_steps - batch.xi_ref[0], axis=1).sum() + np.linalg.norm(xi_final - goal)
+    tracking_return, final_error, _ = episode_return(
+        xi_from_outputs(batch.y[0], batch.ydot[0]),
+        batch.xi_ref[0],
+        xi_from_outputs(batch.final_y[0], batch.final_ydot[0]),
+        batch.goal[0],
     )
-    final_error = float(np.linalg.norm((xi_final - goal)[[0, 2]]))
-    return {"return": float(tracking_return), "final_position_error": final_error}
+    return {"return": tracking_return, "final_position_error": final_error}
 
 
 def compare(learned: LinearizingController, log: Log, heldout: pl.DataFrame) -> Comparison:

@@ -14,43 +14,43 @@ from lfbl_data.linear import xi, xi_from_outputs
 from lfbl_data.schema import columns
 
 
-def tracking_errors(steps: pl.DataFrame) -> np.ndarray:
-    """‖ξ_k − ξ_ref,k‖₂ per step (NaN where no plan was followed)."""
-    reference = steps.select(columns("xi_ref")).fill_null(float("nan")).to_numpy()
-    return np.linalg.norm(xi(steps) - reference, axis=1)
+def episode_return(
+    xi_steps: np.ndarray, xi_ref: np.ndarray, xi_final: np.ndarray, goal: np.ndarray
+) -> tuple[float, float, float]:
+    """One episode's (tracking return, final position error [m], final state error).
+
+    Args:
+        xi_steps: ξ_k of the logged steps, shape (N, 4); xi_ref: ξ_ref,k, shape (N, 4);
+        xi_final: ξ_N after the last step; goal: ξ_ref,N, the plan's end.
+    """
+    end = np.asarray(xi_final) - np.asarray(goal)
+    step_errors = np.linalg.norm(np.asarray(xi_steps) - np.asarray(xi_ref), axis=1).sum()
+    return (
+        float(-(step_errors + np.linalg.norm(end))),
+        float(np.linalg.norm(end[[0, 2]])),
+        float(np.linalg.norm(end)),
+    )
 
 
 def episode_tracking(steps: pl.DataFrame, episodes: pl.DataFrame) -> pl.DataFrame:
     """Per finished episode that followed a plan: ``episode, tracking_return, final_position_error``
-    (‖y_N − goal position‖₂ [m]) and ``final_state_error`` (‖ξ_N − ξ_ref,N‖₂)."""
+    (‖y_N − goal position‖₂ [m]) and ``final_state_error`` (‖ξ_N − ξ_ref,N‖₂), by :func:`episode_return`."""
     planned = episodes.filter(pl.col("goal.p_x").is_not_null())
+    names = ("episode", "tracking_return", "final_position_error", "final_state_error")
+    if planned.height == 0:
+        return pl.DataFrame(schema={n: pl.Int64 if n == "episode" else pl.Float64 for n in names})
     final_xi = xi_from_outputs(
         planned.select([f"final.{c}" for c in columns("y")]).to_numpy(),
         planned.select([f"final.{c}" for c in columns("ydot")]).to_numpy(),
     )
-    goal = planned.select([f"goal.{f}" for f in ("p_x", "v_x", "p_y", "v_y")]).to_numpy()
-    final_error = np.linalg.norm(final_xi - goal, axis=1)
-    position_error = np.linalg.norm((final_xi - goal)[:, [0, 2]], axis=1)
-    per_step = (
-        steps.select("episode", pl.Series("error", tracking_errors(steps)))
-        .filter(pl.col("error").is_not_nan())
-        .group_by("episode")
-        .agg(pl.col("error").sum().alias("step_errors"))
+    goals = planned.select([f"goal.{f}" for f in ("p_x", "v_x", "p_y", "v_y")]).to_numpy()
+    by_episode = steps.filter(pl.col("episode").is_in(planned["episode"].implode())).partition_by(
+        "episode", as_dict=True
     )
-    return (
-        pl.DataFrame(
-            {
-                "episode": planned["episode"],
-                "final_state_error": final_error,
-                "final_position_error": position_error,
-            }
+    rows = []
+    for episode, xi_final, goal in zip(planned["episode"], final_xi, goals, strict=True):
+        own = by_episode[(episode,)]
+        rows.append(
+            (episode, *episode_return(xi(own), own.select(columns("xi_ref")).to_numpy(), xi_final, goal))
         )
-        .join(per_step, on="episode", how="left")
-        .select(
-            "episode",
-            (-(pl.col("step_errors") + pl.col("final_state_error"))).alias("tracking_return"),
-            "final_position_error",
-            "final_state_error",
-        )
-        .sort("episode")
-    )
+    return pl.DataFrame(rows, schema=list(names), orient="row").sort("episode")

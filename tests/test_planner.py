@@ -115,6 +115,11 @@ def test_care_gain_and_closed_loop_stability():
     assert np.abs(state).max() < 1e-6
 
 
+def e1_tracking(tmp_path, policy: str, model_l_r: float):
+    log = e1_log(tmp_path, policy, model_l_r)
+    return episode_tracking(log.steps, log.episodes)
+
+
 def e1_log(tmp_path, policy: str, model_l_r: float):
     config = load_config(
         BicycleCollectConfig, overrides=[f'policy="{policy}"', "episodes=1", f"model.l_r={model_l_r}"]
@@ -154,9 +159,7 @@ def test_oracle_open_loop_ends_within_the_zero_order_hold_error(tmp_path):
 
 def test_e1_baselines_nominal_and_oracle(tmp_path):
     returns = {
-        (policy, l_r): episode_tracking(
-            *(lambda log: (log.steps, log.episodes))(e1_log(tmp_path, policy, l_r))
-        )
+        (policy, l_r): e1_tracking(tmp_path, policy, l_r)
         for policy in ("planner", "tracked")
         for l_r in (0.5, 1.0)
     }
@@ -181,5 +184,5 @@ def test_references_are_logged_with_the_plan(tmp_path):
 
 @pytest.mark.parametrize("policy", ["receding", "receding-tracked"])
 def test_receding_horizon_reaches_the_goal_despite_the_mismatch(tmp_path, policy):
-    tracking = episode_tracking(*(lambda log: (log.steps, log.episodes))(e1_log(tmp_path, policy, 0.5)))
+    tracking = e1_tracking(tmp_path, policy, 0.5)
     assert tracking["final_position_error"][0] < 0.05
