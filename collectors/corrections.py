@@ -107,34 +107,31 @@ class LinearStructuredCorrection:
         }
 
 
-class TorchScriptPolicy:
-    """A TorchScript policy π on named features, its action scaled by ``action_scale``."""
+class PolicyCorrection:
+    """A policy π on named features, its action scaled by ``action_scale``: π maps a float32 array
+    of features (rows, F) to actions (rows, A) — a TorchScript module from a file, or a learner's
+    own ``predict`` while it trains."""
 
-    def __init__(self, names: tuple[str, ...], policy_path: Path, action_scale: np.ndarray) -> None:
-        import torch  # only a TorchScript correction needs torch
-
+    def __init__(
+        self, names: tuple[str, ...], policy: Callable[[np.ndarray], np.ndarray], action_scale: np.ndarray
+    ) -> None:
         self.names = tuple(names)
-        with warnings.catch_warnings():  # torch.jit.load's deprecation note
-            warnings.simplefilter("ignore", DeprecationWarning)
-            self.policy = torch.jit.load(str(policy_path), map_location="cpu")
+        self.policy = policy
         self.action_scale = np.asarray(action_scale, dtype=float)
-        self._torch = torch
 
     def act(self, phi: np.ndarray) -> np.ndarray:
-        flat = phi.reshape(-1, phi.shape[-1])
-        with self._torch.no_grad():
-            action = self.policy(self._torch.as_tensor(flat, dtype=self._torch.float32)).numpy()
-        return (action.astype(float) * self.action_scale).reshape(*phi.shape[:-1], -1)
+        action = np.asarray(self.policy(phi.reshape(-1, phi.shape[-1]).astype(np.float32)), dtype=float)
+        return (action * self.action_scale).reshape(*phi.shape[:-1], -1)
 
 
-class TorchScriptResidual(TorchScriptPolicy):
+class PolicyResidual(PolicyCorrection):
     """Δu = action_scale ⊙ π(φ(x, v)) (implements ResidualCorrection)."""
 
     def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         return self.act(features(self.names, x, v))
 
 
-class TorchScriptStructured(TorchScriptPolicy):
+class PolicyStructured(PolicyCorrection):
     """(Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers (implements StructuredCorrection)."""
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,10 +139,22 @@ class TorchScriptStructured(TorchScriptPolicy):
         return a[..., :2], a[..., 2:].reshape(*a.shape[:-1], 2, 2)
 
 
-TORCHSCRIPT_KINDS = {
-    "residual-torchscript": TorchScriptResidual,
-    "structured-torchscript": TorchScriptStructured,
-}
+def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """A TorchScript module from ``path`` as a numpy function (only these corrections need torch)."""
+    import torch
+
+    with warnings.catch_warnings():  # torch.jit.load's deprecation note
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.load(str(path), map_location="cpu")
+
+    def policy(phi: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return module(torch.as_tensor(phi)).numpy()
+
+    return policy
+
+
+TORCHSCRIPT_KINDS = {"residual-torchscript": PolicyResidual, "structured-torchscript": PolicyStructured}
 
 
 def correction_path(path: str | Path) -> Path:
@@ -164,21 +173,28 @@ def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrecti
         if kind == "structured-linear":
             return LinearStructuredCorrection(tuple(spec["features"]), spec["offset"], spec["gain"])
         if kind in TORCHSCRIPT_KINDS:
-            return TORCHSCRIPT_KINDS[kind](
-                tuple(spec["features"]), path.parent / spec["policy"], spec["action_scale"]
-            )
+            policy = load_torchscript(path.parent / spec["policy"])
+            return TORCHSCRIPT_KINDS[kind](tuple(spec["features"]), policy, spec["action_scale"])
     except (KeyError, TypeError, json.JSONDecodeError) as err:
         raise CorrectionFileError(f"'{path}' is not a valid correction file ({err!r})") from None
     raise CorrectionFileError(f"'{path}' has unknown correction kind '{kind}'")
+
+
+def with_correction(
+    model: BicycleParams,
+    config: ControllerConfig,
+    correction: StructuredCorrection | ResidualCorrection | None,
+) -> LinearizingController:
+    """The linearizing controller of ``model`` with ``correction`` on the hook its kind uses."""
+    if correction is None:
+        return LinearizingController(model, config)
+    if isinstance(correction, LinearStructuredCorrection | PolicyStructured):
+        return LinearizingController(model, config, correction=correction)
+    return LinearizingController(model, config, residual=correction)
 
 
 def learned_controller(
     model: BicycleParams, config: ControllerConfig, path: str | Path | None
 ) -> LinearizingController:
     """The linearizing controller of ``model`` with the correction at ``path`` (none if None)."""
-    if path is None:
-        return LinearizingController(model, config)
-    correction = load_correction(path)
-    if isinstance(correction, LinearStructuredCorrection | TorchScriptStructured):
-        return LinearizingController(model, config, correction=correction)
-    return LinearizingController(model, config, residual=correction)
+    return with_correction(model, config, None if path is None else load_correction(path))

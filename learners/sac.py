@@ -29,8 +29,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.corrections import features
+from collectors.controller import ControllerConfig
+from collectors.corrections import PolicyResidual, PolicyStructured, features, with_correction
 from learners.buffer import TransitionBuffer
 from learners.evaluate import model_of, one_step_loss, plant_of, split_episodes
 from learners.problem import (
@@ -104,29 +104,6 @@ def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.al
         critic_encoder_factory=encoder,
         observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=mean, std=std),
     ).create(device="cpu")
-
-
-class _AlgoCorrection:
-    """The algorithm's deterministic action as a controller correction, for evaluation in training."""
-
-    def __init__(self, algo: d3rlpy.algos.SAC, problem: ProblemConfig) -> None:
-        self.algo, self.problem = algo, problem
-        self.names = observation_features(problem)
-
-    def residual(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        a = self.algo.predict(features(self.names, x, v).astype(np.float32))
-        return a.astype(float) * np.asarray(self.problem.residual_scale)
-
-    def structured(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        a = self.algo.predict(features(self.names, x).astype(np.float32)).astype(float)
-        a = a * self.problem.structured_scale
-        return a[:, :2], a[:, 2:].reshape(-1, 2, 2)
-
-    def controller(self, log: Log) -> LinearizingController:
-        model = model_of(log)
-        if self.problem.framing == "residual":
-            return LinearizingController(model, ControllerConfig(), residual=self.residual)
-        return LinearizingController(model, ControllerConfig(), correction=self.structured)
 
 
 def _finite(metrics: dict[str, float]) -> str | None:
@@ -312,7 +289,15 @@ class Trainer:
         self.obs = next_obs
 
     def heldout_loss(self) -> float:
-        controller = _AlgoCorrection(self.algo, self.config.problem).controller(self.log)
+        problem = self.config.problem
+        if problem.framing == "residual":
+            correction = PolicyResidual(
+                observation_features(problem), self.algo.predict, problem.residual_scale
+            )
+        else:
+            scale = [problem.structured_scale] * 6
+            correction = PolicyStructured(observation_features(problem), self.algo.predict, scale)
+        controller = with_correction(model_of(self.log), ControllerConfig(), correction)
         return float(np.mean(one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt)))
 
     def export(self) -> dict:
