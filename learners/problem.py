@@ -29,7 +29,7 @@ import numpy as np
 import polars as pl
 
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
-from collectors.controller import ControllerConfig, clip_input, nominal_terms
+from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, features
 from collectors.planner import Planner
 from collectors.policies import sample_ball, xi_of_state
@@ -86,8 +86,7 @@ def residual_transitions(
     x = steps.select(columns("x")).to_numpy()
     v = steps.select(columns("v")).to_numpy()
     u = steps.select(columns("u")).to_numpy()
-    offset, gain, _ = nominal_terms(x, model, ControllerConfig().speed_floor)
-    nominal = offset + np.einsum("nij,nj->ni", gain, v)
+    nominal = LinearizingController(model)(x, v).u_cmd
     actions = np.clip((u - nominal) / np.asarray(config.residual_scale), -1.0, 1.0)
     episode = steps["episode"].to_numpy()
     episode_end = np.append(episode[1:] != episode[:-1], True)
@@ -204,13 +203,15 @@ class LFBLEnv(gym.Env):
 
     def control(self, action: np.ndarray) -> np.ndarray:
         """The input the corrected controller applies for the current x, v and ``action``."""
-        offset, gain, _ = nominal_terms(self._x, self.model, self.controller.speed_floor)
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         if self.config.framing == "residual":
-            u = offset + gain @ self._v + np.asarray(self.config.residual_scale) * a
+            du = np.asarray(self.config.residual_scale) * a
+            controller = LinearizingController(self.model, self.controller, residual=lambda x, v: du)
         else:
             s = self.config.structured_scale
-            u = offset + s * a[:2] + (gain + s * a[2:].reshape(2, 2)) @ self._v
+            correction = (s * a[:2], s * a[2:].reshape(2, 2))
+            controller = LinearizingController(self.model, self.controller, correction=lambda x: correction)
+        u = controller(self._x, self._v).u_cmd
         return clip_input(u, self._x, self.limits, self.controller.beta_max, self.dt)[0]
 
     def step(self, action):
