@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +13,7 @@ from collectors.policies import RandomBallPolicy
 from collectors.rollout import episode_seeds, rollout
 
 FIXTURES = Path(__file__).parent / "fixtures"
+ROOT = Path(__file__).resolve().parents[1]
 WIDE = InputLimits(accel=100.0, slip_rate=100.0)
 """Limits wide enough that no clipping interferes with exactness checks."""
 
@@ -50,3 +53,10 @@ def jerk(x: np.ndarray, u: np.ndarray, p: BicycleParams) -> np.ndarray:
     along = -p.drag * accel - speed * theta_dot**2
     across = 2 * accel * theta_dot + speed * theta_ddot
     return along[..., None] * e + across[..., None] * e_perp
+
+
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run ``python -m MODULE ARGS`` from the repository root, capturing its output."""
+    return subprocess.run(
+        [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )

@@ -1,15 +1,10 @@
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 
 from collectors.collect_bicycle import BicycleCollectConfig
 from lfbl_data.config import ConfigError, describe, load_config, to_toml
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import run_cli
 
 
 def test_overrides_layer_over_file_and_defaults(tmp_path):
@@ -55,12 +50,6 @@ def test_help_lists_every_setting_with_its_doc():
     lines = "\n".join(describe(BicycleCollectConfig()))
     assert "model.l_r = 0.5  distance from the centre of gravity" in lines
     assert "exploration.input_noise = [0.0, 0.0]" in lines
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
-    )
 
 
 @pytest.mark.parametrize(

@@ -24,9 +24,7 @@ from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import LogFormatError, LogSalvageWarning, LogWriter, read_log, recover
 from lfbl_data.config import load_config
 from lfbl_data.schema import STEP_TOPIC, columns
-from tests.conftest import run_batch
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT, run_batch, run_cli
 
 
 def write(path: Path, batch, **kw) -> Path:
@@ -218,13 +216,7 @@ def test_fixture_log_reads_back(fixture_log):
 
 def test_cli_names_an_unknown_topic_in_one_line(tmp_path):
     path = write_foreign_log(tmp_path / "foreign.mcap")
-    result = subprocess.run(
-        [sys.executable, "-m", "analysis.cli", str(path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_cli("analysis.cli", str(path))
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("lfbl-report: error: ") and "topic '/odom'" in lines[0]

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,8 +17,7 @@ from learners.sac import SACConfig, Trainer
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.tracking import episode_tracking
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import run_cli
 
 
 def collect(path: Path, episodes: int = 20) -> Path:
@@ -106,13 +103,7 @@ def test_an_empty_run_folder_says_what_is_missing(tmp_path):
 def test_cli_prints_where_the_report_is(tmp_path, full_run):
     run = tmp_path / "copy"
     shutil.copytree(full_run, run, ignore=shutil.ignore_patterns("report", "cache"))
-    result = subprocess.run(
-        [sys.executable, "-m", "analysis.cli", str(run)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run_cli("analysis.cli", str(run), timeout=300)
     assert result.returncode == 0, result.stderr
     assert f"report: {run / 'report' / 'report.md'}" in result.stdout
     assert "lstsq" in result.stdout
