@@ -11,13 +11,15 @@ from __future__ import annotations
 import json
 import struct
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import polars as pl
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -44,6 +46,8 @@ class SalvageReport:
     """The file ends with its footer: nothing was lost."""
     records: int = 0
     partial_episodes: list[int] = field(default_factory=list)
+    error: str = ""
+    """What stopped the reading of a cut file (empty for a complete one)."""
     """Episodes with steps in the file but no end message (cut mid-episode)."""
 
     def describe(self, path: Path | str) -> str:
@@ -107,34 +111,40 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
         )
 
 
+def _salvaged_records(stream: BinaryIO, report: SalvageReport) -> Iterator[McapRecord]:
+    """Every complete record of an MCAP stream, in file order; a cut or damaged tail ends the
+    iteration instead of raising, and ``report`` counts what was read (and whether it was all)."""
+    try:
+        for record in StreamReader(stream).records:
+            yield record
+            report.records += 1
+            report.bytes_read = stream.tell()
+        # The reader stops after the footer and the closing magic: the file is whole.
+        report.complete = True
+    except _READ_ERRORS as err:
+        report.error = repr(err)
+
+
 def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]], SalvageReport]:
     """Read every complete record: message payloads by topic, metadata, and the salvage report."""
     payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, Schema] = {}
     topic_of: dict[int, str] = {}
-    size = path.stat().st_size
-    report = SalvageReport(file_size=size, bytes_read=0, complete=False)
+    report = SalvageReport(file_size=path.stat().st_size, bytes_read=0, complete=False)
     with open(path, "rb") as stream:
-        reader = StreamReader(stream)
-        try:
-            for record in reader.records:
-                if isinstance(record, Message):
-                    payloads[topic_of[record.channel_id]].append(record.data)
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    _check_channel(path, record, schemas)
-                    topic_of[record.id] = record.topic
-                elif isinstance(record, Metadata):
-                    metadata[record.name] = dict(record.metadata)
-                report.records += 1
-                report.bytes_read = stream.tell()
-            # The reader stops after the footer and the closing magic: the file is whole.
-            report.complete = True
-        except _READ_ERRORS as err:
-            if report.records == 0:
-                raise LogFormatError(f"{path} is not an MCAP file or is empty ({err})") from None
+        for record in _salvaged_records(stream, report):
+            if isinstance(record, Message):
+                payloads[topic_of[record.channel_id]].append(record.data)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                _check_channel(path, record, schemas)
+                topic_of[record.id] = record.topic
+            elif isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+    if report.records == 0:
+        raise LogFormatError(f"{path} is not an MCAP file or is empty ({report.error})")
     return payloads, metadata, report
 
 
@@ -259,35 +269,28 @@ def recover(source: str | Path, target: str | Path) -> SalvageReport:
         raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
-    size = source.stat().st_size
-    report = SalvageReport(file_size=size, bytes_read=0, complete=False)
+    report = SalvageReport(file_size=source.stat().st_size, bytes_read=0, complete=False)
     partial = target.with_name(target.name + ".part")
     with open(source, "rb") as stream, open(partial, "wb") as out:
         writer = Writer(out, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
         writer.start(profile="lfbl", library="lfbl recover")
-        try:
-            for record in StreamReader(stream).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel):
-                    channels[record.id] = writer.register_channel(
-                        record.topic, record.message_encoding, schemas[record.schema_id], record.metadata
-                    )
-                elif isinstance(record, Message):
-                    writer.add_message(
-                        channels[record.channel_id],
-                        record.log_time,
-                        record.data,
-                        record.publish_time,
-                        record.sequence,
-                    )
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                report.records += 1
-                report.bytes_read = stream.tell()
-            report.complete = True
-        except _READ_ERRORS:
-            pass
+        for record in _salvaged_records(stream, report):
+            if isinstance(record, Schema):
+                schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel):
+                channels[record.id] = writer.register_channel(
+                    record.topic, record.message_encoding, schemas[record.schema_id], record.metadata
+                )
+            elif isinstance(record, Message):
+                writer.add_message(
+                    channels[record.channel_id],
+                    record.log_time,
+                    record.data,
+                    record.publish_time,
+                    record.sequence,
+                )
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, dict(record.metadata))
         writer.add_metadata("lfbl.recovered", {"source": str(source), "bytes_kept": str(report.bytes_read)})
         writer.finish()
     partial.replace(target)
