@@ -44,10 +44,6 @@ class CarRacingGeometry:
 
 GEOMETRY = CarRacingGeometry()
 
-EXTRA_FIELDS = ("yaw_rate", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "steer_angle", "on_road")
-"""Beyond x: yaw rate [rad/s], wheel speeds [rad/s], front wheel angle [rad], wheels on the road [0–1]."""
-COMMAND_FIELDS = ("steer", "gas", "brake")
-
 
 def wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
@@ -56,7 +52,8 @@ def wrap(angle: float) -> float:
 def car_state(env: CarRacing) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x, ẏ, extra) of the car: x = (p_x, p_y, ψ, V, β) at the hull's centre of mass, with ψ the
     heading of the car's nose (Box2D's body +y axis, so ψ = angle + π/2) and β the angle from the
-    nose to the velocity (0 at rest); ẏ the centre of mass's velocity; extra as EXTRA_FIELDS."""
+    nose to the velocity (0 at rest); ẏ the centre of mass's velocity; extra in the order of
+    ``lfbl_data.schema.CARRACING_GROUPS["extra"]`` (yaw rate, wheel speeds, front wheel angle, on road)."""
     hull = env.car.hull
     centre = hull.worldCenter
     velocity = hull.linearVelocity
