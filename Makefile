@@ -7,12 +7,17 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test lint bench e1 e2 fixtures clean
+.PHONY: demo test lint bench e1 e2 e3 sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e ".[dev]"
+	touch $@
+
+# The tests also cover the optional Ray Tune sweep engine, so they install that extra too.
+$(BIN)/.installed-ray: $(BIN)/.installed
+	$(BIN)/pip install --quiet -e ".[dev,ray]"
 	touch $@
 
 # The main job on a small default config: collect exploration data on E1's mismatch (the nominal
@@ -27,7 +32,7 @@ demo: $(BIN)/.installed
 	  --steps $(SAC_STEPS)
 	$(BIN)/lfbl-report $(RUN)
 
-test: $(BIN)/.installed
+test: $(BIN)/.installed-ray
 	$(BIN)/python -m pytest -q
 
 lint: $(BIN)/.installed
@@ -48,6 +53,38 @@ e2: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing --out $(E2)/logs/carracing.mcap --seed $(SEED)
 	$(BIN)/lfbl-learn preprocess --log $(E2)/logs/carracing.mcap --out $(E2)/learn/preprocess --set seed=$(SEED)
 	$(BIN)/lfbl-report $(E2)
+
+# E3: the full stack on CarRacing. (1) A preprocessing net on holds that speed up on average (pedal
+# up to 0.8, brake up to 0.6), so it has seen the stack's speeds; (2) stack episodes with exploration
+# on v and u on training tracks; (3) least squares and offline SAC on them; (4) one more round:
+# collect under the SAC correction, learn SAC again on those logs; (5) drive every controller on 10
+# track seeds used nowhere else (1000-1009) and report scores, paths and per-step LFBL loss.
+E3 ?= runs/e3
+E3_EVAL ?= 1000-1009
+E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet
+E3_EXPLORE := $(E3_STACK) --episodes 40 --set exploration=5.0 --set "input_noise=[10.0,0.3]"
+E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.reward_scale=10.0 --quiet
+e3: $(BIN)/.installed
+	$(BIN)/lfbl-collect carracing --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
+	  --set pedal_max=0.8 --set brake_max=0.6
+	$(BIN)/lfbl-learn preprocess --log $(E3)/logs/holds --out $(E3)/learn/preprocess
+	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
+	$(BIN)/lfbl-learn lstsq --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq
+	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
+	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 3 --controller $(E3)/learn/sac --out $(E3)/logs/stack-sac
+	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)
+	@for c in nominal lstsq sac sac-round2; do \
+	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
+	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
+	  echo "drove $(E3_EVAL) with $$c" || exit 1; done
+	$(BIN)/lfbl-report $(E3)
+
+# Seed robustness of the E1 learners (README table): 5 seeds each, on the demo's training log.
+sweep-e1: $(BIN)/.installed
+	@[ -f $(RUN)/logs/train.mcap ] || $(MAKE) demo
+	$(BIN)/lfbl-learn sweep --config sweeps/e1-lstsq-seeds.toml --out runs/sweeps/e1-lstsq --quiet
+	$(BIN)/lfbl-learn sweep --config sweeps/e1-sac-seeds.toml --out runs/sweeps/e1-sac --quiet
+	$(BIN)/lfbl-report runs/sweeps/e1-lstsq runs/sweeps/e1-sac
 
 # E1 baselines: one noise-free episode per controller (nominal: model l_r = 0.5; oracle: model = plant)
 # and per way of following the plan; the report prints each tracking return.

@@ -16,6 +16,7 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lfbl-report",
         description=(
+            "Given a sweep folder (from lfbl-learn sweep): draw the robustness figure and summary table. "
             "Given a run folder (logs/, learn/): replay nominal, oracle and every learned controller "
             "on E1, and write RUN/report/ with PNG figures, metrics.json and report.md. Given .mcap "
             "logs: print a summary of each (episodes, steps, clipping, the V → 0 guard, the discrete "
@@ -42,13 +43,28 @@ def _run_report(run: Path) -> None:
             f"  {name:<16} held-out loss {r['heldout_loss']:.3e}   E1 open-loop return "
             f"{r['e1_planner']['tracking_return']:9.2f}   gap closed {closed:6.1f} %"
         )
+    for name, r in metrics.get("carracing", {}).items():
+        print(
+            f"  CarRacing {name:<12} mean score {r['mean_score']:6.1f} on {r['episodes']} tracks, laps "
+            f"{r['laps_completed']}/{r['episodes']}, off-track {r['off_track']}, mean LFBL loss per step "
+            f"{r['mean_step_loss']:.3e}"
+        )
     print(f"report: {report} (figures and metrics.json beside it)")
 
 
+def _sweep_report(folder: Path) -> None:
+    from analysis.sweep_report import build_sweep_report
+
+    report, table = build_sweep_report(folder)
+    print(table)
+    print(f"report: {report} (robustness.png beside it)")
+
+
 def _report(args: argparse.Namespace) -> None:
-    runs = [p for p in args.paths if p.is_dir()]
-    for run in runs:
-        _run_report(run)
+    from analysis.sweep_report import is_sweep
+
+    for folder in (p for p in args.paths if p.is_dir()):
+        _sweep_report(folder) if is_sweep(folder) else _run_report(folder)
     results = {}
     for i, path in enumerate(p for p in args.paths if not p.is_dir()):
         if i and not args.json:

@@ -147,3 +147,45 @@ def preprocess_figure(curve: pl.DataFrame, tracking: pl.DataFrame, out: Path) ->
     right.grid(alpha=0.3)
     right.legend(fontsize=8)
     return _save(fig, out)
+
+
+def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
+    """A sweep's final gap closed per setting: one point per seed, mean ± std, failures named."""
+    settings = trials["setting"].unique(maintain_order=True).to_list()
+    metrics = {"gap_closed_e1_return": "E1 return", "gap_closed_heldout_loss": "held-out LFBL loss"}
+    height = 1.6 + 0.45 * len(settings)
+    fig, axes = plt.subplots(1, 2, figsize=(12.0, height), sharey=True)
+    for ax, (metric, title) in zip(axes, metrics.items(), strict=True):
+        for i, setting in enumerate(settings):
+            rows = trials.filter(pl.col("setting") == setting)
+            ok = rows.filter(pl.col("status") == "ok")
+            values = 100 * ok[metric].to_numpy()
+            y = np.full(len(values), i) + np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else [i]
+            if len(values):
+                ax.plot(values, y[: len(values)], "o", color="tab:blue", ms=4, alpha=0.7)
+                spread = values.std(ddof=1) if len(values) > 1 else 0.0
+                ax.errorbar(values.mean(), i, xerr=spread, fmt="D", color="k", ms=5, capsize=4)
+            failed = rows.height - ok.height
+            if failed:
+                ax.annotate(
+                    f"{failed} failed",
+                    (1.0, i),
+                    xycoords=("axes fraction", "data"),
+                    xytext=(-4, 0),
+                    textcoords="offset points",
+                    ha="right",
+                    va="center",
+                    color="tab:red",
+                    fontsize=8,
+                )
+        ax.axvline(0, color=COLORS["nominal"], ls=":", label="nominal")
+        ax.axvline(100, color=COLORS["oracle"], ls=":", label="oracle")
+        ax.set_xlabel(f"nominal-to-oracle gap closed, {title} [%]")
+        ax.grid(alpha=0.3, axis="x")
+    axes[1].plot([], [], "o", color="tab:blue", ms=4, label="one seed")
+    axes[1].errorbar([], [], xerr=[], fmt="D", color="k", ms=5, capsize=4, label="mean ± std\nover seeds")
+    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # outside: never on a point
+    axes[0].set_yticks(range(len(settings)), settings, fontsize=8)
+    axes[0].invert_yaxis()
+    fig.suptitle("Sweep robustness: final gap closed per setting")
+    return _save(fig, out)

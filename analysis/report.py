@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from analysis.carracing_report import build_carracing_section, carracing_markdown
 from analysis.figures import (
     learning_curves_figure,
     paths_figure,
@@ -60,7 +61,9 @@ def _learner_kind(folder: Path) -> tuple[str, int]:
 
 def discover(run: Path, cache: Path) -> RunContents:
     found = RunContents()
-    paths = sorted((run / "logs").glob("*.mcap")) + sorted((run / "logs").glob("*.mcap.part"))
+    logs = run / "logs"
+    folders = sorted(p for p in logs.glob("*") if p.is_dir() and any(p.glob("*.mcap")))  # fanned out
+    paths = sorted(logs.glob("*.mcap")) + sorted(logs.glob("*.mcap.part")) + folders
     if not paths:
         found.missing.append("no logs in logs/ (run lfbl-collect bicycle --out RUN/logs/NAME.mcap)")
     for path in paths:
@@ -84,7 +87,9 @@ def discover(run: Path, cache: Path) -> RunContents:
         else:
             found.missing.append(f"learn/{folder.name} has no correction.json (unfinished or failed run)")
         if (folder / "metrics.csv").is_file() and folder.name not in found.preprocess:
-            curve = pl.read_csv(folder / "metrics.csv").filter(pl.col("heldout_loss").is_not_nan())
+            # A CarRacing learner has no held-out replay: its column is all NaN, which polars reads as text.
+            metrics = pl.read_csv(folder / "metrics.csv", schema_overrides={"heldout_loss": pl.Float64})
+            curve = metrics.filter(pl.col("heldout_loss").is_not_nan())
             if curve.height > 1:
                 found.curves[folder.name] = curve
     return found
@@ -188,7 +193,12 @@ def build_report(run: Path) -> Path:
         ]
         if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
-    else:
+    carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
+    found.missing += problems
+    if carracing:
+        metrics["carracing"] = carracing
+        figures.update(carracing_figures)
+    elif chosen is None:
         found.missing.append("no readable bicycle log, so no replay: nothing to compare controllers on")
     for name, folder in found.preprocess.items():
         figures[f"preprocess_{name}"] = preprocess_figure(
@@ -238,8 +248,11 @@ def _markdown(m: dict) -> str:
             f"{p['tracking_rmse']:.2f} units/s² on a straight.",
             "",
         ]
+    if "carracing" in m:
+        lines += carracing_markdown(m["carracing"])
     for key, name in m["figures"].items():
-        lines += [f"![{key}]({name})", ""]
+        if not key.startswith("carracing_"):
+            lines += [f"![{key}]({name})", ""]
     if m["logs"]:
         lines += [
             "## Logs",

@@ -53,14 +53,23 @@ def summarize(log: Log) -> dict:
 
 
 def format_summary(path: Path, s: dict) -> str:
+    carracing = s["plant_kind"] == "carracing"
     params = ", ".join(f"{k}={v:g}" for k, v in s["plant"].items())
-    model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items() if s["plant"].get(k) != v)
+    if carracing:  # no parameters: the plant is the Box2D car
+        model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items())
+        plant_lines = ["plant     carracing (Box2D)", f"model     {model or '—'}"]
+    else:
+        model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items() if s["plant"].get(k) != v)
+        plant_lines = [
+            f"plant     {s['plant_kind']}: {params}",
+            f"model     differs in: {model or 'nothing (model = plant)'}",
+        ]
+    ended = "completed the lap or left the playfield" if carracing else "left the bounds"
     lines = [
         f"log       {path}" + ("" if s["complete_file"] else "  (cut short: salvaged)"),
-        f"plant     {s['plant_kind']}: {params}",
-        f"model     differs in: {model or 'nothing (model = plant)'}",
+        *plant_lines,
         f"episodes  {s['episodes']} finished ({s['truncated']} ran to the time limit, "
-        f"{s['terminated']} left the bounds), {s['partial_episodes']} partial",
+        f"{s['terminated']} {ended}), {s['partial_episodes']} partial",
         f"steps     {s['steps']:,} at dt = {s['dt']:g} s; clipped {100 * s['clipped_fraction']:.2f} %, "
         f"speed guard {100 * s['speed_guard_fraction']:.2f} %",
         f"LFBL loss per step ‖B̄v − H‖²: mean {s['loss_mean']:.3e}, median {s['loss_median']:.3e}, "
@@ -71,6 +80,6 @@ def format_summary(path: Path, s: dict) -> str:
         lines.append(
             f"tracking  policy {s['policy']}, {s['planned_episodes']} planned episode(s): return "
             f"−Σ‖ξ − ξ_ref‖ = {s['tracking_return_mean']:.2f}, final position error "
-            f"{s['final_position_error_mean']:.4f} m (means)"
+            f"{s['final_position_error_mean']:.4f} {'units' if carracing else 'm'} (means)"
         )
     return "\n".join(lines)

@@ -26,6 +26,8 @@ class CarRacingGeometry:
     """front axle, forward of the hull's origin [Box2D units]"""
     rear_axle: float = WHEELPOS[2][1] * SIZE
     """rear axle (negative: behind the origin)"""
+    centre_of_mass: float = -0.08253
+    """the hull's centre of mass, forward of its origin (the state is taken there) [Box2D units]"""
     dt: float = 1.0 / FPS
     """50 FPS"""
     steer_max: float = 0.4
@@ -40,6 +42,16 @@ class CarRacingGeometry:
     @property
     def wheelbase(self) -> float:
         return self.front_axle - self.rear_axle
+
+    @property
+    def l_r(self) -> float:
+        """centre of mass to rear axle"""
+        return self.centre_of_mass - self.rear_axle
+
+    @property
+    def l_f(self) -> float:
+        """centre of mass to front axle"""
+        return self.front_axle - self.centre_of_mass
 
 
 GEOMETRY = CarRacingGeometry()

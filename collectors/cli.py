@@ -9,7 +9,7 @@ from pathlib import Path
 
 from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
 from lfbl_data.cli import add_config_command, run_command
-from lfbl_data.config import load_config
+from lfbl_data.config import ConfigError, load_config
 from lfbl_data.reader import recover
 
 
@@ -55,7 +55,22 @@ def _parser() -> argparse.ArgumentParser:
         "command and the track.",
         config=CarRacingCollectConfig(),
     )
-    racing.add_argument("--policy", choices=("hold-random",), help="command policy (overrides the config)")
+    racing.add_argument(
+        "--policy", choices=("hold-random", "stack"), help="command policy (overrides the config)"
+    )
+    racing.add_argument(
+        "--controller",
+        metavar="PATH",
+        help="stack: add the learned correction in PATH (a correction.json or its folder, from lfbl-learn)",
+    )
+    racing.add_argument(
+        "--preprocess", metavar="PATH", help="stack: the preprocessing net (model.pt or its folder)"
+    )
+    racing.add_argument(
+        "--track-seeds",
+        metavar="S,S,...|A-B",
+        help="drive exactly these tracks, one episode each (e.g. 1000-1009 or 3,7,11)",
+    )
     _add_run_arguments(racing)
 
     fix = commands.add_parser(
@@ -69,9 +84,26 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, type=Path, metavar="PATH.mcap", help="log file to write")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        metavar="PATH.mcap|DIR",
+        help="log file to write; a folder with --workers/--vary (one file per worker, read as one log)",
+    )
     parser.add_argument("--episodes", type=int, help="number of episodes (overrides the config)")
     parser.add_argument("--seed", type=int, help="run seed (overrides the config)")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="worker processes, each writing its own DIR/part-NNN.mcap"
+    )
+    parser.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="KEY=[V1,...]",
+        help="also collect each of these settings (repeatable: every combination), each into "
+        "DIR/KEY=V/, e.g. --vary plant.l_r=[0.8,1.0,1.2]",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -82,13 +114,54 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         overrides.append(f'policy="{args.policy}"')
     if getattr(args, "controller", None) is not None:
         overrides.append(f"correction={json.dumps(str(args.controller))}")
+    if getattr(args, "preprocess", None) is not None:
+        overrides.append(f"preprocess={json.dumps(str(args.preprocess))}")
+    if getattr(args, "track_seeds", None) is not None:
+        overrides.append(f"track_seeds={parse_seeds(args.track_seeds)}")
     if args.episodes is not None:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    if args.out.suffix != ".mcap":
-        raise FileNotFoundError(f"--out must name an .mcap file, got '{args.out}'")
+    fanned = args.workers > 1 or args.vary
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    if fanned and args.out.suffix == ".mcap":
+        raise FileExistsError(f"with --workers or --vary, --out names a folder (got the file '{args.out}')")
+    if not fanned and args.out.suffix != ".mcap":
+        raise FileNotFoundError(
+            f"--out must name an .mcap file (or a folder with --workers N), got '{args.out}'"
+        )
     return overrides
+
+
+def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
+    """Run a --workers/--vary collection; False when the command asked for one file."""
+    from collectors.fanout import parse_vary, plan_jobs, run_jobs
+
+    if args.workers == 1 and not args.vary:
+        return False
+    vary = parse_vary(args.vary)
+    jobs = plan_jobs(kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out)
+    summary = run_jobs(jobs, args.workers, args.out, progress=not args.quiet)
+    rate = summary["steps"] / summary["seconds"]
+    print(
+        f"wrote {summary['episodes']} episodes, {summary['steps']} steps in {summary['files']} files under "
+        f"{args.out} in {summary['seconds']:.2f} s ({rate:,.0f} steps/s) with {args.workers} worker(s); "
+        "read a folder as one log with read_log(DIR) or --log DIR"
+    )
+    return True
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``1000-1009`` or ``3,7,11`` (or both, comma-separated) → the list of seeds."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            first, sep, last = part.strip().partition("-")
+            seeds += list(range(int(first), int(last) + 1)) if sep else [int(first)]
+    except ValueError:
+        raise ConfigError(f"--track-seeds '{text}' is not a list like 1000-1009 or 3,7,11") from None
+    return seeds
 
 
 def _print_summary(summary: dict, out: Path) -> None:
@@ -102,11 +175,15 @@ def _print_summary(summary: dict, out: Path) -> None:
 def _collect_carracing(args: argparse.Namespace) -> None:
     from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
 
+    if _fan_out(args, "carracing", CarRacingCollectConfig):
+        return
     config = load_config(CarRacingCollectConfig, args.config, _overrides(args))
     _print_summary(collect_carracing(config, args.out, progress=not args.quiet), args.out)
 
 
 def _collect_bicycle(args: argparse.Namespace) -> None:
+    if _fan_out(args, "bicycle", BicycleCollectConfig):
+        return
     config = load_config(BicycleCollectConfig, args.config, _overrides(args))
     summary = collect_bicycle(config, args.out, progress=not args.quiet)
     _print_summary(summary, args.out)

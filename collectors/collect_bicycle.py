@@ -148,26 +148,28 @@ def run_metadata(
 
 
 def rollout_batches(
-    config: BicycleCollectConfig, controller: LinearizingController
+    config: BicycleCollectConfig, controller: LinearizingController, first: int = 0, count: int | None = None
 ) -> Iterator[EpisodeBatch]:
-    """The run's episodes, ``config.batch`` at a time, under ``controller`` and the config's policy."""
+    """Episodes first … first+count−1 of the run (all by default), ``config.batch`` at a time, under
+    ``controller`` and the config's policy."""
     policy = make_policy(config)
+    count = config.episodes - first if count is None else count
     # Planned episodes start where the task does; random ones from the initial-state box.
-    x0 = None if config.policy == "random" else np.tile(config.task.start, (config.episodes, 1))
-    seeds = episode_seeds(config.seed, 0, config.episodes)
-    for first in range(0, config.episodes, config.batch):
+    x0 = None if config.policy == "random" else np.tile(config.task.start, (count, 1))
+    seeds = episode_seeds(config.seed, first, count)
+    for start in range(0, count, config.batch):
         yield rollout(
             config.plant,
             controller,
             policy,
-            seeds[first : first + config.batch],
+            seeds[start : start + config.batch],
             config.steps,
             config.dt,
             config.initial,
             config.limits,
             config.exploration.input_noise,
             config.bounds,
-            x0=None if x0 is None else x0[first : first + config.batch],
+            x0=None if x0 is None else x0[start : start + config.batch],
         )
 
 
@@ -176,20 +178,23 @@ def collect_bicycle(
     out: Path,
     progress: bool = True,
     extra_metadata: dict[str, str] | None = None,
+    first: int = 0,
+    count: int | None = None,
 ) -> dict:
-    """Record ``config.episodes`` episodes to ``out``; write the resolved config beside it.
+    """Record the run's episodes (or episodes first … first+count−1 of it, a fan-out's share) to
+    ``out``; write the resolved config beside it.
 
     Returns a short summary (episodes, steps, seconds, path). A failure leaves ``out.part``: a
     complete MCAP file with every episode finished before it.
     """
     out = Path(out)
     controller = learned_controller(config.model, config.controller, config.correction or None)
+    count = config.episodes - first if count is None else count
     start = time.perf_counter()
-    bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with LogWriter(
-        out, run_metadata(config, "lfbl-collect bicycle", extra_metadata), pose_every=config.pose_every
-    ) as log:
-        for batch in rollout_batches(config, controller):
+    bar = tqdm(total=count, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
+    metadata = run_metadata(config, "lfbl-collect bicycle", extra_metadata)
+    with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
+        for batch in rollout_batches(config, controller, first, count):
             log.write(batch, on_episode=bar.update)
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))

@@ -24,6 +24,9 @@ import numpy as np
 from tqdm import tqdm
 
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline, wrap
+from collectors.carracing_stack import CARRACING_MODEL, CarRacingStack, StackConfig, load_pedal_map
+from collectors.corrections import correction_path, learned_controller
+from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
 from lfbl_data.config import to_toml
 from lfbl_data.writer import EpisodeBatch, LogWriter
@@ -33,16 +36,32 @@ from lfbl_data.writer import EpisodeBatch, LogWriter
 class CarRacingCollectConfig:
     """``lfbl-collect carracing``: how CarRacing is driven and recorded."""
 
-    policy: Literal["hold-random"] = "hold-random"
-    """hold-random: a random command held for hold_steps steps (E2)"""
+    policy: Literal["hold-random", "stack"] = "hold-random"
+    """hold-random: a random command held for hold_steps steps (E2); stack: the full E3 stack
+    (planner → tracker → linearizing controller → steering map and preprocessing net)"""
     episodes: int = 70
     """number of episodes (one track each; 70 × 100 holds gives over 5,000 usable holds)"""
+    track_seeds: tuple[int, ...] = ()
+    """drive exactly these tracks, one episode each (sets the number of episodes); empty: each
+    episode's track seed is drawn from the run seed"""
     seed: int = 0
     """run seed; episode e's seed, logged, picks its track and its commands"""
     steps: int = 1000
-    """steps per episode at most (20 s); an episode also ends when the car leaves the playfield"""
+    """steps per episode at most (20 s, CarRacing-v3's own limit, which its score is taken over); an
+    episode also ends when the lap is complete or the car leaves the playfield"""
     hold_steps: int = 10
-    """steps each random command is held for"""
+    """steps each random command (hold-random) or random v offset (stack) is held for"""
+    preprocess: str = ""
+    """stack: the preprocessing net, model.pt or its folder from lfbl-learn preprocess"""
+    correction: str = ""
+    """stack: a learned correction (correction.json or its folder from lfbl-learn) added to the
+    nominal controller"""
+    exploration: float = 0.0
+    """stack: radius of the random offset added to v, held for hold_steps steps [units/s²]"""
+    input_noise: tuple[float, float] = (0.0, 0.0)
+    """stack: half-widths of the uniform random offset added to u = (a, β̇), held for hold_steps
+    steps [units/s², rad/s]: what lets a learner see the plant answer other inputs than the law's"""
+    stack: StackConfig = StackConfig()
     steer: Literal["zero", "random", "follow"] = "follow"
     """zero: straight (the paper); random: held random steer; follow: pure pursuit of the centreline"""
     steer_max: float = 0.5
@@ -55,25 +74,38 @@ class CarRacingCollectConfig:
     """|pedal| drawn up to this: gas and brake up to pedal_max. Above about 0.3 the acceleration
     saturates at the tyres' friction limit (about ±52 units/s² at low speed), so draws over [0, 1]
     mostly measure saturation, where no inverse map exists"""
+    brake_max: float = 0.3
+    """the brake is drawn up to this (the pedal uniform on [−brake_max, pedal_max]); raising
+    pedal_max above it makes the car speed up on average, so the data reach higher speeds"""
     pixels: bool = False
     """render the 96×96 pixel observation every step (slow; physics is the same either way)"""
     pose_every: int = 10
     """write a Foxglove pose every this many steps"""
 
     def __post_init__(self) -> None:
+        if self.track_seeds:
+            object.__setattr__(self, "episodes", len(self.track_seeds))
+        if self.policy == "stack" and not self.preprocess:
+            raise ValueError(
+                "the stack needs the preprocessing net: --preprocess PATH (model.pt from lfbl-learn "
+                "preprocess)"
+            )
         if (
             self.hold_steps < 1
             or self.steps < 1
             or not 0 <= self.steer_max <= 1
             or not 0 < self.pedal_max <= 1
+            or not 0 < self.brake_max <= 1
         ):
-            raise ValueError("need hold_steps, steps >= 1, steer_max in [0, 1] and pedal_max in (0, 1]")
+            raise ValueError(
+                "need hold_steps, steps >= 1, steer_max in [0, 1] and pedal_max, brake_max in (0, 1]"
+            )
 
 
 def hold_commands(rng: np.random.Generator, steps: int, config: CarRacingCollectConfig) -> np.ndarray:
     """(steps, 3) commands (steer, gas, brake): one random draw per hold, repeated over it."""
     holds = -(-steps // config.hold_steps)
-    pedal = rng.uniform(-config.pedal_max, config.pedal_max, holds)
+    pedal = rng.uniform(-config.brake_max, config.pedal_max, holds)
     steer = (
         rng.uniform(-config.steer_max, config.steer_max, holds) if config.steer_max > 0 else np.zeros(holds)
     )
@@ -89,42 +121,97 @@ def follow_steer(centerline: np.ndarray, x: np.ndarray, lookahead: int, gain: fl
     return float(np.clip(-gain * error, -1.0, 1.0))  # CarRacing: a negative steer turns left
 
 
-def run_episode(
-    env: StateCarRacing, seed: int, commands: np.ndarray, config: CarRacingCollectConfig
-) -> EpisodeBatch:
-    """Drive one episode with the given commands (the steer replaced by pure pursuit when
-    ``config.steer == "follow"``); the batch holds this one episode."""
+class HoldRandomDriver:
+    """E2's policy: held random pedals (and the configured steer)."""
+
+    def __init__(self, config: CarRacingCollectConfig) -> None:
+        self.config = config
+
+    def reset(self, seed: int, centerline: np.ndarray) -> None:
+        self.commands = hold_commands(np.random.default_rng(seed), self.config.steps, self.config)
+        self.centerline = centerline
+
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+        command = self.commands[k].copy()
+        if self.config.steer == "follow":
+            c = self.config
+            command[0] = follow_steer(self.centerline, x, c.follow_lookahead, c.follow_gain)
+        return {"command": command, "state": x}
+
+
+class StackDriver:
+    """E3's policy: the full stack, with a held random offset on v for exploration."""
+
+    def __init__(self, config: CarRacingCollectConfig) -> None:
+        controller = learned_controller(CARRACING_MODEL, config.stack.controller, config.correction or None)
+        self.stack = CarRacingStack(config.stack, load_pedal_map(config.preprocess), controller)
+        self.config = config
+
+    def reset(self, seed: int, centerline: np.ndarray) -> None:
+        self.stack.reset(centerline)
+        c = self.config
+        holds = -(-c.steps // c.hold_steps)
+        rng = np.random.default_rng(seed)
+        self.v_noise = np.repeat(sample_ball(rng, holds, c.exploration), c.hold_steps, axis=0)
+        u_noise = rng.uniform(-1.0, 1.0, (holds, 2)) * np.asarray(c.input_noise)
+        self.u_noise = np.repeat(u_noise, c.hold_steps, axis=0)
+
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+        c = self.config
+        v_noise = self.v_noise[k] if c.exploration > 0 else None
+        return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None)
+
+
+Driver = HoldRandomDriver | StackDriver
+
+
+def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> EpisodeBatch:
+    """Drive one episode of at most ``steps`` steps; the batch holds this one episode. Without a
+    linearizing controller (hold-random) u, u_cmd and v are logged as zeros."""
     env.reset(seed=seed)
-    steps = len(commands)
-    x = np.zeros((steps, 5))
-    ydot = np.zeros((steps, 2))
-    extra = np.zeros((steps, 7))
-    reward = np.zeros(steps)
-    tiles = np.zeros(steps, dtype=np.int64)
+    centerline = track_centerline(env)
+    driver.reset(seed, centerline)
+    record: dict[str, np.ndarray] = {
+        "x": np.zeros((steps, 5)),
+        "ydot": np.zeros((steps, 2)),
+        "extra": np.zeros((steps, 7)),
+        "command": np.zeros((steps, 3)),
+        "u": np.zeros((steps, 2)),
+        "u_cmd": np.zeros((steps, 2)),
+        "v": np.zeros((steps, 2)),
+        "xi_ref": np.full((steps, 4), np.nan),
+        "v_ref": np.full((steps, 2), np.nan),
+        "clipped": np.zeros(steps, dtype=bool),
+        "speed_guard": np.zeros(steps, dtype=bool),
+        "reward": np.zeros(steps),
+        "tiles": np.zeros(steps, dtype=np.int64),
+    }
     terminated = False
     length = steps
-    commands = commands.copy()
-    centerline = track_centerline(env)
     for k in range(steps):
-        x[k], ydot[k], extra[k] = car_state(env)
-        if config.steer == "follow":
-            commands[k, 0] = follow_steer(centerline, x[k], config.follow_lookahead, config.follow_gain)
-        _, reward[k], terminated, _, _ = env.step(commands[k].astype(np.float32))
-        tiles[k] = env.tile_visited_count
+        car, record["ydot"][k], record["extra"][k] = car_state(env)
+        out = driver(k, car, record["ydot"][k])
+        record["x"][k] = out.pop("state")
+        for name, value in out.items():
+            record[name][k] = value
+        _, record["reward"][k], terminated, _, _ = env.step(out["command"].astype(np.float32))
+        record["tiles"][k] = env.tile_visited_count
         if terminated:
             length = k + 1
             break
     final_x, final_ydot, _ = car_state(env)
-    zeros = np.zeros((1, steps, 2))
+    if isinstance(driver, StackDriver):  # the stack's model state: measured direction, commanded slip
+        final_x = driver.stack.model_state(final_x, final_ydot)
+    planned = isinstance(driver, StackDriver)
     return EpisodeBatch(
-        x=x[None],
-        u=zeros,
-        u_cmd=zeros,
-        v=zeros,
-        y=x[None, :, :2].copy(),
-        ydot=ydot[None],
-        clipped=np.zeros((1, steps), dtype=bool),
-        speed_guard=np.zeros((1, steps), dtype=bool),
+        x=record["x"][None],
+        u=record["u"][None],
+        u_cmd=record["u_cmd"][None],
+        v=record["v"][None],
+        y=record["x"][None, :, :2].copy(),
+        ydot=record["ydot"][None],
+        clipped=record["clipped"][None],
+        speed_guard=record["speed_guard"][None],
         length=np.array([length]),
         terminated=np.array([terminated]),
         truncated=np.array([not terminated]),
@@ -133,21 +220,35 @@ def run_episode(
         final_y=final_x[None, :2].copy(),
         final_ydot=final_ydot[None],
         dt=GEOMETRY.dt,
+        xi_ref=record["xi_ref"][None] if planned else None,
+        v_ref=record["v_ref"][None] if planned else None,
+        goal=record["xi_ref"][None, length - 1] if planned else None,
         carracing={
-            "command": commands[None],
-            "extra": extra[None],
-            "reward": reward[None],
-            "tiles": tiles[None],
+            "command": record["command"][None],
+            "extra": record["extra"][None],
+            "reward": record["reward"][None],
+            "tiles": record["tiles"][None],
         },
         tracks=[(centerline, GEOMETRY.track_half_width)],
     )
 
 
-def collect_carracing(config: CarRacingCollectConfig, out: Path, progress: bool = True) -> dict:
-    """Record ``config.episodes`` CarRacing episodes to ``out``; write the resolved config beside it."""
+def episode_track_seeds(config: CarRacingCollectConfig, first: int, count: int) -> np.ndarray:
+    """The track seed of each episode: ``track_seeds`` when given, else drawn from the run seed."""
+    if config.track_seeds:
+        return np.asarray(config.track_seeds[first : first + count], dtype=np.int64)
+    return episode_seeds(config.seed, first, count)
+
+
+def collect_carracing(
+    config: CarRacingCollectConfig, out: Path, progress: bool = True, first: int = 0, count: int | None = None
+) -> dict:
+    """Record the run's CarRacing episodes (or episodes first … first+count−1, a fan-out's share) to
+    ``out``; write the resolved config beside it."""
     out = Path(out)
     env = StateCarRacing(pixels=config.pixels)
-    seeds = episode_seeds(config.seed, 0, config.episodes)
+    driver = StackDriver(config) if config.policy == "stack" else HoldRandomDriver(config)
+    seeds = episode_track_seeds(config, first, config.episodes - first if count is None else count)
     metadata = {
         "lfbl.run": {
             "command": "lfbl-collect carracing",
@@ -157,15 +258,16 @@ def collect_carracing(config: CarRacingCollectConfig, out: Path, progress: bool 
             "dt": repr(GEOMETRY.dt),
             "hold_steps": str(config.hold_steps),
             "config": to_toml(config),
+            "model": json.dumps(asdict(CARRACING_MODEL)),
+            "correction": correction_path(config.correction).read_text() if config.correction else "",
             "geometry": json.dumps({**asdict(GEOMETRY), "wheelbase": GEOMETRY.wheelbase}),
         }
     }
     began = time.perf_counter()
-    bar = tqdm(total=config.episodes, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with LogWriter(out, metadata, pose_every=config.pose_every) as log:
+    bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
+    with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
         for seed in seeds:
-            commands = hold_commands(np.random.default_rng(int(seed)), config.steps, config)
-            log.write(run_episode(env, int(seed), commands, config), on_episode=bar.update)
+            log.write(run_episode(env, int(seed), driver, config.steps), on_episode=bar.update)
     bar.close()
     env.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import warnings
 from pathlib import Path
 
+import polars as pl
+
 from lfbl_data.cli import add_config_command, run_command
-from lfbl_data.config import load_config
+from lfbl_data.config import ConfigError, load_config
 
 
 def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
@@ -68,22 +69,36 @@ def _parser() -> argparse.ArgumentParser:
         "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
     )
     sac.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    sweep = commands.add_parser(
+        "sweep",
+        help="a grid or random search of learner settings × seeds, on local processes or Ray Tune",
+        description="Run one lfbl-learn lstsq|sac trial per setting and seed, each in DIR/trials/ID/, and "
+        "write DIR/trials.csv and DIR/summary.csv (mean, spread and failures per setting; lfbl-report DIR "
+        "draws them). A failing trial is recorded with its reason; running the same sweep into the same "
+        "DIR again skips finished trials. The sweep file's format is in learners/sweep.py and the README.",
+    )
+    sweep.add_argument("--config", required=True, type=Path, metavar="SWEEP.toml", help="the sweep file")
+    sweep.add_argument("--out", required=True, type=Path, metavar="DIR", help="the sweep's folder")
+    sweep.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="local: a process pool on this machine (default); ray: Ray Tune (pip install 'lfbl[ray]'; "
+        "joins the cluster at RAY_ADDRESS if set, else starts a local instance)",
+    )
+    sweep.add_argument("--workers", type=int, help="trials run at once (default: the machine's cores)")
+    sweep.add_argument("--retry-failed", action="store_true", help="re-run trials recorded as failed")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
-def _read(path: Path):
-    from lfbl_data import read_log
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        log = read_log(path)
-    for warning in caught:
-        print(f"lfbl-learn: warning: {warning.message}")
-    return log
-
-
-def print_comparison(comparison) -> None:
-    d = comparison.as_dict()
+def print_comparison(d: dict) -> None:
+    if "evaluate_by" in d:  # a CarRacing learner: no simulator to replay held-out states on
+        print(
+            f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"
+        )
+        return
     print("                  nominal      learned      oracle")
     loss = d["heldout_loss"]
     print(f"held-out loss   {loss['nominal']:.3e}   {loss['learned']:.3e}   {loss['oracle']:.3e}")
@@ -96,40 +111,16 @@ def print_comparison(comparison) -> None:
 
 
 def _lstsq(args: argparse.Namespace) -> None:
-    from collectors.controller import ControllerConfig, LinearizingController
-    from learners.evaluate import compare, model_of, split_episodes
-    from learners.lstsq import LstsqConfig, fit_lstsq
-    from learners.run_dir import RunDir
+    from learners.lstsq import LstsqConfig
+    from learners.runs import run_lstsq
 
     config = load_config(LstsqConfig, args.config, args.overrides)
-    log = _read(args.log)
-    train, heldout = split_episodes(log, config.holdout, config.seed)
-    model = model_of(log)
-    correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config)
-    run = RunDir(args.out)
-    run.write_config(config, log=str(args.log))
-    run.write_json("correction.json", correction.to_json())
-    comparison = compare(
-        LinearizingController(model, ControllerConfig(), correction=correction), log, heldout
-    )
-    run.write_json("evaluation.json", {**comparison.as_dict(), "fit": stats})
-    run.append_metrics(
-        {"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": comparison.heldout_loss["learned"]}
-    )
-    print(
-        f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "
-        f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
-    )
-    print_comparison(comparison)
+    print_comparison(run_lstsq(config, args.log, args.out))
 
 
 def _sac(args: argparse.Namespace) -> None:
-    import json
-
-    from collectors.controller import ControllerConfig
-    from collectors.corrections import learned_controller
-    from learners.evaluate import compare, model_of
-    from learners.sac import PRESETS, SACConfig, Trainer
+    from learners.runs import run_sac
+    from learners.sac import PRESETS, SACConfig
 
     overrides = list(args.overrides)
     for name in ("mode", "seed", "steps"):
@@ -141,32 +132,19 @@ def _sac(args: argparse.Namespace) -> None:
             raise FileExistsError(
                 "--resume DIR takes its log and config from DIR: drop --log, --out, --config"
             )
-        out = args.resume
-        inputs = out / "inputs.json"
-        if not inputs.is_file():
-            raise FileNotFoundError(f"cannot resume: {inputs} does not exist (not an lfbl-learn sac folder?)")
-        log_path = Path(json.loads(inputs.read_text())["log"])
-        config = load_config(SACConfig, out / "config.toml", overrides)
+        if not (args.resume / "inputs.json").is_file():
+            raise FileNotFoundError(
+                f"cannot resume: {args.resume} is not an lfbl-learn sac folder (no inputs.json)"
+            )
+        config = load_config(SACConfig, args.resume / "config.toml", overrides)
+        evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet)
     else:
         if args.log is None or args.out is None:
             raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
-        out, log_path = args.out, args.log
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
-    log = _read(log_path)
-    trainer = Trainer(config, log, out)
-    if args.resume is None:
-        trainer.run_dir.write_json("inputs.json", {"log": str(log_path.resolve())})
-    result = trainer.run(resume=args.resume is not None, progress=not args.quiet)
-    print(
-        f"trained {result['steps']} steps in {result['wall_seconds']:.0f} s; held-out LFBL loss "
-        f"{result['heldout_loss']:.3e}; wrote {trainer.run_dir.correction}"
-    )
-    _, heldout = trainer.train_steps, trainer.heldout
-    learned = learned_controller(model_of(log), ControllerConfig(), trainer.run_dir.correction)
-    comparison = compare(learned, log, heldout)
-    trainer.run_dir.write_json("evaluation.json", {**comparison.as_dict(), "training": result})
-    print_comparison(comparison)
+        evaluation = run_sac(config, args.log, args.out, quiet=args.quiet)
+    print_comparison(evaluation)
 
 
 def _preprocess(args: argparse.Namespace) -> None:
@@ -179,10 +157,11 @@ def _preprocess(args: argparse.Namespace) -> None:
         write_results,
     )
     from learners.run_dir import RunDir
+    from learners.runs import read_learning_log
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
-    log = _read(args.log)
+    log = read_learning_log(args.log)
     if log.metadata.get("lfbl.run", {}).get("plant_kind") != "carracing":
         raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
     samples = training_samples(log)
@@ -198,9 +177,22 @@ def _preprocess(args: argparse.Namespace) -> None:
     )
 
 
+def _sweep(args: argparse.Namespace) -> None:
+    from learners.sweep import format_summary, run_sweep, summary_table
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    trials = run_sweep(args.config, args.out, args.engine, args.workers, args.retry_failed, not args.quiet)
+    for row in trials.filter(pl.col("status") != "ok").iter_rows(named=True):
+        print(f"lfbl-learn: trial {row['id']} ({row['setting']}) failed: {row['reason']}")
+    print(format_summary(summary_table(trials)))
+    out = args.out
+    print(f"wrote {out / 'summary.csv'} and {out / 'trials.csv'}; draw them with lfbl-report {out}")
+
+
 def main() -> int:
     args = _parser().parse_args()
-    handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess}
+    handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess, "sweep": _sweep}
     return run_command("lfbl-learn", lambda: handlers[args.command](args))
 
 

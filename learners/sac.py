@@ -154,6 +154,11 @@ class Trainer:
         return TransitionBuffer.from_arrays(arrays, seed=self.config.seed)
 
     def _online_env(self) -> LFBLEnv:
+        if self.log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+            raise LfblError(
+                "online SAC runs on the simulated bicycle; for CarRacing learn offline from stack logs "
+                "(--mode offline) and collect again with the result"
+            )
         problem = self.config.problem
         plan = start = None
         if problem.reward == "tracking":
@@ -270,7 +275,8 @@ class Trainer:
                 }
                 row["heldout_loss"] = self.heldout_loss()
                 self.run_dir.append_metrics(row)
-                bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
+                if np.isfinite(row["heldout_loss"]):
+                    bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
             if self.step % c.checkpoint_every == 0 or self.step == c.steps:
                 self._save()
         bar.close()
@@ -289,6 +295,10 @@ class Trainer:
         self.obs = next_obs
 
     def heldout_loss(self) -> float:
+        """Mean one-step LFBL loss of the current policy from the held-out states, replayed on the
+        log's plant; NaN for a CarRacing log (no simulator to replay a state on: evaluate by driving)."""
+        if self.log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+            return float("nan")
         problem = self.config.problem
         if problem.framing == "residual":
             correction = PolicyResidual(

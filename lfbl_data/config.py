@@ -130,6 +130,11 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def as_override(key: str, value: Any) -> str:
+    """The ``key=value`` override (as ``--set`` takes it) that sets ``key`` to the Python ``value``."""
+    return f"{key}={tomli_w.dumps({'v': value}).partition('=')[2].strip()}"
+
+
 def apply_override(data: dict[str, Any], override: str) -> None:
     """Apply one ``dotted.key=value`` override to a nested dict in place."""
     key, sep, text = override.partition("=")

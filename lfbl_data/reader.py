@@ -195,11 +195,12 @@ def _check_format(path: Path, metadata: dict[str, dict[str, str]]) -> None:
 
 
 def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
-    """Read one lfbl log.
+    """Read one lfbl log, or a folder of logs of one plant as one log.
 
     Args:
         path: an ``.mcap`` file written by :class:`~lfbl_data.writer.LogWriter` (a ``.part`` file left
-            by a killed collector is read too, with a :class:`LogSalvageWarning`).
+            by a killed collector is read too, with a :class:`LogSalvageWarning`), or a folder whose
+            ``*.mcap`` (and ``*.mcap.part``) files are read as one log (see :func:`read_log_folder`).
         cache_dir: where to keep a Parquet copy of the decoded frames; it is used while the log's size
             and modification time are unchanged and rebuilt otherwise. Cut files are never cached.
 
@@ -207,6 +208,8 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
         LogFormatError: the file is not an lfbl log, or holds a topic the format does not know.
     """
     path = Path(path)
+    if path.is_dir():
+        return read_log_folder(path, cache_dir)
     if not path.is_file():
         raise FileNotFoundError(f"log file '{path}' does not exist")
     cached = _cache_paths(path, cache_dir) if cache_dir is not None else None
@@ -222,6 +225,67 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     if cached is not None and report.complete:
         _store_cache(path, cached, log)
     return log
+
+
+SAME_RUN_KEYS = ("plant_kind", "dt", "plant", "model")
+"""``lfbl.run`` metadata that every file of a folder read as one log must share."""
+
+
+def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
+    """Read every log in ``folder`` (not its subfolders) as one log, e.g. the per-worker files of a
+    fanned-out collection.
+
+    Episode numbers are kept when the files' numbers do not overlap (a fan-out numbers its episodes
+    across files) and renumbered file after file otherwise. ``episodes`` gains a ``source`` column (the
+    file name); ``metadata`` is the first file's, plus ``lfbl.sources`` listing the files.
+
+    Raises:
+        LogFormatError: the files were recorded with different plants, models or steps.
+    """
+    files = sorted(folder.glob("*.mcap")) + sorted(folder.glob("*.mcap.part"))
+    if not files:
+        raise FileNotFoundError(f"log folder '{folder}' holds no .mcap files")
+    logs = [read_log(f, cache_dir) for f in files]
+    first = logs[0].metadata.get("lfbl.run", {})
+    for f, log in zip(files[1:], logs[1:], strict=True):
+        run = log.metadata.get("lfbl.run", {})
+        for key in SAME_RUN_KEYS:
+            if run.get(key) != first.get(key):
+                raise LogFormatError(
+                    f"{f.name} was recorded with {key} = {run.get(key)} but {files[0].name} with "
+                    f"{first.get(key)}: a folder is read as one log of one plant, so keep each plant "
+                    "setting in a folder of its own"
+                )
+    ids = [
+        set(log.steps["episode"].unique().to_list()) | set(log.episodes["episode"].to_list()) for log in logs
+    ]
+    overlap = sum(len(i) for i in ids) != len(set().union(*ids))
+    steps, episodes, tracks, partial = [], [], [], []
+    offset = 0
+    for f, log, numbers in zip(files, logs, ids, strict=True):
+        shift = pl.col("episode") + offset if overlap else pl.col("episode")
+        steps.append(log.steps.with_columns(shift))
+        episodes.append(log.episodes.with_columns(shift, pl.lit(f.name).alias("source")))
+        tracks.append(log.tracks.with_columns(shift))
+        partial += [e + (offset if overlap else 0) for e in log.salvage.partial_episodes]
+        offset += max(numbers, default=-1) + 1
+    reports = [log.salvage for log in logs]
+    salvage = SalvageReport(
+        file_size=sum(r.file_size for r in reports),
+        bytes_read=sum(r.bytes_read for r in reports),
+        complete=all(r.complete for r in reports),
+        records=sum(r.records for r in reports),
+        partial_episodes=sorted(partial),
+        error="; ".join(f"{f.name}: {r.error}" for f, r in zip(files, reports, strict=True) if r.error),
+    )
+    metadata = {**logs[0].metadata, "lfbl.sources": {"files": json.dumps([f.name for f in files])}}
+    return Log(
+        steps=pl.concat(steps).sort("episode", "step", maintain_order=True),
+        episodes=pl.concat(episodes).sort("episode", maintain_order=True),
+        metadata=metadata,
+        salvage=salvage,
+        tracks=pl.concat(tracks).sort("episode", maintain_order=True),
+    )
 
 
 def _fingerprint(path: Path) -> str:

@@ -97,6 +97,8 @@ class LogWriter:
         metadata: MCAP metadata records to write first, name → {key: value} (config, seed, parameters).
         chunk_size: uncompressed bytes per zstd chunk; smaller loses less on a crash, compresses less.
         pose_every: write a Foxglove pose every this many steps (10 at Δt = 0.02 is 5 Hz).
+        first_episode: the number of the file's first episode (a collection fanned out over several
+            files numbers its episodes across them, so a folder of them reads as one run).
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class LogWriter:
         metadata: dict[str, dict[str, str]] | None = None,
         chunk_size: int = 64 * 1024,
         pose_every: int = 10,
+        first_episode: int = 0,
     ) -> None:
         self.path = Path(path)
         self.part_path = self.path.with_name(self.path.name + ".part")
@@ -123,6 +126,7 @@ class LogWriter:
             self._mcap.add_metadata(name, record)
         self._mcap.flush()
         self.pose_every = pose_every
+        self.first_episode = first_episode
         self.episodes_written = 0
         self.steps_written = 0
         self._clock_ns = 0
@@ -143,7 +147,9 @@ class LogWriter:
         dt_ns = round(batch.dt * NS)
         starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
         steps = np.broadcast_to(np.arange(horizon), (n, horizon))[valid]
-        episode_ids = np.broadcast_to(self.episodes_written + np.arange(n)[:, None], (n, horizon))[valid]
+        episode_ids = np.broadcast_to(
+            self.first_episode + self.episodes_written + np.arange(n)[:, None], (n, horizon)
+        )[valid]
         log_times = (starts[:, None] + np.arange(horizon)[None, :] * dt_ns)[valid]
 
         columns = {
@@ -221,7 +227,7 @@ class LogWriter:
                         channel[schema.POSE_TOPIC], t_ns, pose_lines[pose_index[i]], t_ns, i - lo
                     )
             end_ns = int(starts[e] + batch.length[e] * dt_ns)
-            episode = self.episodes_written
+            episode = self.first_episode + self.episodes_written
             if batch.tracks is not None:
                 centerline, half_width = batch.tracks[e]
                 track = {

@@ -28,7 +28,8 @@ def test_geometry_matches_the_box2d_car():
     # The wheels hang on revolute joints, which give a little under load: within a millimetre.
     assert_allclose([p[1] for p in local], [GEOMETRY.front_axle] * 2 + [GEOMETRY.rear_axle] * 2, atol=1e-3)
     assert GEOMETRY.wheelbase == pytest.approx(3.24)
-    assert env.car.hull.localCenter[1] - GEOMETRY.rear_axle == pytest.approx(1.56, abs=0.01)  # l_r
+    assert env.car.hull.localCenter[1] == pytest.approx(GEOMETRY.centre_of_mass, abs=1e-4)
+    assert GEOMETRY.l_r == pytest.approx(1.56, abs=0.01) and GEOMETRY.l_f == pytest.approx(1.68, abs=0.01)
 
 
 def test_adapter_state_matches_the_bodies_on_a_scripted_left_turn():

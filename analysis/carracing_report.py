@@ -1,0 +1,184 @@
+"""The E3 part of a run's report: the stack driven on evaluation tracks by each controller.
+
+``RUN/eval/NAME.mcap`` holds one episode per track seed, recorded by ``lfbl-collect carracing --policy
+stack [--controller ...] --track-seeds ...``; NAME names the controller (nominal, lstsq, sac, ...).
+Every number is computed from those logs: the env's own episode score (the sum of its rewards),
+tiles visited, whether the lap was completed and in how long, how often the car left the road
+entirely, and the per-step LFBL loss ‖B̄v − H‖² of the stack's virtual input.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import polars as pl
+
+from analysis.figures import LEARNED, _save
+from lfbl_data import Log, lfbl_loss, read_log
+
+OUT_OF_PLAYFIELD = -100.0
+"""CarRacing's reward when the car leaves the playfield (it also ends the episode)."""
+
+
+def eval_logs(run: Path, cache: Path) -> tuple[dict[str, Log], list[str]]:
+    """The CarRacing stack logs in RUN/eval/ (files or fanned-out folders), and what could not be read."""
+    logs, problems = {}, []
+    folder = run / "eval"
+    paths = sorted(folder.glob("*.mcap")) + sorted(p for p in folder.glob("*") if p.is_dir())
+    paths.sort(key=lambda p: p.name.removesuffix(".mcap") != "nominal")  # the baseline first
+    for path in paths:
+        name = path.name.removesuffix(".mcap")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                log = read_log(path, cache_dir=cache)
+        except Exception as err:
+            problems.append(f"eval/{path.name} could not be read: {err}")
+            continue
+        if log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+            logs[name] = log
+    return logs, problems
+
+
+def episode_scores(log: Log) -> pl.DataFrame:
+    """Per episode: track seed, score, tiles visited of the track's, lap completed, lap time [s] (null
+    when not completed), times the car left the road entirely, mean LFBL loss per step."""
+    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    steps = log.steps.with_columns(pl.Series("loss", loss), (pl.col("extra.on_road") == 0).alias("off"))
+    per = steps.group_by("episode", maintain_order=True).agg(
+        pl.col("reward").sum().alias("score"),
+        pl.col("tiles").max().alias("tiles_visited"),
+        pl.col("reward").last().alias("last_reward"),
+        (pl.col("off") & ~pl.col("off").shift(1, fill_value=False)).sum().alias("off_track"),
+        pl.col("loss").filter(pl.col("loss").is_finite()).mean().alias("mean_step_loss"),
+    )
+    table = (
+        per.join(log.episodes.select("episode", "seed", "steps", "terminated"), on="episode")
+        .join(log.tracks.select("episode", pl.col("tiles").alias("track_tiles")), on="episode")
+        .with_columns(
+            (pl.col("terminated") & (pl.col("last_reward") != OUT_OF_PLAYFIELD)).alias("lap_completed")
+        )
+        .with_columns(
+            pl.when(pl.col("lap_completed")).then(pl.col("steps") * log.dt).otherwise(None).alias("lap_time")
+        )
+    )
+    return table.select(
+        pl.col("seed").alias("track_seed"),
+        "score",
+        "tiles_visited",
+        "track_tiles",
+        "lap_completed",
+        "lap_time",
+        "off_track",
+        "mean_step_loss",
+    )
+
+
+def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
+    """Driven paths over each evaluation track, one panel per track seed, one line per controller."""
+    first = next(iter(logs.values()))
+    seeds = first.episodes["seed"].to_list()
+    cols = min(5, len(seeds))
+    rows = -(-len(seeds) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows + 0.4), squeeze=False)
+    for ax in axes.flat[len(seeds) :]:
+        ax.axis("off")
+    for ax, seed in zip(axes.flat, seeds, strict=False):
+        track = first.tracks.join(first.episodes.filter(pl.col("seed") == seed), on="episode")
+        centre = track["centerline"][0].struct.unnest().select("x", "y").to_numpy()
+        loop = np.vstack([centre, centre[:1]])
+        ax.plot(*loop.T, color="0.82", lw=5.0, solid_capstyle="round", zorder=1)
+        for i, (name, log) in enumerate(logs.items()):
+            episode = log.episodes.filter(pl.col("seed") == seed)["episode"]
+            if episode.is_empty():
+                continue
+            path = log.steps.filter(pl.col("episode") == episode[0]).select("x.p_x", "x.p_y").to_numpy()
+            score = log.steps.filter(pl.col("episode") == episode[0])["reward"].sum()
+            ax.plot(
+                *path.T, lw=0.9, color=LEARNED[i % len(LEARNED)], label=f"{name} {score:.0f}", zorder=2 + i
+            )
+        ax.plot(*centre[0], "k>", ms=5, zorder=10)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"track seed {seed}", fontsize=9)
+        ax.legend(fontsize=6.5, loc="lower left", title="score", title_fontsize=6.5)
+    fig.suptitle("E3: the stack's driven path over each evaluation track (grey: road; ▶ start)")
+    return _save(fig, out)
+
+
+def loss_figure(logs: dict[str, Log], out: Path) -> Path:
+    """The per-step LFBL loss of each controller's stack on the evaluation tracks, as a distribution."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for i, (name, log) in enumerate(logs.items()):
+        loss = lfbl_loss(log.steps, log.episodes, log.dt)
+        loss = np.sort(loss[np.isfinite(loss)])
+        fraction = np.arange(1, len(loss) + 1) / len(loss)
+        label = f"{name} (mean {loss.mean():.3g}, median {np.median(loss):.3g})"
+        ax.plot(loss, fraction, color=LEARNED[i % len(LEARNED)], lw=1.6, label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("LFBL loss per step ‖B̄v − H‖² [Box2D units²]")
+    ax.set_ylabel("fraction of steps with loss ≤ x")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title("E3: how linear the stack's car answers v, per controller")
+    return _save(fig, out)
+
+
+def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, dict[str, Path], list[str]]:
+    """(metrics, figures, problems) of RUN/eval/; empty when there are no CarRacing eval logs."""
+    logs, problems = eval_logs(run, cache)
+    if not logs:
+        return {}, {}, problems
+    tables = {name: episode_scores(log) for name, log in logs.items()}
+    metrics = {
+        name: {
+            "mean_score": float(t["score"].mean()),
+            "laps_completed": int(t["lap_completed"].sum()),
+            "episodes": t.height,
+            "mean_step_loss": float(
+                np.nanmean(lfbl_loss(logs[name].steps, logs[name].episodes, logs[name].dt))
+            ),
+            "off_track": int(t["off_track"].sum()),
+            "per_track": t.to_dicts(),
+        }
+        for name, t in tables.items()
+    }
+    figures = {
+        "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
+        "carracing_loss": loss_figure(logs, out / "carracing_loss.png"),
+    }
+    return metrics, figures, problems
+
+
+def carracing_markdown(metrics: dict) -> list[str]:
+    lines = [
+        "## E3: the full stack on CarRacing evaluation tracks",
+        "",
+        "| controller | mean score | laps completed | off-track | mean LFBL loss per step |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, m in metrics.items():
+        lines.append(
+            f"| {name} | {m['mean_score']:.1f} | {m['laps_completed']}/{m['episodes']} | {m['off_track']} "
+            f"| {m['mean_step_loss']:.3e} |"
+        )
+    lines += [
+        "",
+        "| controller | track seed | score | tiles | lap | lap time [s] | off-track |",
+        "|---|---:|---:|---:|---|---:|---:|",
+    ]
+    for name, m in metrics.items():
+        for r in m["per_track"]:
+            lap_time = f"{r['lap_time']:.2f}" if r["lap_time"] is not None else "—"
+            lines.append(
+                f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
+                f"| {'yes' if r['lap_completed'] else 'no'} | {lap_time} | {r['off_track']} |"
+            )
+    return [*lines, "", "![tracks](carracing_tracks.png)", "", "![loss](carracing_loss.png)", ""]

@@ -1,0 +1,288 @@
+"""The full LFBL stack on CarRacing (E3): track → plan → track the plan → linearize → steer and pedal.
+
+Per step, from the car's measured position and velocity:
+
+1. Reference: the centreline with a speed profile that keeps the lateral acceleration V²κ under
+   ``lateral_accel`` and the longitudinal one under ``accel_max``/``brake_max`` (forward and backward
+   passes around the closed track), advanced in time from the car's progress along the track.
+2. Plan: every ``replan_every`` steps the receding-horizon planner (the constrained DLQR QP of
+   :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
+   reference's state at the horizon, through the reference's positions (within a tolerance) with
+   ‖v‖∞ ≤ ``v_max``.
+3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain.
+4. Linearize: the feedback-linearizing controller of the bicycle model with CarRacing's measured
+   geometry (l_r, l_f; plus a learned correction) gives u = (a, β̇) for the state (p, θ − β, V, β),
+   with θ the measured direction of travel and β the slip the steering commands.
+5. Steer: β is integrated (clamped to what the steering range allows) and mapped to the front wheel
+   angle δ_f = atan((l_f + l_r)/l_r · tan β), then to CarRacing's steer = −δ_f / steer_max.
+6. Pedal: the preprocessing net (a TorchScript file from ``lfbl-learn preprocess``) maps (a, V) to
+   (gas, brake).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from collectors.bicycle import BicycleParams, InputLimits, steering_angle
+from collectors.carracing import GEOMETRY
+from collectors.controller import ControllerConfig, LinearizingController, clip_input
+from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from lfbl_data.errors import LfblError
+
+CARRACING_MODEL = BicycleParams(
+    l_r=GEOMETRY.l_r, l_f=GEOMETRY.l_f, accel_gain=1.0, slip_rate_gain=1.0, drag=0.0
+)
+"""The nominal model: a kinematic bicycle with CarRacing's axle positions (measured from the hull's
+centre of mass, which the state is taken at) and unit gains."""
+
+
+class PedalMapError(LfblError):
+    """The preprocessing net's file is missing or is not a (a, V) → (gas, brake) TorchScript model."""
+
+
+def slip_of_steering(delta: np.ndarray, p: BicycleParams) -> np.ndarray:
+    """β = atan(l_r/(l_f + l_r) · tan δ_f), the inverse of :func:`collectors.bicycle.steering_angle`."""
+    return np.arctan(p.l_r / (p.l_f + p.l_r) * np.tan(delta))
+
+
+def steer_command(beta: float, p: BicycleParams = CARRACING_MODEL) -> float:
+    """CarRacing's steer in [−1, 1] for slip β (a negative steer turns left, where β > 0)."""
+    return float(np.clip(-steering_angle(np.asarray(beta), p) / GEOMETRY.steer_max, -1.0, 1.0))
+
+
+BETA_MAX = float(slip_of_steering(np.asarray(GEOMETRY.steer_max), CARRACING_MODEL))
+"""The largest slip the steering range gives (δ_f = steer_max)."""
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """The CarRacing stack's reference, planner, tracker and limits (Box2D units and seconds)."""
+
+    top_speed: float = 120.0
+    """the speed profile's cap [units/s] (the preprocessing net must have seen such speeds: make e3
+    trains it on holds that speed up on average)"""
+    lateral_accel: float = 120.0
+    """largest V²κ the speed profile allows [units/s²]. Tuned by driving track seeds 1–24 (60: 863,
+    95: 901, 120: 910 mean score on seeds 1–6; 150 left the road): κ comes from a circle through
+    points 3 tiles apart, which smooths tight bends, so this is a tuning knob more than the tyres'
+    lateral limit"""
+    accel_max: float = 45.0
+    """largest speed-up the speed profile asks for [units/s²]"""
+    brake_max: float = 40.0
+    """largest slow-down the speed profile asks for [units/s²]"""
+    curvature_window: int = 3
+    """curvature from the centreline points this many tiles before and after"""
+    horizon: int = 40
+    """plan steps (40 at 50 FPS is 0.8 s)"""
+    replan_every: int = 5
+    """steps between plans"""
+    waypoint_every: int = 10
+    """plan steps between the reference positions the plan passes through"""
+    waypoint_tolerance: float = 2.0
+    """how far (per axis) the plan may pass from a reference position [units]"""
+    v_max: float = 80.0
+    """bound on ‖v‖∞ in the plan [units/s²]"""
+    tracker: TrackerConfig = TrackerConfig(position_weight=100.0, velocity_weight=10.0, input_weight=1.0)
+    controller: ControllerConfig = ControllerConfig()
+    heading_speed: float = 2.0
+    """below this speed [units/s] the model's direction of travel is the nose's, not the velocity's"""
+    recovery_accel: float = 20.0
+    """the acceleration asked for at rest when the law asks to slow down [units/s²]"""
+    limits: InputLimits = InputLimits(accel=60.0, slip_rate=3.0)
+    """u is clipped to these before it is applied (|a| [units/s²]: the friction limit is about 52;
+    |β̇| [rad/s]: CarRacing's steering joint turns at a limited rate)"""
+
+
+def curvature(points: np.ndarray, window: int) -> np.ndarray:
+    """Signed curvature of a closed polyline at each point, from the circle through the points
+    ``window`` before and after."""
+    a, b, c = np.roll(points, window, axis=0), points, np.roll(points, -window, axis=0)
+    ab, bc, ca = b - a, c - b, a - c
+    cross = ab[:, 0] * bc[:, 1] - ab[:, 1] * bc[:, 0]
+    lengths = np.linalg.norm(ab, axis=1) * np.linalg.norm(bc, axis=1) * np.linalg.norm(ca, axis=1)
+    return 2.0 * cross / np.maximum(lengths, 1e-9)
+
+
+def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
+    """The fastest speed at each centreline point that respects the lateral and longitudinal limits
+    (a closed track: each pass runs twice around so the lap's start and end agree)."""
+    kappa = np.abs(curvature(points, config.curvature_window))
+    speed = np.minimum(config.top_speed, np.sqrt(config.lateral_accel / np.maximum(kappa, 1e-9)))
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)  # point i → i+1
+    n = len(points)
+    for _ in range(2):
+        for i in range(2 * n - 1, -1, -1):  # braking: reach each point slow enough
+            j, k = i % n, (i + 1) % n
+            speed[j] = min(speed[j], math.sqrt(speed[k] ** 2 + 2 * config.brake_max * step[j]))
+    for _ in range(2):
+        for i in range(2 * n):  # speeding up: no faster than the engine allows
+            j, k = i % n, (i + 1) % n
+            speed[k] = min(speed[k], math.sqrt(speed[j] ** 2 + 2 * config.accel_max * step[j]))
+    return speed
+
+
+class TrackReference:
+    """The centreline driven at its speed profile, as ξ = (p_x, ṗ_x, p_y, ṗ_y) over time."""
+
+    def __init__(self, centerline: np.ndarray, config: StackConfig) -> None:
+        self.points = np.asarray(centerline, dtype=float)
+        self.speed = speed_profile(self.points, config)
+        segment = np.roll(self.points, -1, axis=0) - self.points
+        self.length = np.linalg.norm(segment, axis=1)
+        self.tangent = segment / np.maximum(self.length[:, None], 1e-9)
+        self.arc = np.concatenate([[0.0], np.cumsum(self.length)])  # arc length at each point; [-1]: lap
+        self.index = 0
+
+    def progress(self, position: np.ndarray) -> float:
+        """Arc length of the point of the centreline nearest ``position``, searched near the last one
+        (a lap's start and end are the same place, so a global search could jump a lap)."""
+        n = len(self.points)
+        window = (self.index + np.arange(-5, 40)) % n
+        distances = np.sum((self.points[window] - position) ** 2, axis=1)
+        self.index = int(window[np.argmin(distances)])
+        i = self.index
+        along = float(np.dot(position - self.points[i], self.tangent[i]))
+        return self.arc[i] + along
+
+    def states(self, s: float, speed: float, steps: int, dt: float, accel: float, brake: float) -> np.ndarray:
+        """ξ at ``steps`` + 1 times dt apart from arc length s, starting at ``speed`` and moving toward
+        the profile no faster than ``accel`` and ``brake`` allow, along the centreline."""
+        lap, n = self.arc[-1], len(self.points)
+        out = np.empty((steps + 1, 4))
+        for k in range(steps + 1):
+            i = int(np.searchsorted(self.arc, s % lap, side="right") - 1) % n
+            t = (s % lap - self.arc[i]) / max(self.length[i], 1e-9)
+            position = (1 - t) * self.points[i] + t * self.points[(i + 1) % n]
+            velocity = speed * self.tangent[i]
+            out[k] = (position[0], velocity[0], position[1], velocity[1])
+            target = (1 - t) * self.speed[i] + t * self.speed[(i + 1) % n]
+            s += speed * dt
+            speed = float(np.clip(target, speed - brake * dt, speed + accel * dt))
+        return out
+
+
+def load_pedal_map(path: str | Path) -> torch.jit.ScriptModule:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.pt"
+    if not path.is_file():
+        raise PedalMapError(
+            f"preprocessing net '{path}' does not exist: train one with 'lfbl-learn preprocess' (make e2) "
+            "and pass its model.pt (or folder)"
+        )
+    try:
+        net = torch.jit.load(str(path))
+        net(torch.zeros((1, 2)))
+    except Exception as err:
+        raise PedalMapError(
+            f"'{path}' is not a preprocessing net from lfbl-learn preprocess: {err}"
+        ) from None
+    return net
+
+
+class CarRacingStack:
+    """The E3 stack as a policy: :meth:`reset` with the episode's track, then :meth:`__call__` per
+    step with the car's state; it returns the command and records what it computed on the way."""
+
+    def __init__(
+        self,
+        config: StackConfig,
+        pedal_map: torch.jit.ScriptModule,
+        controller: LinearizingController | None = None,
+    ) -> None:
+        self.config = config
+        self.pedal_map = pedal_map
+        self.controller = controller or LinearizingController(CARRACING_MODEL, config.controller)
+        self.planner = Planner(
+            PlannerConfig(v_max=config.v_max, waypoint_tolerance=config.waypoint_tolerance),
+            GEOMETRY.dt,
+            config.horizon,
+        )
+        self.unbounded = Planner(
+            PlannerConfig(waypoint_tolerance=config.waypoint_tolerance), GEOMETRY.dt, config.horizon
+        )
+        self.gain = tracker_gain(config.tracker)
+        self.failed_plans = 0
+
+    def reset(self, centerline: np.ndarray) -> None:
+        self.reference = TrackReference(centerline, self.config)
+        self.beta = 0.0
+        self.k = 0
+        self.plan_xi: np.ndarray | None = None
+        self.plan_v: np.ndarray | None = None
+        self.plan_start = 0
+        self.failed_plans = 0
+
+    def _replan(self, xi: np.ndarray, position: np.ndarray, speed: float) -> None:
+        c = self.config
+        s = self.reference.progress(position)
+        ahead = self.reference.states(s, speed, c.horizon, GEOMETRY.dt, c.accel_max, c.brake_max)
+        waypoints = tuple(
+            Waypoint(step, (ahead[step, 0], ahead[step, 2]))
+            for step in range(c.waypoint_every, c.horizon, c.waypoint_every)
+        )
+        try:
+            plan = self.planner.plan(xi, ahead[-1], waypoints)
+        except PlanInfeasible:  # the bound cannot be met from here: plan without it (always feasible)
+            self.failed_plans += 1
+            plan = self.unbounded.plan(xi, ahead[-1], waypoints)
+        self.plan_xi, self.plan_v = plan.xi, plan.v
+        self.plan_start = self.k
+
+    def model_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
+        """The state the bicycle model is evaluated at: (p, θ − β, V, β) with θ the measured direction
+        of travel and β the slip the steering commands (the car's own heading, which tyre slip
+        turns away from θ − β, is not what the kinematic model's β̇ acts on)."""
+        # Below walking pace the velocity's direction is noise (and backwards after a spin): take the
+        # nose's, so that a forward reference asks for gas rather than braking at rest for ever.
+        theta = math.atan2(ydot[1], ydot[0]) if x[3] > self.config.heading_speed else x[2] + self.beta
+        return np.array([x[0], x[1], theta - self.beta, x[3], self.beta])
+
+    def __call__(
+        self,
+        x: np.ndarray,
+        ydot: np.ndarray,
+        v_noise: np.ndarray | None = None,
+        u_noise: np.ndarray | None = None,
+    ) -> dict:
+        """One step: x the car's (p_x, p_y, ψ, V, β) and ẏ its velocity; exploration adds ``v_noise``
+        to v and ``u_noise`` to the law's u. Returns the command and the step's ``u`` (applied),
+        ``u_cmd``, ``v``, ``xi_ref``, ``v_ref`` and the model state."""
+        c = self.config
+        xi = np.array([x[0], ydot[0], x[1], ydot[1]])
+        if self.plan_xi is None or self.k - self.plan_start >= c.replan_every:
+            self._replan(xi, x[:2], float(x[3]))
+        i = min(self.k - self.plan_start, len(self.plan_v) - 1)
+        xi_ref, v_ref = self.plan_xi[i], self.plan_v[i]
+        v = v_ref - self.gain @ (xi - xi_ref)
+        if v_noise is not None:
+            v = v + v_noise
+        state = self.model_state(x, ydot)
+        out = self.controller(state[None], v[None])
+        wanted = out.u_cmd if u_noise is None else out.u_cmd + u_noise
+        u, clipped = clip_input(wanted, state[None], c.limits, BETA_MAX, GEOMETRY.dt)
+        u_cmd, u = out.u_cmd[0], u[0]
+        if x[3] < c.heading_speed and u[0] < 0:
+            # At rest facing away from the plan (after a spin): CarRacing has no reverse, so braking
+            # would hold the car there; drive forward instead while β̇ turns it round.
+            u[0] = c.recovery_accel
+        self.beta = float(np.clip(self.beta + u[1] * GEOMETRY.dt, -BETA_MAX, BETA_MAX))
+        with torch.no_grad():
+            gas, brake = self.pedal_map(torch.tensor([[u[0], x[3]]], dtype=torch.float32))[0].tolist()
+        self.k += 1
+        return {
+            "command": np.array([steer_command(self.beta), gas, brake]),
+            "state": state,
+            "u": u,
+            "u_cmd": u_cmd,
+            "v": v,
+            "xi_ref": xi_ref,
+            "v_ref": v_ref,
+            "clipped": bool(clipped[0]),
+            "speed_guard": bool(out.speed_guard[0]),
+        }

@@ -1,0 +1,119 @@
+"""Fan a collection out over worker processes: each worker records its own MCAP file.
+
+A run's episodes are split into contiguous shares, one file each (``part-000.mcap``, …); episode e
+draws from the same seed whichever file it lands in, and the files number their episodes across the
+run, so ``read_log(folder)`` gives the same episodes as a single-file collection. ``vary`` adds plant
+(or any other) settings: one subfolder per combination, named by its settings, each read as one log.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import sys
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lfbl_data.config import ConfigError, as_override, load_config
+from lfbl_data.errors import LfblError
+
+
+class CollectionFailed(LfblError):
+    """A worker's share raised; the other shares were still recorded."""
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    """One worker's share: the collector, its settings and the episodes first … first+count−1."""
+
+    kind: str
+    """bicycle or carracing"""
+    config_file: str | None
+    overrides: tuple[str, ...]
+    out: Path
+    first: int
+    count: int
+
+
+def parse_vary(items: list[str]) -> dict[str, list]:
+    """``KEY=[v1, v2]`` strings (TOML values) → {key: values}."""
+    vary: dict[str, list] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        try:
+            values = tomllib.loads(f"v = {text}")["v"] if sep else None
+        except tomllib.TOMLDecodeError:
+            values = None
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"--vary '{item}' is not KEY=[VALUE, ...], e.g. --vary plant.l_r=[0.8,1.2]")
+        vary[key.strip()] = values
+    return vary
+
+
+def plan_jobs(
+    kind: str,
+    config_cls: type,
+    config_file: str | None,
+    overrides: list[str],
+    vary: dict[str, list],
+    workers: int,
+    out: Path,
+) -> list[CollectJob]:
+    """Split the run into ``workers`` shares per setting (one setting unless ``vary`` names some)."""
+    settings = [dict(zip(vary, values, strict=True)) for values in itertools.product(*vary.values())]
+    jobs = []
+    for setting in settings:
+        extra = [as_override(k, v) for k, v in setting.items()]
+        config = load_config(config_cls, config_file, [*overrides, *extra])  # refuse bad settings up front
+        folder = out / ",".join(f"{k}={v}" for k, v in setting.items()) if setting else out
+        shares = max(1, min(config.episodes, workers // len(settings) or 1))
+        bounds = [round(i * config.episodes / shares) for i in range(shares + 1)]
+        for i, (first, last) in enumerate(itertools.pairwise(bounds)):
+            path = folder / f"part-{i:03d}.mcap"
+            jobs.append(CollectJob(kind, config_file, (*overrides, *extra), path, first, last - first))
+    return jobs
+
+
+def run_job(job: CollectJob) -> dict:
+    """Record one share (in a worker process)."""
+    if job.kind == "bicycle":
+        from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+
+        config = load_config(BicycleCollectConfig, job.config_file, list(job.overrides))
+        return collect_bicycle(config, job.out, progress=False, first=job.first, count=job.count)
+    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+
+    config = load_config(CarRacingCollectConfig, job.config_file, list(job.overrides))
+    return collect_carracing(config, job.out, progress=False, first=job.first, count=job.count)
+
+
+def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = True) -> dict:
+    """Run the shares on ``workers`` processes; return the totals. A share that fails raises after
+    the others finish (its ``.part`` file keeps every episode it completed)."""
+    began = time.perf_counter()
+    summaries, errors = [], []
+    bar = tqdm(total=len(jobs), unit="file", disable=not progress, file=sys.stderr)
+    context = multiprocessing.get_context("spawn")  # no forked torch/Box2D state in the workers
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+        futures = {pool.submit(run_job, job): job for job in jobs}
+        for future in as_completed(futures):
+            try:
+                summaries.append(future.result())
+            except Exception as err:  # the other shares still finish
+                errors.append(f"{futures[future].out}: {err}")
+            bar.update()
+    bar.close()
+    if errors:
+        raise CollectionFailed("collection failed in " + "; ".join(errors))
+    return {
+        "path": str(out),
+        "files": len(summaries),
+        "episodes": sum(s["episodes"] for s in summaries),
+        "steps": sum(s["steps"] for s in summaries),
+        "seconds": time.perf_counter() - began,
+    }

@@ -1,0 +1,96 @@
+"""One learner run, callable in-process: what ``lfbl-learn lstsq|sac`` and a sweep's trials run.
+
+Each function reads the log, fits, writes the run folder (config.toml, metrics.csv, correction.json,
+evaluation.json) and returns the evaluation (nominal, learned and oracle on held-out states and E1).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+from lfbl_data import Log, read_log
+
+
+def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
+    """Read a log (a file or a folder of them), printing any salvage warning as one line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        log = read_log(path)
+    for warning in caught:
+        print(f"{prog}: warning: {warning.message}")
+    return log
+
+
+def simulated(log: Log) -> bool:
+    """Whether the log's plant can be simulated here (the bicycle) to score a learner on held-out
+    states and E1; a CarRacing learner is scored by driving the stack with it instead."""
+    return log.metadata.get("lfbl.run", {}).get("plant_kind") != "carracing"
+
+
+DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does it on unseen tracks)"
+
+
+def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
+    """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it."""
+    from collectors.controller import ControllerConfig, LinearizingController
+    from learners.evaluate import compare, model_of, split_episodes
+    from learners.lstsq import fit_lstsq
+    from learners.run_dir import RunDir
+
+    log = read_learning_log(log_path)
+    train, heldout = split_episodes(log, config.holdout, config.seed)
+    model = model_of(log)
+    correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config)
+    run = RunDir(out)
+    run.write_config(config, log=str(log_path))
+    run.write_json("correction.json", correction.to_json())
+    if simulated(log):
+        comparison = compare(
+            LinearizingController(model, ControllerConfig(), correction=correction), log, heldout
+        )
+        evaluation = {**comparison.as_dict(), "fit": stats}
+    else:
+        evaluation = {"fit": stats, "evaluate_by": DRIVE_IT}
+    run.write_json("evaluation.json", evaluation)
+    learned = evaluation["heldout_loss"]["learned"] if simulated(log) else float("nan")
+    run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned})
+    if not quiet:
+        print(
+            f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "
+            f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
+        )
+    return evaluation
+
+
+def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False) -> dict:
+    """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
+    is the one the run recorded in inputs.json), then evaluate the exported correction."""
+    from collectors.controller import ControllerConfig
+    from collectors.corrections import learned_controller
+    from learners.evaluate import compare, model_of
+    from learners.sac import Trainer
+
+    if resume:
+        log_path = Path(json.loads((out / "inputs.json").read_text())["log"])
+    if log_path is None:
+        raise FileNotFoundError("lfbl-learn sac needs a log to learn from")
+    log = read_learning_log(log_path)
+    trainer = Trainer(config, log, out)
+    if not resume:
+        trainer.run_dir.write_json("inputs.json", {"log": str(Path(log_path).resolve())})
+    result = trainer.run(resume=resume, progress=not quiet)
+    if not quiet:
+        loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; " if simulated(log) else ""
+        seconds = f"{result['wall_seconds']:.0f} s"
+        print(f"trained {result['steps']} steps in {seconds}; {loss}wrote {trainer.run_dir.correction}")
+    if not simulated(log):
+        evaluation = {"training": result, "evaluate_by": DRIVE_IT}
+        trainer.run_dir.write_json("evaluation.json", evaluation)
+        return evaluation
+    learned = learned_controller(model_of(log), ControllerConfig(), trainer.run_dir.correction)
+    comparison = compare(learned, log, trainer.heldout)
+    evaluation = {**comparison.as_dict(), "training": result}
+    trainer.run_dir.write_json("evaluation.json", evaluation)
+    return evaluation

@@ -1,0 +1,160 @@
+"""The E3 stack on CarRacing (collectors/carracing_stack.py): the steering map, the reference, a short
+fixed-seed drive that must stay on the road, and the stack's log against the format's schemas."""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import numpy as np
+import polars as pl
+import pytest
+from mcap.reader import make_reader
+from numpy.testing import assert_allclose
+
+from analysis.carracing_report import episode_scores
+from analysis.report import build_report
+from collectors.bicycle import steering_angle
+from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline
+from collectors.carracing_stack import (
+    BETA_MAX,
+    CARRACING_MODEL,
+    CarRacingStack,
+    StackConfig,
+    TrackReference,
+    curvature,
+    load_pedal_map,
+    slip_of_steering,
+    steer_command,
+)
+from lfbl_data import lfbl_loss, read_log
+from lfbl_data.schema import TOPIC_SCHEMAS
+from tests.conftest import FIXTURES, run_cli
+
+PEDAL_NET = FIXTURES / "pedal_net.pt"
+
+
+def test_steering_map_round_trips_beta_and_front_wheel_angle():
+    beta = np.linspace(-BETA_MAX, BETA_MAX, 101)
+    delta = steering_angle(beta, CARRACING_MODEL)
+    assert_allclose(slip_of_steering(delta, CARRACING_MODEL), beta, atol=1e-12)
+    delta = np.linspace(-GEOMETRY.steer_max, GEOMETRY.steer_max, 101)
+    assert_allclose(
+        steering_angle(slip_of_steering(delta, CARRACING_MODEL), CARRACING_MODEL), delta, atol=1e-12
+    )
+    # Closed form at one point: tan δ = (l_f + l_r)/l_r · tan β.
+    assert np.tan(steering_angle(np.array(0.1), CARRACING_MODEL)) == pytest.approx(
+        3.24 / 1.5575 * np.tan(0.1), rel=1e-3
+    )
+    # The largest slip is full lock; a positive slip (left turn) is CarRacing's negative steer.
+    assert steer_command(BETA_MAX) == pytest.approx(-1.0) and steer_command(-BETA_MAX) == pytest.approx(1.0)
+    assert steer_command(0.0) == 0.0 and steer_command(2 * BETA_MAX) == -1.0
+
+
+def test_curvature_of_a_circle_and_a_profile_within_its_limits():
+    angle = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    circle = 30.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    assert_allclose(curvature(circle, 3), 1 / 30.0, rtol=1e-3)  # counter-clockwise: positive
+    config = StackConfig(top_speed=50.0, lateral_accel=20.0)
+    reference = TrackReference(circle, config)
+    assert_allclose(reference.speed, np.sqrt(20.0 * 30.0), rtol=1e-3)  # V²κ = lateral limit, under the cap
+    ahead = reference.states(0.0, 0.0, 40, 0.02, config.accel_max, config.brake_max)
+    speeds = np.hypot(ahead[:, 1], ahead[:, 3])
+    assert speeds[0] == 0 and np.all(np.diff(speeds) <= config.accel_max * 0.02 + 1e-9)
+
+
+@pytest.fixture(scope="module")
+def pedal_net():
+    assert PEDAL_NET.is_file(), "run python tests/fixtures/make_fixtures.py to make the pedal net fixture"
+    return load_pedal_map(PEDAL_NET)
+
+
+def test_stack_drives_a_fixed_seed_stretch_without_leaving_the_road(pedal_net):
+    env = StateCarRacing()
+    env.reset(seed=3)
+    centre = track_centerline(env)
+    stack = CarRacingStack(StackConfig(), pedal_net)
+    stack.reset(centre)
+    worst = 0.0
+    for _ in range(400):  # 8 s: the start, a straight at speed and the first bends
+        x, ydot, extra = car_state(env)
+        assert extra[-1] > 0, f"all four wheels off the road at {x[:2]}"
+        worst = max(worst, float(np.min(np.linalg.norm(centre - x[:2], axis=1))))
+        env.step(stack(x, ydot)["command"].astype(np.float32))
+    assert worst < GEOMETRY.track_half_width  # the centre of mass never left the road
+    assert env.tile_visited_count > 60 and car_state(env)[0][3] > 20  # and it got somewhere, at speed
+
+
+def _check_against_schemas(path) -> int:
+    """Every message's channel carries the format's schema for its topic, and its payload validates."""
+    checked = 0
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            expected = TOPIC_SCHEMAS[channel.topic]
+            assert json.loads(schema.data) == expected, channel.topic
+            jsonschema.validate(json.loads(message.data), expected)
+            checked += 1
+    return checked
+
+
+def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixture_log):
+    assert _check_against_schemas(fixture_log) > 600  # a bicycle log: every step and episode end
+    out = tmp_path / "stack.mcap"
+    result = run_cli(
+        "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
+        "--track-seeds", "3", "--out", str(out), "--quiet", "--set", "steps=150",
+        "--set", "exploration=5.0", "--set", "input_noise=[5.0,0.2]",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert _check_against_schemas(out) > 150
+    log = read_log(out)
+    assert log.steps.height == 150 and log.episodes["seed"].to_list() == [3]
+    for group in ("xi_ref.p_x", "v_ref.a_x", "u.accel", "v.a_x", "command.steer"):
+        assert log.steps[group].is_null().sum() == 0 and log.steps[group].abs().max() > 0, group
+    assert json.loads(log.metadata["lfbl.run"]["model"])["l_r"] == pytest.approx(GEOMETRY.l_r)
+    scores = episode_scores(log)
+    assert scores["score"][0] == pytest.approx(log.steps["reward"].sum())
+    assert scores["lap_completed"].to_list() == [False] and scores["tiles_visited"][0] > 10
+
+    # lfbl-report on a run folder with the log as an evaluation drive: numbers from the log, figures.
+    (tmp_path / "run" / "eval").mkdir(parents=True)
+    (tmp_path / "run" / "eval" / "nominal.mcap").write_bytes(out.read_bytes())
+    report = build_report(tmp_path / "run")
+    metrics = json.loads((report.parent / "metrics.json").read_text())["carracing"]["nominal"]
+    assert metrics["mean_score"] == pytest.approx(log.steps["reward"].sum())
+    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    assert metrics["mean_step_loss"] == pytest.approx(np.nanmean(loss))
+    for figure in ("carracing_tracks.png", "carracing_loss.png"):
+        assert (report.parent / figure).stat().st_size > 10_000
+    assert "| nominal | 3 |" in report.read_text()
+
+
+def test_a_missing_pedal_net_is_named_with_the_fix(tmp_path):
+    result = run_cli(
+        "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(tmp_path / "none.pt"),
+        "--track-seeds", "3", "--out", str(tmp_path / "x.mcap"),
+    )  # fmt: skip
+    assert result.returncode == 2 and "lfbl-learn preprocess" in result.stderr
+    assert result.stderr.count("\n") == 1  # one line, no traceback
+
+
+def test_carracing_learners_fit_from_stack_logs_and_say_how_to_evaluate(tmp_path):
+    log = tmp_path / "logs"
+    result = run_cli(
+        "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
+        "--track-seeds", "3,4", "--out", str(log), "--workers", "2", "--quiet", "--set", "steps=200",
+        "--set", "exploration=5.0", "--set", "input_noise=[10.0,0.3]",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    fit = run_cli("learners.cli", "lstsq", "--log", str(log), "--out", str(tmp_path / "lstsq"))
+    assert fit.returncode == 0, fit.stderr
+    assert "evaluate the correction by driving" in fit.stdout
+    correction = json.loads((tmp_path / "lstsq" / "correction.json").read_text())
+    assert np.isfinite(np.asarray(correction["offset"], dtype=float)).all()
+    drive = run_cli(
+        "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
+        "--controller", str(tmp_path / "lstsq"), "--track-seeds", "3", "--out", str(tmp_path / "d.mcap"),
+        "--quiet", "--set", "steps=50",
+    )  # fmt: skip
+    assert drive.returncode == 0, drive.stderr
+    assert read_log(tmp_path / "d.mcap").steps.select(pl.col("u.accel").is_finite().all()).item()
