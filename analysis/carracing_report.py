@@ -41,15 +41,15 @@ def eval_logs(run: Path, cache: Path) -> tuple[dict[str, Log], list[str]]:
         except Exception as err:
             problems.append(f"eval/{path.name} could not be read: {err}")
             continue
-        if log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+        if log.plant_kind == "carracing":
             logs[name] = log
     return logs, problems
 
 
-def episode_scores(log: Log) -> pl.DataFrame:
+def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
     """Per episode: track seed, score, tiles visited of the track's, lap completed, lap time [s] (null
-    when not completed), times the car left the road entirely, mean LFBL loss per step."""
-    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    when not completed), times the car left the road entirely, and the mean of ``loss`` (the LFBL loss
+    of each step)."""
     steps = log.steps.with_columns(pl.Series("loss", loss), (pl.col("extra.on_road") == 0).alias("off"))
     per = steps.group_by("episode", maintain_order=True).agg(
         pl.col("reward").sum().alias("score"),
@@ -113,11 +113,10 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
     return _save(fig, out)
 
 
-def loss_figure(logs: dict[str, Log], out: Path) -> Path:
+def loss_figure(losses: dict[str, np.ndarray], out: Path) -> Path:
     """The per-step LFBL loss of each controller's stack on the evaluation tracks, as a distribution."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for i, (name, log) in enumerate(logs.items()):
-        loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    for i, (name, loss) in enumerate(losses.items()):
         loss = np.sort(loss[np.isfinite(loss)])
         fraction = np.arange(1, len(loss) + 1) / len(loss)
         label = f"{name} (mean {loss.mean():.3g}, median {np.median(loss):.3g})"
@@ -136,15 +135,14 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     logs, problems = eval_logs(run, cache)
     if not logs:
         return {}, {}, problems
-    tables = {name: episode_scores(log) for name, log in logs.items()}
+    losses = {name: lfbl_loss(log.steps, log.episodes, log.dt) for name, log in logs.items()}
+    tables = {name: episode_scores(log, losses[name]) for name, log in logs.items()}
     metrics = {
         name: {
             "mean_score": float(t["score"].mean()),
             "laps_completed": int(t["lap_completed"].sum()),
             "episodes": t.height,
-            "mean_step_loss": float(
-                np.nanmean(lfbl_loss(logs[name].steps, logs[name].episodes, logs[name].dt))
-            ),
+            "mean_step_loss": float(np.nanmean(losses[name])),
             "off_track": int(t["off_track"].sum()),
             "per_track": t.to_dicts(),
         }
@@ -152,7 +150,7 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     }
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
-        "carracing_loss": loss_figure(logs, out / "carracing_loss.png"),
+        "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
     }
     return metrics, figures, problems
 

@@ -97,11 +97,7 @@ def discover(run: Path, cache: Path) -> RunContents:
 
 def training_log(found: RunContents) -> tuple[str, Log] | None:
     """The bicycle log learners learn from: the first with random exploration, else the first."""
-    bicycle = {
-        n: log
-        for n, log in found.logs.items()
-        if log.metadata.get("lfbl.run", {}).get("plant_kind") == "bicycle"
-    }
+    bicycle = {n: log for n, log in found.logs.items() if log.plant_kind == "bicycle"}
     for name, log in bicycle.items():
         if log.metadata["lfbl.run"].get("policy") == "random":
             return name, log

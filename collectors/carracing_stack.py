@@ -87,8 +87,9 @@ class StackConfig:
     """how far (per axis) the plan may pass from a reference position [units]"""
     v_max: float = 80.0
     """bound on ‖v‖∞ in the plan [units/s²]"""
-    tracker: TrackerConfig = TrackerConfig(position_weight=100.0, velocity_weight=10.0, input_weight=1.0)
+    tracker: TrackerConfig = TrackerConfig()
     controller: ControllerConfig = ControllerConfig()
+    """the V → 0 guard, and a slip limit (the steering range's β_max ≈ 0.20 rad applies too)"""
     heading_speed: float = 2.0
     """below this speed [units/s] the model's direction of travel is the nose's, not the velocity's"""
     recovery_accel: float = 20.0
@@ -265,13 +266,14 @@ class CarRacingStack:
         state = self.model_state(x, ydot)
         out = self.controller(state[None], v[None])
         wanted = out.u_cmd if u_noise is None else out.u_cmd + u_noise
-        u, clipped = clip_input(wanted, state[None], c.limits, BETA_MAX, GEOMETRY.dt)
+        beta_max = min(c.controller.beta_max, BETA_MAX)
+        u, clipped = clip_input(wanted, state[None], c.limits, beta_max, GEOMETRY.dt)
         u_cmd, u = out.u_cmd[0], u[0]
         if x[3] < c.heading_speed and u[0] < 0:
             # At rest facing away from the plan (after a spin): CarRacing has no reverse, so braking
             # would hold the car there; drive forward instead while β̇ turns it round.
             u[0] = c.recovery_accel
-        self.beta = float(np.clip(self.beta + u[1] * GEOMETRY.dt, -BETA_MAX, BETA_MAX))
+        self.beta = float(np.clip(self.beta + u[1] * GEOMETRY.dt, -beta_max, beta_max))
         with torch.no_grad():
             gas, brake = self.pedal_map(torch.tensor([[u[0], x[3]]], dtype=torch.float32))[0].tolist()
         self.k += 1

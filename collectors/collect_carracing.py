@@ -71,7 +71,7 @@ class CarRacingCollectConfig:
     follow_gain: float = 2.0
     """follow: steer = −gain × heading error [1/rad], clipped to ±1"""
     pedal_max: float = 0.3
-    """|pedal| drawn up to this: gas and brake up to pedal_max. Above about 0.3 the acceleration
+    """the gas is drawn up to this (with brake_max: the pedal's range). Above about 0.3 the acceleration
     saturates at the tyres' friction limit (about ±52 units/s² at low speed), so draws over [0, 1]
     mostly measure saturation, where no inverse map exists"""
     brake_max: float = 0.3
@@ -124,6 +124,9 @@ def follow_steer(centerline: np.ndarray, x: np.ndarray, lookahead: int, gain: fl
 class HoldRandomDriver:
     """E2's policy: held random pedals (and the configured steer)."""
 
+    planned = False
+    """whether the driver follows a plan (and logs its references)"""
+
     def __init__(self, config: CarRacingCollectConfig) -> None:
         self.config = config
 
@@ -138,9 +141,14 @@ class HoldRandomDriver:
             command[0] = follow_steer(self.centerline, x, c.follow_lookahead, c.follow_gain)
         return {"command": command, "state": x}
 
+    def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
+        return x
+
 
 class StackDriver:
-    """E3's policy: the full stack, with a held random offset on v for exploration."""
+    """E3's policy: the full stack, with held random offsets on v and u for exploration."""
+
+    planned = True
 
     def __init__(self, config: CarRacingCollectConfig) -> None:
         controller = learned_controller(CARRACING_MODEL, config.stack.controller, config.correction or None)
@@ -160,6 +168,10 @@ class StackDriver:
         c = self.config
         v_noise = self.v_noise[k] if c.exploration > 0 else None
         return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None)
+
+    def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
+        """The stack logs its model's state (measured direction of travel, commanded slip)."""
+        return self.stack.model_state(x, ydot)
 
 
 Driver = HoldRandomDriver | StackDriver
@@ -200,9 +212,8 @@ def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> E
             length = k + 1
             break
     final_x, final_ydot, _ = car_state(env)
-    if isinstance(driver, StackDriver):  # the stack's model state: measured direction, commanded slip
-        final_x = driver.stack.model_state(final_x, final_ydot)
-    planned = isinstance(driver, StackDriver)
+    final_x = driver.final_state(final_x, final_ydot)
+    planned = driver.planned
     return EpisodeBatch(
         x=record["x"][None],
         u=record["u"][None],

@@ -162,7 +162,7 @@ def _preprocess(args: argparse.Namespace) -> None:
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
     log = read_learning_log(args.log)
-    if log.metadata.get("lfbl.run", {}).get("plant_kind") != "carracing":
+    if log.plant_kind != "carracing":
         raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
     samples = training_samples(log)
     run = RunDir(args.out)

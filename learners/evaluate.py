@@ -30,6 +30,12 @@ def plant_of(log: Log) -> BicycleParams:
     return BicycleParams(**json.loads(log.metadata["lfbl.run"]["plant"]))
 
 
+def simulated(log: Log) -> bool:
+    """Whether the log's plant is simulated here (the bicycle), so that a learner can be scored on
+    held-out states and E1; a CarRacing learner is scored by driving the stack with it instead."""
+    return log.plant_kind != "carracing"
+
+
 def model_of(log: Log) -> BicycleParams:
     return BicycleParams(**json.loads(log.metadata["lfbl.run"]["model"]))
 

@@ -10,6 +10,7 @@ import json
 import warnings
 from pathlib import Path
 
+from learners.evaluate import simulated
 from lfbl_data import Log, read_log
 
 
@@ -21,12 +22,6 @@ def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
     for warning in caught:
         print(f"{prog}: warning: {warning.message}")
     return log
-
-
-def simulated(log: Log) -> bool:
-    """Whether the log's plant can be simulated here (the bicycle) to score a learner on held-out
-    states and E1; a CarRacing learner is scored by driving the stack with it instead."""
-    return log.metadata.get("lfbl.run", {}).get("plant_kind") != "carracing"
 
 
 DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does it on unseen tracks)"
@@ -86,6 +81,7 @@ def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quie
         seconds = f"{result['wall_seconds']:.0f} s"
         print(f"trained {result['steps']} steps in {seconds}; {loss}wrote {trainer.run_dir.correction}")
     if not simulated(log):
+        result.pop("heldout_loss")  # NaN: nothing to replay held-out states on
         evaluation = {"training": result, "evaluate_by": DRIVE_IT}
         trainer.run_dir.write_json("evaluation.json", evaluation)
         return evaluation

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from collectors.controller import ControllerConfig
 from collectors.corrections import PolicyResidual, PolicyStructured, features, with_correction
 from learners.buffer import TransitionBuffer
-from learners.evaluate import model_of, one_step_loss, plant_of, split_episodes
+from learners.evaluate import model_of, one_step_loss, plant_of, simulated, split_episodes
 from learners.problem import (
     LFBLEnv,
     ProblemConfig,
@@ -154,7 +154,7 @@ class Trainer:
         return TransitionBuffer.from_arrays(arrays, seed=self.config.seed)
 
     def _online_env(self) -> LFBLEnv:
-        if self.log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+        if not simulated(self.log):
             raise LfblError(
                 "online SAC runs on the simulated bicycle; for CarRacing learn offline from stack logs "
                 "(--mode offline) and collect again with the result"
@@ -297,7 +297,7 @@ class Trainer:
     def heldout_loss(self) -> float:
         """Mean one-step LFBL loss of the current policy from the held-out states, replayed on the
         log's plant; NaN for a CarRacing log (no simulator to replay a state on: evaluate by driving)."""
-        if self.log.metadata.get("lfbl.run", {}).get("plant_kind") == "carracing":
+        if not simulated(self.log):
             return float("nan")
         problem = self.config.problem
         if problem.framing == "residual":

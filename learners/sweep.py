@@ -225,6 +225,11 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
                 from learners.runs import run_sac
 
                 evaluation = run_sac(config, Path(trial["log"]), out, quiet=True)
+        if "evaluate_by" in evaluation:  # nothing to score on without a simulated plant
+            raise ValueError(
+                "a sweep scores learners on the simulated bicycle (held-out states, E1); this log's "
+                f"plant is not simulated: {evaluation['evaluate_by']}"
+            )
         record.update(
             status="ok",
             reason="",

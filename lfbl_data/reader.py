@@ -87,6 +87,11 @@ class Log:
     """CarRacing logs: one row per episode with its track (``episode, half_width, tiles, centerline``)."""
 
     @property
+    def plant_kind(self) -> str:
+        """``bicycle`` or ``carracing`` (from the ``lfbl.run`` metadata; ``unknown`` without it)."""
+        return self.metadata.get("lfbl.run", {}).get("plant_kind", "unknown")
+
+    @property
     def dt(self) -> float:
         """The plant step [s] the collector recorded in the ``lfbl.run`` metadata."""
         try:

@@ -112,7 +112,8 @@ def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixt
     for group in ("xi_ref.p_x", "v_ref.a_x", "u.accel", "v.a_x", "command.steer"):
         assert log.steps[group].is_null().sum() == 0 and log.steps[group].abs().max() > 0, group
     assert json.loads(log.metadata["lfbl.run"]["model"])["l_r"] == pytest.approx(GEOMETRY.l_r)
-    scores = episode_scores(log)
+    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    scores = episode_scores(log, loss)
     assert scores["score"][0] == pytest.approx(log.steps["reward"].sum())
     assert scores["lap_completed"].to_list() == [False] and scores["tiles_visited"][0] > 10
 
@@ -122,7 +123,6 @@ def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixt
     report = build_report(tmp_path / "run")
     metrics = json.loads((report.parent / "metrics.json").read_text())["carracing"]["nominal"]
     assert metrics["mean_score"] == pytest.approx(log.steps["reward"].sum())
-    loss = lfbl_loss(log.steps, log.episodes, log.dt)
     assert metrics["mean_step_loss"] == pytest.approx(np.nanmean(loss))
     for figure in ("carracing_tracks.png", "carracing_loss.png"):
         assert (report.parent / figure).stat().st_size > 10_000
