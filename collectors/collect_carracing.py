@@ -1,14 +1,20 @@
-"""Collect CarRacing episodes into lfbl logs: the E2 random-hold protocol (the paper's §IV-C).
+"""Collect CarRacing episodes into lfbl logs: the E2 random-hold protocol (the paper's §IV-C) and the
+E3 stack.
 
-``hold-random`` draws a pedal and holds it for ``hold_steps`` steps: p uniform on [−1, 1] (gas = p
-for p > 0, brake = −p otherwise, so gas and brake are never pressed together). The steer is the
-paper's 0 (``steer = "zero"``: straight ahead, soon off the road on most tracks), a random held steer
-(``"random"``, up to ±steer_max) or, beyond the paper, ``"follow"``: a pure-pursuit steer toward the
-centreline ``follow_lookahead`` tiles ahead, which keeps the car on the road so the data measure the
-road's friction, not the grass's. Each step logs
-the bicycle-equivalent state on ``/lfbl/step`` (u, u_cmd and v are zero: no linearizing controller
-drives this policy) and the raw command, wheel speeds, env reward and tiles on ``/lfbl/carracing``;
-each episode logs its track on ``/lfbl/track``.
+``hold-random`` draws a pedal p uniform on [−brake_max, pedal_max] and holds it for ``hold_steps``
+steps (gas = p for p > 0, brake = −p otherwise, so gas and brake are never pressed together). The
+steer is the paper's 0 (``steer = "zero"``: straight ahead, soon off the road on most tracks), a
+random held steer (``"random"``, up to ±steer_max) or, beyond the paper, ``"follow"``: a pure-pursuit
+steer toward the centreline ``follow_lookahead`` tiles ahead, which keeps the car on the road so the
+data measure the road's friction, not the grass's. u, u_cmd and v are logged as zeros (no linearizing
+controller drives this policy).
+
+``stack`` drives with :class:`collectors.carracing_stack.CarRacingStack` (plan → track → linearize →
+steer and pedal) and logs the model's state, u, u_cmd, v and the plan's references, with optional
+held random offsets on v (``exploration``) and u (``input_noise``) for learning.
+
+Each step also logs the raw command, wheel speeds, env reward and tiles on ``/lfbl/carracing``; each
+episode logs its track on ``/lfbl/track``.
 """
 
 from __future__ import annotations
