@@ -3,7 +3,9 @@
 - gymnasium loop: the plain ``env.step`` loop of BicycleEnv with a fixed action, no controller, no log;
 - batched rollout: plant + linearizing controller + random v, all episodes stepping together, no log;
 - mcap writer floor: mcap's Writer re-writing this log's own messages, already encoded (nothing else);
-- lfbl-collect: the whole collector, rollout + encoding + MCAP writing.
+- lfbl-collect: the whole collector, rollout + encoding + MCAP writing;
+- fanned out: the same episodes on 2 worker processes, one MCAP file each (``--workers 2``), process
+  start-up included.
 
     python benchmarks/bench_collect.py [--episodes 256]
 """
@@ -23,6 +25,7 @@ from mcap.writer import Writer
 from collectors.bicycle import BicycleEnv
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle, rollout_batches
 from collectors.controller import LinearizingController
+from collectors.fanout import plan_jobs, run_jobs
 from lfbl_data.config import load_config
 
 
@@ -56,6 +59,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
         collect_time = timed(lambda: collect_bicycle(config, path, progress=False))
+        overrides = [f"episodes={args.episodes}"]
+        jobs = plan_jobs("bicycle", BicycleCollectConfig, None, overrides, {}, 2, Path(tmp) / "fan")
+        fan_time = timed(lambda: run_jobs(jobs, 2, Path(tmp) / "fan", progress=False))
         with open(path, "rb") as f:
             messages = [(c.topic, m) for _, c, m in NonSeekingReader(f).iter_messages(log_time_order=False)]
 
@@ -75,6 +81,7 @@ def main() -> None:
         ("batched rollout (plant + controller), no log", steps / rollout_time),
         ("mcap Writer alone, pre-encoded messages (floor)", steps / floor_time),
         ("lfbl-collect bicycle (rollout + encode + MCAP)", steps / collect_time),
+        ("lfbl-collect bicycle --workers 2 (two files)", steps / fan_time),
     ]
     base = rows[0][1]
     for name, rate in rows:
