@@ -180,7 +180,11 @@ def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
                 )
         ax.axvline(0, color=COLORS["nominal"], ls=":", label="nominal")
         ax.axvline(100, color=COLORS["oracle"], ls=":", label="oracle")
-        ax.set_xlabel(f"nominal-to-oracle gap closed, {title} [%]")
+        far = (100 * trials[metric].drop_nulls().abs()).max() > 1000  # would hide the other settings
+        if far:
+            ax.set_xscale("symlog", linthresh=100)
+        scale = "\n(linear within ±100 %, log beyond)" if far else ""
+        ax.set_xlabel(f"nominal-to-oracle gap closed, {title} [%]{scale}")
         ax.grid(alpha=0.3, axis="x")
     axes[1].plot([], [], "o", color="tab:blue", ms=4, label="one seed")
     axes[1].errorbar([], [], xerr=[], fmt="D", color="k", ms=5, capsize=4, label="mean ± std\nover seeds")
