@@ -58,6 +58,8 @@ LEARNERS = ("lstsq", "sac")
 DISTRIBUTIONS = ("uniform", "log_uniform", "integer", "choice")
 METRICS = ("gap_closed_e1_return", "gap_closed_heldout_loss", "heldout_loss", "e1_return")
 """What trial.json records of a finished learner (the learned controller's, and the gaps it closed)."""
+TRIAL_KEYS = ("id", "setting_index", "setting", "label", "seed")
+"""What trial.json repeats of the trial's plan."""
 
 
 @dataclass(frozen=True)
@@ -213,7 +215,7 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
     shutil.rmtree(out, ignore_errors=True)  # an interrupted trial starts over
     out.mkdir(parents=True)
     began = time.perf_counter()
-    record: dict[str, Any] = {key: trial[key] for key in ("id", "setting_index", "setting", "label", "seed")}
+    record: dict[str, Any] = {key: trial[key] for key in TRIAL_KEYS}
     try:
         config = load_config(_learner_config_class(trial["learner"]), overrides=trial["overrides"])
         with contextlib.redirect_stdout(io.StringIO()):
@@ -262,8 +264,8 @@ def read_record(trial: dict[str, Any]) -> dict[str, Any] | None:
 
 def failed_record(trial: dict[str, Any], reason: str) -> dict[str, Any]:
     """The record of a trial whose worker died before it could write one."""
-    record = {key: trial[key] for key in ("id", "setting_index", "setting", "label", "seed")}
-    record.update(status="failed", reason=reason, wall_seconds=float("nan"))
+    record = {key: trial[key] for key in TRIAL_KEYS}
+    record.update(status="failed", reason=reason, wall_seconds=None)
     Path(trial["out"]).mkdir(parents=True, exist_ok=True)
     write_record(Path(trial["out"]), record)
     return record
