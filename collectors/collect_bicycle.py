@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -180,9 +180,11 @@ def collect_bicycle(
     extra_metadata: dict[str, str] | None = None,
     first: int = 0,
     count: int | None = None,
+    on_episode: Callable[[], object] | None = None,
 ) -> dict:
     """Record the run's episodes (or episodes first … first+count−1 of it, a fan-out's share) to
-    ``out``; write the resolved config beside it.
+    ``out``; write the resolved config beside it. ``on_episode`` is called after each episode is
+    written (a fan-out's progress).
 
     Returns a short summary (episodes, steps, seconds, path). A failure leaves ``out.part``: a
     complete MCAP file with every episode finished before it.
@@ -195,7 +197,7 @@ def collect_bicycle(
     metadata = run_metadata(config, "lfbl-collect bicycle", extra_metadata)
     with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
         for batch in rollout_batches(config, controller, first, count):
-            log.write(batch, on_episode=bar.update)
+            log.write(batch, on_episode=lambda: (bar.update(), on_episode and on_episode()))
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
     seconds = time.perf_counter() - start

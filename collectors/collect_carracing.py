@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -258,10 +259,15 @@ def episode_track_seeds(config: CarRacingCollectConfig, first: int, count: int) 
 
 
 def collect_carracing(
-    config: CarRacingCollectConfig, out: Path, progress: bool = True, first: int = 0, count: int | None = None
+    config: CarRacingCollectConfig,
+    out: Path,
+    progress: bool = True,
+    first: int = 0,
+    count: int | None = None,
+    on_episode: Callable[[], object] | None = None,
 ) -> dict:
     """Record the run's CarRacing episodes (or episodes first … first+count−1, a fan-out's share) to
-    ``out``; write the resolved config beside it."""
+    ``out``; write the resolved config beside it. ``on_episode`` is called after each episode."""
     out = Path(out)
     env = StateCarRacing(pixels=config.pixels)
     driver = StackDriver(config) if config.policy == "stack" else HoldRandomDriver(config)
@@ -284,7 +290,8 @@ def collect_carracing(
     bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
         for seed in seeds:
-            log.write(run_episode(env, int(seed), driver, config.steps), on_episode=bar.update)
+            episode = run_episode(env, int(seed), driver, config.steps)
+            log.write(episode, on_episode=lambda: (bar.update(), on_episode and on_episode()))
     bar.close()
     env.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))

@@ -8,12 +8,14 @@ run, so ``read_log(folder)`` gives the same episodes as a single-file collection
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing
+import queue
 import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,17 +81,20 @@ def plan_jobs(
     return jobs
 
 
-def run_job(job: CollectJob) -> dict:
-    """Record one share (in a worker process)."""
+def run_job(job: CollectJob, episodes_done: queue.Queue | None = None) -> dict:
+    """Record one share (in a worker process), putting a 1 on ``episodes_done`` per episode."""
+    share = {"progress": False, "first": job.first, "count": job.count}
+    if episodes_done is not None:
+        share["on_episode"] = lambda: episodes_done.put(1)
     if job.kind == "bicycle":
         from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 
         config = load_config(BicycleCollectConfig, job.config_file, list(job.overrides))
-        return collect_bicycle(config, job.out, progress=False, first=job.first, count=job.count)
+        return collect_bicycle(config, job.out, **share)
     from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
 
     config = load_config(CarRacingCollectConfig, job.config_file, list(job.overrides))
-    return collect_carracing(config, job.out, progress=False, first=job.first, count=job.count)
+    return collect_carracing(config, job.out, **share)
 
 
 def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = True) -> dict:
@@ -97,16 +102,23 @@ def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = T
     the others finish (its ``.part`` file keeps every episode it completed)."""
     began = time.perf_counter()
     summaries, errors = [], []
-    bar = tqdm(total=len(jobs), unit="file", disable=not progress, file=sys.stderr)
+    bar = tqdm(total=sum(j.count for j in jobs), unit="episode", disable=not progress, file=sys.stderr)
     context = multiprocessing.get_context("spawn")  # no forked torch/Box2D state in the workers
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
-        futures = {pool.submit(run_job, job): job for job in jobs}
-        for future in as_completed(futures):
-            try:
-                summaries.append(future.result())
-            except Exception as err:  # the other shares still finish
-                errors.append(f"{futures[future].out}: {err}")
-            bar.update()
+    with contextlib.ExitStack() as stack:
+        # Workers report each finished episode on a queue the Manager serves, for the progress bar.
+        episodes_done = stack.enter_context(context.Manager()).Queue() if progress else None
+        pool = stack.enter_context(ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context))
+        futures = {pool.submit(run_job, job, episodes_done): job for job in jobs}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            while episodes_done is not None and not episodes_done.empty():
+                bar.update(episodes_done.get())
+            for future in finished:
+                try:
+                    summaries.append(future.result())
+                except Exception as err:  # the other shares still finish
+                    errors.append(f"{futures[future].out}: {err}")
     bar.close()
     if errors:
         raise CollectionFailed("collection failed in " + "; ".join(errors))
