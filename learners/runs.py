@@ -10,7 +10,9 @@ import json
 import warnings
 from pathlib import Path
 
-from learners.evaluate import simulated
+from collectors.controller import ControllerConfig, LinearizingController
+from collectors.corrections import learned_controller
+from learners.evaluate import compare, model_of, simulated, split_episodes
 from lfbl_data import Log, read_log
 
 
@@ -29,8 +31,6 @@ DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does
 
 def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
     """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it."""
-    from collectors.controller import ControllerConfig, LinearizingController
-    from learners.evaluate import compare, model_of, split_episodes
     from learners.lstsq import fit_lstsq
     from learners.run_dir import RunDir
 
@@ -62,9 +62,6 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
 def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False) -> dict:
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction."""
-    from collectors.controller import ControllerConfig
-    from collectors.corrections import learned_controller
-    from learners.evaluate import compare, model_of
     from learners.sac import Trainer
 
     if resume:
