@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import warnings
 from pathlib import Path
 
 from analysis.summary import format_summary, summarize
 from lfbl_data import read_log
-from lfbl_data.cli import run_command
+from lfbl_data.cli import Parser, run_command
+from lfbl_data.errors import LfblError
+from lfbl_data.files import json_safe
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="lfbl-report",
         description=(
             "Given a sweep folder (from lfbl-learn sweep): draw the robustness figure and summary table. "
@@ -60,29 +63,59 @@ def _sweep_report(folder: Path) -> None:
     print(f"report: {report} (robustness.png beside it)")
 
 
-def _report(args: argparse.Namespace) -> None:
+RUN_PARTS = ("logs", "learn", "eval")
+"""What makes a folder a run folder (any one of them)."""
+
+
+def _kinds(paths: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
+    """Split the arguments into sweep folders, run folders and logs (a folder of .mcap files is one
+    log); anything else is refused before any report is written."""
     from analysis.sweep_report import is_sweep
 
-    for folder in (p for p in args.paths if p.is_dir()):
-        _sweep_report(folder) if is_sweep(folder) else _run_report(folder)
+    sweeps, runs, logs = [], [], []
+    for path in paths:
+        if not path.exists():
+            raise FileNotFoundError(f"{path} does not exist: give a run folder, a sweep folder or .mcap logs")
+        if not path.is_dir():
+            logs.append(path)
+        elif is_sweep(path):
+            sweeps.append(path)
+        elif any((path / part).is_dir() for part in RUN_PARTS):
+            runs.append(path)
+        elif any(path.glob("*.mcap")) or any(path.glob("*.mcap.part")):
+            logs.append(path)  # read as one log; a folder mixing plants is refused by the reader
+        else:
+            raise LfblError(
+                f"{path} is neither a run folder (it has none of {', '.join(p + '/' for p in RUN_PARTS)}), "
+                "a sweep folder (no sweep.toml) nor a folder of .mcap logs"
+            )
+    return sweeps, runs, logs
+
+
+def _report(args: argparse.Namespace) -> None:
+    sweeps, runs, logs = _kinds(args.paths)
+    for folder in sweeps:
+        _sweep_report(folder)
+    for folder in runs:
+        _run_report(folder)
     results = {}
-    for i, path in enumerate(p for p in args.paths if not p.is_dir()):
+    for i, path in enumerate(logs):
         if i and not args.json:
             print()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             log = read_log(path, cache_dir=args.cache)
-        for warning in caught:
-            print(f"lfbl-report: warning: {warning.message}")
+        for warning in caught:  # on stderr, so that --json's stdout stays JSON
+            print(f"lfbl-report: warning: {warning.message}", file=sys.stderr)
         results[str(path)] = summarize(log)
         if not args.json:
             print(format_summary(path, results[str(path)]))
     if args.json:
-        print(json.dumps(results, indent=2))
+        print(json.dumps(json_safe(results), indent=2, allow_nan=False))  # NaN is not JSON: null
 
 
-def main() -> int:
-    args = _parser().parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     return run_command("lfbl-report", lambda: _report(args))
 
 

@@ -2,7 +2,8 @@
 
 A replay is an ordinary ``lfbl-collect bicycle`` run (one noise-free episode following the task's
 plan) with the controller under test, so its log has the same schema as any other and names the
-controller in its ``lfbl.run`` metadata (``controller`` and the correction file's content).
+controller in its ``lfbl.run`` metadata (``replayed_controller`` and the correction file's content).
+A report run again replaces its replays.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def replay(controller: Controller, plant: BicycleParams, policy: str, out_dir: P
         correction=str(controller.correction or ""),
     )
     path = out_dir / f"{controller.name}-{policy}.mcap"
-    collect_bicycle(config, path, progress=False, extra_metadata={"controller": controller.name})
+    extra = {"replayed_controller": controller.name}
+    collect_bicycle(config, path, progress=False, extra_metadata=extra, overwrite=True)
     path.with_suffix(".config.toml").unlink()  # the config is in the replay's metadata
     return read_log(path)

@@ -28,9 +28,8 @@ from analysis.figures import (
 )
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
-from collectors.controller import ControllerConfig
 from collectors.corrections import learned_controller
-from learners.evaluate import model_of, one_step_loss, plant_of, split_episodes
+from learners.evaluate import controller_of, limits_of, model_of, one_step_loss, plant_of, split_episodes
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.tracking import episode_tracking
 
@@ -99,7 +98,7 @@ def training_log(found: RunContents) -> tuple[str, Log] | None:
     """The bicycle log learners learn from: the first with random exploration, else the first."""
     bicycle = {n: log for n, log in found.logs.items() if log.plant_kind == "bicycle"}
     for name, log in bicycle.items():
-        if log.metadata["lfbl.run"].get("policy") == "random":
+        if log.run.policy == "random":
             return name, log
     return next(iter(bicycle.items()), None)
 
@@ -141,10 +140,9 @@ def build_report(run: Path) -> Path:
         results: dict[str, dict] = {}
         replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
         for c in controllers:
-            controller = learned_controller(c.model, ControllerConfig(), c.correction)
-            results[c.name] = {
-                "heldout_loss": float(np.mean(one_step_loss(controller, plant, heldout, log.dt)))
-            }
+            controller = learned_controller(c.model, controller_of(log), c.correction)
+            loss = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
+            results[c.name] = {"heldout_loss": float(np.mean(loss))}
             for policy in POLICIES:
                 replays[policy][c.name] = replay(c, plant, policy, out / "replays")
                 results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -23,12 +22,12 @@ def summarize(log: Log) -> dict:
         .group_by("episode")
         .agg(pl.col("loss").mean())
     )["loss"].to_numpy()
-    run = log.metadata.get("lfbl.run", {})
+    run = log.run
     tracking = episode_tracking(steps, log.episodes)
     return {
-        "plant_kind": run.get("plant_kind", "unknown"),
-        "plant": json.loads(run.get("plant", "{}")),
-        "model": json.loads(run.get("model", "{}")),
+        "plant_kind": run.plant_kind,
+        "plant": run.plant or {},
+        "model": run.model,
         "dt": log.dt,
         "complete_file": log.salvage.complete,
         "episodes": int(log.episodes.height),
@@ -43,7 +42,7 @@ def summarize(log: Log) -> dict:
         "loss_p95": float(np.percentile(known, 95)) if known.size else float("nan"),
         "episode_loss_min": float(per_episode.min()) if per_episode.size else float("nan"),
         "episode_loss_max": float(per_episode.max()) if per_episode.size else float("nan"),
-        "policy": run.get("policy", "unknown"),
+        "policy": run.policy or "unknown",
         "planned_episodes": int(tracking.height),
         "tracking_return_mean": float(tracking["tracking_return"].mean()) if tracking.height else None,
         "final_position_error_mean": float(tracking["final_position_error"].mean())

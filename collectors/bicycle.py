@@ -13,9 +13,12 @@ call steps a whole batch of episodes; the env steps one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import gymnasium as gym
 import numpy as np
+
+from lfbl_data.config import Domain
 
 ENV_ID = "lfbl/Bicycle-v0"
 
@@ -24,22 +27,16 @@ ENV_ID = "lfbl/Bicycle-v0"
 class BicycleParams:
     """Physical parameters of a bicycle, used both for the plant and for the controller's model."""
 
-    l_r: float = 1.0
+    l_r: Annotated[float, Domain(gt=0, le=1e3)] = 1.0
     """distance from the centre of gravity to the rear axle [m]"""
-    l_f: float = 1.0
+    l_f: Annotated[float, Domain(ge=0, le=1e3)] = 1.0
     """distance from the centre of gravity to the front axle [m]; only the steering angle uses it"""
-    accel_gain: float = 1.0
+    accel_gain: Annotated[float, Domain(nonzero=True, ge=-1e3, le=1e3)] = 1.0
     """k_a: the plant's acceleration per unit of commanded acceleration"""
-    slip_rate_gain: float = 1.0
+    slip_rate_gain: Annotated[float, Domain(nonzero=True, ge=-1e3, le=1e3)] = 1.0
     """k_b: the plant's slip rate per unit of commanded slip rate"""
-    drag: float = 0.0
+    drag: Annotated[float, Domain(ge=0, le=1e3)] = 0.0
     """c_d: linear speed drag [1/s], V̇ = k_a·a − c_d·V"""
-
-    def __post_init__(self) -> None:
-        if not self.l_r > 0 or not self.l_f >= 0:
-            raise ValueError(f"l_r must be > 0 and l_f >= 0, got l_r={self.l_r}, l_f={self.l_f}")
-        if self.accel_gain == 0 or self.slip_rate_gain == 0:
-            raise ValueError("input gains must be non-zero: a zero gain makes the car uncontrollable")
 
 
 BETA_LIMIT = 0.5 * np.pi - 1e-3
@@ -94,15 +91,15 @@ def steering_angle(beta: np.ndarray, p: BicycleParams) -> np.ndarray:
 class InitialStateBox:
     """Initial states are drawn uniformly from this box (one interval per state variable)."""
 
-    p_x: tuple[float, float] = (-1.0, 1.0)
+    p_x: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=-1e6, le=1e6)] = (-1.0, 1.0)
     """initial x position range [m]"""
-    p_y: tuple[float, float] = (-1.0, 1.0)
+    p_y: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=-1e6, le=1e6)] = (-1.0, 1.0)
     """initial y position range [m]"""
-    psi: tuple[float, float] = (-np.pi, np.pi)
+    psi: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=-1e3, le=1e3)] = (-np.pi, np.pi)
     """initial heading range [rad]"""
-    V: tuple[float, float] = (0.5, 3.0)
+    V: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=0, le=1e3)] = (0.5, 3.0)
     """initial speed range [m/s]; keep it above the controller's speed floor"""
-    beta: tuple[float, float] = (-0.3, 0.3)
+    beta: Annotated[tuple[float, float], Domain(length=2, ordered=True, gt=-1.5707, lt=1.5707)] = (-0.3, 0.3)
     """initial slip angle range [rad]"""
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +115,9 @@ class InitialStateBox:
 class InputLimits:
     """Bounds on the applied input u; both the plant and the controller clip to them."""
 
-    accel: float = 10.0
+    accel: Annotated[float, Domain(gt=0, le=1e6)] = 10.0
     """|a| bound [m/s²]"""
-    slip_rate: float = 5.0
+    slip_rate: Annotated[float, Domain(gt=0, le=1e6)] = 5.0
     """|β̇| bound [rad/s]"""
 
     def clip(self, u: np.ndarray) -> np.ndarray:
@@ -132,9 +129,9 @@ class InputLimits:
 class Bounds:
     """Where an episode terminates: the car left the region any experiment uses."""
 
-    position: float = 1e3
+    position: Annotated[float, Domain(gt=0)] = 1e3
     """|p_x|, |p_y| bound [m]"""
-    speed: float = 100.0
+    speed: Annotated[float, Domain(gt=0)] = 100.0
     """|V| bound [m/s]"""
 
     def violated(self, x: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from collectors.bicycle import BicycleParams, InputLimits, steering_angle
 from collectors.carracing import GEOMETRY
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
 
 CARRACING_MODEL = BicycleParams(
@@ -63,36 +65,36 @@ BETA_MAX = float(slip_of_steering(np.asarray(GEOMETRY.steer_max), CARRACING_MODE
 class StackConfig:
     """The CarRacing stack's reference, planner, tracker and limits (Box2D units and seconds)."""
 
-    top_speed: float = 120.0
+    top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 120.0
     """the speed profile's cap [units/s] (the preprocessing net must have seen such speeds: make e3
     trains it on holds that speed up on average)"""
-    lateral_accel: float = 120.0
+    lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 120.0
     """largest V²κ the speed profile allows [units/s²]. Tuned by driving track seeds 1–24 (60: 863,
     95: 901, 120: 910 mean score on seeds 1–6; 150 left the road): κ comes from a circle through
     points 3 tiles apart, which smooths tight bends, so this is a tuning knob more than the tyres'
     lateral limit"""
-    accel_max: float = 45.0
+    accel_max: Annotated[float, Domain(gt=0, le=1e4)] = 45.0
     """largest speed-up the speed profile asks for [units/s²]"""
-    brake_max: float = 40.0
+    brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 40.0
     """largest slow-down the speed profile asks for [units/s²]"""
-    curvature_window: int = 3
+    curvature_window: Annotated[int, Domain(ge=1, le=100)] = 3
     """curvature from the centreline points this many tiles before and after"""
-    horizon: int = 40
+    horizon: Annotated[int, Domain(ge=2, le=1000)] = 40
     """plan steps (40 at 50 FPS is 0.8 s)"""
-    replan_every: int = 5
+    replan_every: Annotated[int, Domain(ge=1, le=1000)] = 5
     """steps between plans"""
-    waypoint_every: int = 10
+    waypoint_every: Annotated[int, Domain(ge=1, le=1000)] = 10
     """plan steps between the reference positions the plan passes through"""
-    waypoint_tolerance: float = 2.0
+    waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
-    v_max: float = 80.0
+    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 80.0
     """bound on ‖v‖∞ in the plan [units/s²]"""
     tracker: TrackerConfig = TrackerConfig()
     controller: ControllerConfig = ControllerConfig()
     """the V → 0 guard, and a slip limit (the steering range's β_max ≈ 0.20 rad applies too)"""
-    heading_speed: float = 2.0
+    heading_speed: Annotated[float, Domain(ge=0, le=100)] = 2.0
     """below this speed [units/s] the model's direction of travel is the nose's, not the velocity's"""
-    recovery_accel: float = 20.0
+    recovery_accel: Annotated[float, Domain(ge=0, le=1e3)] = 20.0
     """the acceleration asked for at rest when the law asks to slow down [units/s²]"""
     limits: InputLimits = InputLimits(accel=60.0, slip_rate=3.0)
     """u is clipped to these before it is applied (|a| [units/s²]: the friction limit is about 52;
@@ -178,11 +180,18 @@ def load_pedal_map(path: str | Path) -> torch.jit.ScriptModule:
         )
     try:
         net = torch.jit.load(str(path))
-        net(torch.zeros((1, 2)))
-    except Exception as err:
+        with torch.no_grad():
+            shape = tuple(net(torch.zeros((1, 2))).shape)
+    except Exception as err:  # torch raises many kinds for a file that is not a TorchScript net
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
         raise PedalMapError(
-            f"'{path}' is not a preprocessing net from lfbl-learn preprocess: {err}"
+            f"'{path}' is not a preprocessing net from lfbl-learn preprocess ({first})"
         ) from None
+    if shape != (1, 2):
+        raise PedalMapError(
+            f"'{path}' maps (acceleration, speed) to shape {shape}, not (gas, brake): it is not a "
+            "preprocessing net from lfbl-learn preprocess"
+        )
     return net
 
 

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import typing
 from pathlib import Path
 
 from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
-from lfbl_data.cli import add_config_command, run_command
+from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 from lfbl_data.reader import recover
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="lfbl-collect",
         description="Record plant episodes to MCAP logs (one /lfbl/step message per step).",
     )
@@ -78,8 +79,9 @@ def _parser() -> argparse.ArgumentParser:
         help="rewrite a log cut short by a crash (e.g. NAME.mcap.part) as a complete, indexed file",
         description="Copy every complete record of a cut log into a new, complete MCAP file.",
     )
-    fix.add_argument("source", type=Path, help="the cut log")
+    fix.add_argument("source", type=Path, help="the cut or damaged log")
     fix.add_argument("target", type=Path, help="the complete log to write")
+    fix.add_argument("--overwrite", action="store_true", help="replace TARGET if it exists")
     return parser
 
 
@@ -105,6 +107,9 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "DIR/KEY=V/, e.g. --vary plant.l_r=[0.8,1.0,1.2]",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace existing output files (refused otherwise)"
+    )
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
@@ -141,7 +146,9 @@ def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
     if args.workers == 1 and not args.vary:
         return False
     vary = parse_vary(args.vary)
-    jobs = plan_jobs(kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out)
+    jobs = plan_jobs(
+        kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out, args.overwrite
+    )
     summary = run_jobs(jobs, args.workers, args.out, progress=not args.quiet)
     rate = summary["steps"] / summary["seconds"]
     print(
@@ -158,10 +165,20 @@ def parse_seeds(text: str) -> list[int]:
     try:
         for part in text.split(","):
             first, sep, last = part.strip().partition("-")
+            if sep and int(last) < int(first):
+                raise ConfigError(
+                    f"--track-seeds '{part}' is an empty range: write it low-high, e.g. 1000-1009"
+                )
             seeds += list(range(int(first), int(last) + 1)) if sep else [int(first)]
     except ValueError:
         raise ConfigError(f"--track-seeds '{text}' is not a list like 1000-1009 or 3,7,11") from None
+    if len(seeds) > 1_000_000:
+        raise ConfigError(f"--track-seeds '{text}' names {len(seeds):,} tracks; at most 1,000,000")
     return seeds
+
+
+CLIPPED_WARNING = 0.5
+"""Warn when more than this fraction of the logged steps had their input clipped."""
 
 
 def _print_summary(summary: dict, out: Path) -> None:
@@ -170,6 +187,14 @@ def _print_summary(summary: dict, out: Path) -> None:
         f"wrote {summary['episodes']} episodes, {summary['steps']} steps to {summary['path']} "
         f"in {summary['seconds']:.2f} s ({rate:,.0f} steps/s); config in {out.with_suffix('.config.toml')}"
     )
+    clipped = summary.get("clipped_steps", 0) / max(summary["steps"], 1)
+    if clipped > CLIPPED_WARNING:
+        print(
+            f"lfbl-collect: warning: the limits clipped the input on {100 * clipped:.0f} % of the steps: "
+            "the controller (or its correction) asks for more than the plant takes; check limits.* and "
+            "the correction",
+            file=sys.stderr,
+        )
 
 
 def _collect_carracing(args: argparse.Namespace) -> None:
@@ -178,29 +203,32 @@ def _collect_carracing(args: argparse.Namespace) -> None:
     if _fan_out(args, "carracing", CarRacingCollectConfig):
         return
     config = load_config(CarRacingCollectConfig, args.config, _overrides(args))
-    _print_summary(collect_carracing(config, args.out, progress=not args.quiet), args.out)
+    summary = collect_carracing(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    _print_summary(summary, args.out)
 
 
 def _collect_bicycle(args: argparse.Namespace) -> None:
     if _fan_out(args, "bicycle", BicycleCollectConfig):
         return
     config = load_config(BicycleCollectConfig, args.config, _overrides(args))
-    summary = collect_bicycle(config, args.out, progress=not args.quiet)
+    summary = collect_bicycle(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
     _print_summary(summary, args.out)
 
 
 def _recover(args: argparse.Namespace) -> None:
-    if not args.source.is_file():
-        raise FileNotFoundError(f"log file '{args.source}' does not exist")
-    report = recover(args.source, args.target)
+    report = recover(args.source, args.target, overwrite=args.overwrite)
     state = (
         "was complete" if report.complete else f"was cut after byte {report.bytes_read} of {report.file_size}"
     )
-    print(f"{args.source} {state}; wrote {report.records} records to {args.target}")
+    if report.damage:
+        state += f" and damaged in {len(report.damage)} place(s), skipped ({report.damage[0]})"
+    print(
+        f"{args.source} {state}; wrote the {report.records} records that passed their checks to {args.target}"
+    )
 
 
-def main() -> int:
-    args = _parser().parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     handlers = {"bicycle": _collect_bicycle, "carracing": _collect_carracing, "recover": _recover}
     return run_command("lfbl-collect", lambda: handlers[args.command](args))
 

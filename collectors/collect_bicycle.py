@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -25,7 +24,8 @@ from collectors.policies import (
     xi_of_state,
 )
 from collectors.rollout import episode_seeds, rollout
-from lfbl_data.config import to_toml
+from lfbl_data.config import Domain, to_toml
+from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import EpisodeBatch, LogWriter
 
 
@@ -33,40 +33,32 @@ from lfbl_data.writer import EpisodeBatch, LogWriter
 class ExplorationConfig:
     """How the exploratory policy excites the plant."""
 
-    v_max: float = 1.0
+    v_max: Annotated[float, Domain(ge=0, le=1e6)] = 1.0
     """radius of the disc the virtual input v is drawn from [m/s²]"""
-    hold_steps: int = 1
+    hold_steps: Annotated[int, Domain(ge=1, le=1_000_000)] = 1
     """steps each draw of v is held for"""
-    input_noise: tuple[float, ...] = (0.0, 0.0)
+    input_noise: Annotated[tuple[float, ...], Domain(length=2, ge=0, le=1e6)] = (0.0, 0.0)
     """standard deviation of Gaussian noise on the applied (a, β̇), per channel"""
-
-    def __post_init__(self) -> None:
-        if len(self.input_noise) != 2 or min(self.input_noise) < 0:
-            raise ValueError("input_noise needs two standard deviations >= 0, e.g. [0.1, 0.1]")
-        if self.hold_steps < 1 or self.v_max < 0:
-            raise ValueError("hold_steps must be >= 1 and v_max >= 0")
 
 
 @dataclass(frozen=True)
 class TaskConfig:
     """The planning task the planner policies drive (E1 of DESIGN.md §4 by default)."""
 
-    start: tuple[float, ...] = (0.0, 0.0, 0.5 * np.pi, 1.0, 0.0)
+    start: Annotated[tuple[float, ...], Domain(length=5, ge=-1e6, le=1e6)] = (0.0, 0.0, 0.5 * np.pi, 1.0, 0.0)
     """initial state x = (p_x, p_y, ψ, V, β): the origin, heading +y at 1 m/s"""
-    goal: tuple[float, ...] = (5.0, 5.0)
+    goal: Annotated[tuple[float, ...], Domain(length=2, ge=-1e6, le=1e6)] = (5.0, 5.0)
     """goal position (p_x, p_y) [m]"""
-    goal_velocity: tuple[float, ...] = (0.0, 0.0)
+    goal_velocity: Annotated[tuple[float, ...], Domain(length=2, ge=-1e3, le=1e3)] = (0.0, 0.0)
     """velocity at the goal (ṗ_x, ṗ_y) [m/s]: at rest"""
     waypoints: tuple[tuple[float, ...], ...] = ()
     """(step, p_x, p_y) positions to pass, e.g. [[125, 4.0, 1.0]]"""
-    replan_every: int = 25
+    replan_every: Annotated[int, Domain(ge=1)] = 25
     """receding policy: steps between re-plans from the measured state"""
 
     def __post_init__(self) -> None:
-        if len(self.start) != 5 or len(self.goal) != 2 or len(self.goal_velocity) != 2:
-            raise ValueError("task.start needs 5 numbers, task.goal and task.goal_velocity 2 each")
-        if any(len(w) != 3 for w in self.waypoints):
-            raise ValueError("each task waypoint is [step, p_x, p_y]")
+        if any(len(w) != 3 or not np.isfinite(w).all() or w[0] < 0 for w in self.waypoints):
+            raise ValueError("each task waypoint is [step, p_x, p_y]: a step ≥ 0 and two finite numbers")
 
     def goal_xi(self) -> np.ndarray:
         return np.array([self.goal[0], self.goal_velocity[0], self.goal[1], self.goal_velocity[1]])
@@ -88,17 +80,17 @@ class BicycleCollectConfig:
     task.replan_every steps from the measured state"""
     correction: str = ""
     """a correction.json from lfbl-learn to add to the controller (empty: the nominal controller)"""
-    episodes: int = 20
+    episodes: Annotated[int, Domain(ge=1, le=10_000_000)] = 20
     """number of episodes to record"""
-    seed: int = 0
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     """run seed; episode e's seed is derived from it and logged, so any episode can be replayed"""
-    steps: int = 250
+    steps: Annotated[int, Domain(ge=1, le=1_000_000)] = 250
     """steps per episode (250 × 0.02 s = the paper's 5 s)"""
-    dt: float = 0.02
+    dt: Annotated[float, Domain(gt=0, le=1)] = 0.02
     """plant step [s]; the controller's input is held over it"""
-    batch: int = 256
+    batch: Annotated[int, Domain(ge=1, le=65_536)] = 256
     """episodes simulated together (speed only: the log is the same for any batch)"""
-    pose_every: int = 10
+    pose_every: Annotated[int, Domain(ge=1)] = 10
     """write a Foxglove pose every this many steps (10 at dt = 0.02 s is 5 Hz)"""
     plant: BicycleParams = BicycleParams(l_r=1.0)
     """the real car"""
@@ -112,6 +104,18 @@ class BicycleCollectConfig:
     task: TaskConfig = TaskConfig()
     planner: PlannerConfig = PlannerConfig()
     tracker: TrackerConfig = TrackerConfig()
+
+    def __post_init__(self) -> None:
+        in_memory = min(self.batch, self.episodes) * self.steps
+        if in_memory > MAX_STEPS_IN_MEMORY:
+            raise ValueError(
+                f"batch × steps = {in_memory:,} steps would be simulated at once (over "
+                f"{MAX_STEPS_IN_MEMORY:,}, several GB): lower batch"
+            )
+
+
+MAX_STEPS_IN_MEMORY = 20_000_000
+"""Steps one batch holds in memory (about 170 bytes each)."""
 
 
 def make_policy(config: BicycleCollectConfig) -> VirtualInputPolicy:
@@ -128,31 +132,34 @@ def make_policy(config: BicycleCollectConfig) -> VirtualInputPolicy:
     return PlanPolicy(plan.xi, plan.v, gain)
 
 
-def run_metadata(
-    config: BicycleCollectConfig, command: str, extra: dict[str, str] | None = None
-) -> dict[str, dict[str, str]]:
-    return {
-        "lfbl.run": {
-            **(extra or {}),
-            "command": command,
-            "policy": config.policy,
-            "plant_kind": "bicycle",
-            "seed": str(config.seed),
-            "dt": repr(config.dt),
-            "config": to_toml(config),
-            "plant": json.dumps(asdict(config.plant)),
-            "model": json.dumps(asdict(config.model)),
-            "correction": correction_path(config.correction).read_text() if config.correction else "",
-        }
-    }
+def run_info(config: BicycleCollectConfig, command: str, extra: dict[str, str] | None = None) -> RunInfo:
+    """What a bicycle log is recorded with (its ``lfbl.run`` record)."""
+    return RunInfo(
+        plant_kind="bicycle",
+        command=command,
+        policy=config.policy,
+        seed=config.seed,
+        dt=config.dt,
+        model=asdict(config.model),
+        controller=asdict(config.controller),
+        limits=asdict(config.limits),
+        plant=asdict(config.plant),
+        config=to_toml(config),
+        correction=correction_path(config.correction).read_text() if config.correction else "",
+        extra=extra or {},
+    )
 
 
 def rollout_batches(
-    config: BicycleCollectConfig, controller: LinearizingController, first: int = 0, count: int | None = None
+    config: BicycleCollectConfig,
+    controller: LinearizingController,
+    first: int = 0,
+    count: int | None = None,
+    policy: VirtualInputPolicy | None = None,
 ) -> Iterator[EpisodeBatch]:
     """Episodes first … first+count−1 of the run (all by default), ``config.batch`` at a time, under
-    ``controller`` and the config's policy."""
-    policy = make_policy(config)
+    ``controller`` and ``policy`` (default: the config's)."""
+    policy = make_policy(config) if policy is None else policy
     count = config.episodes - first if count is None else count
     # Planned episodes start where the task does; random ones from the initial-state box.
     x0 = None if config.policy == "random" else np.tile(config.task.start, (count, 1))
@@ -181,22 +188,26 @@ def collect_bicycle(
     first: int = 0,
     count: int | None = None,
     on_episode: Callable[[], object] | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Record the run's episodes (or episodes first … first+count−1 of it, a fan-out's share) to
     ``out``; write the resolved config beside it. ``on_episode`` is called after each episode is
-    written (a fan-out's progress).
+    written (a fan-out's progress); ``overwrite`` replaces an existing ``out``.
 
-    Returns a short summary (episodes, steps, seconds, path). A failure leaves ``out.part``: a
-    complete MCAP file with every episode finished before it.
+    Returns a short summary (episodes, steps, seconds, path). The controller and the policy (a plan
+    may be infeasible) are built before any file is created; a failure while rolling out leaves
+    ``out.part``: a complete MCAP file with every episode finished before it.
     """
     out = Path(out)
     controller = learned_controller(config.model, config.controller, config.correction or None)
+    policy = make_policy(config)
     count = config.episodes - first if count is None else count
     start = time.perf_counter()
     bar = tqdm(total=count, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    metadata = run_metadata(config, "lfbl-collect bicycle", extra_metadata)
-    with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
-        for batch in rollout_batches(config, controller, first, count):
+    metadata = {RUN_RECORD: run_info(config, "lfbl-collect bicycle", extra_metadata).to_metadata()}
+    writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
+    with writer as log:
+        for batch in rollout_batches(config, controller, first, count, policy):
             log.write(batch, on_episode=lambda: (bar.update(), on_episode and on_episode()))
     bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
@@ -205,5 +216,6 @@ def collect_bicycle(
         "path": str(out),
         "episodes": log.episodes_written,
         "steps": log.steps_written,
+        "clipped_steps": log.clipped_steps,
         "seconds": seconds,
     }

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -35,7 +35,8 @@ from collectors.carracing_stack import CARRACING_MODEL, CarRacingStack, StackCon
 from collectors.corrections import correction_path, learned_controller
 from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
-from lfbl_data.config import to_toml
+from lfbl_data.config import Domain, to_toml
+from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import EpisodeBatch, LogWriter
 
 
@@ -46,47 +47,47 @@ class CarRacingCollectConfig:
     policy: Literal["hold-random", "stack"] = "hold-random"
     """hold-random: a random command held for hold_steps steps (E2); stack: the full E3 stack
     (planner → tracker → linearizing controller → steering map and preprocessing net)"""
-    episodes: int = 70
+    episodes: Annotated[int, Domain(ge=1, le=1_000_000)] = 70
     """number of episodes (one track each; 70 × 100 holds gives over 5,000 usable holds)"""
-    track_seeds: tuple[int, ...] = ()
+    track_seeds: Annotated[tuple[int, ...], Domain(ge=0, le=2**32 - 1)] = ()
     """drive exactly these tracks, one episode each (sets the number of episodes); empty: each
     episode's track seed is drawn from the run seed"""
-    seed: int = 0
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     """run seed; episode e's seed, logged, picks its track and its commands"""
-    steps: int = 1000
+    steps: Annotated[int, Domain(ge=1, le=100_000)] = 1000
     """steps per episode at most (20 s, CarRacing-v3's own limit, which its score is taken over); an
     episode also ends when the lap is complete or the car leaves the playfield"""
-    hold_steps: int = 10
+    hold_steps: Annotated[int, Domain(ge=1, le=100_000)] = 10
     """steps each random command (hold-random) or random v offset (stack) is held for"""
     preprocess: str = ""
     """stack: the preprocessing net, model.pt or its folder from lfbl-learn preprocess"""
     correction: str = ""
     """stack: a learned correction (correction.json or its folder from lfbl-learn) added to the
     nominal controller"""
-    exploration: float = 0.0
+    exploration: Annotated[float, Domain(ge=0, le=1e4)] = 0.0
     """stack: radius of the random offset added to v, held for hold_steps steps [units/s²]"""
-    input_noise: tuple[float, float] = (0.0, 0.0)
+    input_noise: Annotated[tuple[float, float], Domain(length=2, ge=0, le=1e4)] = (0.0, 0.0)
     """stack: half-widths of the uniform random offset added to u = (a, β̇), held for hold_steps
     steps [units/s², rad/s]: what lets a learner see the plant answer other inputs than the law's"""
     stack: StackConfig = StackConfig()
     steer: Literal["zero", "random", "follow"] = "follow"
     """zero: straight (the paper); random: held random steer; follow: pure pursuit of the centreline"""
-    steer_max: float = 0.5
+    steer_max: Annotated[float, Domain(ge=0, le=1)] = 0.5
     """random steer: |steer| drawn up to this"""
-    follow_lookahead: int = 6
+    follow_lookahead: Annotated[int, Domain(ge=1, le=1000)] = 6
     """follow: aim at the centreline point this many tiles ahead of the nearest"""
-    follow_gain: float = 2.0
+    follow_gain: Annotated[float, Domain(ge=0, le=1e3)] = 2.0
     """follow: steer = −gain × heading error [1/rad], clipped to ±1"""
-    pedal_max: float = 0.3
+    pedal_max: Annotated[float, Domain(gt=0, le=1)] = 0.3
     """the gas is drawn up to this (with brake_max: the pedal's range). Above about 0.3 the acceleration
     saturates at the tyres' friction limit (about ±52 units/s² at low speed), so draws over [0, 1]
     mostly measure saturation, where no inverse map exists"""
-    brake_max: float = 0.3
+    brake_max: Annotated[float, Domain(gt=0, le=1)] = 0.3
     """the brake is drawn up to this (the pedal uniform on [−brake_max, pedal_max]); raising
     pedal_max above it makes the car speed up on average, so the data reach higher speeds"""
     pixels: bool = False
     """render the 96×96 pixel observation every step (slow; physics is the same either way)"""
-    pose_every: int = 10
+    pose_every: Annotated[int, Domain(ge=1)] = 10
     """write a Foxglove pose every this many steps"""
 
     def __post_init__(self) -> None:
@@ -96,16 +97,6 @@ class CarRacingCollectConfig:
             raise ValueError(
                 "the stack needs the preprocessing net: --preprocess PATH (model.pt from lfbl-learn "
                 "preprocess)"
-            )
-        if (
-            self.hold_steps < 1
-            or self.steps < 1
-            or not 0 <= self.steer_max <= 1
-            or not 0 < self.pedal_max <= 1
-            or not 0 < self.brake_max <= 1
-        ):
-            raise ValueError(
-                "need hold_steps, steps >= 1, steer_max in [0, 1] and pedal_max, brake_max in (0, 1]"
             )
 
 
@@ -265,30 +256,37 @@ def collect_carracing(
     first: int = 0,
     count: int | None = None,
     on_episode: Callable[[], object] | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Record the run's CarRacing episodes (or episodes first … first+count−1, a fan-out's share) to
-    ``out``; write the resolved config beside it. ``on_episode`` is called after each episode."""
+    ``out``; write the resolved config beside it. ``on_episode`` is called after each episode;
+    ``overwrite`` replaces an existing ``out``. The driver (its files) is loaded before any file is
+    created."""
     out = Path(out)
-    env = StateCarRacing(pixels=config.pixels)
     driver = StackDriver(config) if config.policy == "stack" else HoldRandomDriver(config)
+    env = StateCarRacing(pixels=config.pixels)
     seeds = episode_track_seeds(config, first, config.episodes - first if count is None else count)
-    metadata = {
-        "lfbl.run": {
-            "command": "lfbl-collect carracing",
-            "plant_kind": "carracing",
-            "policy": config.policy,
-            "seed": str(config.seed),
-            "dt": repr(GEOMETRY.dt),
+    info = RunInfo(
+        plant_kind="carracing",
+        command="lfbl-collect carracing",
+        policy=config.policy,
+        seed=config.seed,
+        dt=GEOMETRY.dt,
+        model=asdict(CARRACING_MODEL),
+        controller=asdict(config.stack.controller),
+        limits=asdict(config.stack.limits),
+        config=to_toml(config),
+        correction=correction_path(config.correction).read_text() if config.correction else "",
+        extra={
             "hold_steps": str(config.hold_steps),
-            "config": to_toml(config),
-            "model": json.dumps(asdict(CARRACING_MODEL)),
-            "correction": correction_path(config.correction).read_text() if config.correction else "",
             "geometry": json.dumps({**asdict(GEOMETRY), "wheelbase": GEOMETRY.wheelbase}),
-        }
-    }
+        },
+    )
+    metadata = {RUN_RECORD: info.to_metadata()}
     began = time.perf_counter()
     bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first) as log:
+    writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
+    with writer as log:
         for seed in seeds:
             episode = run_episode(env, int(seed), driver, config.steps)
             log.write(episode, on_episode=lambda: (bar.update(), on_episode and on_episode()))
@@ -299,5 +297,6 @@ def collect_carracing(
         "path": str(out),
         "episodes": log.episodes_written,
         "steps": log.steps_written,
+        "clipped_steps": log.clipped_steps,
         "seconds": time.perf_counter() - began,
     }

@@ -23,11 +23,12 @@ flagged ``speed_guard`` in the log.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Annotated, Protocol
 
 import numpy as np
 
 from collectors.bicycle import BicycleParams, InputLimits
+from lfbl_data.config import Domain
 
 
 class StructuredCorrection(Protocol):
@@ -46,16 +47,10 @@ class ResidualCorrection(Protocol):
 class ControllerConfig:
     """Settings of the linearizing controller (its model's parameters are set separately)."""
 
-    speed_floor: float = 0.1
+    speed_floor: Annotated[float, Domain(gt=0, le=1e3)] = 0.1
     """below this |V| [m/s] the inverse uses ±speed_floor in place of V (the V → 0 guard)"""
-    beta_max: float = 1.0
+    beta_max: Annotated[float, Domain(gt=0, lt=1.5707)] = 1.0
     """slip angle |β| [rad] the controller never steers past; must stay below π/2"""
-
-    def __post_init__(self) -> None:
-        if not self.speed_floor > 0:
-            raise ValueError(f"speed_floor must be > 0, got {self.speed_floor}")
-        if not 0 < self.beta_max < 0.5 * np.pi:
-            raise ValueError(f"beta_max must lie in (0, π/2), got {self.beta_max}")
 
 
 def _unit_vectors(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

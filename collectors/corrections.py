@@ -140,12 +140,22 @@ class PolicyStructured(PolicyCorrection):
 
 
 def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    """A TorchScript module from ``path`` as a numpy function (only these corrections need torch)."""
+    """A TorchScript module from ``path`` as a numpy function (only these corrections need torch).
+
+    Raises:
+        CorrectionFileError: the file is missing or is not a TorchScript module.
+    """
     import torch
 
-    with warnings.catch_warnings():  # torch.jit.load's deprecation note
-        warnings.simplefilter("ignore", DeprecationWarning)
-        module = torch.jit.load(str(path), map_location="cpu")
+    if not path.is_file():
+        raise CorrectionFileError(f"the correction's policy file '{path}' does not exist")
+    try:
+        with warnings.catch_warnings():  # torch.jit.load's deprecation note
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(str(path), map_location="cpu")
+    except (RuntimeError, ValueError, OSError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CorrectionFileError(f"'{path}' is not a TorchScript policy ({first[:120]})") from None
 
     def policy(phi: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -155,6 +165,8 @@ def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
 
 
 TORCHSCRIPT_KINDS = {"residual-torchscript": PolicyResidual, "structured-torchscript": PolicyStructured}
+ACTIONS = {"residual-torchscript": 2, "structured-torchscript": 6}
+"""How many numbers each policy kind's action has: Δu (2), or (Δβ, Δα) (2 + 4)."""
 
 
 def correction_path(path: str | Path) -> Path:
@@ -162,22 +174,84 @@ def correction_path(path: str | Path) -> Path:
     return path / "correction.json" if path.is_dir() else path
 
 
+def _array(spec: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    """``spec[key]`` as a finite float array of ``shape``, or a CorrectionFileError naming it."""
+    try:
+        value = np.asarray(spec[key], dtype=float)
+    except KeyError:
+        raise CorrectionFileError(f"'{path}' has no '{key}'") from None
+    except (TypeError, ValueError):
+        raise CorrectionFileError(f"'{path}': '{key}' is not an array of numbers") from None
+    if value.shape != shape:
+        raise CorrectionFileError(f"'{path}': '{key}' has shape {value.shape}, expected {shape}")
+    if not np.isfinite(value).all():
+        raise CorrectionFileError(f"'{path}': '{key}' holds NaN or inf; refit the correction with lfbl-learn")
+    if np.abs(value).max(initial=0.0) > MAX_WEIGHT:
+        raise CorrectionFileError(
+            f"'{path}': '{key}' holds {np.abs(value).max():.3g}, over {MAX_WEIGHT:g}: such a correction "
+            "saturates every input; refit it (a ridge weight tames an ill-posed fit)"
+        )
+    return value
+
+
+MAX_WEIGHT = 1e6
+"""Largest magnitude a correction file may hold (fitted weights are O(1)–O(100) in SI or Box2D units)."""
+
+
+def _feature_names(spec: dict, path: Path) -> tuple[str, ...]:
+    names = spec.get("features")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise CorrectionFileError(f"'{path}': 'features' must be a non-empty list of feature names")
+    if unknown := [n for n in names if n not in FEATURES]:
+        raise CorrectionFileError(f"'{path}': unknown feature(s) {unknown}; known: {sorted(FEATURES)}")
+    return tuple(names)
+
+
+def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -> PolicyCorrection:
+    if not isinstance(spec.get("policy"), str):
+        raise CorrectionFileError(f"'{path}': 'policy' must name the TorchScript file beside it")
+    actions = ACTIONS[kind]
+    scale = _array(spec, "action_scale", (actions,), path)
+    policy = load_torchscript(path.parent / spec["policy"])
+    try:  # a module of another model fails here, not in the middle of a rollout
+        probe = np.asarray(policy(np.zeros((3, len(names)), dtype=np.float32)), dtype=float)
+    except Exception as err:  # TorchScript raises its own error types for wrong inputs
+        raise CorrectionFileError(
+            f"'{path.parent / spec['policy']}' does not take {len(names)} features ({type(err).__name__}): "
+            "it is not this correction's policy"
+        ) from None
+    if probe.shape != (3, actions) or not np.isfinite(probe).all():
+        raise CorrectionFileError(
+            f"'{path.parent / spec['policy']}' maps {len(names)} features to shape {probe.shape[1:]} "
+            f"(finite: {bool(np.isfinite(probe).all())}), but a {kind} needs {actions} finite numbers"
+        )
+    return TORCHSCRIPT_KINDS[kind](names, policy, scale)
+
+
 def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrection:
-    """Load a ``correction.json`` (or the folder holding it) written by ``lfbl-learn``."""
+    """Load a ``correction.json`` (or the folder holding it) written by ``lfbl-learn``, checking its
+    kind, feature names, array shapes, finite values and (for a policy) what the policy computes.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        CorrectionFileError: the file is not a valid correction.
+    """
     path = correction_path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no learned correction at '{path}': pass a correction.json from lfbl-learn")
     try:
         spec = json.loads(path.read_text())
-        kind = spec["kind"]
-        if kind == "structured-linear":
-            return LinearStructuredCorrection(tuple(spec["features"]), spec["offset"], spec["gain"])
-        if kind in TORCHSCRIPT_KINDS:
-            policy = load_torchscript(path.parent / spec["policy"])
-            return TORCHSCRIPT_KINDS[kind](tuple(spec["features"]), policy, spec["action_scale"])
-    except (KeyError, TypeError, json.JSONDecodeError) as err:
-        raise CorrectionFileError(f"'{path}' is not a valid correction file ({err!r})") from None
-    raise CorrectionFileError(f"'{path}' has unknown correction kind '{kind}'")
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CorrectionFileError(f"'{path}' is not a JSON correction file ({err})") from None
+    kind = spec.get("kind") if isinstance(spec, dict) else None
+    if kind == "structured-linear":
+        names = _feature_names(spec, path)
+        offset = _array(spec, "offset", (2, len(names)), path)
+        return LinearStructuredCorrection(names, offset, _array(spec, "gain", (2, 2, len(names)), path))
+    if kind in TORCHSCRIPT_KINDS:
+        return _checked_policy(spec, kind, _feature_names(spec, path), path)
+    known = ["structured-linear", *TORCHSCRIPT_KINDS]
+    raise CorrectionFileError(f"'{path}' has correction kind {kind!r}; lfbl-learn writes one of {known}")
 
 
 def with_correction(

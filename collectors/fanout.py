@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from lfbl_data.config import ConfigError, as_override, load_config
 from lfbl_data.errors import LfblError
+from lfbl_data.files import check_output
 
 
 class CollectionFailed(LfblError):
@@ -40,6 +41,8 @@ class CollectJob:
     out: Path
     first: int
     count: int
+    overwrite: bool = False
+    """replace an existing file at ``out``"""
 
 
 def parse_vary(items: list[str]) -> dict[str, list]:
@@ -65,8 +68,10 @@ def plan_jobs(
     vary: dict[str, list],
     workers: int,
     out: Path,
+    overwrite: bool = False,
 ) -> list[CollectJob]:
-    """Split the run into ``workers`` shares per setting (one setting unless ``vary`` names some)."""
+    """Split the run into ``workers`` shares per setting (one setting unless ``vary`` names some).
+    Every share's output is checked here, before any worker starts (no half-made folder of files)."""
     settings = [dict(zip(vary, values, strict=True)) for values in itertools.product(*vary.values())]
     jobs = []
     for setting in settings:
@@ -77,13 +82,16 @@ def plan_jobs(
         bounds = [round(i * config.episodes / shares) for i in range(shares + 1)]
         for i, (first, last) in enumerate(itertools.pairwise(bounds)):
             path = folder / f"part-{i:03d}.mcap"
-            jobs.append(CollectJob(kind, config_file, (*overrides, *extra), path, first, last - first))
+            check_output(path, overwrite)
+            jobs.append(
+                CollectJob(kind, config_file, (*overrides, *extra), path, first, last - first, overwrite)
+            )
     return jobs
 
 
 def run_job(job: CollectJob, episodes_done: queue.Queue | None = None) -> dict:
     """Record one share (in a worker process), putting a 1 on ``episodes_done`` per episode."""
-    share = {"progress": False, "first": job.first, "count": job.count}
+    share = {"progress": False, "first": job.first, "count": job.count, "overwrite": job.overwrite}
     if episodes_done is not None:
         share["on_episode"] = lambda: episodes_done.put(1)
     if job.kind == "bicycle":

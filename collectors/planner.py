@@ -20,15 +20,18 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
 import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
+from lfbl_data.config import Domain
+from lfbl_data.errors import LfblError
 from lfbl_data.linear import continuous_reference, discrete_reference
 
 
-class PlanInfeasible(ValueError):
+class PlanInfeasible(LfblError, ValueError):
     """No plan meets the requested constraints; the message names the one that cannot be met."""
 
 
@@ -36,18 +39,14 @@ class PlanInfeasible(ValueError):
 class PlannerConfig:
     """The constrained discrete LQR planner."""
 
-    state_weight: float = 0.0
+    state_weight: Annotated[float, Domain(ge=0, le=1e9)] = 0.0
     """q, weight on ‖ξ_k − ξ_f‖² (0: the minimum-energy plan)"""
-    input_weight: float = 1.0
+    input_weight: Annotated[float, Domain(gt=0, le=1e9)] = 1.0
     """r, weight on ‖v_k‖²"""
-    v_max: float = float("inf")
+    v_max: Annotated[float, Domain(gt=0, finite=False)] = float("inf")
     """bound on ‖v_k‖_∞ [m/s²]; inf for none"""
-    waypoint_tolerance: float = 0.0
+    waypoint_tolerance: Annotated[float, Domain(ge=0)] = 0.0
     """0: pass each waypoint exactly; > 0: within this distance per axis [m]"""
-
-    def __post_init__(self) -> None:
-        if self.input_weight <= 0 or self.state_weight < 0 or not self.v_max > 0:
-            raise ValueError("input_weight must be > 0, state_weight >= 0 and v_max > 0")
 
 
 @dataclass(frozen=True)
@@ -195,11 +194,11 @@ def minimum_energy_plan(start: np.ndarray, goal: np.ndarray, horizon: int, dt: f
 class TrackerConfig:
     """The continuous-time LQR tracker v = v_ref − K (ξ − ξ_ref)."""
 
-    position_weight: float = 100.0
+    position_weight: Annotated[float, Domain(gt=0, le=1e9)] = 100.0
     """Q entries on p_x, p_y"""
-    velocity_weight: float = 10.0
+    velocity_weight: Annotated[float, Domain(ge=0, le=1e9)] = 10.0
     """Q entries on ṗ_x, ṗ_y"""
-    input_weight: float = 1.0
+    input_weight: Annotated[float, Domain(gt=0, le=1e9)] = 1.0
     """R = r·I"""
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import polars as pl
 
-from lfbl_data.cli import add_config_command, run_command
+from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 
 
@@ -19,7 +19,7 @@ def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
 def _parser() -> argparse.ArgumentParser:
     from learners.lstsq import LstsqConfig
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="lfbl-learn",
         description="Fit LFBL corrections Δβ(x), Δα(x) from recorded logs; write a correction.json "
         "that 'lfbl-collect bicycle --controller' loads.",
@@ -190,8 +190,8 @@ def _sweep(args: argparse.Namespace) -> None:
     print(f"wrote {out / 'summary.csv'} and {out / 'trials.csv'}; draw them with lfbl-report {out}")
 
 
-def main() -> int:
-    args = _parser().parse_args()
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess, "sweep": _sweep}
     return run_command("lfbl-learn", lambda: handlers[args.command](args))
 

@@ -8,7 +8,6 @@ with the controller's input for the logged v; the E1 return rolls out the task's
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,10 +15,11 @@ import polars as pl
 
 from collectors.bicycle import BicycleParams, InputLimits, outputs, rk4_step
 from collectors.collect_bicycle import BicycleCollectConfig, make_policy
-from collectors.controller import LinearizingController, clip_input
+from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.rollout import episode_seeds, rollout
 from lfbl_data import Log
 from lfbl_data.config import load_config
+from lfbl_data.errors import LfblError
 from lfbl_data.linear import discrete_reference, xi_from_outputs
 from lfbl_data.schema import columns
 from lfbl_data.tracking import episode_return
@@ -27,7 +27,9 @@ from lfbl_data.tracking import episode_return
 
 def plant_of(log: Log) -> BicycleParams:
     """The plant the log was recorded on (from its ``lfbl.run`` metadata)."""
-    return BicycleParams(**json.loads(log.metadata["lfbl.run"]["plant"]))
+    if log.run.plant is None:
+        raise LfblError(f"the log's plant ({log.plant_kind}) is not simulated here: it has no parameters")
+    return BicycleParams(**log.run.plant)
 
 
 def simulated(log: Log) -> bool:
@@ -37,14 +39,35 @@ def simulated(log: Log) -> bool:
 
 
 def model_of(log: Log) -> BicycleParams:
-    return BicycleParams(**json.loads(log.metadata["lfbl.run"]["model"]))
+    """The nominal model the log's controller used."""
+    return BicycleParams(**log.run.model)
+
+
+def controller_of(log: Log) -> ControllerConfig:
+    """The linearizing controller's settings the log was recorded with (defaults for older logs)."""
+    return ControllerConfig(**log.run.controller)
+
+
+def limits_of(log: Log) -> InputLimits:
+    """The input limits the log was recorded with (defaults for older logs)."""
+    return InputLimits(**log.run.limits)
 
 
 def split_episodes(log: Log, holdout: float, seed: int) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """(training steps, held-out steps): a seeded random ``holdout`` fraction of whole episodes."""
+    """(training steps, held-out steps): a seeded random ``holdout`` fraction of whole episodes, at
+    least one on each side.
+
+    Raises:
+        LfblError: the log has too few episodes to hold any out.
+    """
     episodes = log.steps["episode"].unique().sort().to_numpy()
+    if len(episodes) < 2:
+        raise LfblError(
+            f"the log holds {len(episodes)} episode(s); learning needs at least 2 (one is held out for "
+            "evaluation): collect more episodes"
+        )
     rng = np.random.default_rng(seed)
-    count = max(1, round(holdout * len(episodes))) if holdout > 0 else 0
+    count = min(len(episodes) - 1, max(1, round(holdout * len(episodes))))
     held = rng.choice(episodes, size=count, replace=False) if count else np.array([], dtype=int)
     is_held = pl.col("episode").is_in(held.tolist())
     return log.steps.filter(~is_held), log.steps.filter(is_held)
@@ -123,7 +146,10 @@ def compare(learned: LinearizingController, log: Log, heldout: pl.DataFrame) -> 
         "learned": learned,
         "oracle": LinearizingController(plant, learned.config),
     }
-    loss = {k: float(np.mean(one_step_loss(c, plant, heldout, log.dt))) for k, c in controllers.items()}
+    limits = limits_of(log)
+    loss = {
+        k: float(np.mean(one_step_loss(c, plant, heldout, log.dt, limits))) for k, c in controllers.items()
+    }
     episodes = {k: e1_episode(c, plant) for k, c in controllers.items()}
     return Comparison(
         heldout_loss=loss,

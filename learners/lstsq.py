@@ -23,14 +23,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import polars as pl
 
 from collectors.bicycle import BicycleParams
 from collectors.controller import ControllerConfig, nominal_terms
-from collectors.corrections import STRUCTURED_FEATURES, LinearStructuredCorrection, features
+from collectors.corrections import FEATURES, STRUCTURED_FEATURES, LinearStructuredCorrection, features
+from lfbl_data.config import Domain
 from lfbl_data.linear import discrete_reference, next_xi, xi
 from lfbl_data.schema import columns
 
@@ -39,17 +40,21 @@ from lfbl_data.schema import columns
 class LstsqConfig:
     """``lfbl-learn lstsq``: the feature set and the held-out split."""
 
-    features: tuple[str, ...] = STRUCTURED_FEATURES
+    features: Annotated[tuple[str, ...], Domain(min_length=1, unique=True)] = STRUCTURED_FEATURES
     """names of the features φ(x) both Δβ and Δα are linear in (see collectors/corrections.py)"""
-    ridge: float = 0.0
+    ridge: Annotated[float, Domain(ge=0, le=1e12)] = 0.0
     """Tikhonov weight λ on ‖W‖² (0: plain least squares)"""
     target: Literal["discrete", "continuous"] = "continuous"
     """what ã_k is fitted to: the discrete step (beats the oracle's loss) or the plant's
     continuous-time law (recovers the exact correction)"""
-    holdout: float = 0.2
+    holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of episodes held out for evaluation"""
-    seed: int = 0
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     """seed of the held-out split"""
+
+    def __post_init__(self) -> None:
+        if unknown := [name for name in self.features if name not in FEATURES]:
+            raise ValueError(f"unknown feature(s) {unknown}; the features are {sorted(FEATURES)}")
 
 
 def achieved_acceleration(

@@ -19,6 +19,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import polars as pl
@@ -27,6 +28,7 @@ from torch import nn
 
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state
 from lfbl_data import Log
+from lfbl_data.config import Domain
 from lfbl_data.holds import hold_samples
 
 
@@ -34,15 +36,15 @@ from lfbl_data.holds import hold_samples
 class PreprocessConfig:
     """``lfbl-learn preprocess``: the net and its training."""
 
-    hidden: int = 200
+    hidden: Annotated[int, Domain(ge=1, le=100_000)] = 200
     """hidden units (one layer, LeakyReLU)"""
-    epochs: int = 400
+    epochs: Annotated[int, Domain(ge=1, le=1_000_000)] = 400
     """passes over the training holds"""
-    batch_size: int = 256
-    learning_rate: float = 1e-3
-    holdout: float = 0.2
+    batch_size: Annotated[int, Domain(ge=1, le=1_000_000)] = 256
+    learning_rate: Annotated[float, Domain(gt=0, le=1)] = 1e-3
+    holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of holds held out"""
-    seed: int = 0
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
 
 
 class PedalNet(nn.Module):
@@ -63,7 +65,7 @@ class PedalNet(nn.Module):
 
 
 def training_samples(log: Log) -> pl.DataFrame:
-    hold_steps = int(log.metadata["lfbl.run"]["hold_steps"])
+    hold_steps = int(log.run.extra.get("hold_steps", 10))
     holds = hold_samples(log.steps, log.episodes, hold_steps, log.dt)
     stopped_braking = (pl.col("speed") < 0.5) & (pl.col("command.brake") > 0)
     return holds.filter((pl.col("on_road") == 1.0) & ~stopped_braking)

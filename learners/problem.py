@@ -22,7 +22,7 @@ planned E1 path (``reward = "tracking"``), is there to compare against.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +34,7 @@ from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, featu
 from collectors.planner import Planner
 from collectors.policies import sample_ball, xi_of_state
 from learners.quiet_d3rlpy import d3rlpy
+from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
 from lfbl_data.linear import discrete_reference, lfbl_loss, next_values
 from lfbl_data.schema import columns
@@ -47,18 +48,18 @@ class ProblemConfig:
     """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
     reward: Literal["lfbl", "tracking"] = "lfbl"
     """lfbl: −reward_scale·‖B̄v − H‖² on random v; tracking: the paper's −‖ξ − ξ_ref‖ on E1's plan"""
-    reward_scale: float = 1e7
+    reward_scale: Annotated[float, Domain(gt=0, le=1e15)] = 1e7
     """s in r = −log(1 + s·ℓ) (or r = −s·ℓ with the linear transform)"""
     reward_transform: Literal["linear", "log"] = "log"
     """linear: r = −reward_scale·ℓ; log: r = −log(1 + reward_scale·ℓ) (same maximizer, since ℓ is
     a deterministic function of the action given (x, v), but a range the critic can fit)"""
-    residual_scale: tuple[float, ...] = (1.0, 2.0)
+    residual_scale: Annotated[tuple[float, ...], Domain(length=2, gt=0, le=1e6)] = (1.0, 2.0)
     """Δu = residual_scale ⊙ a for a ∈ [−1, 1]² (residual framing) [m/s², rad/s]"""
-    structured_scale: float = 1.0
+    structured_scale: Annotated[float, Domain(gt=0, le=1e6)] = 1.0
     """Δβ, Δα = structured_scale·a for a ∈ [−1, 1]⁶ (structured framing)"""
-    v_max: float = 1.0
+    v_max: Annotated[float, Domain(gt=0, le=1e6)] = 1.0
     """online: radius of the disc v is drawn from [m/s²]"""
-    episode_steps: int = 250
+    episode_steps: Annotated[int, Domain(ge=1, le=1_000_000)] = 250
     """online: steps per episode"""
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from lfbl_data.config import to_toml
+from lfbl_data.files import json_safe
 
 
 class RunDir:
@@ -16,17 +17,23 @@ class RunDir:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise FileExistsError(f"{self.path} is a file: --out names the learner's output folder")
+
+    def _file(self, name: str) -> Path:
+        """The path of a file in the folder, made on the first write (a refused run leaves none)."""
         self.path.mkdir(parents=True, exist_ok=True)
+        return self.path / name
 
     def write_config(self, config: Any, **extra: Any) -> None:
         text = to_toml(config)
         if extra:
             text += "\n# inputs\n" + "".join(f"# {k} = {v}\n" for k, v in extra.items())
-        (self.path / "config.toml").write_text(text)
+        self._file("config.toml").write_text(text)
 
     def append_metrics(self, row: dict[str, float | int]) -> None:
         """Append one row to metrics.csv (the header is written with the first row)."""
-        path = self.path / "metrics.csv"
+        path = self._file("metrics.csv")
         new = not path.exists()
         with open(path, "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(row))
@@ -35,9 +42,9 @@ class RunDir:
             writer.writerow(row)
 
     def write_json(self, name: str, data: dict) -> Path:
-        path = self.path / name
+        path = self._file(name)
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(data, indent=2))
+        tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False))
         tmp.replace(path)
         return path
 

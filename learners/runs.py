@@ -6,13 +6,14 @@ evaluation.json) and returns the evaluation (nominal, learned and oracle on held
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from pathlib import Path
 
-from collectors.controller import ControllerConfig, LinearizingController
+from collectors.controller import LinearizingController
 from collectors.corrections import learned_controller
-from learners.evaluate import compare, model_of, simulated, split_episodes
+from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
 from lfbl_data import Log, read_log
 
 
@@ -37,13 +38,13 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
     log = read_learning_log(log_path)
     train, heldout = split_episodes(log, config.holdout, config.seed)
     model = model_of(log)
-    correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config)
+    correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
     run = RunDir(out)
     run.write_config(config, log=str(log_path))
     run.write_json("correction.json", correction.to_json())
     if simulated(log):
         comparison = compare(
-            LinearizingController(model, ControllerConfig(), correction=correction), log, heldout
+            LinearizingController(model, controller_of(log), correction=correction), log, heldout
         )
         evaluation = {**comparison.as_dict(), "fit": stats}
     else:
@@ -59,20 +60,54 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
     return evaluation
 
 
+def log_digest(path: Path) -> str:
+    """SHA-256 over a log's bytes (a folder: its log files in name order), so a resumed run can tell
+    that its log is the one it started on."""
+    digest = hashlib.sha256()
+    files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.mcap.part")) if path.is_dir() else [path]
+    for file in files:
+        digest.update(file.name.encode())
+        with open(file, "rb") as f:
+            while block := f.read(1 << 22):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def resumed_log(out: Path) -> Path:
+    """The log a run in ``out`` started on, refused if it changed since (a resumed run must see the
+    same data, or it silently learns on a mixture)."""
+    from learners.sac import CheckpointError
+
+    try:
+        inputs = json.loads((out / "inputs.json").read_text())
+        log, digest = Path(inputs["log"]), inputs.get("log_sha256")
+    except (OSError, ValueError, KeyError, TypeError):
+        raise CheckpointError(f"cannot resume: {out / 'inputs.json'} is damaged; start a new run") from None
+    if not log.exists():
+        raise FileNotFoundError(f"cannot resume: the run's log {log} no longer exists")
+    if digest is not None and log_digest(log) != digest:
+        raise CheckpointError(
+            f"cannot resume: the log {log} changed since the run began (its SHA-256 differs); "
+            "start a new run on the new log with --log and --out"
+        )
+    return log
+
+
 def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False) -> dict:
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction."""
     from learners.sac import Trainer
 
     if resume:
-        log_path = Path(json.loads((out / "inputs.json").read_text())["log"])
+        log_path = resumed_log(out)
     if log_path is None:
         raise FileNotFoundError("lfbl-learn sac needs a log to learn from")
     log = read_learning_log(log_path)
     trainer = Trainer(config, log, out)
-    if not resume:
-        trainer.run_dir.write_json("inputs.json", {"log": str(Path(log_path).resolve())})
-    result = trainer.run(resume=resume, progress=not quiet)
+    inputs = (
+        None if resume else {"log": str(Path(log_path).resolve()), "log_sha256": log_digest(Path(log_path))}
+    )
+    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs)
     if not quiet:
         loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; " if simulated(log) else ""
         seconds = f"{result['wall_seconds']:.0f} s"
@@ -82,7 +117,7 @@ def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quie
         evaluation = {"training": result, "evaluate_by": DRIVE_IT}
         trainer.run_dir.write_json("evaluation.json", evaluation)
         return evaluation
-    learned = learned_controller(model_of(log), ControllerConfig(), trainer.run_dir.correction)
+    learned = learned_controller(model_of(log), controller_of(log), trainer.run_dir.correction)
     comparison = compare(learned, log, trainer.heldout)
     evaluation = {**comparison.as_dict(), "training": result}
     trainer.run_dir.write_json("evaluation.json", evaluation)

@@ -23,16 +23,23 @@ import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from collectors.controller import ControllerConfig
 from collectors.corrections import PolicyResidual, PolicyStructured, features, with_correction
 from learners.buffer import TransitionBuffer
-from learners.evaluate import model_of, one_step_loss, plant_of, simulated, split_episodes
+from learners.evaluate import (
+    controller_of,
+    limits_of,
+    model_of,
+    one_step_loss,
+    plant_of,
+    simulated,
+    split_episodes,
+)
 from learners.problem import (
     LFBLEnv,
     ProblemConfig,
@@ -44,6 +51,7 @@ from learners.problem import (
 from learners.quiet_d3rlpy import d3rlpy
 from learners.run_dir import RunDir
 from lfbl_data import Log
+from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
 from lfbl_data.schema import columns
 
@@ -62,31 +70,31 @@ class SACConfig:
 
     mode: Literal["offline", "online"] = "offline"
     """offline: learn from the log's transitions; online: learn on the simulated plant"""
-    steps: int = 5000
+    steps: Annotated[int, Domain(ge=1, le=100_000_000)] = 5000
     """gradient steps (online: also environment steps)"""
-    batch_size: int = 256
-    actor_learning_rate: float = 3e-4
-    critic_learning_rate: float = 3e-4
-    temp_learning_rate: float = 3e-4
+    batch_size: Annotated[int, Domain(ge=1, le=1_000_000)] = 256
+    actor_learning_rate: Annotated[float, Domain(gt=0, le=1)] = 3e-4
+    critic_learning_rate: Annotated[float, Domain(gt=0, le=1)] = 3e-4
+    temp_learning_rate: Annotated[float, Domain(ge=0, le=1)] = 3e-4
     """0 keeps the entropy weight fixed at initial_temperature"""
-    initial_temperature: float = 0.1
-    gamma: float = 0.0
+    initial_temperature: Annotated[float, Domain(gt=0, le=1e6)] = 0.1
+    gamma: Annotated[float, Domain(ge=0, lt=1)] = 0.0
     """discount; 0 is natural for the one-step LFBL reward"""
-    hidden_units: tuple[int, ...] = (64, 64)
+    hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (64, 64)
     """actor and critic MLP sizes: the README's results used 64×64, cheaper per update than d3rlpy's
     256×256 default (14 against 24 ms an update, measured here with d3rlpy's sampler)"""
-    random_steps: int = 1000
+    random_steps: Annotated[int, Domain(ge=0)] = 1000
     """online: uniform random actions before the first update"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Domain(ge=1, le=100_000_000)] = 1_000_000
     """online: replay buffer capacity"""
-    eval_every: int = 500
+    eval_every: Annotated[int, Domain(ge=1)] = 500
     """steps between held-out evaluations (a metrics.csv row)"""
-    checkpoint_every: int = 1000
-    holdout: float = 0.2
+    checkpoint_every: Annotated[int, Domain(ge=1)] = 1000
+    holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of the log's episodes held out for evaluation"""
-    eval_states: int = 4000
+    eval_states: Annotated[int, Domain(ge=1)] = 4000
     """held-out states scored per evaluation"""
-    seed: int = 0
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     problem: ProblemConfig = ProblemConfig()
 
 
@@ -117,6 +125,10 @@ def _weights_finite(algo: d3rlpy.algos.SAC) -> bool:
     return all(torch.isfinite(p).all() for p in algo.impl.modules.policy.parameters()) and all(
         torch.isfinite(p).all() for q in algo.impl.modules.q_funcs for p in q.parameters()
     )
+
+
+class CheckpointError(LfblError):
+    """A checkpoint that cannot be resumed from (a file damaged, missing or of another run)."""
 
 
 class Trainer:
@@ -167,7 +179,16 @@ class Trainer:
             task = BicycleCollectConfig().task
             start = np.asarray(task.start)
             plan = e1_plan(self.log.dt, problem.episode_steps, start, task.goal_xi())
-        return LFBLEnv(plant_of(self.log), model_of(self.log), problem, self.log.dt, plan=plan, start=start)
+        return LFBLEnv(
+            plant_of(self.log),
+            model_of(self.log),
+            problem,
+            self.log.dt,
+            plan=plan,
+            start=start,
+            limits=limits_of(self.log),
+            controller=controller_of(self.log),
+        )
 
     def _seed_everything(self) -> None:
         torch.manual_seed(self.config.seed)  # SAC's action sampling and network initialization
@@ -198,19 +219,38 @@ class Trainer:
         shutil.rmtree(old, ignore_errors=True)
 
     def _restore(self) -> None:
-        state = json.loads((self.checkpoint / "state.json").read_text())
-        self.algo.load_model(str(self.checkpoint / "model.pt"))
-        torch.set_rng_state(torch.load(self.checkpoint / "rng.pt")["torch"])
-        self.buffer.load(self.checkpoint / "buffer.npz")
-        self.step, self.wall = state["step"], state["wall_seconds"]
-        self.algo.set_grad_step(state["grad_step"])
+        """Load the checkpoint; a damaged file is a :class:`CheckpointError` naming it."""
+        steps = {
+            "state.json": lambda p: self._restore_state(json.loads(p.read_text())),
+            "model.pt": lambda p: self.algo.load_model(str(p)),
+            "rng.pt": lambda p: torch.set_rng_state(torch.load(p)["torch"]),
+            "buffer.npz": lambda p: self.buffer.load(p),
+        }
         if self.env is not None:
-            with open(self.checkpoint / "env.pkl", "rb") as f:
-                saved = pickle.load(f)
-            self.env, self.obs = saved["env"], saved["obs"]
+            steps["env.pkl"] = self._restore_env
+        for name, restore in steps.items():
+            path = self.checkpoint / name
+            try:
+                restore(path)
+            except Exception as err:  # torch, numpy, zipfile and pickle each raise their own kinds
+                raise CheckpointError(
+                    f"cannot resume: the checkpoint file {path} is damaged or missing "
+                    f"({type(err).__name__}); start a new run with --log and --out"
+                ) from None
+
+    def _restore_state(self, state: dict) -> None:
+        self.step, self.wall = int(state["step"]), float(state["wall_seconds"])
+        self.algo.set_grad_step(int(state["grad_step"]))
+
+    def _restore_env(self, path: Path) -> None:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)
+        self.env, self.obs = saved["env"], saved["obs"]
 
     # -- the loop ---------------------------------------------------------------------------------
-    def run(self, resume: bool = False, progress: bool = True) -> dict:
+    def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
+        """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
+        once its set-up has succeeded, so a refused run leaves no folder behind."""
         c = self.config
         if resume and not (self.checkpoint / "state.json").is_file():
             raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.checkpoint}")
@@ -230,6 +270,8 @@ class Trainer:
         if resume:
             self._restore()
         else:
+            if inputs is not None:
+                self.run_dir.write_json("inputs.json", inputs)
             self.run_dir.write_config(c)
             self.run_dir.append_metrics(
                 {
@@ -307,8 +349,9 @@ class Trainer:
         else:
             scale = [problem.structured_scale] * 6
             correction = PolicyStructured(observation_features(problem), self.algo.predict, scale)
-        controller = with_correction(model_of(self.log), ControllerConfig(), correction)
-        return float(np.mean(one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt)))
+        controller = with_correction(model_of(self.log), controller_of(self.log), correction)
+        loss = one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt, limits_of(self.log))
+        return float(np.mean(loss))
 
     def export(self) -> dict:
         """Write policy.pt and correction.json; return the final numbers."""

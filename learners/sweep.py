@@ -107,8 +107,12 @@ def load_sweep(path: Path) -> Sweep:
     if "log" not in data:
         raise ConfigError(f"sweep file '{path}' names no log: add log = \"PATH.mcap\" (or a folder of logs)")
     seeds = data.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
-        raise ConfigError(f"sweep file '{path}': seeds must be a non-empty list of integers, e.g. [0, 1, 2]")
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds):
+        raise ConfigError(
+            f"sweep file '{path}': seeds must be a non-empty list of integers ≥ 0, e.g. [0, 1, 2]"
+        )
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"sweep file '{path}': seeds {seeds} repeat a seed (a trial would count twice)")
     search = data.get("search", "grid")
     if search not in ("grid", "random"):
         raise ConfigError(f"sweep file '{path}': search must be 'grid' or 'random', got {search!r}")
@@ -123,20 +127,46 @@ def load_sweep(path: Path) -> Sweep:
                 f"sweep file '{path}': random.{key} must be one of "
                 + ", ".join(f"{{ {d} = [...] }}" for d in DISTRIBUTIONS)
             )
+        if problem := _distribution_problem(*next(iter(spec.items()))):
+            raise ConfigError(f"sweep file '{path}': random.{key}: {problem}")
     if search == "random" and not random:
         raise ConfigError(f"sweep file '{path}': search = 'random' needs a [random] table of distributions")
+    for key in ("samples", "seed"):
+        value = data.get(key, 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < (1 if key == "samples" else 0):
+            raise ConfigError(
+                f"sweep file '{path}': {key} must be a whole number ≥ {int(key == 'samples')}, got {value!r}"
+            )
+    if not isinstance(data["log"], str):
+        raise ConfigError(f"sweep file '{path}': log must be a path string, got {data['log']!r}")
     log = Path(data["log"])
     return Sweep(
         learner=data["learner"],
         log=log if log.is_absolute() else (Path(path).parent / log).resolve(),
         seeds=tuple(seeds),
         search=search,
-        samples=int(data.get("samples", 4)),
+        samples=data.get("samples", 4),
         seed=int(data.get("seed", 0)),
         base=_flatten(data.get("base", {})),
         grid=grid,
         random=random,
     )
+
+
+def _distribution_problem(kind: str, args: Any) -> str:
+    """What is wrong with a random-search distribution's arguments ('' when nothing is)."""
+    if not isinstance(args, list) or not args:
+        return f"{kind} needs a list, e.g. {{ {kind} = [1, 2] }}"
+    if kind == "choice":
+        return ""
+    numbers = all(isinstance(a, int | float) and not isinstance(a, bool) and math.isfinite(a) for a in args)
+    if len(args) != 2 or not numbers or args[0] > args[1]:
+        return f"{kind} needs [low, high], two finite numbers with low ≤ high, got {args}"
+    if kind == "log_uniform" and args[0] <= 0:
+        return f"log_uniform needs low > 0 (it draws the logarithm), got {args}"
+    if kind == "integer" and not all(isinstance(a, int) for a in args):
+        return f"integer needs two whole numbers, got {args}"
+    return ""
 
 
 def _draw(rng: np.random.Generator, spec: dict) -> Any:
@@ -197,8 +227,6 @@ def plan_trials(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
                 load_config(_learner_config_class(sweep.learner), overrides=trial["overrides"])
             except ConfigError as err:
                 raise ConfigError(f"sweep setting {label_of(setting)}: {err}") from None
-            except ValueError:
-                pass  # a value the learner refuses is that trial's failure, recorded when it runs
             trials.append(trial)
     return trials
 
@@ -314,7 +342,7 @@ def run_sweep(
         raise FileNotFoundError(
             f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    trials = plan_trials(sweep, out)  # every setting is checked before anything is written
     text = Path(sweep_file).read_text()
     recorded = out / "sweep.toml"
     if recorded.exists() and recorded.read_text() != text:
@@ -322,8 +350,8 @@ def run_sweep(
             f"{out} holds a different sweep (its sweep.toml differs from {sweep_file}): "
             "give another --out, or delete the folder to start over"
         )
+    out.mkdir(parents=True, exist_ok=True)
     recorded.write_text(text)
-    trials = plan_trials(sweep, out)
     (out / "plan.json").write_text(
         json.dumps({"learner": sweep.learner, "log": str(sweep.log), "trials": trials}, indent=2)
     )

@@ -4,13 +4,29 @@ from __future__ import annotations
 
 import argparse
 import sys
+import typing
 from collections.abc import Callable
 from typing import Any
 
 from lfbl_data.config import describe
 from lfbl_data.errors import LfblError
 
-USER_ERRORS = (LfblError, FileNotFoundError, FileExistsError)
+USER_ERRORS = (
+    LfblError,
+    FileNotFoundError,
+    FileExistsError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+)
+"""What a user can fix: reported as one line. Anything else is a bug and keeps its traceback."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (argparse prints the whole usage first), and the same exit code 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def run_command(prog: str, main: Callable[[], int | None]) -> int:
@@ -18,7 +34,7 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     try:
         return main() or 0
     except USER_ERRORS as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr)  # one line, always
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

@@ -1,13 +1,17 @@
 """Dataclass configs: load from TOML, override with ``key=value``, write back, describe for ``--help``.
 
 Every stage's config is a tree of dataclasses. A field's documentation is the string literal written
-right under it (an attribute docstring, as CleanRL and tyro read them), so the help a command prints
-is the source itself::
+right under it (an attribute docstring, as CleanRL and tyro read them), and its domain, the values it
+accepts, is a :class:`Domain` in its annotation, so the help a command prints is the source itself and
+one check (:func:`from_dict`) enforces the domain for ``--set``, ``--config``, sweep files and resumed
+configs alike::
 
-    @dataclass
+    @dataclass(frozen=True)
     class PlantConfig:
-        l_r: float = 1.0
+        l_r: Annotated[float, Domain(gt=0, le=100)] = 1.0
         \"\"\"distance from the centre of gravity to the rear axle [m]\"\"\"
+
+Every float must be finite unless its domain says otherwise (``Domain(finite=False)``).
 """
 
 from __future__ import annotations
@@ -16,13 +20,15 @@ import ast
 import dataclasses
 import inspect
 import itertools
+import math
 import textwrap
 import tomllib
 import types
 import typing
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import tomli_w
 
@@ -33,6 +39,96 @@ T = TypeVar("T")
 
 class ConfigError(LfblError, ValueError):
     """A config file or override that cannot be used; the message names the key and the fix."""
+
+
+@dataclass(frozen=True)
+class Domain:
+    """The values a config field accepts (for a list: each item, plus its length).
+
+    Attributes:
+        gt, ge, lt, le: strict and non-strict bounds.
+        finite: a float must be finite (NaN and ±inf are refused).
+        nonzero: 0 is refused.
+        length: a list's exact length; min_length: its least length.
+        ordered: a list of numbers must be non-decreasing (a [low, high] range).
+        unique: a list's items must differ.
+    """
+
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    finite: bool = True
+    nonzero: bool = False
+    length: int | None = None
+    min_length: int = 0
+    ordered: bool = False
+    unique: bool = False
+
+    def describe(self) -> str:
+        """The domain in a few words for ``--help``, e.g. ``> 0, ≤ 10``."""
+        bounds = [
+            (self.gt, "> {}"),
+            (self.ge, "≥ {}"),
+            (self.lt, "< {}"),
+            (self.le, "≤ {}"),
+        ]
+        words = [form.format(_number(b)) for b, form in bounds if b is not None]
+        words += ["≠ 0"] if self.nonzero else []
+        if self.length is not None:
+            words.insert(0, f"{self.length} values")
+        elif self.min_length:
+            words.insert(0, f"at least {self.min_length} value{'s' if self.min_length > 1 else ''}")
+        words += ["low ≤ high"] if self.ordered else []
+        words += ["no repeats"] if self.unique else []
+        return ", ".join(words)
+
+    def check_item(self, value: Any, key: str) -> None:
+        if isinstance(value, float) and self.finite and not math.isfinite(value):
+            raise ConfigError(f"config key '{key}' must be a finite number, got {value}")
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            return
+        failed = (
+            (self.gt is not None and not value > self.gt)
+            or (self.ge is not None and not value >= self.ge)
+            or (self.lt is not None and not value < self.lt)
+            or (self.le is not None and not value <= self.le)
+            or (self.nonzero and value == 0)
+        )
+        if failed:
+            raise ConfigError(f"config key '{key}' must be {self.describe()}, got {value!r}")
+
+    def check(self, value: Any, key: str) -> None:
+        if not isinstance(value, tuple):
+            self.check_item(value, key)
+            return
+        if self.length is not None and len(value) != self.length:
+            raise ConfigError(
+                f"config key '{key}' needs {self.length} values, got {len(value)}: {list(value)}"
+            )
+        if len(value) < self.min_length:
+            raise ConfigError(f"config key '{key}' needs {self.describe()}, got {list(value)}")
+        for item in value:
+            self.check_item(item, key)
+        if self.ordered and any(b < a for a, b in itertools.pairwise(value)):
+            raise ConfigError(f"config key '{key}' is a range [low, high] with low ≤ high, got {list(value)}")
+        if self.unique and len(set(value)) != len(value):
+            raise ConfigError(f"config key '{key}' must not repeat a value, got {list(value)}")
+
+
+def _number(value: float) -> str:
+    return f"{value:g}" if isinstance(value, float) else f"{value:,}"
+
+
+FINITE = Domain()
+"""The domain of a float field that declares none: any finite number."""
+
+
+def domain_of(kind: Any) -> Domain | None:
+    """The :class:`Domain` in an ``Annotated[...]`` field type (None for a plain type)."""
+    if typing.get_origin(kind) is Annotated:
+        return next((m for m in kind.__metadata__ if isinstance(m, Domain)), None)
+    return None
 
 
 @cache
@@ -57,12 +153,15 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def _field_types(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+    return typing.get_type_hints(cls, include_extras=True)
 
 
 def _coerce(value: Any, kind: Any, key: str, base: Any = None) -> Any:
-    """Check ``value`` against the annotation ``kind``; int → float is the only silent conversion."""
+    """Check ``value`` against the annotation ``kind`` and its domain; int → float is the only silent
+    conversion."""
     origin = typing.get_origin(kind)
+    if origin is Annotated:  # the domain is checked by from_dict, once the value has its type
+        return _coerce(value, typing.get_args(kind)[0], key, base)
     if dataclasses.is_dataclass(kind):
         if not isinstance(value, dict):
             raise ConfigError(
@@ -83,6 +182,8 @@ def _coerce(value: Any, kind: Any, key: str, base: Any = None) -> Any:
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"config key '{key}' needs a number, got {value!r}")
+        if isinstance(value, int) and abs(value) > 1e300:
+            raise ConfigError(f"config key '{key}' is out of range: {value}")
         return float(value)
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -116,6 +217,9 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "", base: T | No
     values = {
         name: _coerce(value, kinds[name], prefix + name, getattr(base, name)) for name, value in data.items()
     }
+    for name, value in values.items():
+        if not dataclasses.is_dataclass(value) and value is not None:
+            (domain_of(kinds[name]) or FINITE).check(value, prefix + name)
     try:
         return dataclasses.replace(base, **values)
     except ValueError as err:  # a dataclass's own __post_init__ check
@@ -163,7 +267,9 @@ def load_config(
             _merge(data, tomllib.loads(Path(one).read_text()))
         except FileNotFoundError:
             raise ConfigError(f"config file '{one}' does not exist") from None
-        except tomllib.TOMLDecodeError as err:
+        except IsADirectoryError:
+            raise ConfigError(f"config file '{one}' is a folder: give a .toml file") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"config file '{one}' is not valid TOML: {err}") from None
     for override in overrides:
         apply_override(data, override)
@@ -207,5 +313,7 @@ def describe(config: Any, prefix: str = "") -> list[str]:
             lines.extend(describe(value, f"{prefix}{field.name}."))
             continue
         shown = list(value) if isinstance(value, tuple) else value
-        lines.append(f"  {prefix}{field.name} = {shown!r}  {docs.get(field.name, '')}".rstrip())
+        domain = domain_of(_field_types(cls)[field.name])
+        accepts = f" [{domain.describe()}]" if domain is not None and domain.describe() else ""
+        lines.append(f"  {prefix}{field.name} = {shown!r}  {docs.get(field.name, '')}{accepts}".rstrip())
     return lines

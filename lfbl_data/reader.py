@@ -9,22 +9,20 @@ NDJSON and parsed by polars in one call against a fixed schema.
 from __future__ import annotations
 
 import json
-import struct
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
 
 import polars as pl
-import zstandard
-from mcap.exceptions import McapError
 from mcap.records import Channel, McapRecord, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
 from lfbl_data.errors import LfblError
+from lfbl_data.files import UNBOUNDED_CHUNK, exclusive_part, publish
+from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
+from lfbl_data.scan import NotMcapError, ScanReport, checked_records, metadata_crc
 
 
 class LogFormatError(LfblError, ValueError):
@@ -32,33 +30,52 @@ class LogFormatError(LfblError, ValueError):
 
 
 class LogSalvageWarning(UserWarning):
-    """A log was cut short (a killed collector); what could be read was kept."""
+    """A log was cut short (a killed collector) or damaged; what passed its checks was kept."""
 
 
 @dataclass
-class SalvageReport:
+class SalvageReport(ScanReport):
     """What reading a file recovered, and what it lost."""
 
-    file_size: int
-    bytes_read: int
-    """Bytes up to the end of the last complete record."""
-    complete: bool
-    """The file ends with its footer: nothing was lost."""
-    records: int = 0
     partial_episodes: list[int] = field(default_factory=list)
-    error: str = ""
-    """What stopped the reading of a cut file (empty for a complete one)."""
-    """Episodes with steps in the file but no end message (cut mid-episode)."""
+    """Episodes with steps in the file but not all of them, or no end message."""
+    lost_episodes: list[int] = field(default_factory=list)
+    """Episodes the file was written with that are not in it at all (a damaged chunk, a cut)."""
 
-    def describe(self, path: Path | str) -> str:
-        lost = self.file_size - self.bytes_read
-        text = (
-            f"{path} was cut short (no MCAP footer): kept {self.records} records from the first "
-            f"{self.bytes_read} bytes, lost the last {lost} bytes"
-        )
+    def describe(self, path: Path | str, recovered_from: str | None = None) -> str:
+        parts = []
+        if not self.complete:
+            lost = self.file_size - self.bytes_read
+            parts.append(
+                f"{path} was cut short (no MCAP footer): lost the last {lost} of {self.file_size} bytes"
+            )
+        if self.damage:
+            parts.append(
+                f"{path} is damaged in {len(self.damage)} place(s), which were skipped: "
+                + "; ".join(self.damage[:3])
+                + ("; ..." if len(self.damage) > 3 else "")
+            )
+        if self.lost_episodes:
+            parts.append(f"episode(s) {_ranges(self.lost_episodes)} are lost")
         if self.partial_episodes:
-            text += f"; episode(s) {self.partial_episodes} are partial (their end was not recorded)"
-        return text + ". Run 'lfbl-collect recover' to rewrite it as a complete file."
+            parts.append(f"episode(s) {_ranges(self.partial_episodes)} are partial")
+        if recovered_from is not None and self.complete and not self.damage:
+            return f"{path} was recovered from {recovered_from}, where " + "; ".join(parts)
+        return "; ".join(parts) + (
+            ". Every value kept passed its CRC check; run 'lfbl-collect recover' to rewrite it as a "
+            "complete file."
+        )
+
+
+def _ranges(numbers: list[int]) -> str:
+    """[1, 2, 3, 7] → '1-3, 7' (a damaged file can lose thousands of episodes)."""
+    spans: list[list[int]] = []
+    for n in numbers:
+        if spans and n == spans[-1][1] + 1:
+            spans[-1][1] = n
+        else:
+            spans.append([n, n])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in spans)
 
 
 @dataclass
@@ -87,20 +104,25 @@ class Log:
     """CarRacing logs: one row per episode with its track (``episode, half_width, tiles, centerline``)."""
 
     @property
+    def run(self) -> RunInfo:
+        """What the log was recorded with (its ``lfbl.run`` metadata, typed).
+
+        Raises:
+            RunInfoError: the record is missing or malformed.
+        """
+        if RUN_RECORD not in self.metadata:
+            raise RunInfoError(f"the log has no '{RUN_RECORD}' metadata: record it with lfbl-collect")
+        return RunInfo.from_metadata(self.metadata[RUN_RECORD])
+
+    @property
     def plant_kind(self) -> str:
-        """``bicycle`` or ``carracing`` (from the ``lfbl.run`` metadata; ``unknown`` without it)."""
-        return self.metadata.get("lfbl.run", {}).get("plant_kind", "unknown")
+        """``bicycle`` or ``carracing`` (``unknown`` without an ``lfbl.run`` record)."""
+        return self.metadata.get(RUN_RECORD, {}).get("plant_kind", "unknown")
 
     @property
     def dt(self) -> float:
-        """The plant step [s] the collector recorded in the ``lfbl.run`` metadata."""
-        try:
-            return float(self.metadata["lfbl.run"]["dt"])
-        except (KeyError, ValueError):
-            raise LogFormatError("the log's 'lfbl.run' metadata has no plant step 'dt'") from None
-
-
-_READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, CRCValidationError, EOFError)
+        """The plant step [s] the collector recorded."""
+        return self.run.dt
 
 
 def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> None:
@@ -116,47 +138,80 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
         )
 
 
-def _salvaged_records(stream: BinaryIO, report: SalvageReport) -> Iterator[McapRecord]:
-    """Every complete record of an MCAP stream, in file order; a cut or damaged tail ends the
-    iteration instead of raising, and ``report`` counts what was read (and whether it was all)."""
+def checked_file_records(path: Path, report: ScanReport) -> Iterator[tuple[bool, McapRecord]]:
+    """:func:`~lfbl_data.scan.checked_records` of a file, refusing one that is not MCAP."""
     try:
-        for record in StreamReader(stream).records:
-            yield record
-            report.records += 1
-            report.bytes_read = stream.tell()
-        # The reader stops after the footer and the closing magic: the file is whole.
-        report.complete = True
-    except _READ_ERRORS as err:
-        report.error = repr(err)
+        data = path.read_bytes()
+    except IsADirectoryError:
+        raise LogFormatError(f"{path} is a folder, not an MCAP file") from None
+    try:
+        yield from checked_records(data, report)
+    except NotMcapError as err:
+        kind = "is empty" if not data else f"is not an MCAP file: it {err}"
+        raise LogFormatError(f"{path} {kind}; give a log written by lfbl-collect") from None
+
+
+def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
+    """The metadata without their ``crc32`` keys. Since format 2 every lfbl record carries one (the
+    scan has checked it), so there an lfbl record without one is damaged (its key was garbled)."""
+    checked = metadata.get("lfbl.format", {}).get("version") not in (None, "1")
+    kept = {}
+    for name, values in metadata.items():
+        if checked and name.startswith("lfbl.") and "crc32" not in values:
+            report.damage.append(f"metadata record {name!r} lost its CRC key, dropped")
+            continue
+        kept[name] = {k: v for k, v in values.items() if k != "crc32"}
+    return kept
 
 
 def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]], SalvageReport]:
-    """Read every complete record: message payloads by topic, metadata, and the salvage report."""
-    payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
+    """Read every record that passes its checks: message payloads by topic, metadata, the report.
+
+    Channels and schemas are taken from the data section; the summary's copies only fill in those a
+    damaged chunk took away (never replace one already read)."""
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, Schema] = {}
-    topic_of: dict[int, str] = {}
-    report = SalvageReport(file_size=path.stat().st_size, bytes_read=0, complete=False)
-    with open(path, "rb") as stream:
-        for record in _salvaged_records(stream, report):
-            if isinstance(record, Message):
-                payloads[topic_of[record.channel_id]].append(record.data)
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                _check_channel(path, record, schemas)
-                topic_of[record.id] = record.topic
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    report = SalvageReport(file_size=path.stat().st_size)
+    for _, record in checked_file_records(path, report):
+        if isinstance(record, Message):
+            messages.append(record)
+        elif isinstance(record, Schema):
+            schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            channels.setdefault(record.id, record)
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
     if report.records == 0:
-        raise LogFormatError(f"{path} is not an MCAP file or is empty ({report.error})")
+        raise LogFormatError(f"{path} holds no readable MCAP records; give a log written by lfbl-collect")
+    metadata = _checked_metadata(metadata, report)
+    for channel in channels.values():
+        _check_channel(path, channel, schemas)
+    topic_of = {i: c.topic for i, c in channels.items()}
+    if metadata.get("lfbl.format", {}).get("version") not in (None, "1"):
+        topic_of = {i: t for t, i in schema.CHANNEL_IDS.items()} | topic_of
+    payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
+    orphans = 0
+    for message in messages:
+        topic = topic_of.get(message.channel_id)
+        if topic is None:
+            orphans += 1
+        else:
+            payloads[topic].append(message.data)
+    if orphans:
+        report.damage.append(f"{orphans} messages whose channel definition was lost, dropped")
     return payloads, metadata, report
 
 
 def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
     if not lines:
         return pl.DataFrame(schema=polars_schema)
-    return pl.read_ndjson(b"\n".join(lines), schema=polars_schema)
+    try:
+        return pl.read_ndjson(b"\n".join(lines), schema=polars_schema)
+    except pl.exceptions.PolarsError as err:  # only a file from another writer gets here
+        first = str(err).splitlines()[0]
+        raise LogFormatError(f"messages do not match the lfbl log format ({first})") from None
 
 
 def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
@@ -189,14 +244,36 @@ def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFram
     return steps, episodes, tracks
 
 
-def _check_format(path: Path, metadata: dict[str, dict[str, str]]) -> None:
+def _check_format(path: Path, metadata: dict[str, dict[str, str]], report: SalvageReport) -> None:
     version = metadata.get("lfbl.format", {}).get("version")
     if version is None:
-        raise LogFormatError(f"{path} has no 'lfbl.format' metadata: it was not written by lfbl-collect")
-    if version != schema.FORMAT_VERSION:
-        raise LogFormatError(
-            f"{path} is lfbl log format {version}; this lfbl reads format {schema.FORMAT_VERSION}"
+        why = (
+            "its 'lfbl.format' metadata record is damaged"
+            if report.damage
+            else "it was not written by lfbl-collect"
         )
+        raise LogFormatError(f"{path} has no 'lfbl.format' metadata: {why}")
+    if version not in schema.READABLE_VERSIONS:
+        raise LogFormatError(
+            f"{path} is lfbl log format {version}; this lfbl reads formats "
+            + ", ".join(schema.READABLE_VERSIONS)
+        )
+
+
+def _episodes_lost(
+    steps: pl.DataFrame, episodes: pl.DataFrame, metadata: dict
+) -> tuple[list[int], list[int]]:
+    """(partial, lost): episodes with only some of their steps or no end message, and episodes the
+    writer recorded that are missing altogether (it writes the range it holds in its metadata)."""
+    counts = steps.group_by("episode").len()
+    ends = episodes.select("episode", "steps").join(counts, on="episode", how="full", coalesce=True)
+    partial = ends.filter(pl.col("steps").is_null() | (pl.col("steps") != pl.col("len").fill_null(0)))
+    partial = partial.filter(pl.col("len").is_not_null())["episode"].sort().to_list()
+    present = set(ends["episode"].to_list())
+    first = int(metadata.get("lfbl.format", {}).get("first_episode", min(present, default=0)))
+    written = metadata.get("lfbl.end", {}).get("episodes")
+    last = first + int(written) if written is not None else max(present, default=first - 1) + 1
+    return partial, sorted(set(range(first, last)) - present)
 
 
 def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
@@ -221,13 +298,19 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     if cached is not None and (log := _load_cache(path, cached)) is not None:
         return log
     payloads, metadata, report = _scan(path)
-    _check_format(path, metadata)
-    steps, episodes, tracks = _decode(payloads)
-    report.partial_episodes = sorted(set(steps.filter(~pl.col("complete"))["episode"].unique().to_list()))
-    if not report.complete:
-        warnings.warn(report.describe(path), LogSalvageWarning, stacklevel=2)
+    _check_format(path, metadata, report)
+    try:
+        steps, episodes, tracks = _decode(payloads)
+    except LogFormatError as err:
+        raise LogFormatError(f"{path}: {err}") from None
+    report.partial_episodes, report.lost_episodes = _episodes_lost(steps, episodes, metadata)
+    if report.partial_episodes:
+        steps = steps.with_columns(pl.col("complete") & ~pl.col("episode").is_in(report.partial_episodes))
+    if not report.complete or report.damage or report.lost_episodes:
+        source = metadata.get("lfbl.recovered", {}).get("source")
+        warnings.warn(report.describe(path, source), LogSalvageWarning, stacklevel=2)
     log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report, tracks=tracks)
-    if cached is not None and report.complete:
+    if cached is not None and report.complete and not report.damage:
         _store_cache(path, cached, log)
     return log
 
@@ -265,7 +348,7 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         set(log.steps["episode"].unique().to_list()) | set(log.episodes["episode"].to_list()) for log in logs
     ]
     overlap = sum(len(i) for i in ids) != len(set().union(*ids))
-    steps, episodes, tracks, partial = [], [], [], []
+    steps, episodes, tracks, partial, lost = [], [], [], [], []
     offset = 0
     for f, log, numbers in zip(files, logs, ids, strict=True):
         shift = pl.col("episode") + offset if overlap else pl.col("episode")
@@ -273,6 +356,7 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         episodes.append(log.episodes.with_columns(shift, pl.lit(f.name).alias("source")))
         tracks.append(log.tracks.with_columns(shift))
         partial += [e + (offset if overlap else 0) for e in log.salvage.partial_episodes]
+        lost += [e + (offset if overlap else 0) for e in log.salvage.lost_episodes]
         offset += max(numbers, default=-1) + 1
     reports = [log.salvage for log in logs]
     salvage = SalvageReport(
@@ -281,7 +365,8 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         complete=all(r.complete for r in reports),
         records=sum(r.records for r in reports),
         partial_episodes=sorted(partial),
-        error="; ".join(f"{f.name}: {r.error}" for f, r in zip(files, reports, strict=True) if r.error),
+        lost_episodes=sorted(lost),
+        damage=[f"{f.name}: {d}" for f, r in zip(files, reports, strict=True) for d in r.damage],
     )
     metadata = {**logs[0].metadata, "lfbl.sources": {"files": json.dumps([f.name for f in files])}}
     return Log(
@@ -331,36 +416,65 @@ def _store_cache(path: Path, cached: dict[str, Path], log: Log) -> None:
     cached["meta"].write_text(json.dumps(meta))
 
 
-def recover(source: str | Path, target: str | Path) -> SalvageReport:
-    """Rewrite a cut log as a complete, indexed MCAP file holding every record that could be read."""
+def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> SalvageReport:
+    """Rewrite a cut or damaged log as a complete, indexed MCAP file holding every record that passes
+    its checks, one chunk per episode as the writer lays them out.
+
+    Raises:
+        LogFormatError: the source is not an MCAP file.
+        FileExistsError: ``target`` exists (and ``overwrite`` is not set) or is the source.
+    """
     source, target = Path(source), Path(target)
-    if source.resolve() == target.resolve():
+    if not source.is_file():
+        raise FileNotFoundError(f"log file '{source}' does not exist")
+    if target.exists() and source.resolve() == target.resolve():
         raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
+    if target.exists() and not overwrite:
+        raise FileExistsError(
+            f"{target} already exists: give another output path, or --overwrite to replace it"
+        )
+    report = SalvageReport(file_size=source.stat().st_size)
+    records = list(checked_file_records(source, report))  # refuses a non-MCAP file before any output
+    if report.records == 0:
+        raise LogFormatError(f"{source} holds no readable MCAP records: nothing to recover")
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
-    report = SalvageReport(file_size=source.stat().st_size, bytes_read=0, complete=False)
-    partial = target.with_name(target.name + ".part")
-    with open(source, "rb") as stream, open(partial, "wb") as out:
-        writer = Writer(out, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
+    pending: list[Message] = []
+    partial = exclusive_part(target)
+    with open(partial, "wb") as out:
+        writer = Writer(out, chunk_size=UNBOUNDED_CHUNK, compression=CompressionType.ZSTD)
         writer.start(profile="lfbl", library="lfbl recover")
-        for record in _salvaged_records(stream, report):
-            if isinstance(record, Schema):
+        for _, record in records:
+            if isinstance(record, Schema) and record.id not in schemas:
                 schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-            elif isinstance(record, Channel):
+            elif isinstance(record, Channel) and record.id not in channels and record.schema_id in schemas:
                 channels[record.id] = writer.register_channel(
                     record.topic, record.message_encoding, schemas[record.schema_id], record.metadata
                 )
             elif isinstance(record, Message):
-                writer.add_message(
-                    channels[record.channel_id],
-                    record.log_time,
-                    record.data,
-                    record.publish_time,
-                    record.sequence,
-                )
+                pending.append(record)
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))
-        writer.add_metadata("lfbl.recovered", {"source": str(source), "bytes_kept": str(report.bytes_read)})
+        episode_channels = _episode_channels(records)
+        for message in pending:  # after the summary's channels, which may replace lost ones
+            if (channel := channels.get(message.channel_id)) is not None:
+                writer.add_message(
+                    channel, message.log_time, message.data, message.publish_time, message.sequence
+                )
+                if message.channel_id in episode_channels:
+                    writer.flush()  # an episode ends with its /lfbl/episode message: one chunk each
+        recovered = {
+            "source": str(source),
+            "bytes_kept": str(report.bytes_read),
+            "skipped": str(len(report.damage)),
+        }
+        writer.add_metadata(
+            "lfbl.recovered", {**recovered, "crc32": metadata_crc("lfbl.recovered", recovered)}
+        )
         writer.finish()
-    partial.replace(target)
+    publish(partial, target, overwrite)
     return report
+
+
+def _episode_channels(records: list[tuple[bool, McapRecord]]) -> set[int]:
+    return {r.id for _, r in records if isinstance(r, Channel) and r.topic == schema.EPISODE_TOPIC}

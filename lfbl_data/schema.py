@@ -12,8 +12,13 @@ import json
 
 import polars as pl
 
-FORMAT_VERSION = "1"
-"""Bumped when a field changes meaning; the reader refuses logs of another version."""
+from lfbl_data import foxglove
+
+FORMAT_VERSION = "2"
+"""Bumped when the layout or a field's meaning changes. 2: one chunk per episode, CRC'd metadata,
+the CarRacing track's scene on its own topic."""
+READABLE_VERSIONS = ("1", "2")
+"""Formats this reader reads (format 1 differs only in ways the reader does not depend on)."""
 
 STEP_TOPIC = "/lfbl/step"
 EPISODE_TOPIC = "/lfbl/episode"
@@ -157,41 +162,9 @@ TRACK_SCHEMA = {
     "required": ["episode", "half_width", "tiles", "centerline"],
 }
 
-_TIME = {
-    "type": "object",
-    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-}
-_VEC3 = _number_object(("x", "y", "z"))
-_POSE = {
-    "type": "object",
-    "properties": {"position": _VEC3, "orientation": _number_object(("x", "y", "z", "w"))},
-}
-
 # Foxglove well-known schemas (JSON encoding); the app recognises them by name.
-POSE_SCHEMA = {
-    "title": "foxglove.PoseInFrame",
-    "type": "object",
-    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE},
-}
-SCENE_SCHEMA = {
-    "title": "foxglove.SceneUpdate",
-    "type": "object",
-    "properties": {
-        "deletions": {"type": "array", "items": {"type": "object"}},
-        "entities": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "timestamp": _TIME,
-                    "frame_id": {"type": "string"},
-                    "id": {"type": "string"},
-                    "lines": {"type": "array", "items": {"type": "object"}},
-                },
-            },
-        },
-    },
-}
+POSE_SCHEMA = foxglove.schema_of("foxglove.PoseInFrame")
+SCENE_SCHEMA = foxglove.schema_of("foxglove.SceneUpdate")
 
 TOPIC_SCHEMAS: dict[str, dict] = {
     STEP_TOPIC: STEP_SCHEMA,
@@ -205,6 +178,10 @@ TOPIC_SCHEMAS: dict[str, dict] = {
     TRACK_SCENE_TOPIC: SCENE_SCHEMA,
 }
 """Every topic an lfbl log may hold, with its schema; the reader refuses any other."""
+
+CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPIC_SCHEMAS)}
+"""Since format 2 the writer gives each topic this channel id, so a reader that lost the channel
+records (they sit in the first episode's chunk) can still place every message of a later chunk."""
 
 
 def schema_bytes(schema: dict) -> bytes:

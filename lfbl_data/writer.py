@@ -1,13 +1,13 @@
 """MCAP writer for lfbl logs: crash-safe, episode by episode.
 
-Rules (DESIGN.md §5): zstd chunks small enough that a crash loses little, the chunk in progress is
-flushed at every episode end (so a SIGKILL loses at most the episode being written), and the file is
-written under ``NAME.part`` and renamed to ``NAME`` only when it is complete.
+Rules: one zstd chunk per episode (the chunk is closed at every episode's end and never in between,
+so a SIGKILL, a cut or a bad CRC loses at most one episode), every metadata record carries a CRC of
+its own (MCAP does not checksum metadata), and the file is written under an exclusively created
+``NAME.part`` and moved to ``NAME`` only when it is complete (:mod:`lfbl_data.files`).
 """
 
 from __future__ import annotations
 
-import os
 import platform
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +20,9 @@ import polars as pl
 from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
+from lfbl_data.errors import LfblError
+from lfbl_data.files import UNBOUNDED_CHUNK, check_output, exclusive_part, publish
+from lfbl_data.scan import metadata_crc
 
 NS = 1_000_000_000
 
@@ -95,40 +98,55 @@ class LogWriter:
     Args:
         path: the final file name; the file is written as ``path + ".part"`` until :meth:`close`.
         metadata: MCAP metadata records to write first, name → {key: value} (config, seed, parameters).
-        chunk_size: uncompressed bytes per zstd chunk; smaller loses less on a crash, compresses less.
         pose_every: write a Foxglove pose every this many steps (10 at Δt = 0.02 is 5 Hz).
         first_episode: the number of the file's first episode (a collection fanned out over several
             files numbers its episodes across them, so a folder of them reads as one run).
+        overwrite: replace an existing ``path`` when the log is complete (refused otherwise).
+
+    Raises:
+        FileExistsError: ``path`` exists (without ``overwrite``), or ``path.part`` does: another
+            writer is at work on it, or a crash left it.
     """
 
     def __init__(
         self,
         path: str | Path,
         metadata: dict[str, dict[str, str]] | None = None,
-        chunk_size: int = 64 * 1024,
         pose_every: int = 10,
         first_episode: int = 0,
+        overwrite: bool = False,
     ) -> None:
         self.path = Path(path)
-        self.part_path = self.path.with_name(self.path.name + ".part")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.overwrite = overwrite
+        check_output(self.path, overwrite)
+        self.part_path = exclusive_part(self.path)
         self._file = open(self.part_path, "wb")
-        self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._mcap = Writer(self._file, chunk_size=UNBOUNDED_CHUNK, compression=CompressionType.ZSTD)
         self._mcap.start(profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
         self._channels = {}
+        schema_ids: dict[str, int] = {}  # the three scene topics share one SceneUpdate schema
         for topic, topic_schema in schema.TOPIC_SCHEMAS.items():
-            schema_id = self._mcap.register_schema(
-                topic_schema["title"], "jsonschema", schema.schema_bytes(topic_schema)
-            )
-            self._channels[topic] = self._mcap.register_channel(topic, "json", schema_id)
-        self._mcap.add_metadata("lfbl.format", {"version": schema.FORMAT_VERSION, **package_versions()})
+            title = topic_schema["title"]
+            if title not in schema_ids:
+                schema_ids[title] = self._mcap.register_schema(
+                    title, "jsonschema", schema.schema_bytes(topic_schema)
+                )
+            self._channels[topic] = self._mcap.register_channel(topic, "json", schema_ids[title])
+            assert self._channels[topic] == schema.CHANNEL_IDS[topic], "mcap numbered channels differently"
+        file_info = {
+            "version": schema.FORMAT_VERSION,
+            "first_episode": str(first_episode),
+            **package_versions(),
+        }
+        self._add_metadata("lfbl.format", file_info)
         for name, record in (metadata or {}).items():
-            self._mcap.add_metadata(name, record)
+            self._add_metadata(name, record)
         self._mcap.flush()
         self.pose_every = pose_every
         self.first_episode = first_episode
         self.episodes_written = 0
         self.steps_written = 0
+        self.clipped_steps = 0
         self._clock_ns = 0
         self._closed = False
 
@@ -144,6 +162,7 @@ class LogWriter:
         valid = np.arange(horizon)[None, :] < batch.length[:, None]
         for name in ("x", "u", "u_cmd", "v", "y", "ydot"):
             check_finite(name, getattr(batch, name)[valid])
+        self.clipped_steps += int(batch.clipped[valid].sum())
         dt_ns = round(batch.dt * NS)
         starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
         steps = np.broadcast_to(np.arange(horizon), (n, horizon))[valid]
@@ -240,7 +259,7 @@ class LogWriter:
                 self._write_json(schema.TRACK_TOPIC, start_ns, track)
                 loop = np.vstack([centerline, centerline[:1]])
                 self._write_json(
-                    schema.PLAN_TOPIC, start_ns, _line_strip(start_ns, f"track-{episode}", loop, TRACK)
+                    schema.TRACK_SCENE_TOPIC, start_ns, _line_strip(start_ns, f"track-{episode}", loop, TRACK)
                 )
             self._write_json(schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode))
             driven = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
@@ -276,6 +295,9 @@ class LogWriter:
             message["goal"] = dict(zip(schema.XI_FIELDS, batch.goal[e].tolist(), strict=True))
         return message
 
+    def _add_metadata(self, name: str, record: dict[str, str]) -> None:
+        self._mcap.add_metadata(name, {**record, "crc32": metadata_crc(name, record)})
+
     def _write_json(self, topic: str, t_ns: int, message: dict) -> None:
         self._mcap.add_message(self._channels[topic], t_ns, orjson.dumps(message), t_ns, 0)
 
@@ -285,7 +307,7 @@ class LogWriter:
         if self._closed:
             return self.path if complete else self.part_path
         self._closed = True
-        self._mcap.add_metadata(
+        self._add_metadata(
             "lfbl.end",
             {
                 "complete": str(complete).lower(),
@@ -296,7 +318,7 @@ class LogWriter:
         self._mcap.finish()
         self._file.close()
         if complete:
-            os.replace(self.part_path, self.path)
+            publish(self.part_path, self.path, self.overwrite)
             return self.path
         return self.part_path
 
@@ -347,8 +369,16 @@ def _line_strip(t_ns: int, entity: str, points: np.ndarray, color: dict) -> dict
     }
 
 
+class NonFiniteValue(LfblError, ValueError):
+    """A rollout produced NaN or inf (from its settings or its correction); nothing of it is logged."""
+
+
 def check_finite(name: str, values: np.ndarray) -> None:
     """Refuse to log NaN or inf: a silent NaN in a log poisons every stage after it."""
     if not np.isfinite(values).all():
         bad = np.argwhere(~np.isfinite(values))[0]
-        raise ValueError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+        raise NonFiniteValue(
+            f"{name} became NaN or inf at index {tuple(int(i) for i in bad)}: the plant, controller or "
+            "correction settings drive the car to non-finite values; the episodes before it are kept in "
+            "the .part file"
+        )

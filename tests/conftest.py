@@ -1,21 +1,16 @@
+"""Fixtures the tests share (helpers live in tests/helpers.py)."""
+
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from collectors.bicycle import BicycleParams, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.policies import RandomBallPolicy
-from collectors.rollout import episode_seeds, rollout
+from tests.helpers import FIXTURES
 
-FIXTURES = Path(__file__).parent / "fixtures"
-ROOT = Path(__file__).resolve().parents[1]
-WIDE = InputLimits(accel=100.0, slip_rate=100.0)
-"""Limits wide enough that no clipping interferes with exactness checks."""
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "slow: takes over a few seconds (make test-fast skips these)")
 
 
 @pytest.fixture
@@ -23,40 +18,3 @@ def fixture_log() -> Path:
     path = FIXTURES / "bicycle_small.mcap"
     assert path.is_file(), "run python tests/fixtures/make_fixtures.py to regenerate the fixture logs"
     return path
-
-
-def run_batch(plant: BicycleParams, model: BicycleParams, n: int = 8, steps: int = 100, seed: int = 0, **kw):
-    """A small rollout with wide limits, so no clipping interferes with exactness checks."""
-    controller = LinearizingController(model, ControllerConfig(), **kw)
-    return rollout(
-        plant,
-        controller,
-        RandomBallPolicy(v_max=1.0),
-        episode_seeds(seed, 0, n),
-        steps,
-        0.02,
-        InitialStateBox(V=(1.0, 3.0)),
-        WIDE,
-    )
-
-
-def jerk(x: np.ndarray, u: np.ndarray, p: BicycleParams) -> np.ndarray:
-    """d/dt ÿ with u held, in closed form (derived in tests/test_controller.py's docstring)."""
-    psi, speed, beta = x[..., 2], x[..., 3], x[..., 4]
-    theta = psi + beta
-    e = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
-    e_perp = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
-    accel = p.accel_gain * u[..., 0] - p.drag * speed
-    slip_rate = p.slip_rate_gain * u[..., 1]
-    theta_dot = speed / p.l_r * np.sin(beta) + slip_rate
-    theta_ddot = (accel * np.sin(beta) + speed * np.cos(beta) * slip_rate) / p.l_r
-    along = -p.drag * accel - speed * theta_dot**2
-    across = 2 * accel * theta_dot + speed * theta_ddot
-    return along[..., None] * e + across[..., None] * e_perp
-
-
-def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    """Run ``python -m MODULE ARGS`` from the repository root, capturing its output."""
-    return subprocess.run(
-        [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
-    )

@@ -17,7 +17,7 @@ from collectors.bicycle import (
     steering_angle,
 )
 from collectors.controller import LinearizingController, clip_input
-from tests.conftest import WIDE, run_batch
+from tests.helpers import WIDE, run_batch
 
 
 def test_env_passes_check_env_without_warnings():

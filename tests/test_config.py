@@ -4,7 +4,7 @@ import pytest
 
 from collectors.collect_bicycle import BicycleCollectConfig
 from lfbl_data.config import ConfigError, describe, load_config, to_toml
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 def test_overrides_layer_over_file_and_defaults(tmp_path):
@@ -29,7 +29,7 @@ def test_toml_round_trip(tmp_path):
     [
         (["plant.lr=1.0"], "unknown config key 'plant.lr'"),
         (["episodes=2.5"], "'episodes' needs a whole number"),
-        (["plant.l_r=-1"], "l_r must be > 0"),
+        (["plant.l_r=-1"], "plant.l_r' must be > 0"),
         (["plant=3"], "'plant' is a table"),
         (["episodes"], "not of the form key=value"),
     ],

@@ -26,7 +26,7 @@ from collectors.controller import (
 )
 from lfbl_data import LogWriter, lfbl_loss, read_log
 from lfbl_data.schema import columns
-from tests.conftest import jerk, run_batch
+from tests.helpers import jerk, run_batch
 
 DT = 0.02
 PLANTS = {

@@ -4,6 +4,7 @@ NaN stops, resume equality."""
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +84,7 @@ def test_lstsq_file_drives_the_collector(tmp_path, explored_log):
     log = read_log(explored_log)
     correction, _ = fit_lstsq(log.steps, log.episodes, model_of(log), log.dt, LstsqConfig())
     path = tmp_path / "correction.json"
-    path.write_text(__import__("json").dumps(correction.to_json()))
+    path.write_text(json.dumps(correction.to_json()))
     loaded = load_correction(path)
     x = log.steps.select("x.p_x", "x.p_y", "x.psi", "x.V", "x.beta").to_numpy()[:50]
     for a, b in zip(loaded(x), correction(x), strict=True):

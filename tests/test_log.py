@@ -24,7 +24,7 @@ from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import LogFormatError, LogSalvageWarning, LogWriter, read_log, recover
 from lfbl_data.config import load_config
 from lfbl_data.schema import STEP_TOPIC, columns
-from tests.conftest import ROOT, run_batch, run_cli
+from tests.helpers import ROOT, run_batch, run_cli
 
 
 def write(path: Path, batch, **kw) -> Path:
@@ -50,7 +50,7 @@ def test_round_trip_keeps_every_value(tmp_path):
 
 
 def test_terminated_episodes_are_flagged_and_shorter(tmp_path):
-    from collectors.bicycle import Bounds, InitialStateBox
+    from collectors.bicycle import Bounds, InitialStateBox, InputLimits
     from collectors.controller import LinearizingController
     from collectors.policies import RandomBallPolicy
     from collectors.rollout import episode_seeds, rollout
@@ -64,7 +64,7 @@ def test_terminated_episodes_are_flagged_and_shorter(tmp_path):
         100,
         0.02,
         InitialStateBox(p_x=(4.0, 5.5)),
-        __import__("collectors.bicycle").bicycle.InputLimits(),
+        InputLimits(),
         bounds=Bounds(position=5.5),
     )
     log = read_log(write(tmp_path / "t.mcap", batch))
@@ -92,12 +92,12 @@ def chunk_ends(path: Path) -> list[tuple[int, int]]:
 
 
 def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
-    batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=4, steps=60)
-    full = write(tmp_path / "full.mcap", batch, chunk_size=4096)
+    batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=10, steps=60)
+    full = write(tmp_path / "full.mcap", batch)
     whole = read_log(full).steps
     data = full.read_bytes()
     ends = chunk_ends(full)
-    assert len(ends) > 8
+    assert len(ends) == 10  # one chunk per episode
     offsets = sorted({*np.linspace(ends[0][0], len(data) - 1, 60).astype(int), *(e for e, _ in ends)})
     for offset in offsets:
         cut = tmp_path / "cut.mcap"
@@ -203,7 +203,7 @@ def test_parquet_cache_is_used_and_rebuilt_when_the_log_changes(tmp_path, fixtur
     assert (cache / "log.mcap.steps.parquet").is_file()
     assert_frame_equal(read_log(log_path, cache_dir=cache).steps, first.steps)
     batch = run_batch(BicycleParams(), BicycleParams(), n=1, steps=10)
-    write(log_path, batch)
+    write(log_path, batch, overwrite=True)
     assert read_log(log_path, cache_dir=cache).steps.height == 10
 
 

@@ -23,7 +23,7 @@ from lfbl_data.config import load_config
 from lfbl_data.linear import continuous_reference, discrete_reference, residual
 from lfbl_data.schema import columns
 from lfbl_data.tracking import episode_tracking
-from tests.conftest import jerk
+from tests.helpers import jerk
 
 DT, N = 0.02, 250
 START = np.array([0.0, 0.0, 0.0, 1.0])  # E1: origin, heading +y at 1 m/s

@@ -17,7 +17,7 @@ from learners.sac import SACConfig, Trainer
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.tracking import episode_tracking
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 def collect(path: Path, episodes: int = 20) -> Path:
@@ -59,7 +59,7 @@ def test_metrics_equal_a_direct_computation_from_the_replay_logs(full_run):
     for name, result in metrics["controllers"].items():
         for policy in ("planner", "tracked"):
             log = read_log(full_run / "report" / "replays" / f"{name}-{policy}.mcap")
-            assert log.metadata["lfbl.run"]["controller"] == name
+            assert log.run.extra["replayed_controller"] == name
             row = episode_tracking(log.steps, log.episodes).row(0, named=True)
             assert result[f"e1_{policy}"]["tracking_return"] == pytest.approx(
                 row["tracking_return"], rel=1e-12

@@ -29,7 +29,7 @@ from collectors.carracing_stack import (
 )
 from lfbl_data import lfbl_loss, read_log
 from lfbl_data.schema import TOPIC_SCHEMAS
-from tests.conftest import FIXTURES, run_cli
+from tests.helpers import FIXTURES, run_cli
 
 PEDAL_NET = FIXTURES / "pedal_net.pt"
 

@@ -14,7 +14,7 @@ from analysis.sweep_report import build_sweep_report
 from learners.sweep import load_sweep, run_sweep, settings_of
 from lfbl_data import LogFormatError, read_log
 from lfbl_data.config import ConfigError
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 SAC_SWEEP = """
 learner = "sac"
@@ -35,7 +35,19 @@ learner = "lstsq"
 log = "{log}"
 seeds = [0, 1]
 [grid]
-holdout = [0.2, 1.5]   # 1.5 cannot be held out: that trial raises
+holdout = [0.2, 0.3]
+"""
+
+FAILING_SWEEP = """
+learner = "sac"
+log = "{log}"
+seeds = [0, 1]
+[base]
+steps = 20
+eval_every = 10
+batch_size = 16
+[grid]
+"problem.framing" = ["residual", "structured"]   # offline SAC refuses the structured framing when it runs
 """
 
 
@@ -69,22 +81,22 @@ def test_sac_sweep_local_and_ray_give_identical_trials(tmp_path, fixture_log):
 
 
 def test_a_raising_trial_is_recorded_and_the_sweep_goes_on(tmp_path, fixture_log):
-    sweep = _write(tmp_path, LSTSQ_SWEEP, fixture_log)
+    sweep = _write(tmp_path, FAILING_SWEEP, fixture_log)
     trials = run_sweep(sweep, tmp_path / "out", workers=2, progress=False)
     failed = trials.filter(pl.col("status") == "failed")
-    assert failed["setting"].to_list() == ["holdout=1.5", "holdout=1.5"]
-    assert all("ValueError" in reason for reason in failed["reason"])
+    assert failed["setting"].to_list() == ["problem.framing=structured"] * 2
+    assert all("LfblError: offline SAC learns the residual framing only" in r for r in failed["reason"])
     ok = trials.filter(pl.col("status") == "ok")
-    assert ok.height == 2 and (ok["gap_closed_heldout_loss"] > 0.5).all()
+    assert ok.height == 2 and ok["heldout_loss"].is_finite().all()
     summary = pl.read_csv(tmp_path / "out" / "summary.csv")
     assert summary["failed"].to_list() == [0, 2]
     report, table = build_sweep_report(tmp_path / "out")
     assert (report.parent / "robustness.png").stat().st_size > 10_000
-    assert "holdout=1.5 | 2 | 2 |" in table and "ValueError" in report.read_text()
+    assert "problem.framing=structured | 2 | 2 |" in table and "residual framing only" in report.read_text()
 
 
 def test_resume_skips_finished_trials_and_refuses_another_sweep(tmp_path, fixture_log):
-    sweep = _write(tmp_path, LSTSQ_SWEEP, fixture_log)
+    sweep = _write(tmp_path, FAILING_SWEEP, fixture_log)
     out = tmp_path / "out"
     run_sweep(sweep, out, workers=2, progress=False)
     records = {p.parent.name: p for p in (out / "trials").glob("*/trial.json")}

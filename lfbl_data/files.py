@@ -1,0 +1,81 @@
+"""One writer per output file: exclusive ``.part`` files, no silent overwrite, atomic publication.
+
+Every file a command writes is first created as ``NAME.part`` with ``O_EXCL``, so a second command
+aimed at the same output is refused at once instead of interleaving its records with the first's; the
+finished file is then moved to ``NAME`` in one step, refusing to replace an existing file unless the
+user asked for it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+UNBOUNDED_CHUNK = 1 << 62
+"""An MCAP chunk size no episode reaches: chunks then end only where the writer flushes (at every
+episode's end), so each episode is one chunk and a cut or a bad CRC costs at most that episode."""
+
+
+def part_path(path: Path) -> Path:
+    return path.with_name(path.name + ".part")
+
+
+def check_output(path: Path, overwrite: bool) -> None:
+    """Refuse an output that exists (unless ``overwrite``) or is being written by another command."""
+    if path.is_dir():
+        raise FileExistsError(f"{path} is a folder: give a file name ending in .mcap")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists: give another --out, or --overwrite to replace it")
+    if part_path(path).exists():
+        raise FileExistsError(
+            f"{part_path(path)} exists: another command is writing {path.name}, or one was killed while "
+            f"writing it (rescue it with 'lfbl-collect recover {part_path(path)} OUT.mcap', or delete it)"
+        )
+
+
+def exclusive_part(path: Path) -> Path:
+    """Create ``path.part`` exclusively and return its path (the caller opens it for writing)."""
+    part = part_path(path)
+    part.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(part, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+    except FileExistsError:
+        check_output(path, overwrite=True)  # raises, naming the other writer's file
+        raise
+    return part
+
+
+def publish(part: Path, path: Path, overwrite: bool) -> None:
+    """Move a finished ``part`` to ``path`` atomically; without ``overwrite`` an existing ``path``
+    (e.g. finished meanwhile by another command) is left alone and the part kept."""
+    if overwrite:
+        os.replace(part, path)
+        return
+    try:
+        os.link(part, path)  # fails if path exists: no window in which one file replaces another
+    except FileExistsError:
+        raise FileExistsError(
+            f"{path} appeared while this command wrote it; this command's output is kept as {part}"
+        ) from None
+    except OSError:  # a file system without hard links: check, then move (a small race remains)
+        if path.exists():
+            raise FileExistsError(
+                f"{path} appeared while this command wrote it; output kept as {part}"
+            ) from None
+        os.replace(part, path)
+        return
+    os.unlink(part)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or ±inf float replaced by None: JSON has no such numbers (Python's
+    bare ``NaN`` is not JSON), and a missing number reads as null everywhere."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

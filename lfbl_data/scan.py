@@ -1,0 +1,213 @@
+"""Walk an MCAP file record by record, checking every CRC and stepping over what is damaged.
+
+mcap's own readers stop at the first bad record (``StreamReader``) or need an intact summary
+(``SeekingReader``). A log reader must instead keep every chunk that passes its CRC, drop the ones that
+do not, and go on after them, so a flipped byte costs one episode (one chunk) and a cut file keeps
+everything before the cut. The record framing (opcode, length, body) is simple enough to walk here;
+parsing each body and unpacking chunks stays with mcap's record classes.
+
+Where the bytes are checked:
+- chunks: their ``uncompressed_crc`` (zlib CRC-32 of the records inside);
+- the summary (schemas and channels repeated at the end): the footer's ``summary_crc``; a summary that
+  fails it is ignored;
+- metadata records, which MCAP does not checksum: lfbl's writer adds a ``crc32`` key over the record's
+  name and other keys (:func:`metadata_crc`); a record that fails it is dropped.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from io import BytesIO
+
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import breakup_chunk
+
+MAGIC = b"\x89MCAP0\r\n"
+_FRAME = 9  # opcode (1 byte) + record length (8 bytes)
+_FOOTER_BODY = 20  # summary_start, summary_offset_start (8 bytes each), summary_crc (4)
+
+_PARSERS: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
+    Opcode.HEADER: lambda s, n: Header.read(s),
+    Opcode.FOOTER: lambda s, n: Footer.read(s),
+    Opcode.SCHEMA: lambda s, n: Schema.read(s),
+    Opcode.CHANNEL: lambda s, n: Channel.read(s),
+    Opcode.MESSAGE: lambda s, n: Message.read(s, n),
+    Opcode.CHUNK: lambda s, n: Chunk.read(s),
+    Opcode.MESSAGE_INDEX: lambda s, n: MessageIndex.read(s),
+    Opcode.CHUNK_INDEX: lambda s, n: ChunkIndex.read(s),
+    Opcode.METADATA: lambda s, n: Metadata.read(s),
+    Opcode.METADATA_INDEX: lambda s, n: MetadataIndex.read(s),
+    Opcode.STATISTICS: lambda s, n: Statistics.read(s),
+    Opcode.SUMMARY_OFFSET: lambda s, n: SummaryOffset.read(s),
+    Opcode.DATA_END: lambda s, n: DataEnd.read(s),
+}
+"""The record kinds an lfbl log holds (attachments are never written, so one is taken as damage)."""
+
+# A damaged body can raise almost anything from mcap's parsers; each is the same fact: unreadable.
+_PARSE_ERRORS = (
+    McapError,
+    struct.error,
+    zstandard.ZstdError,
+    UnicodeDecodeError,
+    ValueError,
+    EOFError,
+    KeyError,
+    IndexError,
+    MemoryError,
+    OverflowError,
+)
+
+
+class NotMcapError(ValueError):
+    """The bytes do not start with the MCAP magic."""
+
+
+@dataclass
+class ScanReport:
+    """What a walk over a file kept and skipped."""
+
+    file_size: int
+    bytes_read: int = 0
+    """Bytes up to the end of the last record that could be read."""
+    complete: bool = False
+    """The file ends with its footer and closing magic."""
+    records: int = 0
+    damage: list[str] = field(default_factory=list)
+    """One line per damaged stretch that was skipped (byte offset and what was there)."""
+
+
+def metadata_crc(name: str, values: dict[str, str]) -> str:
+    """The ``crc32`` key lfbl writes into each metadata record: CRC-32 over its name and other keys."""
+    text = "\0".join([name, *(f"{k}\0{v}" for k, v in sorted(values.items()) if k != "crc32")])
+    return f"{zlib.crc32(text.encode()):08x}"
+
+
+def metadata_intact(record: Metadata) -> bool:
+    """False for a metadata record whose ``crc32`` key does not match it (records without the key,
+    from other writers or older lfbl logs, cannot be checked and are taken as they are)."""
+    expected = record.metadata.get("crc32")
+    return expected is None or expected == metadata_crc(record.name, record.metadata)
+
+
+def _frame(data: bytes, pos: int) -> tuple[int, int] | None:
+    """(opcode, end offset) of the record starting at ``pos``, or None when it runs past the end."""
+    if pos + _FRAME > len(data):
+        return None
+    opcode = data[pos]
+    (length,) = struct.unpack_from("<Q", data, pos + 1)
+    end = pos + _FRAME + length
+    return (opcode, end) if end <= len(data) else None
+
+
+def _parse(data: bytes, pos: int, opcode: int, end: int) -> McapRecord:
+    body = ReadDataStream(BytesIO(data[pos + _FRAME : end]))
+    return _PARSERS[opcode](body, end - pos - _FRAME)
+
+
+def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+    if chunk.uncompressed_crc == 0:  # a writer that does not checksum: nothing to check against
+        return breakup_chunk(chunk)
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def _resync(data: bytes, start: int) -> int | None:
+    """The offset of the next chunk whose CRC checks, searching from ``start`` (after damage to a
+    record's framing, the next record boundary is unknown)."""
+    pos = start
+    while (pos := data.find(bytes([Opcode.CHUNK]), pos)) != -1:
+        frame = _frame(data, pos)
+        if frame is not None:
+            try:
+                chunk = _parse(data, pos, Opcode.CHUNK, frame[1])
+                if isinstance(chunk, Chunk) and chunk.uncompressed_crc != 0:
+                    _chunk_records(chunk)
+                    return pos
+            except _PARSE_ERRORS:
+                pass
+        pos += 1
+    return None
+
+
+def _summary_intact(data: bytes, footer: Footer, footer_pos: int) -> bool:
+    if footer.summary_crc == 0 or footer.summary_start == 0:
+        return footer.summary_crc == 0
+    # The CRC runs from the summary's first byte through the footer's fields before summary_crc.
+    covered = data[footer.summary_start : footer_pos + _FRAME + _FOOTER_BODY - 4]
+    return zlib.crc32(covered) == footer.summary_crc
+
+
+def checked_records(data: bytes, report: ScanReport) -> Iterator[tuple[bool, McapRecord]]:
+    """Every record of an MCAP file that passes its checks, chunks unpacked, in file order, as
+    ``(in_summary, record)``; damaged stretches are skipped and described in ``report.damage``.
+
+    Raises:
+        NotMcapError: the data do not start with the MCAP magic.
+    """
+    if not data.startswith(MAGIC):
+        raise NotMcapError("does not start with the MCAP magic bytes")
+    pos, in_summary, summary = len(MAGIC), False, []
+    report.bytes_read = pos
+    while pos < len(data):
+        frame = _frame(data, pos)
+        if frame is None or frame[0] not in _PARSERS:
+            resumed = _resync(data, pos + 1)
+            if resumed is None:
+                if frame is not None:
+                    report.damage.append(f"byte {pos}: a record of unknown kind {frame[0]:#04x}")
+                return  # a cut (or damaged) tail: everything before it has been yielded
+            report.damage.append(f"bytes {pos}–{resumed}: unreadable records, skipped to the next chunk")
+            pos = resumed
+            continue
+        opcode, end = frame
+        try:
+            record = _parse(data, pos, opcode, end)
+            inner = _chunk_records(record) if isinstance(record, Chunk) else [record]
+        except _PARSE_ERRORS as err:
+            what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
+            report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")
+            pos = end
+            continue
+        if isinstance(record, DataEnd):
+            in_summary = True
+        if isinstance(record, Footer):
+            intact = _summary_intact(data, record, pos)
+            if not intact:
+                report.damage.append("the summary section fails its CRC check; it was not used")
+            for kept in summary if intact else []:
+                yield True, kept
+            report.complete = data[end:] == MAGIC
+            report.bytes_read = end + len(MAGIC) if report.complete else end
+            return
+        for one in inner:
+            if isinstance(one, Metadata) and not metadata_intact(one):
+                report.damage.append(f"byte {pos}: metadata record {one.name!r} fails its CRC, dropped")
+                continue
+            report.records += 1
+            if in_summary:
+                summary.append(one)  # held back until the footer's CRC vouches for it
+            else:
+                yield False, one
+        pos = end
+        report.bytes_read = pos

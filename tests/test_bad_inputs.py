@@ -1,0 +1,298 @@
+"""Every bad input gets one clear line and exit code 2, and leaves no file behind.
+
+Each case runs a command's real ``main`` in-process (the same code the console scripts run), in an
+empty working folder, with its inputs made in another folder. A case passes when the command exits
+with 2, prints exactly one line on stderr (``PROG: error: ...``, no traceback) and the working folder
+is still empty afterwards.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.cli import main as report_main
+from collectors.cli import main as collect_main
+from learners.cli import main as learn_main
+from tests.helpers import FIXTURES
+
+MAINS: dict[str, Callable[[list[str]], int]] = {
+    "lfbl-collect": collect_main,
+    "lfbl-learn": learn_main,
+    "lfbl-report": report_main,
+}
+
+
+def invoke(prog: str, argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = MAINS[prog](argv)
+        except SystemExit as exit_:  # argparse's own refusals
+            code = exit_.code if isinstance(exit_.code, int) else 1
+    return code, out.getvalue(), err.getvalue()
+
+
+def _write_json(path: Path, data) -> Path:
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> Path:
+    """Input files the cases point at (never inside a case's working folder)."""
+    d = tmp_path_factory.mktemp("inputs")
+    shutil.copy(FIXTURES / "bicycle_small.mcap", d / "log.mcap")
+    (d / "image.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 8)
+    (d / "notes.mcap").write_text("time,x\n0,1\n")
+    (d / "binary.toml").write_bytes(bytes(range(256)))
+    (d / "garbage.pt").write_bytes(b"not a torch file" * 10)
+    (d / "empty").mkdir()
+    (d / "empty.mcap").write_bytes(b"")
+    (d / "folder.mcap").mkdir()
+    good = {"kind": "structured-linear", "features": ["one", "V"], "offset": [[0, 0], [0, 0]]}
+    good["gain"] = [[[0, 0], [0, 0]], [[0, 0], [0, 0]]]
+    _write_json(d / "types.json", {**good, "offset": "zero"})
+    _write_json(d / "shape.json", {**good, "offset": [[0, 0, 0], [0, 0, 0]]})
+    _write_json(d / "nan.json", {**good, "gain": [[[float("nan"), 0], [0, 0]], [[0, 0], [0, 0]]]})
+    _write_json(d / "huge.json", {**good, "gain": [[[1e300, 0], [0, 0]], [[0, 0], [0, 0]]]})
+    _write_json(d / "features.json", {**good, "features": ["one", "warp_speed"]})
+    _write_json(d / "kind.json", {**good, "kind": "neural-magic"})
+    (d / "policy").mkdir()
+    _write_json(
+        d / "policy" / "correction.json",
+        {"kind": "residual-torchscript", "features": ["V"], "policy": "policy.pt", "action_scale": [1, 1]},
+    )
+    shutil.copy(d / "garbage.pt", d / "policy" / "policy.pt")
+    (d / "nopolicy").mkdir()
+    shutil.copy(d / "policy" / "correction.json", d / "nopolicy" / "correction.json")
+    (d / "other_model").mkdir()
+    _write_json(
+        d / "other_model" / "correction.json",
+        {"kind": "residual-torchscript", "features": ["V", "sin_beta", "cos_beta"], "policy": "policy.pt"}
+        | {"action_scale": [1, 1]},
+    )
+    shutil.copy(FIXTURES / "pedal_net.pt", d / "other_model" / "policy.pt")  # takes 2 inputs, not 3
+    sweep = 'learner = "lstsq"\nlog = "log.mcap"\nseeds = [0, 1]\n[grid]\nholdout = [0.2, 0.3]\n'
+    (d / "sweep_key.toml").write_text(sweep.replace("holdout = [", "hold_out = ["))
+    (d / "sweep_seeds.toml").write_text(sweep.replace("seeds = [0, 1]", "seeds = [0, 0]"))
+    (d / "sweep_log_uniform.toml").write_text(
+        sweep + 'search = "random"\n[random]\nridge = { log_uniform = [-1, 1] }\n'
+    )
+    (d / "sweep_value.toml").write_text(sweep.replace("[0.2, 0.3]", "[0.2, 1.5]"))
+    mixed = d / "mixed"
+    mixed.mkdir()
+    shutil.copy(FIXTURES / "bicycle_small.mcap", mixed / "a.mcap")
+    code, _, err = invoke(
+        "lfbl-collect",
+        ["bicycle", "--out", str(mixed / "b.mcap"), "--episodes", "2", "--quiet", "--set", "plant.l_r=2.0"],
+    )
+    assert code == 0, err
+    return d
+
+
+@pytest.fixture(scope="module")
+def sac_run(inputs) -> Path:
+    """A finished tiny offline SAC run to resume from (each resume case damages a copy)."""
+    out = inputs / "sac"
+    code, _, err = invoke(
+        "lfbl-learn",
+        [
+            *("sac", "--log", str(inputs / "log.mcap"), "--out", str(out), "--steps", "20", "--quiet"),
+            *("--set", "eval_every=10", "--set", "checkpoint_every=10", "--set", "batch_size=16"),
+        ],
+    )
+    assert code == 0, err
+    return out
+
+
+COLLECT = ["bicycle", "--out", "o.mcap", "--quiet"]
+RACING = ["carracing", "--out", "o.mcap", "--quiet"]
+SAC = ["sac", "--log", "{in}/log.mcap", "--out", "sac", "--quiet"]
+LSTSQ = ["lstsq", "--log", "{in}/log.mcap", "--out", "lstsq"]
+
+CASES: list[tuple[str, str, list[str]]] = [
+    # lfbl-collect bicycle: settings outside their domains
+    ("dt zero", "lfbl-collect", [*COLLECT, "--set", "dt=0"]),
+    ("dt negative", "lfbl-collect", [*COLLECT, "--set", "dt=-0.02"]),
+    ("dt nan", "lfbl-collect", [*COLLECT, "--set", "dt=nan"]),
+    ("dt inf", "lfbl-collect", [*COLLECT, "--set", "dt=inf"]),
+    ("dt text", "lfbl-collect", [*COLLECT, "--set", "dt=fast"]),
+    ("episodes negative", "lfbl-collect", [*COLLECT, "--episodes", "-1"]),
+    ("episodes zero", "lfbl-collect", [*COLLECT, "--episodes", "0"]),
+    ("episodes huge", "lfbl-collect", [*COLLECT, "--episodes", "1000000000000"]),
+    ("episodes text", "lfbl-collect", [*COLLECT, "--episodes", "many"]),
+    ("batch zero", "lfbl-collect", [*COLLECT, "--set", "batch=0"]),
+    ("batch × steps", "lfbl-collect", [*COLLECT, "--episodes", "100", "--set", "batch=65536", "--set", "steps=1000000"]),
+    ("seed negative", "lfbl-collect", [*COLLECT, "--seed", "-5"]),
+    ("seed float", "lfbl-collect", [*COLLECT, "--set", "seed=1.5"]),
+    ("steps zero", "lfbl-collect", [*COLLECT, "--set", "steps=0"]),
+    ("pose_every zero", "lfbl-collect", [*COLLECT, "--set", "pose_every=0"]),
+    ("reversed range", "lfbl-collect", [*COLLECT, "--set", "initial.V=[0.5,0.1]"]),
+    ("range of one", "lfbl-collect", [*COLLECT, "--set", "initial.V=[0.5]"]),
+    ("slip range past π/2", "lfbl-collect", [*COLLECT, "--set", "initial.beta=[-2,2]"]),
+    ("l_r inf", "lfbl-collect", [*COLLECT, "--set", "plant.l_r=inf"]),
+    ("l_r zero", "lfbl-collect", [*COLLECT, "--set", "plant.l_r=0"]),
+    ("gain zero", "lfbl-collect", [*COLLECT, "--set", "plant.accel_gain=0"]),
+    ("beta_max past π/2", "lfbl-collect", [*COLLECT, "--set", "controller.beta_max=2"]),
+    ("noise of one channel", "lfbl-collect", [*COLLECT, "--set", "exploration.input_noise=[0.1]"]),
+    ("negative noise", "lfbl-collect", [*COLLECT, "--set", "exploration.input_noise=[-1,0]"]),
+    ("task start short", "lfbl-collect", [*COLLECT, "--set", "task.start=[1,2]"]),
+    ("waypoint short", "lfbl-collect", [*COLLECT, "--set", "task.waypoints=[[1,2]]"]),
+    ("unknown key", "lfbl-collect", [*COLLECT, "--set", "plant.wheels=4"]),
+    ("override without =", "lfbl-collect", [*COLLECT, "--set", "dt"]),
+    ("table as value", "lfbl-collect", [*COLLECT, "--set", "plant=1"]),
+    ("unknown policy", "lfbl-collect", [*COLLECT, "--policy", "teleport"]),
+    ("infeasible plan", "lfbl-collect", [*COLLECT, "--policy", "planner", "--set", "planner.v_max=0.1"]),
+    ("workers zero", "lfbl-collect", [*COLLECT, "--workers", "0"]),
+    ("out not mcap", "lfbl-collect", ["bicycle", "--out", "o.txt", "--quiet"]),
+    ("out is a folder", "lfbl-collect", ["bicycle", "--out", "{in}/folder.mcap", "--quiet"]),
+    ("binary config", "lfbl-collect", [*COLLECT, "--config", "{in}/binary.toml"]),
+    ("missing config", "lfbl-collect", [*COLLECT, "--config", "{in}/none.toml"]),
+    ("folder as config", "lfbl-collect", [*COLLECT, "--config", "{in}/empty"]),
+    ("empty vary", "lfbl-collect", ["bicycle", "--out", "dir", "--vary", "plant.l_r=[]", "--quiet"]),
+    ("vary out of domain", "lfbl-collect", ["bicycle", "--out", "dir", "--vary", "plant.l_r=[1,-1]", "--quiet"]),
+    # lfbl-collect --controller: corrections that are not what lfbl-learn writes
+    ("missing correction", "lfbl-collect", [*COLLECT, "--controller", "{in}/none.json"]),
+    ("correction of wrong types", "lfbl-collect", [*COLLECT, "--controller", "{in}/types.json"]),
+    ("correction of wrong shape", "lfbl-collect", [*COLLECT, "--controller", "{in}/shape.json"]),
+    ("correction with NaN", "lfbl-collect", [*COLLECT, "--controller", "{in}/nan.json"]),
+    ("correction of 1e300", "lfbl-collect", [*COLLECT, "--controller", "{in}/huge.json"]),
+    ("correction unknown feature", "lfbl-collect", [*COLLECT, "--controller", "{in}/features.json"]),
+    ("correction unknown kind", "lfbl-collect", [*COLLECT, "--controller", "{in}/kind.json"]),
+    ("correction not JSON", "lfbl-collect", [*COLLECT, "--controller", "{in}/image.png"]),
+    ("garbage policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/policy"]),
+    ("missing policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/nopolicy"]),
+    ("policy of another model", "lfbl-collect", [*COLLECT, "--controller", "{in}/other_model"]),
+    # lfbl-collect carracing
+    ("stack without net", "lfbl-collect", [*RACING, "--policy", "stack"]),
+    ("missing net", "lfbl-collect", [*RACING, "--policy", "stack", "--preprocess", "{in}/none.pt"]),
+    ("garbage net", "lfbl-collect", [*RACING, "--policy", "stack", "--preprocess", "{in}/garbage.pt"]),
+    ("track seeds text", "lfbl-collect", [*RACING, "--track-seeds", "5-a"]),
+    ("track seeds reversed", "lfbl-collect", [*RACING, "--track-seeds", "9-3"]),
+    ("pedal_max zero", "lfbl-collect", [*RACING, "--set", "pedal_max=0"]),
+    ("steer_max over 1", "lfbl-collect", [*RACING, "--set", "steer_max=2"]),
+    ("horizon one", "lfbl-collect", [*RACING, "--set", "stack.horizon=1"]),
+    # lfbl-collect recover
+    ("recover missing", "lfbl-collect", ["recover", "{in}/none.mcap", "r.mcap"]),
+    ("recover a PNG", "lfbl-collect", ["recover", "{in}/image.png", "r.mcap"]),
+    ("recover an empty file", "lfbl-collect", ["recover", "{in}/empty.mcap", "r.mcap"]),
+    ("recover onto itself", "lfbl-collect", ["recover", "{in}/log.mcap", "{in}/log.mcap"]),
+    ("recover onto a file", "lfbl-collect", ["recover", "{in}/log.mcap", "{in}/image.png"]),
+    # lfbl-learn lstsq
+    ("holdout 1.5", "lfbl-learn", [*LSTSQ, "--set", "holdout=1.5"]),
+    ("holdout 1", "lfbl-learn", [*LSTSQ, "--set", "holdout=1.0"]),
+    ("holdout 0", "lfbl-learn", [*LSTSQ, "--set", "holdout=0"]),
+    ("no features", "lfbl-learn", [*LSTSQ, "--set", "features=[]"]),
+    ("unknown feature", "lfbl-learn", [*LSTSQ, "--set", 'features=["warp"]']),
+    ("repeated feature", "lfbl-learn", [*LSTSQ, "--set", 'features=["V","V"]']),
+    ("ridge negative", "lfbl-learn", [*LSTSQ, "--set", "ridge=-1"]),
+    ("unknown target", "lfbl-learn", [*LSTSQ, "--set", 'target="future"']),
+    ("missing log", "lfbl-learn", ["lstsq", "--log", "{in}/none.mcap", "--out", "lstsq"]),
+    ("PNG as log", "lfbl-learn", ["lstsq", "--log", "{in}/image.png", "--out", "lstsq"]),
+    ("text as log", "lfbl-learn", ["lstsq", "--log", "{in}/notes.mcap", "--out", "lstsq"]),
+    ("empty folder as log", "lfbl-learn", ["lstsq", "--log", "{in}/empty", "--out", "lstsq"]),
+    ("mixed plants as log", "lfbl-learn", ["lstsq", "--log", "{in}/mixed", "--out", "lstsq"]),
+    ("out is a file", "lfbl-learn", ["lstsq", "--log", "{in}/log.mcap", "--out", "{in}/image.png"]),
+    # lfbl-learn sac
+    ("batch_size zero", "lfbl-learn", [*SAC, "--set", "batch_size=0"]),
+    ("eval_every zero", "lfbl-learn", [*SAC, "--set", "eval_every=0"]),
+    ("checkpoint_every zero", "lfbl-learn", [*SAC, "--set", "checkpoint_every=0"]),
+    ("learning rate nan", "lfbl-learn", [*SAC, "--set", "actor_learning_rate=nan"]),
+    ("no hidden units", "lfbl-learn", [*SAC, "--set", "hidden_units=[]"]),
+    ("steps negative", "lfbl-learn", [*SAC, "--steps", "-5"]),
+    ("reward scale negative", "lfbl-learn", [*SAC, "--set", "problem.reward_scale=-1"]),
+    ("gamma 2", "lfbl-learn", [*SAC, "--set", "gamma=2"]),
+    ("residual scale of one", "lfbl-learn", [*SAC, "--set", "problem.residual_scale=[1]"]),
+    ("offline structured", "lfbl-learn", [*SAC, "--set", 'problem.framing="structured"']),
+    ("sac without log", "lfbl-learn", ["sac", "--out", "sac"]),
+    ("resume a missing run", "lfbl-learn", ["sac", "--resume", "{in}/none"]),
+    ("resume with --log", "lfbl-learn", ["sac", "--resume", "{in}/sac", "--log", "{in}/log.mcap"]),
+    # lfbl-learn preprocess and sweep
+    ("preprocess a bicycle log", "lfbl-learn", ["preprocess", "--log", "{in}/log.mcap", "--out", "pre"]),
+    ("preprocess hidden zero", "lfbl-learn", ["preprocess", "--log", "{in}/log.mcap", "--out", "pre", "--set", "hidden=0"]),
+    ("sweep unknown key", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw"]),
+    ("sweep repeated seeds", "lfbl-learn", ["sweep", "--config", "{in}/sweep_seeds.toml", "--out", "sw"]),
+    ("sweep log_uniform below 0", "lfbl-learn", ["sweep", "--config", "{in}/sweep_log_uniform.toml", "--out", "sw"]),
+    ("sweep value out of domain", "lfbl-learn", ["sweep", "--config", "{in}/sweep_value.toml", "--out", "sw"]),
+    ("sweep file missing", "lfbl-learn", ["sweep", "--config", "{in}/none.toml", "--out", "sw"]),
+    ("sweep workers zero", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw", "--workers", "0"]),
+    # lfbl-report
+    ("report an empty folder", "lfbl-report", ["{in}/empty"]),
+    ("report mixed logs", "lfbl-report", ["{in}/mixed"]),
+    ("report a missing path", "lfbl-report", ["{in}/none"]),
+    ("report a PNG", "lfbl-report", ["{in}/image.png"]),
+    ("report a text file", "lfbl-report", ["{in}/notes.mcap"]),
+    ("report nothing", "lfbl-report", []),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("name", "prog", "argv"), CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_exit_2_and_no_file(name, prog, argv, inputs, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = {p: p.stat().st_mtime_ns for p in inputs.rglob("*")}
+    code, _, err = invoke(prog, [a.replace("{in}", str(inputs)) for a in argv])
+    lines = err.strip().splitlines()
+    assert code == 2, f"{name}: exit {code}\n{err}"
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}"), f"{name}: stderr was\n{err}"
+    assert "error" in lines[0] and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == [], f"{name} left {list(tmp_path.iterdir())}"
+    assert {p: p.stat().st_mtime_ns for p in inputs.rglob("*") if p in before} == before, name
+    assert not [p for p in inputs.rglob("*") if p not in before], f"{name} wrote into the inputs"
+
+
+def _damage(run: Path, name: str) -> None:
+    path = run / "checkpoints" / "latest" / name
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+
+
+@pytest.mark.parametrize("damaged", ["model.pt", "state.json", "buffer.npz", "rng.pt", "inputs.json", "log"])
+def test_resume_refuses_a_damaged_checkpoint_or_a_changed_log(damaged, sac_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(sac_run, run)
+    log = tmp_path / "log.mcap"
+    shutil.copy(FIXTURES / "bicycle_small.mcap", log)
+    inputs = json.loads((run / "inputs.json").read_text())
+    (run / "inputs.json").write_text(json.dumps({**inputs, "log": str(log)}))
+    if damaged == "inputs.json":
+        (run / "inputs.json").write_text("{")
+    elif damaged == "log":
+        data = bytearray(log.read_bytes())
+        data[len(data) // 2] ^= 0xFF  # a different log at the same path
+        log.write_bytes(bytes(data))
+    else:
+        _damage(run, damaged)
+    code, _, err = invoke("lfbl-learn", ["sac", "--resume", str(run), "--steps", "30", "--quiet"])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert "cannot resume" in err
+
+
+def test_resume_of_an_intact_run_still_works(sac_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(sac_run, run)
+    code, _, err = invoke("lfbl-learn", ["sac", "--resume", str(run), "--steps", "30", "--quiet"])
+    assert code == 0, err
+    assert np.isfinite(json.loads((run / "evaluation.json").read_text())["heldout_loss"]["learned"])
+
+
+def test_a_refused_sweep_leaves_nothing_so_the_fixed_file_runs(inputs, tmp_path):
+    out = tmp_path / "sw"
+    code, _, err = invoke(
+        "lfbl-learn", ["sweep", "--config", str(inputs / "sweep_key.toml"), "--out", str(out)]
+    )
+    assert code == 2 and not out.exists(), err
+    fixed = inputs / "sweep_fixed.toml"
+    fixed.write_text((inputs / "sweep_key.toml").read_text().replace("hold_out", "holdout"))
+    try:
+        code, _, err = invoke("lfbl-learn", ["sweep", "--config", str(fixed), "--out", str(out), "--quiet"])
+    finally:
+        fixed.unlink()
+    assert code == 0, err
+    assert len(list((out / "trials").iterdir())) == 4  # 2 settings × 2 seeds, none counted twice

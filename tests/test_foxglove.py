@@ -1,0 +1,74 @@
+"""The foxglove.* schemas lfbl embeds: equal to Foxglove's published ones (descriptions aside), and
+parseable by the rules Foxglove's ``parseJsonSchema`` applies; every message validates against them."""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import pytest
+from mcap.reader import SeekingReader
+
+from lfbl_data import foxglove
+from lfbl_data.schema import TOPIC_SCHEMAS
+from tests.helpers import FIXTURES
+
+PUBLISHED = FIXTURES / "foxglove"
+IGNORED = {"description", "$comment"}
+
+
+def structure(node):
+    """A schema without its prose: what a parser acts on."""
+    if isinstance(node, dict):
+        return {k: structure(v) for k, v in node.items() if k not in IGNORED}
+    if isinstance(node, list):
+        return [structure(v) for v in node]
+    return node
+
+
+def parse_like_foxglove(node: dict, path: str = "root") -> None:
+    """The checks Foxglove's parseJsonSchema makes while it builds a message tree: an object has
+    ``properties``; an array has typed ``items``; an enum (``oneOf``) lists constants; every other
+    node has a primitive type."""
+    if "oneOf" in node:
+        assert all("const" in option for option in node["oneOf"]), path
+        return
+    kind = node.get("type")
+    if kind == "object":
+        assert isinstance(node.get("properties"), dict), f"{path}: an object without properties"
+        for name, child in node["properties"].items():
+            parse_like_foxglove(child, f"{path}.{name}")
+        assert set(node.get("required", [])) <= set(node["properties"]), path
+    elif kind == "array":
+        assert isinstance(node.get("items"), dict), f"{path}: an array without typed items"
+        parse_like_foxglove(node["items"], f"{path}[]")
+    else:
+        assert kind in ("number", "integer", "boolean", "string"), f"{path}: type {kind!r}"
+
+
+@pytest.mark.parametrize("title", ["foxglove.SceneUpdate", "foxglove.PoseInFrame"])
+def test_schema_equals_foxglove_published_one(title):
+    published = json.loads((PUBLISHED / f"{title.removeprefix('foxglove.')}.json").read_text())
+    assert structure(foxglove.schema_of(title)) == structure(published)
+
+
+def test_every_embedded_schema_parses_and_every_message_validates(fixture_log):
+    with open(fixture_log, "rb") as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        embedded = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
+        validators = {t: jsonschema.Draft7Validator(s) for t, s in embedded.items()}
+        for topic, schema in embedded.items():
+            assert schema == TOPIC_SCHEMAS[topic]
+            parse_like_foxglove(schema, topic)
+        for _, channel, message in reader.iter_messages():
+            validators[channel.topic].validate(json.loads(message.data))
+
+
+def test_the_checker_rejects_what_foxglove_rejects():
+    with pytest.raises(AssertionError, match="without properties"):
+        parse_like_foxglove(
+            {"type": "object", "properties": {"lines": {"type": "array", "items": {"type": "object"}}}}
+        )
+    with pytest.raises(AssertionError, match="without typed items"):
+        parse_like_foxglove({"type": "array"})

@@ -1,0 +1,229 @@
+"""Integrity of the log contract: CRCs checked on read, damage skipped (never a changed value or a
+traceback), one chunk per episode, one writer per file, and recover.
+
+The corpus: a small log cut at every offset (in steps), bytes flipped in every record of it, and files
+that are not lfbl logs (a PNG, an empty file, text, an MCAP from another program).
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, SeekingReader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import Writer
+
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from lfbl_data import LogFormatError, LogSalvageWarning, read_log, recover
+from lfbl_data.config import load_config
+from lfbl_data.scan import MAGIC
+from lfbl_data.schema import CHANNEL_IDS, EPISODE_TOPIC, STEP_TOPIC
+from tests.helpers import run_cli
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory) -> Path:
+    config = load_config(
+        BicycleCollectConfig, overrides=["episodes=3", "steps=8", "exploration.input_noise=[0.1,0.1]"]
+    )
+    return Path(
+        collect_bicycle(config, tmp_path_factory.mktemp("small") / "small.mcap", progress=False)["path"]
+    )
+
+
+def top_level_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, start, end) of every top-level record, by the MCAP framing."""
+    out, pos = [], len(MAGIC)
+    while pos < len(data) - len(MAGIC):
+        opcode = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        out.append((opcode, pos, pos + 9 + length))
+        pos += 9 + length
+    return out
+
+
+def read_quietly(path: Path):
+    """read_log, returning (log or None if refused, the warnings' text)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            log = read_log(path)
+        except LogFormatError:
+            return None, ""
+    return log, " ".join(str(w.message) for w in caught)
+
+
+def assert_values_unchanged(log, reference) -> None:
+    """Every row read equals the reference's row for the same (episode, step)."""
+    got = log.steps.drop("complete")
+    want = reference.steps.drop("complete").join(got.select("episode", "step"), on=["episode", "step"])
+    assert got.height == want.height
+    assert got.sort("episode", "step").equals(want.sort("episode", "step"))
+
+
+def test_every_cut_keeps_whole_episodes_and_changes_nothing(small_log, tmp_path):
+    reference = read_log(small_log)
+    data = small_log.read_bytes()
+    chunk_ends = [end for op, _, end in top_level_records(data) if op == 0x06]
+    cut = tmp_path / "cut.mcap"
+    offsets = sorted({*range(0, len(data), 37), *chunk_ends, *(e - 1 for e in chunk_ends)})
+    for offset in offsets:
+        cut.write_bytes(data[:offset])
+        log, text = read_quietly(cut)
+        if log is None:
+            assert offset < chunk_ends[0], f"a cut at {offset}, after the first chunk, was refused"
+            continue
+        assert_values_unchanged(log, reference)
+        whole = sum(end <= offset for end in chunk_ends)
+        assert log.episodes.height == whole, offset  # one chunk per episode: no partial episode
+        assert log.steps["complete"].all()
+        if offset < len(data):
+            assert "cut short" in text
+
+
+@pytest.mark.parametrize("where", ["opcode", "length", "start", "middle", "end"])
+def test_a_flipped_byte_in_any_record_is_skipped_never_read(small_log, tmp_path, where):
+    reference = read_log(small_log)
+    data = small_log.read_bytes()
+    bad = tmp_path / "bad.mcap"
+    records = top_level_records(data)
+    for number, (opcode, start, end) in enumerate(records):
+        offset = {"opcode": start, "length": start + 1, "start": start + 9, "middle": (start + end) // 2}.get(
+            where, end - 1
+        )
+        damaged = bytearray(data)
+        damaged[offset] ^= 0x10
+        bad.write_bytes(bytes(damaged))
+        log, text = read_quietly(bad)
+        if log is None:
+            continue  # refused in one line (e.g. the format record itself was hit)
+        assert_values_unchanged(log, reference)
+        if opcode == 0x06 and where == "middle":  # a chunk's body: its episode is lost, and named
+            episode = sum(op == 0x06 for op, _, _ in records[:number])
+            assert episode not in log.episodes["episode"].to_list()
+            assert f"episode(s) {episode} are lost" in text, text
+
+
+def write_other_program_mcap(path: Path) -> Path:
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="ros2", library="another program")
+        schema = writer.register_schema("nav_msgs/msg/Odometry", "ros2msg", b"float64 x")
+        channel = writer.register_channel("/odom", "cdr", schema)
+        writer.add_message(channel, 0, b"\x00" * 8, 0)
+        writer.finish()
+    return path
+
+
+FOREIGN = {
+    "png": b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4,
+    "empty": b"",
+    "text": b"time,x,y\n0,1,2\n",
+    "magic only": MAGIC,
+}
+
+
+@pytest.mark.parametrize("kind", [*FOREIGN, "other program"])
+def test_files_that_are_not_lfbl_logs_are_refused_in_one_line(tmp_path, kind):
+    path = tmp_path / f"{kind.replace(' ', '_')}.mcap"
+    if kind == "other program":
+        write_other_program_mcap(path)
+    else:
+        path.write_bytes(FOREIGN[kind])
+    with pytest.raises(LogFormatError):
+        read_log(path)
+    result = run_cli("analysis.cli", str(path))
+    assert result.returncode == 2, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_mcap_itself_reads_every_log_with_crcs_checked(small_log):
+    with open(small_log, "rb") as f:
+        seeking = list(SeekingReader(f, validate_crcs=True).iter_messages())
+    with open(small_log, "rb") as f:
+        streaming = list(NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert len(seeking) == len(streaming) > 0
+    assert {channel.topic for _, channel, _ in seeking} >= {STEP_TOPIC, EPISODE_TOPIC}
+    assert all(channel.id == CHANNEL_IDS[channel.topic] for _, channel, _ in seeking)
+
+
+def test_each_chunk_holds_exactly_one_episode(small_log):
+    with open(small_log, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    episodes = []
+    for chunk in chunks:
+        messages = [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
+        ends = [m for m in messages if m.channel_id == CHANNEL_IDS[EPISODE_TOPIC]]
+        steps = [m for m in messages if m.channel_id == CHANNEL_IDS[STEP_TOPIC]]
+        assert len(ends) == 1 and len(steps) == 8
+        episodes.append(ends[0].data)
+    assert len(episodes) == 3
+
+
+def test_a_second_writer_is_refused_and_the_first_log_is_whole(tmp_path):
+    from lfbl_data import LogWriter
+
+    out = tmp_path / "shared.mcap"
+    first = LogWriter(out, {"lfbl.run": {"dt": "0.02"}})
+    with pytest.raises(FileExistsError, match=r"shared\.mcap\.part exists: another command is writing"):
+        LogWriter(out)
+    result = run_cli("collectors.cli", "bicycle", "--out", str(out), "--episodes", "2", "--quiet")
+    assert result.returncode == 2 and "another command is writing" in result.stderr
+    first.close()
+    assert out.is_file() and not out.with_name("shared.mcap.part").exists()
+    result = run_cli("collectors.cli", "bicycle", "--out", str(out), "--episodes", "2", "--quiet")
+    assert result.returncode == 2 and "already exists" in result.stderr and "--overwrite" in result.stderr
+    assert read_log(out).episodes.height == 0  # untouched
+    result = run_cli(
+        "collectors.cli", "bicycle", "--out", str(out), "--episodes", "2", "--quiet", "--overwrite"
+    )
+    assert result.returncode == 0, result.stderr
+    assert read_log(out).episodes.height == 2
+
+
+def test_recover_keeps_what_passes_its_crc_and_refuses_what_it_should(small_log, tmp_path):
+    data = bytearray(small_log.read_bytes())
+    chunks = [(s, e) for op, s, e in top_level_records(bytes(data)) if op == 0x06]
+    middle = (chunks[1][0] + chunks[1][1]) // 2
+    data[middle] ^= 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data[: chunks[2][1] + 40]))  # damaged episode 1, then cut
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(damaged, fixed)
+    assert report.damage and not report.complete
+    with pytest.warns(
+        LogSalvageWarning, match=r"recovered from .*damaged\.mcap, where episode\(s\) 1 are lost"
+    ):
+        again = read_log(fixed)
+    assert again.salvage.complete and not again.salvage.damage
+    assert again.episodes["episode"].to_list() == [0, 2]
+    assert_values_unchanged(again, read_log(small_log))
+    with open(fixed, "rb") as f:
+        summary = SeekingReader(f, validate_crcs=True).get_summary()
+    topics = [c.topic for c in summary.channels.values()]
+    assert len(topics) == len(set(topics)) and len(summary.schemas) == len(
+        {s.name for s in summary.schemas.values()}
+    )
+    with pytest.raises(FileExistsError, match="already exists"):
+        recover(damaged, fixed)
+    png = tmp_path / "image.png"
+    png.write_bytes(FOREIGN["png"])
+    with pytest.raises(LogFormatError, match="not an MCAP file"):
+        recover(png, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists() and not (tmp_path / "out.mcap.part").exists()
+
+
+def test_report_json_is_pure_json_with_warnings_on_stderr(small_log, tmp_path):
+    import json
+
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(small_log.read_bytes()[:-500])
+    result = run_cli("analysis.cli", str(cut), "--json")
+    assert result.returncode == 0, result.stderr
+    assert np.isfinite(json.loads(result.stdout)[str(cut)]["steps"])
+    assert "cut short" in result.stderr
