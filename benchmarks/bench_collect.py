@@ -3,6 +3,7 @@
 - gymnasium loop: the plain ``env.step`` loop of BicycleEnv with a fixed action, no controller, no log;
 - batched rollout: plant + linearizing controller + random v, all episodes stepping together, no log;
 - mcap writer floor: mcap's Writer re-writing this log's own messages, already encoded (nothing else);
+- lfbl ChunkWriter: lfbl's own chunk writer (lfbl_data/mcap_file.py) on the same encoded messages;
 - lfbl-collect: the whole collector, rollout + encoding + MCAP writing;
 - fanned out: the same episodes on 2 worker processes, one MCAP file each (``--workers 2``), process
   start-up included.
@@ -27,6 +28,7 @@ from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle, ro
 from collectors.controller import LinearizingController
 from collectors.fanout import plan_jobs, run_jobs
 from lfbl_data.config import load_config
+from lfbl_data.mcap_file import ChunkWriter
 
 
 def timed(fn) -> float:
@@ -74,19 +76,36 @@ def main() -> None:
             writer.add_message(channels[topic], m.log_time, m.data, m.publish_time, m.sequence)
         writer.finish()
 
+    def chunk_writer():  # lfbl's own writer on the same messages, a chunk per 2,000 of them
+        writer = ChunkWriter(io.BytesIO(), "bench", "bench")
+        schema = writer.register_schema("s", "jsonschema", b"{}")
+        channels = {t: writer.register_channel(t, "json", schema) for t in {t for t, _ in messages}}
+        for lo in range(0, len(messages), 2000):
+            part = messages[lo : lo + 2000]
+            writer.add_chunk(
+                np.array([channels[t] for t, _ in part]),
+                np.array([m.log_time for _, m in part]),
+                [m.data for _, m in part],
+            )
+        writer.finish()
+
     floor_time = timed(writer_floor)
+    chunk_time = timed(chunk_writer)
     print(f"{args.episodes} episodes × {config.steps} steps = {steps:,} steps")
     rows = [
         ("gymnasium env.step loop, no log (baseline)", gym_steps / gym_time),
         ("batched rollout (plant + controller), no log", steps / rollout_time),
         ("mcap Writer alone, pre-encoded messages (floor)", steps / floor_time),
+        ("lfbl ChunkWriter alone, the same messages", steps / chunk_time),
         ("lfbl-collect bicycle (rollout + encode + MCAP)", steps / collect_time),
         ("lfbl-collect bicycle --workers 2 (two files)", steps / fan_time),
     ]
     base = rows[0][1]
     for name, rate in rows:
         print(f"{name:<50} {rate:>12,.0f} steps/s  {rate / base:6.2f}× baseline")
-    print(f"collector at {floor_time / collect_time:.0%} of the mcap writer's own rate")
+    print(
+        f"lfbl-collect (rollout + encode + write) at {floor_time / collect_time:.2f}× the mcap Writer's own rate"
+    )
 
 
 if __name__ == "__main__":

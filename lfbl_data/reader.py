@@ -22,7 +22,7 @@ from lfbl_data import schema
 from lfbl_data.errors import LfblError
 from lfbl_data.files import UNBOUNDED_CHUNK, exclusive_part, publish
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
-from lfbl_data.scan import NotMcapError, ScanReport, checked_records, metadata_crc
+from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
 
 
 class LogFormatError(LfblError, ValueError):
@@ -138,14 +138,16 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
         )
 
 
-def checked_file_records(path: Path, report: ScanReport) -> Iterator[tuple[bool, McapRecord]]:
+def checked_file_records(
+    path: Path, report: ScanReport, grouped: bool = False
+) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
     """:func:`~lfbl_data.scan.checked_records` of a file, refusing one that is not MCAP."""
     try:
         data = path.read_bytes()
     except IsADirectoryError:
         raise LogFormatError(f"{path} is a folder, not an MCAP file") from None
     try:
-        yield from checked_records(data, report)
+        yield from checked_records(data, report, grouped)
     except NotMcapError as err:
         kind = "is empty" if not data else f"is not an MCAP file: it {err}"
         raise LogFormatError(f"{path} {kind}; give a log written by lfbl-collect") from None
@@ -172,11 +174,14 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    messages: list[Message] = []
+    by_channel: dict[int, list[bytes]] = {}
     report = SalvageReport(file_size=path.stat().st_size)
-    for _, record in checked_file_records(path, report):
-        if isinstance(record, Message):
-            messages.append(record)
+    for _, record in checked_file_records(path, report, grouped=True):
+        if isinstance(record, ChunkPayloads):
+            for channel_id, payloads in record.by_channel.items():
+                by_channel.setdefault(channel_id, []).extend(payloads)
+        elif isinstance(record, Message | RawMessage):  # a message outside any chunk
+            by_channel.setdefault(record.channel_id, []).append(record.data)
         elif isinstance(record, Schema):
             schemas.setdefault(record.id, record)
         elif isinstance(record, Channel):
@@ -193,12 +198,12 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
         topic_of = {i: t for t, i in schema.CHANNEL_IDS.items()} | topic_of
     payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
     orphans = 0
-    for message in messages:
-        topic = topic_of.get(message.channel_id)
+    for channel_id, data in by_channel.items():
+        topic = topic_of.get(channel_id)
         if topic is None:
-            orphans += 1
+            orphans += len(data)
         else:
-            payloads[topic].append(message.data)
+            payloads[topic] += data
     if orphans:
         report.damage.append(f"{orphans} messages whose channel definition was lost, dropped")
     return payloads, metadata, report
@@ -439,7 +444,7 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
         raise LogFormatError(f"{source} holds no readable MCAP records: nothing to recover")
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
-    pending: list[Message] = []
+    pending: list[Message | RawMessage] = []
     partial = exclusive_part(target)
     with open(partial, "wb") as out:
         writer = Writer(out, chunk_size=UNBOUNDED_CHUNK, compression=CompressionType.ZSTD)
@@ -451,7 +456,7 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
                 channels[record.id] = writer.register_channel(
                     record.topic, record.message_encoding, schemas[record.schema_id], record.metadata
                 )
-            elif isinstance(record, Message):
+            elif isinstance(record, Message | RawMessage):
                 pending.append(record)
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))

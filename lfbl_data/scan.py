@@ -21,27 +21,13 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
+from typing import NamedTuple
 
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import (
-    Channel,
-    Chunk,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    McapRecord,
-    Message,
-    MessageIndex,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -55,15 +41,21 @@ _PARSERS: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
     Opcode.CHANNEL: lambda s, n: Channel.read(s),
     Opcode.MESSAGE: lambda s, n: Message.read(s, n),
     Opcode.CHUNK: lambda s, n: Chunk.read(s),
-    Opcode.MESSAGE_INDEX: lambda s, n: MessageIndex.read(s),
-    Opcode.CHUNK_INDEX: lambda s, n: ChunkIndex.read(s),
     Opcode.METADATA: lambda s, n: Metadata.read(s),
-    Opcode.METADATA_INDEX: lambda s, n: MetadataIndex.read(s),
-    Opcode.STATISTICS: lambda s, n: Statistics.read(s),
-    Opcode.SUMMARY_OFFSET: lambda s, n: SummaryOffset.read(s),
     Opcode.DATA_END: lambda s, n: DataEnd.read(s),
 }
-"""The record kinds an lfbl log holds (attachments are never written, so one is taken as damage)."""
+"""The record kinds a reader of lfbl logs needs, parsed by mcap's classes."""
+_SKIPPED = {
+    Opcode.MESSAGE_INDEX,
+    Opcode.CHUNK_INDEX,
+    Opcode.METADATA_INDEX,
+    Opcode.STATISTICS,
+    Opcode.SUMMARY_OFFSET,
+    Opcode.ATTACHMENT,
+    Opcode.ATTACHMENT_INDEX,
+}
+"""Records that only serve seeking readers: stepped over by their length, never parsed (parsing
+the message indexes cost more than decoding the messages)."""
 
 # A damaged body can raise almost anything from mcap's parsers; each is the same fact: unreadable.
 _PARSE_ERRORS = (
@@ -126,10 +118,69 @@ def _parse(data: bytes, pos: int, opcode: int, end: int) -> McapRecord:
     return _PARSERS[opcode](body, end - pos - _FRAME)
 
 
-def _chunk_records(chunk: Chunk) -> list[McapRecord]:
-    if chunk.uncompressed_crc == 0:  # a writer that does not checksum: nothing to check against
-        return breakup_chunk(chunk)
-    return breakup_chunk(chunk, validate_crc=True)
+class RawMessage(NamedTuple):
+    """A message record as it sits in a chunk (the payload is not decoded)."""
+
+    channel_id: int
+    sequence: int
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+class ChunkPayloads(NamedTuple):
+    """A chunk's message payloads by channel id, in file order (what a reader that decodes whole
+    topics at once needs; :class:`RawMessage` keeps each message's times too)."""
+
+    by_channel: dict[int, list[bytes]]
+
+
+def _chunk_records(chunk: Chunk, grouped: bool = False) -> list[McapRecord | RawMessage | ChunkPayloads]:
+    """The records of a chunk whose CRC checks: schemas and channels parsed by mcap; messages as
+    :class:`RawMessage` (one ``unpack_from`` each, several times faster than mcap's ``Message``) or,
+    ``grouped``, as one :class:`ChunkPayloads` (faster still: no object per message)."""
+    data = _checked_chunk_data(chunk)
+    if data is None:  # lz4 and the like: not written by lfbl; mcap's own path handles them
+        return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0)
+    records: list[McapRecord | RawMessage | ChunkPayloads] = []
+    by_channel: dict[int, list[bytes]] = {}
+    pos, end_of_data, unpack = 0, len(data), struct.unpack_from
+    while pos < end_of_data:
+        opcode, length = unpack("<BQ", data, pos)
+        start, end = pos + _FRAME, pos + _FRAME + length
+        if end > end_of_data:
+            raise ValueError("a record runs past the end of its chunk")
+        if opcode == Opcode.MESSAGE:
+            if grouped:
+                (channel,) = unpack("<H", data, start)
+                payloads = by_channel.get(channel)
+                if payloads is None:
+                    payloads = by_channel[channel] = []
+                payloads.append(data[start + 22 : end])
+            else:
+                records.append(RawMessage(*unpack("<HIQQ", data, start), data[start + 22 : end]))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            records.append(_parse(data, pos, opcode, end))
+        pos = end
+    if by_channel:
+        records.append(ChunkPayloads(by_channel))
+    return records
+
+
+def _checked_chunk_data(chunk: Chunk) -> bytes | None:
+    """The chunk's records, decompressed and checked against its CRC (None: a compression that
+    lfbl does not write)."""
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        return None
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError(f"chunk holds {len(data)} bytes, not the {chunk.uncompressed_size} it declares")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    return data
 
 
 def _resync(data: bytes, start: int) -> int | None:
@@ -158,9 +209,13 @@ def _summary_intact(data: bytes, footer: Footer, footer_pos: int) -> bool:
     return zlib.crc32(covered) == footer.summary_crc
 
 
-def checked_records(data: bytes, report: ScanReport) -> Iterator[tuple[bool, McapRecord]]:
+def checked_records(
+    data: bytes, report: ScanReport, grouped: bool = False
+) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
     """Every record of an MCAP file that passes its checks, chunks unpacked, in file order, as
     ``(in_summary, record)``; damaged stretches are skipped and described in ``report.damage``.
+    A chunk's messages come as :class:`RawMessage` records, or ``grouped`` as one
+    :class:`ChunkPayloads` per chunk.
 
     Raises:
         NotMcapError: the data do not start with the MCAP magic.
@@ -171,6 +226,9 @@ def checked_records(data: bytes, report: ScanReport) -> Iterator[tuple[bool, Mca
     report.bytes_read = pos
     while pos < len(data):
         frame = _frame(data, pos)
+        if frame is not None and frame[0] in _SKIPPED:
+            pos = report.bytes_read = frame[1]
+            continue
         if frame is None or frame[0] not in _PARSERS:
             resumed = _resync(data, pos + 1)
             if resumed is None:
@@ -183,7 +241,7 @@ def checked_records(data: bytes, report: ScanReport) -> Iterator[tuple[bool, Mca
         opcode, end = frame
         try:
             record = _parse(data, pos, opcode, end)
-            inner = _chunk_records(record) if isinstance(record, Chunk) else [record]
+            inner = _chunk_records(record, grouped) if isinstance(record, Chunk) else [record]
         except _PARSE_ERRORS as err:
             what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
             report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import orjson
 import polars as pl
-from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
 from lfbl_data.errors import LfblError
-from lfbl_data.files import UNBOUNDED_CHUNK, check_output, exclusive_part, publish
+from lfbl_data.files import check_output, exclusive_part, publish
+from lfbl_data.mcap_file import ChunkWriter
 from lfbl_data.scan import metadata_crc
 
 NS = 1_000_000_000
@@ -92,6 +92,82 @@ def _timestamp(ns: np.ndarray) -> pl.Series:
     return pl.DataFrame({"sec": ns // NS, "nsec": ns % NS}).to_struct()
 
 
+@dataclass
+class Rows:
+    """The valid (episode, step) rows of a batch, flattened in episode order, with their log times."""
+
+    episode: np.ndarray
+    step: np.ndarray
+    time: np.ndarray
+
+
+def _steps(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    columns = {"episode": rows.episode, "step": rows.step, "t": rows.step * batch.dt}
+    for group, fields in schema.STEP_GROUPS.items():
+        columns[group] = _struct(fields, getattr(batch, group)[valid])
+    columns["clipped"] = batch.clipped[valid]
+    columns["speed_guard"] = batch.speed_guard[valid]
+    return _ndjson_lines(pl.DataFrame(columns))
+
+
+def _references(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    return _ndjson_lines(
+        pl.DataFrame(
+            {
+                "episode": rows.episode,
+                "step": rows.step,
+                "xi_ref": _struct(schema.XI_FIELDS, batch.xi_ref[valid]),
+                "v_ref": _struct(schema.VIRTUAL_FIELDS, batch.v_ref[valid]),
+            }
+        )
+    )
+
+
+def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    c = batch.carracing
+    return _ndjson_lines(
+        pl.DataFrame(
+            {
+                "episode": rows.episode,
+                "step": rows.step,
+                **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
+                "reward": c["reward"][valid],
+                "tiles": c["tiles"][valid].astype(np.int64),
+            }
+        )
+    )
+
+
+def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
+    """Foxglove PoseInFrame messages of states ``x`` (k, 5) at ``times``: the car's position and yaw."""
+    half_yaw = 0.5 * x[:, 2]
+    zeros = np.zeros(len(x))
+    pose = pl.DataFrame(
+        {
+            "position": _struct(("x", "y", "z"), np.c_[x[:, :2], zeros]),
+            "orientation": _struct(
+                ("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]
+            ),
+        }
+    ).to_struct("pose")
+    return _ndjson_lines(pl.DataFrame({"timestamp": _timestamp(times), "frame_id": "world", "pose": pose}))
+
+
+def step_topics(
+    batch: EpisodeBatch, valid: np.ndarray, rows: Rows, pose_every: int
+) -> list[tuple[str, np.ndarray, list[bytes]]]:
+    """The batch's per-step messages, encoded in bulk: (topic, the rows they belong to, payloads)."""
+    every = np.arange(len(rows.step))
+    topics = [(schema.STEP_TOPIC, every, _steps(batch, valid, rows))]
+    if batch.xi_ref is not None:
+        topics.append((schema.REFERENCE_TOPIC, every, _references(batch, valid, rows)))
+    if batch.carracing is not None:
+        topics.append((schema.CARRACING_TOPIC, every, _carracing(batch, valid, rows)))
+    posed = np.flatnonzero(rows.step % pose_every == 0)
+    topics.append((schema.POSE_TOPIC, posed, _poses(batch.x[valid][posed], rows.time[posed])))
+    return topics
+
+
 class LogWriter:
     """Write lfbl episodes to an MCAP file.
 
@@ -121,8 +197,7 @@ class LogWriter:
         check_output(self.path, overwrite)
         self.part_path = exclusive_part(self.path)
         self._file = open(self.part_path, "wb")
-        self._mcap = Writer(self._file, chunk_size=UNBOUNDED_CHUNK, compression=CompressionType.ZSTD)
-        self._mcap.start(profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
+        self._mcap = ChunkWriter(self._file, profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
         self._channels = {}
         schema_ids: dict[str, int] = {}  # the three scene topics share one SceneUpdate schema
         for topic, topic_schema in schema.TOPIC_SCHEMAS.items():
@@ -141,7 +216,7 @@ class LogWriter:
         self._add_metadata("lfbl.format", file_info)
         for name, record in (metadata or {}).items():
             self._add_metadata(name, record)
-        self._mcap.flush()
+        self._file.flush()
         self.pose_every = pose_every
         self.first_episode = first_episode
         self.episodes_written = 0
@@ -157,7 +232,7 @@ class LogWriter:
         self.close(complete=exc_type is None)
 
     def write(self, batch: EpisodeBatch, on_episode: Callable[[], object] | None = None) -> None:
-        """Append every episode of ``batch``, each followed by a flush (and a call of ``on_episode``)."""
+        """Append every episode of ``batch``, each as one chunk flushed to disk (then ``on_episode``)."""
         n, horizon = batch.x.shape[:2]
         valid = np.arange(horizon)[None, :] < batch.length[:, None]
         for name in ("x", "u", "u_cmd", "v", "y", "ydot"):
@@ -165,118 +240,88 @@ class LogWriter:
         self.clipped_steps += int(batch.clipped[valid].sum())
         dt_ns = round(batch.dt * NS)
         starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
-        steps = np.broadcast_to(np.arange(horizon), (n, horizon))[valid]
-        episode_ids = np.broadcast_to(
-            self.first_episode + self.episodes_written + np.arange(n)[:, None], (n, horizon)
-        )[valid]
-        log_times = (starts[:, None] + np.arange(horizon)[None, :] * dt_ns)[valid]
-
-        columns = {
-            "episode": episode_ids,
-            "step": steps,
-            "t": steps * batch.dt,
-        }
-        for group, fields in schema.STEP_GROUPS.items():
-            columns[group] = _struct(fields, getattr(batch, group)[valid])
-        columns["clipped"] = batch.clipped[valid]
-        columns["speed_guard"] = batch.speed_guard[valid]
-        step_lines = _ndjson_lines(pl.DataFrame(columns))
-
-        x_flat = batch.x[valid]
-        pose_rows = steps % self.pose_every == 0
-        half_yaw = 0.5 * x_flat[pose_rows, 2]
-        zeros = np.zeros(int(pose_rows.sum()))
-        pose = pl.DataFrame(
-            {
-                "position": _struct(("x", "y", "z"), np.c_[x_flat[pose_rows, :2], zeros]),
-                "orientation": _struct(
-                    ("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]
-                ),
-            }
-        ).to_struct("pose")
-        pose_lines = _ndjson_lines(
-            pl.DataFrame({"timestamp": _timestamp(log_times[pose_rows]), "frame_id": "world", "pose": pose})
+        numbers = self.first_episode + self.episodes_written + np.arange(n)
+        rows = Rows(
+            episode=np.broadcast_to(numbers[:, None], (n, horizon))[valid],
+            step=np.broadcast_to(np.arange(horizon), (n, horizon))[valid],
+            time=(starts[:, None] + np.arange(horizon)[None, :] * dt_ns)[valid],
         )
-        pose_index = np.cumsum(pose_rows) - 1
-        reference_lines = None
-        if batch.xi_ref is not None:
-            reference_lines = _ndjson_lines(
-                pl.DataFrame(
-                    {
-                        "episode": episode_ids,
-                        "step": steps,
-                        "xi_ref": _struct(schema.XI_FIELDS, batch.xi_ref[valid]),
-                        "v_ref": _struct(schema.VIRTUAL_FIELDS, batch.v_ref[valid]),
-                    }
-                )
-            )
-
-        carracing_lines = None
-        if batch.carracing is not None:
-            c = batch.carracing
-            carracing_lines = _ndjson_lines(
-                pl.DataFrame(
-                    {
-                        "episode": episode_ids,
-                        "step": steps,
-                        **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
-                        "reward": c["reward"][valid],
-                        "tiles": c["tiles"][valid].astype(np.int64),
-                    }
-                )
-            )
-
+        topics = [
+            (self._channels[topic], indices, lines)
+            for topic, indices, lines in step_topics(batch, valid, rows, self.pose_every)
+        ]
         bounds = np.concatenate(([0], np.cumsum(batch.length)))
-        channel = self._channels
         for e in range(n):
             lo, hi = int(bounds[e]), int(bounds[e + 1])
-            for i in range(lo, hi):
-                t_ns = int(log_times[i])
-                self._mcap.add_message(channel[schema.STEP_TOPIC], t_ns, step_lines[i], t_ns, i - lo)
-                if reference_lines is not None:
-                    self._mcap.add_message(
-                        channel[schema.REFERENCE_TOPIC], t_ns, reference_lines[i], t_ns, i - lo
-                    )
-                if carracing_lines is not None:
-                    self._mcap.add_message(
-                        channel[schema.CARRACING_TOPIC], t_ns, carracing_lines[i], t_ns, i - lo
-                    )
-                if pose_rows[i]:
-                    self._mcap.add_message(
-                        channel[schema.POSE_TOPIC], t_ns, pose_lines[pose_index[i]], t_ns, i - lo
-                    )
-            end_ns = int(starts[e] + batch.length[e] * dt_ns)
-            episode = self.first_episode + self.episodes_written
-            if batch.tracks is not None:
-                centerline, half_width = batch.tracks[e]
-                track = {
-                    "episode": episode,
-                    "half_width": float(half_width),
-                    "tiles": len(centerline),
-                    "centerline": [{"x": px, "y": py} for px, py in np.asarray(centerline).tolist()],
-                }
-                start_ns = int(starts[e])
-                self._write_json(schema.TRACK_TOPIC, start_ns, track)
-                loop = np.vstack([centerline, centerline[:1]])
-                self._write_json(
-                    schema.TRACK_SCENE_TOPIC, start_ns, _line_strip(start_ns, f"track-{episode}", loop, TRACK)
-                )
-            self._write_json(schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode))
-            driven = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
-            self._write_json(
-                schema.PATH_TOPIC, end_ns, _line_strip(end_ns, f"driven-{episode}", driven, DRIVEN)
+            ends = self._episode_topics(
+                batch, e, int(numbers[e]), int(starts[e]), int(starts[e] + batch.length[e] * dt_ns)
             )
-            if batch.xi_ref is not None:
-                planned = np.vstack([batch.xi_ref[e, : batch.length[e]][:, [0, 2]], batch.goal[e, [0, 2]]])
-                self._write_json(
-                    schema.PLAN_TOPIC, end_ns, _line_strip(end_ns, f"plan-{episode}", planned, PLANNED)
-                )
-            self._mcap.flush()
+            self._write_chunk(lo, hi, rows, topics, ends)
             self.episodes_written += 1
             self.steps_written += hi - lo
             if on_episode is not None:
                 on_episode()
         self._clock_ns = int(starts[-1] + (batch.length[-1] + 1) * dt_ns)
+
+    def _write_chunk(
+        self,
+        lo: int,
+        hi: int,
+        rows: Rows,
+        topics: list[tuple[int, np.ndarray, list[bytes]]],
+        ends: list[tuple[str, int, bytes]],
+    ) -> None:
+        """One episode's chunk: its rows lo … hi−1 of every per-step topic and its episode messages,
+        in log-time order (per step: step, reference, CarRacing, pose), flushed to disk."""
+        channels, times, sequences, payloads = [], [], [], []
+        for channel, indices, lines in topics:
+            a, b = np.searchsorted(indices, [lo, hi])
+            channels.append(np.full(b - a, channel))
+            times.append(rows.time[indices[a:b]])
+            sequences.append(rows.step[indices[a:b]])
+            payloads += lines[a:b]
+        channels.append(np.array([self._channels[topic] for topic, _, _ in ends], dtype=np.int64))
+        times.append(np.array([t for _, t, _ in ends], dtype=np.int64))
+        sequences.append(np.zeros(len(ends), dtype=np.int64))
+        payloads += [payload for _, _, payload in ends]
+        time = np.concatenate(times)
+        order = np.argsort(time, kind="stable")
+        self._mcap.add_chunk(
+            np.concatenate(channels)[order],
+            time[order],
+            [payloads[i] for i in order],
+            np.concatenate(sequences)[order],
+        )
+        self._file.flush()
+
+    def _episode_topics(self, batch: EpisodeBatch, e: int, episode: int, start_ns: int, end_ns: int):
+        """(topic, log time, payload) of the messages written once an episode: its track (CarRacing),
+        its end, and the driven and planned paths as Foxglove scenes."""
+        messages = []
+        if batch.tracks is not None:
+            centerline, half_width = batch.tracks[e]
+            track = {
+                "episode": episode,
+                "half_width": float(half_width),
+                "tiles": len(centerline),
+                "centerline": [{"x": px, "y": py} for px, py in np.asarray(centerline).tolist()],
+            }
+            loop = np.vstack([centerline, centerline[:1]])
+            messages += [
+                (schema.TRACK_TOPIC, start_ns, track),
+                (schema.TRACK_SCENE_TOPIC, start_ns, _line_strip(start_ns, f"track-{episode}", loop, TRACK)),
+            ]
+        driven = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
+        messages += [
+            (schema.EPISODE_TOPIC, end_ns, self._episode_message(batch, e, episode)),
+            (schema.PATH_TOPIC, end_ns, _line_strip(end_ns, f"driven-{episode}", driven, DRIVEN)),
+        ]
+        if batch.xi_ref is not None:
+            planned = np.vstack([batch.xi_ref[e, : batch.length[e]][:, [0, 2]], batch.goal[e, [0, 2]]])
+            messages.append(
+                (schema.PLAN_TOPIC, end_ns, _line_strip(end_ns, f"plan-{episode}", planned, PLANNED))
+            )
+        return [(topic, t, orjson.dumps(message)) for topic, t, message in messages]
 
     def _episode_message(self, batch: EpisodeBatch, e: int, episode: int) -> dict:
         final = {
@@ -297,9 +342,6 @@ class LogWriter:
 
     def _add_metadata(self, name: str, record: dict[str, str]) -> None:
         self._mcap.add_metadata(name, {**record, "crc32": metadata_crc(name, record)})
-
-    def _write_json(self, topic: str, t_ns: int, message: dict) -> None:
-        self._mcap.add_message(self._channels[topic], t_ns, orjson.dumps(message), t_ns, 0)
 
     def close(self, complete: bool = True) -> Path:
         """Finish the file. A complete file is renamed to its final name; an incomplete one keeps
