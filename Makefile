@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test lint bench e1 e2 e3 sweep-e1 fixtures clean
+.PHONY: demo test test-fast lint bench e1 e2 e3 sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ demo: $(BIN)/.installed
 
 test: $(BIN)/.installed-ray
 	$(BIN)/python -m pytest -q
+
+# The edit–run loop: everything but the tests marked slow (CarRacing drives, sweeps, corpora).
+test-fast: $(BIN)/.installed
+	$(BIN)/python -m pytest -q -m "not slow"
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

@@ -104,7 +104,8 @@ def main() -> None:
     for name, rate in rows:
         print(f"{name:<50} {rate:>12,.0f} steps/s  {rate / base:6.2f}× baseline")
     print(
-        f"lfbl-collect (rollout + encode + write) at {floor_time / collect_time:.2f}× the mcap Writer's own rate"
+        f"lfbl-collect (rollout + encode + write) at {floor_time / collect_time:.2f}× the mcap Writer's "
+        f"own rate; lfbl's ChunkWriter alone at {floor_time / chunk_time:.2f}×"
     )
 
 

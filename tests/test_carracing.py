@@ -20,6 +20,8 @@ from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.holds import hold_samples, with_hold_acceleration
 
+pytestmark = pytest.mark.slow  # make test-fast skips this module
+
 
 def test_geometry_matches_the_box2d_car():
     env = StateCarRacing()

@@ -72,3 +72,39 @@ def test_the_checker_rejects_what_foxglove_rejects():
         )
     with pytest.raises(AssertionError, match="without typed items"):
         parse_like_foxglove({"type": "array"})
+
+
+def _topics_written(path) -> set[str]:
+    with open(path, "rb") as f:
+        summary = SeekingReader(f, validate_crcs=True).get_summary()
+    counts = summary.statistics.channel_message_counts
+    return {c.topic for c in summary.channels.values() if counts.get(c.id, 0) > 0}
+
+
+ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path"}
+
+
+def test_every_declared_topic_receives_messages_in_the_logs_that_declare_it(tmp_path, fixture_log):
+    """The README's topic table, as data: which topics each kind of log fills (the CarRacing track
+    scene was once declared and never written)."""
+    from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+    from lfbl_data.config import load_config
+
+    planned = load_config(BicycleCollectConfig, overrides=['policy="planner"', "episodes=1"])
+    racing = load_config(CarRacingCollectConfig, overrides=["episodes=1", "steps=30"])
+    logs = {
+        "bicycle, random v": (fixture_log, ALWAYS),
+        "bicycle, planned": (
+            collect_bicycle(planned, tmp_path / "p.mcap", progress=False)["path"],
+            ALWAYS | {"/lfbl/reference", "/lfbl/plan"},
+        ),
+        "carracing": (
+            collect_carracing(racing, tmp_path / "c.mcap", progress=False)["path"],
+            ALWAYS | {"/lfbl/carracing", "/lfbl/track", "/lfbl/track/scene"},
+        ),
+    }
+    declared = set(TOPIC_SCHEMAS)
+    for kind, (path, expected) in logs.items():
+        assert _topics_written(path) == expected, kind
+    assert set().union(*(expected for _, expected in logs.values())) == declared

@@ -66,6 +66,7 @@ def assert_values_unchanged(log, reference) -> None:
     assert got.sort("episode", "step").equals(want.sort("episode", "step"))
 
 
+@pytest.mark.slow
 def test_every_cut_keeps_whole_episodes_and_changes_nothing(small_log, tmp_path):
     reference = read_log(small_log)
     data = small_log.read_bytes()
@@ -86,6 +87,7 @@ def test_every_cut_keeps_whole_episodes_and_changes_nothing(small_log, tmp_path)
             assert "cut short" in text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["opcode", "length", "start", "middle", "end"])
 def test_a_flipped_byte_in_any_record_is_skipped_never_read(small_log, tmp_path, where):
     reference = read_log(small_log)

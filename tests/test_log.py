@@ -113,6 +113,7 @@ def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
         assert log.salvage.bytes_read <= offset
 
 
+@pytest.mark.slow
 def test_killed_collector_leaves_every_finished_episode(tmp_path):
     out = tmp_path / "killed.mcap"
     part = out.with_name(out.name + ".part")

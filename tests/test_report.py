@@ -19,6 +19,8 @@ from lfbl_data.config import load_config
 from lfbl_data.tracking import episode_tracking
 from tests.helpers import run_cli
 
+pytestmark = pytest.mark.slow  # make test-fast skips this module
+
 
 def collect(path: Path, episodes: int = 20) -> Path:
     config = load_config(

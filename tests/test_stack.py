@@ -31,6 +31,8 @@ from lfbl_data import lfbl_loss, read_log
 from lfbl_data.schema import TOPIC_SCHEMAS
 from tests.helpers import FIXTURES, run_cli
 
+pytestmark = pytest.mark.slow  # make test-fast skips this module
+
 PEDAL_NET = FIXTURES / "pedal_net.pt"
 
 

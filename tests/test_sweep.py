@@ -16,6 +16,8 @@ from lfbl_data import LogFormatError, read_log
 from lfbl_data.config import ConfigError
 from tests.helpers import run_cli
 
+pytestmark = pytest.mark.slow  # make test-fast skips this module
+
 SAC_SWEEP = """
 learner = "sac"
 log = "{log}"
