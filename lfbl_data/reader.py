@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import warnings
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -166,8 +167,43 @@ def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -
     return kept
 
 
-def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]], SalvageReport]:
-    """Read every record that passes its checks: message payloads by topic, metadata, the report.
+class _StepDecoder:
+    """Parses ``/lfbl/step`` payloads in batches on a worker thread while the scan goes on: polars
+    parses JSON without holding the GIL, so parsing overlaps the Python record walk (the two cost
+    about the same)."""
+
+    batch = 20_000
+
+    def __init__(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._pending: list[bytes] = []
+        self._parts: list[Future] = []
+
+    def add(self, payloads: list[bytes]) -> None:
+        self._pending += payloads
+        if len(self._pending) >= self.batch:
+            self._submit()
+
+    def _submit(self) -> None:
+        if self._pending:
+            self._parts.append(self._pool.submit(_frame, self._pending, schema.step_polars_schema()))
+            self._pending = []
+
+    def frame(self) -> pl.DataFrame:
+        """Every step parsed, in file order."""
+        self._submit()
+        try:
+            parts = [part.result() for part in self._parts]
+        finally:
+            self._pool.shutdown()
+        return pl.concat(parts) if parts else pl.DataFrame(schema=schema.step_polars_schema())
+
+
+def _scan(
+    path: Path,
+) -> tuple[dict[str, list[bytes]], pl.DataFrame, dict[str, dict[str, str]], SalvageReport]:
+    """Read every record that passes its checks: message payloads by topic (the steps already parsed),
+    metadata, the report.
 
     Channels and schemas are taken from the data section; the summary's copies only fill in those a
     damaged chunk took away (never replace one already read)."""
@@ -176,10 +212,43 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
     channels: dict[int, Channel] = {}
     by_channel: dict[int, list[bytes]] = {}
     report = SalvageReport(file_size=path.stat().st_size)
+    steps = _StepDecoder()
+    try:
+        payloads = _scan_records(path, report, metadata, schemas, channels, by_channel, steps)
+    finally:
+        frame = steps.frame()  # the worker thread always ends, also when the scan raised
+    return payloads, frame, _checked_metadata(metadata, report), report
+
+
+def _step_channel(channels: dict[int, Channel], metadata: dict[str, dict[str, str]]) -> int | None:
+    """The channel id of ``/lfbl/step`` as far as the scan has seen (fixed since format 2)."""
+    for channel in channels.values():
+        if channel.topic == schema.STEP_TOPIC:
+            return channel.id
+    version = metadata.get("lfbl.format", {}).get("version")
+    return schema.CHANNEL_IDS[schema.STEP_TOPIC] if version not in (None, "1") else None
+
+
+def _scan_records(
+    path: Path,
+    report: SalvageReport,
+    metadata: dict[str, dict[str, str]],
+    schemas: dict[int, Schema],
+    channels: dict[int, Channel],
+    by_channel: dict[int, list[bytes]],
+    steps: _StepDecoder,
+) -> dict[str, list[bytes]]:
+    """The scan's loop: fills ``metadata``, ``schemas``, ``channels``, hands step payloads to
+    ``steps`` and returns every other topic's payloads."""
+    step_channel = None
     for _, record in checked_file_records(path, report, grouped=True):
         if isinstance(record, ChunkPayloads):
+            step_channel = step_channel or _step_channel(channels, metadata)
             for channel_id, payloads in record.by_channel.items():
-                by_channel.setdefault(channel_id, []).extend(payloads)
+                if channel_id == step_channel:
+                    steps.add(payloads)
+                else:
+                    by_channel.setdefault(channel_id, []).extend(payloads)
         elif isinstance(record, Message | RawMessage):  # a message outside any chunk
             by_channel.setdefault(record.channel_id, []).append(record.data)
         elif isinstance(record, Schema):
@@ -190,11 +259,13 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
             metadata[record.name] = dict(record.metadata)
     if report.records == 0:
         raise LogFormatError(f"{path} holds no readable MCAP records; give a log written by lfbl-collect")
-    metadata = _checked_metadata(metadata, report)
     for channel in channels.values():
         _check_channel(path, channel, schemas)
+    if step_channel is not None and channels.get(step_channel, None) is not None:
+        if channels[step_channel].topic != schema.STEP_TOPIC:  # a foreign file that reused the id
+            raise LogFormatError(f"{path}: channel {step_channel} is not {schema.STEP_TOPIC}")
     topic_of = {i: c.topic for i, c in channels.items()}
-    if metadata.get("lfbl.format", {}).get("version") not in (None, "1"):
+    if metadata.get("lfbl.format", {}).get("version") not in (None, "1"):  # checked by _check_format
         topic_of = {i: t for t, i in schema.CHANNEL_IDS.items()} | topic_of
     payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
     orphans = 0
@@ -202,11 +273,13 @@ def _scan(path: Path) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]
         topic = topic_of.get(channel_id)
         if topic is None:
             orphans += len(data)
+        elif topic == schema.STEP_TOPIC:  # steps seen before their channel was known
+            steps.add(data)
         else:
             payloads[topic] += data
     if orphans:
         report.damage.append(f"{orphans} messages whose channel definition was lost, dropped")
-    return payloads, metadata, report
+    return payloads
 
 
 def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
@@ -219,10 +292,10 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
         raise LogFormatError(f"messages do not match the lfbl log format ({first})") from None
 
 
-def _decode(payloads: dict[str, list[bytes]]) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
-    steps = _frame(payloads[schema.STEP_TOPIC], schema.step_polars_schema()).unnest(
-        list(schema.STEP_GROUPS), separator="."
-    )
+def _decode(
+    payloads: dict[str, list[bytes]], steps: pl.DataFrame
+) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
+    steps = steps.unnest(list(schema.STEP_GROUPS), separator=".")
     episodes = _frame(payloads[schema.EPISODE_TOPIC], schema.episode_polars_schema())
     episodes = episodes.unnest("final", "goal", separator=".").unnest(
         [f"final.{g}" for g in schema.FINAL_GROUPS], separator="."
@@ -302,12 +375,12 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     cached = _cache_paths(path, cache_dir) if cache_dir is not None else None
     if cached is not None and (log := _load_cache(path, cached)) is not None:
         return log
-    payloads, metadata, report = _scan(path)
-    _check_format(path, metadata, report)
     try:
-        steps, episodes, tracks = _decode(payloads)
+        payloads, step_frame, metadata, report = _scan(path)
+        _check_format(path, metadata, report)
+        steps, episodes, tracks = _decode(payloads, step_frame)
     except LogFormatError as err:
-        raise LogFormatError(f"{path}: {err}") from None
+        raise LogFormatError(str(err) if str(path) in str(err) else f"{path}: {err}") from None
     report.partial_episodes, report.lost_episodes = _episodes_lost(steps, episodes, metadata)
     if report.partial_episodes:
         steps = steps.with_columns(pl.col("complete") & ~pl.col("episode").is_in(report.partial_episodes))

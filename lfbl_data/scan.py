@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -31,6 +32,8 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Me
 from mcap.stream_reader import breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
+_MESSAGE_HEAD = struct.Struct("<BQH")
+"""A record's opcode and length, and (for a message) its channel id; the payload starts 31 bytes in."""
 _FRAME = 9  # opcode (1 byte) + record length (8 bytes)
 _FOOTER_BODY = 20  # summary_start, summary_offset_start (8 bytes each), summary_crc (4)
 
@@ -143,27 +146,28 @@ def _chunk_records(chunk: Chunk, grouped: bool = False) -> list[McapRecord | Raw
     if data is None:  # lz4 and the like: not written by lfbl; mcap's own path handles them
         return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0)
     records: list[McapRecord | RawMessage | ChunkPayloads] = []
-    by_channel: dict[int, list[bytes]] = {}
+    by_channel: defaultdict[int, list[bytes]] = defaultdict(list)
     pos, end_of_data, unpack = 0, len(data), struct.unpack_from
+    head = _MESSAGE_HEAD.unpack_from
+    message = Opcode.MESSAGE
     while pos < end_of_data:
-        opcode, length = unpack("<BQ", data, pos)
-        start, end = pos + _FRAME, pos + _FRAME + length
+        if end_of_data - pos >= _MESSAGE_HEAD.size:  # the hot loop: one unpack a message
+            opcode, length, channel = head(data, pos)
+        else:
+            opcode, length = unpack("<BQ", data, pos)
+        end = pos + _FRAME + length
         if end > end_of_data:
             raise ValueError("a record runs past the end of its chunk")
-        if opcode == Opcode.MESSAGE:
+        if opcode == message:
             if grouped:
-                (channel,) = unpack("<H", data, start)
-                payloads = by_channel.get(channel)
-                if payloads is None:
-                    payloads = by_channel[channel] = []
-                payloads.append(data[start + 22 : end])
+                by_channel[channel].append(data[pos + 31 : end])
             else:
-                records.append(RawMessage(*unpack("<HIQQ", data, start), data[start + 22 : end]))
+                records.append(RawMessage(*unpack("<HIQQ", data, pos + _FRAME), data[pos + 31 : end]))
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             records.append(_parse(data, pos, opcode, end))
         pos = end
     if by_channel:
-        records.append(ChunkPayloads(by_channel))
+        records.append(ChunkPayloads(dict(by_channel)))
     return records
 
 

@@ -213,6 +213,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("residual scale of one", "lfbl-learn", [*SAC, "--set", "problem.residual_scale=[1]"]),
     ("offline structured", "lfbl-learn", [*SAC, "--set", 'problem.framing="structured"']),
     ("sac without log", "lfbl-learn", ["sac", "--out", "sac"]),
+    ("threads zero", "lfbl-learn", [*SAC, "--threads", "0"]),
     ("resume a missing run", "lfbl-learn", ["sac", "--resume", "{in}/none"]),
     ("resume with --log", "lfbl-learn", ["sac", "--resume", "{in}/sac", "--log", "{in}/log.mcap"]),
     # lfbl-learn preprocess and sweep
