@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
         config=CarRacingCollectConfig(),
     )
     racing.add_argument(
-        "--policy", choices=("hold-random", "stack"), help="command policy (overrides the config)"
+        "--policy", choices=("hold-random", "stack", "pursuit"), help="command policy (overrides the config)"
     )
     racing.add_argument(
         "--controller",

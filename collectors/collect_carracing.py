@@ -19,7 +19,9 @@ episode logs its track on ``/lfbl/track``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -31,7 +33,13 @@ import numpy as np
 from tqdm import tqdm
 
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline, wrap
-from collectors.carracing_stack import CARRACING_MODEL, CarRacingStack, StackConfig, load_pedal_map
+from collectors.carracing_stack import (
+    CARRACING_MODEL,
+    CarRacingStack,
+    StackConfig,
+    TrackReference,
+    load_pedal_map,
+)
 from collectors.corrections import correction_path, learned_controller
 from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
@@ -44,9 +52,10 @@ from lfbl_data.writer import EpisodeBatch, LogWriter
 class CarRacingCollectConfig:
     """``lfbl-collect carracing``: how CarRacing is driven and recorded."""
 
-    policy: Literal["hold-random", "stack"] = "hold-random"
+    policy: Literal["hold-random", "stack", "pursuit"] = "hold-random"
     """hold-random: a random command held for hold_steps steps (E2); stack: the full E3 stack
-    (planner → tracker → linearizing controller → steering map and preprocessing net)"""
+    (planner → tracker → linearizing controller → steering map and preprocessing net); pursuit: the
+    baseline the stack must beat (pure pursuit of the centreline at the stack's speed profile)"""
     episodes: Annotated[int, Domain(ge=1, le=1_000_000)] = 70
     """number of episodes (one track each; 70 × 100 holds gives over 5,000 usable holds)"""
     track_seeds: Annotated[tuple[int, ...], Domain(ge=0, le=2**32 - 1)] = ()
@@ -85,6 +94,17 @@ class CarRacingCollectConfig:
     brake_max: Annotated[float, Domain(gt=0, le=1)] = 0.3
     """the brake is drawn up to this (the pedal uniform on [−brake_max, pedal_max]); raising
     pedal_max above it makes the car speed up on average, so the data reach higher speeds"""
+    pursuit_gain: Annotated[float, Domain(gt=0, le=100)] = 0.2
+    """pursuit: pedal per unit/s of speed error (gas when slower than the profile, brake when faster)"""
+    pursuit_lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 160.0
+    """pursuit: the speed profile's V²κ limit [units/s²] (the rest of the profile is stack.*'s);
+    tuned on track seeds 1–5 with the three settings below"""
+    pursuit_preview: Annotated[int, Domain(ge=0, le=100)] = 4
+    """pursuit: the target speed is the profile's lowest over this many tiles ahead (brake early)"""
+    pursuit_lookahead: Annotated[float, Domain(ge=0, le=10)] = 0.2
+    """pursuit: the aim point is the first centreline point this many seconds of driving away [s]"""
+    pursuit_lookahead_min: Annotated[float, Domain(gt=0, le=100)] = 4.0
+    """pursuit: ... and at least this far [units]"""
     pixels: bool = False
     """render the 96×96 pixel observation every step (slow; physics is the same either way)"""
     pose_every: Annotated[int, Domain(ge=1)] = 10
@@ -172,7 +192,48 @@ class StackDriver:
         return self.stack.model_state(x, ydot)
 
 
-Driver = HoldRandomDriver | StackDriver
+class PursuitDriver:
+    """The baseline the stack has to beat: pure pursuit of the centreline (:func:`follow_steer`) at the
+    stack's own speed profile (curvature limit and braking pass, ``stack.*``), its speed held by a
+    proportional pedal. No model, no linearization, no plan."""
+
+    planned = False
+
+    def __init__(self, config: CarRacingCollectConfig) -> None:
+        self.config = config
+
+    def reset(self, seed: int, centerline: np.ndarray) -> None:
+        self.centerline = centerline
+        profile = dataclasses.replace(self.config.stack, lateral_accel=self.config.pursuit_lateral_accel)
+        self.speed = TrackReference(centerline, profile).speed
+
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+        c = self.config
+        nearest = int(np.argmin(np.sum((self.centerline - x[:2]) ** 2, axis=1)))
+        ahead = (nearest + np.arange(c.pursuit_preview + 1)) % len(self.speed)
+        error = float(self.speed[ahead].min()) - float(x[3])
+        pedal = float(np.clip(c.pursuit_gain * error, -1.0, 1.0))
+        return {"command": np.array([self._steer(x, nearest), max(pedal, 0.0), max(-pedal, 0.0)]), "state": x}
+
+    def _steer(self, x: np.ndarray, nearest: int) -> float:
+        """Geometric pure pursuit: the front wheel angle δ = atan(2 L sin α / d) that puts the car on
+        the circle through the aim point at distance d (α its bearing from the nose, L the wheelbase)."""
+        c = self.config
+        reach = max(c.pursuit_lookahead_min, c.pursuit_lookahead * float(x[3]))
+        ring = self.centerline[(nearest + np.arange(len(self.centerline))) % len(self.centerline)]
+        far = np.flatnonzero(np.linalg.norm(ring - x[:2], axis=1) >= reach)
+        target = ring[far[0]] if far.size else ring[-1]
+        offset = target - x[:2]
+        alpha = wrap(math.atan2(offset[1], offset[0]) - float(x[2]))
+        delta = math.atan2(2.0 * GEOMETRY.wheelbase * math.sin(alpha), float(np.linalg.norm(offset)))
+        return float(np.clip(-delta / GEOMETRY.steer_max, -1.0, 1.0))  # a negative steer turns left
+
+    def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
+        return x
+
+
+Driver = HoldRandomDriver | StackDriver | PursuitDriver
+DRIVERS = {"hold-random": HoldRandomDriver, "stack": StackDriver, "pursuit": PursuitDriver}
 
 
 def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> EpisodeBatch:
@@ -263,7 +324,7 @@ def collect_carracing(
     ``overwrite`` replaces an existing ``out``. The driver (its files) is loaded before any file is
     created."""
     out = Path(out)
-    driver = StackDriver(config) if config.policy == "stack" else HoldRandomDriver(config)
+    driver = DRIVERS[config.policy](config)
     env = StateCarRacing(pixels=config.pixels)
     seeds = episode_track_seeds(config, first, config.episodes - first if count is None else count)
     info = RunInfo(
