@@ -46,16 +46,53 @@ def eval_logs(run: Path, cache: Path) -> tuple[dict[str, Log], list[str]]:
     return logs, problems
 
 
+STUCK_SPEED = 2.0
+"""Below this speed [units/s] for STUCK_STEPS steps in a row (after the start) the car is stuck."""
+STUCK_STEPS = 50
+
+
+def centre_distance(log: Log) -> np.ndarray:
+    """Per step, the distance [units] from the car's centre of mass to its track's centreline."""
+    distance = np.full(log.steps.height, np.nan)
+    episodes = log.steps["episode"].to_numpy()
+    for row in log.tracks.iter_rows(named=True):
+        mine = episodes == row["episode"]
+        points = np.array([[p["x"], p["y"]] for p in row["centerline"]])
+        a, b = points, np.roll(points, -1, axis=0)
+        car = log.steps.filter(pl.col("episode") == row["episode"]).select("x.p_x", "x.p_y").to_numpy()
+        along = b - a
+        t = np.clip(np.einsum("nmk,mk->nm", car[:, None] - a, along) / np.sum(along**2, axis=1), 0, 1)
+        nearest = a + t[..., None] * along
+        distance[mine] = np.linalg.norm(car[:, None] - nearest, axis=2).min(axis=1)
+    return distance
+
+
+def _moments(flag: pl.Expr) -> pl.Expr:
+    """How many times ``flag`` turns on within an episode."""
+    return (flag & ~flag.shift(1, fill_value=False)).sum()
+
+
 def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
     """Per episode: track seed, score, tiles visited of the track's, lap completed, lap time [s] (null
-    when not completed), times the car left the road entirely, and the mean of ``loss`` (the LFBL loss
-    of each step)."""
-    steps = log.steps.with_columns(pl.Series("loss", loss), (pl.col("extra.on_road") == 0).alias("off"))
+    when not completed), off-track moments counted three ways (all four wheels off the road, any
+    wheel off, the car's centre farther from the centreline than the road's half width), stuck
+    moments (under STUCK_SPEED for STUCK_STEPS steps), and the mean of ``loss`` (the LFBL loss of each
+    step; NaN for a policy that does not linearize)."""
+    half_width = log.tracks["half_width"].max() if log.tracks.height else np.inf
+    slow = pl.col("x.V") < STUCK_SPEED
+    run = slow.cast(pl.Int32).rolling_sum(STUCK_STEPS, min_samples=1).over("episode") >= STUCK_STEPS
+    steps = log.steps.with_columns(
+        pl.Series("loss", loss if log.run.policy == "stack" else np.full(len(loss), np.nan)),
+        pl.Series("centre", centre_distance(log)),
+    ).with_columns((run & (pl.col("step") >= STUCK_STEPS)).alias("stuck"))
     per = steps.group_by("episode", maintain_order=True).agg(
         pl.col("reward").sum().alias("score"),
         pl.col("tiles").max().alias("tiles_visited"),
         pl.col("reward").last().alias("last_reward"),
-        (pl.col("off") & ~pl.col("off").shift(1, fill_value=False)).sum().alias("off_track"),
+        _moments(pl.col("extra.on_road") == 0).alias("off_track"),
+        _moments(pl.col("extra.on_road") < 1).alias("wheel_off"),
+        _moments(pl.col("centre") > half_width).alias("centre_off"),
+        _moments(pl.col("stuck")).alias("stuck"),
         pl.col("loss").filter(pl.col("loss").is_finite()).mean().alias("mean_step_loss"),
     )
     table = (
@@ -76,6 +113,9 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
         "lap_completed",
         "lap_time",
         "off_track",
+        "wheel_off",
+        "centre_off",
+        "stuck",
         "mean_step_loss",
     )
 
@@ -109,7 +149,7 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
         ax.set_yticks([])
         ax.set_title(f"track seed {seed}", fontsize=9)
         ax.legend(fontsize=6.5, loc="lower left", title="score", title_fontsize=6.5)
-    fig.suptitle("E3: the stack's driven path over each evaluation track (grey: road; ▶ start)")
+    fig.suptitle("E3: each controller's driven path over each evaluation track (grey: road; ▶ start)")
     return _save(fig, out)
 
 
@@ -137,17 +177,7 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
         return {}, {}, problems
     losses = {name: lfbl_loss(log.steps, log.episodes, log.dt) for name, log in logs.items()}
     tables = {name: episode_scores(log, losses[name]) for name, log in logs.items()}
-    metrics = {
-        name: {
-            "mean_score": float(t["score"].mean()),
-            "laps_completed": int(t["lap_completed"].sum()),
-            "episodes": t.height,
-            "mean_step_loss": float(np.nanmean(losses[name])),
-            "off_track": int(t["off_track"].sum()),
-            "per_track": t.to_dicts(),
-        }
-        for name, t in tables.items()
-    }
+    metrics = {name: controller_metrics(t) for name, t in tables.items()}
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
         "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
@@ -155,17 +185,42 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     return metrics, figures, problems
 
 
+def controller_metrics(t: pl.DataFrame) -> dict:
+    """One controller's numbers over its evaluation tracks (the per-track rows included)."""
+    loss = t["mean_step_loss"].drop_nans().drop_nulls()
+    return {
+        "mean_score": float(t["score"].mean()),
+        "std_score": float(t["score"].std()) if t.height > 1 else 0.0,
+        "min_score": float(t["score"].min()),
+        "laps_completed": int(t["lap_completed"].sum()),
+        "episodes": t.height,
+        "mean_lap_time": float(t["lap_time"].mean()) if t["lap_time"].drop_nulls().len() else None,
+        "mean_step_loss": float(loss.mean()) if loss.len() else float("nan"),
+        "off_track": int(t["off_track"].sum()),
+        "wheel_off": int(t["wheel_off"].sum()),
+        "centre_off": int(t["centre_off"].sum()),
+        "stuck": int(t["stuck"].sum()),
+        "per_track": t.to_dicts(),
+    }
+
+
 def carracing_markdown(metrics: dict) -> list[str]:
     lines = [
-        "## E3: the full stack on CarRacing evaluation tracks",
+        "## E3: CarRacing evaluation tracks",
         "",
-        "| controller | mean score | laps completed | off-track | mean LFBL loss per step |",
-        "|---|---:|---:|---:|---:|",
+        "Off-track moments, three ways: all four wheels off the road / any wheel off / the car's centre "
+        f"outside the road's half width. Stuck: under {STUCK_SPEED:g} units/s for {STUCK_STEPS} steps.",
+        "",
+        "| controller | mean ± std score | min | laps | mean lap [s] | off: all / any / centre | stuck "
+        "| mean LFBL loss per step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
+        lap = f"{m['mean_lap_time']:.2f}" if m["mean_lap_time"] is not None else "—"
         lines.append(
-            f"| {name} | {m['mean_score']:.1f} | {m['laps_completed']}/{m['episodes']} | {m['off_track']} "
-            f"| {m['mean_step_loss']:.3e} |"
+            f"| {name} | {m['mean_score']:.1f} ± {m['std_score']:.1f} | {m['min_score']:.1f} "
+            f"| {m['laps_completed']}/{m['episodes']} | {lap} | {m['off_track']} / {m['wheel_off']} / "
+            f"{m['centre_off']} | {m['stuck']} | {m['mean_step_loss']:.3e} |"
         )
     lines += [
         "",

@@ -48,9 +48,10 @@ def _run_report(run: Path) -> None:
         )
     for name, r in metrics.get("carracing", {}).items():
         print(
-            f"  CarRacing {name:<12} mean score {r['mean_score']:6.1f} on {r['episodes']} tracks, laps "
-            f"{r['laps_completed']}/{r['episodes']}, off-track {r['off_track']}, mean LFBL loss per step "
-            f"{r['mean_step_loss']:.3e}"
+            f"  CarRacing {name:<12} score {r['mean_score']:6.1f} ± {r['std_score']:5.1f} (min "
+            f"{r['min_score']:6.1f}) on {r['episodes']} tracks, laps {r['laps_completed']}/{r['episodes']}, "
+            f"off-track (all/any wheels, centre) {r['off_track']}/{r['wheel_off']}/{r['centre_off']}, "
+            f"stuck {r['stuck']}, mean LFBL loss per step {r['mean_step_loss']:.3e}"
         )
     print(f"report: {report} (figures and metrics.json beside it)")
 

@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
-from analysis.carracing_report import episode_scores
+from analysis.carracing_report import centre_distance, controller_metrics, episode_scores
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline
@@ -160,3 +160,43 @@ def test_carracing_learners_fit_from_stack_logs_and_say_how_to_evaluate(tmp_path
     )  # fmt: skip
     assert drive.returncode == 0, drive.stderr
     assert read_log(tmp_path / "d.mcap").steps.select(pl.col("u.accel").is_finite().all()).item()
+
+
+def test_the_pursuit_baseline_laps_a_track_and_the_report_counts_off_track_three_ways(tmp_path):
+    """The bar the stack must clear: pursuit laps track seed 3 (a tuning track) without leaving the
+    road; the report's numbers are computed from the log (centre distance checked by hand)."""
+    out = tmp_path / "run" / "eval" / "pursuit.mcap"
+    result = run_cli(
+        "collectors.cli",
+        "carracing",
+        "--policy",
+        "pursuit",
+        "--track-seeds",
+        "3",
+        "--out",
+        str(out),
+        "--quiet",
+    )
+    assert result.returncode == 0, result.stderr
+    log = read_log(out)
+    assert log.run.policy == "pursuit"
+    table = episode_scores(log, lfbl_loss(log.steps, log.episodes, log.dt))
+    row = table.row(0, named=True)
+    assert (
+        row["lap_completed"]
+        and row["score"] > 900
+        and row["score"] == pytest.approx(log.steps["reward"].sum())
+    )
+    assert row["off_track"] == row["wheel_off"] == row["centre_off"] == row["stuck"] == 0
+    assert row["mean_step_loss"] is None  # pursuit does not linearize: no LFBL loss to report
+    distance = centre_distance(log)
+    centre = log.tracks["centerline"][0].struct.unnest().select("x", "y").to_numpy()
+    car = log.steps.select("x.p_x", "x.p_y").to_numpy()[::97]
+    by_hand = [
+        min(np.linalg.norm(p - (a + np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1) * (b - a)))
+            for a, b in zip(centre, np.roll(centre, -1, axis=0), strict=True))
+        for p in car
+    ]  # fmt: skip
+    np.testing.assert_allclose(distance[::97], by_hand, rtol=1e-9)
+    metrics = controller_metrics(table)
+    assert metrics["laps_completed"] == 1 and metrics["min_score"] == pytest.approx(row["score"])
