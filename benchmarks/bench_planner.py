@@ -1,8 +1,8 @@
 """Planner solve times for N = 250 (E1), beside the closed-form minimum-energy solve in the same run.
 
 - closed form (baseline): the unconstrained minimum-energy plan from the controllability Gramian;
-- first solve: a new Planner builds and compiles the DPP problem, then Clarabel solves it;
-- DPP re-solve: the same problem with a new start and goal (the compiled problem is reused);
+- first solve: a new Planner builds the QP (Clarabel's matrices and cones), then Clarabel solves it;
+- re-solve: the same QP with a new start and goal (only the vectors q and b are updated);
 - bounded re-solve: with ‖v‖_∞ ≤ v_max active, new start each time.
 
     python benchmarks/bench_planner.py [--repeats 20]
@@ -51,8 +51,8 @@ def main() -> None:
     for name, ms in [
         ("closed-form minimum energy (baseline)", closed),
         ("first solve (build + compile + solve)", first),
-        ("DPP re-solve, unbounded", resolve),
-        ("DPP re-solve, ‖v‖∞ ≤ 1.1 active", bounded_resolve),
+        ("re-solve, unbounded", resolve),
+        ("re-solve, ‖v‖∞ ≤ 1.1 active", bounded_resolve),
     ]:
         print(f"  {name:<40} {ms:8.2f} ms   {ms / closed:6.1f}× baseline")
 

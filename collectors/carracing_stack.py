@@ -237,7 +237,7 @@ class CarRacingStack:
             for step in range(c.waypoint_every, c.horizon, c.waypoint_every)
         )
         try:
-            plan = self.planner.plan(xi, ahead[-1], waypoints)
+            plan = self.planner.plan(xi, ahead[-1], waypoints, explain=False)
         except PlanInfeasible:  # the bound cannot be met from here: plan without it (always feasible)
             self.failed_plans += 1
             plan = self.unbounded.plan(xi, ahead[-1], waypoints)

@@ -1,4 +1,4 @@
-"""Linear planning and tracking on the linearized car (DESIGN.md §3, the paper's constrained DLQR).
+"""Linear planning and tracking on the linearized car (the paper's constrained DLQR).
 
 Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hold model ξ⁺ = Ā ξ + B̄ v,
 
@@ -7,8 +7,11 @@ Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hol
                 waypoints: (p_x, p_y) at step k equal to w (or within a tolerance, ∞-norm),
                 ‖v_k‖_∞ ≤ v_max.
 
-It is built once per structure (horizon, waypoint steps, whether v is bounded) as a parameterized
-(DPP) cvxpy problem, so a new start, goal, waypoint position or bound only re-solves with Clarabel.
+The QP is built once per structure (horizon, waypoint steps, whether v is bounded) as Clarabel's
+own data (P, A and the cones over z = (ξ_0 … ξ_N, v_0 … v_{N−1})); a new start, goal, waypoint
+position or bound changes only the vectors q and b, which Clarabel updates in place before it
+re-solves. (A parameterized cvxpy problem did the same at about 5 ms of canonicalization per solve,
+four times Clarabel's own solve.)
 With q = 0 and no bound the plan is the minimum-energy control, which :func:`minimum_energy_plan`
 gives in closed form (the test and benchmark baseline).
 
@@ -22,9 +25,10 @@ import time
 from dataclasses import dataclass
 from typing import Annotated
 
-import cvxpy as cp
+import clarabel
 import numpy as np
 import scipy.linalg
+import scipy.sparse as sp
 
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
@@ -66,8 +70,20 @@ class Plan:
     solve_seconds: float
 
 
+@dataclass
+class _Structure:
+    """One QP structure in Clarabel's form: minimize ½ zᵀPz + qᵀz subject to Az + s = b, s in the
+    cones (equalities first, then the inequality rows); the solver keeps its factorization symbolics
+    between solves."""
+
+    solver: clarabel.DefaultSolver
+    base_q: np.ndarray
+    equalities: int
+    horizon: int
+
+
 class Planner:
-    """Constrained DLQR plans; one compiled cvxpy problem per structure, re-solved with new data.
+    """Constrained DLQR plans; one QP per structure, re-solved with new data.
 
     Args:
         config: weights, bound and waypoint tolerance.
@@ -81,44 +97,74 @@ class Planner:
         self.config = config or PlannerConfig()
         self.dt = dt
         self.horizon = horizon
-        self._problems: dict[tuple, tuple[cp.Problem, dict]] = {}
+        self._problems: dict[tuple, _Structure] = {}
 
-    def _problem(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool):
+    def _problem(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool) -> _Structure:
         key = (horizon, waypoint_steps, bounded)
-        if key in self._problems:
-            return self._problems[key]
+        if key not in self._problems:
+            self._problems[key] = self._build(horizon, waypoint_steps, bounded)
+        return self._problems[key]
+
+    def _build(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool) -> _Structure:
         c = self.config
         a_bar, b_bar = discrete_reference(self.dt)
-        xi = cp.Variable((horizon + 1, 4), name="xi")
-        v = cp.Variable((horizon, 2), name="v")
-        params = {
-            "start": cp.Parameter(4, name="start"),
-            "goal": cp.Parameter(4, name="goal"),
-            "waypoints": cp.Parameter((max(len(waypoint_steps), 1), 2), name="waypoints"),
-            "v_max": cp.Parameter(nonneg=True, name="v_max"),
-        }
-        constraints = [
-            xi[0] == params["start"],
-            xi[1:] == xi[:-1] @ a_bar.T + v @ b_bar.T,
-            xi[horizon] == params["goal"],
-        ]
-        for i, step in enumerate(waypoint_steps):
-            position = xi[step, [0, 2]]
-            if c.waypoint_tolerance > 0:
-                offset = position - params["waypoints"][i]
-                constraints += [offset <= c.waypoint_tolerance, -offset <= c.waypoint_tolerance]
-            else:
-                constraints.append(position == params["waypoints"][i])
-        if bounded:  # as two linear sides: cp.abs would add an auxiliary variable per entry
-            constraints += [v <= params["v_max"], -v <= params["v_max"]]
-        cost = c.input_weight * cp.sum_squares(v)
-        if c.state_weight > 0:
-            goal_rows = np.ones((horizon, 1)) @ cp.reshape(params["goal"], (1, 4), order="C")
-            cost += c.state_weight * cp.sum_squares(xi[:-1] - goal_rows)
-        problem = cp.Problem(cp.Minimize(cost), constraints)
-        assert problem.is_dpp()
-        self._problems[key] = (problem, {"xi": xi, "v": v, **params})
-        return self._problems[key]
+        n_xi, n = 4 * (horizon + 1), 4 * (horizon + 1) + 2 * horizon
+        xi = np.arange(n_xi).reshape(horizon + 1, 4)  # column of each ξ_k entry in z
+        v = n_xi + np.arange(2 * horizon).reshape(horizon, 2)
+        eye4 = sp.identity(4, format="csr")
+        start = sp.csr_matrix((np.ones(4), (np.arange(4), xi[0])), shape=(4, n))
+        goal = sp.csr_matrix((np.ones(4), (np.arange(4), xi[horizon])), shape=(4, n))
+        # ξ_{k+1} − Ā ξ_k − B̄ v_k = 0 for every k, as one block-banded matrix.
+        shift = sp.kron(sp.eye(horizon, horizon + 1, k=1), eye4) - sp.kron(
+            sp.eye(horizon, horizon + 1), a_bar
+        )
+        dynamics = sp.hstack([shift, -sp.kron(sp.identity(horizon), b_bar)])
+        positions = [xi[step, [0, 2]] for step in waypoint_steps]
+        rows = sp.csr_matrix(
+            (
+                np.ones(2 * len(positions)),
+                (np.arange(2 * len(positions)), np.ravel(positions or np.zeros((0, 2)))),
+            ),
+            shape=(2 * len(positions), n),
+        )
+        equalities = [start, dynamics, goal] + ([rows] if c.waypoint_tolerance == 0 else [])
+        inequalities = [rows, -rows] if c.waypoint_tolerance > 0 else []
+        if bounded:
+            pick = sp.csr_matrix(
+                (np.ones(2 * horizon), (np.arange(2 * horizon), v.ravel())), shape=(2 * horizon, n)
+            )
+            inequalities += [pick, -pick]
+        a = sp.vstack(equalities + inequalities, format="csc")
+        n_eq = sum(m.shape[0] for m in equalities)
+        weights = np.zeros(n)
+        weights[v.ravel()] = 2 * c.input_weight
+        weights[xi[:horizon].ravel()] = 2 * c.state_weight
+        cones = [clarabel.ZeroConeT(n_eq)] + (
+            [clarabel.NonnegativeConeT(a.shape[0] - n_eq)] if a.shape[0] > n_eq else []
+        )
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.presolve_enable = False  # keeps the data updatable
+        solver = clarabel.DefaultSolver(
+            sp.diags(weights, format="csc"), np.zeros(n), a, np.zeros(a.shape[0]), cones, settings
+        )
+        return _Structure(solver, np.zeros(n), n_eq, horizon)
+
+    def _vectors(self, structure: _Structure, start, goal, waypoints: np.ndarray, bounded: bool):
+        """q and b of a solve: the goal enters q (the state weight) and b (the end), the start and
+        waypoints b."""
+        c, horizon = self.config, structure.horizon
+        q = structure.base_q.copy()
+        q[: 4 * horizon] = -2 * c.state_weight * np.tile(goal, horizon)
+        b = [np.asarray(start, float), np.zeros(4 * horizon), np.asarray(goal, float)]
+        flat = waypoints.ravel()
+        if c.waypoint_tolerance == 0:
+            b.append(flat)
+        else:
+            b += [flat + c.waypoint_tolerance, -flat + c.waypoint_tolerance]
+        if bounded:
+            b.append(np.full(4 * horizon, c.v_max))
+        return q, np.concatenate(b)
 
     def plan(
         self,
@@ -126,11 +172,14 @@ class Planner:
         goal: np.ndarray,
         waypoints: tuple[Waypoint, ...] = (),
         horizon: int | None = None,
+        explain: bool = True,
     ) -> Plan:
         """Plan from ξ ``start`` to ξ ``goal`` in ``horizon`` steps (default: the config's).
 
         Raises:
-            PlanInfeasible: the goal or a waypoint cannot be met within ‖v‖_∞ ≤ v_max in time.
+            PlanInfeasible: the goal or a waypoint cannot be met within ‖v‖_∞ ≤ v_max in time; with
+                ``explain`` its message says by how much (one more solve, which a caller that falls
+                back to another plan does not need).
         """
         horizon = horizon or self.horizon
         for w in waypoints:
@@ -138,20 +187,24 @@ class Planner:
                 raise PlanInfeasible(
                     f"waypoint step {w.step} lies outside the plan's steps 1 … {horizon - 1}"
                 )
-        bounded = np.isfinite(self.config.v_max)
-        problem, var = self._problem(horizon, tuple(w.step for w in waypoints), bounded)
-        var["start"].value = np.asarray(start, dtype=float)
-        var["goal"].value = np.asarray(goal, dtype=float)
-        var["waypoints"].value = (
-            np.array([w.position for w in waypoints], dtype=float) if waypoints else np.zeros((1, 2))
-        )
-        var["v_max"].value = self.config.v_max if bounded else 0.0
+        bounded = bool(np.isfinite(self.config.v_max))
+        structure = self._problem(horizon, tuple(w.step for w in waypoints), bounded)
+        positions = np.array([w.position for w in waypoints], dtype=float).reshape(-1, 2)
+        q, b = self._vectors(structure, start, goal, positions, bounded)
         began = time.perf_counter()
-        problem.solve(solver=cp.CLARABEL)
+        structure.solver.update(q=q, b=b)
+        solution = structure.solver.solve()
         seconds = time.perf_counter() - began
-        if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
-            raise PlanInfeasible(self._explain(start, goal, waypoints, horizon, problem.status))
-        return Plan(xi=np.asarray(var["xi"].value), v=np.asarray(var["v"].value), solve_seconds=seconds)
+        status = str(solution.status)
+        if status not in ("Solved", "AlmostSolved"):
+            if not explain:
+                raise PlanInfeasible(f"the bounded plan is infeasible ({status})")
+            raise PlanInfeasible(self._explain(start, goal, waypoints, horizon, status))
+        x = np.asarray(solution.x)
+        split = 4 * (horizon + 1)
+        return Plan(
+            xi=x[:split].reshape(horizon + 1, 4), v=x[split:].reshape(horizon, 2), solve_seconds=seconds
+        )
 
     def _explain(self, start, goal, waypoints, horizon, status) -> str:
         """Name the constraint that cannot be met: without the bound the problem is always feasible

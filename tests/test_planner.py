@@ -31,7 +31,7 @@ GOAL = np.array([5.0, 0.0, 5.0, 0.0])  # (5, 5) at rest
 
 
 def kkt_plan(q: float, r: float, start, goal, horizon=N, dt=DT) -> np.ndarray:
-    """min Σ q‖ξ_k − ξ_f‖² + r‖v_k‖² s.t. ξ_N = ξ_f, by one dense KKT solve over v (independent of cvxpy)."""
+    """min Σ q‖ξ_k − ξ_f‖² + r‖v_k‖² s.t. ξ_N = ξ_f, by one dense KKT solve over v (no QP solver)."""
     a, b = discrete_reference(dt)
     phi = [np.eye(4)]
     gamma = [np.zeros((4, 2 * horizon))]
