@@ -283,6 +283,7 @@ def test_resume_of_an_intact_run_still_works(sac_run, tmp_path):
     assert np.isfinite(json.loads((run / "evaluation.json").read_text())["heldout_loss"]["learned"])
 
 
+@pytest.mark.slow
 def test_a_refused_sweep_leaves_nothing_so_the_fixed_file_runs(inputs, tmp_path):
     out = tmp_path / "sw"
     code, _, err = invoke(

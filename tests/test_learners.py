@@ -104,6 +104,7 @@ def tiny(mode: str, **extra) -> SACConfig:
     return load_config(SACConfig, overrides=overrides)
 
 
+@pytest.mark.slow
 def test_tiny_offline_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     log = read_log(explored_log)
     result = Trainer(tiny("offline", steps=2500, eval_every=500), log, tmp_path / "sac").run(progress=False)
@@ -113,6 +114,7 @@ def test_tiny_offline_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     assert (tmp_path / "sac" / "policy.pt").is_file() and (tmp_path / "sac" / "correction.json").is_file()
 
 
+@pytest.mark.slow
 def test_tiny_online_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     log = read_log(explored_log)
     # Online starts from an empty buffer: it first gets worse, then passes its start by ~4,000 steps.
