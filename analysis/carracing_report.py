@@ -217,21 +217,23 @@ def carracing_markdown(metrics: dict) -> list[str]:
     ]
     for name, m in metrics.items():
         lap = f"{m['mean_lap_time']:.2f}" if m["mean_lap_time"] is not None else "—"
+        loss = f"{m['mean_step_loss']:.3e}" if np.isfinite(m["mean_step_loss"]) else "— (not linearized)"
         lines.append(
             f"| {name} | {m['mean_score']:.1f} ± {m['std_score']:.1f} | {m['min_score']:.1f} "
             f"| {m['laps_completed']}/{m['episodes']} | {lap} | {m['off_track']} / {m['wheel_off']} / "
-            f"{m['centre_off']} | {m['stuck']} | {m['mean_step_loss']:.3e} |"
+            f"{m['centre_off']} | {m['stuck']} | {loss} |"
         )
     lines += [
         "",
-        "| controller | track seed | score | tiles | lap | lap time [s] | off-track |",
-        "|---|---:|---:|---:|---|---:|---:|",
+        "| controller | track seed | score | tiles | lap | lap time [s] | off: all / any / centre | stuck |",
+        "|---|---:|---:|---:|---|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         for r in m["per_track"]:
             lap_time = f"{r['lap_time']:.2f}" if r["lap_time"] is not None else "—"
             lines.append(
                 f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
-                f"| {'yes' if r['lap_completed'] else 'no'} | {lap_time} | {r['off_track']} |"
+                f"| {'yes' if r['lap_completed'] else 'no'} | {lap_time} "
+                f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} |"
             )
     return [*lines, "", "![tracks](carracing_tracks.png)", "", "![loss](carracing_loss.png)", ""]
