@@ -1,14 +1,18 @@
-"""The log contract: topic names, message fields and their JSON schemas.
+"""The log contract: one table per message, from which everything else is generated.
 
-One ``/lfbl/step`` message per plant step holds the whole step as named sub-objects with flat numeric
-fields, so Foxglove can plot ``/lfbl/step.x.V`` and the reader turns one message into one frame row.
-The letters follow DESIGN.md §3 but every quantity has its own name: the slip angle is ``x.beta``,
-the slip-rate input is ``u.slip_rate``; the paper's drift b(x) and offset β(x) never appear in a log.
+Each topic's message is declared once below, as :class:`Message` of :class:`Field` (name, JSON type,
+unit, meaning) and :class:`Group` (a named sub-object of fields). From that one declaration come the
+JSON schema embedded in every log (:attr:`Message.json_schema`), the polars schema the reader parses
+with (:attr:`Message.polars_schema`), the field tuples the writer fills from an ``EpisodeBatch``
+(``STEP_GROUPS`` and the like) and the README's log table (:func:`markdown_table`, checked by a
+test). One ``/lfbl/step`` message per plant step holds the whole step as named groups with flat
+numeric fields, so Foxglove plots ``/lfbl/step.x.V`` and the reader turns one message into one row.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import polars as pl
 
@@ -30,158 +34,250 @@ CARRACING_TOPIC = "/lfbl/carracing"
 TRACK_TOPIC = "/lfbl/track"
 TRACK_SCENE_TOPIC = "/lfbl/track/scene"
 
-STATE_FIELDS = ("p_x", "p_y", "psi", "V", "beta")
-"""x: position [m], heading ψ [rad], speed V [m/s], slip angle β [rad]."""
-INPUT_FIELDS = ("accel", "slip_rate")
-"""u: commanded acceleration a [m/s²] (V̇ = a on the model) and slip rate β̇ [rad/s]."""
-VIRTUAL_FIELDS = ("a_x", "a_y")
-"""v: the virtual input, the output acceleration ÿ the linear reference asks for [m/s²]."""
-OUTPUT_FIELDS = ("p_x", "p_y")
-"""y: the position [m]."""
-OUTPUT_RATE_FIELDS = ("v_x", "v_y")
-"""ẏ: the velocity of the position [m/s]."""
 
-STEP_GROUPS: dict[str, tuple[str, ...]] = {
-    "x": STATE_FIELDS,
-    "u": INPUT_FIELDS,
-    "u_cmd": INPUT_FIELDS,
-    "v": VIRTUAL_FIELDS,
-    "y": OUTPUT_FIELDS,
-    "ydot": OUTPUT_RATE_FIELDS,
-}
-"""Sub-objects of a step. ``u`` is what the plant received (after exploration noise and clipping);
-``u_cmd`` is what the linearizing controller asked for, so the residual Δu = u − u_m(x, v) and the
-effect of the limits can both be read from a log."""
+@dataclass(frozen=True)
+class Field:
+    """One value of a message."""
 
-STEP_SCALARS: dict[str, pl.DataType] = {
-    "episode": pl.Int64(),
-    "step": pl.Int64(),
-    "t": pl.Float64(),
-    "clipped": pl.Boolean(),
-    "speed_guard": pl.Boolean(),
-}
-"""``clipped``: a limit changed u; ``speed_guard``: |V| was under the controller's speed floor."""
-
-XI_FIELDS = ("p_x", "v_x", "p_y", "v_y")
-"""ξ = (p_x, ṗ_x, p_y, ṗ_y), the state of the linear reference model."""
-
-REFERENCE_GROUPS: dict[str, tuple[str, ...]] = {"xi_ref": XI_FIELDS, "v_ref": VIRTUAL_FIELDS}
-"""A planner's reference at a step: ξ_ref,k and v_ref,k, on ``/lfbl/reference`` when a plan is followed."""
-
-CARRACING_GROUPS: dict[str, tuple[str, ...]] = {
-    "command": ("steer", "gas", "brake"),
-    "extra": ("yaw_rate", "omega_fl", "omega_fr", "omega_rl", "omega_rr", "steer_angle", "on_road"),
-}
-"""CarRacing's raw command and the car state beyond x, on ``/lfbl/carracing`` every step."""
-
-FINAL_GROUPS: dict[str, tuple[str, ...]] = {"x": STATE_FIELDS, "y": OUTPUT_FIELDS, "ydot": OUTPUT_RATE_FIELDS}
-"""The state after an episode's last step, carried by its ``/lfbl/episode`` message."""
+    name: str
+    kind: str = "number"
+    """its JSON type: number, integer or boolean"""
+    unit: str = ""
+    doc: str = ""
 
 
-def _number_object(fields: tuple[str, ...]) -> dict:
+@dataclass(frozen=True)
+class Group:
+    """A named sub-object of fields (or of groups): ``x`` with ``p_x, p_y, psi, V, beta``."""
+
+    name: str
+    members: tuple[Field | Group, ...]
+    doc: str = ""
+    required: bool = True
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.members)
+
+
+@dataclass(frozen=True)
+class Points:
+    """A list of (x, y) points, e.g. a track's centreline."""
+
+    name: str
+    unit: str = ""
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Message:
+    """A topic's message, declared once."""
+
+    topic: str
+    title: str
+    description: str
+    rate: str
+    """when the message is written (for the README's table)"""
+    members: tuple[Field | Group | Points, ...]
+
+    @property
+    def json_schema(self) -> dict:
+        return {
+            "title": self.title,
+            "description": self.description,
+            **_object(self.members),
+        }
+
+    @property
+    def polars_schema(self) -> pl.Schema:
+        return pl.Schema({m.name: _polars(m) for m in self.members})
+
+    def group(self, name: str) -> Group:
+        return next(m for m in self.members if isinstance(m, Group) and m.name == name)
+
+
+def _json(member: Field | Group | Points) -> dict:
+    if isinstance(member, Group):
+        return {**_object(member.members), **({"description": member.doc} if member.doc else {})}
+    if isinstance(member, Points):
+        point = _object((Field("x", unit=member.unit), Field("y", unit=member.unit)))
+        return {"type": "array", "items": point, "description": member.doc}
+    described = f"{member.doc} [{member.unit}]" if member.unit else member.doc
+    return {"type": member.kind, **({"description": described} if described else {})}
+
+
+def _object(members: tuple) -> dict:
     return {
         "type": "object",
-        "properties": {f: {"type": "number"} for f in fields},
-        "required": list(fields),
+        "properties": {m.name: _json(m) for m in members},
+        "required": [m.name for m in members if not isinstance(m, Group) or m.required],
     }
 
 
-STEP_SCHEMA = {
-    "title": "lfbl.Step",
-    "description": "One plant step: state, inputs and outputs before the step is applied.",
-    "type": "object",
-    "properties": {
-        "episode": {"type": "integer"},
-        "step": {"type": "integer"},
-        "t": {"type": "number", "description": "time since the episode's start [s]"},
-        **{group: _number_object(fields) for group, fields in STEP_GROUPS.items()},
-        "clipped": {"type": "boolean"},
-        "speed_guard": {"type": "boolean"},
-    },
-    "required": [*STEP_SCALARS, *STEP_GROUPS],
+_POLARS = {"number": pl.Float64(), "integer": pl.Int64(), "boolean": pl.Boolean()}
+
+
+def _polars(member: Field | Group | Points) -> pl.DataType:
+    if isinstance(member, Group):
+        return pl.Struct({m.name: _polars(m) for m in member.members})
+    if isinstance(member, Points):
+        return pl.List(pl.Struct({"x": pl.Float64(), "y": pl.Float64()}))
+    return _POLARS[member.kind]
+
+
+def _fields(*specs: tuple[str, str, str]) -> tuple[Field, ...]:
+    return tuple(Field(name, unit=unit, doc=doc) for name, unit, doc in specs)
+
+
+STATE = _fields(
+    ("p_x", "m", "position x"),
+    ("p_y", "m", "position y"),
+    ("psi", "rad", "heading ψ"),
+    ("V", "m/s", "speed"),
+    ("beta", "rad", "slip angle β"),
+)
+INPUT = _fields(
+    ("accel", "m/s²", "acceleration a (V̇ = a on the model)"), ("slip_rate", "rad/s", "slip rate β̇")
+)
+VIRTUAL = _fields(("a_x", "m/s²", "output acceleration x"), ("a_y", "m/s²", "output acceleration y"))
+OUTPUT = _fields(("p_x", "m", "position x"), ("p_y", "m", "position y"))
+OUTPUT_RATE = _fields(("v_x", "m/s", "velocity x"), ("v_y", "m/s", "velocity y"))
+XI = _fields(
+    ("p_x", "m", "position x"),
+    ("v_x", "m/s", "velocity x"),
+    ("p_y", "m", "position y"),
+    ("v_y", "m/s", "velocity y"),
+)
+EPISODE, STEP = (
+    Field("episode", "integer", doc="episode number"),
+    Field("step", "integer", doc="step in the episode"),
+)
+
+STEP_MESSAGE = Message(
+    STEP_TOPIC,
+    "lfbl.Step",
+    "One plant step: state, inputs and outputs before the step is applied.",
+    "every step",
+    (
+        EPISODE,
+        STEP,
+        Field("t", unit="s", doc="time since the episode's start"),
+        Group("x", STATE, "the state x (CarRacing: the model's state at the hull's centre of mass)"),
+        Group("u", INPUT, "the input the plant received (after exploration noise and clipping)"),
+        Group("u_cmd", INPUT, "the input the linearizing controller asked for"),
+        Group("v", VIRTUAL, "the virtual input v: the output acceleration the linear reference asks for"),
+        Group("y", OUTPUT, "the output y: the position"),
+        Group("ydot", OUTPUT_RATE, "ẏ: the velocity of the position"),
+        Field("clipped", "boolean", doc="a limit changed u"),
+        Field("speed_guard", "boolean", doc="|V| was under the controller's speed floor"),
+    ),
+)
+EPISODE_MESSAGE = Message(
+    EPISODE_TOPIC,
+    "lfbl.Episode",
+    "The end of an episode: how it ended and the state after its last step.",
+    "episode end",
+    (
+        EPISODE,
+        Field("seed", "integer", doc="the episode's seed (replays it)"),
+        Field("steps", "integer", doc="steps recorded"),
+        Field("terminated", "boolean", doc="the plant's bounds (or the lap) ended it"),
+        Field("truncated", "boolean", doc="the step limit ended it"),
+        Group(
+            "final",
+            (Group("x", STATE), Group("y", OUTPUT), Group("ydot", OUTPUT_RATE)),
+            "the state after the last step",
+        ),
+        Group("goal", XI, "ξ_ref,N, the end of the plan followed (absent without a plan)", required=False),
+    ),
+)
+REFERENCE_MESSAGE = Message(
+    REFERENCE_TOPIC,
+    "lfbl.Reference",
+    "The planner's reference in force at a step.",
+    "every step, when a plan is followed",
+    (EPISODE, STEP, Group("xi_ref", XI, "ξ_ref,k"), Group("v_ref", VIRTUAL, "v_ref,k")),
+)
+CARRACING_MESSAGE = Message(
+    CARRACING_TOPIC,
+    "lfbl.CarRacing",
+    "CarRacing's raw command, the car beyond x, and the env's own reward at a step.",
+    "every step (CarRacing)",
+    (
+        EPISODE,
+        STEP,
+        Group(
+            "command",
+            _fields(("steer", "", "−1 (left) … 1"), ("gas", "", "0 … 1"), ("brake", "", "0 … 1")),
+            "the command sent to the env",
+        ),
+        Group(
+            "extra",
+            _fields(
+                ("yaw_rate", "rad/s", "the hull's yaw rate"),
+                ("omega_fl", "rad/s", "wheel speed, front left"),
+                ("omega_fr", "rad/s", "wheel speed, front right"),
+                ("omega_rl", "rad/s", "wheel speed, rear left"),
+                ("omega_rr", "rad/s", "wheel speed, rear right"),
+                ("steer_angle", "rad", "the front wheels' joint angle"),
+                ("on_road", "", "fraction of wheels on road tiles"),
+            ),
+            "the car beyond x",
+        ),
+        Field("reward", doc="the env's reward for the step"),
+        Field("tiles", "integer", doc="track tiles visited so far"),
+    ),
+)
+TRACK_MESSAGE = Message(
+    TRACK_TOPIC,
+    "lfbl.Track",
+    "A CarRacing track: its centreline in driving order and its half width.",
+    "episode start (CarRacing)",
+    (
+        EPISODE,
+        Field("half_width", unit="units", doc="the road's half width"),
+        Field("tiles", "integer", doc="tiles on the track"),
+        Points("centerline", "units", "the centreline in driving order"),
+    ),
+)
+
+MESSAGES = (STEP_MESSAGE, EPISODE_MESSAGE, REFERENCE_MESSAGE, CARRACING_MESSAGE, TRACK_MESSAGE)
+FOXGLOVE_TOPICS = {
+    POSE_TOPIC: ("foxglove.PoseInFrame", "5 Hz (every pose_every steps)", "the car in frame `world`"),
+    PATH_TOPIC: ("foxglove.SceneUpdate", "episode end", "the driven path as a line strip (blue)"),
+    PLAN_TOPIC: (
+        "foxglove.SceneUpdate",
+        "episode end, when a plan is followed",
+        "the plan as a line strip (orange)",
+    ),
+    TRACK_SCENE_TOPIC: (
+        "foxglove.SceneUpdate",
+        "episode start (CarRacing)",
+        "the centreline as a line strip (grey)",
+    ),
 }
+"""Topics of Foxglove's own types (their schemas: :mod:`lfbl_data.foxglove`)."""
 
-EPISODE_SCHEMA = {
-    "title": "lfbl.Episode",
-    "description": "The end of an episode: how it ended and the state after its last step.",
-    "type": "object",
-    "properties": {
-        "episode": {"type": "integer"},
-        "seed": {"type": "integer"},
-        "steps": {"type": "integer"},
-        "terminated": {"type": "boolean"},
-        "truncated": {"type": "boolean"},
-        "final": {
-            "type": "object",
-            "properties": {group: _number_object(fields) for group, fields in FINAL_GROUPS.items()},
-        },
-        "goal": {
-            **_number_object(XI_FIELDS),
-            "description": "ξ_ref,N, the end of the plan followed (absent without a plan)",
-        },
-    },
-    "required": ["episode", "seed", "steps", "terminated", "truncated", "final"],
-}
-
-REFERENCE_SCHEMA = {
-    "title": "lfbl.Reference",
-    "description": "The planner's reference in force at a step.",
-    "type": "object",
-    "properties": {
-        "episode": {"type": "integer"},
-        "step": {"type": "integer"},
-        **{group: _number_object(fields) for group, fields in REFERENCE_GROUPS.items()},
-    },
-    "required": ["episode", "step", *REFERENCE_GROUPS],
-}
-
-CARRACING_SCHEMA = {
-    "title": "lfbl.CarRacing",
-    "description": "CarRacing's raw command, the car beyond x, and the env's own reward at a step.",
-    "type": "object",
-    "properties": {
-        "episode": {"type": "integer"},
-        "step": {"type": "integer"},
-        **{group: _number_object(fields) for group, fields in CARRACING_GROUPS.items()},
-        "reward": {"type": "number"},
-        "tiles": {"type": "integer", "description": "track tiles visited so far"},
-    },
-    "required": ["episode", "step", *CARRACING_GROUPS, "reward", "tiles"],
-}
-
-TRACK_SCHEMA = {
-    "title": "lfbl.Track",
-    "description": "A CarRacing track: its centreline in driving order and its half width.",
-    "type": "object",
-    "properties": {
-        "episode": {"type": "integer"},
-        "half_width": {"type": "number"},
-        "tiles": {"type": "integer"},
-        "centerline": {"type": "array", "items": _number_object(("x", "y"))},
-    },
-    "required": ["episode", "half_width", "tiles", "centerline"],
-}
-
-# Foxglove well-known schemas (JSON encoding); the app recognises them by name.
-POSE_SCHEMA = foxglove.schema_of("foxglove.PoseInFrame")
-SCENE_SCHEMA = foxglove.schema_of("foxglove.SceneUpdate")
-
+_ORDER = (STEP_TOPIC, EPISODE_TOPIC, REFERENCE_TOPIC, POSE_TOPIC, PATH_TOPIC, PLAN_TOPIC)
 TOPIC_SCHEMAS: dict[str, dict] = {
-    STEP_TOPIC: STEP_SCHEMA,
-    EPISODE_TOPIC: EPISODE_SCHEMA,
-    REFERENCE_TOPIC: REFERENCE_SCHEMA,
-    POSE_TOPIC: POSE_SCHEMA,
-    PATH_TOPIC: SCENE_SCHEMA,
-    PLAN_TOPIC: SCENE_SCHEMA,
-    CARRACING_TOPIC: CARRACING_SCHEMA,
-    TRACK_TOPIC: TRACK_SCHEMA,
-    TRACK_SCENE_TOPIC: SCENE_SCHEMA,
+    topic: next((m.json_schema for m in MESSAGES if m.topic == topic), None)
+    or foxglove.schema_of(FOXGLOVE_TOPICS[topic][0])
+    for topic in (*_ORDER, CARRACING_TOPIC, TRACK_TOPIC, TRACK_SCENE_TOPIC)
 }
-"""Every topic an lfbl log may hold, with its schema; the reader refuses any other."""
+"""Every topic an lfbl log may hold, with its schema, in channel order; the reader refuses any other."""
 
 CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPIC_SCHEMAS)}
 """Since format 2 the writer gives each topic this channel id, so a reader that lost the channel
 records (they sit in the first episode's chunk) can still place every message of a later chunk."""
+
+STEP_GROUPS: dict[str, tuple[str, ...]] = {
+    m.name: m.names for m in STEP_MESSAGE.members if isinstance(m, Group)
+}
+"""The groups of a step and their fields, as the writer fills them from an ``EpisodeBatch``."""
+REFERENCE_GROUPS = {m.name: m.names for m in REFERENCE_MESSAGE.members if isinstance(m, Group)}
+CARRACING_GROUPS = {m.name: m.names for m in CARRACING_MESSAGE.members if isinstance(m, Group)}
+FINAL_GROUPS = {g.name: g.names for g in EPISODE_MESSAGE.group("final").members}
+STATE_FIELDS, VIRTUAL_FIELDS, XI_FIELDS = STEP_GROUPS["x"], STEP_GROUPS["v"], REFERENCE_GROUPS["xi_ref"]
 
 
 def schema_bytes(schema: dict) -> bytes:
@@ -190,60 +286,23 @@ def schema_bytes(schema: dict) -> bytes:
 
 def step_polars_schema() -> pl.Schema:
     """The polars schema of a decoded ``/lfbl/step`` message, so parsing never has to guess types."""
-    columns: dict[str, pl.DataType] = {k: v for k, v in STEP_SCALARS.items() if k in ("episode", "step", "t")}
-    for group, fields in STEP_GROUPS.items():
-        columns[group] = _float_struct(fields)
-    columns["clipped"] = pl.Boolean()
-    columns["speed_guard"] = pl.Boolean()
-    return pl.Schema(columns)
-
-
-def _float_struct(fields: tuple[str, ...]) -> pl.Struct:
-    return pl.Struct({f: pl.Float64() for f in fields})
+    return STEP_MESSAGE.polars_schema
 
 
 def episode_polars_schema() -> pl.Schema:
-    final = pl.Struct({group: _float_struct(fields) for group, fields in FINAL_GROUPS.items()})
-    return pl.Schema(
-        {
-            "episode": pl.Int64(),
-            "seed": pl.Int64(),
-            "steps": pl.Int64(),
-            "terminated": pl.Boolean(),
-            "truncated": pl.Boolean(),
-            "final": final,
-            "goal": _float_struct(XI_FIELDS),
-        }
-    )
+    return EPISODE_MESSAGE.polars_schema
 
 
 def reference_polars_schema() -> pl.Schema:
-    return pl.Schema(
-        {
-            "episode": pl.Int64(),
-            "step": pl.Int64(),
-            **{group: _float_struct(fields) for group, fields in REFERENCE_GROUPS.items()},
-        }
-    )
+    return REFERENCE_MESSAGE.polars_schema
 
 
 def carracing_polars_schema() -> pl.Schema:
-    return pl.Schema(
-        {
-            "episode": pl.Int64(),
-            "step": pl.Int64(),
-            **{group: _float_struct(fields) for group, fields in CARRACING_GROUPS.items()},
-            "reward": pl.Float64(),
-            "tiles": pl.Int64(),
-        }
-    )
+    return CARRACING_MESSAGE.polars_schema
 
 
 def track_polars_schema() -> pl.Schema:
-    point = pl.Struct({"x": pl.Float64(), "y": pl.Float64()})
-    return pl.Schema(
-        {"episode": pl.Int64(), "half_width": pl.Float64(), "tiles": pl.Int64(), "centerline": pl.List(point)}
-    )
+    return TRACK_MESSAGE.polars_schema
 
 
 def column(group: str, field: str) -> str:
@@ -255,3 +314,33 @@ def columns(group: str) -> list[str]:
     """Frame columns of a message group (``x``, ``u``, ``xi_ref``, ...), in field order."""
     fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **CARRACING_GROUPS, **STEP_GROUPS}[group]
     return [column(group, f) for f in fields]
+
+
+def _content(member: Field | Group | Points, described: bool = False) -> str:
+    if isinstance(member, Group):
+        inner = ", ".join(_content(m) for m in member.members)
+        doc = f" ({member.doc})" if described and member.doc else ""
+        return f"`{member.name}`{doc}: {{{inner}}}"
+    unit = f" [{member.unit}]" if member.unit else ""
+    return f"{member.name}{unit}"
+
+
+def markdown_table() -> str:
+    """The README's log table, generated from the declarations above (a test keeps them equal)."""
+    rows = ["| topic | schema | rate | content |", "| --- | --- | --- | --- |"]
+    for topic in TOPIC_SCHEMAS:
+        message = next((m for m in MESSAGES if m.topic == topic), None)
+        if message is None:
+            kind, rate, content = FOXGLOVE_TOPICS[topic]
+        else:
+            kind, rate = message.title, message.rate
+            content = "; ".join(
+                _content(m, described=True) if isinstance(m, Group) else f"`{_content(m)}`"
+                for m in message.members
+            )
+        rows.append(f"| `{topic}` | `{kind}` | {rate} | {content} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":  # python -m lfbl_data.schema: the README's log table
+    print(markdown_table())

@@ -108,3 +108,18 @@ def test_every_declared_topic_receives_messages_in_the_logs_that_declare_it(tmp_
     for kind, (path, expected) in logs.items():
         assert _topics_written(path) == expected, kind
     assert set().union(*(expected for _, expected in logs.values())) == declared
+
+
+def test_the_readme_log_table_is_the_one_the_schema_declares():
+    from lfbl_data.schema import markdown_table
+    from tests.helpers import ROOT
+
+    assert markdown_table() in (ROOT / "README.md").read_text(), "run python -m lfbl_data.schema"
+
+
+def test_json_and_polars_schemas_come_from_the_same_declaration():
+    from lfbl_data.schema import MESSAGES
+
+    for message in MESSAGES:
+        assert list(message.json_schema["properties"]) == list(message.polars_schema)
+        assert TOPIC_SCHEMAS[message.topic] == message.json_schema
