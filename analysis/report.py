@@ -1,6 +1,6 @@
 """``lfbl-report RUN_DIR``: turn a run folder into figures, metrics.json and report.md.
 
-A run folder (DESIGN.md §1) holds ``logs/*.mcap`` from lfbl-collect and ``learn/<learner>/`` from
+A run folder (docs/design.md) holds ``logs/*.mcap`` from lfbl-collect and ``learn/<learner>/`` from
 lfbl-learn. The report replays nominal, oracle and every learned controller on E1 (open loop, the
 paper's way, and tracked), logs each replay under ``report/replays/``, and computes every number it
 states from those logs and from the training log's held-out states. Whatever is missing is named in
@@ -29,8 +29,17 @@ from analysis.figures import (
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.corrections import learned_controller
-from learners.evaluate import controller_of, limits_of, model_of, one_step_loss, plant_of, split_episodes
+from learners.evaluate import (
+    controller_of,
+    gap_closed,
+    limits_of,
+    model_of,
+    one_step_loss,
+    plant_of,
+    split_episodes,
+)
 from lfbl_data import Log, lfbl_loss, read_log
+from lfbl_data.errors import LfblError
 from lfbl_data.tracking import episode_tracking
 
 POLICIES = {"planner": "open loop", "tracked": "tracked"}
@@ -46,6 +55,28 @@ class RunContents:
     preprocess: dict[str, Path] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+
+
+def common_heldout(log: Log, learners: dict[str, Path]) -> pl.DataFrame:
+    """The steps every learner held out (each by its own config.toml's ``holdout`` and ``seed``), so
+    that no controller is scored on states it was trained on; the default split without learners."""
+    held: set[int] | None = None
+    for correction in learners.values():
+        try:
+            config = tomllib.loads((correction.parent / "config.toml").read_text())
+        except (OSError, tomllib.TOMLDecodeError):
+            config = {}
+        _, theirs = split_episodes(log, float(config.get("holdout", 0.2)), int(config.get("seed", 0)))
+        episodes = set(theirs["episode"].unique().to_list())
+        held = episodes if held is None else held & episodes
+    if held is None:
+        return split_episodes(log, 0.2, seed=0)[1]
+    if not held:
+        raise LfblError(
+            "the learners' held-out splits share no episode (different holdout or seed settings): "
+            "score them in run folders of their own"
+        )
+    return log.steps.filter(pl.col("episode").is_in(sorted(held)))
 
 
 def _learner_kind(folder: Path) -> tuple[str, int]:
@@ -113,10 +144,6 @@ def replay_metrics(log: Log) -> dict:
     }
 
 
-def gap_closed(value: float, nominal: float, oracle: float) -> float:
-    return (value - nominal) / (oracle - nominal) + 0.0  # + 0.0: no "-0.0 %" for the nominal itself
-
-
 def build_report(run: Path) -> Path:
     """Write ``run/report/`` and return the path of report.md."""
     run = Path(run)
@@ -136,7 +163,7 @@ def build_report(run: Path) -> Path:
         plant, model = plant_of(log), model_of(log)
         controllers = [Controller("nominal", model), Controller("oracle", plant)]
         controllers += [Controller(name, model, path) for name, path in found.learners.items()]
-        _, heldout = split_episodes(log, 0.2, seed=0)
+        heldout = common_heldout(log, found.learners)
         results: dict[str, dict] = {}
         replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
         for c in controllers:

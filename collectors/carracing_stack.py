@@ -69,10 +69,9 @@ class StackConfig:
     """the speed profile's cap [units/s] (the preprocessing net must have seen such speeds: make e3
     trains it on holds that speed up on average)"""
     lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 120.0
-    """largest V²κ the speed profile allows [units/s²]. Tuned by driving track seeds 1–24 (60: 863,
-    95: 901, 120: 910 mean score on seeds 1–6; 150 left the road): κ comes from a circle through
-    points 3 tiles apart, which smooths tight bends, so this is a tuning knob more than the tyres'
-    lateral limit"""
+    """largest V²κ the speed profile allows [units/s²]; κ comes from a circle through points
+    ``curvature_window`` tiles apart, which smooths tight bends, so this is a tuning knob more than
+    the tyres' lateral limit (its tuning is in docs/experiments.md)"""
     accel_max: Annotated[float, Domain(gt=0, le=1e4)] = 45.0
     """largest speed-up the speed profile asks for [units/s²]"""
     brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 40.0

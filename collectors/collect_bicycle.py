@@ -43,7 +43,7 @@ class ExplorationConfig:
 
 @dataclass(frozen=True)
 class TaskConfig:
-    """The planning task the planner policies drive (E1 of DESIGN.md §4 by default)."""
+    """The planning task the planner policies drive (the paper's E1 by default)."""
 
     start: Annotated[tuple[float, ...], Domain(length=5, ge=-1e6, le=1e6)] = (0.0, 0.0, 0.5 * np.pi, 1.0, 0.0)
     """initial state x = (p_x, p_y, ψ, V, β): the origin, heading +y at 1 m/s"""

@@ -1,4 +1,4 @@
-"""The feedback-linearizing controller of the bicycle (DESIGN.md §3), with a hook for learned corrections.
+"""The feedback-linearizing controller of the bicycle, with a hook for learned corrections.
 
 With θ = ψ + β the outputs y = (p_x, p_y) have relative degree (2, 2)::
 

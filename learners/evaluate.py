@@ -20,7 +20,7 @@ from collectors.rollout import episode_seeds, rollout
 from lfbl_data import Log
 from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
-from lfbl_data.linear import discrete_reference, xi_from_outputs
+from lfbl_data.linear import step_loss, xi_from_outputs
 from lfbl_data.schema import columns
 from lfbl_data.tracking import episode_return
 
@@ -84,11 +84,13 @@ def one_step_loss(
     x = steps.select(columns("x")).to_numpy()
     v = steps.select(columns("v")).to_numpy()
     u, _ = clip_input(controller(x, v).u_cmd, x, limits or InputLimits(), controller.config.beta_max, dt)
-    a_bar, b_bar = discrete_reference(dt)
-    xi_now = xi_from_outputs(*outputs(x))
     xi_next = xi_from_outputs(*outputs(rk4_step(x, u, plant, dt)))
-    h = xi_next - xi_now @ a_bar.T
-    return np.sum((v @ b_bar.T - h) ** 2, axis=1)
+    return step_loss(v, xi_from_outputs(*outputs(x)), xi_next, dt)
+
+
+def gap_closed(value: float, nominal: float, oracle: float) -> float:
+    """(value − nominal) / (oracle − nominal): 1 closes the nominal → oracle gap, > 1 beats the oracle."""
+    return (value - nominal) / (oracle - nominal) + 0.0  # + 0.0: no "-0.0 %" for the nominal itself
 
 
 @dataclass
@@ -102,7 +104,7 @@ class Comparison:
     def gap_closed(self, metric: str = "e1_return") -> float:
         """(learned − nominal) / (oracle − nominal): 1 closes the gap, > 1 beats the oracle."""
         values = getattr(self, metric)
-        return (values["learned"] - values["nominal"]) / (values["oracle"] - values["nominal"])
+        return gap_closed(values["learned"], values["nominal"], values["oracle"])
 
     def as_dict(self) -> dict:
         return {

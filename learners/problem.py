@@ -1,4 +1,4 @@
-"""The LFBL learning problem for RL (DESIGN.md §3): offline datasets from logs and an online env.
+"""The LFBL learning problem for RL: offline datasets from logs and an online env.
 
 Two framings:
 
@@ -13,10 +13,9 @@ is r_k = −log(1 + s·ℓ_k) with ℓ_k = ‖B̄ v_k − H_k‖² and s = ``rew
 from ~1e-8 (the zero-order-hold floor, r ≈ −0.1) to ~1e-5 (the nominal E1 controller with ‖v‖ ≤ 1,
 r ≈ −4.6), a range SAC's critic fits and its entropy term (temperature ≤ 1, two action dimensions)
 neither swamps nor ignores. The log keeps the maximizer, since ℓ is a deterministic function of the
-action given (x, v). Measured on the same data and seed: the linear r = −1e5·ℓ left the critic loss
-in the thousands and the policy worse than nominal after 3,000 steps; the log reached 3.5e-6.
-The problem is one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the
-planned E1 path (``reward = "tracking"``), is there to compare against.
+action given (x, v); the linear reward's measured failure is in docs/experiments.md. The problem is
+one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the planned E1
+path (``reward = "tracking"``), is there to compare against.
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ from collectors.policies import sample_ball, xi_of_state
 from learners.quiet_d3rlpy import d3rlpy
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
-from lfbl_data.linear import discrete_reference, lfbl_loss, next_values
+from lfbl_data.linear import lfbl_loss, next_values, step_loss
 from lfbl_data.schema import columns
 
 
@@ -167,7 +166,6 @@ class LFBLEnv(gym.Env):
         self.limits = limits or InputLimits()
         self.controller = controller or ControllerConfig()
         self.bounds = Bounds()
-        self.a_bar, self.b_bar = discrete_reference(dt)
         self.names = observation_features(self.config)
         structured = self.config.framing == "structured"
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(6 if structured else 2,), dtype=np.float32)
@@ -224,8 +222,7 @@ class LFBLEnv(gym.Env):
         if self.config.reward == "tracking":
             reward = -float(np.linalg.norm(xi_next - self.plan[0][min(self._k, len(self.plan[0]) - 1)]))
         else:
-            h = xi_next - self.a_bar @ xi_now
-            reward = float(lfbl_reward(np.sum((self.b_bar @ self._v - h) ** 2), self.config))
+            reward = float(lfbl_reward(step_loss(self._v, xi_now, xi_next, self.dt), self.config))
         terminated = bool(self.bounds.violated(self._x))
         truncated = self._k >= self.config.episode_steps
         self._v = self._draw_v()

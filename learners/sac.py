@@ -81,8 +81,8 @@ class SACConfig:
     gamma: Annotated[float, Domain(ge=0, lt=1)] = 0.0
     """discount; 0 is natural for the one-step LFBL reward"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (64, 64)
-    """actor and critic MLP sizes: the README's results used 64×64, cheaper per update than d3rlpy's
-    256×256 default (14 against 24 ms an update, measured here with d3rlpy's sampler)"""
+    """actor and critic MLP sizes (smaller than d3rlpy's 256×256 default: cheaper per update; see
+    docs/experiments.md)"""
     random_steps: Annotated[int, Domain(ge=0)] = 1000
     """online: uniform random actions before the first update"""
     buffer_size: Annotated[int, Domain(ge=1, le=100_000_000)] = 1_000_000

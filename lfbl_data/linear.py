@@ -1,4 +1,4 @@
-"""The linear reference model and the discrete LFBL loss (DESIGN.md §3).
+"""The linear reference model and the discrete LFBL loss. See docs/method.md.
 
 The linearized car is two decoupled double integrators with state ξ = (p_x, ṗ_x, p_y, ṗ_y) and input
 v = (ÿ_x, ÿ_y). Discretized exactly with a zero-order hold on v over Δt, ξ⁺ = Ā ξ + B̄ v with, per
@@ -74,13 +74,21 @@ def next_xi(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
     return xi_from_outputs(values[:, :2], values[:, 2:])
 
 
-def residual(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
-    """B̄ v_k − H_k per row, shape (rows, 4): how the plant's step differed from the reference's."""
+def step_residual(v: np.ndarray, xi_now: np.ndarray, xi_next: np.ndarray, dt: float) -> np.ndarray:
+    """B̄ v − H with H = ξ_{k+1} − Ā ξ_k, for arrays (..., 2), (..., 4), (..., 4): how the plant's
+    step differed from the linear reference's. The one place the LFBL residual is computed."""
     a_bar, b_bar = discrete_reference(dt)
-    xi_k = xi(steps)
-    h = next_xi(steps, episodes) - xi_k @ a_bar.T
-    v = steps.select(columns("v")).to_numpy()
-    return v @ b_bar.T - h
+    return v @ b_bar.T - (xi_next - xi_now @ a_bar.T)
+
+
+def step_loss(v: np.ndarray, xi_now: np.ndarray, xi_next: np.ndarray, dt: float) -> np.ndarray:
+    """The point-wise discrete LFBL loss ℓ = ‖B̄ v − H‖² (see :func:`step_residual`)."""
+    return np.sum(step_residual(v, xi_now, xi_next, dt) ** 2, axis=-1)
+
+
+def residual(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
+    """B̄ v_k − H_k per logged row, shape (rows, 4)."""
+    return step_residual(steps.select(columns("v")).to_numpy(), xi(steps), next_xi(steps, episodes), dt)
 
 
 def lfbl_loss(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
