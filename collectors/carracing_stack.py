@@ -22,16 +22,17 @@ Per step, from the car's measured position and velocity:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-import torch
 
 from collectors.bicycle import BicycleParams, InputLimits, steering_angle
 from collectors.carracing import GEOMETRY
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
+from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
@@ -168,20 +169,21 @@ class TrackReference:
         return out
 
 
-def load_pedal_map(path: str | Path) -> torch.jit.ScriptModule:
+def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
+    """The preprocessing net at ``path`` (``model.pt``, ``model.onnx`` or their folder, which means
+    ``model.pt``) as a numpy function: rows of (desired acceleration, speed) → rows of (gas, brake)."""
     path = Path(path)
     if path.is_dir():
         path = path / "model.pt"
     if not path.is_file():
         raise PedalMapError(
             f"preprocessing net '{path}' does not exist: train one with 'lfbl-learn preprocess' (make e2) "
-            "and pass its model.pt (or folder)"
+            "and pass its model.pt or model.onnx (or folder)"
         )
     try:
-        net = torch.jit.load(str(path))
-        with torch.no_grad():
-            shape = tuple(net(torch.zeros((1, 2))).shape)
-    except Exception as err:  # torch raises many kinds for a file that is not a TorchScript net
+        net = load_policy(path)
+        shape = np.shape(net(np.zeros((1, 2), dtype=np.float32)))
+    except Exception as err:  # torch and onnxruntime raise many kinds for a file that is not a net
         first = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
         raise PedalMapError(
             f"'{path}' is not a preprocessing net from lfbl-learn preprocess ({first})"
@@ -201,7 +203,7 @@ class CarRacingStack:
     def __init__(
         self,
         config: StackConfig,
-        pedal_map: torch.jit.ScriptModule,
+        pedal_map: Callable[[np.ndarray], np.ndarray],
         controller: LinearizingController | None = None,
     ) -> None:
         self.config = config
@@ -282,8 +284,7 @@ class CarRacingStack:
             # would hold the car there; drive forward instead while β̇ turns it round.
             u[0] = c.recovery_accel
         self.beta = float(np.clip(self.beta + u[1] * GEOMETRY.dt, -beta_max, beta_max))
-        with torch.no_grad():
-            gas, brake = self.pedal_map(torch.tensor([[u[0], x[3]]], dtype=torch.float32))[0].tolist()
+        gas, brake = np.asarray(self.pedal_map(np.array([[u[0], x[3]]], dtype=np.float32)))[0].tolist()
         self.k += 1
         return {
             "command": np.array([steer_command(self.beta), gas, brake]),

@@ -5,9 +5,10 @@ any learner code:
 
 - ``{"kind": "structured-linear", "features": [...], "offset": [[...], [...]], "gain": [[[...]]]}``:
   Δβ(x) = W_β φ(x) (W_β: 2 × F) and Δα(x) = W_α φ(x) (W_α: 2 × 2 × F), the least-squares form;
-- ``{"kind": "residual-torchscript", "features": [...], "policy": "policy.pt", "action_scale": [...]}``:
-  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a TorchScript module (a SAC actor's mean action);
-- ``{"kind": "structured-torchscript", ...}``: (Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers.
+- ``{"kind": "residual-policy", "features": [...], "policy": "policy.pt", "action_scale": [...]}``:
+  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a SAC actor's mean action, a TorchScript file or
+  (``"policy": "policy.onnx"``, as ``correction-onnx.json`` names it) an ONNX file run on onnxruntime;
+- ``{"kind": "structured-policy", ...}``: (Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers.
 
 Features are written by name, so the file says exactly what the coefficients multiply.
 """
@@ -139,16 +140,42 @@ class PolicyStructured(PolicyCorrection):
         return a[..., :2], a[..., 2:].reshape(*a.shape[:-1], 2, 2)
 
 
+def load_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """A policy file as a numpy function: ``.onnx`` runs on onnxruntime, anything else is TorchScript.
+
+    Raises:
+        CorrectionFileError: the file is missing or is not such a model.
+    """
+    if not path.is_file():
+        raise CorrectionFileError(f"the correction's policy file '{path}' does not exist")
+    return load_onnx(path) if path.suffix == ".onnx" else load_torchscript(path)
+
+
+def load_onnx(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """An ONNX model (one float32 input) as a numpy function, on onnxruntime's CPU provider."""
+    import onnxruntime
+
+    try:
+        session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime raises its own error kinds for a bad file
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
+        raise CorrectionFileError(f"'{path}' is not an ONNX model ({first})") from None
+    name = session.get_inputs()[0].name
+
+    def policy(phi: np.ndarray) -> np.ndarray:
+        return session.run(None, {name: np.ascontiguousarray(phi, dtype=np.float32)})[0]
+
+    return policy
+
+
 def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     """A TorchScript module from ``path`` as a numpy function (only these corrections need torch).
 
     Raises:
-        CorrectionFileError: the file is missing or is not a TorchScript module.
+        CorrectionFileError: the file is not a TorchScript module.
     """
     import torch
 
-    if not path.is_file():
-        raise CorrectionFileError(f"the correction's policy file '{path}' does not exist")
     try:
         with warnings.catch_warnings():  # torch.jit.load's deprecation note
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -164,8 +191,13 @@ def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
-TORCHSCRIPT_KINDS = {"residual-torchscript": PolicyResidual, "structured-torchscript": PolicyStructured}
-ACTIONS = {"residual-torchscript": 2, "structured-torchscript": 6}
+POLICY_KINDS = {
+    "residual-policy": PolicyResidual,
+    "structured-policy": PolicyStructured,
+    "residual-torchscript": PolicyResidual,  # the names before ONNX, still read
+    "structured-torchscript": PolicyStructured,
+}
+ACTIONS = {kind: 2 if kind.startswith("residual") else 6 for kind in POLICY_KINDS}
 """How many numbers each policy kind's action has: Δu (2), or (Δβ, Δα) (2 + 4)."""
 
 
@@ -212,7 +244,7 @@ def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -
         raise CorrectionFileError(f"'{path}': 'policy' must name the TorchScript file beside it")
     actions = ACTIONS[kind]
     scale = _array(spec, "action_scale", (actions,), path)
-    policy = load_torchscript(path.parent / spec["policy"])
+    policy = load_policy(path.parent / spec["policy"])
     try:  # a module of another model fails here, not in the middle of a rollout
         probe = np.asarray(policy(np.zeros((3, len(names)), dtype=np.float32)), dtype=float)
     except Exception as err:  # TorchScript raises its own error types for wrong inputs
@@ -225,7 +257,7 @@ def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -
             f"'{path.parent / spec['policy']}' maps {len(names)} features to shape {probe.shape[1:]} "
             f"(finite: {bool(np.isfinite(probe).all())}), but a {kind} needs {actions} finite numbers"
         )
-    return TORCHSCRIPT_KINDS[kind](names, policy, scale)
+    return POLICY_KINDS[kind](names, policy, scale)
 
 
 def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrection:
@@ -248,9 +280,9 @@ def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrecti
         names = _feature_names(spec, path)
         offset = _array(spec, "offset", (2, len(names)), path)
         return LinearStructuredCorrection(names, offset, _array(spec, "gain", (2, 2, len(names)), path))
-    if kind in TORCHSCRIPT_KINDS:
+    if kind in POLICY_KINDS:
         return _checked_policy(spec, kind, _feature_names(spec, path), path)
-    known = ["structured-linear", *TORCHSCRIPT_KINDS]
+    known = ["structured-linear", *POLICY_KINDS]
     raise CorrectionFileError(f"'{path}' has correction kind {kind!r}; lfbl-learn writes one of {known}")
 
 

@@ -40,6 +40,7 @@ from learners.evaluate import (
     simulated,
     split_episodes,
 )
+from learners.export import SACActor, export_onnx
 from learners.problem import (
     LFBLEnv,
     ProblemConfig,
@@ -354,22 +355,20 @@ class Trainer:
         return float(np.mean(loss))
 
     def export(self) -> dict:
-        """Write policy.pt and correction.json; return the final numbers."""
+        """Write the policy as policy.pt (TorchScript) and policy.onnx, with correction.json and
+        correction-onnx.json naming them; return the final numbers."""
         problem = self.config.problem
         with warnings.catch_warnings():  # torch.jit.trace's deprecation and tracer notes
             warnings.simplefilter("ignore")
             self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
+        names = list(observation_features(problem))
+        export_onnx(SACActor(self.algo), len(names), self.run_dir.path / "policy.onnx")
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
-        self.run_dir.write_json(
-            "correction.json",
-            {
-                "kind": "structured-torchscript" if structured else "residual-torchscript",
-                "features": list(observation_features(problem)),
-                "policy": "policy.pt",
-                "action_scale": scale,
-            },
-        )
+        kind = "structured-policy" if structured else "residual-policy"
+        for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
+            spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
+            self.run_dir.write_json(name, spec)
         return {"steps": self.step, "wall_seconds": self.wall, "heldout_loss": self.heldout_loss()}
 
 

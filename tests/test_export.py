@@ -1,0 +1,51 @@
+"""Learned models as files: the TorchScript and the ONNX export of a model compute the same actions,
+through the loaders the collectors use."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from numpy.testing import assert_allclose
+
+from collectors.carracing_stack import load_pedal_map
+from collectors.corrections import load_correction
+from learners.export import export_onnx
+from learners.preprocess import PedalNet
+from tests.helpers import FIXTURES
+from tests.test_bad_inputs import invoke
+
+
+def test_a_sac_policy_acts_the_same_from_torchscript_and_onnx(tmp_path):
+    out = tmp_path / "sac"
+    argv = [
+        "sac",
+        "--log",
+        str(FIXTURES / "bicycle_small.mcap"),
+        "--out",
+        str(out),
+        "--steps",
+        "30",
+        "--quiet",
+    ]
+    code, _, err = invoke("lfbl-learn", [*argv, "--set", "batch_size=16", "--set", "eval_every=10"])
+    assert code == 0, err
+    assert (out / "policy.pt").is_file() and (out / "policy.onnx").is_file()
+    torchscript = load_correction(out / "correction.json")
+    onnx = load_correction(out / "correction-onnx.json")
+    rng = np.random.default_rng(0)
+    x = rng.uniform([-5, -5, -np.pi, 0.2, -0.5], [5, 5, np.pi, 3.0, 0.5], size=(200, 5))
+    v = rng.normal(size=(200, 2))
+    actions = torchscript(x, v)
+    assert np.abs(actions).max() > 1e-3  # not a policy that outputs nothing
+    assert_allclose(onnx(x, v), actions, atol=1e-5)
+
+
+def test_a_pedal_net_maps_the_same_from_torchscript_and_onnx(tmp_path):
+    torch.manual_seed(0)
+    net = PedalNet(16, torch.tensor([5.0, 30.0]), torch.tensor([20.0, 15.0]))
+    torch.jit.script(net).save(str(tmp_path / "model.pt"))
+    export_onnx(net, 2, tmp_path / "model.onnx")
+    inputs = np.random.default_rng(1).uniform([-60, 0], [60, 100], size=(300, 2)).astype(np.float32)
+    from_script = load_pedal_map(tmp_path / "model.pt")(inputs)
+    assert_allclose(load_pedal_map(tmp_path / "model.onnx")(inputs), from_script, atol=1e-5)
+    assert from_script.shape == (300, 2) and (from_script >= 0).all() and (from_script <= 1).all()
