@@ -203,9 +203,9 @@ def collect_bicycle(
     policy = make_policy(config)
     count = config.episodes - first if count is None else count
     start = time.perf_counter()
-    bar = tqdm(total=count, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     metadata = {RUN_RECORD: run_info(config, "lfbl-collect bicycle", extra_metadata).to_metadata()}
     writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
+    bar = tqdm(total=count, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     with writer as log:
         for batch in rollout_batches(config, controller, first, count, policy):
             log.write(batch, on_episode=lambda: (bar.update(), on_episode and on_episode()))

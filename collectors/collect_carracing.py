@@ -345,8 +345,8 @@ def collect_carracing(
     )
     metadata = {RUN_RECORD: info.to_metadata()}
     began = time.perf_counter()
-    bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
+    bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
     with writer as log:
         for seed in seeds:
             episode = run_episode(env, int(seed), driver, config.steps)

@@ -95,7 +95,9 @@ def load_sweep(path: Path) -> Sweep:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"sweep file '{path}' does not exist") from None
-    except tomllib.TOMLDecodeError as err:
+    except IsADirectoryError:
+        raise ConfigError(f"sweep file '{path}' is a folder: give a .toml file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"sweep file '{path}' is not valid TOML: {err}") from None
     known = {"learner", "log", "seeds", "search", "samples", "seed", "base", "grid", "random"}
     if unknown := sorted(set(data) - known):
