@@ -151,17 +151,7 @@ class ChunkWriter:
         chunk_start = self._write_record(chunk)
         chunk_length = self._offset - chunk_start
         index_start = self._offset
-        offsets = {}
-        for channel_id in np.unique(channel).tolist():
-            mine = channel == channel_id
-            entries = np.zeros(int(mine.sum()), dtype=_INDEX_ENTRY)
-            entries["log"], entries["offset"] = log_time[mine], starts[mine]
-            body = entries.tobytes()
-            offsets[channel_id] = self._offset
-            self._write(
-                struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), channel_id, len(body)) + body
-            )
-            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(entries)
+        offsets = self._write_indexes(channel, log_time, starts)
         self._times += [start_time, end_time]
         self._chunk_indexes.append(
             ChunkIndex(
@@ -176,6 +166,21 @@ class ChunkWriter:
                 uncompressed_size=len(data),
             )
         )
+
+    def _write_indexes(self, channel: np.ndarray, log_time: np.ndarray, starts: np.ndarray) -> dict[int, int]:
+        """A chunk's message index records, one per channel (each entry: log time, offset of the
+        message in the uncompressed chunk); returns where each was written."""
+        offsets = {}
+        for channel_id in np.unique(channel).tolist():
+            mine = channel == channel_id
+            entries = np.zeros(int(mine.sum()), dtype=_INDEX_ENTRY)
+            entries["log"], entries["offset"] = log_time[mine], starts[mine]
+            body = entries.tobytes()
+            offsets[channel_id] = self._offset
+            header = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(body), channel_id, len(body))
+            self._write(header + body)
+            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(entries)
+        return offsets
 
     def _definitions(self) -> bytes:
         """The schemas and channels not yet written, as records for the next chunk."""

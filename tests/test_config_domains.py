@@ -109,31 +109,29 @@ COST = ("episodes", "steps", "batch", "hold_steps", "task.replan_every")
 """Keys a draw could set to minutes of work; their refusals are in the table tests."""
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(case=cases(BicycleCollectConfig, COST))
-def test_any_collect_setting_either_runs_or_is_refused_in_one_line(case, tmp_path_factory):
-    key, value = case
-    out = tmp_path_factory.mktemp("draw") / "o.mcap"
-    argv = ["bicycle", "--out", str(out), "--quiet", "--episodes", "2", "--set", "steps=5"]
-    code, _, err = invoke("lfbl-collect", [*argv, "--set", as_override(key, value)])
+def _runs_or_refuses_in_one_line(prog: str, argv: list[str], out, key, value) -> bool:
+    """Run one drawn setting; True when it ran (exit 0), after checking a refusal's form."""
+    code, _, err = invoke(prog, [*argv, "--set", as_override(key, value)])
     assert code in (0, 2), (key, value, err)
     if code == 2:
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (key, value, err)
         assert not out.exists()
-    else:
+    return code == 0
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(case=cases(BicycleCollectConfig, COST))
+def test_any_collect_setting_either_runs_or_is_refused_in_one_line(case, tmp_path_factory):
+    out = tmp_path_factory.mktemp("draw") / "o.mcap"
+    argv = ["bicycle", "--out", str(out), "--quiet", "--episodes", "2", "--set", "steps=5"]
+    if _runs_or_refuses_in_one_line("lfbl-collect", argv, out, *case):
         assert read_log(out).steps.height >= 2
 
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=cases(LstsqConfig))
 def test_any_lstsq_setting_either_runs_or_is_refused_in_one_line(case, tmp_path_factory):
-    key, value = case
     out = tmp_path_factory.mktemp("draw") / "lstsq"
     argv = ["lstsq", "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", str(out)]
-    code, _, err = invoke("lfbl-learn", [*argv, "--set", as_override(key, value)])
-    assert code in (0, 2), (key, value, err)
-    if code == 2:
-        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (key, value, err)
-        assert not out.exists()
-    else:
+    if _runs_or_refuses_in_one_line("lfbl-learn", argv, out, *case):
         assert (out / "correction.json").is_file()
