@@ -162,8 +162,8 @@ STEP_MESSAGE = Message(
         EPISODE,
         STEP,
         Field("t", unit="s", doc="time since the episode's start"),
-        Group("x", STATE, "the state x (CarRacing: the model's state at the hull's centre of mass)"),
-        Group("u", INPUT, "the input the plant received (after exploration noise and clipping)"),
+        Group("x", STATE, "the state x; for CarRacing the model's state at the hull's centre of mass"),
+        Group("u", INPUT, "the input the plant received, after exploration noise and clipping"),
         Group("u_cmd", INPUT, "the input the linearizing controller asked for"),
         Group("v", VIRTUAL, "the virtual input v: the output acceleration the linear reference asks for"),
         Group("y", OUTPUT, "the output y: the position"),
@@ -188,7 +188,7 @@ EPISODE_MESSAGE = Message(
             (Group("x", STATE), Group("y", OUTPUT), Group("ydot", OUTPUT_RATE)),
             "the state after the last step",
         ),
-        Group("goal", XI, "ξ_ref,N, the end of the plan followed (absent without a plan)", required=False),
+        Group("goal", XI, "ξ_ref,N, the end of the plan followed; absent without a plan", required=False),
     ),
 )
 REFERENCE_MESSAGE = Message(
