@@ -40,6 +40,7 @@ from learners.evaluate import (
 )
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.errors import LfblError
+from lfbl_data.files import json_safe
 from lfbl_data.tracking import episode_tracking
 
 POLICIES = {"planner": "open loop", "tracked": "tracked"}
@@ -156,64 +157,10 @@ def build_report(run: Path) -> Path:
     figures: dict[str, Path] = {}
     for name, log in found.logs.items():
         metrics["logs"][name] = summarize(log)
-
     chosen = training_log(found)
     if chosen is not None:
-        log_name, log = chosen
-        plant, model = plant_of(log), model_of(log)
-        controllers = [Controller("nominal", model), Controller("oracle", plant)]
-        controllers += [Controller(name, model, path) for name, path in found.learners.items()]
-        heldout = common_heldout(log, found.learners)
-        results: dict[str, dict] = {}
-        replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
-        for c in controllers:
-            controller = learned_controller(c.model, controller_of(log), c.correction)
-            loss = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
-            results[c.name] = {"heldout_loss": float(np.mean(loss))}
-            for policy in POLICIES:
-                replays[policy][c.name] = replay(c, plant, policy, out / "replays")
-                results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
-        for c in controllers:
-            r = results[c.name]
-            r["gap_closed"] = {
-                "heldout_loss": gap_closed(
-                    r["heldout_loss"], results["nominal"]["heldout_loss"], results["oracle"]["heldout_loss"]
-                ),
-                **{
-                    f"e1_{p}_return": gap_closed(
-                        r[f"e1_{p}"]["tracking_return"],
-                        results["nominal"][f"e1_{p}"]["tracking_return"],
-                        results["oracle"][f"e1_{p}"]["tracking_return"],
-                    )
-                    for p in POLICIES
-                },
-            }
-        metrics["training_log"] = log_name
-        metrics["controllers"] = results
-        for policy, label in POLICIES.items():
-            figures[f"paths_{policy}"] = paths_figure(
-                replays[policy], out / f"paths_{policy}.png", f"E1, plan followed {label}"
-            )
-        figures["step_loss"] = step_loss_figure(
-            replays["planner"], out / "step_loss.png", "LFBL loss along the E1 episode (open loop)"
-        )
-        if found.curves:
-            figures["learning_curves"] = learning_curves_figure(
-                found.curves,
-                results["nominal"]["heldout_loss"],
-                results["oracle"]["heldout_loss"],
-                out / "learning_curves.png",
-            )
-        spread = [
-            {
-                "kind": found.kinds[n][0],
-                "seed": found.kinds[n][1],
-                "gap_closed": results[n]["gap_closed"]["e1_planner_return"],
-            }
-            for n in found.learners
-        ]
-        if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
-            figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
+        metrics["training_log"] = chosen[0]
+        metrics["controllers"] = _replay_section(chosen[1], found, out, figures)
     carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
     found.missing += problems
     if carracing:
@@ -229,10 +176,66 @@ def build_report(run: Path) -> Path:
         )
         metrics.setdefault("preprocess", {})[name] = json.loads((folder / "evaluation.json").read_text())
     metrics["figures"] = {k: v.name for k, v in figures.items()}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False))
     report = out / "report.md"
     report.write_text(_markdown(metrics))
     return report
+
+
+def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, Path]) -> dict[str, dict]:
+    """Nominal, oracle and every learner: held-out loss on the steps all learners held out, and E1
+    replayed each way; draws the E1 figures into ``figures``. Returns the per-controller results."""
+    plant, model = plant_of(log), model_of(log)
+    controllers = [Controller("nominal", model), Controller("oracle", plant)]
+    controllers += [Controller(name, model, path) for name, path in found.learners.items()]
+    heldout = common_heldout(log, found.learners)
+    results: dict[str, dict] = {}
+    replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
+    for c in controllers:
+        controller = learned_controller(c.model, controller_of(log), c.correction)
+        loss = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
+        results[c.name] = {"heldout_loss": float(np.mean(loss))}
+        for policy in POLICIES:
+            replays[policy][c.name] = replay(c, plant, policy, out / "replays")
+            results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
+    for r in results.values():
+        r["gap_closed"] = _gaps(r, results["nominal"], results["oracle"])
+    for policy, label in POLICIES.items():
+        figures[f"paths_{policy}"] = paths_figure(
+            replays[policy], out / f"paths_{policy}.png", f"E1, plan followed {label}"
+        )
+    figures["step_loss"] = step_loss_figure(
+        replays["planner"], out / "step_loss.png", "LFBL loss along the E1 episode (open loop)"
+    )
+    if found.curves:
+        figures["learning_curves"] = learning_curves_figure(
+            found.curves,
+            results["nominal"]["heldout_loss"],
+            results["oracle"]["heldout_loss"],
+            out / "learning_curves.png",
+        )
+    spread = [
+        {
+            "kind": found.kinds[n][0],
+            "seed": found.kinds[n][1],
+            "gap_closed": results[n]["gap_closed"]["e1_planner_return"],
+        }
+        for n in found.learners
+    ]
+    if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
+        figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
+    return results
+
+
+def _gaps(r: dict, nominal: dict, oracle: dict) -> dict[str, float]:
+    """The nominal → oracle gap a controller closes, on the held-out loss and on each E1 return."""
+    gaps = {"heldout_loss": gap_closed(r["heldout_loss"], nominal["heldout_loss"], oracle["heldout_loss"])}
+    for p in POLICIES:
+        key = f"e1_{p}"
+        gaps[f"{key}_return"] = gap_closed(
+            r[key]["tracking_return"], nominal[key]["tracking_return"], oracle[key]["tracking_return"]
+        )
+    return gaps
 
 
 def _markdown(m: dict) -> str:

@@ -45,6 +45,20 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_run_arguments(bicycle)
 
+    _add_carracing(commands)
+
+    fix = commands.add_parser(
+        "recover",
+        help="rewrite a log cut short by a crash (e.g. NAME.mcap.part) as a complete, indexed file",
+        description="Copy every complete record of a cut log into a new, complete MCAP file.",
+    )
+    fix.add_argument("source", type=Path, help="the cut or damaged log")
+    fix.add_argument("target", type=Path, help="the complete log to write")
+    fix.add_argument("--overwrite", action="store_true", help="replace TARGET if it exists")
+    return parser
+
+
+def _add_carracing(commands: argparse._SubParsersAction) -> None:
     from collectors.collect_carracing import CarRacingCollectConfig
 
     racing = add_config_command(
@@ -73,16 +87,6 @@ def _parser() -> argparse.ArgumentParser:
         help="drive exactly these tracks, one episode each (e.g. 1000-1009 or 3,7,11)",
     )
     _add_run_arguments(racing)
-
-    fix = commands.add_parser(
-        "recover",
-        help="rewrite a log cut short by a crash (e.g. NAME.mcap.part) as a complete, indexed file",
-        description="Copy every complete record of a cut log into a new, complete MCAP file.",
-    )
-    fix.add_argument("source", type=Path, help="the cut or damaged log")
-    fix.add_argument("target", type=Path, help="the complete log to write")
-    fix.add_argument("--overwrite", action="store_true", help="replace TARGET if it exists")
-    return parser
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser) -> None:

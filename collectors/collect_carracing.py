@@ -236,13 +236,9 @@ Driver = HoldRandomDriver | StackDriver | PursuitDriver
 DRIVERS = {"hold-random": HoldRandomDriver, "stack": StackDriver, "pursuit": PursuitDriver}
 
 
-def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> EpisodeBatch:
-    """Drive one episode of at most ``steps`` steps; the batch holds this one episode. Without a
-    linearizing controller (hold-random) u, u_cmd and v are logged as zeros."""
-    env.reset(seed=seed)
-    centerline = track_centerline(env)
-    driver.reset(seed, centerline)
-    record: dict[str, np.ndarray] = {
+def _empty_record(steps: int) -> dict[str, np.ndarray]:
+    """One episode's arrays, filled step by step (the plan's references NaN where there is none)."""
+    return {
         "x": np.zeros((steps, 5)),
         "ydot": np.zeros((steps, 2)),
         "extra": np.zeros((steps, 7)),
@@ -257,6 +253,15 @@ def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> E
         "reward": np.zeros(steps),
         "tiles": np.zeros(steps, dtype=np.int64),
     }
+
+
+def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> EpisodeBatch:
+    """Drive one episode of at most ``steps`` steps; the batch holds this one episode. Without a
+    linearizing controller (hold-random) u, u_cmd and v are logged as zeros."""
+    env.reset(seed=seed)
+    centerline = track_centerline(env)
+    driver.reset(seed, centerline)
+    record = _empty_record(steps)
     terminated = False
     length = steps
     for k in range(steps):

@@ -55,6 +55,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_log_and_out(pre)
 
+    _add_sac(commands)
+    _add_sweep(commands)
+    return parser
+
+
+def _add_sac(commands: argparse._SubParsersAction) -> None:
     from learners.sac import SACConfig
 
     sac = add_config_command(
@@ -78,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     sac.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_threads(sac)
 
+
+def _add_sweep(commands: argparse._SubParsersAction) -> None:
     sweep = commands.add_parser(
         "sweep",
         help="a grid or random search of learner settings × seeds, on local processes or Ray Tune",
@@ -98,7 +106,6 @@ def _parser() -> argparse.ArgumentParser:
     sweep.add_argument("--workers", type=int, help="trials run at once (default: the machine's cores)")
     sweep.add_argument("--retry-failed", action="store_true", help="re-run trials recorded as failed")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
-    return parser
 
 
 def print_comparison(d: dict) -> None:

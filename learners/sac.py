@@ -249,9 +249,9 @@ class Trainer:
         self.env, self.obs = saved["env"], saved["obs"]
 
     # -- the loop ---------------------------------------------------------------------------------
-    def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
-        """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
-        once its set-up has succeeded, so a refused run leaves no folder behind."""
+    def _prepare(self, resume: bool, inputs: dict | None) -> None:
+        """The buffer (offline: from the log; online: empty, with the env), the networks, and either the
+        checkpoint's state (resume) or a new run's first files."""
         c = self.config
         if resume and not (self.checkpoint / "state.json").is_file():
             raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.checkpoint}")
@@ -282,6 +282,12 @@ class Trainer:
                     "heldout_loss": self.heldout_loss(),
                 }
             )
+
+    def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
+        """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
+        once its set-up has succeeded, so a refused run leaves no folder behind."""
+        c = self.config
+        self._prepare(resume, inputs)
         bar = tqdm(
             total=c.steps,
             initial=self.step,

@@ -122,15 +122,7 @@ def load_sweep(path: Path) -> Sweep:
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
             raise ConfigError(f"sweep file '{path}': grid.{key} must be a non-empty list of values")
-    random = _flatten(data.get("random", {}))
-    for key, spec in random.items():
-        if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
-            raise ConfigError(
-                f"sweep file '{path}': random.{key} must be one of "
-                + ", ".join(f"{{ {d} = [...] }}" for d in DISTRIBUTIONS)
-            )
-        if problem := _distribution_problem(*next(iter(spec.items()))):
-            raise ConfigError(f"sweep file '{path}': random.{key}: {problem}")
+    random = _random_table(path, data)
     if search == "random" and not random:
         raise ConfigError(f"sweep file '{path}': search = 'random' needs a [random] table of distributions")
     for key in ("samples", "seed"):
@@ -153,6 +145,20 @@ def load_sweep(path: Path) -> Sweep:
         grid=grid,
         random=random,
     )
+
+
+def _random_table(path: Path, data: dict) -> dict[str, dict]:
+    """The sweep file's [random] table, each key's distribution checked."""
+    random = _flatten(data.get("random", {}))
+    for key, spec in random.items():
+        if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
+            raise ConfigError(
+                f"sweep file '{path}': random.{key} must be one of "
+                + ", ".join(f"{{ {d} = [...] }}" for d in DISTRIBUTIONS)
+            )
+        if problem := _distribution_problem(*next(iter(spec.items()))):
+            raise ConfigError(f"sweep file '{path}': random.{key}: {problem}")
+    return random
 
 
 def _distribution_problem(kind: str, args: Any) -> str:
