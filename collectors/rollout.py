@@ -21,6 +21,23 @@ def episode_seeds(seed: int, first: int, count: int) -> np.ndarray:
     return words[first:].astype(np.int64)
 
 
+def _draws(
+    seeds: np.ndarray,
+    initial_states: InitialStateBox,
+    policy: VirtualInputPolicy,
+    steps: int,
+    input_noise: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each episode's random draws from its own generator, in a fixed order (initial state, the
+    policy's draws, input noise), so an episode does not depend on the batch it is simulated in:
+    initial states (n, 5), policy draws (steps, n, 2), input noise (steps, n, 2)."""
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    starts = np.stack([initial_states.sample(rng) for rng in rngs])
+    drawn = np.stack([policy.draw(rng, steps) for rng in rngs], axis=1)
+    noise = np.stack([rng.normal(size=(steps, 2)) for rng in rngs], axis=1) * np.asarray(input_noise)
+    return starts, drawn, noise
+
+
 def rollout(
     plant: BicycleParams,
     controller: LinearizingController,
@@ -43,12 +60,8 @@ def rollout(
     """
     bounds = bounds or Bounds()
     n = len(seeds)
-    rngs = [np.random.default_rng(int(s)) for s in seeds]
-    starts = np.stack([initial_states.sample(rng) for rng in rngs])
-    x = starts if x0 is None else np.asarray(x0, dtype=float).copy()
-    drawn = np.stack([policy.draw(rng, steps) for rng in rngs], axis=1)  # (steps, n, 2)
-    noise = np.stack([rng.normal(size=(steps, 2)) for rng in rngs], axis=1) * np.asarray(input_noise)
-
+    x, drawn, noise = _draws(seeds, initial_states, policy, steps, input_noise)
+    x = x if x0 is None else np.asarray(x0, dtype=float).copy()
     record = {
         name: np.zeros((n, steps, width))
         for name, width in (("x", 5), ("u", 2), ("u_cmd", 2), ("v", 2), ("y", 2), ("ydot", 2))
