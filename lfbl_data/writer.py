@@ -236,7 +236,7 @@ class LogWriter:
         n, horizon = batch.x.shape[:2]
         valid = np.arange(horizon)[None, :] < batch.length[:, None]
         for name in ("x", "u", "u_cmd", "v", "y", "ydot"):
-            check_finite(name, getattr(batch, name)[valid])
+            check_finite(name, getattr(batch, name), valid, self.first_episode + self.episodes_written)
         self.clipped_steps += int(batch.clipped[valid].sum())
         dt_ns = round(batch.dt * NS)
         starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
@@ -415,12 +415,14 @@ class NonFiniteValue(LfblError, ValueError):
     """A rollout produced NaN or inf (from its settings or its correction); nothing of it is logged."""
 
 
-def check_finite(name: str, values: np.ndarray) -> None:
-    """Refuse to log NaN or inf: a silent NaN in a log poisons every stage after it."""
-    if not np.isfinite(values).all():
-        bad = np.argwhere(~np.isfinite(values))[0]
+def check_finite(name: str, values: np.ndarray, valid: np.ndarray, first_episode: int) -> None:
+    """Refuse to log NaN or inf: a silent NaN in a log poisons every stage after it. ``values`` is
+    (episodes, steps, fields), ``valid`` marks the steps that are logged."""
+    bad = ~np.isfinite(values).all(axis=-1) & valid
+    if bad.any():
+        episode, step = (int(i) for i in np.argwhere(bad)[0])
         raise NonFiniteValue(
-            f"{name} became NaN or inf at index {tuple(int(i) for i in bad)}: the plant, controller or "
-            "correction settings drive the car to non-finite values; the episodes before it are kept in "
-            "the .part file"
+            f"{name} became NaN or inf at episode {first_episode + episode}, step {step}: the plant, "
+            "controller or correction settings drive the car to non-finite values; the episodes "
+            "before it are kept in the .part file"
         )

@@ -221,3 +221,22 @@ def test_cli_names_an_unknown_topic_in_one_line(tmp_path):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("lfbl-report: error: ") and "topic '/odom'" in lines[0]
+
+
+def test_a_non_finite_batch_is_refused_and_the_episodes_before_it_are_kept(tmp_path):
+    from lfbl_data.errors import LfblError
+
+    good = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=2, steps=20)
+    bad = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=2, steps=20, seed=1)
+    bad.u[1, 7, 0] = np.nan
+    path = tmp_path / "nan.mcap"
+    with (
+        pytest.raises(LfblError, match=r"u became NaN or inf at episode 3, step 7"),
+        LogWriter(path) as writer,
+    ):
+        writer.write(good)
+        writer.write(bad)
+    assert not path.exists()
+    kept = read_log(path.with_name("nan.mcap.part"))  # a whole MCAP file, marked incomplete
+    assert kept.metadata["lfbl.end"]["complete"] == "false"
+    assert kept.episodes["episode"].to_list() == [0, 1] and kept.steps.height == 40
