@@ -20,12 +20,13 @@ $(BIN)/.installed-ray: $(BIN)/.installed
 	$(BIN)/pip install --quiet -e ".[dev,ray]"
 	touch $@
 
+# Each target owns its run folder and replaces its logs when run again (--overwrite).
 # The main job on a small default config: collect exploration data on E1's mismatch (the nominal
 # controller believes l_r = 0.5 on a plant with l_r = 1.0), learn the correction by least squares
 # and by offline SAC, then replay nominal, learned and oracle controllers and write the report.
 SAC_STEPS ?= 3000
 demo: $(BIN)/.installed
-	$(BIN)/lfbl-collect bicycle --out $(RUN)/logs/train.mcap --episodes 200 --seed $(SEED) \
+	$(BIN)/lfbl-collect bicycle --overwrite --out $(RUN)/logs/train.mcap --episodes 200 --seed $(SEED) \
 	  --set exploration.input_noise=[0.3,0.6]
 	$(BIN)/lfbl-learn lstsq --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
@@ -55,7 +56,7 @@ bench: $(BIN)/.installed
 # E2: CarRacing random-hold data (70 tracks, over 5,000 usable holds) and the preprocessing net.
 E2 ?= runs/e2
 e2: $(BIN)/.installed
-	$(BIN)/lfbl-collect carracing --out $(E2)/logs/carracing.mcap --seed $(SEED)
+	$(BIN)/lfbl-collect carracing --overwrite --out $(E2)/logs/carracing.mcap --seed $(SEED)
 	$(BIN)/lfbl-learn preprocess --log $(E2)/logs/carracing.mcap --out $(E2)/learn/preprocess --set seed=$(SEED)
 	$(BIN)/lfbl-report $(E2)
 
@@ -66,11 +67,11 @@ e2: $(BIN)/.installed
 # track seeds used nowhere else (1000-1009) and report scores, paths and per-step LFBL loss.
 E3 ?= runs/e3
 E3_EVAL ?= 1000-1009
-E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet
+E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet --overwrite
 E3_EXPLORE := $(E3_STACK) --episodes 40 --set exploration=5.0 --set "input_noise=[10.0,0.3]"
 E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.reward_scale=10.0 --quiet
 e3: $(BIN)/.installed
-	$(BIN)/lfbl-collect carracing --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
+	$(BIN)/lfbl-collect carracing --overwrite --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
 	  --set pedal_max=0.8 --set brake_max=0.6
 	$(BIN)/lfbl-learn preprocess --log $(E3)/logs/holds --out $(E3)/learn/preprocess
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
@@ -96,8 +97,8 @@ sweep-e1: $(BIN)/.installed
 E1_POLICIES := planner tracked receding receding-tracked
 e1: $(BIN)/.installed
 	@for policy in $(E1_POLICIES); do \
-	  $(BIN)/lfbl-collect bicycle --quiet --policy $$policy --episodes 1 --out $(RUN)/e1/nominal-$$policy.mcap && \
-	  $(BIN)/lfbl-collect bicycle --quiet --policy $$policy --episodes 1 --out $(RUN)/e1/oracle-$$policy.mcap --set model.l_r=1.0 \
+	  $(BIN)/lfbl-collect bicycle --quiet --overwrite --policy $$policy --episodes 1 --out $(RUN)/e1/nominal-$$policy.mcap && \
+	  $(BIN)/lfbl-collect bicycle --quiet --overwrite --policy $$policy --episodes 1 --out $(RUN)/e1/oracle-$$policy.mcap --set model.l_r=1.0 \
 	  || exit 1; done
 	$(BIN)/lfbl-report $(addprefix $(RUN)/e1/,$(foreach p,$(E1_POLICIES),nominal-$(p).mcap oracle-$(p).mcap))
 

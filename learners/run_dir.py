@@ -31,11 +31,12 @@ class RunDir:
             text += "\n# inputs\n" + "".join(f"# {k} = {v}\n" for k, v in extra.items())
         self._file("config.toml").write_text(text)
 
-    def append_metrics(self, row: dict[str, float | int]) -> None:
-        """Append one row to metrics.csv (the header is written with the first row)."""
+    def append_metrics(self, row: dict[str, float | int], first: bool = False) -> None:
+        """Append one row to metrics.csv; ``first`` starts the file anew (a new run into a folder that
+        held another must not continue the old run's curve). The header comes with the first row."""
         path = self._file("metrics.csv")
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
+        new = first or not path.exists()
+        with open(path, "w" if first else "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(row))
             if new:
                 writer.writeheader()

@@ -51,7 +51,7 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
         evaluation = {"fit": stats, "evaluate_by": DRIVE_IT}
     run.write_json("evaluation.json", evaluation)
     learned = evaluation["heldout_loss"]["learned"] if simulated(log) else float("nan")
-    run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned})
+    run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned}, first=True)
     if not quiet:
         print(
             f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "

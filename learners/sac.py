@@ -280,7 +280,8 @@ class Trainer:
                     "wall_seconds": 0.0,
                     **dict.fromkeys(LOSSES, float("nan")),
                     "heldout_loss": self.heldout_loss(),
-                }
+                },
+                first=True,
             )
 
     def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:

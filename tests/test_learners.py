@@ -194,3 +194,14 @@ def test_paper_preset_runs_online_with_its_tracking_reward(tmp_path, explored_lo
     correction = load_correction(tmp_path / "paper")
     dbeta, dalpha = correction(np.tile([0, 0, 0, 1.0, 0], (3, 1)))
     assert dbeta.shape == (3, 2) and dalpha.shape == (3, 2, 2)
+
+
+def test_a_new_run_into_a_used_folder_starts_its_own_learning_curve(tmp_path):
+    from tests.helpers import FIXTURES
+    from tests.test_bad_inputs import invoke
+
+    argv = ["lstsq", "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", str(tmp_path / "lstsq")]
+    for _ in range(2):
+        code, _, err = invoke("lfbl-learn", argv)
+        assert code == 0, err
+    assert len((tmp_path / "lstsq" / "metrics.csv").read_text().splitlines()) == 2  # header + this run
