@@ -41,19 +41,28 @@ def _run_report(run: Path) -> None:
     for line in metrics["missing"] + metrics["warnings"]:
         print(f"lfbl-report: missing: {line}")
     for name, r in metrics.get("controllers", {}).items():
-        closed = 100 * r["gap_closed"]["e1_planner_return"]
+        closed = r["gap_closed"]["e1_planner_return"]
         print(
-            f"  {name:<16} held-out loss {r['heldout_loss']:.3e}   E1 open-loop return "
-            f"{r['e1_planner']['tracking_return']:9.2f}   gap closed {closed:6.1f} %"
+            f"  {name:<16} held-out loss {_number(r['heldout_loss'], '.3e')}   E1 open-loop return "
+            f"{_number(r['e1_planner']['tracking_return'], '9.2f')}   gap closed "
+            f"{_number(None if closed is None else 100 * closed, '6.1f')} %"
         )
     for name, r in metrics.get("carracing", {}).items():
         print(
-            f"  CarRacing {name:<12} score {r['mean_score']:6.1f} ± {r['std_score']:5.1f} (min "
-            f"{r['min_score']:6.1f}) on {r['episodes']} tracks, laps {r['laps_completed']}/{r['episodes']}, "
-            f"off-track (all/any wheels, centre) {r['off_track']}/{r['wheel_off']}/{r['centre_off']}, "
-            f"stuck {r['stuck']}, mean LFBL loss per step {r['mean_step_loss']:.3e}"
+            f"  CarRacing {name:<12} score {_number(r['mean_score'], '6.1f')} ± "
+            f"{_number(r['std_score'], '5.1f')} (min {_number(r['min_score'], '6.1f')}) "
+            f"on {r['episodes']} tracks, laps "
+            f"{r['laps_completed']}/{r['episodes']}, off-track (all/any wheels, centre) "
+            f"{r['off_track']}/{r['wheel_off']}/{r['centre_off']}, stuck {r['stuck']}, mean LFBL loss per "
+            f"step {_number(r['mean_step_loss'], '.3e')}"
         )
     print(f"report: {report} (figures and metrics.json beside it)")
+
+
+def _number(value: float | None, spec: str) -> str:
+    """A metric as text; metrics.json holds null where a number is undefined (no LFBL loss for a
+    driver that does not linearize, no gap where nominal equals oracle)."""
+    return "—" if value is None else format(value, spec)
 
 
 def _sweep_report(folder: Path) -> None:

@@ -200,3 +200,6 @@ def test_the_pursuit_baseline_laps_a_track_and_the_report_counts_off_track_three
     np.testing.assert_allclose(distance[::97], by_hand, rtol=1e-9)
     metrics = controller_metrics(table)
     assert metrics["laps_completed"] == 1 and metrics["min_score"] == pytest.approx(row["score"])
+    report = run_cli("analysis.cli", str(tmp_path / "run"))  # a driver without LFBL loss prints "—"
+    assert report.returncode == 0, report.stderr
+    assert "CarRacing pursuit" in report.stdout and "mean LFBL loss per step —" in report.stdout
