@@ -77,12 +77,12 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
     when not completed), off-track moments counted three ways (all four wheels off the road, any
     wheel off, the car's centre farther from the centreline than the road's half width), stuck
     moments (under STUCK_SPEED for STUCK_STEPS steps), and the mean of ``loss`` (the LFBL loss of each
-    step; NaN for a policy that does not linearize)."""
+    step, from :func:`stack_loss`)."""
     half_width = log.tracks["half_width"].max() if log.tracks.height else np.inf
     slow = pl.col("x.V") < STUCK_SPEED
     run = slow.cast(pl.Int32).rolling_sum(STUCK_STEPS, min_samples=1).over("episode") >= STUCK_STEPS
     steps = log.steps.with_columns(
-        pl.Series("loss", loss if log.run.policy == "stack" else np.full(len(loss), np.nan)),
+        pl.Series("loss", loss),
         pl.Series("centre", centre_distance(log)),
     ).with_columns((run & (pl.col("step") >= STUCK_STEPS)).alias("stuck"))
     per = steps.group_by("episode", maintain_order=True).agg(
@@ -153,11 +153,21 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
     return _save(fig, out)
 
 
+def stack_loss(log: Log) -> np.ndarray:
+    """The per-step LFBL loss of a log's drive; all NaN for a driver that does not linearize (its
+    logged v is zero, so ‖B̄v − H‖² would measure nothing)."""
+    loss = lfbl_loss(log.steps, log.episodes, log.dt)
+    return loss if log.run.policy == "stack" else np.full(len(loss), np.nan)
+
+
 def loss_figure(losses: dict[str, np.ndarray], out: Path) -> Path:
-    """The per-step LFBL loss of each controller's stack on the evaluation tracks, as a distribution."""
+    """The per-step LFBL loss of each controller's stack on the evaluation tracks, as a distribution
+    (drivers without a loss, such as pursuit, are left out)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for i, (name, loss) in enumerate(losses.items()):
         loss = np.sort(loss[np.isfinite(loss)])
+        if not loss.size:
+            continue
         fraction = np.arange(1, len(loss) + 1) / len(loss)
         label = f"{name} (mean {loss.mean():.3g}, median {np.median(loss):.3g})"
         ax.plot(loss, fraction, color=LEARNED[i % len(LEARNED)], lw=1.6, label=label)
@@ -175,7 +185,7 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     logs, problems = eval_logs(run, cache)
     if not logs:
         return {}, {}, problems
-    losses = {name: lfbl_loss(log.steps, log.episodes, log.dt) for name, log in logs.items()}
+    losses = {name: stack_loss(log) for name, log in logs.items()}
     tables = {name: episode_scores(log, losses[name]) for name, log in logs.items()}
     metrics = {name: controller_metrics(t) for name, t in tables.items()}
     figures = {

@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
-from analysis.carracing_report import centre_distance, controller_metrics, episode_scores
+from analysis.carracing_report import centre_distance, controller_metrics, episode_scores, stack_loss
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline
@@ -180,7 +180,8 @@ def test_the_pursuit_baseline_laps_a_track_and_the_report_counts_off_track_three
     assert result.returncode == 0, result.stderr
     log = read_log(out)
     assert log.run.policy == "pursuit"
-    table = episode_scores(log, lfbl_loss(log.steps, log.episodes, log.dt))
+    assert np.isnan(stack_loss(log)).all()  # pursuit does not linearize: no LFBL loss to report
+    table = episode_scores(log, stack_loss(log))
     row = table.row(0, named=True)
     assert (
         row["lap_completed"]
