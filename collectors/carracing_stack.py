@@ -35,7 +35,7 @@ from collectors.controller import ControllerConfig, LinearizingController, clip_
 from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from lfbl_data.config import Domain
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, first_line
 
 CARRACING_MODEL = BicycleParams(
     l_r=GEOMETRY.l_r, l_f=GEOMETRY.l_f, accel_gain=1.0, slip_rate_gain=1.0, drag=0.0
@@ -184,7 +184,7 @@ def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
         net = load_policy(path)
         shape = np.shape(net(np.zeros((1, 2), dtype=np.float32)))
     except Exception as err:  # torch and onnxruntime raise many kinds for a file that is not a net
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
+        first = first_line(err)
         raise PedalMapError(
             f"'{path}' is not a preprocessing net from lfbl-learn preprocess ({first})"
         ) from None

@@ -30,7 +30,7 @@ from collectors.controller import (
     StructuredCorrection,
     guarded_speed,
 )
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, first_line
 
 SPEED_FLOOR = ControllerConfig().speed_floor
 
@@ -158,8 +158,7 @@ def load_onnx(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     try:
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     except Exception as err:  # onnxruntime raises its own error kinds for a bad file
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
-        raise CorrectionFileError(f"'{path}' is not an ONNX model ({first})") from None
+        raise CorrectionFileError(f"'{path}' is not an ONNX model ({first_line(err)})") from None
     name = session.get_inputs()[0].name
 
     def policy(phi: np.ndarray) -> np.ndarray:
@@ -181,8 +180,7 @@ def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
             warnings.simplefilter("ignore", DeprecationWarning)
             module = torch.jit.load(str(path), map_location="cpu")
     except (RuntimeError, ValueError, OSError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CorrectionFileError(f"'{path}' is not a TorchScript policy ({first[:120]})") from None
+        raise CorrectionFileError(f"'{path}' is not a TorchScript policy ({first_line(err)})") from None
 
     def policy(phi: np.ndarray) -> np.ndarray:
         with torch.no_grad():

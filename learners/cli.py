@@ -218,12 +218,14 @@ def _threads(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.command != "sweep":  # sweep trials set their own (one each)
-        code = run_command("lfbl-learn", lambda: _threads(args))
-        if code:
-            return code
     handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess, "sweep": _sweep}
-    return run_command("lfbl-learn", lambda: handlers[args.command](args))
+
+    def run() -> None:
+        if args.command != "sweep":  # sweep trials set their own (one each)
+            _threads(args)
+        handlers[args.command](args)
+
+    return run_command("lfbl-learn", run)
 
 
 if __name__ == "__main__":

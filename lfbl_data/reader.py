@@ -20,7 +20,7 @@ from mcap.records import Channel, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, first_line
 from lfbl_data.files import UNBOUNDED_CHUNK, exclusive_part, publish
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
 from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
@@ -207,14 +207,10 @@ def _scan(
 
     Channels and schemas are taken from the data section; the summary's copies only fill in those a
     damaged chunk took away (never replace one already read)."""
-    metadata: dict[str, dict[str, str]] = {}
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    by_channel: dict[int, list[bytes]] = {}
     report = SalvageReport(file_size=path.stat().st_size)
     steps = _StepDecoder()
     try:
-        payloads = _scan_records(path, report, metadata, schemas, channels, by_channel, steps)
+        payloads, metadata = _scan_records(path, report, steps)
     finally:
         frame = steps.frame()  # the worker thread always ends, also when the scan raised
     return payloads, frame, _checked_metadata(metadata, report), report
@@ -230,16 +226,14 @@ def _step_channel(channels: dict[int, Channel], metadata: dict[str, dict[str, st
 
 
 def _scan_records(
-    path: Path,
-    report: SalvageReport,
-    metadata: dict[str, dict[str, str]],
-    schemas: dict[int, Schema],
-    channels: dict[int, Channel],
-    by_channel: dict[int, list[bytes]],
-    steps: _StepDecoder,
-) -> dict[str, list[bytes]]:
-    """The scan's loop: fills ``metadata``, ``schemas``, ``channels``, hands step payloads to
-    ``steps`` and returns every other topic's payloads."""
+    path: Path, report: SalvageReport, steps: _StepDecoder
+) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]]:
+    """The scan's loop: hands step payloads to ``steps``; returns every other topic's payloads and
+    the metadata records as read (their CRC keys still in)."""
+    metadata: dict[str, dict[str, str]] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    by_channel: dict[int, list[bytes]] = {}
     step_channel = None
     for _, record in checked_file_records(path, report, grouped=True):
         if isinstance(record, ChunkPayloads):
@@ -279,7 +273,7 @@ def _scan_records(
             payloads[topic] += data
     if orphans:
         report.damage.append(f"{orphans} messages whose channel definition was lost, dropped")
-    return payloads
+    return payloads, metadata
 
 
 def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
@@ -288,8 +282,7 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
     try:
         return pl.read_ndjson(b"\n".join(lines), schema=polars_schema)
     except pl.exceptions.PolarsError as err:  # only a file from another writer gets here
-        first = str(err).splitlines()[0]
-        raise LogFormatError(f"messages do not match the lfbl log format ({first})") from None
+        raise LogFormatError(f"messages do not match the lfbl log format ({first_line(err)})") from None
 
 
 def _decode(
