@@ -131,9 +131,14 @@ def hold_commands(rng: np.random.Generator, steps: int, config: CarRacingCollect
     return np.repeat(commands, config.hold_steps, axis=0)[:steps]
 
 
+def nearest_point(centerline: np.ndarray, position: np.ndarray) -> int:
+    """The index of the centreline point nearest ``position``."""
+    return int(np.argmin(np.sum((centerline - position) ** 2, axis=1)))
+
+
 def follow_steer(centerline: np.ndarray, x: np.ndarray, lookahead: int, gain: float) -> float:
     """Pure pursuit: steer toward the centreline point ``lookahead`` tiles past the nearest one."""
-    nearest = int(np.argmin(np.sum((centerline - x[:2]) ** 2, axis=1)))
+    nearest = nearest_point(centerline, x[:2])
     target = centerline[(nearest + lookahead) % len(centerline)]
     error = wrap(np.arctan2(target[1] - x[1], target[0] - x[0]) - x[2])
     return float(np.clip(-gain * error, -1.0, 1.0))  # CarRacing: a negative steer turns left
@@ -209,7 +214,7 @@ class PursuitDriver:
 
     def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
         c = self.config
-        nearest = int(np.argmin(np.sum((self.centerline - x[:2]) ** 2, axis=1)))
+        nearest = nearest_point(self.centerline, x[:2])
         ahead = (nearest + np.arange(c.pursuit_preview + 1)) % len(self.speed)
         error = float(self.speed[ahead].min()) - float(x[3])
         pedal = float(np.clip(c.pursuit_gain * error, -1.0, 1.0))
