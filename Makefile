@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test test-fast lint bench e1 e2 e3 sweep-e1 fixtures clean
+.PHONY: demo test test-fast lint bench e1 e2 e3 recorded sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -52,6 +52,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_drivers.py
 	$(BIN)/python benchmarks/bench_report.py
 	$(BIN)/python benchmarks/bench_learners.py
+	$(BIN)/python benchmarks/bench_import.py
 
 # E2: CarRacing random-hold data (70 tracks, over 5,000 usable holds) and the preprocessing net.
 E2 ?= runs/e2
@@ -84,6 +85,19 @@ e3: $(BIN)/.installed
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
 	  echo "drove $(E3_EVAL) with $$c" || exit 1; done
 	$(BIN)/lfbl-report $(E3)
+
+# A recorded car: a synthetic drive (the bicycle with l_r 1.4 against the mapping's 1.0, an acceleration
+# gain and drag) written as a ROS 2 bag and a CSV, imported from the bag, learned from, reported offline.
+REC ?= runs/recorded
+recorded: $(BIN)/.installed
+	rm -rf $(REC)/source
+	$(BIN)/python -m collectors.recorded.synthetic $(REC)/source --seed $(SEED)
+	$(BIN)/lfbl-import ros2 $(REC)/source/drive_bag --map examples/import/ros2_odometry_ackermann.toml \
+	  --out $(REC)/logs/drive.mcap --overwrite
+	$(BIN)/lfbl-learn lstsq --log $(REC)/logs/drive.mcap --out $(REC)/learn/lstsq --set seed=$(SEED)
+	$(BIN)/lfbl-learn sac --log $(REC)/logs/drive.mcap --out $(REC)/learn/sac-offline --seed $(SEED) \
+	  --steps $(SAC_STEPS) --quiet
+	$(BIN)/lfbl-report $(REC)
 
 # Seed robustness of the E1 learners (README table): 5 seeds each, on the demo's training log.
 sweep-e1: $(BIN)/.installed

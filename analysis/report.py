@@ -26,6 +26,7 @@ from analysis.figures import (
     seed_spread_figure,
     step_loss_figure,
 )
+from analysis.recorded_report import build_recorded_section, recorded_markdown
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.corrections import learned_controller
@@ -163,10 +164,16 @@ def build_report(run: Path) -> Path:
         metrics["controllers"] = _replay_section(chosen[1], found, out, figures)
     carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
     found.missing += problems
+    recorded, recorded_figures = build_recorded_section(
+        found.logs, found.learners, lambda log: common_heldout(log, found.learners), out
+    )
+    if recorded:
+        metrics["recorded"] = recorded
+        figures.update(recorded_figures)
     if carracing:
         metrics["carracing"] = carracing
         figures.update(carracing_figures)
-    elif chosen is None:
+    elif chosen is None and not recorded:
         found.missing.append("no readable bicycle log, so no replay: nothing to compare controllers on")
     for name, folder in found.preprocess.items():
         figures[f"preprocess_{name}"] = preprocess_figure(
@@ -274,8 +281,10 @@ def _markdown(m: dict) -> str:
         ]
     if "carracing" in m:
         lines += carracing_markdown(m["carracing"])
+    if "recorded" in m:
+        lines += recorded_markdown(m["recorded"])
     for key, name in m["figures"].items():
-        if not key.startswith("carracing_"):
+        if not key.startswith(("carracing_", "recorded_")):
             lines += [f"![{key}]({name})", ""]
     if m["logs"]:
         lines += [

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from collectors.plants import plant_kind
 from lfbl_data.config import ConfigError, as_override, load_config
 from lfbl_data.errors import LfblError
 from lfbl_data.files import check_output
@@ -94,15 +95,9 @@ def run_job(job: CollectJob, episodes_done: queue.Queue | None = None) -> dict:
     share = {"progress": False, "first": job.first, "count": job.count, "overwrite": job.overwrite}
     if episodes_done is not None:
         share["on_episode"] = lambda: episodes_done.put(1)
-    if job.kind == "bicycle":
-        from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-
-        config = load_config(BicycleCollectConfig, job.config_file, list(job.overrides))
-        return collect_bicycle(config, job.out, **share)
-    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
-
-    config = load_config(CarRacingCollectConfig, job.config_file, list(job.overrides))
-    return collect_carracing(config, job.out, **share)
+    kind = plant_kind(job.kind)
+    config = load_config(kind.config_class(), job.config_file, list(job.overrides))
+    return kind.collect_function()(config, job.out, **share)
 
 
 def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = True) -> dict:

@@ -109,10 +109,19 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
 
 
 def print_comparison(d: dict) -> None:
-    if "evaluate_by" in d:  # a CarRacing learner: no simulator to replay held-out states on
+    if "open_loop_error" in d:  # scored offline, on the held-out logged steps
+        loss, error, steps = d["heldout_loss"], d["open_loop_error"], d["open_loop_steps"]
+        print(f"offline, on {d['heldout_steps']:,} held-out steps       nominal      learned")
+        print(
+            f"held-out one-step LFBL loss          {loss['nominal']:.3e}   {loss['learned']:.3e}"
+            f"   ({100 * d['loss_cut']['learned']:.1f} % cut)"
+        )
+        print(f"{steps}-step open-loop position error    {error['nominal']:.3e}   {error['learned']:.3e}")
+    if "evaluate_by" in d:  # a CarRacing learner: drive the stack with it
         print(
             f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"
         )
+    if "open_loop_error" in d or "evaluate_by" in d:
         return
     print("                  nominal      learned      oracle")
     loss = d["heldout_loss"]

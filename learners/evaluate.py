@@ -16,6 +16,7 @@ import polars as pl
 from collectors.bicycle import BicycleParams, InputLimits, outputs, rk4_step
 from collectors.collect_bicycle import BicycleCollectConfig, make_policy
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
+from collectors.plants import plant_kind
 from collectors.rollout import episode_seeds, rollout
 from lfbl_data import Log
 from lfbl_data.config import load_config
@@ -34,8 +35,9 @@ def plant_of(log: Log) -> BicycleParams:
 
 def simulated(log: Log) -> bool:
     """Whether the log's plant is simulated here (the bicycle), so that a learner can be scored on
-    held-out states and E1; a CarRacing learner is scored by driving the stack with it instead."""
-    return log.plant_kind != "carracing"
+    held-out states and E1; other plants are scored offline on held-out logged steps
+    (:mod:`learners.offline`), and CarRacing also by driving the stack."""
+    return plant_kind(log.plant_kind).simulated
 
 
 def model_of(log: Log) -> BicycleParams:

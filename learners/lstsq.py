@@ -44,9 +44,10 @@ class LstsqConfig:
     """names of the features φ(x) both Δβ and Δα are linear in (see collectors/corrections.py)"""
     ridge: Annotated[float, Domain(ge=0, le=1e12)] = 0.0
     """Tikhonov weight λ on ‖W‖² (0: plain least squares)"""
-    target: Literal["discrete", "continuous"] = "continuous"
-    """what ã_k is fitted to: the discrete step (beats the oracle's loss) or the plant's
-    continuous-time law (recovers the exact correction)"""
+    target: Literal["auto", "discrete", "continuous"] = "auto"
+    """what ã_k is fitted to: the discrete step (beats the oracle's loss; robust to measurement noise)
+    or the plant's continuous-time law (recovers the exact correction from noise-free states); auto:
+    continuous on a simulated plant, discrete on a recorded one"""
     holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of episodes held out for evaluation"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
@@ -64,7 +65,7 @@ def achieved_acceleration(
     a_bar, b_bar = discrete_reference(dt)
     h = next_xi(steps, episodes) - xi(steps) @ a_bar.T
     position, velocity = h[:, [0, 2]], h[:, [1, 3]]
-    if target == "continuous":
+    if target in ("continuous", "auto"):  # auto: lfbl-learn resolves it by the log's plant first
         return 6.0 * position / dt**2 - 2.0 * velocity / dt
     axis_b = b_bar[:2, 0]
     return (position * axis_b[0] + velocity * axis_b[1]) / (axis_b @ axis_b)

@@ -20,6 +20,7 @@ path (``reward = "tracking"``), is there to compare against.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -35,7 +36,7 @@ from collectors.policies import sample_ball, xi_of_state
 from learners.quiet_d3rlpy import d3rlpy
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
-from lfbl_data.linear import lfbl_loss, next_values, step_loss
+from lfbl_data.linear import lfbl_loss, next_values, next_xi, step_loss, xi
 from lfbl_data.schema import columns
 
 
@@ -47,8 +48,10 @@ class ProblemConfig:
     """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
     reward: Literal["lfbl", "tracking"] = "lfbl"
     """lfbl: −reward_scale·‖B̄v − H‖² on random v; tracking: the paper's −‖ξ − ξ_ref‖ on E1's plan"""
-    reward_scale: Annotated[float, Domain(gt=0, le=1e15)] = 1e7
-    """s in r = −log(1 + s·ℓ) (or r = −s·ℓ with the linear transform)"""
+    reward_scale: Annotated[float | None, Domain(gt=0, le=1e15)] = None
+    """s in r = −log(1 + s·ℓ) (or r = −s·ℓ with the linear transform); None: 1e7 on simulated plants
+    (see above), 1 / the median logged ℓ on recorded ones (their ℓ is set by the car and the sensors,
+    orders of magnitude above the simulated one's)"""
     reward_transform: Literal["linear", "log"] = "log"
     """linear: r = −reward_scale·ℓ; log: r = −log(1 + reward_scale·ℓ) (same maximizer, since ℓ is
     a deterministic function of the action given (x, v), but a range the critic can fit)"""
@@ -60,11 +63,34 @@ class ProblemConfig:
     """online: radius of the disc v is drawn from [m/s²]"""
     episode_steps: Annotated[int, Domain(ge=1, le=1_000_000)] = 250
     """online: steps per episode"""
+    relabel: Annotated[float | None, Domain(ge=0, le=1e6)] = None
+    """offline: std [m/s²] of Gaussian noise added to each logged v, the action becoming
+    u − u_m(x, v′) and the reward that of v′ (any v is a valid label of a logged (x, u, H)); a
+    recorded log needs it, since its v is the nominal model's own for the applied u and every logged
+    action is 0. None: 1.0 on recorded logs, 0 (the log as it is) on the others"""
+
+
+SIMULATED_REWARD_SCALE = 1e7
+"""``reward_scale`` on simulated plants (see the module docstring)."""
+
+
+def resolved_problem(
+    config: ProblemConfig, recorded: bool, train: pl.DataFrame, episodes: pl.DataFrame, dt: float
+):
+    """``config`` with its None (automatic) settings made numbers for this log: ``relabel`` 1.0 on a
+    recorded log (0 elsewhere) and ``reward_scale`` 1e7 on a simulated one, 1/median ℓ on a recorded one."""
+    relabel = config.relabel if config.relabel is not None else (1.0 if recorded else 0.0)
+    scale = config.reward_scale
+    if scale is None:
+        median = float(np.nanmedian(lfbl_loss(train, episodes, dt))) if recorded else 0.0
+        scale = float(f"{1.0 / median:.2g}") if median > 0 else SIMULATED_REWARD_SCALE
+    return dataclasses.replace(config, relabel=relabel, reward_scale=scale)
 
 
 def lfbl_reward(loss: np.ndarray, config: ProblemConfig) -> np.ndarray:
     """The reward of LFBL loss values (see ``ProblemConfig.reward_transform``)."""
-    scaled = config.reward_scale * np.asarray(loss)
+    scale = SIMULATED_REWARD_SCALE if config.reward_scale is None else config.reward_scale
+    scaled = scale * np.asarray(loss)
     return -np.log1p(scaled) if config.reward_transform == "log" else -scaled
 
 
@@ -73,18 +99,28 @@ def observation_features(config: ProblemConfig) -> tuple[str, ...]:
 
 
 def residual_transitions(
-    steps: pl.DataFrame, episodes: pl.DataFrame, model: BicycleParams, dt: float, config: ProblemConfig
+    steps: pl.DataFrame,
+    episodes: pl.DataFrame,
+    model: BicycleParams,
+    dt: float,
+    config: ProblemConfig,
+    relabel: float = 0.0,
+    seed: int = 0,
 ) -> dict[str, np.ndarray]:
     """Arrays of the residual framing, one row per logged step whose next state is in the log:
     observations, actions, rewards, next observations (at an episode's end, the final state's with
     v = 0: the next v was never drawn) and the episode-end flags (``terminals`` where it terminated,
-    ``timeouts`` where it was truncated or where a cut log ends)."""
-    loss = lfbl_loss(steps, episodes, dt)
+    ``timeouts`` where it was truncated or where a cut log ends). ``relabel`` > 0 draws each row's v
+    again around the logged one (see ``ProblemConfig.relabel``), seeded by ``seed``."""
+    xi_next = next_xi(steps, episodes)
     x_next = next_values(steps, episodes, columns("x"))
-    keep = np.isfinite(loss)
-    steps, loss, x_next = steps.filter(pl.Series(keep)), loss[keep], x_next[keep]
+    keep = np.isfinite(xi_next).all(axis=1)
+    steps, xi_next, x_next = steps.filter(pl.Series(keep)), xi_next[keep], x_next[keep]
     x = steps.select(columns("x")).to_numpy()
     v = steps.select(columns("v")).to_numpy()
+    if relabel > 0:
+        v = v + np.random.default_rng(seed).normal(0.0, relabel, v.shape)
+    loss = step_loss(v, xi(steps), xi_next, dt)
     u = steps.select(columns("u")).to_numpy()
     nominal = LinearizingController(model)(x, v).u_cmd
     actions = np.clip((u - nominal) / np.asarray(config.residual_scale), -1.0, 1.0)

@@ -13,7 +13,9 @@ from pathlib import Path
 
 from collectors.controller import LinearizingController
 from collectors.corrections import learned_controller
+from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
+from learners.offline import offline_comparison
 from lfbl_data import Log, read_log
 
 
@@ -38,19 +40,15 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
     log = read_learning_log(log_path)
     train, heldout = split_episodes(log, config.holdout, config.seed)
     model = model_of(log)
+    config = resolved_target(config, log)
     correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
     run = RunDir(out)
     run.write_config(config, log=str(log_path))
     run.write_json("correction.json", correction.to_json())
-    if simulated(log):
-        comparison = compare(
-            LinearizingController(model, controller_of(log), correction=correction), log, heldout
-        )
-        evaluation = {**comparison.as_dict(), "fit": stats}
-    else:
-        evaluation = {"fit": stats, "evaluate_by": DRIVE_IT}
+    learned = LinearizingController(model, controller_of(log), correction=correction)
+    evaluation = {**evaluate(learned, log, heldout), "fit": stats}
     run.write_json("evaluation.json", evaluation)
-    learned = evaluation["heldout_loss"]["learned"] if simulated(log) else float("nan")
+    learned = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
     run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned}, first=True)
     if not quiet:
         print(
@@ -58,6 +56,32 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
             f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
         )
     return evaluation
+
+
+def resolved_target(config, log: Log):
+    """``target = "auto"``: the discrete target on a recorded plant, whose states carry measurement
+    noise (the continuous target's 6 h_p/Δt² turns 1 mm of position noise into 15 m/s² of
+    acceleration noise at Δt = 0.02 s); the continuous-time target on simulated ones (noise-free
+    states, so it recovers the exact correction)."""
+    import dataclasses
+
+    if config.target != "auto":
+        return config
+    recorded = plant_kind(log.plant_kind).evaluation == "offline"
+    return dataclasses.replace(config, target="discrete" if recorded else "continuous")
+
+
+def evaluate(learned: LinearizingController, log: Log, heldout) -> dict:
+    """The learned controller against the nominal (and, on a simulated plant, the oracle): replayed
+    on the simulated plant, or offline on the held-out logged steps (:mod:`learners.offline`); a
+    CarRacing correction is also to be driven."""
+    kind = plant_kind(log.plant_kind)
+    if kind.simulated:
+        return compare(learned, log, heldout).as_dict()
+    nominal = LinearizingController(model_of(log), controller_of(log))
+    scores = offline_comparison({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
+    scores["gap_closed_heldout_loss"] = scores["loss_cut"]["learned"]  # the oracle's loss taken as 0
+    return {**scores, "evaluate_by": DRIVE_IT} if kind.evaluation == "drive" else scores
 
 
 def log_digest(path: Path) -> str:
@@ -109,16 +133,11 @@ def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quie
     )
     result = trainer.run(resume=resume, progress=not quiet, inputs=inputs)
     if not quiet:
-        loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; " if simulated(log) else ""
+        loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
         seconds = f"{result['wall_seconds']:.0f} s"
         print(f"trained {result['steps']} steps in {seconds}; {loss}wrote {trainer.run_dir.correction}")
-    if not simulated(log):
-        result.pop("heldout_loss")  # NaN: nothing to replay held-out states on
-        evaluation = {"training": result, "evaluate_by": DRIVE_IT}
-        trainer.run_dir.write_json("evaluation.json", evaluation)
-        return evaluation
     learned = learned_controller(model_of(log), controller_of(log), trainer.run_dir.correction)
-    comparison = compare(learned, log, trainer.heldout)
-    evaluation = {**comparison.as_dict(), "training": result}
+    heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
+    evaluation = {**evaluate(learned, log, heldout), "training": result}
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

@@ -15,6 +15,7 @@ actor's mean action as TorchScript) and ``correction.json`` for ``lfbl-collect -
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import shutil
@@ -30,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from collectors.corrections import PolicyResidual, PolicyStructured, features, with_correction
+from collectors.plants import plant_kind
 from learners.buffer import TransitionBuffer
 from learners.evaluate import (
     controller_of,
@@ -41,6 +43,7 @@ from learners.evaluate import (
     split_episodes,
 )
 from learners.export import SACActor, export_onnx
+from learners.offline import offline_losses
 from learners.problem import (
     LFBLEnv,
     ProblemConfig,
@@ -48,6 +51,7 @@ from learners.problem import (
     e1_plan,
     observation_features,
     residual_transitions,
+    resolved_problem,
 )
 from learners.quiet_d3rlpy import d3rlpy
 from learners.run_dir import RunDir
@@ -140,7 +144,12 @@ class Trainer:
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
-        self.train_steps, heldout = split_episodes(log, self.config.holdout, self.config.seed)
+        self.train_steps, heldout = split_episodes(log, config.holdout, config.seed)
+        recorded = plant_kind(log.plant_kind).evaluation == "offline"
+        problem = resolved_problem(config.problem, recorded, self.train_steps, log.episodes, log.dt)
+        self.config = config = dataclasses.replace(config, problem=problem)
+        self.heldout_steps = heldout
+        """every held-out step (the offline scores need each step's successor)"""
         rng = np.random.default_rng(self.config.seed)
         pick = rng.choice(heldout.height, size=min(self.config.eval_states, heldout.height), replace=False)
         self.heldout = heldout[np.sort(pick)]
@@ -160,8 +169,18 @@ class Trainer:
     def _offline_buffer(self) -> TransitionBuffer:
         if self.config.problem.framing != "residual":
             raise LfblError('offline SAC learns the residual framing only (set problem.framing="residual")')
+        problem = self.config.problem
+        relabel = problem.relabel
+        if relabel is None:
+            relabel = 0.0 if plant_kind(self.log.plant_kind).evaluation != "offline" else 1.0
         arrays = residual_transitions(
-            self.train_steps, self.log.episodes, model_of(self.log), self.log.dt, self.config.problem
+            self.train_steps,
+            self.log.episodes,
+            model_of(self.log),
+            self.log.dt,
+            problem,
+            relabel,
+            self.config.seed,
         )
         check_finite_arrays(arrays)
         return TransitionBuffer.from_arrays(arrays, seed=self.config.seed)
@@ -345,10 +364,8 @@ class Trainer:
         self.obs = next_obs
 
     def heldout_loss(self) -> float:
-        """Mean one-step LFBL loss of the current policy from the held-out states, replayed on the
-        log's plant; NaN for a CarRacing log (no simulator to replay a state on: evaluate by driving)."""
-        if not simulated(self.log):
-            return float("nan")
+        """Mean one-step LFBL loss of the current policy from the held-out states: replayed on the
+        log's plant, or offline on the held-out logged steps where it is not simulated."""
         problem = self.config.problem
         if problem.framing == "residual":
             correction = PolicyResidual(
@@ -358,6 +375,9 @@ class Trainer:
             scale = [problem.structured_scale] * 6
             correction = PolicyStructured(observation_features(problem), self.algo.predict, scale)
         controller = with_correction(model_of(self.log), controller_of(self.log), correction)
+        if not simulated(self.log):
+            loss, _ = offline_losses(controller, self.heldout_steps, self.log.episodes, self.log.dt)
+            return float(np.nanmean(loss))
         loss = one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt, limits_of(self.log))
         return float(np.mean(loss))
 

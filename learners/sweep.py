@@ -268,15 +268,16 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
                 "a sweep scores learners on the simulated bicycle (held-out states, E1); this log's "
                 f"plant is not simulated: {evaluation['evaluate_by']}"
             )
+        replayed = "e1_return" in evaluation  # a recorded plant is scored offline: no E1 to run
         record.update(
             status="ok",
             reason="",
-            gap_closed_e1_return=evaluation["gap_closed_e1_return"],
+            gap_closed_e1_return=evaluation["gap_closed_e1_return"] if replayed else None,
             gap_closed_heldout_loss=evaluation["gap_closed_heldout_loss"],
             heldout_loss=evaluation["heldout_loss"]["learned"],
-            e1_return=evaluation["e1_return"]["learned"],
+            e1_return=evaluation["e1_return"]["learned"] if replayed else None,
         )
-        if not all(np.isfinite(record[m]) for m in METRICS):
+        if not all(record[m] is None or np.isfinite(record[m]) for m in METRICS):
             record.update(status="failed", reason="the learned controller's metrics are not finite")
     except Exception as err:  # recorded, so the sweep goes on
         record.update(status="failed", reason=f"{type(err).__name__}: {err}")

@@ -302,6 +302,15 @@ def to_toml(config: Any) -> str:
     return tomli_w.dumps(to_dict(config))
 
 
+def _optional_dataclass(kind: Any) -> type | None:
+    """X of a field typed ``X | None`` where X is a dataclass (None otherwise)."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        inner = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(inner) == 1 and dataclasses.is_dataclass(inner[0]):
+            return inner[0]
+    return None
+
+
 def describe(config: Any, prefix: str = "") -> list[str]:
     """One line per settable key of a config instance: ``key = value  doc``, for ``--help``."""
     lines: list[str] = []
@@ -311,6 +320,11 @@ def describe(config: Any, prefix: str = "") -> list[str]:
         value = getattr(config, field.name)
         if dataclasses.is_dataclass(value):
             lines.extend(describe(value, f"{prefix}{field.name}."))
+            continue
+        optional = _optional_dataclass(_field_types(cls)[field.name])
+        if value is None and optional is not None:  # an optional table, e.g. a signal of a mapping
+            keys = ", ".join(f.name for f in dataclasses.fields(optional))
+            lines.append(f"  {prefix}{field.name}.{{{keys}}}  {docs.get(field.name, '')} (optional)".rstrip())
             continue
         shown = list(value) if isinstance(value, tuple) else value
         domain = domain_of(_field_types(cls)[field.name])

@@ -130,6 +130,8 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
     expected = schema.TOPIC_SCHEMAS.get(channel.topic)
     found = schemas.get(channel.schema_id)
     found_name = found.name if found else "<none>"
+    if schema.is_raw_topic(channel.topic) and found_name == schema.RAW_TITLE:
+        return  # an imported source's raw values: kept in the file, not read here
     if expected is None or found_name != expected["title"] or channel.message_encoding != "json":
         known = ", ".join(schema.TOPIC_SCHEMAS)
         raise LogFormatError(
@@ -267,6 +269,8 @@ def _scan_records(
         topic = topic_of.get(channel_id)
         if topic is None:
             orphans += len(data)
+        elif schema.is_raw_topic(topic):
+            continue
         elif topic == schema.STEP_TOPIC:  # steps seen before their channel was known
             steps.add(data)
         else:

@@ -33,6 +33,8 @@ PLAN_TOPIC = "/lfbl/plan"
 CARRACING_TOPIC = "/lfbl/carracing"
 TRACK_TOPIC = "/lfbl/track"
 TRACK_SCENE_TOPIC = "/lfbl/track/scene"
+RAW_PREFIX = "/lfbl/raw"
+RAW_TITLE = "lfbl.Raw"
 
 
 @dataclass(frozen=True)
@@ -278,6 +280,34 @@ REFERENCE_GROUPS = {m.name: m.names for m in REFERENCE_MESSAGE.members if isinst
 CARRACING_GROUPS = {m.name: m.names for m in CARRACING_MESSAGE.members if isinstance(m, Group)}
 FINAL_GROUPS = {g.name: g.names for g in EPISODE_MESSAGE.group("final").members}
 STATE_FIELDS, VIRTUAL_FIELDS, XI_FIELDS = STEP_GROUPS["x"], STEP_GROUPS["v"], REFERENCE_GROUPS["xi_ref"]
+
+
+def raw_topic(name: str) -> str:
+    """The topic an imported log keeps a source's raw values on: ``/lfbl/raw/odom``, ``/lfbl/raw/csv``."""
+    return f"{RAW_PREFIX}/{name.strip('/')}"
+
+
+def is_raw_topic(topic: str) -> bool:
+    return topic.startswith(RAW_PREFIX + "/")
+
+
+def raw_schema(name: str, fields: dict[str, bool]) -> dict:
+    """The JSON schema of a raw topic: each field (a dotted path; True: a quaternion) nested by its path;
+    a field is left out of a message where the source has no value (an empty CSV cell)."""
+    root: dict = {"type": "object", "properties": {}}
+    for path, quaternion in fields.items():
+        node = root
+        *parents, leaf = path.split(".")
+        for part in parents:
+            node = node["properties"].setdefault(part, {"type": "object", "properties": {}})
+        node["properties"][leaf] = (
+            _object(tuple(Field(k) for k in "xyzw")) if quaternion else {"type": "number"}
+        )
+    return {
+        "title": RAW_TITLE,
+        "description": f"The recorded source {name}'s values as they were read, in its own units.",
+        **root,
+    }
 
 
 def schema_bytes(schema: dict) -> bytes:

@@ -25,6 +25,8 @@ from lfbl_data.mcap_file import ChunkWriter
 from lfbl_data.scan import metadata_crc
 
 NS = 1_000_000_000
+RAW_CHUNK = 20_000
+"""Raw source messages per chunk."""
 
 
 @dataclass
@@ -61,6 +63,9 @@ class EpisodeBatch:
     """CarRacing only: ``command`` (n, T, 3), ``extra`` (n, T, 7), ``reward`` (n, T), ``tiles`` (n, T)"""
     tracks: list[tuple[np.ndarray, float]] | None = None
     """CarRacing only: per episode its track's centreline (k, 2) and half width"""
+    start_ns: np.ndarray | None = None
+    """log time of each episode's first step [ns] (recorded logs keep their source's clock); None:
+    episodes follow each other one step apart from the file's start"""
 
     @property
     def n_episodes(self) -> int:
@@ -239,7 +244,10 @@ class LogWriter:
             check_finite(name, getattr(batch, name), valid, self.first_episode + self.episodes_written)
         self.clipped_steps += int(batch.clipped[valid].sum())
         dt_ns = round(batch.dt * NS)
-        starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
+        if batch.start_ns is not None:
+            starts = np.asarray(batch.start_ns, dtype=np.int64)
+        else:
+            starts = self._clock_ns + np.concatenate(([0], np.cumsum(batch.length[:-1] + 1))) * dt_ns
         numbers = self.first_episode + self.episodes_written + np.arange(n)
         rows = Rows(
             episode=np.broadcast_to(numbers[:, None], (n, horizon))[valid],
@@ -339,6 +347,41 @@ class LogWriter:
         if batch.goal is not None:
             message["goal"] = dict(zip(schema.XI_FIELDS, batch.goal[e].tolist(), strict=True))
         return message
+
+    def write_raw(self, name: str, time_ns: np.ndarray, columns: dict[str, np.ndarray]) -> None:
+        """A recorded source's values as they were read, on ``/lfbl/raw/NAME`` (``NAME``: a bag's topic
+        or ``csv``): one message per sample, each field nested by its dotted path, so Foxglove plots
+        ``/lfbl/raw/odom.twist.twist.linear.x`` by the bag's own path; a quaternion (four columns) is an
+        {x, y, z, w} object. Written in chunks of ``RAW_CHUNK`` messages."""
+        topic = schema.raw_topic(name)
+        shapes = {path: (np.ndim(c) == 2) for path, c in columns.items()}
+        schema_id = self._mcap.register_schema(
+            schema.RAW_TITLE, "jsonschema", schema.schema_bytes(schema.raw_schema(name, shapes))
+        )
+        channel = self._mcap.register_channel(topic, "json", schema_id)
+        values = {path: np.asarray(c, dtype=float).tolist() for path, c in columns.items()}
+        payloads = []
+        for i in range(len(time_ns)):
+            message: dict = {}
+            for path, column in values.items():
+                value = column[i]
+                if shapes[path]:
+                    value = dict(zip("xyzw", value, strict=True))
+                elif value != value:  # NaN: an empty CSV cell, left out of the message
+                    continue
+                node = message
+                *parents, leaf = path.split(".")
+                for part in parents:
+                    node = node.setdefault(part, {})
+                node[leaf] = value
+            payloads.append(orjson.dumps(message))
+        time_ns = np.asarray(time_ns, dtype=np.int64)
+        for lo in range(0, len(payloads), RAW_CHUNK):
+            hi = min(lo + RAW_CHUNK, len(payloads))
+            self._mcap.add_chunk(
+                np.full(hi - lo, channel), time_ns[lo:hi], payloads[lo:hi], np.arange(lo, hi)
+            )
+        self._file.flush()
 
     def _add_metadata(self, name: str, record: dict[str, str]) -> None:
         self._mcap.add_metadata(name, {**record, "crc32": metadata_crc(name, record)})

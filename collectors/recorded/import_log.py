@@ -1,0 +1,146 @@
+"""``lfbl-import``'s work: a recorded source and its mapping in, an lfbl log out.
+
+The log is an ordinary lfbl log of plant kind ``recorded`` (its episodes, steps, Foxglove poses and
+paths), plus the source's raw values on ``/lfbl/raw/...`` topics, so nothing is lost and the import can
+be redone with another mapping.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from collectors.bicycle import BicycleParams
+from collectors.recorded.align import cut_episodes, to_grid
+from collectors.recorded.mapping import ImportMap, check_mapping, mapped
+from collectors.recorded.pedals import fit_pedal_map
+from collectors.recorded.sources import SourceError, read_source
+from collectors.recorded.state import episode_signals, measured_speed
+from lfbl_data.config import to_toml
+from lfbl_data.run_info import RUN_RECORD, RunInfo
+from lfbl_data.writer import EpisodeBatch, LogWriter
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        with open(file, "rb") as f:
+            while block := f.read(1 << 22):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def _pad(arrays: list[np.ndarray], length: int) -> np.ndarray:
+    out = np.zeros((len(arrays), length, *arrays[0].shape[1:]))
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+    return out
+
+
+def import_recording(
+    kind: str, source: Path, mapping: ImportMap, out: Path, overwrite: bool = False, command: str = ""
+) -> dict:
+    """Import ``source`` (``csv`` or ``ros2``) into the lfbl log ``out``; returns a summary.
+
+    Raises:
+        ImportMapError, SourceError: the mapping does not fit the source; no episode survives.
+    """
+    began = time.perf_counter()
+    check_mapping(mapping, kind)
+    model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
+    recording = read_source(kind, Path(source), mapping)
+    grid = to_grid(recording.signals, mapping)
+    cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
+    if not cut.episodes:
+        lost = ", ".join(f"{count} {reason}" for reason, count in cut.lost.items())
+        raise SourceError(
+            f"no episode of at least {mapping.episodes.min_duration} s survives in {source} (grid times "
+            f"lost: {lost}); lower episodes.min_speed or episodes.min_duration, or raise align.max_staleness"
+        )
+    dt = 1.0 / mapping.align.rate
+    slices = [{n: v[a : b + 1] for n, v in grid.values.items()} for a, b in cut.episodes]
+    pedal_map = None
+    if "accel" in grid.values:
+        accels = [s["accel"] for s in slices]
+    else:
+        speeds = [episode_signals(s, np.zeros(len(s["heading"])), mapping, model).x[:, 3] for s in slices]
+        pedals = {p: [s.get(p, np.zeros(len(s["throttle"]))) for s in slices] for p in ("throttle", "brake")}
+        # The acceleration achieved over each step, as the plant holds the pedals over it.
+        pedal_map = fit_pedal_map(
+            *(np.concatenate([p[:-1] for p in pedals[name]]) for name in ("throttle", "brake")),
+            np.concatenate([v[:-1] for v in speeds]),
+            np.concatenate([np.diff(v) / dt for v in speeds]),
+        )
+        accels = [
+            pedal_map(t, b, v) for t, b, v in zip(pedals["throttle"], pedals["brake"], speeds, strict=True)
+        ]
+    episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
+    length = np.array([len(e.u) for e in episodes])
+    horizon = int(length.max())
+    n = len(episodes)
+    batch = EpisodeBatch(
+        x=_pad([e.x[:-1] for e in episodes], horizon),
+        u=_pad([e.u for e in episodes], horizon),
+        u_cmd=_pad([e.u for e in episodes], horizon),
+        v=_pad([e.v for e in episodes], horizon),
+        y=_pad([e.y[:-1] for e in episodes], horizon),
+        ydot=_pad([e.ydot[:-1] for e in episodes], horizon),
+        clipped=np.zeros((n, horizon), bool),
+        speed_guard=_pad([e.speed_guard for e in episodes], horizon).astype(bool),
+        length=length,
+        terminated=np.zeros(n, bool),
+        truncated=np.ones(n, bool),
+        seed=np.arange(n),
+        final_x=np.stack([e.x[-1] for e in episodes]),
+        final_y=np.stack([e.y[-1] for e in episodes]),
+        final_ydot=np.stack([e.ydot[-1] for e in episodes]),
+        dt=dt,
+        start_ns=np.array([grid.time_ns[a] for a, _ in cut.episodes]),
+    )
+    u_all = np.concatenate([e.u for e in episodes])
+    extra = {
+        "source": str(source),
+        "source_kind": kind,
+        "source_sha256": _sha256(Path(source)),
+        "signals": json.dumps({k: asdict(s) for k, s in mapped(mapping.signals).items()}),
+        "episode_start_ns": json.dumps(batch.start_ns.tolist()),
+    }
+    if pedal_map is not None:
+        extra["pedal_map"] = json.dumps(pedal_map.to_json())
+    info = RunInfo(
+        plant_kind="recorded",
+        command=command or f"lfbl-import {kind} {source}",
+        policy="recorded",
+        seed=0,
+        dt=dt,
+        model=asdict(model),
+        controller={"speed_floor": mapping.speed_floor, "beta_max": 1.5},
+        limits={
+            "accel": float(max(np.abs(u_all[:, 0]).max(), 1e-6)),
+            "slip_rate": float(max(np.abs(u_all[:, 1]).max(), 1e-6)),
+        },
+        plant=None,
+        config=to_toml(mapping),
+        extra=extra,
+    )
+    with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
+        writer.write(batch)
+        for raw in recording.raw:
+            writer.write_raw(raw.name, raw.time_ns, raw.values)
+    return {
+        "path": str(out),
+        "samples": {name: len(s.time_ns) for name, s in recording.signals.items()},
+        "grid": len(grid.time_ns),
+        "episodes": n,
+        "steps": int(length.sum()),
+        "lost": cut.lost,
+        "stale": grid.stale,
+        "pedal_map": pedal_map.to_json() if pedal_map is not None else None,
+        "seconds": time.perf_counter() - began,
+    }

@@ -1,0 +1,60 @@
+"""A pedal map fitted on the imported log itself, for cars commanded by throttle and brake.
+
+The kinematic model's input is an acceleration a. Where a car is commanded by pedals, the map
+
+    a = w · (throttle, throttle·V, brake, brake·V, 1, V, V²)
+
+is fitted by least squares to the acceleration each step achieved, (V_{k+1} − V_k)/Δt at the
+reference point (the plant holds the pedals over the step), over every episode; the applied u's a is
+the map's value for the pedals sent. It is linear in its weights, so it fits in milliseconds and the
+same log gives the same map; the learners then correct what the map and the kinematic model still
+get wrong.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from collectors.recorded.sources import SourceError
+
+TERMS = ("throttle", "throttle*V", "brake", "brake*V", "1", "V", "V^2")
+
+
+@dataclass(frozen=True)
+class PedalMap:
+    weights: np.ndarray
+    rmse: float
+    """the fit's residual [m/s²]"""
+    r2: float
+    """the fraction of dV/dt's variance the map explains"""
+
+    def __call__(self, throttle: np.ndarray, brake: np.ndarray, speed: np.ndarray) -> np.ndarray:
+        return _terms(throttle, brake, speed) @ self.weights
+
+    def to_json(self) -> dict:
+        return {"terms": list(TERMS), "weights": self.weights.tolist(), "rmse": self.rmse, "r2": self.r2}
+
+
+def _terms(throttle: np.ndarray, brake: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    return np.stack(
+        [throttle, throttle * speed, brake, brake * speed, np.ones_like(speed), speed, speed**2], axis=-1
+    )
+
+
+def fit_pedal_map(throttle: np.ndarray, brake: np.ndarray, speed: np.ndarray, accel: np.ndarray) -> PedalMap:
+    """The least-squares map from pedals and speed to the measured acceleration.
+
+    Raises:
+        SourceError: the pedals never move, so no map can be told from the drag.
+    """
+    design = _terms(throttle, brake, speed)
+    if np.ptp(throttle) == 0 and np.ptp(brake) == 0:
+        raise SourceError("the throttle and brake never change in the log: no pedal map can be fitted")
+    scale = np.linalg.norm(design, axis=0)
+    scale[scale == 0] = 1.0
+    weights = np.linalg.lstsq(design / scale, accel, rcond=None)[0] / scale
+    residual = accel - design @ weights
+    variance = float(np.var(accel)) or 1.0
+    return PedalMap(weights, float(np.sqrt(np.mean(residual**2))), 1.0 - float(np.var(residual)) / variance)

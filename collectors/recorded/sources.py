@@ -1,0 +1,317 @@
+"""Read the raw signals a mapping names from a CSV file or a ROS 2 bag.
+
+Each signal comes back as its own time series in SI units (samples where it is empty are left out, so
+topics at different rates and CSV columns with gaps both work), with the untouched values alongside
+for the imported log's raw topics. Bags are read with ``rosbags`` (pure Python, no ROS install; MCAP
+and sqlite3 bags; ``ackermann_msgs`` is registered here since rosbags' type store lacks it, and types
+a bag embeds are taken from the bag).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from collectors.recorded.mapping import KIND, UNITS, ImportMap, ImportMapError, Signal, mapped
+from lfbl_data.errors import LfblError, first_line
+
+
+class SourceError(LfblError, ValueError):
+    """A source file that cannot be read as the mapping says."""
+
+
+@dataclass
+class Series:
+    """One signal: times [ns since the source's epoch] and values in SI units (heading: radians)."""
+
+    time_ns: np.ndarray
+    values: np.ndarray
+
+
+@dataclass
+class RawTopic:
+    """Source values as recorded, for the imported log's ``/lfbl/raw/...`` topics."""
+
+    name: str
+    """the source's topic (a bag's ``/odom``) or ``csv``"""
+    time_ns: np.ndarray
+    values: dict[str, np.ndarray]
+    """field path (or CSV column) → values; a quaternion field has four columns"""
+
+
+@dataclass
+class Recording:
+    signals: dict[str, Series]
+    raw: list[RawTopic]
+
+
+def to_si(name: str, signal: Signal, values: np.ndarray) -> np.ndarray:
+    """Values of quantity ``name`` in SI units (through the unit, then ``scale`` and ``offset``)."""
+    if signal.unit == "quaternion":
+        x, y, z, w = values.T
+        return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return values * UNITS[KIND[name]][signal.unit] * signal.scale + signal.offset
+
+
+def _sorted(time_ns: np.ndarray, values: np.ndarray) -> Series:
+    """Samples in time order, repeated time stamps merged to the last one, non-finite values dropped."""
+    finite = np.isfinite(values).reshape(len(values), -1).all(axis=1)
+    time_ns, values = time_ns[finite], values[finite]
+    order = np.argsort(time_ns, kind="stable")
+    time_ns, values = time_ns[order], values[order]
+    last = np.append(time_ns[1:] != time_ns[:-1], True)
+    return Series(time_ns[last], values[last])
+
+
+def read_csv(path: Path, mapping: ImportMap) -> Recording:
+    """The mapping's signals from a CSV file with a header row.
+
+    Raises:
+        SourceError: the file is not a CSV, a named column is missing or not numeric.
+    """
+    signals = mapped(mapping.signals)
+    wanted = [mapping.time.field, *dict.fromkeys(s.field for s in signals.values())]
+    try:
+        header = pl.read_csv(path, n_rows=0).columns
+    except (pl.exceptions.PolarsError, UnicodeDecodeError) as err:
+        raise SourceError(f"{path} is not a CSV file with a header row ({first_line(err)})") from None
+    if missing := [c for c in wanted if c not in header]:
+        shown = ", ".join(header[:40]) + (" …" if len(header) > 40 else "")
+        raise ImportMapError(
+            f"column {missing[0]!r} named by the mapping is not in {path}; its columns: {shown}"
+        )
+    try:
+        frame = pl.read_csv(path, columns=wanted, infer_schema_length=None)
+    except pl.exceptions.PolarsError as err:
+        raise SourceError(f"{path}: cannot read the mapped columns ({first_line(err)})") from None
+    columns = {}
+    for column in wanted:
+        try:
+            columns[column] = frame[column].cast(pl.Float64, strict=True).to_numpy()
+        except pl.exceptions.PolarsError:
+            bad = frame[column].drop_nulls().head(1).to_list()
+            raise SourceError(
+                f"{path}: column {column!r} is not numeric (e.g. {bad[0]!r}); map a numeric column"
+            ) from None
+    seconds = columns[mapping.time.field] * UNITS["time"][mapping.time.unit]
+    if not np.isfinite(seconds).any():
+        raise SourceError(f"{path}: the time column {mapping.time.field!r} holds no numbers")
+    good = np.isfinite(seconds)
+    time_ns = np.round(seconds[good] * 1e9).astype(np.int64)
+    series = {name: _sorted(time_ns, to_si(name, s, columns[s.field][good])) for name, s in signals.items()}
+    raw = RawTopic("csv", time_ns, {c: columns[c][good] for c in wanted if c != mapping.time.field})
+    return Recording(series, [raw])
+
+
+ACKERMANN_MSGS = {
+    "ackermann_msgs/msg/AckermannDrive": (
+        "float32 steering_angle\nfloat32 steering_angle_velocity\nfloat32 speed\nfloat32 acceleration\n"
+        "float32 jerk\n"
+    ),
+    "ackermann_msgs/msg/AckermannDriveStamped": (
+        "std_msgs/Header header\nackermann_msgs/AckermannDrive drive\n"
+    ),
+}
+"""ackermann_msgs, the racecar command message, which rosbags' type store does not ship."""
+
+
+def typestore():
+    """rosbags' ROS 2 type store with ackermann_msgs added."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    types = {}
+    for name, text in ACKERMANN_MSGS.items():
+        types.update(get_types_from_msg(text, name))
+    store.register(types)
+    return store
+
+
+def _field(message: object, path: str, topic: str, msgtype: str) -> object:
+    value = message
+    for part in path.split("."):
+        if not hasattr(value, part):
+            known = [k for k in getattr(value, "__dataclass_fields__", {}) if not k.startswith("_")]
+            raise ImportMapError(
+                f"field {path!r} is not in topic {topic}'s {msgtype}: {part!r} is not one of "
+                f"{', '.join(known) or 'its fields'}"
+            )
+        value = getattr(value, part)
+    return value
+
+
+def _number(value: object, path: str, topic: str) -> list[float]:
+    """A field's value as numbers: one, or (x, y, z, w) of a quaternion."""
+    if all(hasattr(value, k) for k in ("x", "y", "z", "w")):
+        return [float(value.x), float(value.y), float(value.z), float(value.w)]
+    if isinstance(value, int | float | np.number) and not isinstance(value, bool):
+        return [float(value)]
+    raise ImportMapError(f"field {path!r} of topic {topic} is a {type(value).__name__}, not a number")
+
+
+def read_ros2(path: Path, mapping: ImportMap) -> Recording:
+    """The mapping's signals from a ROS 2 bag (a folder with metadata.yaml, or an .mcap/.db3 file).
+
+    Raises:
+        SourceError: not a bag; ImportMapError: a topic or field the bag does not have.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import ConnectionExtRosbag2  # noqa: F401 - fails early on a broken install
+
+    signals = mapped(mapping.signals)
+    topics = dict.fromkeys(s.topic for s in signals.values())
+    try:
+        reader = AnyReader([Path(path)], default_typestore=typestore())
+        reader.open()
+    except Exception as err:  # rosbags raises its own errors and OSError for whatever it cannot read
+        raise SourceError(f"{path} is not a readable ROS 2 bag ({first_line(err)})") from None
+    try:
+        found = {c.topic: c for c in reader.connections}
+        if missing := [t for t in topics if t not in found]:
+            listing = ", ".join(f"{t} ({c.msgtype})" for t, c in sorted(found.items()))
+            raise ImportMapError(
+                f"topic {missing[0]!r} named by the mapping is not in {path}; its topics: {listing}"
+            )
+        fields_of = {
+            t: list(dict.fromkeys(s.field for s in signals.values() if s.topic == t)) for t in topics
+        }
+        stamps: dict[str, list[int]] = {t: [] for t in topics}
+        values: dict[str, dict[str, list[list[float]]]] = {t: {f: [] for f in fields_of[t]} for t in topics}
+        connections = [found[t] for t in topics]
+        for connection, received, data in reader.messages(connections=connections):
+            topic = connection.topic
+            try:
+                message = reader.deserialize(data, connection.msgtype)
+            except Exception as err:  # a message of another type than its connection says
+                raise SourceError(f"{path}: a {topic} message does not decode ({first_line(err)})") from None
+            header = getattr(message, "header", None)
+            stamp = received
+            if mapping.time.stamp == "header" and header is not None:
+                stamp = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+            stamps[topic].append(stamp)
+            for f in fields_of[topic]:
+                values[topic][f].append(_number(_field(message, f, topic, connection.msgtype), f, topic))
+    finally:
+        reader.close()
+    raw = []
+    arrays: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    for topic in topics:
+        time_ns = np.asarray(stamps[topic], dtype=np.int64)
+        if len(time_ns) == 0:
+            raise SourceError(f"{path}: topic {topic} holds no messages")
+        columns = {
+            f: np.asarray(v, dtype=float).squeeze(-1) if len(v[0]) == 1 else np.asarray(v, dtype=float)
+            for f, v in values[topic].items()
+        }
+        raw.append(RawTopic(topic, time_ns, columns))
+        for f, column in columns.items():
+            arrays[(topic, f)] = (time_ns, column)
+    series = {}
+    for name, s in signals.items():
+        time_ns, column = arrays[(s.topic, s.field)]
+        if (s.unit == "quaternion") != (column.ndim == 2):
+            kind = "a quaternion" if column.ndim == 2 else "a number"
+            raise ImportMapError(
+                f"signals.{name}: field {s.field!r} of {s.topic} is {kind}; set its unit accordingly "
+                f"({'quaternion' if column.ndim == 2 else 'not quaternion'})"
+            )
+        series[name] = _sorted(time_ns, to_si(name, s, column))
+    return Recording(series, raw)
+
+
+def read_imported(path: Path, mapping: ImportMap) -> Recording:
+    """The mapping's signals from the raw topics of a log lfbl-import wrote (``/lfbl/raw/odom`` for a
+    bag's ``/odom``, ``/lfbl/raw/csv`` for a CSV's columns), so an import can be redone with another
+    mapping without the source.
+
+    Raises:
+        SourceError: the file is not an imported log; ImportMapError: a field it does not hold.
+    """
+    import orjson
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    from lfbl_data.schema import raw_topic
+
+    signals = mapped(mapping.signals)
+    topics = {raw_topic(s.topic or "csv") for s in signals.values()}
+    stamps: dict[str, list[int]] = {t: [] for t in topics}
+    messages: dict[str, list[dict]] = {t: [] for t in topics}
+    try:
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(topics=list(topics)):
+                stamps[channel.topic].append(message.log_time)
+                messages[channel.topic].append(orjson.loads(message.data))
+    except (McapError, ValueError, orjson.JSONDecodeError) as err:
+        raise SourceError(
+            f"{path} is not a readable log written by lfbl-import ({first_line(err)})"
+        ) from None
+    if empty := [t for t in topics if not messages[t]]:
+        raise SourceError(
+            f"{path} holds no raw topic {empty[0]}: import the source with lfbl-import csv|ros2"
+        )
+    series = {}
+    raw = [_raw_of_messages(t, stamps[t], messages[t]) for t in sorted(topics)]
+    for name, s in signals.items():
+        topic = raw_topic(s.topic or "csv")
+        rows = []
+        for message in messages[topic]:
+            value = message
+            for part in s.field.split("."):
+                value = value.get(part) if isinstance(value, dict) else None
+            rows.append(
+                [value[k] for k in "xyzw"]
+                if isinstance(value, dict)
+                else [value if value is not None else np.nan]
+            )
+        column = np.asarray(rows, dtype=float)
+        if np.isnan(column).all():
+            raise ImportMapError(f"field {s.field!r} of signals.{name} is not in {path}'s {topic}")
+        column = column if s.unit == "quaternion" else column[:, 0]
+        series[name] = _sorted(np.asarray(stamps[topic], dtype=np.int64), to_si(name, s, column))
+    return Recording(series, raw)
+
+
+def _leaves(message: dict, prefix: str = "") -> dict[str, object]:
+    """A raw message's values by dotted path; a quaternion {x, y, z, w} is one leaf."""
+    out: dict[str, object] = {}
+    for key, value in message.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict) and set(value) != set("xyzw"):
+            out.update(_leaves(value, path + "."))
+        else:
+            out[path] = value
+    return out
+
+
+def _raw_of_messages(topic: str, stamps: list[int], messages: list[dict]) -> RawTopic:
+    """An imported log's raw topic back as columns, to be written into the re-imported log."""
+    from lfbl_data.schema import RAW_PREFIX
+
+    rows = [_leaves(m) for m in messages]
+    paths = list(dict.fromkeys(p for row in rows for p in row))
+    columns = {}
+    for path in paths:
+        values = [row.get(path) for row in rows]
+        if any(isinstance(v, dict) for v in values):
+            columns[path] = np.array([[v[k] for k in "xyzw"] if v else [np.nan] * 4 for v in values], float)
+        else:
+            columns[path] = np.array([np.nan if v is None else v for v in values], float)
+    return RawTopic(topic.removeprefix(RAW_PREFIX + "/"), np.asarray(stamps, dtype=np.int64), columns)
+
+
+def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
+    """The recording of a ``csv`` file, a ``ros2`` bag or the raw topics of an imported ``log``."""
+    if not Path(path).exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    readers = {"csv": read_csv, "ros2": read_ros2, "log": read_imported}
+    recording = readers[kind](path, mapping)
+    for name, series in recording.signals.items():
+        if len(series.time_ns) < 2:
+            raise SourceError(
+                f"{path}: signals.{name} has {len(series.time_ns)} usable samples; it needs many"
+            )
+    return recording

@@ -1,0 +1,92 @@
+"""Scoring a correction on a log whose plant is not simulated here (a recorded car, CarRacing).
+
+Without a simulator no controller can be replayed, but each logged step still says what the plant did
+for the input it got: H_k = ξ_{k+1} − Ā ξ_k for u_k. A controller c claims that u_k is what it would
+send for the virtual input v_c,k that solves c(x_k, v) = u_k; if c linearized the plant exactly, the
+plant would then have answered like the reference, B̄ v_c,k = H_k. So
+
+- the held-out one-step LFBL loss of c is ℓ_c,k = ‖B̄ v_c,k − H_k‖² (for the nominal controller
+  v_c,k is the logged v_k, so ℓ is the logged loss), and
+- its k-step open-loop prediction error is how far the double integrator driven by v_c,j from the
+  logged ξ_s ends from the logged position k steps later.
+
+Both are measured on held-out episodes only, and both need no oracle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+from collectors.controller import LinearizingController
+from lfbl_data.linear import next_xi, step_loss, xi
+from lfbl_data.schema import columns
+
+
+def implied_virtual_input(
+    controller: LinearizingController, x: np.ndarray, u: np.ndarray, v0: np.ndarray, iterations: int = 30
+) -> np.ndarray:
+    """The v for which ``controller`` sends ``u`` at ``x``: Newton steps with the controller's
+    structured gain α (exact in one step for a structured correction; a residual Δu(x, v) converges
+    while it varies slowly in v), starting from ``v0``."""
+    probe = LinearizingController(controller.model, controller.config, correction=controller.correction)
+    zero = np.zeros_like(v0)
+    offset = probe(x, zero).u_cmd
+    gain = np.stack([probe(x, np.broadcast_to(e, v0.shape)).u_cmd - offset for e in np.eye(2)], axis=-1)
+    inverse = np.linalg.pinv(gain)
+    v = np.array(v0, dtype=float)
+    for _ in range(1 if controller.residual is None else iterations):
+        error = u - controller(x, v).u_cmd
+        v = v + np.einsum("nij,nj->ni", inverse, error)
+    return v
+
+
+def offline_losses(controller: LinearizingController, steps: pl.DataFrame, episodes: pl.DataFrame, dt: float):
+    """(ℓ_c per row, the implied v_c per row); NaN where ξ_{k+1} is not in the log."""
+    x = steps.select(columns("x")).to_numpy()
+    v = implied_virtual_input(
+        controller, x, steps.select(columns("u")).to_numpy(), steps.select(columns("v")).to_numpy()
+    )
+    return step_loss(v, xi(steps), next_xi(steps, episodes), dt), v
+
+
+def open_loop_error(steps: pl.DataFrame, v: np.ndarray, horizon: int, dt: float) -> np.ndarray:
+    """Position error [m] of the double integrator driven by ``v`` (one row per step of ``steps``)
+    ``horizon`` steps after each start ξ_s, against the logged position; one value per start whose
+    window lies in one episode."""
+    episode = steps["episode"].to_numpy()
+    step = steps["step"].to_numpy()
+    n = len(episode)
+    starts = np.arange(max(n - horizon, 0))
+    same = (episode[starts + horizon] == episode[starts]) & (step[starts + horizon] == step[starts] + horizon)
+    starts = starts[same]
+    y = steps.select(columns("y")).to_numpy()
+    ydot = steps.select(columns("ydot")).to_numpy()
+    predicted = y[starts] + horizon * dt * ydot[starts]
+    for j in range(horizon):
+        predicted += dt * dt * (horizon - j - 0.5) * v[starts + j]
+    return np.linalg.norm(predicted - y[starts + horizon], axis=1)
+
+
+def offline_comparison(
+    controllers: dict[str, LinearizingController],
+    heldout: pl.DataFrame,
+    episodes: pl.DataFrame,
+    dt: float,
+    horizon: int = 25,
+) -> dict:
+    """Held-out one-step LFBL loss and ``horizon``-step open-loop position error of each controller,
+    and how much of the nominal loss the others cut."""
+    loss, error = {}, {}
+    for name, controller in controllers.items():
+        per_row, v = offline_losses(controller, heldout, episodes, dt)
+        loss[name] = float(np.nanmean(per_row))
+        error[name] = float(np.mean(open_loop_error(heldout, v, horizon, dt)))
+    cut = {k: 1.0 - loss[k] / loss["nominal"] for k in loss if k != "nominal"}
+    return {
+        "heldout_loss": loss,
+        "open_loop_error": error,
+        "open_loop_steps": horizon,
+        "loss_cut": cut,
+        "heldout_steps": int(heldout.height),
+    }

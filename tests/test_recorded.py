@@ -1,0 +1,294 @@
+"""Recorded plants: ROS 2 bags and CSV logs of a synthetic car with a known mismatch, imported and
+learned from; bad mappings refused in one line."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import shutil
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import SeekingReader
+from numpy.testing import assert_allclose
+
+from collectors.corrections import STRUCTURED_FEATURES, load_correction
+from collectors.plants import PLANTS, plant_kind
+from collectors.recorded.cli import main as import_main
+from collectors.recorded.import_log import import_recording
+from collectors.recorded.mapping import ImportMap
+from collectors.recorded.synthetic import (
+    EPOCH_NS,
+    SENSOR_X,
+    SyntheticDrive,
+    drive,
+    exact_correction,
+    measurements,
+    write_bag,
+    write_csv,
+)
+from learners.lstsq import LstsqConfig
+from learners.runs import run_lstsq
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from lfbl_data.schema import columns
+from tests.helpers import ROOT
+from tests.test_foxglove import parse_like_foxglove
+
+EXAMPLES = ROOT / "examples" / "import"
+CSV_MAP = EXAMPLES / "racecar_csv.toml"
+ROS_MAP = EXAMPLES / "ros2_odometry_ackermann.toml"
+DRIVE = SyntheticDrive()
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory) -> dict:
+    """The synthetic drive as a CSV, an MCAP bag and a sqlite3 bag, and its true states."""
+    d = tmp_path_factory.mktemp("recorded")
+    states = drive(DRIVE)
+    recorded = measurements(DRIVE, states)
+    write_csv(d / "drive.csv", recorded)
+    write_bag(d / "bag_mcap", recorded, "mcap")
+    write_bag(d / "bag_db3", recorded, "sqlite3")
+    return {"dir": d, "states": states}
+
+
+def _import(kind: str, source: Path, map_path: Path, out: Path, *overrides: str) -> dict:
+    mapping = load_config(ImportMap, map_path, list(overrides))
+    return import_recording(kind, source, mapping, out, overwrite=True)
+
+
+@pytest.fixture(scope="module")
+def imported(sources) -> dict[str, Path]:
+    d = sources["dir"]
+    _import("csv", d / "drive.csv", CSV_MAP, d / "csv.mcap")
+    _import("ros2", d / "bag_mcap", ROS_MAP, d / "mcap.mcap")
+    _import("ros2", d / "bag_db3", ROS_MAP, d / "db3.mcap")
+    return {k: d / f"{k}.mcap" for k in ("csv", "mcap", "db3")}
+
+
+def test_csv_and_both_bag_formats_import_to_the_same_steps(imported):
+    logs = {k: read_log(p) for k, p in imported.items()}
+    names = [*columns("x"), *columns("u"), *columns("v"), *columns("y"), *columns("ydot")]
+    frames = {k: log.steps.select(names).to_numpy() for k, log in logs.items()}
+    assert_allclose(frames["db3"], frames["mcap"], rtol=0, atol=0)
+    # AckermannDrive's fields are float32: the bag's commands differ from the CSV's in the 7th digit.
+    assert_allclose(frames["mcap"], frames["csv"], rtol=1e-5, atol=1e-5)
+    assert_allclose(_log_times(logs["mcap"], EPOCH_NS), _log_times(logs["csv"]), atol=1e-9)
+    assert all(log.plant_kind == "recorded" for log in logs.values())
+
+
+def test_imported_states_and_inputs_are_the_plants_own(sources, imported):
+    """x at the reference point (the odometry sits 1 m behind it), within the sensors' noise; the
+    applied u exactly as commanded; episodes cut at the stop and at the odometry gap."""
+    log = read_log(imported["csv"])
+    states = sources["states"]
+    index = np.round(_log_times(log) / DRIVE.dt).astype(int)
+    truth = states["x"][index]
+    x = log.steps.select(columns("x")).to_numpy()
+    assert_allclose(x[:, :2], truth[:, :2], atol=5e-3)  # 0.5 mm position + 1 m × 0.3 mrad heading noise
+    assert_allclose(x[:, 3], truth[:, 3], atol=0.02)
+    assert_allclose(x[:, 4], truth[:, 4], atol=0.03)  # (3 mm/s + 1 m × 2 mrad/s) / V at V = 0.5 m/s
+    u = log.steps.select(columns("u")).to_numpy()
+    assert_allclose(u, states["u"][index], atol=1e-9)
+    times = _log_times(log)
+    for start, end in (DRIVE.stop, DRIVE.gap):  # (the car needs 1.2 s to brake below min_speed)
+        assert not ((times > start + 1.3) & (times < end - 0.1)).any()
+    assert log.episodes.height >= 5 and (log.episodes["steps"] <= 20 / DRIVE.dt).all()  # max_duration 20 s
+
+
+def _log_times(log, epoch_ns: int = 0) -> np.ndarray:
+    """Seconds since the drive's start of each step, from the episode starts the import records (the
+    CSV's clock starts at the drive's start, the bags' at ``EPOCH_NS``)."""
+    starts = np.asarray(json.loads(log.run.extra["episode_start_ns"])) - epoch_ns
+    return starts[log.steps["episode"].to_numpy()] / 1e9 + log.steps["t"].to_numpy()
+
+
+def test_least_squares_recovers_the_plants_l_r_and_cuts_the_heldout_loss(tmp_path, imported):
+    evaluation = run_lstsq(LstsqConfig(seed=1), imported["mcap"], tmp_path / "lstsq", quiet=True)
+    correction = load_correction(tmp_path / "lstsq" / "correction.json")
+    # Δβ's slip-rate row holds −V sin β (1/l_r,plant − 1/l_r,model) (k_b = 1).
+    weight = correction.offset[1, STRUCTURED_FEATURES.index("V_sin_beta")]
+    l_r = 1.0 / (1.0 / DRIVE.geometry.l_r - weight)
+    assert l_r == pytest.approx(DRIVE.plant.l_r, rel=0.05)
+    log = read_log(imported["mcap"])
+    x = log.steps.select(columns("x")).to_numpy()
+    d_offset, d_gain = correction(x)
+    exact_offset, exact_gain = exact_correction(DRIVE, x)
+    assert np.abs(d_gain - exact_gain).mean() < 0.15 * np.abs(exact_gain).mean()
+    assert np.abs(d_offset[:, 0] - exact_offset[:, 0]).mean() < 0.15 * np.abs(exact_offset[:, 0]).mean()
+    assert evaluation["loss_cut"]["learned"] > 0.9
+    assert evaluation["open_loop_error"]["learned"] < 0.1 * evaluation["open_loop_error"]["nominal"]
+    assert "e1_return" not in evaluation  # no simulator: nothing replayed
+
+
+def test_a_pedal_map_fitted_on_the_log_turns_pedals_into_the_acceleration(tmp_path, sources):
+    d = sources["dir"]
+    text = CSV_MAP.read_text().replace(
+        'accel = { field = "accel", unit = "m/s^2" }',
+        'throttle = { field = "throttle_pct", unit = "%" }\nbrake = { field = "brake", unit = "1" }',
+    )
+    (tmp_path / "pedals.toml").write_text(text)
+    summary = _import("csv", d / "drive.csv", tmp_path / "pedals.toml", tmp_path / "pedals.mcap")
+    assert summary["pedal_map"]["r2"] > 0.95
+    log = read_log(tmp_path / "pedals.mcap")
+    # The map learns the car's achieved acceleration: k_a·a − c_d·V of the commanded a.
+    index = np.round(_log_times(log) / DRIVE.dt).astype(int)
+    states = sources["states"]
+    achieved = DRIVE.plant.accel_gain * states["u"][index, 0] - DRIVE.plant.drag * states["x"][index, 3]
+    assert np.abs(log.steps["u.accel"].to_numpy() - achieved).mean() < 0.1
+    assert json.loads(log.run.extra["pedal_map"])["terms"][0] == "throttle"
+
+
+def test_the_imported_log_opens_in_foxglove_with_its_raw_topics(imported):
+    with open(imported["mcap"], "rb") as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        embedded = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
+        validators = {t: jsonschema.Draft7Validator(s) for t, s in embedded.items()}
+        for topic, schema in embedded.items():
+            parse_like_foxglove(schema, topic)
+        seen: dict[str, int] = {}
+        for _, channel, message in reader.iter_messages():
+            validators[channel.topic].validate(json.loads(message.data))
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert {"/lfbl/raw/odom", "/lfbl/raw/drive", "/lfbl/pose", "/lfbl/path", "/lfbl/step"} <= set(seen)
+    odom = embedded["/lfbl/raw/odom"]["properties"]
+    assert set(odom["pose"]["properties"]["pose"]["properties"]["orientation"]["properties"]) == set("xyzw")
+    assert seen["/lfbl/raw/odom"] == 6001 - 50  # every odometry message the bag held, the gap left out
+
+
+def test_the_import_is_fast_for_ten_thousand_samples(tmp_path):
+    config = dataclasses.replace(DRIVE, seconds=200.0)  # 10,000 odometry and 20,000 command samples
+    write_csv(tmp_path / "long.csv", measurements(config, drive(config)))
+    summary = _import("csv", tmp_path / "long.csv", CSV_MAP, tmp_path / "long.mcap")
+    assert summary["samples"]["position_x"] >= 9_900
+    assert summary["seconds"] < 10  # a generous bound for a loaded CI machine; measured ≈ 0.5 s
+
+
+def test_the_registry_names_each_plant_and_how_it_is_scored():
+    assert {k: p.evaluation for k, p in PLANTS.items()} == {
+        "bicycle": "replay",
+        "carracing": "drive",
+        "recorded": "offline",
+    }
+    assert plant_kind("bicycle").simulated and not plant_kind("recorded").simulated
+    with pytest.raises(ValueError, match="plant kind is 'hovercraft'"):
+        plant_kind("hovercraft")
+
+
+def test_a_sweep_runs_on_a_recorded_log(tmp_path, imported):
+    from learners.sweep import run_sweep
+
+    shutil.copy(imported["csv"], tmp_path / "rec.mcap")
+    (tmp_path / "s.toml").write_text(
+        'learner = "lstsq"\nlog = "rec.mcap"\nseeds = [0, 1]\n[grid]\nridge = [0.0, 1e-6]\n'
+    )
+    trials = run_sweep(tmp_path / "s.toml", tmp_path / "sw", "local", 1, False, False)
+    assert trials["status"].to_list() == ["ok"] * 4
+    assert (trials["gap_closed_heldout_loss"] > 0.8).all()
+    assert trials["gap_closed_e1_return"].is_null().all()
+
+
+def invoke(argv: list[str]) -> tuple[int, str]:
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        try:
+            code = import_main(argv)
+        except SystemExit as exit_:
+            code = exit_.code
+    return code, err.getvalue()
+
+
+BAD_MAPPINGS = [
+    ("missing column", "csv", ('field = "vx"', 'field = "speed_x"'), "column 'speed_x'"),
+    ("wrong unit", "csv", ('unit = "deg/s"', 'unit = "rpm"'), "yaw_rate.unit is 'rpm'"),
+    (
+        "missing topic",
+        "ros2",
+        ('topic = "/drive", field = "drive.steering_angle"', 'topic = "/cmd", field = "x"'),
+        "topic '/cmd'",
+    ),
+    ("missing field", "ros2", ("drive.acceleration", "drive.accel"), "'accel' is not one of"),
+    (
+        "quaternion as a number",
+        "ros2",
+        ('orientation", unit = "quaternion"', 'orientation", unit = "rad"'),
+        "is a quaternion",
+    ),
+    ("no geometry", "csv", ("l_r = 1.0 ", "# l_r"), "vehicle.l_r and vehicle.l_f"),
+    ("no commands", "csv", ('accel = { field = "accel", unit = "m/s^2" }', ""), "neither signals.accel"),
+    ("unknown key", "csv", ("min_speed", "min_sped"), "unknown config key 'episodes.min_sped'"),
+    ("never moving", "csv", ("min_speed = 0.5", "min_speed = 900.0"), "no episode of at least"),
+]
+
+
+@pytest.mark.parametrize(("name", "kind", "edit", "expected"), BAD_MAPPINGS, ids=[b[0] for b in BAD_MAPPINGS])
+def test_a_bad_mapping_gets_one_clear_line(name, kind, edit, expected, sources, tmp_path):
+    d = sources["dir"]
+    text = (CSV_MAP if kind == "csv" else ROS_MAP).read_text()
+    assert edit[0] in text, name
+    (tmp_path / "map.toml").write_text(text.replace(edit[0], edit[1], 1))
+    source = d / ("drive.csv" if kind == "csv" else "bag_mcap")
+    code, err = invoke(
+        [kind, str(source), "--map", str(tmp_path / "map.toml"), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert expected in err, err
+    assert not (tmp_path / "o.mcap").exists() and not (tmp_path / "o.mcap.part").exists()
+
+
+def test_a_bag_without_commands_and_a_file_that_is_no_bag_get_one_clear_line(sources, tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from collectors.recorded.sources import typestore
+
+    store = typestore()
+    with Writer(tmp_path / "odom_only", version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        writer.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=store)
+    code, err = invoke(
+        ["ros2", str(tmp_path / "odom_only"), "--map", str(ROS_MAP), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and "topic '/odom'" not in err and "'/drive'" in err, err
+    (tmp_path / "notes.mcap").write_text("time,x\n0,1\n")
+    code, err = invoke(
+        ["ros2", str(tmp_path / "notes.mcap"), "--map", str(ROS_MAP), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and "not a readable ROS 2 bag" in err and len(err.strip().splitlines()) == 1, err
+    code, err = invoke(
+        ["csv", str(sources["dir"] / "bag_mcap"), "--map", str(CSV_MAP), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def test_the_sensor_offset_moves_the_state_to_the_reference_point(tmp_path, sources):
+    """Mapped with the odometry at the reference point (sensor_x = 0), the state sits 1 m behind."""
+    d = sources["dir"]
+    _import("csv", d / "drive.csv", CSV_MAP, tmp_path / "at_sensor.mcap", "vehicle.sensor_x=0.0")
+    moved = read_log(tmp_path / "at_sensor.mcap").steps
+    right = read_log(_import_default(d, tmp_path)).steps
+    shift = moved.select(columns("y")).to_numpy() - right.select(columns("y")).to_numpy()
+    psi = right["x.psi"].to_numpy()
+    assert_allclose(shift, SENSOR_X * np.c_[np.cos(psi), np.sin(psi)], atol=1e-9)
+
+
+def _import_default(d: Path, tmp_path: Path) -> Path:
+    _import("csv", d / "drive.csv", CSV_MAP, tmp_path / "default.mcap")
+    return tmp_path / "default.mcap"
+
+
+def test_an_import_is_redone_from_the_logs_raw_topics_alone(tmp_path, imported):
+    names = [*columns("x"), *columns("u"), *columns("v")]
+    for kind, map_path in (("mcap", ROS_MAP), ("csv", CSV_MAP)):
+        again = tmp_path / f"{kind}-again.mcap"
+        _import("log", imported[kind], map_path, again)
+        first, second = read_log(imported[kind]), read_log(again)
+        assert_allclose(
+            second.steps.select(names).to_numpy(), first.steps.select(names).to_numpy(), atol=1e-12
+        )
+        _import("log", again, map_path, tmp_path / f"{kind}-25hz.mcap", "align.rate=25.0")  # raw kept again
+        assert read_log(tmp_path / f"{kind}-25hz.mcap").dt == pytest.approx(0.04)
