@@ -30,6 +30,7 @@ from analysis.recorded_report import build_recorded_section, recorded_markdown
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.corrections import learned_controller
+from collectors.plants import plant_kind
 from learners.evaluate import (
     controller_of,
     gap_closed,
@@ -129,11 +130,18 @@ def discover(run: Path, cache: Path) -> RunContents:
 
 def training_log(found: RunContents) -> tuple[str, Log] | None:
     """The bicycle log learners learn from: the first with random exploration, else the first."""
-    bicycle = {n: log for n, log in found.logs.items() if log.plant_kind == "bicycle"}
+    bicycle = {n: log for n, log in found.logs.items() if _simulated(log)}
     for name, log in bicycle.items():
         if log.run.policy == "random":
             return name, log
     return next(iter(bicycle.items()), None)
+
+
+def _simulated(log: Log) -> bool:
+    try:
+        return plant_kind(log.plant_kind).simulated
+    except LfblError:  # an unknown kind is reported by the summary, not replayed
+        return False
 
 
 def replay_metrics(log: Log) -> dict:

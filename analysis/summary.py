@@ -27,6 +27,7 @@ def summarize(log: Log) -> dict:
     return {
         "plant_kind": run.plant_kind,
         "plant": run.plant or {},
+        "source": run.extra.get("source", ""),
         "model": run.model,
         "dt": log.dt,
         "complete_file": log.salvage.complete,
@@ -54,9 +55,10 @@ def summarize(log: Log) -> dict:
 def format_summary(path: Path, s: dict) -> str:
     carracing = s["plant_kind"] == "carracing"
     params = ", ".join(f"{k}={v:g}" for k, v in s["plant"].items())
-    if carracing:  # no parameters: the plant is the Box2D car
+    if carracing or s["plant_kind"] == "recorded":  # no parameters: the Box2D car, a real car
         model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items())
-        plant_lines = ["plant     carracing (Box2D)", f"model     {model or '—'}"]
+        what = "carracing (Box2D)" if carracing else f"recorded, imported from {s.get('source') or '?'}"
+        plant_lines = [f"plant     {what}", f"model     {model or '—'}"]
     else:
         model = ", ".join(f"{k}={v:g}" for k, v in s["model"].items() if s["plant"].get(k) != v)
         plant_lines = [
@@ -64,11 +66,17 @@ def format_summary(path: Path, s: dict) -> str:
             f"model     differs in: {model or 'nothing (model = plant)'}",
         ]
     ended = "completed the lap or left the playfield" if carracing else "left the bounds"
+    if s["plant_kind"] == "recorded":
+        episodes = f"episodes  {s['episodes']} cut from the recording, {s['partial_episodes']} partial"
+    else:
+        episodes = (
+            f"episodes  {s['episodes']} finished ({s['truncated']} ran to the time limit, "
+            f"{s['terminated']} {ended}), {s['partial_episodes']} partial"
+        )
     lines = [
         f"log       {path}" + ("" if s["complete_file"] else "  (cut short: salvaged)"),
         *plant_lines,
-        f"episodes  {s['episodes']} finished ({s['truncated']} ran to the time limit, "
-        f"{s['terminated']} {ended}), {s['partial_episodes']} partial",
+        episodes,
         f"steps     {s['steps']:,} at dt = {s['dt']:g} s; clipped {100 * s['clipped_fraction']:.2f} %, "
         f"speed guard {100 * s['speed_guard_fraction']:.2f} %",
         f"LFBL loss per step ‖B̄v − H‖²: mean {s['loss_mean']:.3e}, median {s['loss_median']:.3e}, "

@@ -292,3 +292,14 @@ def test_an_import_is_redone_from_the_logs_raw_topics_alone(tmp_path, imported):
         )
         _import("log", again, map_path, tmp_path / f"{kind}-25hz.mcap", "align.rate=25.0")  # raw kept again
         assert read_log(tmp_path / f"{kind}-25hz.mcap").dt == pytest.approx(0.04)
+
+
+def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_path):
+    out = tmp_path / "o.mcap"
+    out.write_bytes(b"keep me")
+    code, err = invoke(["log", str(imported["csv"]), "--map", str(CSV_MAP), "--out", str(out)])
+    assert code == 2 and "already exists" in err and out.read_bytes() == b"keep me", err
+    code, err = invoke(
+        ["log", str(imported["csv"]), "--map", str(CSV_MAP), "--out", str(imported["csv"]), "--overwrite"]
+    )
+    assert code == 2 and "the source itself" in err, err

@@ -22,6 +22,7 @@ from collectors.recorded.pedals import fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
 from collectors.recorded.state import episode_signals, measured_speed
 from lfbl_data.config import to_toml
+from lfbl_data.files import check_output
 from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import EpisodeBatch, LogWriter
 
@@ -53,6 +54,9 @@ def import_recording(
     """
     began = time.perf_counter()
     check_mapping(mapping, kind)
+    check_output(Path(out), overwrite)  # before the source is read
+    if Path(out).resolve() == Path(source).resolve():
+        raise FileExistsError(f"--out {out} is the source itself: give another file name")
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
     recording = read_source(kind, Path(source), mapping)
     grid = to_grid(recording.signals, mapping)
