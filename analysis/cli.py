@@ -29,14 +29,23 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("paths", nargs="+", type=Path, metavar="RUN_DIR|LOG.mcap", help="run folder or logs")
     parser.add_argument("--cache", type=Path, metavar="DIR", help="keep a Parquet copy of each log here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    parser.add_argument(
+        "--task",
+        dest="tasks",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="TASK.toml",
+        help="a run folder: also replay every controller on this task (repeatable; tasks/*.toml)",
+    )
     return parser
 
 
-def _run_report(run: Path) -> None:
+def _run_report(run: Path, tasks: tuple = ()) -> None:
     from analysis.report import build_report
 
     print(f"lfbl-report: replaying controllers and drawing figures for {run} ...", flush=True)
-    report = build_report(run)
+    report = build_report(run, tasks)
     metrics = json.loads((report.parent / "metrics.json").read_text())
     for line in metrics["missing"] + metrics["warnings"]:
         print(f"lfbl-report: missing: {line}")
@@ -46,6 +55,20 @@ def _run_report(run: Path) -> None:
             f"  {name:<16} held-out loss {_number(r['heldout_loss'], '.3e')}   E1 open-loop return "
             f"{_number(r['e1_planner']['tracking_return'], '9.2f')}   gap closed "
             f"{_number(None if closed is None else 100 * closed, '6.1f')} %"
+        )
+    for task, results in metrics.get("tasks", {}).items():
+        for name, r in results.items():
+            closed, value = r["gap_closed"]["planner"], r["planner"]["tracking_return"]
+            print(
+                f"  {name:<16} task {task}: open-loop return {_number(value, '9.2f')}"
+                f"   gap closed {_number(None if closed is None else 100 * closed, '6.1f')} %"
+            )
+    recorded = metrics.get("recorded")
+    for name, loss in (recorded or {}).get("heldout_loss", {}).items():
+        cut = recorded["loss_cut"].get(name)
+        print(
+            f"  {name:<16} recorded car, held-out loss {loss:.3e}"
+            + ("" if cut is None else f"   cut {100 * cut:.1f} % of the nominal's")
         )
     for name, r in metrics.get("carracing", {}).items():
         print(
@@ -103,11 +126,16 @@ def _kinds(paths: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
 
 
 def _report(args: argparse.Namespace) -> None:
+    from collectors.tasks import load_tasks
+
     sweeps, runs, logs = _kinds(args.paths)
+    tasks = load_tasks(args.tasks)  # a bad task file is refused before any report is written
+    if tasks and not runs:
+        raise LfblError("--task replays controllers of a run folder: give one (RUN with logs/ and learn/)")
     for folder in sweeps:
         _sweep_report(folder)
     for folder in runs:
-        _run_report(folder)
+        _run_report(folder, tasks)
     results = {}
     for i, path in enumerate(logs):
         if i and not args.json:

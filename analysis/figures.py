@@ -193,3 +193,41 @@ def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
     axes[0].invert_yaxis()
     fig.suptitle("Sweep robustness: final gap closed per setting")
     return _save(fig, out)
+
+
+def coverage_figure(training: Log, episodes: dict[str, Log], out: Path) -> Path:
+    """Where the training log's states lie in (V, β), and the states each evaluated episode visits
+    (the oracle's replay of each task): a task's path outside the grey cloud is where a learner
+    extrapolates."""
+    fig, ax = plt.subplots(figsize=(7.0, 4.8))
+    x = training.steps.select("x.V", "x.beta").to_numpy()
+    ax.hist2d(x[:, 0], x[:, 1], bins=60, cmap="Greys", cmin=1)
+    for i, (name, log) in enumerate(episodes.items()):
+        path = log.steps.select("x.V", "x.beta").to_numpy()
+        inside = _covered(x, path)
+        ax.plot(
+            path[:, 0],
+            path[:, 1],
+            "-",
+            color=LEARNED[i % len(LEARNED)],
+            lw=1.6,
+            label=f"{name}: {100 * inside:.0f} % of its steps in the data",
+        )
+        ax.plot(*path[-1], "o", color=LEARNED[i % len(LEARNED)], ms=5)
+    ax.set_xlabel("speed V [m/s]")
+    ax.set_ylabel("slip angle β [rad]")
+    ax.set_title("training states (grey, darker: more) and the states each task visits (oracle replay)")
+    ax.title.set_fontsize(9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return _save(fig, out)
+
+
+def _covered(data: np.ndarray, path: np.ndarray, bins: int = 30) -> float:
+    """Fraction of ``path``'s (V, β) points in a cell of a ``bins``² grid that holds training states."""
+    low, high = data.min(axis=0), data.max(axis=0)
+    span = np.where(high > low, high - low, 1.0)
+    cell = lambda p: np.floor((p - low) / span * bins).astype(int)  # noqa: E731
+    occupied = {tuple(c) for c in cell(data)}
+    inside = [(0 <= c).all() and (c <= bins).all() and tuple(c) in occupied for c in cell(path)]
+    return float(np.mean(inside)) if inside else 0.0

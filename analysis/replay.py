@@ -1,4 +1,4 @@
-"""Replay controllers on the planner's E1 task and log each replay as an lfbl MCAP log.
+"""Replay controllers on a planning task (E1 by default) and log each replay as an lfbl MCAP log.
 
 A replay is an ordinary ``lfbl-collect bicycle`` run (one noise-free episode following the task's
 plan) with the controller under test, so its log has the same schema as any other and names the
@@ -14,6 +14,7 @@ from pathlib import Path
 
 from collectors.bicycle import BicycleParams
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.tasks import E1, TaskFile
 from lfbl_data import Log, read_log
 
 
@@ -26,9 +27,12 @@ class Controller:
     correction: Path | None = None
 
 
-def replay(controller: Controller, plant: BicycleParams, policy: str, out_dir: Path) -> Log:
-    """One noise-free E1 episode of ``controller`` following the plan ``policy`` (planner = open
-    loop, tracked, receding, receding-tracked), logged to ``out_dir/<name>-<policy>.mcap``."""
+def replay(
+    controller: Controller, plant: BicycleParams, policy: str, out_dir: Path, task: TaskFile = E1
+) -> Log:
+    """One noise-free episode of ``task`` (E1 by default) with ``controller`` following the plan
+    ``policy`` (planner = open loop, tracked, receding, receding-tracked), logged to
+    ``out_dir/<name>-<policy>.mcap`` (``<task>-<name>-<policy>.mcap`` for another task)."""
     config = dataclasses.replace(
         BicycleCollectConfig(),
         policy=policy,
@@ -36,8 +40,11 @@ def replay(controller: Controller, plant: BicycleParams, policy: str, out_dir: P
         plant=plant,
         model=controller.model,
         correction=str(controller.correction or ""),
+        task=task.task,
+        steps=task.steps,
     )
-    path = out_dir / f"{controller.name}-{policy}.mcap"
+    prefix = "" if task == E1 else f"{task.name}-"
+    path = out_dir / f"{prefix}{controller.name}-{policy}.mcap"
     extra = {"replayed_controller": controller.name}
     collect_bicycle(config, path, progress=False, extra_metadata=extra, overwrite=True)
     path.with_suffix(".config.toml").unlink()  # the config is in the replay's metadata

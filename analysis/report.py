@@ -20,6 +20,7 @@ import polars as pl
 
 from analysis.carracing_report import build_carracing_section, carracing_markdown
 from analysis.figures import (
+    coverage_figure,
     learning_curves_figure,
     paths_figure,
     preprocess_figure,
@@ -31,9 +32,11 @@ from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.corrections import learned_controller
 from collectors.plants import plant_kind
+from collectors.tasks import TaskFile
 from learners.evaluate import (
     controller_of,
     gap_closed,
+    gap_significant,
     limits_of,
     model_of,
     one_step_loss,
@@ -154,8 +157,8 @@ def replay_metrics(log: Log) -> dict:
     }
 
 
-def build_report(run: Path) -> Path:
-    """Write ``run/report/`` and return the path of report.md."""
+def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
+    """Write ``run/report/`` and return the path of report.md; ``tasks`` are replayed beside E1."""
     run = Path(run)
     if not run.is_dir():
         raise FileNotFoundError(f"run folder '{run}' does not exist")
@@ -170,6 +173,11 @@ def build_report(run: Path) -> Path:
     if chosen is not None:
         metrics["training_log"] = chosen[0]
         metrics["controllers"] = _replay_section(chosen[1], found, out, figures)
+        replayed = {"E1": read_log(out / "replays" / "oracle-planner.mcap")}
+        if tasks:
+            metrics["tasks"] = {t.name: _task_section(chosen[1], found, t, out, figures) for t in tasks}
+            replayed |= {t.name: read_log(out / "replays" / f"{t.name}-oracle-planner.mcap") for t in tasks}
+        figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
     carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
     found.missing += problems
     recorded, recorded_figures = build_recorded_section(
@@ -206,15 +214,18 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
     heldout = common_heldout(log, found.learners)
     results: dict[str, dict] = {}
     replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
+    rows = {}
     for c in controllers:
         controller = learned_controller(c.model, controller_of(log), c.correction)
-        loss = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
+        loss = rows[c.name] = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
         results[c.name] = {"heldout_loss": float(np.mean(loss))}
         for policy in POLICIES:
             replays[policy][c.name] = replay(c, plant, policy, out / "replays")
             results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
+    significant = gap_significant(rows["nominal"] - rows["oracle"], heldout["episode"].to_numpy())
     for r in results.values():
         r["gap_closed"] = _gaps(r, results["nominal"], results["oracle"])
+        r["heldout_gap_significant"] = significant
     for policy, label in POLICIES.items():
         figures[f"paths_{policy}"] = paths_figure(
             replays[policy], out / f"paths_{policy}.png", f"E1, plan followed {label}"
@@ -242,6 +253,33 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
     return results
 
 
+def _task_section(log: Log, found: RunContents, task: TaskFile, out: Path, figures: dict[str, Path]) -> dict:
+    """Every controller replayed on ``task`` both ways (open loop, tracked): returns, final errors,
+    the gap each closes; its paths figure goes into ``figures``."""
+    plant, model = plant_of(log), model_of(log)
+    controllers = [Controller("nominal", model), Controller("oracle", plant)]
+    controllers += [Controller(name, model, path) for name, path in found.learners.items()]
+    results: dict[str, dict] = {}
+    replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
+    for c in controllers:
+        for policy in POLICIES:
+            replays[policy][c.name] = replay(c, plant, policy, out / "replays", task)
+        results[c.name] = {policy: replay_metrics(replays[policy][c.name]) for policy in POLICIES}
+    for r in results.values():
+        r["gap_closed"] = {
+            p: gap_closed(
+                r[p]["tracking_return"],
+                results["nominal"][p]["tracking_return"],
+                results["oracle"][p]["tracking_return"],
+            )
+            for p in POLICIES
+        }
+    figures[f"task_{task.name}"] = paths_figure(
+        replays["planner"], out / f"task_{task.name}.png", f"task {task.name}, plan followed open loop"
+    )
+    return results
+
+
 def _gaps(r: dict, nominal: dict, oracle: dict) -> dict[str, float]:
     """The nominal → oracle gap a controller closes, on the held-out loss and on each E1 return."""
     gaps = {"heldout_loss": gap_closed(r["heldout_loss"], nominal["heldout_loss"], oracle["heldout_loss"])}
@@ -251,6 +289,10 @@ def _gaps(r: dict, nominal: dict, oracle: dict) -> dict[str, float]:
             r[key]["tracking_return"], nominal[key]["tracking_return"], oracle[key]["tracking_return"]
         )
     return gaps
+
+
+def _percent(value: float | None) -> str:
+    return "—" if value is None or not np.isfinite(value) else f"{100 * value:.1f} %"
 
 
 def _markdown(m: dict) -> str:
@@ -270,14 +312,33 @@ def _markdown(m: dict) -> str:
                 f"| {name} | {r['heldout_loss']:.3e} | {r['e1_planner']['tracking_return']:.2f} | "
                 f"{r['e1_planner']['final_position_error']:.4f} | {r['e1_tracked']['tracking_return']:.2f} | "
                 f"{100 * r['gap_closed']['e1_planner_return']:.1f} % | "
-                f"{100 * r['gap_closed']['heldout_loss']:.1f} % |"
+                f"{100 * r['gap_closed']['heldout_loss']:.1f} %"
+                f"{'' if r.get('heldout_gap_significant', True) else ' (n.s.)'} |"
             )
         lines += [
             "",
             "Return: −Σ‖ξ_k − ξ_ref,k‖ over the episode. Gap closed: (controller − nominal) / (oracle − "
-            "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error).",
+            "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error); "
+            "n.s.: nominal and oracle held-out losses differ by less than twice the standard error over "
+            "the held-out episodes, so that ratio is noise.",
             "",
         ]
+    for task, results in m.get("tasks", {}).items():
+        lines += [
+            f"## Task `{task}`: the same controllers on a task of the user's (`--task`)",
+            "",
+            "| controller | open-loop return | final error [m] | tracked return | gap closed (open loop) "
+            "| gap closed (tracked) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, r in results.items():
+            planner = r["planner"]
+            lines.append(
+                f"| {name} | {planner['tracking_return']:.2f} | {planner['final_position_error']:.4f} | "
+                f"{r['tracked']['tracking_return']:.2f} | {_percent(r['gap_closed']['planner'])} | "
+                f"{_percent(r['gap_closed']['tracked'])} |"
+            )
+        lines += ["", f"![task {task}](task_{task}.png)", ""]
     for name, p in m.get("preprocess", {}).items():
         lines += [
             f"## Preprocessing net `{name}` (CarRacing)",
@@ -292,7 +353,7 @@ def _markdown(m: dict) -> str:
     if "recorded" in m:
         lines += recorded_markdown(m["recorded"])
     for key, name in m["figures"].items():
-        if not key.startswith(("carracing_", "recorded_")):
+        if not key.startswith(("carracing_", "recorded_", "task_")):
             lines += [f"![{key}]({name})", ""]
     if m["logs"]:
         lines += [

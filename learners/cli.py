@@ -17,6 +17,18 @@ def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
     _add_threads(parser)
 
 
+def _add_tasks(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--task",
+        dest="tasks",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="TASK.toml",
+        help="also score nominal, learned and oracle on this task (repeatable; tasks/*.toml; E1 always)",
+    )
+
+
 def _add_threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads", type=int, metavar="N", help="torch threads (default 1: fastest while other work runs)"
@@ -41,6 +53,7 @@ def _parser() -> argparse.ArgumentParser:
         config=LstsqConfig(),
     )
     _add_log_and_out(lstsq)
+    _add_tasks(lstsq)
 
     from learners.preprocess import PreprocessConfig
 
@@ -83,6 +96,7 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
     )
     sac.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_threads(sac)
+    _add_tasks(sac)
 
 
 def _add_sweep(commands: argparse._SubParsersAction) -> None:
@@ -128,24 +142,33 @@ def print_comparison(d: dict) -> None:
     print(f"held-out loss   {loss['nominal']:.3e}   {loss['learned']:.3e}   {loss['oracle']:.3e}")
     ret = d["e1_return"]
     print(f"E1 return       {ret['nominal']:9.2f}    {ret['learned']:9.2f}    {ret['oracle']:9.2f}")
+    for name, t in d.get("tasks", {}).items():
+        r = {k: t[k]["return"] for k in ("nominal", "learned", "oracle")}
+        print(f"{name + ' return':<15} {r['nominal']:9.2f}    {r['learned']:9.2f}    {r['oracle']:9.2f}")
+    noise = "" if d.get("heldout_gap_significant", True) else " (not significant: nominal ≈ oracle)"
     print(
         f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, "
-        f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %"
+        f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %{noise}"
+        + "".join(f", {n} return {100 * t['gap_closed_return']:.2f} %" for n, t in d.get("tasks", {}).items())
     )
 
 
 def _lstsq(args: argparse.Namespace) -> None:
+    from collectors.tasks import load_tasks
     from learners.lstsq import LstsqConfig
     from learners.runs import run_lstsq
 
     config = load_config(LstsqConfig, args.config, args.overrides)
-    print_comparison(run_lstsq(config, args.log, args.out))
+    tasks = load_tasks(args.tasks)  # refused before anything is fitted
+    print_comparison(run_lstsq(config, args.log, args.out, tasks=tasks))
 
 
 def _sac(args: argparse.Namespace) -> None:
+    from collectors.tasks import load_tasks
     from learners.runs import run_sac
     from learners.sac import PRESETS, SACConfig
 
+    tasks = load_tasks(args.tasks)
     overrides = list(args.overrides)
     for name in ("mode", "seed", "steps"):
         if getattr(args, name) is not None:
@@ -161,13 +184,13 @@ def _sac(args: argparse.Namespace) -> None:
                 f"cannot resume: {args.resume} is not an lfbl-learn sac folder (no inputs.json)"
             )
         config = load_config(SACConfig, args.resume / "config.toml", overrides)
-        evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet)
+        evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
         if args.log is None or args.out is None:
             raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
-        evaluation = run_sac(config, args.log, args.out, quiet=args.quiet)
+        evaluation = run_sac(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
     print_comparison(evaluation)
 
 

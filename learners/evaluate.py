@@ -8,7 +8,7 @@ with the controller's input for the logged v; the E1 return rolls out the task's
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import polars as pl
@@ -18,6 +18,7 @@ from collectors.collect_bicycle import BicycleCollectConfig, make_policy
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.plants import plant_kind
 from collectors.rollout import episode_seeds, rollout
+from collectors.tasks import E1, TaskFile
 from lfbl_data import Log
 from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
@@ -97,11 +98,16 @@ def gap_closed(value: float, nominal: float, oracle: float) -> float:
 
 @dataclass
 class Comparison:
-    """Nominal, learned and oracle controllers on the same held-out states and the same E1 task."""
+    """Nominal, learned and oracle controllers on the same held-out states and the same tasks (E1
+    first, then any task files given)."""
 
     heldout_loss: dict[str, float]
     e1_return: dict[str, float]
     e1_final_error: dict[str, float]
+    tasks: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    """task name → controller → {return, final_position_error}, for the tasks beyond E1"""
+    heldout_gap_significant: bool = True
+    """whether nominal and oracle held-out losses differ beyond the noise (:func:`gap_significant`)"""
 
     def gap_closed(self, metric: str = "e1_return") -> float:
         """(learned − nominal) / (oracle − nominal): 1 closes the gap, > 1 beats the oracle."""
@@ -109,19 +115,32 @@ class Comparison:
         return gap_closed(values["learned"], values["nominal"], values["oracle"])
 
     def as_dict(self) -> dict:
+        tasks = {
+            name: {
+                **results,
+                "gap_closed_return": gap_closed(
+                    *(results[k]["return"] for k in ("learned", "nominal", "oracle"))
+                ),
+            }
+            for name, results in self.tasks.items()
+        }
         return {
             "heldout_loss": self.heldout_loss,
             "e1_return": self.e1_return,
             "e1_final_position_error": self.e1_final_error,
             "gap_closed_e1_return": self.gap_closed("e1_return"),
             "gap_closed_heldout_loss": self.gap_closed("heldout_loss"),
+            "heldout_gap_significant": self.heldout_gap_significant,
+            **({"tasks": tasks} if tasks else {}),
         }
 
 
-def e1_episode(controller: LinearizingController, plant: BicycleParams, policy: str = "planner") -> dict:
-    """One noise-free E1 episode (the task's plan, open loop by default): return and final error."""
+def task_episode(
+    controller: LinearizingController, plant: BicycleParams, task: TaskFile = E1, policy: str = "planner"
+) -> dict:
+    """One noise-free episode of ``task`` (its plan, open loop by default): return and final error."""
     config = load_config(BicycleCollectConfig, overrides=[f'policy="{policy}"', "episodes=1"])
-    config = dataclasses.replace(config, plant=plant)
+    config = dataclasses.replace(config, plant=plant, task=task.task, steps=task.steps)
     batch = rollout(
         plant,
         controller,
@@ -142,8 +161,11 @@ def e1_episode(controller: LinearizingController, plant: BicycleParams, policy: 
     return {"return": tracking_return, "final_position_error": final_error}
 
 
-def compare(learned: LinearizingController, log: Log, heldout: pl.DataFrame) -> Comparison:
-    """Score nominal (the log's model), ``learned`` and the oracle (model = plant)."""
+def compare(
+    learned: LinearizingController, log: Log, heldout: pl.DataFrame, tasks: tuple[TaskFile, ...] = ()
+) -> Comparison:
+    """Score nominal (the log's model), ``learned`` and the oracle (model = plant) on the held-out
+    states, on E1 and on ``tasks``."""
     plant, model = plant_of(log), model_of(log)
     controllers = {
         "nominal": LinearizingController(model, learned.config),
@@ -151,12 +173,26 @@ def compare(learned: LinearizingController, log: Log, heldout: pl.DataFrame) -> 
         "oracle": LinearizingController(plant, learned.config),
     }
     limits = limits_of(log)
-    loss = {
-        k: float(np.mean(one_step_loss(c, plant, heldout, log.dt, limits))) for k, c in controllers.items()
-    }
-    episodes = {k: e1_episode(c, plant) for k, c in controllers.items()}
+    rows = {k: one_step_loss(c, plant, heldout, log.dt, limits) for k, c in controllers.items()}
+    loss = {k: float(np.mean(r)) for k, r in rows.items()}
+    episodes = {k: task_episode(c, plant) for k, c in controllers.items()}
+    scored = {t.name: {k: task_episode(c, plant, t) for k, c in controllers.items()} for t in tasks}
     return Comparison(
         heldout_loss=loss,
         e1_return={k: e["return"] for k, e in episodes.items()},
         e1_final_error={k: e["final_position_error"] for k, e in episodes.items()},
+        tasks=scored,
+        heldout_gap_significant=gap_significant(
+            rows["nominal"] - rows["oracle"], heldout["episode"].to_numpy()
+        ),
     )
+
+
+def gap_significant(difference: np.ndarray, episode: np.ndarray) -> bool:
+    """Whether the nominal − oracle held-out loss gap is more than twice its standard error over the
+    held-out episodes (a gap within the noise makes "gap closed" a ratio of noise). One episode: the
+    steps' spread stands in for the episodes'."""
+    per_episode = pl.DataFrame({"e": episode, "d": difference}).group_by("e").agg(pl.col("d").mean())["d"]
+    values = per_episode.to_numpy() if len(per_episode) > 1 else difference
+    error = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else np.inf
+    return bool(abs(values.mean()) > 2 * error)

@@ -32,8 +32,9 @@ def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
 DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does it on unseen tracks)"
 
 
-def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
-    """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it."""
+def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tuple = ()) -> dict:
+    """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it
+    (on E1 and on ``tasks``, :class:`collectors.tasks.TaskFile`, where the plant is simulated)."""
     from learners.lstsq import fit_lstsq
     from learners.run_dir import RunDir
 
@@ -46,7 +47,7 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False) -> dict:
     run.write_config(config, log=str(log_path))
     run.write_json("correction.json", correction.to_json())
     learned = LinearizingController(model, controller_of(log), correction=correction)
-    evaluation = {**evaluate(learned, log, heldout), "fit": stats}
+    evaluation = {**evaluate(learned, log, heldout, tasks), "fit": stats}
     run.write_json("evaluation.json", evaluation)
     learned = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
     run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned}, first=True)
@@ -71,13 +72,13 @@ def resolved_target(config, log: Log):
     return dataclasses.replace(config, target="discrete" if recorded else "continuous")
 
 
-def evaluate(learned: LinearizingController, log: Log, heldout) -> dict:
+def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = ()) -> dict:
     """The learned controller against the nominal (and, on a simulated plant, the oracle): replayed
     on the simulated plant, or offline on the held-out logged steps (:mod:`learners.offline`); a
     CarRacing correction is also to be driven."""
     kind = plant_kind(log.plant_kind)
     if kind.simulated:
-        return compare(learned, log, heldout).as_dict()
+        return compare(learned, log, heldout, tasks).as_dict()
     nominal = LinearizingController(model_of(log), controller_of(log))
     scores = offline_comparison({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
     scores["gap_closed_heldout_loss"] = scores["loss_cut"]["learned"]  # the oracle's loss taken as 0
@@ -117,7 +118,9 @@ def resumed_log(out: Path) -> Path:
     return log
 
 
-def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False) -> dict:
+def run_sac(
+    config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False, tasks: tuple = ()
+) -> dict:
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction."""
     from learners.sac import Trainer
@@ -138,6 +141,6 @@ def run_sac(config, log_path: Path | None, out: Path, resume: bool = False, quie
         print(f"trained {result['steps']} steps in {seconds}; {loss}wrote {trainer.run_dir.correction}")
     learned = learned_controller(model_of(log), controller_of(log), trainer.run_dir.correction)
     heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
-    evaluation = {**evaluate(learned, log, heldout), "training": result}
+    evaluation = {**evaluate(learned, log, heldout, tasks), "training": result}
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

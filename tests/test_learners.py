@@ -205,3 +205,13 @@ def test_a_new_run_into_a_used_folder_starts_its_own_learning_curve(tmp_path):
         code, _, err = invoke("lfbl-learn", argv)
         assert code == 0, err
     assert len((tmp_path / "lstsq" / "metrics.csv").read_text().splitlines()) == 2  # header + this run
+
+
+def test_a_heldout_gap_within_the_noise_is_marked_not_significant():
+    from learners.evaluate import gap_significant
+
+    rng = np.random.default_rng(0)
+    episode = np.repeat(np.arange(10), 100)
+    noise = rng.normal(0.0, 1.0, 1000) + np.repeat(rng.normal(0.0, 1.0, 10), 100)  # episodes differ too
+    assert not gap_significant(noise, episode)
+    assert gap_significant(noise + 3.0, episode)

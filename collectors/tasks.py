@@ -1,0 +1,60 @@
+"""Planning tasks as data: a TOML file names a task (start, goal, waypoints, duration) that learners
+and reports score controllers on, beside the paper's E1.
+
+A task file holds a ``name``, the episode's ``steps`` and a ``[task]`` table of
+:class:`collectors.collect_bicycle.TaskConfig` keys::
+
+    name = "stop-left"
+    steps = 300                        # 6 s at dt = 0.02
+    [task]
+    start = [0.0, 0.0, 1.5708, 1.0, 0.0]
+    goal = [-4.0, 6.0]
+    goal_velocity = [0.0, 0.0]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Annotated
+
+from collectors.collect_bicycle import TaskConfig
+from lfbl_data.config import ConfigError, Domain, load_config
+
+
+@dataclass(frozen=True)
+class TaskFile:
+    """A task to score controllers on (the default is the paper's E1)."""
+
+    name: str = "E1"
+    """how reports and evaluation.json name the task (default: the file's name)"""
+    steps: Annotated[int, Domain(ge=2, le=1_000_000)] = 250
+    """the episode's length in plant steps (250 × 0.02 s = E1's 5 s)"""
+    task: TaskConfig = TaskConfig()
+
+
+E1 = TaskFile()
+
+
+def load_task(path: str | Path) -> TaskFile:
+    """A task file, its name defaulting to the file's stem.
+
+    Raises:
+        ConfigError: an unknown key, a value out of its domain, or a file that is not TOML.
+    """
+    path = Path(path)
+    task = load_config(TaskFile, path)
+    if task.name == "E1" and path.stem != "e1":
+        task = replace(task, name=path.stem)
+    return task
+
+
+def load_tasks(paths: list[Path] | tuple[Path, ...]) -> tuple[TaskFile, ...]:
+    """Task files in order, refusing two of the same name (their results would overwrite each other)."""
+    tasks = tuple(load_task(p) for p in paths)
+    names = [t.name for t in tasks]
+    if repeated := sorted({n for n in names if names.count(n) > 1 or n == "E1"}):
+        raise ConfigError(
+            f"two tasks are named {repeated[0]!r} (E1 is always scored): give each its own name"
+        )
+    return tasks

@@ -1,0 +1,81 @@
+"""Tasks as data: task files, learners scored on them, reports replaying them."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import pytest
+
+from collectors.tasks import E1, load_task, load_tasks
+from learners.lstsq import LstsqConfig
+from learners.runs import run_lstsq
+from lfbl_data.config import ConfigError
+from tests.helpers import FIXTURES, ROOT
+
+TASKS = ROOT / "tasks"
+
+
+def test_the_shipped_e1_file_is_the_default_task():
+    assert load_task(TASKS / "e1.toml") == E1
+
+
+def test_a_task_is_named_by_its_file_unless_it_names_itself(tmp_path):
+    (tmp_path / "my-stop.toml").write_text("steps = 100\n[task]\ngoal = [1.0, 2.0]\n")
+    assert load_task(tmp_path / "my-stop.toml").name == "my-stop"
+    assert load_task(TASKS / "stop-left.toml").name == "stop-left"
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("steps = 1\n", "must be ≥ 2"),
+        ("[task]\ngoal = [1.0]\n", "needs 2 values"),
+        ("[task]\ngaol = [1.0, 2.0]\n", "unknown config key 'task.gaol'"),
+        ("[task]\nwaypoints = [[10, 1.0]]\n", "waypoint is [step, p_x, p_y]"),
+    ],
+)
+def test_a_bad_task_file_is_refused_naming_the_key(tmp_path, text, expected):
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(ConfigError, match=re.escape(expected)):
+        load_task(tmp_path / "bad.toml")
+
+
+def test_two_tasks_of_one_name_are_refused(tmp_path):
+    shutil.copy(TASKS / "slalom.toml", tmp_path / "copy.toml")
+    with pytest.raises(ConfigError, match="two tasks are named 'slalom'"):
+        load_tasks([TASKS / "slalom.toml", tmp_path / "copy.toml"])
+    with pytest.raises(ConfigError, match="'E1'"):
+        load_tasks([TASKS / "e1.toml"])
+
+
+def test_least_squares_is_scored_on_every_task_it_is_given(tmp_path):
+    tasks = load_tasks([TASKS / "stop-left.toml", TASKS / "slalom.toml"])
+    evaluation = run_lstsq(LstsqConfig(), FIXTURES / "bicycle_small.mcap", tmp_path / "l", True, tasks)
+    assert set(evaluation["tasks"]) == {"stop-left", "slalom"}
+    for name, t in evaluation["tasks"].items():
+        assert t["nominal"]["return"] < 10 * t["oracle"]["return"] < 0, name  # the task shows the mismatch
+        assert t["gap_closed_return"] > 0.99, name
+    saved = json.loads((tmp_path / "l" / "evaluation.json").read_text())
+    assert saved["tasks"]["slalom"]["learned"]["return"] == pytest.approx(
+        evaluation["tasks"]["slalom"]["learned"]["return"]
+    )
+
+
+@pytest.mark.slow
+def test_the_report_replays_the_tasks_it_is_given(tmp_path):
+    from analysis.report import build_report
+
+    run = tmp_path / "run"
+    (run / "logs").mkdir(parents=True)
+    shutil.copy(FIXTURES / "bicycle_small.mcap", run / "logs" / "train.mcap")
+    run_lstsq(LstsqConfig(), run / "logs" / "train.mcap", run / "learn" / "lstsq", True)
+    report = build_report(run, load_tasks([TASKS / "slalom.toml"]))
+    metrics = json.loads((report.parent / "metrics.json").read_text())
+    slalom = metrics["tasks"]["slalom"]
+    assert set(slalom) == {"nominal", "oracle", "lstsq"}
+    assert slalom["lstsq"]["gap_closed"]["planner"] > 0.99
+    assert (report.parent / "task_slalom.png").stat().st_size > 10_000
+    assert "## Task `slalom`" in report.read_text()
+    assert (report.parent / "replays" / "slalom-lstsq-tracked.mcap").is_file()
