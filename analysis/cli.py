@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 
 from analysis.summary import format_summary, summarize
+from collectors.tasks import add_task_argument
 from lfbl_data import read_log
 from lfbl_data.cli import Parser, run_command
 from lfbl_data.errors import LfblError
@@ -29,15 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("paths", nargs="+", type=Path, metavar="RUN_DIR|LOG.mcap", help="run folder or logs")
     parser.add_argument("--cache", type=Path, metavar="DIR", help="keep a Parquet copy of each log here")
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
-    parser.add_argument(
-        "--task",
-        dest="tasks",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="TASK.toml",
-        help="a run folder: also replay every controller on this task (repeatable; tasks/*.toml)",
-    )
+    add_task_argument(parser, "a run folder: also replay every controller on this task")
     return parser
 
 

@@ -295,6 +295,28 @@ def _percent(value: float | None) -> str:
     return "—" if value is None or not np.isfinite(value) else f"{100 * value:.1f} %"
 
 
+def _tasks_markdown(tasks: dict) -> list[str]:
+    """One table per ``--task``: every controller's returns and the gaps it closes."""
+    lines: list[str] = []
+    for task, results in tasks.items():
+        lines += [
+            f"## Task `{task}`: the same controllers on a task of the user's (`--task`)",
+            "",
+            "| controller | open-loop return | final error [m] | tracked return | gap closed (open loop) "
+            "| gap closed (tracked) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for name, r in results.items():
+            planner = r["planner"]
+            lines.append(
+                f"| {name} | {planner['tracking_return']:.2f} | {planner['final_position_error']:.4f} | "
+                f"{r['tracked']['tracking_return']:.2f} | {_percent(r['gap_closed']['planner'])} | "
+                f"{_percent(r['gap_closed']['tracked'])} |"
+            )
+        lines += ["", f"![task {task}](task_{task}.png)", ""]
+    return lines
+
+
 def _markdown(m: dict) -> str:
     lines = [f"# lfbl report: {m['run']}", ""]
     if m["missing"] or m["warnings"]:
@@ -323,22 +345,7 @@ def _markdown(m: dict) -> str:
             "the held-out episodes, so that ratio is noise.",
             "",
         ]
-    for task, results in m.get("tasks", {}).items():
-        lines += [
-            f"## Task `{task}`: the same controllers on a task of the user's (`--task`)",
-            "",
-            "| controller | open-loop return | final error [m] | tracked return | gap closed (open loop) "
-            "| gap closed (tracked) |",
-            "| --- | --- | --- | --- | --- | --- |",
-        ]
-        for name, r in results.items():
-            planner = r["planner"]
-            lines.append(
-                f"| {name} | {planner['tracking_return']:.2f} | {planner['final_position_error']:.4f} | "
-                f"{r['tracked']['tracking_return']:.2f} | {_percent(r['gap_closed']['planner'])} | "
-                f"{_percent(r['gap_closed']['tracked'])} |"
-            )
-        lines += ["", f"![task {task}](task_{task}.png)", ""]
+    lines += _tasks_markdown(m.get("tasks", {}))
     for name, p in m.get("preprocess", {}).items():
         lines += [
             f"## Preprocessing net `{name}` (CarRacing)",

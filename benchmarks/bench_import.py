@@ -12,10 +12,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import tempfile
-import time
 from pathlib import Path
 
 import polars as pl
+from timing import best_of
 
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
@@ -24,15 +24,6 @@ from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, w
 from lfbl_data.config import load_config
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "import"
-
-
-def best_of(repeats: int, fn) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def read_bag(path: Path) -> None:

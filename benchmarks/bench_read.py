@@ -10,23 +10,14 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 from mcap.reader import NonSeekingReader
+from timing import best_of
 
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import read_log
 from lfbl_data.config import load_config
-
-
-def best_of(repeats: int, fn) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:

@@ -38,6 +38,13 @@ def _draws(
     return starts, drawn, noise
 
 
+def _empty_record(n: int, steps: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Zeroed per-step arrays of a batch: the logged quantities, and the clipped and guard flags."""
+    widths = {"x": 5, "u": 2, "u_cmd": 2, "v": 2, "y": 2, "ydot": 2}
+    record = {name: np.zeros((n, steps, width)) for name, width in widths.items()}
+    return record, np.zeros((n, steps), dtype=bool), np.zeros((n, steps), dtype=bool)
+
+
 def rollout(
     plant: BicycleParams,
     controller: LinearizingController,
@@ -62,12 +69,7 @@ def rollout(
     n = len(seeds)
     x, drawn, noise = _draws(seeds, initial_states, policy, steps, input_noise)
     x = x if x0 is None else np.asarray(x0, dtype=float).copy()
-    record = {
-        name: np.zeros((n, steps, width))
-        for name, width in (("x", 5), ("u", 2), ("u_cmd", 2), ("v", 2), ("y", 2), ("ydot", 2))
-    }
-    clipped = np.zeros((n, steps), dtype=bool)
-    guard = np.zeros((n, steps), dtype=bool)
+    record, clipped, guard = _empty_record(n, steps)
     follows_plan = hasattr(policy, "reference")
     xi_ref = np.zeros((n, steps, 4)) if follows_plan else None
     v_ref = np.zeros((n, steps, 2)) if follows_plan else None
@@ -94,6 +96,12 @@ def rollout(
         active &= ~ended
         if not active.any():
             break
+    plan = (xi_ref, v_ref, np.broadcast_to(policy.goal, (n, 4)).copy()) if follows_plan else (None,) * 3
+    return _batch(record, clipped, guard, length, terminated, seeds, x, dt, plan)
+
+
+def _batch(record, clipped, guard, length, terminated, seeds, x, dt, plan) -> EpisodeBatch:
+    """The rollout's arrays as a batch (``x``: the final states; ``plan``: ξ_ref, v_ref, goal or Nones)."""
     final_y, final_ydot = outputs(x)
     return EpisodeBatch(
         **record,
@@ -107,7 +115,7 @@ def rollout(
         final_y=final_y,
         final_ydot=final_ydot,
         dt=dt,
-        xi_ref=xi_ref,
-        v_ref=v_ref,
-        goal=np.broadcast_to(policy.goal, (n, 4)).copy() if follows_plan else None,
+        xi_ref=plan[0],
+        v_ref=plan[1],
+        goal=plan[2],
     )

@@ -14,6 +14,7 @@ A task file holds a ``name``, the episode's ``steps`` and a ``[task]`` table of
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
@@ -47,6 +48,19 @@ def load_task(path: str | Path) -> TaskFile:
     if task.name == "E1" and path.stem != "e1":
         task = replace(task, name=path.stem)
     return task
+
+
+def add_task_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--task TASK.toml`` (repeatable) into ``args.tasks``; ``what`` says what is done with each."""
+    parser.add_argument(
+        "--task",
+        dest="tasks",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="TASK.toml",
+        help=f"{what} (repeatable; tasks/*.toml; E1 always)",
+    )
 
 
 def load_tasks(paths: list[Path] | tuple[Path, ...]) -> tuple[TaskFile, ...]:

@@ -17,22 +17,16 @@ def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
     _add_threads(parser)
 
 
-def _add_tasks(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--task",
-        dest="tasks",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="TASK.toml",
-        help="also score nominal, learned and oracle on this task (repeatable; tasks/*.toml; E1 always)",
-    )
-
-
 def _add_threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads", type=int, metavar="N", help="torch threads (default 1: fastest while other work runs)"
     )
+
+
+def _add_tasks(parser: argparse.ArgumentParser) -> None:
+    from collectors.tasks import add_task_argument
+
+    add_task_argument(parser, "also score nominal, learned and oracle on this task")
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -63,11 +63,16 @@ def add_config_command(
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE.toml", help="load settings from a TOML file")
+    add_set_argument(parser, "setting, e.g. --set plant.l_r=1.0 (repeatable; applied after --config)")
+
+
+def add_set_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``; ``what`` completes "override one …"."""
     parser.add_argument(
         "--set",
         dest="overrides",
         metavar="KEY=VALUE",
         action="append",
         default=[],
-        help="override one setting, e.g. --set plant.l_r=1.0 (repeatable; applied after --config)",
+        help=f"override one {what}",
     )

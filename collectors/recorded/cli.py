@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from collectors.recorded.mapping import ImportMap, units_table
-from lfbl_data.cli import Parser, run_command
+from lfbl_data.cli import Parser, add_set_argument, run_command
 from lfbl_data.config import describe, load_config
 
 SOURCES = {
@@ -39,14 +39,7 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_argument("source", type=Path, help="the bag or file to import")
         sub.add_argument("--map", required=True, type=Path, metavar="MAP.toml", help="the mapping file")
         sub.add_argument("--out", required=True, type=Path, metavar="LOG.mcap", help="the log to write")
-        sub.add_argument(
-            "--set",
-            dest="overrides",
-            metavar="KEY=VALUE",
-            action="append",
-            default=[],
-            help="override one mapping key, e.g. --set align.rate=100 (repeatable)",
-        )
+        add_set_argument(sub, "mapping key, e.g. --set align.rate=100 (repeatable; applied after --map)")
         sub.add_argument("--overwrite", action="store_true", help="replace LOG.mcap if it exists")
         sub.add_argument("--json", action="store_true", help="print the import's summary as JSON")
     commands.add_parser("units", help="list the units a mapping may name")

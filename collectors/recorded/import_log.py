@@ -18,9 +18,9 @@ import numpy as np
 from collectors.bicycle import BicycleParams
 from collectors.recorded.align import cut_episodes, to_grid
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
-from collectors.recorded.pedals import fit_pedal_map
+from collectors.recorded.pedals import PedalMap, fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
-from collectors.recorded.state import episode_signals, measured_speed
+from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
 from lfbl_data.files import check_output
 from lfbl_data.run_info import RUN_RECORD, RunInfo
@@ -42,6 +42,89 @@ def _pad(arrays: list[np.ndarray], length: int) -> np.ndarray:
     for i, a in enumerate(arrays):
         out[i, : len(a)] = a
     return out
+
+
+def _accelerations(
+    slices: list[dict[str, np.ndarray]], mapping: ImportMap, model: BicycleParams, dt: float
+) -> tuple[list[np.ndarray], PedalMap | None]:
+    """Each episode's applied acceleration per grid time: the command, or the pedal map's value for
+    the pedals sent (the map fitted here, on every episode)."""
+    if "accel" in slices[0]:
+        return [s["accel"] for s in slices], None
+    speeds = [episode_signals(s, np.zeros(len(s["heading"])), mapping, model).x[:, 3] for s in slices]
+    pedals = {p: [s.get(p, np.zeros(len(s["throttle"]))) for s in slices] for p in ("throttle", "brake")}
+    # The acceleration achieved over each step, as the plant holds the pedals over it.
+    pedal_map = fit_pedal_map(
+        *(np.concatenate([p[:-1] for p in pedals[name]]) for name in ("throttle", "brake")),
+        np.concatenate([v[:-1] for v in speeds]),
+        np.concatenate([np.diff(v) / dt for v in speeds]),
+    )
+    throttle, brake = pedals["throttle"], pedals["brake"]
+    return [pedal_map(t, b, v) for t, b, v in zip(throttle, brake, speeds, strict=True)], pedal_map
+
+
+def _batch(episodes: list[EpisodeSignals], start_ns: np.ndarray, dt: float) -> EpisodeBatch:
+    """The episodes as one padded batch: each ends where the recording was cut (truncated)."""
+    length = np.array([len(e.u) for e in episodes])
+    horizon, n = int(length.max()), len(episodes)
+    return EpisodeBatch(
+        x=_pad([e.x[:-1] for e in episodes], horizon),
+        u=_pad([e.u for e in episodes], horizon),
+        u_cmd=_pad([e.u for e in episodes], horizon),
+        v=_pad([e.v for e in episodes], horizon),
+        y=_pad([e.y[:-1] for e in episodes], horizon),
+        ydot=_pad([e.ydot[:-1] for e in episodes], horizon),
+        clipped=np.zeros((n, horizon), bool),
+        speed_guard=_pad([e.speed_guard for e in episodes], horizon).astype(bool),
+        length=length,
+        terminated=np.zeros(n, bool),
+        truncated=np.ones(n, bool),
+        seed=np.arange(n),
+        final_x=np.stack([e.x[-1] for e in episodes]),
+        final_y=np.stack([e.y[-1] for e in episodes]),
+        final_ydot=np.stack([e.ydot[-1] for e in episodes]),
+        dt=dt,
+        start_ns=start_ns,
+    )
+
+
+def _run_info(
+    kind: str,
+    source: Path,
+    mapping: ImportMap,
+    model: BicycleParams,
+    batch: EpisodeBatch,
+    pedal_map: PedalMap | None,
+    command: str,
+) -> RunInfo:
+    """The imported log's ``lfbl.run`` record: the model, the mapping, the source and its digest."""
+    valid = np.arange(batch.u.shape[1])[None, :] < batch.length[:, None]
+    u = batch.u[valid]
+    extra = {
+        "source": str(source),
+        "source_kind": kind,
+        "source_sha256": _sha256(Path(source)),
+        "signals": json.dumps({k: asdict(s) for k, s in mapped(mapping.signals).items()}),
+        "episode_start_ns": json.dumps(batch.start_ns.tolist()),
+    }
+    if pedal_map is not None:
+        extra["pedal_map"] = json.dumps(pedal_map.to_json())
+    return RunInfo(
+        plant_kind="recorded",
+        command=command or f"lfbl-import {kind} {source}",
+        policy="recorded",
+        seed=0,
+        dt=batch.dt,
+        model=asdict(model),
+        controller={"speed_floor": mapping.speed_floor, "beta_max": 1.5},
+        # Nothing was clipped: the limits are the largest inputs the log holds.
+        limits={
+            name: float(max(np.abs(u[:, i]).max(), 1e-6)) for i, name in enumerate(("accel", "slip_rate"))
+        },
+        plant=None,
+        config=to_toml(mapping),
+        extra=extra,
+    )
 
 
 def import_recording(
@@ -69,70 +152,10 @@ def import_recording(
         )
     dt = 1.0 / mapping.align.rate
     slices = [{n: v[a : b + 1] for n, v in grid.values.items()} for a, b in cut.episodes]
-    pedal_map = None
-    if "accel" in grid.values:
-        accels = [s["accel"] for s in slices]
-    else:
-        speeds = [episode_signals(s, np.zeros(len(s["heading"])), mapping, model).x[:, 3] for s in slices]
-        pedals = {p: [s.get(p, np.zeros(len(s["throttle"]))) for s in slices] for p in ("throttle", "brake")}
-        # The acceleration achieved over each step, as the plant holds the pedals over it.
-        pedal_map = fit_pedal_map(
-            *(np.concatenate([p[:-1] for p in pedals[name]]) for name in ("throttle", "brake")),
-            np.concatenate([v[:-1] for v in speeds]),
-            np.concatenate([np.diff(v) / dt for v in speeds]),
-        )
-        accels = [
-            pedal_map(t, b, v) for t, b, v in zip(pedals["throttle"], pedals["brake"], speeds, strict=True)
-        ]
+    accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
-    length = np.array([len(e.u) for e in episodes])
-    horizon = int(length.max())
-    n = len(episodes)
-    batch = EpisodeBatch(
-        x=_pad([e.x[:-1] for e in episodes], horizon),
-        u=_pad([e.u for e in episodes], horizon),
-        u_cmd=_pad([e.u for e in episodes], horizon),
-        v=_pad([e.v for e in episodes], horizon),
-        y=_pad([e.y[:-1] for e in episodes], horizon),
-        ydot=_pad([e.ydot[:-1] for e in episodes], horizon),
-        clipped=np.zeros((n, horizon), bool),
-        speed_guard=_pad([e.speed_guard for e in episodes], horizon).astype(bool),
-        length=length,
-        terminated=np.zeros(n, bool),
-        truncated=np.ones(n, bool),
-        seed=np.arange(n),
-        final_x=np.stack([e.x[-1] for e in episodes]),
-        final_y=np.stack([e.y[-1] for e in episodes]),
-        final_ydot=np.stack([e.ydot[-1] for e in episodes]),
-        dt=dt,
-        start_ns=np.array([grid.time_ns[a] for a, _ in cut.episodes]),
-    )
-    u_all = np.concatenate([e.u for e in episodes])
-    extra = {
-        "source": str(source),
-        "source_kind": kind,
-        "source_sha256": _sha256(Path(source)),
-        "signals": json.dumps({k: asdict(s) for k, s in mapped(mapping.signals).items()}),
-        "episode_start_ns": json.dumps(batch.start_ns.tolist()),
-    }
-    if pedal_map is not None:
-        extra["pedal_map"] = json.dumps(pedal_map.to_json())
-    info = RunInfo(
-        plant_kind="recorded",
-        command=command or f"lfbl-import {kind} {source}",
-        policy="recorded",
-        seed=0,
-        dt=dt,
-        model=asdict(model),
-        controller={"speed_floor": mapping.speed_floor, "beta_max": 1.5},
-        limits={
-            "accel": float(max(np.abs(u_all[:, 0]).max(), 1e-6)),
-            "slip_rate": float(max(np.abs(u_all[:, 1]).max(), 1e-6)),
-        },
-        plant=None,
-        config=to_toml(mapping),
-        extra=extra,
-    )
+    batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
+    info = _run_info(kind, source, mapping, model, batch, pedal_map, command)
     with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
         writer.write(batch)
         for raw in recording.raw:
@@ -141,8 +164,8 @@ def import_recording(
         "path": str(out),
         "samples": {name: len(s.time_ns) for name, s in recording.signals.items()},
         "grid": len(grid.time_ns),
-        "episodes": n,
-        "steps": int(length.sum()),
+        "episodes": batch.n_episodes,
+        "steps": int(batch.length.sum()),
         "lost": cut.lost,
         "stale": grid.stale,
         "pedal_map": pedal_map.to_json() if pedal_map is not None else None,

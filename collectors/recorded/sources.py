@@ -178,40 +178,13 @@ def read_ros2(path: Path, mapping: ImportMap) -> Recording:
         fields_of = {
             t: list(dict.fromkeys(s.field for s in signals.values() if s.topic == t)) for t in topics
         }
-        stamps: dict[str, list[int]] = {t: [] for t in topics}
-        values: dict[str, dict[str, list[list[float]]]] = {t: {f: [] for f in fields_of[t]} for t in topics}
-        connections = [found[t] for t in topics]
-        for connection, received, data in reader.messages(connections=connections):
-            topic = connection.topic
-            try:
-                message = reader.deserialize(data, connection.msgtype)
-            except Exception as err:  # a message of another type than its connection says
-                raise SourceError(f"{path}: a {topic} message does not decode ({first_line(err)})") from None
-            header = getattr(message, "header", None)
-            stamp = received
-            if mapping.time.stamp == "header" and header is not None:
-                stamp = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-            stamps[topic].append(stamp)
-            for f in fields_of[topic]:
-                values[topic][f].append(_number(_field(message, f, topic, connection.msgtype), f, topic))
+        raw = _read_topics(reader, [found[t] for t in topics], fields_of, mapping.time.stamp, path)
     finally:
         reader.close()
-    raw = []
-    arrays: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-    for topic in topics:
-        time_ns = np.asarray(stamps[topic], dtype=np.int64)
-        if len(time_ns) == 0:
-            raise SourceError(f"{path}: topic {topic} holds no messages")
-        columns = {
-            f: np.asarray(v, dtype=float).squeeze(-1) if len(v[0]) == 1 else np.asarray(v, dtype=float)
-            for f, v in values[topic].items()
-        }
-        raw.append(RawTopic(topic, time_ns, columns))
-        for f, column in columns.items():
-            arrays[(topic, f)] = (time_ns, column)
+    columns = {(r.name, f): (r.time_ns, column) for r in raw for f, column in r.values.items()}
     series = {}
     for name, s in signals.items():
-        time_ns, column = arrays[(s.topic, s.field)]
+        time_ns, column = columns[(s.topic, s.field)]
         if (s.unit == "quaternion") != (column.ndim == 2):
             kind = "a quaternion" if column.ndim == 2 else "a number"
             raise ImportMapError(
@@ -220,6 +193,35 @@ def read_ros2(path: Path, mapping: ImportMap) -> Recording:
             )
         series[name] = _sorted(time_ns, to_si(name, s, column))
     return Recording(series, raw)
+
+
+def _read_topics(
+    reader, connections: list, fields_of: dict[str, list[str]], stamp: str, path: Path
+) -> list[RawTopic]:
+    """Every message of ``connections``: its time stamp (the header's or the bag's, by ``stamp``) and
+    the ``fields_of`` its topic, as columns per topic."""
+    stamps: dict[str, list[int]] = {c.topic: [] for c in connections}
+    values = {c.topic: {f: [] for f in fields_of[c.topic]} for c in connections}
+    for connection, received, data in reader.messages(connections=connections):
+        topic = connection.topic
+        try:
+            message = reader.deserialize(data, connection.msgtype)
+        except Exception as err:  # a message of another type than its connection says
+            raise SourceError(f"{path}: a {topic} message does not decode ({first_line(err)})") from None
+        header = getattr(message, "header", None)
+        if stamp == "header" and header is not None:
+            received = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+        stamps[topic].append(received)
+        for f in fields_of[topic]:
+            values[topic][f].append(_number(_field(message, f, topic, connection.msgtype), f, topic))
+    raw = []
+    for topic, times in stamps.items():
+        if not times:
+            raise SourceError(f"{path}: topic {topic} holds no messages")
+        columns = {f: np.asarray(v, dtype=float) for f, v in values[topic].items()}
+        columns = {f: c[:, 0] if c.shape[1] == 1 else c for f, c in columns.items()}
+        raw.append(RawTopic(topic, np.asarray(times, dtype=np.int64), columns))
+    return raw
 
 
 def read_imported(path: Path, mapping: ImportMap) -> Recording:

@@ -160,21 +160,8 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
         store.types["ackermann_msgs/msg/AckermannDriveStamped"],
     )
     header, stamp = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
-    geometry = {
-        name: types[f"geometry_msgs/msg/{name}"]
-        for name in (
-            "Pose",
-            "PoseWithCovariance",
-            "Point",
-            "Quaternion",
-            "Twist",
-            "TwistWithCovariance",
-            "Vector3",
-        )
-    }
     drive_type = types["ackermann_msgs/msg/AckermannDrive"]
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    covariance = np.zeros(36)
 
     def head(t: float, frame: str):
         ns = EPOCH_NS + round(t * 1e9)
@@ -185,24 +172,7 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
         drive_conn = writer.add_connection("/drive", drive_stamped.__msgtype__, typestore=store)
         o = recorded["odom"]
         for i in range(len(o["t"])):
-            message = odometry(
-                header=head(o["t"][i], "map"),
-                child_frame_id="base_link",
-                pose=geometry["PoseWithCovariance"](
-                    pose=geometry["Pose"](
-                        position=geometry["Point"](x=o["x"][i], y=o["y"][i], z=0.0),
-                        orientation=geometry["Quaternion"](*_quaternion(o["yaw"][i])),
-                    ),
-                    covariance=covariance,
-                ),
-                twist=geometry["TwistWithCovariance"](
-                    twist=geometry["Twist"](
-                        linear=geometry["Vector3"](x=o["vx"][i], y=o["vy"][i], z=0.0),
-                        angular=geometry["Vector3"](x=0.0, y=0.0, z=o["yaw_rate"][i]),
-                    ),
-                    covariance=covariance,
-                ),
-            )
+            message = _odometry(types, {k: float(v[i]) for k, v in o.items()}, head(o["t"][i], "map"))
             ns = EPOCH_NS + round(o["t"][i] * 1e9)
             writer.write(odom_conn, ns + 1_000_000, store.serialize_cdr(message, odometry.__msgtype__))
         c = recorded["commands"]
@@ -219,6 +189,41 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
             )
             ns = EPOCH_NS + round(c["t"][i] * 1e9)
             writer.write(drive_conn, ns + 500_000, store.serialize_cdr(message, drive_stamped.__msgtype__))
+
+
+def _odometry(types: dict, o: dict[str, float], header):
+    """A nav_msgs/Odometry message of one odometry sample (pose in the world, twist in the body)."""
+    geometry = {
+        name: types[f"geometry_msgs/msg/{name}"]
+        for name in (
+            "Pose",
+            "PoseWithCovariance",
+            "Point",
+            "Quaternion",
+            "Twist",
+            "TwistWithCovariance",
+            "Vector3",
+        )
+    }
+    covariance = np.zeros(36)
+    return types["nav_msgs/msg/Odometry"](
+        header=header,
+        child_frame_id="base_link",
+        pose=geometry["PoseWithCovariance"](
+            pose=geometry["Pose"](
+                position=geometry["Point"](x=o["x"], y=o["y"], z=0.0),
+                orientation=geometry["Quaternion"](*_quaternion(o["yaw"])),
+            ),
+            covariance=covariance,
+        ),
+        twist=geometry["TwistWithCovariance"](
+            twist=geometry["Twist"](
+                linear=geometry["Vector3"](x=o["vx"], y=o["vy"], z=0.0),
+                angular=geometry["Vector3"](x=0.0, y=0.0, z=o["yaw_rate"]),
+            ),
+            covariance=covariance,
+        ),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
