@@ -63,17 +63,23 @@ def split_episodes(log: Log, holdout: float, seed: int) -> tuple[pl.DataFrame, p
     Raises:
         LfblError: the log has too few episodes to hold any out.
     """
-    episodes = log.steps["episode"].unique().sort().to_numpy()
+    return split_steps(log.steps, holdout, seed)
+
+
+def split_steps(steps: pl.DataFrame, fraction: float, seed: int) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(kept steps, set-aside steps) of a step frame: a seeded random ``fraction`` of its whole
+    episodes set aside, at least one episode on each side (see :func:`split_episodes`)."""
+    episodes = steps["episode"].unique().sort().to_numpy()
     if len(episodes) < 2:
         raise LfblError(
             f"the log holds {len(episodes)} episode(s); learning needs at least 2 (one is held out for "
             "evaluation): collect more episodes"
         )
     rng = np.random.default_rng(seed)
-    count = min(len(episodes) - 1, max(1, round(holdout * len(episodes))))
+    count = min(len(episodes) - 1, max(1, round(fraction * len(episodes))))
     held = rng.choice(episodes, size=count, replace=False) if count else np.array([], dtype=int)
     is_held = pl.col("episode").is_in(held.tolist())
-    return log.steps.filter(~is_held), log.steps.filter(is_held)
+    return steps.filter(~is_held), steps.filter(is_held)
 
 
 def one_step_loss(

@@ -138,7 +138,14 @@ def run_sac(
     if not quiet:
         loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
         seconds = f"{result['wall_seconds']:.0f} s"
-        print(f"trained {result['steps']} steps in {seconds}; {loss}wrote {trainer.run_dir.correction}")
+        chosen = (
+            ""
+            if result["selected_step"] == result["steps"]
+            else (f" (the policy of step {result['selected_step']}, the best on validation)")
+        )
+        print(
+            f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {trainer.run_dir.correction}"
+        )
     learned = learned_controller(model_of(log), controller_of(log), trainer.run_dir.correction)
     heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
     evaluation = {**evaluate(learned, log, heldout, tasks), "training": result}

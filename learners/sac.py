@@ -41,6 +41,7 @@ from learners.evaluate import (
     plant_of,
     simulated,
     split_episodes,
+    split_steps,
 )
 from learners.export import SACActor, export_onnx
 from learners.offline import offline_losses
@@ -99,6 +100,12 @@ class SACConfig:
     """fraction of the log's episodes held out for evaluation"""
     eval_states: Annotated[int, Domain(ge=1)] = 4000
     """held-out states scored per evaluation"""
+    select: Literal["best", "last"] = "best"
+    """the policy exported: best — the lowest validation loss among the evaluations (validation
+    episodes are split off the training ones, never the held-out ones); last — the final one"""
+    validation: Annotated[float, Domain(gt=0, lt=1)] = 0.1
+    """fraction of the training episodes set aside to select the best policy on (select = best; a log
+    of one training episode selects on its training states)"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     problem: ProblemConfig = ProblemConfig()
 
@@ -132,6 +139,12 @@ def _weights_finite(algo: d3rlpy.algos.SAC) -> bool:
     )
 
 
+def _sample(steps, count: int, seed: int):
+    """At most ``count`` rows of ``steps``, drawn with ``seed``, in their order."""
+    pick = np.random.default_rng(seed).choice(steps.height, size=min(count, steps.height), replace=False)
+    return steps[np.sort(pick)]
+
+
 class CheckpointError(LfblError):
     """A checkpoint that cannot be resumed from (a file damaged, missing or of another run)."""
 
@@ -150,9 +163,15 @@ class Trainer:
         self.config = config = dataclasses.replace(config, problem=problem)
         self.heldout_steps = heldout
         """every held-out step (the offline scores need each step's successor)"""
-        rng = np.random.default_rng(self.config.seed)
-        pick = rng.choice(heldout.height, size=min(self.config.eval_states, heldout.height), replace=False)
-        self.heldout = heldout[np.sort(pick)]
+        self.validation_steps = self.train_steps
+        """the steps the best policy is selected on (every step, as heldout_steps)"""
+        if config.select == "best" and self.train_steps["episode"].n_unique() > 1:
+            self.train_steps, self.validation_steps = split_steps(
+                self.train_steps, config.validation, config.seed
+            )
+        self.heldout = _sample(heldout, config.eval_states, config.seed)
+        self.validation = _sample(self.validation_steps, config.eval_states, config.seed + 1)
+        self.best = {"step": -1, "loss": float("inf")}
         # One fixed observation scaler from the log's states serves offline and online alike, and
         # is the same again on resume.
         x = self.train_steps.select(columns("x")).to_numpy()
@@ -226,7 +245,12 @@ class Trainer:
         self.algo.save_model(str(tmp / "model.pt"))
         torch.save({"torch": torch.get_rng_state()}, tmp / "rng.pt")
         self.buffer.save(tmp / "buffer.npz", contents=self.env is not None)
-        state = {"step": self.step, "grad_step": self.algo.grad_step, "wall_seconds": self.wall}
+        state = {
+            "step": self.step,
+            "grad_step": self.algo.grad_step,
+            "wall_seconds": self.wall,
+            "best": self.best,
+        }
         if self.env is not None:
             with open(tmp / "env.pkl", "wb") as f:
                 pickle.dump({"env": self.env, "obs": self.obs}, f)
@@ -260,6 +284,8 @@ class Trainer:
 
     def _restore_state(self, state: dict) -> None:
         self.step, self.wall = int(state["step"]), float(state["wall_seconds"])
+        best = state.get("best", {"step": -1, "loss": float("inf")})  # runs from before selection
+        self.best = {"step": int(best["step"]), "loss": float(best["loss"])}
         self.algo.set_grad_step(int(state["grad_step"]))
 
     def _restore_env(self, path: Path) -> None:
@@ -293,15 +319,8 @@ class Trainer:
             if inputs is not None:
                 self.run_dir.write_json("inputs.json", inputs)
             self.run_dir.write_config(c)
-            self.run_dir.append_metrics(
-                {
-                    "step": 0,
-                    "wall_seconds": 0.0,
-                    **dict.fromkeys(LOSSES, float("nan")),
-                    "heldout_loss": self.heldout_loss(),
-                },
-                first=True,
-            )
+            row = {"step": 0, "wall_seconds": 0.0, **dict.fromkeys(LOSSES, float("nan"))}
+            self.run_dir.append_metrics(self._evaluate(row), first=True)
 
     def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
         """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
@@ -342,14 +361,29 @@ class Trainer:
                     "wall_seconds": round(self.wall, 3),
                     **{k: metrics[k] for k in LOSSES},
                 }
-                row["heldout_loss"] = self.heldout_loss()
-                self.run_dir.append_metrics(row)
+                self.run_dir.append_metrics(self._evaluate(row))
                 if np.isfinite(row["heldout_loss"]):
                     bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
             if self.step % c.checkpoint_every == 0 or self.step == c.steps:
                 self._save()
         bar.close()
         return self.export()
+
+    def _evaluate(self, row: dict) -> dict:
+        """``row`` with the held-out and validation losses; keeps the policy of the best validation
+        loss so far in checkpoints/best/ (select = best)."""
+        row["heldout_loss"] = self.heldout_loss()
+        if self.config.select == "best":
+            row["validation_loss"] = self.validation_loss()
+            if np.isfinite(row["validation_loss"]) and row["validation_loss"] < self.best["loss"]:
+                self.best = {"step": self.step, "loss": row["validation_loss"]}
+                self.best_model.parent.mkdir(parents=True, exist_ok=True)
+                self.algo.save_model(str(self.best_model))
+        return row
+
+    @property
+    def best_model(self) -> Path:
+        return self.run_dir.path / "checkpoints" / "best" / "model.pt"
 
     def _act(self) -> None:
         c = self.config
@@ -366,6 +400,13 @@ class Trainer:
     def heldout_loss(self) -> float:
         """Mean one-step LFBL loss of the current policy from the held-out states: replayed on the
         log's plant, or offline on the held-out logged steps where it is not simulated."""
+        return self._loss(self.heldout, self.heldout_steps)
+
+    def validation_loss(self) -> float:
+        """The same on the validation steps, which select the exported policy."""
+        return self._loss(self.validation, self.validation_steps)
+
+    def _loss(self, sample, every) -> float:
         problem = self.config.problem
         if problem.framing == "residual":
             correction = PolicyResidual(
@@ -376,15 +417,25 @@ class Trainer:
             correction = PolicyStructured(observation_features(problem), self.algo.predict, scale)
         controller = with_correction(model_of(self.log), controller_of(self.log), correction)
         if not simulated(self.log):
-            loss, _ = offline_losses(controller, self.heldout_steps, self.log.episodes, self.log.dt)
+            loss, _ = offline_losses(controller, every, self.log.episodes, self.log.dt)
             return float(np.nanmean(loss))
-        loss = one_step_loss(controller, plant_of(self.log), self.heldout, self.log.dt, limits_of(self.log))
+        loss = one_step_loss(controller, plant_of(self.log), sample, self.log.dt, limits_of(self.log))
         return float(np.mean(loss))
 
     def export(self) -> dict:
-        """Write the policy as policy.pt (TorchScript) and policy.onnx, with correction.json and
-        correction-onnx.json naming them; return the final numbers."""
+        """Write the policy (the best one, with select = best) as policy.pt (TorchScript) and
+        policy.onnx, with correction.json and correction-onnx.json naming them; return the final
+        numbers."""
         problem = self.config.problem
+        selected = self.step
+        if self.config.select == "best" and self.best["step"] >= 0:
+            try:
+                self.algo.load_model(str(self.best_model))
+            except Exception as err:  # torch raises its own kinds for a damaged file
+                raise CheckpointError(
+                    f"the best policy {self.best_model} is damaged ({type(err).__name__}); train again"
+                ) from None
+            selected = self.best["step"]
         with warnings.catch_warnings():  # torch.jit.trace's deprecation and tracer notes
             warnings.simplefilter("ignore")
             self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
@@ -396,7 +447,12 @@ class Trainer:
         for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
             self.run_dir.write_json(name, spec)
-        return {"steps": self.step, "wall_seconds": self.wall, "heldout_loss": self.heldout_loss()}
+        return {
+            "steps": self.step,
+            "selected_step": selected,
+            "wall_seconds": self.wall,
+            "heldout_loss": self.heldout_loss(),
+        }
 
 
 PRESETS = {"paper": Path(__file__).parent / "presets" / "paper.toml"}

@@ -215,3 +215,20 @@ def test_a_heldout_gap_within_the_noise_is_marked_not_significant():
     noise = rng.normal(0.0, 1.0, 1000) + np.repeat(rng.normal(0.0, 1.0, 10), 100)  # episodes differ too
     assert not gap_significant(noise, episode)
     assert gap_significant(noise + 3.0, episode)
+
+
+@pytest.mark.parametrize("select", ["best", "last"])
+def test_the_exported_policy_is_the_best_on_validation_or_the_last(tmp_path, fixture_log, select):
+    config = load_config(
+        SACConfig, overrides=["steps=60", "eval_every=10", "batch_size=16", f'select="{select}"']
+    )
+    result = Trainer(config, read_log(fixture_log), tmp_path / "run").run(progress=False)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    if select == "last":
+        assert result["selected_step"] == 60 and "validation_loss" not in rows[0]
+        return
+    best = min(rows, key=lambda r: float(r["validation_loss"]))
+    assert result["selected_step"] == int(best["step"])
+    # The exported policy is that step's: its held-out loss is the one logged at that step.
+    assert result["heldout_loss"] == pytest.approx(float(best["heldout_loss"]), rel=1e-6)
