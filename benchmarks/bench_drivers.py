@@ -35,7 +35,7 @@ def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float]:
     for k in range(steps):
         x, ydot, _ = car_state(env)
         began = time.perf_counter()
-        command = driver(k, x, ydot)["command"]
+        command = driver(k, x, ydot).command
         stepped = time.perf_counter()
         _, _, done, _, _ = env.step(np.asarray(command, dtype=np.float32))
         policy_time += stepped - began

@@ -196,6 +196,32 @@ def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
     return net
 
 
+@dataclass
+class DriverStep:
+    """What a CarRacing driver computed at one step: the command sent and the state logged, and, for
+    the stack, what the linearizing controller did on the way (None for drivers without one: the log
+    then holds zeros, and NaN for the references)."""
+
+    command: np.ndarray
+    """(steer, gas, brake)"""
+    state: np.ndarray
+    """the x logged: the model's state (p, θ − β, V, β) for the stack, the car's for the others"""
+    u: np.ndarray | None = None
+    """the input applied, after exploration and clipping"""
+    u_cmd: np.ndarray | None = None
+    v: np.ndarray | None = None
+    xi_ref: np.ndarray | None = None
+    v_ref: np.ndarray | None = None
+    clipped: bool = False
+    speed_guard: bool = False
+
+    def logged(self) -> dict[str, np.ndarray | bool]:
+        """The fields the log records, by their log names (command, u, u_cmd, v, references, flags)."""
+        fields = {"command": self.command, "clipped": self.clipped, "speed_guard": self.speed_guard}
+        optional = {"u": self.u, "u_cmd": self.u_cmd, "v": self.v, "xi_ref": self.xi_ref, "v_ref": self.v_ref}
+        return fields | {name: value for name, value in optional.items() if value is not None}
+
+
 class CarRacingStack:
     """The E3 stack as a policy: :meth:`reset` with the episode's track, then :meth:`__call__` per
     step with the car's state; it returns the command and records what it computed on the way."""
@@ -260,10 +286,10 @@ class CarRacingStack:
         ydot: np.ndarray,
         v_noise: np.ndarray | None = None,
         u_noise: np.ndarray | None = None,
-    ) -> dict:
+    ) -> DriverStep:
         """One step: x the car's (p_x, p_y, ψ, V, β) and ẏ its velocity; exploration adds ``v_noise``
-        to v and ``u_noise`` to the law's u. Returns the command and the step's ``u`` (applied),
-        ``u_cmd``, ``v``, ``xi_ref``, ``v_ref`` and the model state."""
+        to v and ``u_noise`` to the law's u. Returns the command, the model state and what the
+        controller computed."""
         c = self.config
         xi = np.array([x[0], ydot[0], x[1], ydot[1]])
         if self.plan_xi is None or self.k - self.plan_start >= c.replan_every:
@@ -286,14 +312,14 @@ class CarRacingStack:
         self.beta = float(np.clip(self.beta + u[1] * GEOMETRY.dt, -beta_max, beta_max))
         gas, brake = np.asarray(self.pedal_map(np.array([[u[0], x[3]]], dtype=np.float32)))[0].tolist()
         self.k += 1
-        return {
-            "command": np.array([steer_command(self.beta), gas, brake]),
-            "state": state,
-            "u": u,
-            "u_cmd": u_cmd,
-            "v": v,
-            "xi_ref": xi_ref,
-            "v_ref": v_ref,
-            "clipped": bool(clipped[0]),
-            "speed_guard": bool(out.speed_guard[0]),
-        }
+        return DriverStep(
+            command=np.array([steer_command(self.beta), gas, brake]),
+            state=state,
+            u=u,
+            u_cmd=u_cmd,
+            v=v,
+            xi_ref=xi_ref,
+            v_ref=v_ref,
+            clipped=bool(clipped[0]),
+            speed_guard=bool(out.speed_guard[0]),
+        )

@@ -36,6 +36,7 @@ from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_cent
 from collectors.carracing_stack import (
     CARRACING_MODEL,
     CarRacingStack,
+    DriverStep,
     StackConfig,
     TrackReference,
     load_pedal_map,
@@ -157,12 +158,12 @@ class HoldRandomDriver:
         self.commands = hold_commands(np.random.default_rng(seed), self.config.steps, self.config)
         self.centerline = centerline
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
         command = self.commands[k].copy()
         if self.config.steer == "follow":
             c = self.config
             command[0] = follow_steer(self.centerline, x, c.follow_lookahead, c.follow_gain)
-        return {"command": command, "state": x}
+        return DriverStep(command, x)
 
     def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
         return x
@@ -187,7 +188,7 @@ class StackDriver:
         u_noise = rng.uniform(-1.0, 1.0, (holds, 2)) * np.asarray(c.input_noise)
         self.u_noise = np.repeat(u_noise, c.hold_steps, axis=0)
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
         c = self.config
         v_noise = self.v_noise[k] if c.exploration > 0 else None
         return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None)
@@ -212,13 +213,13 @@ class PursuitDriver:
         profile = dataclasses.replace(self.config.stack, lateral_accel=self.config.pursuit_lateral_accel)
         self.speed = TrackReference(centerline, profile).speed
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> dict:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
         c = self.config
         nearest = nearest_point(self.centerline, x[:2])
         ahead = (nearest + np.arange(c.pursuit_preview + 1)) % len(self.speed)
         error = float(self.speed[ahead].min()) - float(x[3])
         pedal = float(np.clip(c.pursuit_gain * error, -1.0, 1.0))
-        return {"command": np.array([self._steer(x, nearest), max(pedal, 0.0), max(-pedal, 0.0)]), "state": x}
+        return DriverStep(np.array([self._steer(x, nearest), max(pedal, 0.0), max(-pedal, 0.0)]), x)
 
     def _steer(self, x: np.ndarray, nearest: int) -> float:
         """Geometric pure pursuit: the front wheel angle δ = atan(2 L sin α / d) that puts the car on
@@ -272,10 +273,10 @@ def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> E
     for k in range(steps):
         car, record["ydot"][k], record["extra"][k] = car_state(env)
         out = driver(k, car, record["ydot"][k])
-        record["x"][k] = out.pop("state")
-        for name, value in out.items():
+        record["x"][k] = out.state
+        for name, value in out.logged().items():
             record[name][k] = value
-        _, record["reward"][k], terminated, _, _ = env.step(out["command"].astype(np.float32))
+        _, record["reward"][k], terminated, _, _ = env.step(out.command.astype(np.float32))
         record["tiles"][k] = env.tile_visited_count
         if terminated:
             length = k + 1

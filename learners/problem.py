@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 import polars as pl
 
-from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
+from collectors.bicycle import BicycleEnv, BicycleParams, Bounds, InitialStateBox, InputLimits
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, features
 from collectors.planner import Planner
@@ -174,14 +174,14 @@ def to_mdp_dataset(arrays: dict[str, np.ndarray]) -> d3rlpy.dataset.MDPDataset:
     )
 
 
-class LFBLEnv(gym.Env):
-    """The bicycle plant under the nominal controller of ``model``, corrected by the agent's action.
+class LFBLEnv(gym.Wrapper):
+    """The bicycle plant (:class:`collectors.bicycle.BicycleEnv`) under the nominal controller of
+    ``model``, corrected by the agent's action: the wrapper turns the action into the applied input u
+    and scores the plant's step with the LFBL reward; the plant's env steps, bounds and truncates.
 
     lfbl reward: each step draws v on the disc and random initial states come from ``initial``;
     tracking reward (the paper's): each episode follows E1's plan open loop from its start.
     """
-
-    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(
         self,
@@ -195,18 +195,16 @@ class LFBLEnv(gym.Env):
         plan: tuple[np.ndarray, np.ndarray] | None = None,
         start: np.ndarray | None = None,
     ) -> None:
-        self.plant, self.model = plant, model
         self.config = config or ProblemConfig()
-        self.dt = dt
-        self.initial = initial or InitialStateBox()
         self.limits = limits or InputLimits()
+        super().__init__(BicycleEnv(plant, dt, self.config.episode_steps, initial, self.limits, Bounds()))
+        self.model, self.dt = model, dt
         self.controller = controller or ControllerConfig()
-        self.bounds = Bounds()
         self.names = observation_features(self.config)
         structured = self.config.framing == "structured"
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(6 if structured else 2,), dtype=np.float32)
         # Every feature is bounded: |V| ≤ bounds.speed, 1/V ≤ 1/speed_floor, |v| ≤ v_max, sin and cos.
-        bound = max(self.bounds.speed, 1.0 / self.controller.speed_floor, self.config.v_max, 1.0)
+        bound = max(Bounds().speed, 1.0 / self.controller.speed_floor, self.config.v_max, 1.0)
         self.observation_space = gym.spaces.Box(-bound, bound, shape=(len(self.names),), dtype=np.float32)
         if self.config.reward == "tracking" and (plan is None or start is None):
             raise ValueError("the tracking reward needs the plan (xi, v) and the start state")
@@ -226,12 +224,8 @@ class LFBLEnv(gym.Env):
         return features(self.names, self._x, v).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self._x = (
-            np.array(self.start, float)
-            if self.config.reward == "tracking"
-            else self.initial.sample(self.np_random)
-        )
+        tracking = self.config.reward == "tracking"
+        self._x, _ = self.env.reset(seed=seed, options={"state": self.start} if tracking else None)
         self._k = 0
         self._v = self._draw_v()
         return self._observe(), {}
@@ -252,17 +246,16 @@ class LFBLEnv(gym.Env):
     def step(self, action):
         u = self.control(action)
         xi_now = xi_of_state(self._x)
-        self._x = rk4_step(self._x, u, self.plant, self.dt)
+        scale = np.array([self.limits.accel, self.limits.slip_rate])
+        self._x, _, terminated, truncated, info = self.env.step(u / scale)  # u is within the limits
         xi_next = xi_of_state(self._x)
         self._k += 1
         if self.config.reward == "tracking":
             reward = -float(np.linalg.norm(xi_next - self.plan[0][min(self._k, len(self.plan[0]) - 1)]))
         else:
             reward = float(lfbl_reward(step_loss(self._v, xi_now, xi_next, self.dt), self.config))
-        terminated = bool(self.bounds.violated(self._x))
-        truncated = self._k >= self.config.episode_steps
         self._v = self._draw_v()
-        return self._observe(), reward, terminated, truncated, {"y": outputs(self._x)[0]}
+        return self._observe(), reward, terminated, truncated, {"y": info["y"]}
 
 
 def e1_plan(dt: float, steps: int, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

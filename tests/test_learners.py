@@ -125,6 +125,7 @@ def test_tiny_online_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     assert float(rows[-1]["heldout_loss"]) < 0.5 * float(rows[0]["heldout_loss"])
 
 
+@pytest.mark.filterwarnings("ignore:.*different from the unwrapped:UserWarning")  # the wrapper is the env
 def test_online_env_passes_check_env():
     from gymnasium.utils.env_checker import check_env
 

@@ -82,7 +82,7 @@ def test_stack_drives_a_fixed_seed_stretch_without_leaving_the_road(pedal_net):
         x, ydot, extra = car_state(env)
         assert extra[-1] > 0, f"all four wheels off the road at {x[:2]}"
         worst = max(worst, float(np.min(np.linalg.norm(centre - x[:2], axis=1))))
-        env.step(stack(x, ydot)["command"].astype(np.float32))
+        env.step(stack(x, ydot).command.astype(np.float32))
     assert worst < GEOMETRY.track_half_width  # the centre of mass never left the road
     assert env.tile_visited_count > 60 and car_state(env)[0][3] > 20  # and it got somewhere, at speed
 
