@@ -303,3 +303,35 @@ def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_p
         ["log", str(imported["csv"]), "--map", str(CSV_MAP), "--out", str(imported["csv"]), "--overwrite"]
     )
     assert code == 2 and "the source itself" in err, err
+
+
+WRONG_UNITS = [
+    ('signals.heading.unit="rad"', "signals.heading's unit"),  # degrees read as radians
+    ('signals.position_x.unit="mm"', "units of signals.position_*"),
+    ('signals.velocity_x.unit="km/h"', "units of signals.position_* and signals.velocity_*"),
+    ('signals.velocity_frame="world"', "signals.velocity_frame"),
+    ("signals.yaw_rate.scale=-1.0", "sign is flipped"),
+    ('signals.yaw_rate.unit="rad/s"', "signals.yaw_rate is 57.3×"),
+]
+
+
+@pytest.mark.parametrize(("override", "expected"), WRONG_UNITS, ids=[w[0] for w in WRONG_UNITS])
+def test_a_plausible_but_wrong_mapping_is_warned_about(tmp_path, sources, override, expected):
+    summary = _import("csv", sources["dir"] / "drive.csv", CSV_MAP, tmp_path / "o.mcap", override)
+    assert any(expected in w for w in summary["warnings"]), summary["warnings"]
+
+
+def test_the_right_mapping_gets_no_warning(imported):
+    assert "import_warnings" not in read_log(imported["csv"]).run.extra
+    assert "import_warnings" not in read_log(imported["mcap"]).run.extra
+
+
+def test_a_csv_with_another_separator_is_named_and_then_read(tmp_path, sources):
+    text = (sources["dir"] / "drive.csv").read_text().replace(",", ";")
+    (tmp_path / "semi.csv").write_text(text)
+    code, err = invoke(
+        ["csv", str(tmp_path / "semi.csv"), "--map", str(CSV_MAP), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and "set csv.separator = ';'" in err, err
+    summary = _import("csv", tmp_path / "semi.csv", CSV_MAP, tmp_path / "o.mcap", 'csv.separator=";"')
+    assert summary["steps"] > 5000

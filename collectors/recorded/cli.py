@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from collectors.recorded.mapping import ImportMap, units_table
@@ -60,6 +61,8 @@ def _print_summary(summary: dict) -> None:
         fit = summary["pedal_map"]
         print(f"pedal map fitted on the log: RMSE {fit['rmse']:.3f} m/s², R² {fit['r2']:.3f}")
     print(f"wrote {summary['path']} in {summary['seconds']:.2f} s")
+    for warning in summary["warnings"]:
+        print(f"lfbl-import: warning: {warning}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

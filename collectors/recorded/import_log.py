@@ -17,6 +17,7 @@ import numpy as np
 
 from collectors.bicycle import BicycleParams
 from collectors.recorded.align import cut_episodes, to_grid
+from collectors.recorded.checks import consistency_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.pedals import PedalMap, fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
@@ -96,6 +97,7 @@ def _run_info(
     batch: EpisodeBatch,
     pedal_map: PedalMap | None,
     command: str,
+    warnings: list[str],
 ) -> RunInfo:
     """The imported log's ``lfbl.run`` record: the model, the mapping, the source and its digest."""
     valid = np.arange(batch.u.shape[1])[None, :] < batch.length[:, None]
@@ -109,6 +111,8 @@ def _run_info(
     }
     if pedal_map is not None:
         extra["pedal_map"] = json.dumps(pedal_map.to_json())
+    if warnings:
+        extra["import_warnings"] = json.dumps(warnings)
     return RunInfo(
         plant_kind="recorded",
         command=command or f"lfbl-import {kind} {source}",
@@ -155,7 +159,8 @@ def import_recording(
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
-    info = _run_info(kind, source, mapping, model, batch, pedal_map, command)
+    warnings = consistency_warnings(grid, cut, mapping)
+    info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings)
     with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
         writer.write(batch)
         for raw in recording.raw:
@@ -169,5 +174,6 @@ def import_recording(
         "lost": cut.lost,
         "stale": grid.stale,
         "pedal_map": pedal_map.to_json() if pedal_map is not None else None,
+        "warnings": warnings,
         "seconds": time.perf_counter() - began,
     }

@@ -115,6 +115,14 @@ class Time:
 
 
 @dataclass(frozen=True)
+class CsvFormat:
+    """How a CSV file is laid out (a header row is required)."""
+
+    separator: str = ","
+    """the column separator, one character: "," or ";" (a tab: "\\t" in TOML)"""
+
+
+@dataclass(frozen=True)
 class Align:
     """How the signals are put on one time grid."""
 
@@ -154,6 +162,7 @@ class ImportMap:
     signals: Signals = Signals()
     vehicle: Vehicle = Vehicle()
     time: Time = Time()
+    csv: CsvFormat = CsvFormat()
     align: Align = Align()
     episodes: Episodes = Episodes()
     speed_floor: Annotated[float, Domain(gt=0, le=1000)] = 0.1
@@ -217,6 +226,8 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
                 "signals.heading.unit = 'quaternion' needs a ROS 2 message; a CSV heading is in rad or deg"
             )
     if source == "csv":
+        if len(mapping.csv.separator) != 1:
+            raise ImportMapError(f"csv.separator is {mapping.csv.separator!r}: give one character, e.g. ';'")
         if not mapping.time.field:
             raise ImportMapError("the mapping names no time column: set time.field (and time.unit)")
         if mapping.time.unit not in UNITS["time"]:

@@ -74,17 +74,25 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
     """
     signals = mapped(mapping.signals)
     wanted = [mapping.time.field, *dict.fromkeys(s.field for s in signals.values())]
+    separator = mapping.csv.separator
     try:
-        header = pl.read_csv(path, n_rows=0).columns
+        header = pl.read_csv(path, n_rows=0, separator=separator).columns
     except (pl.exceptions.PolarsError, UnicodeDecodeError) as err:
         raise SourceError(f"{path} is not a CSV file with a header row ({first_line(err)})") from None
     if missing := [c for c in wanted if c not in header]:
+        if len(header) == 1 and (
+            other := next((c for c in ";\t|," if c in header[0] and c != separator), None)
+        ):
+            raise ImportMapError(
+                f"{path} has one column {header[0][:60]!r}: its columns are separated by {other!r}, "
+                f"not {separator!r}; set csv.separator = {other!r}"
+            )
         shown = ", ".join(header[:40]) + (" …" if len(header) > 40 else "")
         raise ImportMapError(
             f"column {missing[0]!r} named by the mapping is not in {path}; its columns: {shown}"
         )
     try:
-        frame = pl.read_csv(path, columns=wanted, infer_schema_length=None)
+        frame = pl.read_csv(path, columns=wanted, infer_schema_length=None, separator=separator)
     except pl.exceptions.PolarsError as err:
         raise SourceError(f"{path}: cannot read the mapped columns ({first_line(err)})") from None
     columns = {}
