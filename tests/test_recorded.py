@@ -335,3 +335,39 @@ def test_a_csv_with_another_separator_is_named_and_then_read(tmp_path, sources):
     assert code == 2 and "set csv.separator = ';'" in err, err
     summary = _import("csv", tmp_path / "semi.csv", CSV_MAP, tmp_path / "o.mcap", 'csv.separator=";"')
     assert summary["steps"] > 5000
+
+
+def test_a_csv_stamped_with_iso_date_times_imports_like_the_numbered_one(tmp_path, sources, imported):
+    import polars as pl
+
+    frame = pl.read_csv(sources["dir"] / "drive.csv")
+    stamp = pl.datetime(2024, 5, 1, 12) + pl.duration(milliseconds=pl.col("time_ms"))
+    frame.with_columns(stamp.dt.strftime("%Y-%m-%dT%H:%M:%S%.3fZ").alias("stamp")).drop("time_ms").write_csv(
+        tmp_path / "dated.csv"
+    )
+    _import(
+        "csv",
+        tmp_path / "dated.csv",
+        CSV_MAP,
+        tmp_path / "d.mcap",
+        'time.field="stamp"',
+        'time.unit="datetime"',
+    )
+    names = [*columns("x"), *columns("u")]
+    dated, numbered = read_log(tmp_path / "d.mcap"), read_log(imported["csv"])
+    assert_allclose(dated.steps.select(names).to_numpy(), numbered.steps.select(names).to_numpy(), atol=1e-9)
+    code, err = invoke(
+        [
+            "csv",
+            str(tmp_path / "dated.csv"),
+            "--map",
+            str(CSV_MAP),
+            "--out",
+            str(tmp_path / "o.mcap"),
+            "--set",
+            'time.field="x"',
+            "--set",
+            'time.unit="datetime"',
+        ]
+    )
+    assert code == 2 and "is not ISO 8601 date-times" in err, err

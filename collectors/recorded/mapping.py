@@ -109,7 +109,7 @@ class Time:
     field: str = ""
     """CSV: the time column (needed); bags: unused"""
     unit: str = "s"
-    """CSV: the time column's unit (s, ms, us, ns)"""
+    """CSV: the time column's unit (s, ms, us, ns), or datetime for ISO 8601 text"""
     stamp: Literal["header", "receive"] = "header"
     """bags: a message's header.stamp where it has one, or the time the bag received it"""
 
@@ -230,8 +230,9 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
             raise ImportMapError(f"csv.separator is {mapping.csv.separator!r}: give one character, e.g. ';'")
         if not mapping.time.field:
             raise ImportMapError("the mapping names no time column: set time.field (and time.unit)")
-        if mapping.time.unit not in UNITS["time"]:
-            raise ImportMapError(f"time.unit is {mapping.time.unit!r}; one of {', '.join(UNITS['time'])}")
+        if mapping.time.unit not in (*UNITS["time"], "datetime"):
+            known = ", ".join((*UNITS["time"], "datetime"))
+            raise ImportMapError(f"time.unit is {mapping.time.unit!r}; one of {known}")
     if mapping.align.smooth not in (0,) and (mapping.align.smooth < 5 or mapping.align.smooth % 2 == 0):
         raise ImportMapError(
             f"align.smooth is {mapping.align.smooth}: 0 (none) or an odd window of at least 5"

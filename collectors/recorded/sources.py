@@ -73,7 +73,7 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
         SourceError: the file is not a CSV, a named column is missing or not numeric.
     """
     signals = mapped(mapping.signals)
-    wanted = [mapping.time.field, *dict.fromkeys(s.field for s in signals.values())]
+    wanted = list(dict.fromkeys([mapping.time.field, *(s.field for s in signals.values())]))
     separator = mapping.csv.separator
     try:
         header = pl.read_csv(path, n_rows=0, separator=separator).columns
@@ -96,7 +96,11 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
     except pl.exceptions.PolarsError as err:
         raise SourceError(f"{path}: cannot read the mapped columns ({first_line(err)})") from None
     columns = {}
+    if mapping.time.unit == "datetime":  # ISO 8601 text (or a column polars typed as dates)
+        columns[mapping.time.field] = _datetime_seconds(frame[mapping.time.field], path)
     for column in wanted:
+        if column in columns:
+            continue
         try:
             columns[column] = frame[column].cast(pl.Float64, strict=True).to_numpy()
         except pl.exceptions.PolarsError:
@@ -104,7 +108,7 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
             raise SourceError(
                 f"{path}: column {column!r} is not numeric (e.g. {bad[0]!r}); map a numeric column"
             ) from None
-    seconds = columns[mapping.time.field] * UNITS["time"][mapping.time.unit]
+    seconds = columns[mapping.time.field] * UNITS["time"].get(mapping.time.unit, 1.0)
     if not np.isfinite(seconds).any():
         raise SourceError(f"{path}: the time column {mapping.time.field!r} holds no numbers")
     good = np.isfinite(seconds)
@@ -112,6 +116,24 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
     series = {name: _sorted(time_ns, to_si(name, s, columns[s.field][good])) for name, s in signals.items()}
     raw = RawTopic("csv", time_ns, {c: columns[c][good] for c in wanted if c != mapping.time.field})
     return Recording(series, [raw])
+
+
+def _datetime_seconds(column: pl.Series, path: Path) -> np.ndarray:
+    """Seconds since the epoch of a column of ISO 8601 date-times ("2024-05-01 12:00:00.125",
+    "2024-05-01T12:00:00.125Z"); a value that does not parse is refused."""
+    try:
+        if column.dtype == pl.String:
+            column = column.str.to_datetime(time_unit="ns", strict=True)
+        if not column.dtype.is_temporal():
+            raise pl.exceptions.InvalidOperationError("not a date-time")
+        nanoseconds = column.cast(pl.Datetime("ns")).dt.epoch("ns")
+    except pl.exceptions.PolarsError:
+        bad = column.drop_nulls().head(1).to_list()
+        raise SourceError(
+            f"{path}: time column {column.name!r} is not ISO 8601 date-times (e.g. {bad[0]!r}); "
+            "set time.unit to s, ms, us or ns for numbers"
+        ) from None
+    return nanoseconds.cast(pl.Float64).to_numpy() / 1e9
 
 
 ACKERMANN_MSGS = {
