@@ -339,11 +339,15 @@ def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
     """The recording of a ``csv`` file, a ``ros2`` bag or the raw topics of an imported ``log``."""
     if not Path(path).exists():
         raise FileNotFoundError(f"{path} does not exist")
+    if kind != "ros2" and Path(path).is_dir():
+        raise IsADirectoryError(
+            f"{path} is a folder: give the {'CSV' if kind == 'csv' else 'log'} file itself"
+        )
     readers = {"csv": read_csv, "ros2": read_ros2, "log": read_imported}
     recording = readers[kind](path, mapping)
     for name, series in recording.signals.items():
         if len(series.time_ns) < 2:
             raise SourceError(
-                f"{path}: signals.{name} has {len(series.time_ns)} usable samples; it needs many"
+                f"{path}: signals.{name} has {len(series.time_ns)} usable sample(s); an import needs many"
             )
     return recording
