@@ -1,0 +1,187 @@
+"""Measure the CarRacing car's limits on road grip: top speed, acceleration, braking, cornering.
+
+``python -m collectors.carracing_limits [--json]`` drives gymnasium's own Box2D car (its
+``car_dynamics.Car``, stepped as ``CarRacing.step`` steps it: commands, ``car.step``, ``world.Step``
+at 50 FPS) in an empty world whose every wheel touches a road tile (road friction 1.0), so the car
+never reaches grass and each limit is the tyres' and the engine's, not the track's:
+
+- **straight line**: full gas from rest; the top speed, and the acceleration dV/dt at each speed band;
+- **braking**: from 60 units/s, at each brake level, the mean deceleration down to 20 units/s;
+- **cornering**: at each held speed (a proportional pedal), the steer ramped from 0 to full lock over
+  ``ramp`` seconds; the largest lateral acceleration (perpendicular to the velocity, a 0.5 s moving
+  mean) before the nose turns ``SLIDING`` away from the velocity.
+
+These are the numbers the E3 stack's constraints (``StackConfig.accel_max``, ``brake_max``,
+``lateral_accel``) should be derived from (issue #12); units are CarRacing's world units.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+FPS = 50
+DT = 1.0 / FPS
+
+
+class _RoadTile:
+    road_friction = 1.0
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """What to measure and for how long."""
+
+    top_speed_seconds: float = 40.0
+    """full gas for this long to find the top speed"""
+    speed_bands: tuple[float, ...] = (10.0, 20.0, 40.0, 60.0, 80.0, 95.0)
+    """edges of the speed bands the acceleration is averaged over [units/s]"""
+    brake_levels: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    cornering_speeds: tuple[float, ...] = (30.0, 40.0, 60.0, 80.0)
+    """speeds [units/s] the cornering grip is measured at"""
+    ramp: float = 8.0
+    """seconds over which the steer is ramped to full lock"""
+
+
+class TestCar:
+    """gymnasium's CarRacing car alone in a world, on road grip everywhere."""
+
+    def __init__(self) -> None:
+        import Box2D
+        from gymnasium.envs.box2d.car_dynamics import Car
+
+        self.world = Box2D.b2World((0, 0))
+        self.car = Car(self.world, 0.0, 0.0, 0.0)
+        for wheel in self.car.wheels:
+            wheel.tiles = {_RoadTile()}
+
+    def step(self, steer: float, gas: float, brake: float) -> None:
+        self.car.steer(-steer)  # as CarRacing.step: a negative steer turns left
+        self.car.gas(gas)
+        self.car.brake(brake)
+        self.car.step(DT)
+        self.world.Step(DT, 6 * 30, 2 * 30)
+        for wheel in self.car.wheels:  # contacts never reach a tile here: keep the road under it
+            wheel.tiles = {_RoadTile()}
+
+    @property
+    def speed(self) -> float:
+        return float(np.linalg.norm(self.car.hull.linearVelocity))
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return np.array(self.car.hull.linearVelocity, dtype=float)
+
+    @property
+    def slip(self) -> float:
+        """The angle [rad] between the hull's nose and its velocity."""
+        nose = np.array(self.car.hull.GetWorldVector((0.0, 1.0)), dtype=float)
+        v = self.velocity
+        return float(abs(math.atan2(nose[0] * v[1] - nose[1] * v[0], nose @ v)))
+
+
+def straight_line(config: LimitsConfig) -> dict:
+    """Full gas from rest: top speed and the mean acceleration in each speed band."""
+    car = TestCar()
+    speeds = []
+    for _ in range(round(config.top_speed_seconds * FPS)):
+        car.step(0.0, 1.0, 0.0)
+        speeds.append(car.speed)
+    speed = np.asarray(speeds)
+    accel = np.gradient(speed, DT)
+    bands = {}
+    for low, high in zip(config.speed_bands[:-1], config.speed_bands[1:], strict=True):
+        inside = (speed >= low) & (speed < high)
+        bands[f"{low:g}-{high:g}"] = float(accel[inside].mean()) if inside.any() else None
+    return {"top_speed": float(speed.max()), "accel_by_speed": bands}
+
+
+def braking(config: LimitsConfig, start: float = 60.0, stop: float = 20.0) -> dict[str, float]:
+    """Mean deceleration from ``start`` to ``stop`` units/s at each brake level."""
+    out = {}
+    for level in config.brake_levels:
+        car = TestCar()
+        while car.speed < start:
+            car.step(0.0, 1.0, 0.0)
+        v0, steps = car.speed, 0
+        while car.speed > stop and steps < 20 * FPS:
+            car.step(0.0, 0.0, level)
+            steps += 1
+        out[f"{level:g}"] = (v0 - car.speed) / max(steps * DT, DT) if steps else math.nan
+    return out
+
+
+SLIDING = 0.25
+"""Slip [rad] between nose and velocity beyond which the car slides: the cornering run stops there."""
+
+
+def cornering(config: LimitsConfig) -> dict[str, float]:
+    """The largest lateral acceleration (perpendicular to the velocity, a 0.5 s mean) at each held
+    speed while the steer ramps up, until the car slides."""
+    out = {}
+    window = FPS // 2
+    for target in config.cornering_speeds:
+        car = TestCar()
+        while car.speed < target:
+            car.step(0.0, 1.0, 0.0)
+        lateral = []
+        for k in range(round(config.ramp * FPS)):
+            before = car.velocity
+            pedal = float(np.clip(0.2 * (target - car.speed), -1.0, 1.0))
+            car.step(k / (config.ramp * FPS), max(pedal, 0.0), max(-pedal, 0.0))
+            accel, v = (car.velocity - before) / DT, car.velocity
+            lateral.append(abs(v[0] * accel[1] - v[1] * accel[0]) / max(np.linalg.norm(v), 1e-9))
+            if car.slip > SLIDING:
+                break
+        smooth = (
+            np.convolve(lateral, np.ones(window) / window, mode="valid") if len(lateral) >= window else [0.0]
+        )
+        out[f"{target:g}"] = float(np.max(smooth))
+    return out
+
+
+def measure(config: LimitsConfig | None = None) -> dict:
+    config = config or LimitsConfig()
+    return {
+        "straight_line": straight_line(config),
+        "braking": braking(config),
+        "cornering": cornering(config),
+    }
+
+
+def format_limits(limits: dict) -> str:
+    s = limits["straight_line"]
+    lines = [f"top speed                 {s['top_speed']:.1f} units/s (full gas for the whole run)"]
+    lines += [
+        f"full-gas acceleration     {band} units/s: {a:.1f} units/s²"
+        if a is not None
+        else f"  {band}: not reached"
+        for band, a in s["accel_by_speed"].items()
+    ]
+    lines += [
+        f"braking at brake {b:<4}    {d:.1f} units/s² (60 → 20 units/s)" for b, d in limits["braking"].items()
+    ]
+    lines += [
+        f"cornering at {v:>4} units/s {a:.1f} units/s² (largest lateral, 0.5 s mean, slip < {SLIDING} rad)"
+        for v, a in limits["cornering"].items()
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m collectors.carracing_limits", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    args = parser.parse_args(argv)
+    limits = measure()
+    print(json.dumps(limits, indent=2) if args.json else format_limits(limits))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
