@@ -4,6 +4,7 @@
 - first solve: a new Planner builds the QP (Clarabel's matrices and cones), then Clarabel solves it;
 - re-solve: the same QP with a new start and goal (only the vectors q and b are updated);
 - bounded re-solve: with ‖v‖_∞ ≤ v_max active, new start each time.
+- friction-circle re-solve: with ‖v‖₂ ≤ v_max active (one second-order cone per step).
 
     python benchmarks/bench_planner.py [--repeats 20]
 """
@@ -46,6 +47,9 @@ def main() -> None:
     bounded = Planner(PlannerConfig(v_max=1.1))
     bounded.plan(START, GOAL)
     bounded_resolve = median_ms(lambda i: bounded.plan(starts[i], GOAL), args.repeats)
+    circle = Planner(PlannerConfig(v_max=1.3, v_norm="2"))
+    circle.plan(START, GOAL)
+    circle_resolve = median_ms(lambda i: circle.plan(starts[i], GOAL), args.repeats)
 
     print("planner, N = 250 steps, median wall time per plan")
     for name, ms in [
@@ -53,6 +57,7 @@ def main() -> None:
         ("first solve (build + compile + solve)", first),
         ("re-solve, unbounded", resolve),
         ("re-solve, ‖v‖∞ ≤ 1.1 active", bounded_resolve),
+        ("re-solve, ‖v‖₂ ≤ 1.3 active (250 cones)", circle_resolve),
     ]:
         print(f"  {name:<40} {ms:8.2f} ms   {ms / closed:6.1f}× baseline")
 

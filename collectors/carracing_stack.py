@@ -8,7 +8,7 @@ Per step, from the car's measured position and velocity:
 2. Plan: every ``replan_every`` steps the receding-horizon planner (the constrained DLQR QP of
    :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
    reference's state at the horizon, through the reference's positions (within a tolerance) with
-   ‖v‖∞ ≤ ``v_max``.
+   ‖v‖₂ ≤ ``v_max`` (the friction circle; a box ‖v‖∞ ≤ ``v_max`` with ``v_norm = "inf"``).
 3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain.
 4. Linearize: the feedback-linearizing controller of the bicycle model with CarRacing's measured
    geometry (l_r, l_f; plus a learned correction) gives u = (a, β̇) for the state (p, θ − β, V, β),
@@ -25,7 +25,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 
@@ -87,8 +87,12 @@ class StackConfig:
     """plan steps between the reference positions the plan passes through"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
-    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 80.0
-    """bound on ‖v‖∞ in the plan [units/s²]"""
+    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 110.0
+    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm`` (chosen on validation tracks:
+    docs/experiments.md)"""
+    v_norm: Literal["inf", "2"] = "2"
+    """inf: a box on each axis of v; 2: the friction circle ‖v‖₂ ≤ v_max (v is the car's
+    acceleration; ``python -m collectors.carracing_limits`` measures the grip it may use)"""
     tracker: TrackerConfig = TrackerConfig()
     controller: ControllerConfig = ControllerConfig()
     """the V → 0 guard, and a slip limit (the steering range's β_max ≈ 0.20 rad applies too)"""
@@ -236,7 +240,9 @@ class CarRacingStack:
         self.pedal_map = pedal_map
         self.controller = controller or LinearizingController(CARRACING_MODEL, config.controller)
         self.planner = Planner(
-            PlannerConfig(v_max=config.v_max, waypoint_tolerance=config.waypoint_tolerance),
+            PlannerConfig(
+                v_max=config.v_max, v_norm=config.v_norm, waypoint_tolerance=config.waypoint_tolerance
+            ),
             GEOMETRY.dt,
             config.horizon,
         )

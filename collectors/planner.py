@@ -5,7 +5,7 @@ Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hol
     minimize    Σ_{k<N} q·‖ξ_k − ξ_f‖² + r·‖v_k‖²
     subject to  ξ_0 = ξ_start,  ξ_N = ξ_f,  ξ_{k+1} = Ā ξ_k + B̄ v_k,
                 waypoints: (p_x, p_y) at step k equal to w (or within a tolerance, ∞-norm),
-                ‖v_k‖_∞ ≤ v_max.
+                ‖v_k‖_∞ ≤ v_max (a box), or ‖v_k‖₂ ≤ v_max (the friction circle: a second-order cone).
 
 The QP is built once per structure (horizon, waypoint steps, whether v is bounded) as Clarabel's
 own data (P, A and the cones over z = (ξ_0 … ξ_N, v_0 … v_{N−1})); a new start, goal, waypoint
@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 import clarabel
 import numpy as np
@@ -48,7 +48,10 @@ class PlannerConfig:
     input_weight: Annotated[float, Domain(gt=0, le=1e9)] = 1.0
     """r, weight on ‖v_k‖²"""
     v_max: Annotated[float, Domain(gt=0, finite=False)] = float("inf")
-    """bound on ‖v_k‖_∞ [m/s²]; inf for none"""
+    """bound on ‖v_k‖ [m/s²] in the norm ``v_norm``; inf for none"""
+    v_norm: Literal["inf", "2"] = "inf"
+    """inf: a box, |v_x|, |v_y| ≤ v_max; 2: the friction circle ‖v_k‖₂ ≤ v_max (v is the output
+    acceleration, so this is the tyres' limit), one second-order cone per step"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 0.0
     """0: pass each waypoint exactly; > 0: within this distance per axis [m]"""
 
@@ -129,18 +132,30 @@ class Planner:
         )
         equalities = [start, dynamics, goal] + ([rows] if c.waypoint_tolerance == 0 else [])
         inequalities = [rows, -rows] if c.waypoint_tolerance > 0 else []
-        if bounded:
-            pick = sp.csr_matrix(
-                (np.ones(2 * horizon), (np.arange(2 * horizon), v.ravel())), shape=(2 * horizon, n)
-            )
+        pick = sp.csr_matrix(
+            (np.ones(2 * horizon), (np.arange(2 * horizon), v.ravel())), shape=(2 * horizon, n)
+        )
+        circle = bounded and c.v_norm == "2"
+        if bounded and not circle:
             inequalities += [pick, -pick]
+        cones_of_v = []
+        if circle:  # per step, s = (v_max, v_x, v_y) − (0, −v) … in the cone ‖(s_1, s_2)‖ ≤ s_0
+            rows_per_step = [
+                sp.vstack([sp.csr_matrix((1, n)), -pick[2 * k : 2 * k + 2]]) for k in range(horizon)
+            ]
+            inequalities += rows_per_step
+            cones_of_v = [clarabel.SecondOrderConeT(3)] * horizon
         a = sp.vstack(equalities + inequalities, format="csc")
         n_eq = sum(m.shape[0] for m in equalities)
+        n_soc = 3 * len(cones_of_v)
         weights = np.zeros(n)
         weights[v.ravel()] = 2 * c.input_weight
         weights[xi[:horizon].ravel()] = 2 * c.state_weight
-        cones = [clarabel.ZeroConeT(n_eq)] + (
-            [clarabel.NonnegativeConeT(a.shape[0] - n_eq)] if a.shape[0] > n_eq else []
+        n_nonneg = a.shape[0] - n_eq - n_soc
+        cones = (
+            [clarabel.ZeroConeT(n_eq)]
+            + ([clarabel.NonnegativeConeT(n_nonneg)] if n_nonneg else [])
+            + cones_of_v
         )
         settings = clarabel.DefaultSettings()
         settings.verbose = False
@@ -162,7 +177,9 @@ class Planner:
             b.append(flat)
         else:
             b += [flat + c.waypoint_tolerance, -flat + c.waypoint_tolerance]
-        if bounded:
+        if bounded and c.v_norm == "2":
+            b.append(np.tile([c.v_max, 0.0, 0.0], horizon))
+        elif bounded:
             b.append(np.full(4 * horizon, c.v_max))
         return q, np.concatenate(b)
 
@@ -212,11 +229,14 @@ class Planner:
         if not np.isfinite(self.config.v_max):
             return f"the planner's QP ended with status '{status}' (unbounded v): check start and goal"
         free = Planner(dataclasses.replace(self.config, v_max=float("inf")), self.dt, horizon)
-        needed = np.abs(free.plan(start, goal, waypoints, horizon).v).max()
+        free_v = free.plan(start, goal, waypoints, horizon).v
+        circle = self.config.v_norm == "2"
+        needed = np.linalg.norm(free_v, axis=1).max() if circle else np.abs(free_v).max()
         what = "the goal" + (f" and {len(waypoints)} waypoint(s)" if waypoints else "")
         return (
             f"{what} cannot be reached in {horizon} steps ({horizon * self.dt:g} s) with "
-            f"‖v‖_∞ ≤ v_max = {self.config.v_max:g} m/s²; the unbounded plan needs {needed:.3g}. "
+            f"‖v‖_{'2' if circle else '∞'} ≤ v_max = {self.config.v_max:g} m/s²; the unbounded plan "
+            f"needs {needed:.3g}. "
             "Raise v_max, lengthen the horizon, or move the goal"
         )
 

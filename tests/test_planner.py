@@ -70,6 +70,21 @@ def test_bounded_plan_respects_the_bound_and_the_end_and_differs_when_active():
     assert np.abs(bounded.v - free.v).max() > 0.05
 
 
+def test_the_friction_circle_bounds_the_norm_of_v_where_the_box_does_not():
+    free = Planner().plan(START, GOAL)
+    assert np.linalg.norm(free.v, axis=1).max() > 1.4 and np.abs(free.v).max() < 1.2
+    box = Planner(PlannerConfig(v_max=1.2)).plan(START, GOAL)  # inactive: the box holds the free plan
+    assert_allclose(box.v, free.v, atol=1e-5)
+    circle = Planner(PlannerConfig(v_max=1.2, v_norm="2")).plan(START, GOAL)
+    norms = np.linalg.norm(circle.v, axis=1)
+    assert norms.max() <= 1.2 + 1e-6 and norms.max() > 1.2 - 1e-3  # the cone is met and active
+    assert_allclose(circle.xi[-1], GOAL, atol=1e-6)
+    wide = Planner(PlannerConfig(v_max=10.0, v_norm="2")).plan(START, GOAL)  # inactive cone
+    assert_allclose(wide.v, free.v, atol=1e-5)
+    with pytest.raises(PlanInfeasible, match=r"‖v‖_2 ≤ v_max = 0\.5 .*needs 1\.4"):
+        Planner(PlannerConfig(v_max=0.5, v_norm="2")).plan(START, GOAL)
+
+
 @pytest.mark.parametrize("tolerance", [0.0, 0.2])
 def test_waypoints_are_met(tolerance):
     waypoints = (Waypoint(80, (3.0, 0.5)), Waypoint(160, (4.0, 3.0)))
