@@ -20,10 +20,12 @@ class EngineMissing(LfblError):
 
 
 def _trainable(config: dict[str, Any]) -> dict[str, Any]:
-    from learners.sweep import run_trial
+    """One trial; its metrics go back to Tune (``ResultGrid.get_best_result(metric=...)``, searchers)."""
+    from learners.sweep import METRICS, run_trial
 
     record = run_trial(config["trial"])
-    return {"status_ok": record["status"] == "ok"}
+    metrics = {m: record.get(m) for m in METRICS if record.get(m) is not None}
+    return {"status_ok": record["status"] == "ok", **metrics}
 
 
 def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: bool) -> None:

@@ -75,6 +75,14 @@ def test_sac_sweep_local_and_ray_give_identical_trials(tmp_path, fixture_log):
         ray.shutdown()
     assert local.height == 8 and (local["status"] == "ok").all(), local
     assert_frame_equal(_results(local), _results(on_ray))
+    # Tune received each trial's metrics (what its searchers and schedulers act on).
+    reported = [
+        json.loads(p.read_text().splitlines()[-1]) for p in (tmp_path / "ray" / "ray").rglob("result.json")
+    ]
+    assert len(reported) == 8
+    assert sorted(r["heldout_loss"] for r in reported) == pytest.approx(
+        sorted(on_ray["heldout_loss"].to_list())
+    )
     # Seeds matter (the comparison is not of constants): seed 0 and 1 differ in every setting.
     by_seed = local.pivot("seed", index="setting", values="heldout_loss")
     assert (by_seed["0"] != by_seed["1"]).all()
