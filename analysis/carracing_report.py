@@ -76,8 +76,8 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
     """Per episode: track seed, score, tiles visited of the track's, lap completed, lap time [s] (null
     when not completed), off-track moments counted three ways (all four wheels off the road, any
     wheel off, the car's centre farther from the centreline than the road's half width), stuck
-    moments (under STUCK_SPEED for STUCK_STEPS steps), and the mean of ``loss`` (the LFBL loss of each
-    step, from :func:`stack_loss`)."""
+    moments (under STUCK_SPEED for STUCK_STEPS steps), the stack's spin recoveries, and the mean of
+    ``loss`` (the LFBL loss of each step, from :func:`stack_loss`)."""
     half_width = log.tracks["half_width"].max() if log.tracks.height else np.inf
     slow = pl.col("x.V") < STUCK_SPEED
     run = slow.cast(pl.Int32).rolling_sum(STUCK_STEPS, min_samples=1).over("episode") >= STUCK_STEPS
@@ -93,6 +93,7 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
         _moments(pl.col("extra.on_road") < 1).alias("wheel_off"),
         _moments(pl.col("centre") > half_width).alias("centre_off"),
         _moments(pl.col("stuck")).alias("stuck"),
+        _moments(pl.col("recovering").fill_null(False)).alias("recoveries"),
         pl.col("loss").filter(pl.col("loss").is_finite()).mean().alias("mean_step_loss"),
     )
     table = (
@@ -116,6 +117,7 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
         "wheel_off",
         "centre_off",
         "stuck",
+        "recoveries",
         "mean_step_loss",
     )
 
@@ -210,6 +212,7 @@ def controller_metrics(t: pl.DataFrame) -> dict:
         "wheel_off": int(t["wheel_off"].sum()),
         "centre_off": int(t["centre_off"].sum()),
         "stuck": int(t["stuck"].sum()),
+        "recoveries": int(t["recoveries"].sum()),
         "per_track": t.to_dicts(),
     }
 
@@ -219,11 +222,12 @@ def carracing_markdown(metrics: dict) -> list[str]:
         "## E3: CarRacing evaluation tracks",
         "",
         "Off-track moments, three ways: all four wheels off the road / any wheel off / the car's centre "
-        f"outside the road's half width. Stuck: under {STUCK_SPEED:g} units/s for {STUCK_STEPS} steps.",
+        f"outside the road's half width. Stuck: under {STUCK_SPEED:g} units/s for {STUCK_STEPS} steps. "
+        "Recoveries: the stack's spin recoveries (`stack.spin_slip`).",
         "",
         "| controller | mean ± std score | min | laps | mean lap [s] | off: all / any / centre | stuck "
-        "| mean LFBL loss per step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| recoveries | mean LFBL loss per step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         lap = f"{m['mean_lap_time']:.2f}" if m["mean_lap_time"] is not None else "—"
@@ -231,12 +235,13 @@ def carracing_markdown(metrics: dict) -> list[str]:
         lines.append(
             f"| {name} | {m['mean_score']:.1f} ± {m['std_score']:.1f} | {m['min_score']:.1f} "
             f"| {m['laps_completed']}/{m['episodes']} | {lap} | {m['off_track']} / {m['wheel_off']} / "
-            f"{m['centre_off']} | {m['stuck']} | {loss} |"
+            f"{m['centre_off']} | {m['stuck']} | {m['recoveries']} | {loss} |"
         )
     lines += [
         "",
-        "| controller | track seed | score | tiles | lap | lap time [s] | off: all / any / centre | stuck |",
-        "|---|---:|---:|---:|---|---:|---:|---:|",
+        "| controller | track seed | score | tiles | lap | lap time [s] | off: all / any / centre | stuck "
+        "| recoveries |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         for r in m["per_track"]:
@@ -244,6 +249,7 @@ def carracing_markdown(metrics: dict) -> list[str]:
             lines.append(
                 f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
                 f"| {'yes' if r['lap_completed'] else 'no'} | {lap_time} "
-                f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} |"
+                f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
+                f"| {r['recoveries']} |"
             )
     return [*lines, "", "![tracks](carracing_tracks.png)", "", "![loss](carracing_loss.png)", ""]

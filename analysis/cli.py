@@ -69,7 +69,8 @@ def _run_report(run: Path, tasks: tuple = ()) -> None:
             f"{_number(r['std_score'], '5.1f')} (min {_number(r['min_score'], '6.1f')}) "
             f"on {r['episodes']} tracks, laps "
             f"{r['laps_completed']}/{r['episodes']}, off-track (all/any wheels, centre) "
-            f"{r['off_track']}/{r['wheel_off']}/{r['centre_off']}, stuck {r['stuck']}, mean LFBL loss per "
+            f"{r['off_track']}/{r['wheel_off']}/{r['centre_off']}, stuck {r['stuck']}, recoveries "
+            f"{r['recoveries']}, mean LFBL loss per "
             f"step {_number(r['mean_step_loss'], '.3e')}"
         )
     print(f"report: {report} (figures and metrics.json beside it)")

@@ -100,6 +100,12 @@ class StackConfig:
     """below this speed [units/s] the model's direction of travel is the nose's, not the velocity's"""
     recovery_accel: Annotated[float, Domain(ge=0, le=1e3)] = 20.0
     """the acceleration asked for at rest when the law asks to slow down [units/s²]"""
+    spin_slip: Annotated[float, Domain(ge=0, lt=3.15)] = 0.6
+    """|β| [rad] (nose against velocity) above which the car is spinning: the stack stops planning and
+    recovers — brakes to ``recover_speed``, then steers back to the track ahead and replans once the
+    car is aligned with it again (0: never)"""
+    recover_speed: Annotated[float, Domain(gt=0, le=1e3)] = 15.0
+    """the speed [units/s] a recovery brakes to and rejoins the track at"""
     limits: InputLimits = InputLimits(accel=60.0, slip_rate=3.0)
     """u is clipped to these before it is applied (|a| [units/s²]: the friction limit is about 52;
     |β̇| [rad/s]: CarRacing's steering joint turns at a limited rate)"""
@@ -218,12 +224,20 @@ class DriverStep:
     v_ref: np.ndarray | None = None
     clipped: bool = False
     speed_guard: bool = False
+    recovering: bool = False
+    """the stack was recovering from a spin (steering back to the road, not following a plan)"""
 
     def logged(self) -> dict[str, np.ndarray | bool]:
         """The fields the log records, by their log names (command, u, u_cmd, v, references, flags)."""
         fields = {"command": self.command, "clipped": self.clipped, "speed_guard": self.speed_guard}
+        fields["recovering"] = self.recovering
         optional = {"u": self.u, "u_cmd": self.u_cmd, "v": self.v, "xi_ref": self.xi_ref, "v_ref": self.v_ref}
         return fields | {name: value for name, value in optional.items() if value is not None}
+
+
+LOST = 1.2
+"""Heading error [rad] to the track ahead beyond which the car is lost (it faces away from the road
+ahead, e.g. after a spin) and the stack recovers (with ``spin_slip`` > 0)."""
 
 
 class CarRacingStack:
@@ -260,6 +274,8 @@ class CarRacingStack:
         self.plan_v: np.ndarray | None = None
         self.plan_start = 0
         self.failed_plans = 0
+        self.recovering = False
+        self.recoveries = 0
 
     def _replan(self, xi: np.ndarray, position: np.ndarray, speed: float) -> None:
         c = self.config
@@ -276,6 +292,45 @@ class CarRacingStack:
             plan = self.unbounded.plan(xi, ahead[-1], waypoints)
         self.plan_xi, self.plan_v = plan.xi, plan.v
         self.plan_start = self.k
+
+    def _recovering(self, x: np.ndarray) -> bool:
+        """Whether this step belongs to a recovery: one starts when the car spins (|β| over
+        ``spin_slip`` while moving) or faces away from the track ahead (over ``LOST``), and ends when
+        the car points along the track ahead again."""
+        c = self.config
+        spinning = abs(x[4]) > c.spin_slip and x[3] > c.heading_speed
+        lost = abs(self._track_error(x)) > LOST  # facing away from the track ahead (after a spin)
+        if not self.recovering and c.spin_slip > 0 and (spinning or lost):
+            self.recovering, self.recoveries = True, self.recoveries + 1
+        elif self.recovering and abs(x[4]) < 0.2 and abs(self._track_error(x)) < 0.3:
+            self.recovering, self.plan_xi, self.beta = False, None, 0.0  # replan from here, wheels straight
+        return self.recovering
+
+    def _track_error(self, x: np.ndarray) -> float:
+        """The heading error [rad] to the centreline point a car length and a half ahead."""
+        points = self.reference.points
+        nearest = int(np.argmin(np.sum((points - x[:2]) ** 2, axis=1)))
+        target = points[(nearest + 3) % len(points)]
+        return math.remainder(math.atan2(target[1] - x[1], target[0] - x[0]) - x[2], 2 * math.pi)
+
+    def _recover(self, x: np.ndarray, xi: np.ndarray) -> DriverStep:
+        """One recovery step: brake (wheels straight) while fast or sliding, then steer toward the
+        track ahead at ``recover_speed``. Logged with u = v = 0 and the reference at the car."""
+        c = self.config
+        sliding = x[3] > c.recover_speed and abs(x[4]) > 0.3
+        steer = 0.0 if sliding else float(np.clip(-2.0 * self._track_error(x), -1.0, 1.0))
+        pedal = -0.8 if sliding else float(np.clip(0.1 * (c.recover_speed - x[3]), -0.8, 0.5))
+        self.k += 1
+        return DriverStep(
+            command=np.array([steer, max(pedal, 0.0), max(-pedal, 0.0)]),
+            state=self.model_state(x, np.array([xi[1], xi[3]])),
+            u=np.zeros(2),
+            u_cmd=np.zeros(2),
+            v=np.zeros(2),
+            xi_ref=xi,
+            v_ref=np.zeros(2),
+            recovering=True,
+        )
 
     def model_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
         """The state the bicycle model is evaluated at: (p, θ − β, V, β) with θ the measured direction
@@ -298,6 +353,8 @@ class CarRacingStack:
         controller computed."""
         c = self.config
         xi = np.array([x[0], ydot[0], x[1], ydot[1]])
+        if self._recovering(x):
+            return self._recover(x, xi)
         if self.plan_xi is None or self.k - self.plan_start >= c.replan_every:
             self._replan(xi, x[:2], float(x[3]))
         i = min(self.k - self.plan_start, len(self.plan_v) - 1)

@@ -258,6 +258,7 @@ def _empty_record(steps: int) -> dict[str, np.ndarray]:
         "speed_guard": np.zeros(steps, dtype=bool),
         "reward": np.zeros(steps),
         "tiles": np.zeros(steps, dtype=np.int64),
+        "recovering": np.zeros(steps, dtype=bool),
     }
 
 
@@ -309,6 +310,7 @@ def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> E
             "extra": record["extra"][None],
             "reward": record["reward"][None],
             "tiles": record["tiles"][None],
+            "recovering": record["recovering"][None],
         },
         tracks=[(centerline, GEOMETRY.track_half_width)],
     )

@@ -228,6 +228,7 @@ CARRACING_MESSAGE = Message(
         ),
         Field("reward", doc="the env's reward for the step"),
         Field("tiles", "integer", doc="track tiles visited so far"),
+        Field("recovering", "boolean", doc="the stack was recovering from a spin, not following a plan"),
     ),
 )
 TRACK_MESSAGE = Message(

@@ -60,7 +60,8 @@ class EpisodeBatch:
     goal: np.ndarray | None = None
     """ξ_ref,N, where each plan ends (n, 4)"""
     carracing: dict[str, np.ndarray] | None = None
-    """CarRacing only: ``command`` (n, T, 3), ``extra`` (n, T, 7), ``reward`` (n, T), ``tiles`` (n, T)"""
+    """CarRacing only: ``command`` (n, T, 3), ``extra`` (n, T, 7), ``reward`` (n, T), ``tiles`` (n, T),
+    ``recovering`` (n, T; optional)"""
     tracks: list[tuple[np.ndarray, float]] | None = None
     """CarRacing only: per episode its track's centreline (k, 2) and half width"""
     start_ns: np.ndarray | None = None
@@ -138,6 +139,7 @@ def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes
                 **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
                 "reward": c["reward"][valid],
                 "tiles": c["tiles"][valid].astype(np.int64),
+                "recovering": c["recovering"][valid] if "recovering" in c else np.zeros(len(rows.step), bool),
             }
         )
     )

@@ -87,6 +87,28 @@ def test_stack_drives_a_fixed_seed_stretch_without_leaving_the_road(pedal_net):
     assert env.tile_visited_count > 60 and car_state(env)[0][3] > 20  # and it got somewhere, at speed
 
 
+def test_a_spinning_car_is_recovered_and_then_planned_for_again(pedal_net):
+    angle = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    circle = 60.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)  # driven counter-clockwise
+    stack = CarRacingStack(StackConfig(), pedal_net)
+    stack.reset(circle)
+    heading = 0.5 * np.pi  # along the track at (60, 0)
+    spinning = np.array([60.0, 0.0, heading, 40.0, 0.9])  # the nose 0.9 rad off the velocity
+    velocity = 40.0 * np.array([np.cos(heading + 0.9), np.sin(heading + 0.9)])
+    step = stack(spinning, velocity)
+    assert step.recovering and stack.recoveries == 1
+    assert step.command[2] > 0.5 and step.command[0] == 0.0  # brake, wheels straight
+    assert_allclose(step.u, 0.0) and step.xi_ref[0] == 60.0  # logged: no input, the reference at the car
+    aligned = np.array([60.0, 0.0, heading + 0.05, 10.0, 0.0])
+    step = stack(aligned, 10.0 * np.array([np.cos(heading), np.sin(heading)]))
+    assert not step.recovering and stack.recoveries == 1 and stack.plan_xi is not None  # planned anew
+    facing_away = np.array([60.0, 0.0, heading + np.pi, 5.0, 0.0])  # slow, but turned round
+    assert stack(facing_away, -5.0 * np.array([np.cos(heading), np.sin(heading)])).recovering
+    off = CarRacingStack(StackConfig(spin_slip=0.0), pedal_net)
+    off.reset(circle)
+    assert not off(spinning, velocity).recovering  # spin_slip = 0: never
+
+
 def _check_against_schemas(path) -> int:
     """Every message's channel carries the format's schema for its topic, and its payload validates."""
     checked = 0
