@@ -34,6 +34,7 @@ from collectors.corrections import learned_controller
 from collectors.plants import plant_kind
 from collectors.tasks import TaskFile
 from learners.evaluate import (
+    common_heldout,
     controller_of,
     gap_closed,
     gap_significant,
@@ -41,7 +42,6 @@ from learners.evaluate import (
     model_of,
     one_step_loss,
     plant_of,
-    split_episodes,
 )
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.errors import LfblError
@@ -63,35 +63,13 @@ class RunContents:
     warnings: list[str] = field(default_factory=list)
 
 
-def common_heldout(log: Log, learners: dict[str, Path]) -> pl.DataFrame:
-    """The steps every learner held out (each by its own config.toml's ``holdout`` and ``seed``), so
-    that no controller is scored on states it was trained on; the default split without learners."""
-    held: set[int] | None = None
-    for correction in learners.values():
-        try:
-            config = tomllib.loads((correction.parent / "config.toml").read_text())
-        except (OSError, tomllib.TOMLDecodeError):
-            config = {}
-        _, theirs = split_episodes(log, float(config.get("holdout", 0.2)), int(config.get("seed", 0)))
-        episodes = set(theirs["episode"].unique().to_list())
-        held = episodes if held is None else held & episodes
-    if held is None:
-        return split_episodes(log, 0.2, seed=0)[1]
-    if not held:
-        raise LfblError(
-            "the learners' held-out splits share no episode (different holdout or seed settings): "
-            "score them in run folders of their own"
-        )
-    return log.steps.filter(pl.col("episode").is_in(sorted(held)))
-
-
 def _learner_kind(folder: Path) -> tuple[str, int]:
     """(kind, seed) of a learner folder, from its config.toml (sac-offline, sac-online, lstsq)."""
     try:
         config = tomllib.loads((folder / "config.toml").read_text())
     except (OSError, tomllib.TOMLDecodeError):
         return folder.name, 0
-    kind = f"sac-{config['mode']}" if "mode" in config else "lstsq"
+    kind = f"sac-{config['mode']}" if "mode" in config else "ensemble" if "members" in config else "lstsq"
     return kind, int(config.get("seed", 0))
 
 

@@ -237,6 +237,60 @@ def _feature_names(spec: dict, path: Path) -> tuple[str, ...]:
     return tuple(names)
 
 
+class EnsembleStructured:
+    """The mean (Δβ, Δα) of several structured corrections (implements StructuredCorrection)."""
+
+    def __init__(self, members: list) -> None:
+        self.members = members
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        parts = [m(x) for m in self.members]
+        return np.mean([p[0] for p in parts], axis=0), np.mean([p[1] for p in parts], axis=0)
+
+
+class EnsembleResidual:
+    """The mean Δu(x, v) of several residual corrections (implements ResidualCorrection)."""
+
+    def __init__(self, members: list) -> None:
+        self.members = members
+
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return np.mean([m(x, v) for m in self.members], axis=0)
+
+
+STRUCTURED = (LinearStructuredCorrection, PolicyStructured, EnsembleStructured)
+"""The correction types that act on the controller's (Δβ, Δα) hook; the others add Δu."""
+
+
+def _ensemble(spec: dict, path: Path) -> EnsembleStructured | EnsembleResidual:
+    """An ``ensemble`` correction file: the mean of its members (paths relative to the file)."""
+    members = spec.get("members")
+    if not isinstance(members, list) or len(members) < 2 or not all(isinstance(m, str) for m in members):
+        raise CorrectionFileError(f"'{path}': 'members' must list at least two correction files")
+    return ensemble_of([path.parent / m for m in members], where=f"'{path}': ")
+
+
+def ensemble_of(paths: list[Path], where: str = "") -> EnsembleStructured | EnsembleResidual:
+    """The mean of the corrections at ``paths`` (files or their folders), all of one kind.
+
+    Raises:
+        CorrectionFileError: a member is an ensemble itself, or the members mix kinds.
+    """
+    loaded = []
+    for member in paths:
+        correction = load_correction(member)
+        if isinstance(correction, EnsembleStructured | EnsembleResidual):
+            raise CorrectionFileError(f"{where}member '{member}' is itself an ensemble; list its members")
+        loaded.append(correction)
+    structured = [isinstance(m, STRUCTURED) for m in loaded]
+    if any(structured) != all(structured):
+        raise CorrectionFileError(
+            f"{where}the members mix structured corrections (Δβ, Δα) and residual ones (Δu): an ensemble "
+            "averages one kind"
+        )
+    return EnsembleStructured(loaded) if structured[0] else EnsembleResidual(loaded)
+
+
 def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -> PolicyCorrection:
     if not isinstance(spec.get("policy"), str):
         raise CorrectionFileError(f"'{path}': 'policy' must name the TorchScript file beside it")
@@ -280,7 +334,9 @@ def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrecti
         return LinearStructuredCorrection(names, offset, _array(spec, "gain", (2, 2, len(names)), path))
     if kind in POLICY_KINDS:
         return _checked_policy(spec, kind, _feature_names(spec, path), path)
-    known = ["structured-linear", *POLICY_KINDS]
+    if kind == "ensemble":
+        return _ensemble(spec, path)
+    known = ["structured-linear", *POLICY_KINDS, "ensemble"]
     raise CorrectionFileError(f"'{path}' has correction kind {kind!r}; lfbl-learn writes one of {known}")
 
 
@@ -292,7 +348,7 @@ def with_correction(
     """The linearizing controller of ``model`` with ``correction`` on the hook its kind uses."""
     if correction is None:
         return LinearizingController(model, config)
-    if isinstance(correction, LinearStructuredCorrection | PolicyStructured):
+    if isinstance(correction, STRUCTURED):
         return LinearizingController(model, config, correction=correction)
     return LinearizingController(model, config, residual=correction)
 

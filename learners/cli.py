@@ -64,6 +64,17 @@ def _parser() -> argparse.ArgumentParser:
 
     _add_sac(commands)
     _add_sweep(commands)
+    ensemble = commands.add_parser(
+        "ensemble",
+        help="average several learned corrections (e.g. SAC seeds) into one and score it",
+        description="Write DIR/correction.json, the mean of the members' corrections (all structured, "
+        "or all residual), and score it like any learner on the steps every member held out.",
+    )
+    ensemble.add_argument(
+        "--members", required=True, nargs="+", type=Path, metavar="DIR", help="learner folders"
+    )
+    _add_log_and_out(ensemble)
+    _add_tasks(ensemble)
     return parser
 
 
@@ -139,7 +150,7 @@ def print_comparison(d: dict) -> None:
     for name, t in d.get("tasks", {}).items():
         r = {k: t[k]["return"] for k in ("nominal", "learned", "oracle")}
         print(f"{name + ' return':<15} {r['nominal']:9.2f}    {r['learned']:9.2f}    {r['oracle']:9.2f}")
-    noise = "" if d.get("heldout_gap_significant", True) else " (not significant: nominal ≈ oracle)"
+    noise = "" if d.get("heldout_gap_significant", True) else " (not significant: within 2 standard errors)"
     print(
         f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, "
         f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %{noise}"
@@ -218,6 +229,13 @@ def _preprocess(args: argparse.Namespace) -> None:
     )
 
 
+def _ensemble(args: argparse.Namespace) -> None:
+    from collectors.tasks import load_tasks
+    from learners.runs import run_ensemble
+
+    print_comparison(run_ensemble(args.members, args.log, args.out, load_tasks(args.tasks)))
+
+
 def _sweep(args: argparse.Namespace) -> None:
     from learners.sweep import format_summary, run_sweep, summary_table
 
@@ -244,7 +262,13 @@ def _threads(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"lstsq": _lstsq, "sac": _sac, "preprocess": _preprocess, "sweep": _sweep}
+    handlers = {
+        "lstsq": _lstsq,
+        "sac": _sac,
+        "preprocess": _preprocess,
+        "sweep": _sweep,
+        "ensemble": _ensemble,
+    }
 
     def run() -> None:
         if args.command != "sweep":  # sweep trials set their own (one each)

@@ -8,7 +8,9 @@ with the controller's input for the logged v; the E1 return rolls out the task's
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -64,6 +66,38 @@ def split_episodes(log: Log, holdout: float, seed: int) -> tuple[pl.DataFrame, p
         LfblError: the log has too few episodes to hold any out.
     """
     return split_steps(log.steps, holdout, seed)
+
+
+def _held_episodes(log: Log, folder: Path) -> set[int]:
+    """The episodes a learner run held out, by its config.toml's ``holdout`` and ``seed`` (an
+    ensemble's: those all its members held out)."""
+    try:
+        config = tomllib.loads((folder / "config.toml").read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        config = {}
+    if isinstance(config.get("members"), list):
+        sets = [_held_episodes(log, (folder / m).resolve()) for m in config["members"]]
+        return set.intersection(*sets) if sets else set()
+    _, theirs = split_episodes(log, float(config.get("holdout", 0.2)), int(config.get("seed", 0)))
+    return set(theirs["episode"].unique().to_list())
+
+
+def common_heldout(log: Log, learners: dict[str, Path]) -> pl.DataFrame:
+    """The steps every learner held out (each by its own config.toml's ``holdout`` and ``seed``), so
+    that no controller is scored on states it was trained on; the default split without learners.
+    ``learners`` maps names to correction files (their folders hold the config.toml)."""
+    held: set[int] | None = None
+    for correction in learners.values():
+        episodes = _held_episodes(log, Path(correction).parent)
+        held = episodes if held is None else held & episodes
+    if held is None:
+        return split_episodes(log, 0.2, seed=0)[1]
+    if not held:
+        raise LfblError(
+            "the learners' held-out splits share no episode (different holdout or seed settings): "
+            "score them in run folders of their own"
+        )
+    return log.steps.filter(pl.col("episode").is_in(sorted(held)))
 
 
 def split_steps(steps: pl.DataFrame, fraction: float, seed: int) -> tuple[pl.DataFrame, pl.DataFrame]:

@@ -85,6 +85,37 @@ def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = (
     return {**scores, "evaluate_by": DRIVE_IT} if kind.evaluation == "drive" else scores
 
 
+def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = ()) -> dict:
+    """Average the corrections in ``members`` (learner folders or correction.json files) into one
+    ``ensemble`` correction in ``out`` and score it on the steps every member held out."""
+    import os
+
+    from collectors.corrections import correction_path, ensemble_of, with_correction
+    from learners.evaluate import common_heldout
+    from learners.run_dir import RunDir
+    from lfbl_data.errors import LfblError
+
+    files = [correction_path(m).resolve() for m in members]
+    if len(files) < 2:
+        raise LfblError("an ensemble needs at least two members: give --members DIR DIR ...")
+    correction = ensemble_of(files)  # every member checked before anything is written
+    log = read_learning_log(log_path)
+    learned = with_correction(model_of(log), controller_of(log), correction)
+    heldout = common_heldout(log, {str(i): f for i, f in enumerate(files)})
+    run = RunDir(out)
+    out_dir = Path(out).resolve()
+    relative = [os.path.relpath(f, out_dir) for f in files]
+    run.write_json("correction.json", {"kind": "ensemble", "members": relative})
+    folders = [os.path.relpath(f.parent, out_dir) for f in files]
+    (out_dir / "config.toml").write_text(
+        "# lfbl-learn ensemble: the mean of these corrections\n"
+        f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n"
+    )
+    evaluation = {**evaluate(learned, log, heldout, tasks), "members": relative}
+    run.write_json("evaluation.json", evaluation)
+    return evaluation
+
+
 def log_digest(path: Path) -> str:
     """SHA-256 over a log's bytes (a folder: its log files in name order), so a resumed run can tell
     that its log is the one it started on."""

@@ -195,6 +195,8 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("repeated feature", "lfbl-learn", [*LSTSQ, "--set", 'features=["V","V"]']),
     ("ridge negative", "lfbl-learn", [*LSTSQ, "--set", "ridge=-1"]),
     ("unknown target", "lfbl-learn", [*LSTSQ, "--set", 'target="future"']),
+    ("ensemble of one", "lfbl-learn", ["ensemble", "--members", "{in}/policy", "--log", "{in}/log.mcap", "--out", "e"]),
+    ("ensemble of missing", "lfbl-learn", ["ensemble", "--members", "{in}/none", "{in}/nothing", "--log", "{in}/log.mcap", "--out", "e"]),
     ("missing log", "lfbl-learn", ["lstsq", "--log", "{in}/none.mcap", "--out", "lstsq"]),
     ("PNG as log", "lfbl-learn", ["lstsq", "--log", "{in}/image.png", "--out", "lstsq"]),
     ("text as log", "lfbl-learn", ["lstsq", "--log", "{in}/notes.mcap", "--out", "lstsq"]),

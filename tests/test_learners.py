@@ -233,3 +233,30 @@ def test_the_exported_policy_is_the_best_on_validation_or_the_last(tmp_path, fix
     assert result["selected_step"] == int(best["step"])
     # The exported policy is that step's: its held-out loss is the one logged at that step.
     assert result["heldout_loss"] == pytest.approx(float(best["heldout_loss"]), rel=1e-6)
+
+
+def test_an_ensemble_is_the_mean_of_its_members_and_refuses_mixed_kinds(tmp_path, fixture_log):
+    from collectors.corrections import CorrectionFileError, EnsembleStructured
+    from learners.runs import run_ensemble, run_lstsq
+
+    for name, ridge in (("a", 0.0), ("b", 1e-3)):
+        run_lstsq(LstsqConfig(ridge=ridge), fixture_log, tmp_path / name, quiet=True)
+    evaluation = run_ensemble([tmp_path / "a", tmp_path / "b"], fixture_log, tmp_path / "ens")
+    ensemble = load_correction(tmp_path / "ens")
+    assert isinstance(ensemble, EnsembleStructured)
+    a, b = load_correction(tmp_path / "a"), load_correction(tmp_path / "b")
+    x = np.random.default_rng(0).uniform([-1, -1, -3, 0.5, -0.3], [1, 1, 3, 3, 0.3], (50, 5))
+    for got, one, other in zip(ensemble(x), a(x), b(x), strict=True):
+        assert_allclose(got, 0.5 * (one + other), atol=1e-12)
+    assert evaluation["gap_closed_e1_return"] > 0.99 and evaluation["members"] == [
+        "../a/correction.json",
+        "../b/correction.json",
+    ]
+    Trainer(tiny("offline", steps=20), read_log(fixture_log), tmp_path / "sac").run(progress=False)
+    with pytest.raises(CorrectionFileError, match="mix structured corrections"):
+        run_ensemble([tmp_path / "a", tmp_path / "sac"], fixture_log, tmp_path / "mixed")
+    with pytest.raises(CorrectionFileError, match="is itself an ensemble"):
+        run_ensemble([tmp_path / "a", tmp_path / "ens"], fixture_log, tmp_path / "nested")
+    assert (
+        not (tmp_path / "mixed").exists() and not (tmp_path / "nested").exists()
+    )  # refused: nothing written
