@@ -371,3 +371,16 @@ def test_a_csv_stamped_with_iso_date_times_imports_like_the_numbered_one(tmp_pat
         ]
     )
     assert code == 2 and "is not ISO 8601 date-times" in err, err
+
+
+def test_without_velocities_the_positions_rate_stands_in(tmp_path, sources):
+    text = "\n".join(line for line in CSV_MAP.read_text().splitlines() if not line.startswith("velocity_"))
+    (tmp_path / "no_velocity.toml").write_text(text)
+    out = tmp_path / "derived.mcap"
+    _import("csv", sources["dir"] / "drive.csv", tmp_path / "no_velocity.toml", out, "align.smooth=15")
+    log = read_log(out)
+    index = np.round(_log_times(log) / DRIVE.dt).astype(int)
+    error = np.abs(log.steps["x.V"].to_numpy() - sources["states"]["x"][index, 3])
+    assert np.median(error) < 0.03 and error.max() < 0.2  # the largest at episodes' ends (the filter's edge)
+    evaluation = run_lstsq(LstsqConfig(seed=1), out, tmp_path / "lstsq", quiet=True)
+    assert evaluation["loss_cut"]["learned"] > 0.5  # noisier than measured velocities, still halved

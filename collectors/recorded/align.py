@@ -79,6 +79,22 @@ def to_grid(signals: dict[str, Series], mapping: ImportMap) -> Grid:
     return Grid(time_ns, values, fresh, stale)
 
 
+def derive_velocities(grid: Grid, frame: str, rate: float) -> None:
+    """Where the mapping names no velocity: add the positions' rate of change (central differences)
+    to ``grid`` as velocity_x, velocity_y in the mapping's ``frame``; a grid time next to a stale one
+    has no derivative, so it is marked stale too."""
+    if "velocity_x" in grid.values:
+        return
+    dt = 1.0 / rate
+    vx, vy = (np.gradient(grid.values[name], dt) for name in ("position_x", "position_y"))
+    if frame == "body":
+        c, s = np.cos(grid.values["heading"]), np.sin(grid.values["heading"])
+        vx, vy = c * vx + s * vy, -s * vx + c * vy
+    grid.values["velocity_x"], grid.values["velocity_y"] = vx, vy
+    grid.fresh = grid.fresh & np.roll(grid.fresh, 1) & np.roll(grid.fresh, -1)
+    grid.fresh[[0, -1]] = False
+
+
 @dataclass
 class Cut:
     """Episodes as (first, last) grid indices, inclusive: last − first steps each (the last grid

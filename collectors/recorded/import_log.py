@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from collectors.bicycle import BicycleParams
-from collectors.recorded.align import cut_episodes, to_grid
+from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
 from collectors.recorded.checks import consistency_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.pedals import PedalMap, fit_pedal_map
@@ -147,6 +147,7 @@ def import_recording(
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
     recording = read_source(kind, Path(source), mapping)
     grid = to_grid(recording.signals, mapping)
+    derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
     if not cut.episodes:
         lost = ", ".join(f"{count} {reason}" for reason, count in cut.lost.items())

@@ -45,8 +45,8 @@ class Signal:
 
 @dataclass(frozen=True)
 class Signals:
-    """The recorded quantities. Position, heading, the longitudinal velocity, the steering angle and
-    either the acceleration command or the pedals are needed; the rest is optional."""
+    """The recorded quantities. Position, heading, the steering angle and either the acceleration
+    command or the pedals are needed; the rest is optional."""
 
     position_x: Signal | None = None
     """position x of the measured point, world frame"""
@@ -55,7 +55,8 @@ class Signals:
     heading: Signal | None = None
     """yaw ψ (rad, deg, or a quaternion message such as ``pose.pose.orientation``)"""
     velocity_x: Signal | None = None
-    """velocity of the measured point, x (body frame: forward; or world x, see velocity_frame)"""
+    """velocity of the measured point, x (body frame: forward; or world x, see velocity_frame);
+    absent: both velocities are the positions' rate of change (central differences on the grid)"""
     velocity_y: Signal | None = None
     """velocity of the measured point, y (body frame: left); absent: 0 at the measured point"""
     yaw_rate: Signal | None = None
@@ -195,11 +196,11 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
             "point to the rear and to the front axle; for a wheelbase L and no better idea, L/2 each)"
         )
     signals = mapped(mapping.signals)
-    needed = ("position_x", "position_y", "heading", "velocity_x", "steering")
+    needed = ("position_x", "position_y", "heading", "steering")
     if missing := [name for name in needed if name not in signals]:
         raise ImportMapError(
             f"the mapping names no signals.{missing[0]}; the import needs {', '.join(needed)} and "
-            "either accel or throttle (with brake)"
+            "either accel or throttle (with brake); velocities help (else they are the positions' rate)"
         )
     if "accel" not in signals and "throttle" not in signals:
         raise ImportMapError(
