@@ -384,3 +384,40 @@ def test_without_velocities_the_positions_rate_stands_in(tmp_path, sources):
     assert np.median(error) < 0.03 and error.max() < 0.2  # the largest at episodes' ends (the filter's edge)
     evaluation = run_lstsq(LstsqConfig(seed=1), out, tmp_path / "lstsq", quiet=True)
     assert evaluation["loss_cut"]["learned"] > 0.5  # noisier than measured velocities, still halved
+
+
+def test_gps_longitude_and_latitude_are_projected_to_metres(tmp_path, sources, imported):
+    import polars as pl
+
+    from collectors.recorded.sources import EARTH_RADIUS
+
+    lat0, lon0 = 48.0, 11.0  # the first sample is the projection's origin
+    frame = pl.read_csv(sources["dir"] / "drive.csv")
+    first = frame.drop_nulls("x").row(0, named=True)
+    east, north = pl.col("x") - first["x"], pl.col("y") - first["y"]
+    frame = frame.with_columns(
+        (lon0 + np.degrees(east / (EARTH_RADIUS * np.cos(np.radians(lat0))))).alias("lon"),
+        (lat0 + np.degrees(north / EARTH_RADIUS)).alias("lat"),
+    )
+    frame.write_csv(tmp_path / "gps.csv")
+    overrides = ['signals.position_x.field="lon"', 'signals.position_x.unit="deg_lon"']
+    overrides += ['signals.position_y.field="lat"', 'signals.position_y.unit="deg_lat"']
+    _import("csv", tmp_path / "gps.csv", CSV_MAP, tmp_path / "gps.mcap", *overrides)
+    gps, metres = read_log(tmp_path / "gps.mcap").steps, read_log(imported["csv"]).steps
+    shift = np.array([first["x"], first["y"]])
+    assert_allclose(
+        gps.select(columns("y")).to_numpy() + shift, metres.select(columns("y")).to_numpy(), atol=1e-3
+    )
+    code, err = invoke(
+        [
+            "csv",
+            str(tmp_path / "gps.csv"),
+            "--map",
+            str(CSV_MAP),
+            "--out",
+            str(tmp_path / "o.mcap"),
+            "--set",
+            overrides[1],
+        ]
+    )
+    assert code == 2 and "go together" in err, err

@@ -25,6 +25,9 @@ UNITS: dict[str, dict[str, float]] = {
     "time": {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9},
 }
 """Units a signal may be recorded in, per kind, with the factor to SI (pedals: to a fraction or kPa)."""
+GEODETIC = {"position_x": "deg_lon", "position_y": "deg_lat"}
+"""GPS positions: longitude and latitude in degrees, projected to metres east and north of the first
+sample (equirectangular: under a millimetre of error per kilometre of track)."""
 
 
 @dataclass(frozen=True)
@@ -211,8 +214,14 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
         raise ImportMapError("the mapping names both signals.accel and pedals: keep one of them")
     if "brake" in signals and "throttle" not in signals:
         raise ImportMapError("the mapping names signals.brake without signals.throttle")
+    geodetic = [signals[n].unit == unit for n, unit in GEODETIC.items() if n in signals]
+    if any(geodetic) and not all(geodetic):
+        raise ImportMapError(
+            "signals.position_x.unit = 'deg_lon' and signals.position_y.unit = 'deg_lat' go together "
+            "(GPS longitude and latitude); give both or neither"
+        )
     for name, signal in signals.items():
-        units = UNITS[KIND[name]]
+        units = {**UNITS[KIND[name]], **({GEODETIC[name]: 1.0} if name in GEODETIC else {})}
         if signal.unit not in units:
             raise ImportMapError(
                 f"signals.{name}.unit is {signal.unit!r}; a {KIND[name]} is one of {', '.join(units)}"
@@ -242,4 +251,5 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
 
 def units_table() -> str:
     """The units ``lfbl-import`` knows, one kind a line."""
-    return "\n".join(f"{kind:>14}: {', '.join(units)}" for kind, units in UNITS.items())
+    lines = [f"{kind:>14}: {', '.join(units)}" for kind, units in UNITS.items()]
+    return "\n".join([*lines, "      position: deg_lon (position_x) with deg_lat (position_y): GPS degrees"])

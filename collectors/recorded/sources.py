@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from collectors.recorded.mapping import KIND, UNITS, ImportMap, ImportMapError, Signal, mapped
+from collectors.recorded.mapping import GEODETIC, KIND, UNITS, ImportMap, ImportMapError, Signal, mapped
 from lfbl_data.errors import LfblError, first_line
 
 
@@ -53,6 +53,8 @@ def to_si(name: str, signal: Signal, values: np.ndarray) -> np.ndarray:
     if signal.unit == "quaternion":
         x, y, z, w = values.T
         return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    if signal.unit in GEODETIC.values():  # degrees, projected to metres once both are read
+        return values
     return values * UNITS[KIND[name]][signal.unit] * signal.scale + signal.offset
 
 
@@ -335,6 +337,24 @@ def _raw_of_messages(topic: str, stamps: list[int], messages: list[dict]) -> Raw
     return RawTopic(topic.removeprefix(RAW_PREFIX + "/"), np.asarray(stamps, dtype=np.int64), columns)
 
 
+EARTH_RADIUS = 6_371_008.8
+"""The mean Earth radius [m] (IUGG)."""
+
+
+def _project(signals: dict[str, Series]) -> None:
+    """GPS longitude and latitude [deg] → metres east and north of the first sample, in place
+    (equirectangular about the first sample's latitude)."""
+    lon, lat = signals["position_x"], signals["position_y"]
+    if not (np.abs(lat.values) <= 90).all() or not (np.abs(lon.values) <= 180).all():
+        raise SourceError(
+            "signals.position_* are not longitude and latitude in degrees (|lat| ≤ 90, |lon| ≤ 180)"
+        )
+    lon0, lat0 = np.radians(lon.values[0]), np.radians(lat.values[0])
+    east = EARTH_RADIUS * np.cos(lat0) * (np.radians(lon.values) - lon0)
+    north = EARTH_RADIUS * (np.radians(lat.values) - lat0)
+    signals["position_x"], signals["position_y"] = Series(lon.time_ns, east), Series(lat.time_ns, north)
+
+
 def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
     """The recording of a ``csv`` file, a ``ros2`` bag or the raw topics of an imported ``log``."""
     if not Path(path).exists():
@@ -345,6 +365,8 @@ def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
         )
     readers = {"csv": read_csv, "ros2": read_ros2, "log": read_imported}
     recording = readers[kind](path, mapping)
+    if mapping.signals.position_x is not None and mapping.signals.position_x.unit == GEODETIC["position_x"]:
+        _project(recording.signals)
     for name, series in recording.signals.items():
         if len(series.time_ns) < 2:
             raise SourceError(
