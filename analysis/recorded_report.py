@@ -21,7 +21,7 @@ from analysis.figures import color_of
 from collectors.controller import LinearizingController, nominal_terms
 from collectors.corrections import learned_controller
 from learners.evaluate import controller_of, model_of
-from learners.offline import offline_comparison, offline_losses
+from learners.offline import affine_terms, offline_scores
 from lfbl_data import Log
 from lfbl_data.schema import columns
 
@@ -35,9 +35,14 @@ def _bins(values: np.ndarray, count: int) -> np.ndarray:
     return edges if len(edges) > 1 else np.array([values.min(), values.max() + 1e-9])
 
 
+def _bin_of(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The bin of each value (the outer bins take what lies beyond the edges)."""
+    return np.clip(np.digitize(values, edges[1:-1]), 0, len(edges) - 2)
+
+
 def _binned(values: np.ndarray, by: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(bin centres, mean of ``values`` per bin)."""
-    index = np.clip(np.digitize(by, edges[1:-1]), 0, len(edges) - 2)
+    index = _bin_of(by, edges)
     means = np.array(
         [np.nanmean(values[index == i]) if (index == i).any() else np.nan for i in range(len(edges) - 1)]
     )
@@ -45,15 +50,11 @@ def _binned(values: np.ndarray, by: np.ndarray, edges: np.ndarray) -> tuple[np.n
 
 
 def correction_terms(controller: LinearizingController, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The correction's (Δβ(x), Δα(x)) as the controller acts: c(x, 0) − β_m and the v-slopes of c
-    minus α_m (exact for a structured correction; a residual's slopes at v = 0)."""
+    """The correction's (Δβ(x), Δα(x)) as the controller acts: its affine terms minus the nominal
+    model's (exact for a structured correction; a residual's value and slopes at v = 0)."""
     offset, gain, _ = nominal_terms(x, controller.model, controller.config.speed_floor)
-    zero = np.zeros((len(x), 2))
-    base = controller(x, zero).u_cmd
-    slopes = np.stack(
-        [controller(x, np.broadcast_to(e, zero.shape)).u_cmd - base for e in np.eye(2)], axis=-1
-    )
-    return base - offset, slopes - gain
+    acting_offset, acting_gain = affine_terms(controller, x)
+    return acting_offset - offset, acting_gain - gain
 
 
 def build_recorded_section(
@@ -67,8 +68,7 @@ def build_recorded_section(
     model, config = model_of(log), controller_of(log)
     controllers = {"nominal": LinearizingController(model, config)}
     controllers |= {n: learned_controller(model, config, path) for n, path in learners.items()}
-    scores = offline_comparison(controllers, heldout, log.episodes, log.dt)
-    losses = {n: offline_losses(c, heldout, log.episodes, log.dt)[0] for n, c in controllers.items()}
+    scores, losses = offline_scores(controllers, heldout, log.episodes, log.dt)
     x = heldout.select(columns("x")).to_numpy()
     best = min(losses, key=lambda n: np.nanmean(losses[n]))
     figures = {
@@ -88,8 +88,7 @@ def build_recorded_section(
 def still_wrong(loss: np.ndarray, x: np.ndarray, top: int = 3) -> list[dict]:
     """The (V, β) cells where ``loss`` is highest, with their share of the total."""
     speed_edges, slip_edges = _bins(x[:, 3], 4), _bins(x[:, 4], 4)
-    i = np.clip(np.digitize(x[:, 3], speed_edges[1:-1]), 0, len(speed_edges) - 2)
-    j = np.clip(np.digitize(x[:, 4], slip_edges[1:-1]), 0, len(slip_edges) - 2)
+    i, j = _bin_of(x[:, 3], speed_edges), _bin_of(x[:, 4], slip_edges)
     finite = np.isfinite(loss)
     frame = pl.DataFrame({"i": i[finite], "j": j[finite], "loss": loss[finite]})
     cells = frame.group_by("i", "j").agg(
@@ -130,8 +129,7 @@ def loss_figure(losses: dict[str, np.ndarray], x: np.ndarray, best: str, path: P
     axes[1].set_title("loss against slip angle")
     speed_edges, slip_edges = _bins(x[:, 3], 6), _bins(x[:, 4], 6)
     grid = np.full((len(slip_edges) - 1, len(speed_edges) - 1), np.nan)
-    i = np.clip(np.digitize(x[:, 3], speed_edges[1:-1]), 0, grid.shape[1] - 1)
-    j = np.clip(np.digitize(x[:, 4], slip_edges[1:-1]), 0, grid.shape[0] - 1)
+    i, j = _bin_of(x[:, 3], speed_edges), _bin_of(x[:, 4], slip_edges)
     for a in range(grid.shape[0]):
         for b in range(grid.shape[1]):
             cell = losses[best][(j == a) & (i == b)]
@@ -148,7 +146,15 @@ def loss_figure(losses: dict[str, np.ndarray], x: np.ndarray, best: str, path: P
     return path
 
 
-TERM_NAMES = ("Δβ₁ (a)", "Δβ₂ (β̇)", "Δα₁₁", "Δα₁₂", "Δα₂₁", "Δα₂₂")
+TERM_NAMES = (
+    "Δβ₁ (a) [m/s²]",
+    "Δβ₂ (β̇) [rad/s]",
+    "Δα₁₁ [1]",
+    "Δα₁₂ [1]",
+    "Δα₂₁ [rad·s/m]",
+    "Δα₂₂ [rad·s/m]",
+)
+"""The six terms and their units (α's first row maps v [m/s²] to a, its second to β̇ [rad/s])."""
 
 
 def correction_figure(controllers: dict[str, LinearizingController], x: np.ndarray, path: Path) -> Path:

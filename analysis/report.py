@@ -32,7 +32,7 @@ from analysis.replay import Controller, replay
 from analysis.summary import summarize
 from collectors.corrections import learned_controller
 from collectors.plants import plant_kind
-from collectors.tasks import TaskFile
+from collectors.tasks import E1, TaskFile
 from learners.evaluate import (
     common_heldout,
     controller_of,
@@ -183,22 +183,35 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     return report
 
 
+def _controllers(log: Log, found: RunContents) -> list[Controller]:
+    """Nominal (the log's model), oracle (the plant) and every learner of the run."""
+    plant, model = plant_of(log), model_of(log)
+    controllers = [Controller("nominal", model), Controller("oracle", plant)]
+    return controllers + [Controller(name, model, path) for name, path in found.learners.items()]
+
+
+def _replays(controllers: list[Controller], plant, out: Path, task: TaskFile) -> dict[str, dict[str, Log]]:
+    """Each controller replayed on ``task`` each way (POLICIES), logged under ``out/replays``."""
+    return {
+        policy: {c.name: replay(c, plant, policy, out / "replays", task) for c in controllers}
+        for policy in POLICIES
+    }
+
+
 def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, Path]) -> dict[str, dict]:
     """Nominal, oracle and every learner: held-out loss on the steps all learners held out, and E1
     replayed each way; draws the E1 figures into ``figures``. Returns the per-controller results."""
-    plant, model = plant_of(log), model_of(log)
-    controllers = [Controller("nominal", model), Controller("oracle", plant)]
-    controllers += [Controller(name, model, path) for name, path in found.learners.items()]
+    plant = plant_of(log)
+    controllers = _controllers(log, found)
     heldout = common_heldout(log, found.learners)
     results: dict[str, dict] = {}
-    replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
+    replays = _replays(controllers, plant, out, E1)
     rows = {}
     for c in controllers:
         controller = learned_controller(c.model, controller_of(log), c.correction)
         loss = rows[c.name] = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
         results[c.name] = {"heldout_loss": float(np.mean(loss))}
         for policy in POLICIES:
-            replays[policy][c.name] = replay(c, plant, policy, out / "replays")
             results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
     significant = gap_significant(rows["nominal"] - rows["oracle"], heldout["episode"].to_numpy())
     for r in results.values():
@@ -234,15 +247,11 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
 def _task_section(log: Log, found: RunContents, task: TaskFile, out: Path, figures: dict[str, Path]) -> dict:
     """Every controller replayed on ``task`` both ways (open loop, tracked): returns, final errors,
     the gap each closes; its paths figure goes into ``figures``."""
-    plant, model = plant_of(log), model_of(log)
-    controllers = [Controller("nominal", model), Controller("oracle", plant)]
-    controllers += [Controller(name, model, path) for name, path in found.learners.items()]
-    results: dict[str, dict] = {}
-    replays: dict[str, dict[str, Log]] = {policy: {} for policy in POLICIES}
-    for c in controllers:
-        for policy in POLICIES:
-            replays[policy][c.name] = replay(c, plant, policy, out / "replays", task)
-        results[c.name] = {policy: replay_metrics(replays[policy][c.name]) for policy in POLICIES}
+    controllers = _controllers(log, found)
+    replays = _replays(controllers, plant_of(log), out, task)
+    results = {
+        c.name: {policy: replay_metrics(replays[policy][c.name]) for policy in POLICIES} for c in controllers
+    }
     for r in results.values():
         r["gap_closed"] = {
             p: gap_closed(

@@ -82,6 +82,18 @@ def car_state(env: CarRacing) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
+def nearest_point(centerline: np.ndarray, position: np.ndarray) -> int:
+    """The index of the centreline point nearest ``position``."""
+    return int(np.argmin(np.sum((centerline - position) ** 2, axis=1)))
+
+
+def heading_error(centerline: np.ndarray, x: np.ndarray, lookahead: int) -> float:
+    """The angle [rad] from the car's heading ψ to the centreline point ``lookahead`` tiles past the
+    nearest one (positive: the point lies to the left)."""
+    target = centerline[(nearest_point(centerline, x[:2]) + lookahead) % len(centerline)]
+    return wrap(math.atan2(target[1] - x[1], target[0] - x[0]) - x[2])
+
+
 def track_centerline(env: CarRacing) -> np.ndarray:
     """The track's centreline points (n, 2), in driving order."""
     return np.array([(x, y) for _, _, x, y in env.track])

@@ -32,7 +32,7 @@ from typing import Annotated, Literal
 import numpy as np
 
 from collectors.bicycle import BicycleParams, InputLimits, steering_angle
-from collectors.carracing import GEOMETRY
+from collectors.carracing import GEOMETRY, heading_error
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
@@ -310,10 +310,7 @@ class CarRacingStack:
 
     def _track_error(self, x: np.ndarray) -> float:
         """The heading error [rad] to the centreline point a car length and a half ahead."""
-        points = self.reference.points
-        nearest = int(np.argmin(np.sum((points - x[:2]) ** 2, axis=1)))
-        target = points[(nearest + 3) % len(points)]
-        return math.remainder(math.atan2(target[1] - x[1], target[0] - x[0]) - x[2], 2 * math.pi)
+        return heading_error(self.reference.points, x, 3)
 
     def _recover(self, x: np.ndarray, xi: np.ndarray) -> DriverStep:
         """One recovery step: brake (wheels straight) while fast or sliding, then steer toward the

@@ -32,7 +32,15 @@ from typing import Annotated, Literal
 import numpy as np
 from tqdm import tqdm
 
-from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline, wrap
+from collectors.carracing import (
+    GEOMETRY,
+    StateCarRacing,
+    car_state,
+    heading_error,
+    nearest_point,
+    track_centerline,
+    wrap,
+)
 from collectors.carracing_stack import (
     CARRACING_MODEL,
     CarRacingStack,
@@ -132,16 +140,9 @@ def hold_commands(rng: np.random.Generator, steps: int, config: CarRacingCollect
     return np.repeat(commands, config.hold_steps, axis=0)[:steps]
 
 
-def nearest_point(centerline: np.ndarray, position: np.ndarray) -> int:
-    """The index of the centreline point nearest ``position``."""
-    return int(np.argmin(np.sum((centerline - position) ** 2, axis=1)))
-
-
 def follow_steer(centerline: np.ndarray, x: np.ndarray, lookahead: int, gain: float) -> float:
     """Pure pursuit: steer toward the centreline point ``lookahead`` tiles past the nearest one."""
-    nearest = nearest_point(centerline, x[:2])
-    target = centerline[(nearest + lookahead) % len(centerline)]
-    error = wrap(np.arctan2(target[1] - x[1], target[0] - x[0]) - x[2])
+    error = heading_error(centerline, x, lookahead)
     return float(np.clip(-gain * error, -1.0, 1.0))  # CarRacing: a negative steer turns left
 
 

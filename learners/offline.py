@@ -23,17 +23,23 @@ from lfbl_data.linear import next_xi, step_loss, xi
 from lfbl_data.schema import columns
 
 
+def affine_terms(controller: LinearizingController, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(c(x, 0), ∂c/∂v) of a controller u = c(x, v): its β and α as it acts (exact for a structured
+    correction; a residual Δu(x, v) contributes its value and slopes at v = 0)."""
+    zero = np.zeros((len(x), 2))
+    offset = controller(x, zero).u_cmd
+    slopes = [controller(x, np.broadcast_to(e, zero.shape)).u_cmd - offset for e in np.eye(2)]
+    return offset, np.stack(slopes, axis=-1)
+
+
 def implied_virtual_input(
     controller: LinearizingController, x: np.ndarray, u: np.ndarray, v0: np.ndarray, iterations: int = 30
 ) -> np.ndarray:
     """The v for which ``controller`` sends ``u`` at ``x``: Newton steps with the controller's
     structured gain α (exact in one step for a structured correction; a residual Δu(x, v) converges
     while it varies slowly in v), starting from ``v0``."""
-    probe = LinearizingController(controller.model, controller.config, correction=controller.correction)
-    zero = np.zeros_like(v0)
-    offset = probe(x, zero).u_cmd
-    gain = np.stack([probe(x, np.broadcast_to(e, v0.shape)).u_cmd - offset for e in np.eye(2)], axis=-1)
-    inverse = np.linalg.pinv(gain)
+    structured = LinearizingController(controller.model, controller.config, correction=controller.correction)
+    inverse = np.linalg.pinv(affine_terms(structured, x)[1])
     v = np.array(v0, dtype=float)
     for _ in range(1 if controller.residual is None else iterations):
         error = u - controller(x, v).u_cmd
@@ -77,16 +83,28 @@ def offline_comparison(
 ) -> dict:
     """Held-out one-step LFBL loss and ``horizon``-step open-loop position error of each controller,
     and how much of the nominal loss the others cut."""
-    loss, error = {}, {}
+    return offline_scores(controllers, heldout, episodes, dt, horizon)[0]
+
+
+def offline_scores(
+    controllers: dict[str, LinearizingController],
+    heldout: pl.DataFrame,
+    episodes: pl.DataFrame,
+    dt: float,
+    horizon: int = 25,
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """:func:`offline_comparison`'s summary and each controller's loss per held-out row."""
+    rows, error = {}, {}
     for name, controller in controllers.items():
-        per_row, v = offline_losses(controller, heldout, episodes, dt)
-        loss[name] = float(np.nanmean(per_row))
+        rows[name], v = offline_losses(controller, heldout, episodes, dt)
         error[name] = float(np.mean(open_loop_error(heldout, v, horizon, dt)))
+    loss = {name: float(np.nanmean(r)) for name, r in rows.items()}
     cut = {k: 1.0 - loss[k] / loss["nominal"] for k in loss if k != "nominal"}
-    return {
+    summary = {
         "heldout_loss": loss,
         "open_loop_error": error,
         "open_loop_steps": horizon,
         "loss_cut": cut,
         "heldout_steps": int(heldout.height),
     }
+    return summary, rows

@@ -6,7 +6,6 @@ evaluation.json) and returns the evaluation (nominal, learned and oracle on held
 
 from __future__ import annotations
 
-import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -17,6 +16,7 @@ from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
 from learners.offline import offline_comparison
 from lfbl_data import Log, read_log
+from lfbl_data.files import sha256_of
 
 
 def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
@@ -119,14 +119,8 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
 def log_digest(path: Path) -> str:
     """SHA-256 over a log's bytes (a folder: its log files in name order), so a resumed run can tell
     that its log is the one it started on."""
-    digest = hashlib.sha256()
     files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.mcap.part")) if path.is_dir() else [path]
-    for file in files:
-        digest.update(file.name.encode())
-        with open(file, "rb") as f:
-            while block := f.read(1 << 22):
-                digest.update(block)
-    return digest.hexdigest()
+    return sha256_of(files, names=True)
 
 
 def resumed_log(out: Path) -> Path:

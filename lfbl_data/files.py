@@ -8,6 +8,7 @@ user asked for it.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from pathlib import Path
@@ -79,3 +80,15 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def sha256_of(files: list[Path], names: bool = False) -> str:
+    """SHA-256 over the bytes of ``files`` in order (with each file's name first, ``names``)."""
+    digest = hashlib.sha256()
+    for file in files:
+        if names:
+            digest.update(file.name.encode())
+        with open(file, "rb") as f:
+            while block := f.read(1 << 22):
+                digest.update(block)
+    return digest.hexdigest()

@@ -7,7 +7,6 @@ be redone with another mapping.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict
@@ -23,19 +22,14 @@ from collectors.recorded.pedals import PedalMap, fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
 from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
-from lfbl_data.files import check_output
+from lfbl_data.files import check_output, sha256_of
 from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import EpisodeBatch, LogWriter
 
 
 def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for file in files:
-        with open(file, "rb") as f:
-            while block := f.read(1 << 22):
-                digest.update(block)
-    return digest.hexdigest()
+    """SHA-256 of the source: a file, or every file of a bag's folder in path order."""
+    return sha256_of(sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path])
 
 
 def _pad(arrays: list[np.ndarray], length: int) -> np.ndarray:
