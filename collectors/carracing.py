@@ -31,7 +31,9 @@ class CarRacingGeometry:
     dt: float = 1.0 / FPS
     """50 FPS"""
     steer_max: float = 0.4
-    """the front wheels' joint limit [rad]; wheel angle ≈ −steer·steer_max, rate-limited"""
+    """the front wheels' joint limit [rad]. CarRacing's steer is the wheels' target angle in radians
+    (negated): the joint turns toward −steer at up to 3 rad/s and stops at ±steer_max, so
+    |steer| ≥ 0.4 is full lock"""
     gas_rate: float = 0.1
     """gas rises at most this much per step (and drops at once)"""
     brake_lock: float = 0.9
@@ -80,6 +82,12 @@ def car_state(env: CarRacing) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         np.array([velocity[0], velocity[1]]),
         np.array(extra, dtype=float),
     )
+
+
+def steer_of_wheel_angle(delta: float) -> float:
+    """CarRacing's steer for the front wheel angle δ [rad] (positive turns left): −δ, clipped to the
+    joint's range."""
+    return float(np.clip(-delta, -GEOMETRY.steer_max, GEOMETRY.steer_max))
 
 
 def nearest_point(centerline: np.ndarray, position: np.ndarray) -> int:

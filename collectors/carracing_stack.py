@@ -9,12 +9,13 @@ Per step, from the car's measured position and velocity:
    :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
    reference's state at the horizon, through the reference's positions (within a tolerance) with
    ‖v‖₂ ≤ ``v_max`` (the friction circle; a box ‖v‖∞ ≤ ``v_max`` with ``v_norm = "inf"``).
-3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain.
+3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain, scaled back within the friction circle.
 4. Linearize: the feedback-linearizing controller of the bicycle model with CarRacing's measured
    geometry (l_r, l_f; plus a learned correction) gives u = (a, β̇) for the state (p, θ − β, V, β),
    with θ the measured direction of travel and β the slip the steering commands.
 5. Steer: β is integrated (clamped to what the steering range allows) and mapped to the front wheel
-   angle δ_f = atan((l_f + l_r)/l_r · tan β), then to CarRacing's steer = −δ_f / steer_max.
+   angle δ_f = atan((l_f + l_r)/l_r · tan β), then to CarRacing's steer = −δ_f (its wheels' target
+   angle in radians).
 6. Pedal: the preprocessing net (a TorchScript file from ``lfbl-learn preprocess``) maps (a, V) to
    (gas, brake).
 7. Recover: when the car spins (|β| over ``spin_slip``) or faces away from the track ahead, planning
@@ -32,10 +33,11 @@ from typing import Annotated, Literal
 import numpy as np
 
 from collectors.bicycle import BicycleParams, InputLimits, steering_angle
-from collectors.carracing import GEOMETRY, heading_error
+from collectors.carracing import GEOMETRY, heading_error, steer_of_wheel_angle
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from collectors.racing_line import racing_line
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError, first_line
 
@@ -56,8 +58,8 @@ def slip_of_steering(delta: np.ndarray, p: BicycleParams) -> np.ndarray:
 
 
 def steer_command(beta: float, p: BicycleParams = CARRACING_MODEL) -> float:
-    """CarRacing's steer in [−1, 1] for slip β (a negative steer turns left, where β > 0)."""
-    return float(np.clip(-steering_angle(np.asarray(beta), p) / GEOMETRY.steer_max, -1.0, 1.0))
+    """CarRacing's steer for slip β (a negative steer turns left, where β > 0)."""
+    return steer_of_wheel_angle(float(steering_angle(np.asarray(beta), p)))
 
 
 BETA_MAX = float(slip_of_steering(np.asarray(GEOMETRY.steer_max), CARRACING_MODEL))
@@ -68,19 +70,26 @@ BETA_MAX = float(slip_of_steering(np.asarray(GEOMETRY.steer_max), CARRACING_MODE
 class StackConfig:
     """The CarRacing stack's reference, planner, tracker and limits (Box2D units and seconds)."""
 
-    top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 120.0
-    """the speed profile's cap [units/s] (the preprocessing net must have seen such speeds: make e3
-    trains it on holds that speed up on average)"""
-    lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 120.0
-    """largest V²κ the speed profile allows [units/s²]; κ comes from a circle through points
-    ``curvature_window`` tiles apart, which smooths tight bends, so this is a tuning knob more than
-    the tyres' lateral limit (its tuning is in docs/experiments.md)"""
+    top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 95.0
+    """the speed profile's cap [units/s]: under the car's measured top speed (100), where full gas
+    only spins the rear wheels and a bend at full gas spins the car (the preprocessing net must
+    have seen such speeds: make e3 trains it on holds that speed up on average)"""
+    lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 180.0
+    """largest V²κ the speed profile allows [units/s²]: the cornering grip measured at 40 units/s
+    (``python -m collectors.carracing_limits``; 180–217 from 40 to 80 units/s)"""
     accel_max: Annotated[float, Domain(gt=0, le=1e4)] = 45.0
     """largest speed-up the speed profile asks for [units/s²]"""
-    brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 40.0
-    """largest slow-down the speed profile asks for [units/s²]"""
+    brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 80.0
+    """largest slow-down the speed profile asks for [units/s²] (the car brakes at 107–151 at brake
+    0.4–0.6, the range the preprocessing net is trained on)"""
     curvature_window: Annotated[int, Domain(ge=1, le=100)] = 3
-    """curvature from the centreline points this many tiles before and after"""
+    """curvature from the line's points this many tiles before and after"""
+    line: Literal["centre", "racing"] = "racing"
+    """the path the reference follows: the track's centreline, or the minimum-curvature racing line
+    within ``line_margin`` of the road's edges (:mod:`collectors.racing_line`)"""
+    line_margin: Annotated[float, Domain(ge=0, le=100)] = 4.0
+    """racing line: the car's centre stays this far inside the road's edge [units] (the car is about
+    2.4 wide; the road's half width is 6.7)"""
     horizon: Annotated[int, Domain(ge=2, le=1000)] = 40
     """plan steps (40 at 50 FPS is 0.8 s)"""
     replan_every: Annotated[int, Domain(ge=1, le=1000)] = 5
@@ -89,12 +98,16 @@ class StackConfig:
     """plan steps between the reference positions the plan passes through"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
-    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 110.0
-    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm`` (chosen on validation tracks:
-    docs/experiments.md)"""
+    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 180.0
+    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: the measured cornering grip, as
+    ``lateral_accel``"""
     v_norm: Literal["inf", "2"] = "2"
     """inf: a box on each axis of v; 2: the friction circle ‖v‖₂ ≤ v_max (v is the car's
     acceleration; ``python -m collectors.carracing_limits`` measures the grip it may use)"""
+    saturate: bool = True
+    """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
+    the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than
+    the tyres have, and asking for it spins the car"""
     tracker: TrackerConfig = TrackerConfig()
     controller: ControllerConfig = ControllerConfig()
     """the V → 0 guard, and a slip limit (the steering range's β_max ≈ 0.20 rad applies too)"""
@@ -108,9 +121,10 @@ class StackConfig:
     car is aligned with it again (0: never)"""
     recover_speed: Annotated[float, Domain(gt=0, le=1e3)] = 15.0
     """the speed [units/s] a recovery brakes to and rejoins the track at"""
-    limits: InputLimits = InputLimits(accel=60.0, slip_rate=3.0)
-    """u is clipped to these before it is applied (|a| [units/s²]: the friction limit is about 52;
-    |β̇| [rad/s]: CarRacing's steering joint turns at a limited rate)"""
+    limits: InputLimits = InputLimits(accel=120.0, slip_rate=3.0)
+    """u is clipped to these before it is applied (|a| [units/s²]: the engine gives 44, the brakes up
+    to 219, and the preprocessing net under-brakes, so the law may ask for more than the profile's
+    ``brake_max``; |β̇| [rad/s]: CarRacing's steering joint turns at 3 rad/s at most)"""
 
 
 def curvature(points: np.ndarray, window: int) -> np.ndarray:
@@ -142,10 +156,13 @@ def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
 
 
 class TrackReference:
-    """The centreline driven at its speed profile, as ξ = (p_x, ṗ_x, p_y, ṗ_y) over time."""
+    """The centreline (or the racing line) driven at its speed profile, as ξ = (p_x, ṗ_x, p_y, ṗ_y)
+    over time."""
 
     def __init__(self, centerline: np.ndarray, config: StackConfig) -> None:
         self.points = np.asarray(centerline, dtype=float)
+        if config.line == "racing":
+            self.points = racing_line(self.points, GEOMETRY.track_half_width - config.line_margin)
         self.speed = speed_profile(self.points, config)
         segment = np.roll(self.points, -1, axis=0) - self.points
         self.length = np.linalg.norm(segment, axis=1)
@@ -179,6 +196,15 @@ class TrackReference:
             s += speed * dt
             speed = float(np.clip(target, speed - brake * dt, speed + accel * dt))
         return out
+
+
+def within_bound(v: np.ndarray, bound: float, norm: Literal["inf", "2"]) -> np.ndarray:
+    """v scaled onto the disc ‖v‖₂ ≤ bound (norm "2": its direction kept), or clipped per axis
+    (norm "inf")."""
+    if norm == "inf":
+        return np.clip(v, -bound, bound)
+    size = float(np.linalg.norm(v))
+    return v if size <= bound else v * (bound / size)
 
 
 def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
@@ -359,6 +385,8 @@ class CarRacingStack:
         i = min(self.k - self.plan_start, len(self.plan_v) - 1)
         xi_ref, v_ref = self.plan_xi[i], self.plan_v[i]
         v = v_ref - self.gain @ (xi - xi_ref)
+        if c.saturate:
+            v = within_bound(v, c.v_max, c.v_norm)
         if v_noise is not None:
             v = v + v_noise
         state = self.model_state(x, ydot)

@@ -64,7 +64,7 @@ class CarRacingCollectConfig:
     policy: Literal["hold-random", "stack", "pursuit"] = "hold-random"
     """hold-random: a random command held for hold_steps steps (E2); stack: the full E3 stack
     (planner → tracker → linearizing controller → steering map and preprocessing net); pursuit: the
-    baseline the stack must beat (pure pursuit of the centreline at the stack's speed profile)"""
+    baseline the stack must beat (pure pursuit of the centreline at a curvature speed profile)"""
     episodes: Annotated[int, Domain(ge=1, le=1_000_000)] = 70
     """number of episodes (one track each; 70 × 100 holds gives over 5,000 usable holds)"""
     track_seeds: Annotated[tuple[int, ...], Domain(ge=0, le=2**32 - 1)] = ()
@@ -108,12 +108,20 @@ class CarRacingCollectConfig:
     pursuit_lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 160.0
     """pursuit: the speed profile's V²κ limit [units/s²] (the rest of the profile is stack.*'s);
     tuned on track seeds 1–5 with the three settings below"""
+    pursuit_brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 40.0
+    """pursuit: the speed profile's largest slow-down [units/s²]"""
+    pursuit_top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 120.0
+    """pursuit: the speed profile's cap [units/s]"""
     pursuit_preview: Annotated[int, Domain(ge=0, le=100)] = 4
     """pursuit: the target speed is the profile's lowest over this many tiles ahead (brake early)"""
     pursuit_lookahead: Annotated[float, Domain(ge=0, le=10)] = 0.2
     """pursuit: the aim point is the first centreline point this many seconds of driving away [s]"""
     pursuit_lookahead_min: Annotated[float, Domain(gt=0, le=100)] = 4.0
     """pursuit: ... and at least this far [units]"""
+    pursuit_steer_gain: Annotated[float, Domain(gt=0, le=100)] = 2.5
+    """pursuit: the steer is this times the geometric wheel angle (1 is geometric pure pursuit; 2.5 is
+    what the baseline was tuned with, when the project mistook the steer for a fraction of the
+    0.4 rad lock, and it drives better than 1 on the tuning tracks: docs/experiments.md)"""
     pixels: bool = False
     """render the 96×96 pixel observation every step (slow; physics is the same either way)"""
     pose_every: Annotated[int, Domain(ge=1)] = 10
@@ -200,9 +208,9 @@ class StackDriver:
 
 
 class PursuitDriver:
-    """The baseline the stack has to beat: pure pursuit of the centreline (:func:`follow_steer`) at the
-    stack's own speed profile (curvature limit and braking pass, ``stack.*``), its speed held by a
-    proportional pedal. No model, no linearization, no plan."""
+    """The baseline the stack has to beat: pure pursuit of the centreline (:func:`follow_steer`) at a
+    curvature speed profile (``pursuit_*``, and the stack's ``accel_max`` and ``curvature_window``),
+    its speed held by a proportional pedal. No model, no linearization, no plan."""
 
     planned = False
 
@@ -211,7 +219,13 @@ class PursuitDriver:
 
     def reset(self, seed: int, centerline: np.ndarray) -> None:
         self.centerline = centerline
-        profile = dataclasses.replace(self.config.stack, lateral_accel=self.config.pursuit_lateral_accel)
+        profile = dataclasses.replace(
+            self.config.stack,
+            lateral_accel=self.config.pursuit_lateral_accel,
+            brake_max=self.config.pursuit_brake_max,
+            top_speed=self.config.pursuit_top_speed,
+            line="centre",
+        )
         self.speed = TrackReference(centerline, profile).speed
 
     def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
@@ -233,7 +247,7 @@ class PursuitDriver:
         offset = target - x[:2]
         alpha = wrap(math.atan2(offset[1], offset[0]) - float(x[2]))
         delta = math.atan2(2.0 * GEOMETRY.wheelbase * math.sin(alpha), float(np.linalg.norm(offset)))
-        return float(np.clip(-delta / GEOMETRY.steer_max, -1.0, 1.0))  # a negative steer turns left
+        return float(np.clip(-c.pursuit_steer_gain * delta, -1.0, 1.0))  # a negative steer turns left
 
     def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
         return x

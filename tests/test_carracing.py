@@ -13,7 +13,7 @@ import pytest
 import torch
 from numpy.testing import assert_allclose, assert_array_equal
 
-from collectors.carracing import GEOMETRY, StateCarRacing, car_state
+from collectors.carracing import GEOMETRY, StateCarRacing, car_state, steer_of_wheel_angle
 from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
 from learners.preprocess import PedalNet, PreprocessConfig, fit_preprocess, training_samples
 from lfbl_data import read_log
@@ -32,6 +32,18 @@ def test_geometry_matches_the_box2d_car():
     assert GEOMETRY.wheelbase == pytest.approx(3.24)
     assert env.car.hull.localCenter[1] == pytest.approx(GEOMETRY.centre_of_mass, abs=1e-4)
     assert GEOMETRY.l_r == pytest.approx(1.56, abs=0.01) and GEOMETRY.l_f == pytest.approx(1.68, abs=0.01)
+
+
+@pytest.mark.parametrize("steer", [-0.3, -0.1, 0.2])
+def test_the_steer_is_the_front_wheels_target_angle_in_radians(steer):
+    # CarRacing steers the joint toward −steer rad (not −steer × 0.4): what steer_of_wheel_angle inverts.
+    env = StateCarRacing()
+    env.reset(seed=0)
+    for _ in range(40):
+        env.step(np.array([steer, 0.0, 0.0], dtype=np.float32))
+    assert env.car.wheels[0].joint.angle == pytest.approx(-steer, abs=0.01)
+    assert steer_of_wheel_angle(env.car.wheels[0].joint.angle) == pytest.approx(steer, abs=0.01)
+    assert steer_of_wheel_angle(1.0) == -GEOMETRY.steer_max  # beyond the joint's limit: full lock
 
 
 def test_adapter_state_matches_the_bodies_on_a_scripted_left_turn():

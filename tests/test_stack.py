@@ -48,16 +48,18 @@ def test_steering_map_round_trips_beta_and_front_wheel_angle():
     assert np.tan(steering_angle(np.array(0.1), CARRACING_MODEL)) == pytest.approx(
         3.24 / 1.5575 * np.tan(0.1), rel=1e-3
     )
-    # The largest slip is full lock; a positive slip (left turn) is CarRacing's negative steer.
-    assert steer_command(BETA_MAX) == pytest.approx(-1.0) and steer_command(-BETA_MAX) == pytest.approx(1.0)
-    assert steer_command(0.0) == 0.0 and steer_command(2 * BETA_MAX) == -1.0
+    # The largest slip is full lock (the wheels' target −steer = 0.4 rad); a positive slip (left turn)
+    # is CarRacing's negative steer.
+    lock = GEOMETRY.steer_max
+    assert steer_command(BETA_MAX) == pytest.approx(-lock) and steer_command(-BETA_MAX) == pytest.approx(lock)
+    assert steer_command(0.0) == 0.0 and steer_command(2 * BETA_MAX) == -lock
 
 
 def test_curvature_of_a_circle_and_a_profile_within_its_limits():
     angle = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     circle = 30.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
     assert_allclose(curvature(circle, 3), 1 / 30.0, rtol=1e-3)  # counter-clockwise: positive
-    config = StackConfig(top_speed=50.0, lateral_accel=20.0)
+    config = StackConfig(top_speed=50.0, lateral_accel=20.0, line="centre")
     reference = TrackReference(circle, config)
     assert_allclose(reference.speed, np.sqrt(20.0 * 30.0), rtol=1e-3)  # V²κ = lateral limit, under the cap
     ahead = reference.states(0.0, 0.0, 40, 0.02, config.accel_max, config.brake_max)
