@@ -70,13 +70,15 @@ E3 ?= runs/e3
 E3_EVAL ?= 1000-1009
 E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet --overwrite
 E3_EXPLORE := $(E3_STACK) --episodes 40 --set exploration=5.0 --set "input_noise=[10.0,0.3]"
+# Least squares on CarRacing: the bicycle's V·sin β feature (of the commanded slip) hurts the fit there.
+E3_LSTSQ := --set 'features=["one","V","cos_theta","sin_theta"]'
 E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.reward_scale=10.0 --quiet
 e3: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing --overwrite --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
 	  --set pedal_max=0.8 --set brake_max=0.6
 	$(BIN)/lfbl-learn preprocess --log $(E3)/logs/holds --out $(E3)/learn/preprocess
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
-	$(BIN)/lfbl-learn lstsq --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq
+	$(BIN)/lfbl-learn lstsq --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq $(E3_LSTSQ)
 	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 3 --controller $(E3)/learn/sac --out $(E3)/logs/stack-sac
 	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)

@@ -47,7 +47,7 @@ class LstsqConfig:
     target: Literal["auto", "discrete", "continuous"] = "auto"
     """what ã_k is fitted to: the discrete step (beats the oracle's loss; robust to measurement noise)
     or the plant's continuous-time law (recovers the exact correction from noise-free states); auto:
-    continuous on a simulated plant, discrete on a recorded one"""
+    continuous on the simulated bicycle, discrete on CarRacing and recorded cars"""
     holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of episodes held out for evaluation"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0

@@ -60,16 +60,17 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tup
 
 
 def resolved_target(config, log: Log):
-    """``target = "auto"``: the discrete target on a recorded plant, whose states carry measurement
-    noise (the continuous target's 6 h_p/Δt² turns 1 mm of position noise into 15 m/s² of
-    acceleration noise at Δt = 0.02 s); the continuous-time target on simulated ones (noise-free
-    states, so it recovers the exact correction)."""
+    """``target = "auto"``: the continuous-time target on a plant the learners simulate (the bicycle:
+    noise-free states, so it recovers the exact correction), the discrete target otherwise. A
+    recorded car's states carry measurement noise and CarRacing's Box2D positions jitter from step to
+    step; the continuous target's 6 h_p/Δt² turns 1 mm of either into 15 m/s² of acceleration noise at
+    Δt = 0.02 s (on CarRacing it made least squares leave the road: docs/experiments.md)."""
     import dataclasses
 
     if config.target != "auto":
         return config
-    recorded = plant_kind(log.plant_kind).evaluation == "offline"
-    return dataclasses.replace(config, target="discrete" if recorded else "continuous")
+    simulated = plant_kind(log.plant_kind).simulated
+    return dataclasses.replace(config, target="continuous" if simulated else "discrete")
 
 
 def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = ()) -> dict:
