@@ -9,6 +9,7 @@ entirely, and the per-step LFBL loss ‖B̄v − H‖² of the stack's virtual i
 
 from __future__ import annotations
 
+import tomllib
 import warnings
 from pathlib import Path
 
@@ -20,7 +21,10 @@ import numpy as np
 import polars as pl
 
 from analysis.figures import LEARNED, _save
+from collectors.carracing_stack import StackConfig, TrackReference
+from collectors.collect_carracing import CarRacingCollectConfig
 from lfbl_data import Log, lfbl_loss, read_log
+from lfbl_data.config import from_dict
 
 OUT_OF_PLAYFIELD = -100.0
 """CarRacing's reward when the car leaves the playfield (it also ends the episode)."""
@@ -155,6 +159,47 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
     return _save(fig, out)
 
 
+def stack_settings(logs: dict[str, Log]) -> StackConfig | None:
+    """The stack settings the first stack drive was recorded with (from its run info)."""
+    for log in logs.values():
+        if log.run.policy == "stack" and log.run.config:
+            return from_dict(CarRacingCollectConfig, tomllib.loads(log.run.config)).stack
+    return None
+
+
+def speed_figure(logs: dict[str, Log], out: Path, tracks: int = 3) -> Path:
+    """Speed along the first ``tracks`` evaluation tracks, one line per controller, beside the limit
+    the stack plans with: its speed profile on its line, from the measured limits (dashed)."""
+    first = next(iter(logs.values()))
+    seeds = first.episodes["seed"].to_list()[:tracks]
+    settings = stack_settings(logs)
+    fig, axes = plt.subplots(len(seeds), 1, figsize=(8.0, 2.5 * len(seeds) + 0.5), squeeze=False)
+    for ax, seed in zip(axes[:, 0], seeds, strict=True):
+        track = first.tracks.join(first.episodes.filter(pl.col("seed") == seed), on="episode")
+        centre = track["centerline"][0].struct.unnest().select("x", "y").to_numpy()
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
+        if settings is not None:
+            limit = TrackReference(centre, settings).speed
+            ax.plot(arc, limit, "k--", lw=1.0, label="limit (the stack's speed profile)")
+        for i, (name, log) in enumerate(logs.items()):
+            episode = log.episodes.filter(pl.col("seed") == seed)["episode"]
+            if episode.is_empty():
+                continue
+            steps = log.steps.filter(pl.col("episode") == episode[0])
+            position = steps.select("y.p_x", "y.p_y").to_numpy()
+            nearest = np.argmin(((position[:, None, :] - centre[None]) ** 2).sum(axis=2), axis=1)
+            along = arc[nearest].astype(float)
+            along[1:][np.diff(nearest) < -len(centre) // 2] = np.nan  # a lap's end: break the line
+            ax.plot(along, steps["x.V"].to_numpy(), lw=1.0, color=LEARNED[i % len(LEARNED)], label=name)
+        ax.set_title(f"track seed {seed}", fontsize=9)
+        ax.set_ylabel("speed [units/s]")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("distance along the centreline [units]")
+    axes[0, 0].legend(fontsize=7, loc="lower right", ncol=2)
+    fig.suptitle("E3: speed along the track, per controller, against the planned limit")
+    return _save(fig, out)
+
+
 def stack_loss(log: Log) -> np.ndarray:
     """The per-step LFBL loss of a log's drive; all NaN for a driver that does not linearize (its
     logged v is zero, so ‖B̄v − H‖² would measure nothing)."""
@@ -193,6 +238,7 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
         "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
+        "carracing_speed": speed_figure(logs, out / "carracing_speed.png"),
     }
     return metrics, figures, problems
 
@@ -252,4 +298,5 @@ def carracing_markdown(metrics: dict) -> list[str]:
                 f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
                 f"| {r['recoveries']} |"
             )
-    return [*lines, "", "![tracks](carracing_tracks.png)", "", "![loss](carracing_loss.png)", ""]
+    figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
+    return [*lines, *(line for figure in figures for line in ("", figure)), ""]

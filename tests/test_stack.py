@@ -12,7 +12,13 @@ import pytest
 from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
-from analysis.carracing_report import centre_distance, controller_metrics, episode_scores, stack_loss
+from analysis.carracing_report import (
+    centre_distance,
+    controller_metrics,
+    episode_scores,
+    stack_loss,
+    stack_settings,
+)
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline
@@ -150,8 +156,9 @@ def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixt
     metrics = json.loads((report.parent / "metrics.json").read_text())["carracing"]["nominal"]
     assert metrics["mean_score"] == pytest.approx(log.steps["reward"].sum())
     assert metrics["mean_step_loss"] == pytest.approx(np.nanmean(loss))
-    for figure in ("carracing_tracks.png", "carracing_loss.png"):
+    for figure in ("carracing_tracks.png", "carracing_loss.png", "carracing_speed.png"):
         assert (report.parent / figure).stat().st_size > 10_000
+    assert stack_settings({"nominal": log}) == StackConfig()  # the limit drawn is the one driven with
     assert "| nominal | 3 |" in report.read_text()
 
 
