@@ -65,7 +65,8 @@ e2: $(BIN)/.installed
 # up to 0.8, brake up to 0.6), so it has seen the stack's speeds; (2) stack episodes with exploration
 # on v and u on training tracks; (3) least squares and offline SAC on them; (4) one more round:
 # collect under the SAC correction, learn SAC again on those logs; (5) drive every controller on 10
-# track seeds used nowhere else (1000-1009) and report scores, paths and per-step LFBL loss.
+# track seeds used nowhere else (1000-1009), and the pursuit baseline, and report scores, paths, speeds
+# and per-step LFBL loss.
 E3 ?= runs/e3
 E3_EVAL ?= 1000-1009
 E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet --overwrite
@@ -86,6 +87,8 @@ e3: $(BIN)/.installed
 	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
 	  echo "drove $(E3_EVAL) with $$c" || exit 1; done
+	$(BIN)/lfbl-collect carracing --policy pursuit --workers 2 --quiet --overwrite --track-seeds $(E3_EVAL) \
+	  --out $(E3)/eval/pursuit
 	$(BIN)/lfbl-report $(E3)
 
 # A recorded car: a synthetic drive (the bicycle with l_r 1.4 against the mapping's 1.0, an acceleration
