@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.carracing import StateCarRacing, car_state, track_centerline
+from collectors.carracing import StateCarRacing, car_state, lag_state, track_centerline
 from collectors.collect_carracing import DRIVERS, CarRacingCollectConfig
 from lfbl_data.config import as_override, load_config
 
@@ -32,10 +32,11 @@ def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float]:
     env.reset(seed=3)
     driver.reset(3, track_centerline(env))
     policy_time = env_time = 0.0
+    command = np.zeros(3)
     for k in range(steps):
-        x, ydot, _ = car_state(env)
+        x, ydot, extra = car_state(env)
         began = time.perf_counter()
-        command = driver(k, x, ydot).command
+        command = driver(k, x, ydot, lag_state(command, extra)).command
         stepped = time.perf_counter()
         _, _, done, _, _ = env.step(np.asarray(command, dtype=np.float32))
         policy_time += stepped - began

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.box2d.car_dynamics import SIZE, WHEELPOS
+from gymnasium.envs.box2d.car_dynamics import SIZE, WHEEL_R, WHEELPOS
 from gymnasium.envs.box2d.car_racing import FPS, TRACK_WIDTH, CarRacing
 
 
@@ -88,6 +88,22 @@ def steer_of_wheel_angle(delta: float) -> float:
     """CarRacing's steer for the front wheel angle δ [rad] (positive turns left): −δ, clipped to the
     joint's range."""
     return float(np.clip(-delta, -GEOMETRY.steer_max, GEOMETRY.steer_max))
+
+
+WHEEL_RADIUS = WHEEL_R * SIZE
+"""the wheels' radius [Box2D units]"""
+
+LAG_STATE = ("prev_gas", "prev_brake", "prev_steer", "wheel_angle", "rear_wheel_speed")
+"""What CarRacing's actuators carry from one step to the next and the model's state does not show:
+the previous command (the gas rises at most 0.1 per step), the front wheels' joint angle (it turns
+toward the steer at up to 3 rad/s) and the rear wheels' rim speed [units/s] (wheel spin under gas,
+lock under brake). Learned corrections may take features of it (``collectors.corrections``)."""
+
+
+def lag_state(previous_command: np.ndarray, extra: np.ndarray) -> np.ndarray:
+    """The :data:`LAG_STATE` from the previous (steer, gas, brake) and :func:`car_state`'s extra."""
+    rear = WHEEL_RADIUS * 0.5 * (extra[3] + extra[4])
+    return np.array([previous_command[1], previous_command[2], previous_command[0], extra[5], rear])
 
 
 def nearest_point(centerline: np.ndarray, position: np.ndarray) -> int:

@@ -372,10 +372,12 @@ class CarRacingStack:
         ydot: np.ndarray,
         v_noise: np.ndarray | None = None,
         u_noise: np.ndarray | None = None,
+        lag: np.ndarray | None = None,
     ) -> DriverStep:
         """One step: x the car's (p_x, p_y, ψ, V, β) and ẏ its velocity; exploration adds ``v_noise``
-        to v and ``u_noise`` to the law's u. Returns the command, the model state and what the
-        controller computed."""
+        to v and ``u_noise`` to the law's u; ``lag`` (:func:`collectors.carracing.lag_state`) goes to
+        the law after the model state, for corrections that take lag features. Returns the command,
+        the model state and what the controller computed."""
         c = self.config
         xi = np.array([x[0], ydot[0], x[1], ydot[1]])
         if self._recovering(x):
@@ -390,7 +392,8 @@ class CarRacingStack:
         if v_noise is not None:
             v = v + v_noise
         state = self.model_state(x, ydot)
-        out = self.controller(state[None], v[None])
+        seen = state if lag is None else np.concatenate([state, lag])
+        out = self.controller(seen[None], v[None])
         wanted = out.u_cmd if u_noise is None else out.u_cmd + u_noise
         beta_max = min(c.controller.beta_max, BETA_MAX)
         u, clipped = clip_input(wanted, state[None], c.limits, beta_max, GEOMETRY.dt)

@@ -37,6 +37,7 @@ from collectors.carracing import (
     StateCarRacing,
     car_state,
     heading_error,
+    lag_state,
     nearest_point,
     track_centerline,
     wrap,
@@ -167,7 +168,7 @@ class HoldRandomDriver:
         self.commands = hold_commands(np.random.default_rng(seed), self.config.steps, self.config)
         self.centerline = centerline
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray, lag: np.ndarray) -> DriverStep:
         command = self.commands[k].copy()
         if self.config.steer == "follow":
             c = self.config
@@ -197,10 +198,10 @@ class StackDriver:
         u_noise = rng.uniform(-1.0, 1.0, (holds, 2)) * np.asarray(c.input_noise)
         self.u_noise = np.repeat(u_noise, c.hold_steps, axis=0)
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray, lag: np.ndarray) -> DriverStep:
         c = self.config
         v_noise = self.v_noise[k] if c.exploration > 0 else None
-        return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None)
+        return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None, lag)
 
     def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
         """The stack logs its model's state (measured direction of travel, commanded slip)."""
@@ -228,7 +229,7 @@ class PursuitDriver:
         )
         self.speed = TrackReference(centerline, profile).speed
 
-    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray) -> DriverStep:
+    def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray, lag: np.ndarray) -> DriverStep:
         c = self.config
         nearest = nearest_point(self.centerline, x[:2])
         ahead = (nearest + np.arange(c.pursuit_preview + 1)) % len(self.speed)
@@ -288,7 +289,8 @@ def run_episode(env: StateCarRacing, seed: int, driver: Driver, steps: int) -> E
     length = steps
     for k in range(steps):
         car, record["ydot"][k], record["extra"][k] = car_state(env)
-        out = driver(k, car, record["ydot"][k])
+        lag = lag_state(record["command"][k - 1] if k else np.zeros(3), record["extra"][k])
+        out = driver(k, car, record["ydot"][k], lag)
         record["x"][k] = out.state
         for name, value in out.logged().items():
             record[name][k] = value

@@ -10,7 +10,10 @@ any learner code:
   (``"policy": "policy.onnx"``, as ``correction-onnx.json`` names it) an ONNX file run on onnxruntime;
 - ``{"kind": "structured-policy", ...}``: (Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers.
 
-Features are written by name, so the file says exactly what the coefficients multiply.
+Features are written by name, so the file says exactly what the coefficients multiply. On CarRacing
+the state the features see may carry the actuators' lag after the model's five numbers
+(:data:`collectors.carracing.LAG_STATE`): the stack passes it, and :func:`correction_state` reads it
+back from a log, so a correction may use ``prev_gas``, ``wheel_angle_lag`` and the like.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 
 from collectors.bicycle import BicycleParams
+from collectors.carracing import GEOMETRY, LAG_STATE, WHEEL_RADIUS
 from collectors.controller import (
     ControllerConfig,
     LinearizingController,
@@ -31,6 +36,8 @@ from collectors.controller import (
     guarded_speed,
 )
 from lfbl_data.errors import LfblError, first_line
+from lfbl_data.linear import next_values
+from lfbl_data.schema import columns
 
 SPEED_FLOOR = ControllerConfig().speed_floor
 
@@ -47,6 +54,25 @@ def _inverse_speed(x: np.ndarray) -> np.ndarray:
     return 1.0 / guarded_speed(x[..., 3], SPEED_FLOOR)[0]
 
 
+LAG_START = 5
+"""the column of the lag state in a state the features see (after the model's x)"""
+
+
+def _lag(x: np.ndarray, name: str) -> np.ndarray:
+    if x.shape[-1] < LAG_START + len(LAG_STATE):
+        raise CorrectionFileError(
+            f"feature '{name}' needs CarRacing's lag state ({', '.join(LAG_STATE)}), which only the "
+            "CarRacing stack and its logs give: use the model-state features on other plants"
+        )
+    return x[..., LAG_START + LAG_STATE.index(name)]
+
+
+def _wheel_angle_lag(x: np.ndarray) -> np.ndarray:
+    """The front wheels' joint angle minus the angle the commanded slip β asks for."""
+    wanted = np.arctan(GEOMETRY.wheelbase / GEOMETRY.l_r * np.tan(x[..., 4]))
+    return _lag(x, "wheel_angle") - wanted
+
+
 FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "one": lambda x, v: np.ones(x.shape[:-1]),
     "V": lambda x, v: x[..., 3],
@@ -59,8 +85,54 @@ FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "sin_theta_over_V": lambda x, v: np.sin(_theta(x)) * _inverse_speed(x),
     "v_1": lambda x, v: v[..., 0],
     "v_2": lambda x, v: v[..., 1],
+    "prev_gas": lambda x, v: _lag(x, "prev_gas"),
+    "prev_brake": lambda x, v: _lag(x, "prev_brake"),
+    "wheel_angle_lag": lambda x, v: _wheel_angle_lag(x),
+    "rear_wheel_slip": lambda x, v: _lag(x, "rear_wheel_speed") - x[..., 3],
 }
-"""Features by name; ``…_over_V`` use the controller's guarded speed, so they stay finite at V = 0."""
+"""Features by name; ``…_over_V`` use the controller's guarded speed, so they stay finite at V = 0;
+``prev_gas`` … ``rear_wheel_slip`` read CarRacing's lag state (the rear wheels' rim speed minus V is
+their slip)."""
+
+LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
+"""CarRacing's actuator lag as features."""
+
+
+def has_lag_state(steps: pl.DataFrame) -> bool:
+    """Whether the steps carry CarRacing's actuator readings (other plants' logs hold them as nulls)."""
+    column = "extra.steer_angle"
+    return column in steps.columns and steps[column].null_count() < steps.height
+
+
+def correction_state(steps: pl.DataFrame) -> np.ndarray:
+    """Per logged step, the state a correction sees: the model's x, and on a CarRacing log its lag
+    state after it (the previous step's command, 0 at an episode's start; the wheels' joint angle and
+    rear rim speed as logged)."""
+    x = steps.select(columns("x")).to_numpy()
+    if not has_lag_state(steps):
+        return x
+    previous = [
+        pl.col(f"command.{c}").shift(1).over("episode").fill_null(0.0) for c in ("gas", "brake", "steer")
+    ]
+    rear = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
+    lag = steps.select(*previous, pl.col("extra.steer_angle"), rear).to_numpy()
+    return np.hstack([x, lag])
+
+
+def next_correction_state(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
+    """:func:`correction_state` one step later, per row (NaN where the log has no next state); after
+    an episode's last step the lag's wheel readings are the last step's (the log ends there)."""
+    x_next = next_values(steps, episodes, columns("x"))
+    if not has_lag_state(steps):
+        return x_next
+    rear = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
+    later = [pl.col("extra.steer_angle"), rear]
+    lag = steps.select(
+        *(pl.col(f"command.{c}") for c in ("gas", "brake", "steer")),
+        *(value.shift(-1).over("episode").fill_null(value) for value in later),
+    ).to_numpy()
+    return np.hstack([x_next, lag])
+
 
 STRUCTURED_FEATURES = (
     "one",

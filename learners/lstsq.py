@@ -30,7 +30,13 @@ import polars as pl
 
 from collectors.bicycle import BicycleParams
 from collectors.controller import ControllerConfig, nominal_terms
-from collectors.corrections import FEATURES, STRUCTURED_FEATURES, LinearStructuredCorrection, features
+from collectors.corrections import (
+    FEATURES,
+    STRUCTURED_FEATURES,
+    LinearStructuredCorrection,
+    correction_state,
+    features,
+)
 from lfbl_data.config import Domain
 from lfbl_data.linear import discrete_reference, next_xi, xi
 from lfbl_data.schema import columns
@@ -84,7 +90,7 @@ def fit_lstsq(
     controller = controller or ControllerConfig()
     accel = achieved_acceleration(steps, episodes, dt, config.target)
     usable = np.isfinite(accel).all(axis=1) & ~steps["speed_guard"].to_numpy()
-    x = steps.select(columns("x")).to_numpy()[usable]
+    x = correction_state(steps)[usable]
     u = steps.select(columns("u")).to_numpy()[usable]
     accel = accel[usable]
     if len(x) < 3 * len(config.features):

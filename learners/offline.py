@@ -19,6 +19,7 @@ import numpy as np
 import polars as pl
 
 from collectors.controller import LinearizingController
+from collectors.corrections import correction_state
 from lfbl_data.linear import next_xi, step_loss, xi
 from lfbl_data.schema import columns
 
@@ -49,7 +50,7 @@ def implied_virtual_input(
 
 def offline_losses(controller: LinearizingController, steps: pl.DataFrame, episodes: pl.DataFrame, dt: float):
     """(ℓ_c per row, the implied v_c per row); NaN where ξ_{k+1} is not in the log."""
-    x = steps.select(columns("x")).to_numpy()
+    x = correction_state(steps)
     v = implied_virtual_input(
         controller, x, steps.select(columns("u")).to_numpy(), steps.select(columns("v")).to_numpy()
     )

@@ -30,13 +30,20 @@ import polars as pl
 
 from collectors.bicycle import BicycleEnv, BicycleParams, Bounds, InitialStateBox, InputLimits
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
-from collectors.corrections import RESIDUAL_FEATURES, STRUCTURED_FEATURES, features
+from collectors.corrections import (
+    FEATURES,
+    RESIDUAL_FEATURES,
+    STRUCTURED_FEATURES,
+    correction_state,
+    features,
+    next_correction_state,
+)
 from collectors.planner import Planner
 from collectors.policies import sample_ball, xi_of_state
 from learners.quiet_d3rlpy import d3rlpy
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
-from lfbl_data.linear import lfbl_loss, next_values, next_xi, step_loss, xi
+from lfbl_data.linear import lfbl_loss, next_xi, step_loss, xi
 from lfbl_data.schema import columns
 
 
@@ -46,6 +53,11 @@ class ProblemConfig:
 
     framing: Literal["residual", "structured"] = "residual"
     """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
+    features: Annotated[tuple[str, ...], Domain(unique=True)] = ()
+    """the policy's observation, feature names of collectors/corrections.py; empty: the framing's
+    default (residual: V, sin β, cos β, cos θ, sin θ, v; structured: the bicycle's physics features).
+    On CarRacing logs, the lag features (prev_gas, prev_brake, wheel_angle_lag, rear_wheel_slip) let the
+    policy see the actuators' lag"""
     reward: Literal["lfbl", "tracking"] = "lfbl"
     """lfbl: −reward_scale·‖B̄v − H‖² on random v; tracking: the paper's −‖ξ − ξ_ref‖ on E1's plan"""
     reward_scale: Annotated[float | None, Domain(gt=0, le=1e15)] = None
@@ -68,6 +80,10 @@ class ProblemConfig:
     u − u_m(x, v′) and the reward that of v′ (any v is a valid label of a logged (x, u, H)); a
     recorded log needs it, since its v is the nominal model's own for the applied u and every logged
     action is 0. None: 1.0 on recorded logs, 0 (the log as it is) on the others"""
+
+    def __post_init__(self) -> None:
+        if unknown := [name for name in self.features if name not in FEATURES]:
+            raise ValueError(f"unknown feature(s) {unknown}; the features are {sorted(FEATURES)}")
 
 
 SIMULATED_REWARD_SCALE = 1e7
@@ -95,6 +111,9 @@ def lfbl_reward(loss: np.ndarray, config: ProblemConfig) -> np.ndarray:
 
 
 def observation_features(config: ProblemConfig) -> tuple[str, ...]:
+    """The policy's observation: ``config.features``, or the framing's default set."""
+    if config.features:
+        return config.features
     return RESIDUAL_FEATURES if config.framing == "residual" else STRUCTURED_FEATURES
 
 
@@ -113,10 +132,11 @@ def residual_transitions(
     ``timeouts`` where it was truncated or where a cut log ends). ``relabel`` > 0 draws each row's v
     again around the logged one (see ``ProblemConfig.relabel``), seeded by ``seed``."""
     xi_next = next_xi(steps, episodes)
-    x_next = next_values(steps, episodes, columns("x"))
+    names = observation_features(config)
+    x_next = next_correction_state(steps, episodes)
     keep = np.isfinite(xi_next).all(axis=1)
     steps, xi_next, x_next = steps.filter(pl.Series(keep)), xi_next[keep], x_next[keep]
-    x = steps.select(columns("x")).to_numpy()
+    x = correction_state(steps)
     v = steps.select(columns("v")).to_numpy()
     if relabel > 0:
         v = v + np.random.default_rng(seed).normal(0.0, relabel, v.shape)
@@ -129,8 +149,8 @@ def residual_transitions(
     v_next = np.where(episode_end[:, None], 0.0, np.roll(v, -1, axis=0))
     terminals = steps["terminated"].to_numpy()
     return {
-        "observations": features(RESIDUAL_FEATURES, x, v).astype(np.float32),
-        "next_observations": features(RESIDUAL_FEATURES, x_next, v_next).astype(np.float32),
+        "observations": features(names, x, v).astype(np.float32),
+        "next_observations": features(names, x_next, v_next).astype(np.float32),
         "actions": actions.astype(np.float32),
         "rewards": lfbl_reward(loss, config).astype(np.float32),
         "terminals": terminals.astype(np.float32),

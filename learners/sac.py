@@ -30,7 +30,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from collectors.corrections import PolicyResidual, PolicyStructured, features, with_correction
+from collectors.corrections import (
+    PolicyResidual,
+    PolicyStructured,
+    correction_state,
+    features,
+    with_correction,
+)
 from collectors.plants import plant_kind
 from learners.buffer import TransitionBuffer
 from learners.evaluate import (
@@ -174,7 +180,7 @@ class Trainer:
         self.best = {"step": -1, "loss": float("inf")}
         # One fixed observation scaler from the log's states serves offline and online alike, and
         # is the same again on resume.
-        x = self.train_steps.select(columns("x")).to_numpy()
+        x = correction_state(self.train_steps)
         v = self.train_steps.select(columns("v")).to_numpy()
         phi = features(observation_features(self.config.problem), x, v)
         std = phi.std(axis=0)

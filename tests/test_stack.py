@@ -21,7 +21,7 @@ from analysis.carracing_report import (
 )
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
-from collectors.carracing import GEOMETRY, StateCarRacing, car_state, track_centerline
+from collectors.carracing import GEOMETRY, LAG_STATE, StateCarRacing, car_state, track_centerline
 from collectors.carracing_stack import (
     BETA_MAX,
     CARRACING_MODEL,
@@ -33,8 +33,12 @@ from collectors.carracing_stack import (
     slip_of_steering,
     steer_command,
 )
+from collectors.collect_carracing import CarRacingCollectConfig, StackDriver, run_episode
+from collectors.controller import LinearizingController
+from collectors.corrections import CorrectionFileError, PolicyResidual, correction_state, features
 from lfbl_data import lfbl_loss, read_log
 from lfbl_data.schema import TOPIC_SCHEMAS
+from lfbl_data.writer import LogWriter
 from tests.helpers import FIXTURES, run_cli
 
 pytestmark = pytest.mark.slow  # make test-fast skips this module
@@ -191,6 +195,41 @@ def test_carracing_learners_fit_from_stack_logs_and_say_how_to_evaluate(tmp_path
     )  # fmt: skip
     assert drive.returncode == 0, drive.stderr
     assert read_log(tmp_path / "d.mcap").steps.select(pl.col("u.accel").is_finite().all()).item()
+
+
+def test_the_lag_state_a_log_gives_is_the_one_the_stack_saw_and_lag_features_learn(tmp_path, pedal_net):
+    # What the stack saw: a residual correction whose policy records its features (and adds nothing).
+    seen = []
+
+    def policy(phi):
+        seen.append(phi.copy())
+        return np.zeros((len(phi), 2), dtype=np.float32)
+
+    names = ("V", "prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
+    controller = LinearizingController(
+        CARRACING_MODEL, StackConfig().controller, residual=PolicyResidual(names, policy, np.ones(2))
+    )
+    config = CarRacingCollectConfig(policy="stack", preprocess=str(PEDAL_NET), track_seeds=(3,), steps=120)
+    driver = StackDriver(config)
+    driver.stack = CarRacingStack(config.stack, pedal_net, controller)
+    batch = run_episode(StateCarRacing(), 3, driver, config.steps)
+    out = tmp_path / "lag.mcap"
+    with LogWriter(out) as writer:
+        writer.write(batch)
+    log = read_log(out)
+    state = correction_state(log.steps)
+    assert state.shape == (120, 5 + len(LAG_STATE))
+    gas = log.steps["command.gas"].to_numpy()
+    assert state[0, 5] == 0.0
+    assert_allclose(state[1:, 5], gas[:-1])  # the previous step's gas
+    # The features the policy saw at run time are the ones a learner computes from the log.
+    assert_allclose(
+        np.concatenate(seen), features(names, state, log.steps.select("v.a_x", "v.a_y").to_numpy())
+    )
+    assert np.abs(features(("wheel_angle_lag",), state)).max() > 0.01  # the joint does lag the command
+    # A bicycle log has no lag state: a lag feature is refused, naming what gives one.
+    with pytest.raises(CorrectionFileError, match="only the CarRacing stack"):
+        features(("prev_gas",), np.zeros((3, 5)))
 
 
 def test_the_pursuit_baseline_laps_a_track_and_the_report_counts_off_track_three_ways(tmp_path):
