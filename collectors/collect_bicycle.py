@@ -23,7 +23,7 @@ from collectors.policies import (
     VirtualInputPolicy,
     xi_of_state,
 )
-from collectors.rollout import episode_seeds, rollout
+from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 from lfbl_data.config import Domain, to_toml
 from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import EpisodeBatch, LogWriter
@@ -164,20 +164,16 @@ def rollout_batches(
     # Planned episodes start where the task does; random ones from the initial-state box.
     x0 = None if config.policy == "random" else np.tile(config.task.start, (count, 1))
     seeds = episode_seeds(config.seed, first, count)
+    plant = SimulatedPlant(config.plant, config.dt, config.limits, config.bounds)
     for start in range(0, count, config.batch):
-        yield rollout(
-            config.plant,
-            controller,
-            policy,
+        episodes = Episodes(
             seeds[start : start + config.batch],
             config.steps,
-            config.dt,
             config.initial,
-            config.limits,
             config.exploration.input_noise,
-            config.bounds,
-            x0=None if x0 is None else x0[start : start + config.batch],
+            None if x0 is None else x0[start : start + config.batch],
         )
+        yield rollout(plant, controller, policy, episodes)
 
 
 def collect_bicycle(

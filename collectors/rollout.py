@@ -7,12 +7,37 @@ randomness and its input noise from its own generator, seeded by its logged seed
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
 from collectors.controller import LinearizingController, clip_input
 from collectors.policies import VirtualInputPolicy
 from lfbl_data.writer import EpisodeBatch
+
+
+@dataclass(frozen=True)
+class SimulatedPlant:
+    """The plant a rollout steps: its parameters, the step, the input limits and where episodes end."""
+
+    params: BicycleParams
+    dt: float
+    limits: InputLimits = InputLimits()
+    bounds: Bounds = Bounds()
+
+
+@dataclass(frozen=True, eq=False)
+class Episodes:
+    """Which episodes a rollout runs, one per seed, and how they start and explore."""
+
+    seeds: np.ndarray
+    steps: int
+    initial_states: InitialStateBox = field(default_factory=InitialStateBox)
+    input_noise: tuple[float, float] = (0.0, 0.0)
+    """standard deviation of the Gaussian noise added to each input channel before clipping"""
+    x0: np.ndarray | None = None
+    """initial states (n, 5); None: drawn from ``initial_states`` with each episode's generator"""
 
 
 def episode_seeds(seed: int, first: int, count: int) -> np.ndarray:
@@ -46,29 +71,14 @@ def _empty_record(n: int, steps: int) -> tuple[dict[str, np.ndarray], np.ndarray
 
 
 def rollout(
-    plant: BicycleParams,
-    controller: LinearizingController,
-    policy: VirtualInputPolicy,
-    seeds: np.ndarray,
-    steps: int,
-    dt: float,
-    initial_states: InitialStateBox,
-    limits: InputLimits,
-    input_noise: tuple[float, float] = (0.0, 0.0),
-    bounds: Bounds | None = None,
-    x0: np.ndarray | None = None,
+    plant: SimulatedPlant, controller: LinearizingController, policy: VirtualInputPolicy, episodes: Episodes
 ) -> EpisodeBatch:
-    """Run one episode per seed, ``steps`` steps each unless the state leaves ``bounds``.
-
-    Args:
-        x0: initial states (n, 5); drawn from ``initial_states`` with each episode's generator if None.
-        input_noise: standard deviation of the Gaussian noise added to each input channel before
-            clipping (exploration on the applied input).
-    """
-    bounds = bounds or Bounds()
+    """Run one episode per seed, ``episodes.steps`` steps each unless the state leaves the plant's
+    bounds, the controller's input clipped to the plant's limits."""
+    seeds, steps, dt, limits, bounds = episodes.seeds, episodes.steps, plant.dt, plant.limits, plant.bounds
     n = len(seeds)
-    x, drawn, noise = _draws(seeds, initial_states, policy, steps, input_noise)
-    x = x if x0 is None else np.asarray(x0, dtype=float).copy()
+    x, drawn, noise = _draws(seeds, episodes.initial_states, policy, steps, episodes.input_noise)
+    x = x if episodes.x0 is None else np.asarray(episodes.x0, dtype=float).copy()
     record, clipped, guard = _empty_record(n, steps)
     follows_plan = hasattr(policy, "reference")
     xi_ref = np.zeros((n, steps, 4)) if follows_plan else None
@@ -87,7 +97,7 @@ def rollout(
         guard[:, k] = out.speed_guard
         if follows_plan:
             xi_ref[:, k], v_ref[:, k] = policy.reference(k)
-        x_next = rk4_step(x, u, plant, dt)
+        x_next = rk4_step(x, u, plant.params, dt)
         ended = active & bounds.violated(x_next)
         terminated |= ended
         length[ended] = k + 1

@@ -19,7 +19,7 @@ from collectors.bicycle import BicycleParams, InputLimits, outputs, rk4_step
 from collectors.collect_bicycle import BicycleCollectConfig, make_policy
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.plants import plant_kind
-from collectors.rollout import episode_seeds, rollout
+from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 from collectors.tasks import E1, TaskFile
 from lfbl_data import Log
 from lfbl_data.config import load_config
@@ -182,15 +182,12 @@ def task_episode(
     config = load_config(BicycleCollectConfig, overrides=[f'policy="{policy}"', "episodes=1"])
     config = dataclasses.replace(config, plant=plant, task=task.task, steps=task.steps)
     batch = rollout(
-        plant,
+        SimulatedPlant(plant, config.dt, config.limits),
         controller,
         make_policy(config),
-        episode_seeds(0, 0, 1),
-        config.steps,
-        config.dt,
-        config.initial,
-        config.limits,
-        x0=np.asarray(config.task.start)[None],
+        Episodes(
+            episode_seeds(0, 0, 1), config.steps, config.initial, x0=np.asarray(config.task.start)[None]
+        ),
     )
     tracking_return, final_error, _ = episode_return(
         xi_from_outputs(batch.y[0], batch.ydot[0]),

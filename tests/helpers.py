@@ -11,7 +11,7 @@ import numpy as np
 from collectors.bicycle import BicycleParams, InitialStateBox, InputLimits
 from collectors.controller import ControllerConfig, LinearizingController
 from collectors.policies import RandomBallPolicy
-from collectors.rollout import episode_seeds, rollout
+from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 
 FIXTURES = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,14 +23,10 @@ def run_batch(plant: BicycleParams, model: BicycleParams, n: int = 8, steps: int
     """A small rollout with wide limits, so no clipping interferes with exactness checks."""
     controller = LinearizingController(model, ControllerConfig(), **kw)
     return rollout(
-        plant,
+        SimulatedPlant(plant, 0.02, WIDE),
         controller,
         RandomBallPolicy(v_max=1.0),
-        episode_seeds(seed, 0, n),
-        steps,
-        0.02,
-        InitialStateBox(V=(1.0, 3.0)),
-        WIDE,
+        Episodes(episode_seeds(seed, 0, n), steps, InitialStateBox(V=(1.0, 3.0))),
     )
 
 

@@ -53,19 +53,14 @@ def test_terminated_episodes_are_flagged_and_shorter(tmp_path):
     from collectors.bicycle import Bounds, InitialStateBox, InputLimits
     from collectors.controller import LinearizingController
     from collectors.policies import RandomBallPolicy
-    from collectors.rollout import episode_seeds, rollout
+    from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 
     p = BicycleParams()
     batch = rollout(
-        p,
+        SimulatedPlant(p, 0.02, InputLimits(), Bounds(position=5.5)),
         LinearizingController(p),
         RandomBallPolicy(),
-        episode_seeds(0, 0, 4),
-        100,
-        0.02,
-        InitialStateBox(p_x=(4.0, 5.5)),
-        InputLimits(),
-        bounds=Bounds(position=5.5),
+        Episodes(episode_seeds(0, 0, 4), 100, InitialStateBox(p_x=(4.0, 5.5))),
     )
     log = read_log(write(tmp_path / "t.mcap", batch))
     ended = log.episodes.filter(pl.col("terminated"))

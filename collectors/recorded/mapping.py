@@ -221,32 +221,42 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
             "(GPS longitude and latitude); give both or neither"
         )
     for name, signal in signals.items():
-        units = {**UNITS[KIND[name]], **({GEODETIC[name]: 1.0} if name in GEODETIC else {})}
-        if signal.unit not in units:
-            raise ImportMapError(
-                f"signals.{name}.unit is {signal.unit!r}; a {KIND[name]} is one of {', '.join(units)}"
-            )
-        if not signal.field:
-            where = "its message field's path" if source == "ros2" else "its CSV column"
-            raise ImportMapError(f"signals.{name} names no field: set signals.{name}.field to {where}")
-        if source == "ros2" and not signal.topic:
-            raise ImportMapError(f"signals.{name} names no topic: set signals.{name}.topic (a bag's topic)")
-        if source == "csv" and signal.unit == "quaternion":
-            raise ImportMapError(
-                "signals.heading.unit = 'quaternion' needs a ROS 2 message; a CSV heading is in rad or deg"
-            )
+        _check_signal(name, signal, source)
     if source == "csv":
-        if len(mapping.csv.separator) != 1:
-            raise ImportMapError(f"csv.separator is {mapping.csv.separator!r}: give one character, e.g. ';'")
-        if not mapping.time.field:
-            raise ImportMapError("the mapping names no time column: set time.field (and time.unit)")
-        if mapping.time.unit not in (*UNITS["time"], "datetime"):
-            known = ", ".join((*UNITS["time"], "datetime"))
-            raise ImportMapError(f"time.unit is {mapping.time.unit!r}; one of {known}")
+        _check_csv(mapping)
     if mapping.align.smooth not in (0,) and (mapping.align.smooth < 5 or mapping.align.smooth % 2 == 0):
         raise ImportMapError(
             f"align.smooth is {mapping.align.smooth}: 0 (none) or an odd window of at least 5"
         )
+
+
+def _check_signal(name: str, signal: Signal, source: str) -> None:
+    """One mapped signal: a known unit for its kind, a field, and a topic where the source has them."""
+    units = {**UNITS[KIND[name]], **({GEODETIC[name]: 1.0} if name in GEODETIC else {})}
+    if signal.unit not in units:
+        raise ImportMapError(
+            f"signals.{name}.unit is {signal.unit!r}; a {KIND[name]} is one of {', '.join(units)}"
+        )
+    if not signal.field:
+        where = "its message field's path" if source == "ros2" else "its CSV column"
+        raise ImportMapError(f"signals.{name} names no field: set signals.{name}.field to {where}")
+    if source == "ros2" and not signal.topic:
+        raise ImportMapError(f"signals.{name} names no topic: set signals.{name}.topic (a bag's topic)")
+    if source == "csv" and signal.unit == "quaternion":
+        raise ImportMapError(
+            "signals.heading.unit = 'quaternion' needs a ROS 2 message; a CSV heading is in rad or deg"
+        )
+
+
+def _check_csv(mapping: ImportMap) -> None:
+    """A CSV source's separator and time column."""
+    if len(mapping.csv.separator) != 1:
+        raise ImportMapError(f"csv.separator is {mapping.csv.separator!r}: give one character, e.g. ';'")
+    if not mapping.time.field:
+        raise ImportMapError("the mapping names no time column: set time.field (and time.unit)")
+    if mapping.time.unit not in (*UNITS["time"], "datetime"):
+        known = ", ".join((*UNITS["time"], "datetime"))
+        raise ImportMapError(f"time.unit is {mapping.time.unit!r}; one of {known}")
 
 
 def units_table() -> str:
