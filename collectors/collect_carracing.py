@@ -131,6 +131,11 @@ class CarRacingCollectConfig:
     def __post_init__(self) -> None:
         if self.track_seeds:
             object.__setattr__(self, "episodes", len(self.track_seeds))
+        if self.correction and self.policy != "stack":
+            raise ValueError(
+                f"--controller corrects the stack's linearizing law; the {self.policy} policy has none: "
+                "add --policy stack (or leave --controller out)"
+            )
         if self.policy == "stack" and not self.preprocess:
             raise ValueError(
                 "the stack needs the preprocessing net: --preprocess PATH (model.pt from lfbl-learn "
@@ -185,7 +190,9 @@ class StackDriver:
     planned = True
 
     def __init__(self, config: CarRacingCollectConfig) -> None:
-        controller = learned_controller(CARRACING_MODEL, config.stack.controller, config.correction or None)
+        controller = learned_controller(
+            CARRACING_MODEL, config.stack.controller, config.correction or None, lag_state=True
+        )
         self.stack = CarRacingStack(config.stack, load_pedal_map(config.preprocess), controller)
         self.config = config
 

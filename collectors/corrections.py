@@ -426,7 +426,19 @@ def with_correction(
 
 
 def learned_controller(
-    model: BicycleParams, config: ControllerConfig, path: str | Path | None
+    model: BicycleParams, config: ControllerConfig, path: str | Path | None, lag_state: bool = False
 ) -> LinearizingController:
-    """The linearizing controller of ``model`` with the correction at ``path`` (none if None)."""
-    return with_correction(model, config, None if path is None else load_correction(path))
+    """The linearizing controller of ``model`` with the correction at ``path`` (none if None), for a
+    plant that gives CarRacing's lag state (``lag_state``) or not.
+
+    Raises:
+        CorrectionFileError: the file is not a correction, or it takes lag features the plant lacks.
+    """
+    correction = None if path is None else load_correction(path)
+    needs = [n for n in getattr(correction, "names", ()) if n in LAG_FEATURES]
+    if needs and not lag_state:
+        raise CorrectionFileError(
+            f"the correction '{path}' takes CarRacing's lag features ({', '.join(needs)}), which only the "
+            "CarRacing stack gives: drive it with lfbl-collect carracing --policy stack"
+        )
+    return with_correction(model, config, correction)

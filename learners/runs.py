@@ -11,7 +11,7 @@ import warnings
 from pathlib import Path
 
 from collectors.controller import LinearizingController
-from collectors.corrections import learned_controller
+from collectors.corrections import has_lag_state, learned_controller
 from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
 from learners.offline import offline_comparison
@@ -172,7 +172,9 @@ def run_sac(
         print(
             f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {trainer.run_dir.correction}"
         )
-    learned = learned_controller(model_of(log), controller_of(log), trainer.run_dir.correction)
+    learned = learned_controller(
+        model_of(log), controller_of(log), trainer.run_dir.correction, lag_state=has_lag_state(log.steps)
+    )
     heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
     evaluation = {**evaluate(learned, log, heldout, tasks), "training": result}
     trainer.run_dir.write_json("evaluation.json", evaluation)

@@ -65,6 +65,7 @@ def inputs(tmp_path_factory) -> Path:
     _write_json(d / "huge.json", {**good, "gain": [[[1e300, 0], [0, 0]], [[0, 0], [0, 0]]]})
     _write_json(d / "features.json", {**good, "features": ["one", "warp_speed"]})
     _write_json(d / "kind.json", {**good, "kind": "neural-magic"})
+    _write_json(d / "lag.json", {**good, "features": ["one", "prev_gas"]})  # CarRacing's lag features
     (d / "policy").mkdir()
     _write_json(
         d / "policy" / "correction.json",
@@ -167,6 +168,8 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("correction of 1e300", "lfbl-collect", [*COLLECT, "--controller", "{in}/huge.json"]),
     ("correction unknown feature", "lfbl-collect", [*COLLECT, "--controller", "{in}/features.json"]),
     ("correction unknown kind", "lfbl-collect", [*COLLECT, "--controller", "{in}/kind.json"]),
+    ("lag correction on the bicycle", "lfbl-collect", [*COLLECT, "--controller", "{in}/lag.json"]),
+    ("correction for the pursuit", "lfbl-collect", [*RACING, "--policy", "pursuit", "--controller", "{in}/lag.json"]),
     ("correction not JSON", "lfbl-collect", [*COLLECT, "--controller", "{in}/image.png"]),
     ("garbage policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/policy"]),
     ("missing policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/nopolicy"]),
