@@ -150,7 +150,8 @@ def preprocess_figure(curve: pl.DataFrame, tracking: pl.DataFrame, out: Path) ->
 
 
 def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
-    """A sweep's final gap closed per setting: one point per seed, mean ± std, failures named."""
+    """A sweep's final gap closed per setting: one point per seed, mean ± std, failed trials and trials
+    stopped early counted."""
     settings = trials["setting"].unique(maintain_order=True).to_list()
     metrics = {"gap_closed_e1_return": "E1 return", "gap_closed_heldout_loss": "held-out LFBL loss"}
     height = 1.6 + 0.45 * len(settings)
@@ -165,10 +166,13 @@ def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
                 ax.plot(values, y[: len(values)], "o", color="tab:blue", ms=4, alpha=0.7)
                 spread = values.std(ddof=1) if len(values) > 1 else 0.0
                 ax.errorbar(values.mean(), i, xerr=spread, fmt="D", color="k", ms=5, capsize=4)
-            failed = rows.height - ok.height
-            if failed:
+            failed = int((rows["status"] == "failed").sum())
+            stopped = rows.height - ok.height - failed
+            if failed or stopped:
                 ax.annotate(
-                    f"{failed} failed",
+                    ", ".join(
+                        [f"{failed} failed"] * bool(failed) + [f"{stopped} stopped early"] * bool(stopped)
+                    ),
                     (1.0, i),
                     xycoords=("axes fraction", "data"),
                     xytext=(-4, 0),
@@ -190,7 +194,7 @@ def robustness_figure(trials: pl.DataFrame, out: Path) -> Path:
     axes[1].errorbar([], [], xerr=[], fmt="D", color="k", ms=5, capsize=4, label="mean ± std\nover seeds")
     axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # outside: never on a point
     axes[0].set_yticks(range(len(settings)), settings, fontsize=8)
-    axes[0].invert_yaxis()
+    axes[0].set_ylim(len(settings) - 0.5, -0.5)  # the first setting on top, every row clear of the edges
     fig.suptitle("Sweep robustness: final gap closed per setting")
     return _save(fig, out)
 

@@ -27,14 +27,15 @@ def build_sweep_report(folder: Path) -> tuple[Path, str]:
     out = folder / "report"
     out.mkdir(exist_ok=True)
     robustness_figure(trials, out / "robustness.png")
-    failures = trials.filter(pl.col("status") != "ok")
+    failures = trials.filter(pl.col("status") == "failed")
+    stopped = trials.filter(pl.col("status") == "stopped")
     table = format_summary(summary_table(trials))
     lines = [
         f"# Sweep {folder.name}",
         "",
-        f"{trials.height} trials, {failures.height} failed. Gap closed = (nominal − learned) / "
-        "(nominal − oracle) of E1's open-loop tracking return and of the held-out LFBL loss, over the "
-        "seeds that finished.",
+        f"{trials.height} trials, {failures.height} failed, {stopped.height} stopped early (ASHA). Gap "
+        "closed = (nominal − learned) / (nominal − oracle) of E1's open-loop tracking return and of the "
+        "held-out LFBL loss, over the seeds that finished.",
         "",
         table,
         "",
@@ -43,6 +44,9 @@ def build_sweep_report(folder: Path) -> tuple[Path, str]:
     if failures.height:
         lines += ["", "## Failed trials", ""]
         lines += [f"- {r['id']} ({r['setting']}): {r['reason']}" for r in failures.iter_rows(named=True)]
+    if stopped.height:
+        lines += ["", "## Trials stopped early", ""]
+        lines += [f"- {r['id']} ({r['setting']}): {r['reason']}" for r in stopped.iter_rows(named=True)]
     report = out / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return report, table

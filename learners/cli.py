@@ -243,7 +243,7 @@ def _sweep(args: argparse.Namespace) -> None:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
     trials = run_sweep(args.config, args.out, args.engine, args.workers, args.retry_failed, not args.quiet)
     for row in trials.filter(pl.col("status") != "ok").iter_rows(named=True):
-        print(f"lfbl-learn: trial {row['id']} ({row['setting']}) failed: {row['reason']}")
+        print(f"lfbl-learn: trial {row['id']} ({row['setting']}) {row['status']}: {row['reason']}")
     print(format_summary(summary_table(trials)))
     out = args.out
     print(f"wrote {out / 'summary.csv'} and {out / 'trials.csv'}; draw them with lfbl-report {out}")

@@ -145,10 +145,17 @@ def resumed_log(out: Path) -> Path:
 
 
 def run_sac(
-    config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False, tasks: tuple = ()
+    config,
+    log_path: Path | None,
+    out: Path,
+    resume: bool = False,
+    quiet: bool = False,
+    tasks: tuple = (),
+    on_evaluation=None,
 ) -> dict:
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
-    is the one the run recorded in inputs.json), then evaluate the exported correction."""
+    is the one the run recorded in inputs.json), then evaluate the exported correction;
+    ``on_evaluation`` gets each evaluation's metrics row as training goes."""
     from learners.sac import Trainer
 
     if resume:
@@ -160,7 +167,7 @@ def run_sac(
     inputs = (
         None if resume else {"log": str(Path(log_path).resolve()), "log_sha256": log_digest(Path(log_path))}
     )
-    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs)
+    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation)
     if not quiet:
         loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
         seconds = f"{result['wall_seconds']:.0f} s"

@@ -22,6 +22,7 @@ import shutil
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -328,9 +329,16 @@ class Trainer:
             row = {"step": 0, "wall_seconds": 0.0, **dict.fromkeys(LOSSES, float("nan"))}
             self.run_dir.append_metrics(self._evaluate(row), first=True)
 
-    def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
+    def run(
+        self,
+        resume: bool = False,
+        progress: bool = True,
+        inputs: dict | None = None,
+        on_evaluation: Callable[[dict], object] | None = None,
+    ) -> dict:
         """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
-        once its set-up has succeeded, so a refused run leaves no folder behind."""
+        once its set-up has succeeded, so a refused run leaves no folder behind. ``on_evaluation``
+        gets each evaluation's metrics.csv row as training goes (a sweep reports them to Ray Tune)."""
         c = self.config
         self._prepare(resume, inputs)
         bar = tqdm(
@@ -368,6 +376,8 @@ class Trainer:
                     **{k: metrics[k] for k in LOSSES},
                 }
                 self.run_dir.append_metrics(self._evaluate(row))
+                if on_evaluation is not None:
+                    on_evaluation(row)
                 if np.isfinite(row["heldout_loss"]):
                     bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
             if self.step % c.checkpoint_every == 0 or self.step == c.steps:

@@ -6,6 +6,8 @@ A sweep file (TOML) names the learner, the log, the seeds and the settings to va
     log = "runs/demo/logs/train.mcap"   # relative to the sweep file
     seeds = [0, 1, 2, 3, 4]
     search = "grid"                 # grid: every combination; random: `samples` draws
+    scheduler = "fifo"              # fifo: every trial runs to the end; asha: Ray Tune's ASHA stops
+                                    # the worst SAC trials early on their validation loss (--engine ray)
     [base]                          # settings every trial gets (any lfbl-learn key)
     steps = 3000
     [grid]
@@ -18,7 +20,8 @@ The output folder::
 
     DIR/sweep.toml        the sweep file as run (resuming refuses a different one)
     DIR/plan.json         every trial: id, setting, seed
-    DIR/trials/ID/        the learner's run folder, plus trial.json (status ok|failed, reason, metrics)
+    DIR/trials/ID/        the learner's run folder, plus trial.json (status ok|failed|stopped, reason,
+                          metrics)
     DIR/trials.csv        one row per trial
     DIR/summary.csv       one row per setting: seeds, failures, mean, spread of the gap closed
 
@@ -70,6 +73,7 @@ class Sweep:
     log: Path
     seeds: tuple[int, ...]
     search: str = "grid"
+    scheduler: str = "fifo"
     samples: int = 4
     seed: int = 0
     """random search: seed of the draws"""
@@ -99,7 +103,7 @@ def load_sweep(path: Path) -> Sweep:
         raise ConfigError(f"sweep file '{path}' is a folder: give a .toml file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"sweep file '{path}' is not valid TOML: {err}") from None
-    known = {"learner", "log", "seeds", "search", "samples", "seed", "base", "grid", "random"}
+    known = {"learner", "log", "seeds", "search", "scheduler", "samples", "seed", "base", "grid", "random"}
     if unknown := sorted(set(data) - known):
         raise ConfigError(f"sweep file '{path}': unknown key(s) {unknown}; the keys are {sorted(known)}")
     if data.get("learner") not in LEARNERS:
@@ -118,6 +122,14 @@ def load_sweep(path: Path) -> Sweep:
     search = data.get("search", "grid")
     if search not in ("grid", "random"):
         raise ConfigError(f"sweep file '{path}': search must be 'grid' or 'random', got {search!r}")
+    scheduler = data.get("scheduler", "fifo")
+    if scheduler not in ("fifo", "asha"):
+        raise ConfigError(f"sweep file '{path}': scheduler must be 'fifo' or 'asha', got {scheduler!r}")
+    if scheduler == "asha" and data["learner"] != "sac":
+        raise ConfigError(
+            f"sweep file '{path}': scheduler = 'asha' stops trials on the metrics they report as they "
+            "train; only sac does (lstsq fits in one solve): use scheduler = 'fifo'"
+        )
     grid = _flatten(data.get("grid", {}))
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
@@ -139,6 +151,7 @@ def load_sweep(path: Path) -> Sweep:
         log=log if log.is_absolute() else (Path(path).parent / log).resolve(),
         seeds=tuple(seeds),
         search=search,
+        scheduler=scheduler,
         samples=data.get("samples", 4),
         seed=int(data.get("seed", 0)),
         base=_flatten(data.get("base", {})),
@@ -239,8 +252,9 @@ def plan_trials(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
     return trials
 
 
-def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
+def run_trial(trial: dict[str, Any], on_evaluation: Callable[[dict], object] | None = None) -> dict[str, Any]:
     """Run one trial in its own folder and write its trial.json; never raises (a failure is recorded).
+    A SAC trial passes each evaluation's metrics row to ``on_evaluation`` as it trains.
 
     Torch is held to one thread, so a trial gives the same numbers on any engine and worker count.
     """
@@ -262,7 +276,7 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
             else:
                 from learners.runs import run_sac
 
-                evaluation = run_sac(config, Path(trial["log"]), out, quiet=True)
+                evaluation = run_sac(config, Path(trial["log"]), out, quiet=True, on_evaluation=on_evaluation)
         if "evaluate_by" in evaluation:  # nothing to score on without a simulated plant
             raise ValueError(
                 "a sweep scores learners on the simulated bicycle (held-out states, E1); this log's "
@@ -308,11 +322,38 @@ def failed_record(trial: dict[str, Any], reason: str) -> dict[str, Any]:
     return record
 
 
-Engine = Callable[[list[dict[str, Any]], int, Path, bool], None]
+@dataclass(frozen=True)
+class Schedule:
+    """Early stopping on Ray Tune (``scheduler = "asha"``): ASHA on the trials' validation loss,
+    reported at every evaluation, with rungs from ``grace_steps`` to ``max_steps`` training steps."""
+
+    max_steps: int
+    grace_steps: int
 
 
-def run_local(trials: list[dict[str, Any]], workers: int, out: Path, progress: bool) -> None:
-    """The default engine: a pool of ``workers`` spawned processes on this machine."""
+def asha_schedule(trials: list[dict[str, Any]]) -> Schedule:
+    """The ASHA rungs of SAC trials: up to their most steps, from their shortest evaluation interval.
+
+    Raises:
+        ConfigError: a trial does not compute a validation loss (``select = "last"``).
+    """
+    configs = [load_config(_learner_config_class("sac"), overrides=t["overrides"]) for t in trials]
+    if any(c.select != "best" for c in configs):
+        raise ConfigError(
+            "scheduler = 'asha' acts on the validation loss, which SAC computes with select = 'best' "
+            "(the default): drop select = 'last' from the sweep"
+        )
+    return Schedule(max(c.steps for c in configs), min(c.eval_every for c in configs))
+
+
+Engine = Callable[[list[dict[str, Any]], int, Path, bool, "Schedule | None"], None]
+
+
+def run_local(
+    trials: list[dict[str, Any]], workers: int, out: Path, progress: bool, schedule: Schedule | None = None
+) -> None:
+    """The default engine: a pool of ``workers`` spawned processes on this machine (no early stopping:
+    ``schedule`` must be None)."""
     bar = tqdm(total=len(trials), unit="trial", disable=not progress, file=sys.stderr)
     failed = 0
     context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked torch threads
@@ -347,6 +388,11 @@ def run_sweep(
 ) -> pl.DataFrame:
     """Run (or resume) a sweep into ``out``; return the per-trial table (also in trials.csv)."""
     sweep = load_sweep(sweep_file)
+    if sweep.scheduler == "asha" and engine != "ray":
+        raise ConfigError(
+            f"sweep file '{sweep_file}': scheduler = 'asha' stops trials early through Ray Tune: add "
+            "--engine ray (or use scheduler = 'fifo')"
+        )
     if not sweep.log.exists():
         raise FileNotFoundError(
             f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
@@ -370,6 +416,7 @@ def run_sweep(
         return record is not None and (record["status"] == "ok" or not retry_failed)
 
     pending = [t for t in trials if not finished(t)]
+    schedule = asha_schedule(trials) if sweep.scheduler == "asha" and pending else None
     workers = workers or os.cpu_count() or 1
     settings = len({t["setting_index"] for t in trials})
     print(
@@ -379,7 +426,7 @@ def run_sweep(
         flush=True,
     )
     if pending:
-        engine_of(engine)(pending, workers, out, progress)
+        engine_of(engine)(pending, workers, out, progress, schedule)
     table = trial_table([read_record(t) or failed_record(t, "the engine returned no record") for t in trials])
     table.write_csv(out / "trials.csv")
     summary_table(table).write_csv(out / "summary.csv")
@@ -403,8 +450,8 @@ def trial_table(records: list[dict[str, Any]]) -> pl.DataFrame:
 
 
 def summary_table(trials: pl.DataFrame) -> pl.DataFrame:
-    """Per setting: seeds run, failures, and mean, std, min, max of the gap closed (E1 return and
-    held-out loss) over the seeds that finished."""
+    """Per setting: seeds run, failures, trials stopped early (ASHA), and mean, std, min, max of the
+    gap closed (E1 return and held-out loss) over the seeds that finished."""
     ok = pl.col("status") == "ok"
     stats = []
     for metric in ("gap_closed_e1_return", "gap_closed_heldout_loss"):
@@ -416,7 +463,11 @@ def summary_table(trials: pl.DataFrame) -> pl.DataFrame:
             value.max().alias(f"{metric}_max"),
         ]
     return trials.group_by("setting", maintain_order=True).agg(
-        pl.len().alias("trials"), (~ok).sum().alias("failed"), *stats, pl.col("wall_seconds").mean()
+        pl.len().alias("trials"),
+        (pl.col("status") == "failed").sum().alias("failed"),
+        (pl.col("status") == "stopped").sum().alias("stopped"),
+        *stats,
+        pl.col("wall_seconds").mean(),
     )
 
 
@@ -433,12 +484,14 @@ def _percent(row: dict[str, Any], metric: str, with_range: bool = False) -> str:
 def format_summary(summary: pl.DataFrame) -> str:
     """The summary as a Markdown table (percent of the nominal → oracle gap closed)."""
     lines = [
-        "| setting | seeds | failed | E1 return gap closed: mean ± std [min, max] "
+        "| setting | seeds | failed | stopped early | E1 return gap closed: mean ± std [min, max] "
         "| held-out loss gap closed: mean ± std |",
-        "|---|---:|---:|---|---|",
+        "|---|---:|---:|---:|---|---|",
     ]
     for row in summary.iter_rows(named=True):
         e1 = _percent(row, "gap_closed_e1_return", with_range=True)
         loss = _percent(row, "gap_closed_heldout_loss")
-        lines.append(f"| {row['setting']} | {row['trials']} | {row['failed']} | {e1} | {loss} |")
+        lines.append(
+            f"| {row['setting']} | {row['trials']} | {row['failed']} | {row['stopped']} | {e1} | {loss} |"
+        )
     return "\n".join(lines)

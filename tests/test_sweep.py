@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pytest
 from polars.testing import assert_frame_equal
@@ -75,11 +76,17 @@ def test_sac_sweep_local_and_ray_give_identical_trials(tmp_path, fixture_log):
         ray.shutdown()
     assert local.height == 8 and (local["status"] == "ok").all(), local
     assert_frame_equal(_results(local), _results(on_ray))
-    # Tune received each trial's metrics (what its searchers and schedulers act on).
-    reported = [
-        json.loads(p.read_text().splitlines()[-1]) for p in (tmp_path / "ray" / "ray").rglob("result.json")
+    # Tune received each trial's metrics (what its searchers and schedulers act on): at every
+    # evaluation as it trained (steps 30 and 60), then the trial's final numbers.
+    results = [
+        [json.loads(line) for line in p.read_text().splitlines()]
+        for p in (tmp_path / "ray" / "ray").rglob("result.json")
     ]
-    assert len(reported) == 8
+    assert len(results) == 8
+    for lines in results:
+        assert [r["training_step"] for r in lines if "training_step" in r][:2] == [30, 60]
+        assert all(np.isfinite(r["validation_loss"]) for r in lines if "training_step" in r)
+    reported = [lines[-1] for lines in results]
     assert sorted(r["heldout_loss"] for r in reported) == pytest.approx(
         sorted(on_ray["heldout_loss"].to_list())
     )
@@ -88,6 +95,38 @@ def test_sac_sweep_local_and_ray_give_identical_trials(tmp_path, fixture_log):
     assert (by_seed["0"] != by_seed["1"]).all()
     for trial in local["id"]:
         assert (tmp_path / "local" / "trials" / trial / "correction.json").is_file()
+
+
+def test_asha_stops_trials_on_ray_and_records_them(tmp_path, fixture_log):
+    import ray
+
+    text = SAC_SWEEP.replace("seeds = [0, 1]", 'seeds = [0, 1]\nscheduler = "asha"').replace(
+        "eval_every = 30", "eval_every = 10"
+    )
+    sweep = _write(tmp_path, text, fixture_log)
+    with pytest.raises(ConfigError, match="--engine ray"):  # ASHA is Tune's: the local engine refuses it
+        run_sweep(sweep, tmp_path / "local", engine="local", workers=2, progress=False)
+    assert not (tmp_path / "local").exists()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        trials = run_sweep(sweep, tmp_path / "ray", engine="ray", workers=2, progress=False)
+    finally:
+        ray.shutdown()
+    assert set(trials["status"]) <= {"ok", "stopped"}, trials
+    stopped = trials.filter(pl.col("status") == "stopped")
+    assert all(r.startswith("stopped early by ASHA at step ") for r in stopped["reason"])
+    finished = trials.filter(pl.col("status") == "ok")
+    assert finished.height >= 1 and finished["heldout_loss"].is_finite().all()  # the first at every rung
+    summary = pl.read_csv(tmp_path / "ray" / "summary.csv")
+    assert summary["stopped"].sum() == stopped.height and summary["failed"].sum() == 0
+
+
+def test_asha_is_refused_for_least_squares(tmp_path, fixture_log):
+    sweep = _write(
+        tmp_path, LSTSQ_SWEEP.replace("seeds = [0, 1]", 'seeds = [0, 1]\nscheduler = "asha"'), fixture_log
+    )
+    with pytest.raises(ConfigError, match="only sac"):
+        load_sweep(sweep)
 
 
 def test_a_raising_trial_is_recorded_and_the_sweep_goes_on(tmp_path, fixture_log):
