@@ -398,6 +398,10 @@ def run_sweep(
             f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
         )
     trials = plan_trials(sweep, out)  # every setting is checked before anything is written
+    if engine == "ray":
+        from learners.sweep_ray import check_storage
+
+        check_storage(out)
     text = Path(sweep_file).read_text()
     recorded = out / "sweep.toml"
     if recorded.exists() and recorded.read_text() != text:

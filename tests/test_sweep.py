@@ -232,3 +232,27 @@ def test_a_folder_mixing_plants_is_refused_and_vary_keeps_them_apart(tmp_path):
     for i in range(2):
         (twice / f"{i}.mcap").write_bytes((tmp_path / "v" / folders[0] / "part-000.mcap").read_bytes())
     assert read_log(twice).episodes["episode"].to_list() == [0, 1, 2, 3]
+
+
+MOUNTS = """\
+/dev/sda1 / ext4 rw,relatime 0 0
+nas:/export /mnt/shared nfs4 rw,relatime 0 0
+s3fs /mnt/bucket fuse.s3fs rw 0 0
+tmpfs /mnt/shared/scratch tmpfs rw 0 0
+/dev/sdb1 /mnt/my\\040disk xfs rw 0 0
+"""
+
+
+def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
+    from learners.sweep_ray import filesystem_of, storage_problem
+
+    assert filesystem_of(Path("/home/me/runs"), MOUNTS) == "ext4"
+    assert filesystem_of(Path("/mnt/shared/runs"), MOUNTS) == "nfs4"
+    assert filesystem_of(Path("/mnt/shared/scratch/x"), MOUNTS) == "tmpfs"  # the longest mount point
+    assert filesystem_of(Path("/mnt/my disk/x"), MOUNTS) == "xfs"  # /proc/mounts escapes spaces
+    assert filesystem_of(Path("/mnt/sharedfoo"), MOUNTS) == "ext4"  # a prefix of a name is not a parent
+    problem = storage_problem(Path("/home/me/runs"), 3, "ext4")
+    assert "3 nodes" in problem and "--out" in problem
+    assert storage_problem(Path("/home/me/runs"), 1, "ext4") == ""  # one machine shares with itself
+    assert storage_problem(Path("/mnt/shared/runs"), 3, "nfs4") == ""
+    assert storage_problem(Path("/mnt/bucket/runs"), 3, "fuse.s3fs") == ""
