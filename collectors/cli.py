@@ -103,6 +103,13 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=1, help="worker processes, each writing its own DIR/part-NNN.mcap"
     )
     parser.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="local: worker processes on this machine; ray: the shares as Ray tasks (a local Ray "
+        "instance, or the cluster at RAY_ADDRESS, whose nodes must all see --out); both write the same files",
+    )
+    parser.add_argument(
         "--vary",
         action="append",
         default=[],
@@ -131,11 +138,13 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    fanned = args.workers > 1 or args.vary
+    fanned = args.workers > 1 or args.vary or args.engine == "ray"
     if args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
     if fanned and args.out.suffix == ".mcap":
-        raise FileExistsError(f"with --workers or --vary, --out names a folder (got the file '{args.out}')")
+        raise FileExistsError(
+            f"with --workers, --vary or --engine ray, --out names a folder (got the file '{args.out}')"
+        )
     if not fanned and args.out.suffix != ".mcap":
         raise FileNotFoundError(
             f"--out must name an .mcap file (or a folder with --workers N), got '{args.out}'"
@@ -147,13 +156,17 @@ def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
     """Run a --workers/--vary collection; False when the command asked for one file."""
     from collectors.fanout import parse_vary, plan_jobs, run_jobs
 
-    if args.workers == 1 and not args.vary:
+    if args.workers == 1 and not args.vary and args.engine == "local":
         return False
     vary = parse_vary(args.vary)
     jobs = plan_jobs(
         kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out, args.overwrite
     )
-    summary = run_jobs(jobs, args.workers, args.out, progress=not args.quiet)
+    if args.engine == "ray":
+        from collectors.cluster import check_storage
+
+        check_storage(args.out)
+    summary = run_jobs(jobs, args.workers, args.out, progress=not args.quiet, engine=args.engine)
     rate = summary["steps"] / summary["seconds"]
     print(
         f"wrote {summary['episodes']} episodes, {summary['steps']} steps in {summary['files']} files under "

@@ -9,8 +9,10 @@ run, so ``read_log(folder)`` gives the same episodes as a single-file collection
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import multiprocessing
+import os
 import queue
 import sys
 import time
@@ -21,9 +23,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from collectors.cluster import import_ray
 from collectors.plants import plant_kind
 from lfbl_data.config import ConfigError, as_override, load_config
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, first_line
 from lfbl_data.files import check_output
 
 
@@ -100,12 +103,32 @@ def run_job(job: CollectJob, episodes_done: queue.Queue | None = None) -> dict:
     return kind.collect_function()(config, job.out, **share)
 
 
-def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = True) -> dict:
-    """Run the shares on ``workers`` processes; return the totals. A share that fails raises after
-    the others finish (its ``.part`` file keeps every episode it completed)."""
+def run_jobs(
+    jobs: list[CollectJob], workers: int, out: Path, progress: bool = True, engine: str = "local"
+) -> dict:
+    """Run the shares on ``workers`` processes (``engine`` local) or as Ray tasks of one CPU each
+    (``ray``: a local Ray instance, or the cluster at ``RAY_ADDRESS``); return the totals. A share
+    that fails raises after the others finish (its ``.part`` file keeps every episode it completed)."""
     began = time.perf_counter()
-    summaries, errors = [], []
     bar = tqdm(total=sum(j.count for j in jobs), unit="episode", disable=not progress, file=sys.stderr)
+    run = _run_on_ray if engine == "ray" else _run_on_processes
+    summaries, errors = run(jobs, workers, bar)
+    bar.close()
+    if errors:
+        raise CollectionFailed("collection failed in " + "; ".join(errors))
+    return {
+        "path": str(out),
+        "files": len(summaries),
+        "episodes": sum(s["episodes"] for s in summaries),
+        "steps": sum(s["steps"] for s in summaries),
+        "seconds": time.perf_counter() - began,
+    }
+
+
+def _run_on_processes(jobs: list[CollectJob], workers: int, bar: tqdm) -> tuple[list[dict], list[str]]:
+    """The shares on a pool of spawned processes, each finished episode ticking ``bar``."""
+    summaries, errors = [], []
+    progress = not bar.disable
     context = multiprocessing.get_context("spawn")  # no forked torch/Box2D state in the workers
     with contextlib.ExitStack() as stack:
         # Workers report each finished episode on a queue the Manager serves, for the progress bar.
@@ -122,13 +145,47 @@ def run_jobs(jobs: list[CollectJob], workers: int, out: Path, progress: bool = T
                     summaries.append(future.result())
                 except Exception as err:  # the other shares still finish
                     errors.append(f"{futures[future].out}: {err}")
-    bar.close()
-    if errors:
-        raise CollectionFailed("collection failed in " + "; ".join(errors))
-    return {
-        "path": str(out),
-        "files": len(summaries),
-        "episodes": sum(s["episodes"] for s in summaries),
-        "steps": sum(s["steps"] for s in summaries),
-        "seconds": time.perf_counter() - began,
-    }
+    return summaries, errors
+
+
+def _run_on_ray(jobs: list[CollectJob], workers: int, bar: tqdm) -> tuple[list[dict], list[str]]:
+    """The shares as Ray tasks of one CPU each, ``bar`` ticking per finished share. Paths are made
+    absolute first: a cluster's workers do not start in this folder."""
+    ray = import_ray()
+    address = os.environ.get("RAY_ADDRESS")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=address,
+            num_cpus=None if address else workers,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+    summaries, errors = [], []
+    try:
+        task = ray.remote(num_cpus=1)(run_job)
+        absolute = [
+            dataclasses.replace(
+                job,
+                out=job.out.resolve(),
+                config_file=None if job.config_file is None else str(Path(job.config_file).resolve()),
+            )
+            for job in jobs
+        ]
+        refs = {task.remote(job): job for job in absolute}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                try:
+                    summary = ray.get(ref)
+                except Exception as err:  # the other shares still finish
+                    errors.append(f"{refs[ref].out}: {first_line(getattr(err, 'cause', None) or err)}")
+                    continue
+                summaries.append(summary)
+                bar.update(summary["episodes"])
+    finally:
+        if started:
+            ray.shutdown()
+    return summaries, errors

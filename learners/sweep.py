@@ -399,7 +399,7 @@ def run_sweep(
         )
     trials = plan_trials(sweep, out)  # every setting is checked before anything is written
     if engine == "ray":
-        from learners.sweep_ray import check_storage
+        from collectors.cluster import check_storage
 
         check_storage(out)
     text = Path(sweep_file).read_text()

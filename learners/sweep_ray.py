@@ -17,70 +17,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from lfbl_data.errors import LfblError
-
-
-class EngineMissing(LfblError):
-    """The engine's package is not installed."""
-
-
-class StorageNotShared(LfblError):
-    """The sweep folder is on a disk that other nodes of the Ray cluster cannot see."""
-
-
-SHARED_FILESYSTEMS = ("nfs", "nfs4", "cifs", "smb3", "smbfs", "ceph", "glusterfs", "lustre", "gpfs", "beegfs")
-"""Filesystem types every node of a cluster can mount (``fuse.*`` counts too: s3fs, gcsfuse, ...)."""
-
-
-def filesystem_of(path: Path, mounts: str) -> str:
-    """The type of the filesystem holding ``path``, from the text of /proc/mounts (its longest
-    mount point above the path)."""
-    target = str(Path(path).resolve())
-    best, kind = "", "unknown"
-    for line in mounts.splitlines():
-        fields = line.split()
-        if len(fields) < 3:
-            continue
-        point = fields[1].replace("\\040", " ")
-        inside = target == point or target.startswith(point.rstrip("/") + "/")
-        if inside and len(point) >= len(best):
-            best, kind = point, fields[2]
-    return kind
-
-
-def storage_problem(path: Path, nodes: int, filesystem: str) -> str:
-    """Why a cluster of ``nodes`` cannot share a sweep folder on ``filesystem`` ('' when it can)."""
-    if nodes <= 1 or filesystem.startswith("fuse") or filesystem in SHARED_FILESYSTEMS:
-        return ""
-    return (
-        f"the sweep folder {path} is on this machine's own {filesystem} disk, but the Ray cluster has "
-        f"{nodes} nodes, whose trials could not write there: give --out on a filesystem every node "
-        "mounts (NFS, CephFS, Lustre, a FUSE bucket), or run without RAY_ADDRESS on this machine alone"
-    )
-
-
-def check_storage(out: Path) -> None:
-    """With ``RAY_ADDRESS`` set, refuse a sweep folder the cluster's other nodes cannot see (before
-    the sweep writes anything)."""
-    address = os.environ.get("RAY_ADDRESS")
-    mounts = Path("/proc/mounts")
-    if not address or not mounts.is_file():
-        return
-    ray = _ray()
-
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
-    finally:
-        if started:
-            ray.shutdown()
-    folder = Path(out).resolve()
-    while not folder.exists():  # the folder is made later: its filesystem is its parent's
-        folder = folder.parent
-    if problem := storage_problem(Path(out), nodes, filesystem_of(folder, mounts.read_text())):
-        raise StorageNotShared(problem)
+from collectors.cluster import import_ray
 
 
 def progress_metrics(row: dict[str, Any]) -> dict[str, float]:
@@ -123,21 +60,9 @@ def stopped_record(trial: dict[str, Any], last: dict[str, Any], schedule) -> dic
     return record
 
 
-def _ray():
-    """The ray package, or the one-line error naming the extra to install."""
-    try:
-        import ray
-        from ray import tune  # noqa: F401  (Tune is what the engine needs of it)
-    except ImportError:
-        raise EngineMissing(
-            "--engine ray needs Ray Tune, an optional extra: pip install 'lfbl[ray]' (or use --engine local)"
-        ) from None
-    return ray
-
-
 def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: bool, schedule=None) -> None:
     """Run the trials as Tune trials (ASHA early stopping with a :class:`learners.sweep.Schedule`)."""
-    ray = _ray()
+    ray = import_ray()
     from ray import tune
 
     from learners.sweep import failed_record, read_record

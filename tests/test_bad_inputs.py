@@ -153,6 +153,8 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("unknown policy", "lfbl-collect", [*COLLECT, "--policy", "teleport"]),
     ("infeasible plan", "lfbl-collect", [*COLLECT, "--policy", "planner", "--set", "planner.v_max=0.1"]),
     ("workers zero", "lfbl-collect", [*COLLECT, "--workers", "0"]),
+    ("ray engine into one file", "lfbl-collect", ["bicycle", "--out", "o.mcap", "--engine", "ray", "--quiet"]),
+    ("unknown engine", "lfbl-collect", [*COLLECT, "--engine", "spark"]),
     ("out not mcap", "lfbl-collect", ["bicycle", "--out", "o.txt", "--quiet"]),
     ("out is a folder", "lfbl-collect", ["bicycle", "--out", "{in}/folder.mcap", "--quiet"]),
     ("binary config", "lfbl-collect", [*COLLECT, "--config", "{in}/binary.toml"]),

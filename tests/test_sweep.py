@@ -195,7 +195,13 @@ def test_fanned_out_collection_reads_as_the_single_file_run(tmp_path):
     common = ("bicycle", "--episodes", "9", "--seed", "4", "--quiet")
     single = run_cli("collectors.cli", *common, "--out", str(tmp_path / "one.mcap"))
     fanned = run_cli("collectors.cli", *common, "--out", str(tmp_path / "fan"), "--workers", "2")
+    on_ray = run_cli(
+        "collectors.cli", *common, "--out", str(tmp_path / "ray"), "--workers", "2", "--engine", "ray"
+    )
     assert single.returncode == 0 and fanned.returncode == 0, fanned.stderr
+    assert on_ray.returncode == 0, on_ray.stderr
+    # --engine ray writes the same files as the local worker processes
+    assert_frame_equal(read_log(tmp_path / "fan").steps, read_log(tmp_path / "ray").steps)
     assert sorted(p.name for p in (tmp_path / "fan").glob("*.mcap")) == ["part-000.mcap", "part-001.mcap"]
     one, folder = read_log(tmp_path / "one.mcap"), read_log(tmp_path / "fan")
     assert_frame_equal(one.steps, folder.steps)
@@ -244,7 +250,7 @@ tmpfs /mnt/shared/scratch tmpfs rw 0 0
 
 
 def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
-    from learners.sweep_ray import filesystem_of, storage_problem
+    from collectors.cluster import filesystem_of, storage_problem
 
     assert filesystem_of(Path("/home/me/runs"), MOUNTS) == "ext4"
     assert filesystem_of(Path("/mnt/shared/runs"), MOUNTS) == "nfs4"
