@@ -89,7 +89,7 @@ class StackConfig:
     within ``line_margin`` of the road's edges (:mod:`collectors.racing_line`)"""
     line_margin: Annotated[float, Domain(ge=0, le=100)] = 4.0
     """racing line: the car's centre stays this far inside the road's edge [units] (the car is about
-    2.4 wide; the road's half width is 6.7)"""
+    2.4 wide; the road's half width is 6.7, and a margin of that or more leaves the centreline)"""
     horizon: Annotated[int, Domain(ge=2, le=1000)] = 40
     """plan steps (40 at 50 FPS is 0.8 s)"""
     replan_every: Annotated[int, Domain(ge=1, le=1000)] = 5
