@@ -3,7 +3,9 @@ folder must live, and the ray import with its one-line error."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 from lfbl_data.errors import LfblError
@@ -23,6 +25,28 @@ def import_ray():
             "--engine ray needs Ray, an optional extra: pip install 'lfbl[ray]' (or use --engine local)"
         ) from None
     return ray
+
+
+@contextlib.contextmanager
+def ray_session(workers: int | None = None) -> Iterator:
+    """Ray for the length of a run: the cluster at ``RAY_ADDRESS`` if set, else a local instance of
+    ``workers`` CPUs; one already started by the caller is used as it is, and left running."""
+    ray = import_ray()
+    address = os.environ.get("RAY_ADDRESS")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=address,
+            num_cpus=None if address else workers,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
+    try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
 
 
 class StorageNotShared(LfblError):
@@ -67,16 +91,8 @@ def check_storage(out: Path) -> None:
     mounts = Path("/proc/mounts")
     if not address or not mounts.is_file():
         return
-    ray = import_ray()
-
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
+    with ray_session() as ray:
         nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
-    finally:
-        if started:
-            ray.shutdown()
     folder = Path(out).resolve()
     while not folder.exists():  # the folder is made later: its filesystem is its parent's
         folder = folder.parent

@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import itertools
 import multiprocessing
-import os
 import queue
 import sys
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from collectors.cluster import import_ray
+from collectors.cluster import ray_session
 from collectors.plants import plant_kind
 from lfbl_data.config import ConfigError, as_override, load_config
 from lfbl_data.errors import LfblError, first_line
@@ -151,19 +150,8 @@ def _run_on_processes(jobs: list[CollectJob], workers: int, bar: tqdm) -> tuple[
 def _run_on_ray(jobs: list[CollectJob], workers: int, bar: tqdm) -> tuple[list[dict], list[str]]:
     """The shares as Ray tasks of one CPU each, ``bar`` ticking per finished share. Paths are made
     absolute first: a cluster's workers do not start in this folder."""
-    ray = import_ray()
-    address = os.environ.get("RAY_ADDRESS")
-    started = not ray.is_initialized()
-    if started:
-        ray.init(
-            address=address,
-            num_cpus=None if address else workers,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-        )
     summaries, errors = [], []
-    try:
+    with ray_session(workers) as ray:
         task = ray.remote(num_cpus=1)(run_job)
         absolute = [
             dataclasses.replace(
@@ -185,7 +173,4 @@ def _run_on_ray(jobs: list[CollectJob], workers: int, bar: tqdm) -> tuple[list[d
                     continue
                 summaries.append(summary)
                 bar.update(summary["episodes"])
-    finally:
-        if started:
-            ray.shutdown()
     return summaries, errors

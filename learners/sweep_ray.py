@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from collectors.cluster import import_ray
+from collectors.cluster import import_ray, ray_session
 
 
 def progress_metrics(row: dict[str, Any]) -> dict[str, float]:
@@ -62,7 +62,7 @@ def stopped_record(trial: dict[str, Any], last: dict[str, Any], schedule) -> dic
 
 def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: bool, schedule=None) -> None:
     """Run the trials as Tune trials (ASHA early stopping with a :class:`learners.sweep.Schedule`)."""
-    ray = import_ray()
+    import_ray()  # the one-line error if Ray is missing
     from ray import tune
 
     from learners.sweep import failed_record, read_record
@@ -71,17 +71,7 @@ def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: boo
         # A trial that fails before its first evaluation reports no validation loss; ASHA passes over
         # such results, but Tune's strict check would stop the whole sweep on them.
         os.environ["TUNE_DISABLE_STRICT_METRIC_CHECKING"] = "1"
-    address = os.environ.get("RAY_ADDRESS")
-    started = not ray.is_initialized()
-    if started:
-        ray.init(
-            address=address,
-            num_cpus=None if address else workers,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-        )
-    try:
+    with ray_session(workers):
         tuner = tune.Tuner(
             tune.with_resources(_trainable, {"cpu": 1}),
             param_space={"trial": tune.grid_search(trials)},
@@ -99,9 +89,6 @@ def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: boo
                 failed_record(trial, f"Ray trial failed: {result.error}")
             elif schedule is not None:  # ended without a record of its own, no error: ASHA stopped it
                 stopped_record(trial, result.metrics or {}, schedule)
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def _scheduler(schedule):
