@@ -24,7 +24,7 @@ from analysis.figures import LEARNED, _save
 from collectors.carracing_stack import StackConfig, TrackReference
 from collectors.collect_carracing import CarRacingCollectConfig
 from lfbl_data import Log, lfbl_loss, read_log
-from lfbl_data.config import from_dict
+from lfbl_data.config import ConfigError, from_dict
 
 OUT_OF_PLAYFIELD = -100.0
 """CarRacing's reward when the car leaves the playfield (it also ends the episode)."""
@@ -160,10 +160,14 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
 
 
 def stack_settings(logs: dict[str, Log]) -> StackConfig | None:
-    """The stack settings the first stack drive was recorded with (from its run info)."""
+    """The stack settings the first stack drive was recorded with (from its run info); None when no
+    drive is the stack's, or its settings are not this version's (the figure then draws no limit)."""
     for log in logs.values():
         if log.run.policy == "stack" and log.run.config:
-            return from_dict(CarRacingCollectConfig, tomllib.loads(log.run.config)).stack
+            try:
+                return from_dict(CarRacingCollectConfig, tomllib.loads(log.run.config)).stack
+            except (ConfigError, tomllib.TOMLDecodeError):
+                return None
     return None
 
 

@@ -3,7 +3,9 @@ fixed-seed drive that must stay on the road, and the stack's log against the for
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from types import SimpleNamespace
 
 import jsonschema
 import numpy as np
@@ -163,6 +165,8 @@ def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixt
     for figure in ("carracing_tracks.png", "carracing_loss.png", "carracing_speed.png"):
         assert (report.parent / figure).stat().st_size > 10_000
     assert stack_settings({"nominal": log}) == StackConfig()  # the limit drawn is the one driven with
+    other = SimpleNamespace(run=dataclasses.replace(log.run, config="retired_setting = 1\n"))
+    assert stack_settings({"nominal": other}) is None  # another version's settings: no limit drawn
     assert "| nominal | 3 |" in report.read_text()
 
 
