@@ -17,6 +17,8 @@ import numpy as np
 from gymnasium.envs.box2d.car_dynamics import SIZE, WHEEL_R, WHEELPOS
 from gymnasium.envs.box2d.car_racing import FPS, TRACK_WIDTH, CarRacing
 
+from collectors.bicycle import BicycleParams
+
 
 @dataclass(frozen=True)
 class CarRacingGeometry:
@@ -57,6 +59,12 @@ class CarRacingGeometry:
 
 
 GEOMETRY = CarRacingGeometry()
+
+CARRACING_MODEL = BicycleParams(
+    l_r=GEOMETRY.l_r, l_f=GEOMETRY.l_f, accel_gain=1.0, slip_rate_gain=1.0, drag=0.0
+)
+"""The nominal model: a kinematic bicycle with CarRacing's axle positions (measured from the hull's
+centre of mass, which the state is taken at) and unit gains."""
 
 
 def wrap(angle: float) -> float:

@@ -33,19 +33,13 @@ from typing import Annotated, Literal
 import numpy as np
 
 from collectors.bicycle import BicycleParams, InputLimits, steering_angle
-from collectors.carracing import GEOMETRY, heading_error, steer_of_wheel_angle
+from collectors.carracing import CARRACING_MODEL, GEOMETRY, heading_error, steer_of_wheel_angle
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from collectors.racing_line import racing_line
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError, first_line
-
-CARRACING_MODEL = BicycleParams(
-    l_r=GEOMETRY.l_r, l_f=GEOMETRY.l_f, accel_gain=1.0, slip_rate_gain=1.0, drag=0.0
-)
-"""The nominal model: a kinematic bicycle with CarRacing's axle positions (measured from the hull's
-centre of mass, which the state is taken at) and unit gains."""
 
 
 class PedalMapError(LfblError):

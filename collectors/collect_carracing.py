@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from collectors.carracing import (
+    CARRACING_MODEL,
     GEOMETRY,
     StateCarRacing,
     car_state,
@@ -43,7 +44,6 @@ from collectors.carracing import (
     wrap,
 )
 from collectors.carracing_stack import (
-    CARRACING_MODEL,
     CarRacingStack,
     DriverStep,
     StackConfig,

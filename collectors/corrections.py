@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from collectors.bicycle import BicycleParams
-from collectors.carracing import GEOMETRY, LAG_STATE, WHEEL_RADIUS
+from collectors.bicycle import BicycleParams, steering_angle
+from collectors.carracing import CARRACING_MODEL, LAG_STATE, WHEEL_RADIUS
 from collectors.controller import (
     ControllerConfig,
     LinearizingController,
@@ -69,8 +69,7 @@ def _lag(x: np.ndarray, name: str) -> np.ndarray:
 
 def _wheel_angle_lag(x: np.ndarray) -> np.ndarray:
     """The front wheels' joint angle minus the angle the commanded slip β asks for."""
-    wanted = np.arctan(GEOMETRY.wheelbase / GEOMETRY.l_r * np.tan(x[..., 4]))
-    return _lag(x, "wheel_angle") - wanted
+    return _lag(x, "wheel_angle") - steering_angle(x[..., 4], CARRACING_MODEL)
 
 
 FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -98,6 +97,12 @@ LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 """CarRacing's actuator lag as features."""
 
 
+COMMANDS = ("gas", "brake", "steer")
+"""CarRacing's logged command, in the order the lag state holds its previous value"""
+REAR_RIM_SPEED = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
+"""the rear wheels' rim speed from a log's wheel speeds (:func:`collectors.carracing.lag_state`)"""
+
+
 def has_lag_state(steps: pl.DataFrame) -> bool:
     """Whether the steps carry CarRacing's actuator readings (other plants' logs hold them as nulls)."""
     column = "extra.steer_angle"
@@ -111,11 +116,8 @@ def correction_state(steps: pl.DataFrame) -> np.ndarray:
     x = steps.select(columns("x")).to_numpy()
     if not has_lag_state(steps):
         return x
-    previous = [
-        pl.col(f"command.{c}").shift(1).over("episode").fill_null(0.0) for c in ("gas", "brake", "steer")
-    ]
-    rear = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
-    lag = steps.select(*previous, pl.col("extra.steer_angle"), rear).to_numpy()
+    previous = [pl.col(f"command.{c}").shift(1).over("episode").fill_null(0.0) for c in COMMANDS]
+    lag = steps.select(*previous, pl.col("extra.steer_angle"), REAR_RIM_SPEED).to_numpy()
     return np.hstack([x, lag])
 
 
@@ -125,10 +127,9 @@ def next_correction_state(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.nda
     x_next = next_values(steps, episodes, columns("x"))
     if not has_lag_state(steps):
         return x_next
-    rear = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
-    later = [pl.col("extra.steer_angle"), rear]
+    later = [pl.col("extra.steer_angle"), REAR_RIM_SPEED]
     lag = steps.select(
-        *(pl.col(f"command.{c}") for c in ("gas", "brake", "steer")),
+        *(pl.col(f"command.{c}") for c in COMMANDS),
         *(value.shift(-1).over("episode").fill_null(value) for value in later),
     ).to_numpy()
     return np.hstack([x_next, lag])

@@ -75,18 +75,6 @@ def open_loop_error(steps: pl.DataFrame, v: np.ndarray, horizon: int, dt: float)
     return np.linalg.norm(predicted - y[starts + horizon], axis=1)
 
 
-def offline_comparison(
-    controllers: dict[str, LinearizingController],
-    heldout: pl.DataFrame,
-    episodes: pl.DataFrame,
-    dt: float,
-    horizon: int = 25,
-) -> dict:
-    """Held-out one-step LFBL loss and ``horizon``-step open-loop position error of each controller,
-    and how much of the nominal loss the others cut."""
-    return offline_scores(controllers, heldout, episodes, dt, horizon)[0]
-
-
 def offline_scores(
     controllers: dict[str, LinearizingController],
     heldout: pl.DataFrame,
@@ -94,7 +82,8 @@ def offline_scores(
     dt: float,
     horizon: int = 25,
 ) -> tuple[dict, dict[str, np.ndarray]]:
-    """:func:`offline_comparison`'s summary and each controller's loss per held-out row."""
+    """Held-out one-step LFBL loss and ``horizon``-step open-loop position error of each controller,
+    and how much of the nominal loss the others cut; with each controller's loss per held-out row."""
     rows, error = {}, {}
     for name, controller in controllers.items():
         rows[name], v = offline_losses(controller, heldout, episodes, dt)

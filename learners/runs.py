@@ -14,7 +14,7 @@ from collectors.controller import LinearizingController
 from collectors.corrections import has_lag_state, learned_controller
 from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
-from learners.offline import offline_comparison
+from learners.offline import offline_scores
 from lfbl_data import Log, read_log
 from lfbl_data.files import sha256_of
 
@@ -81,7 +81,7 @@ def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = (
     if kind.simulated:
         return compare(learned, log, heldout, tasks).as_dict()
     nominal = LinearizingController(model_of(log), controller_of(log))
-    scores = offline_comparison({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
+    scores, _ = offline_scores({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
     scores["gap_closed_heldout_loss"] = scores["loss_cut"]["learned"]  # the oracle's loss taken as 0
     return {**scores, "evaluate_by": DRIVE_IT} if kind.evaluation == "drive" else scores
 

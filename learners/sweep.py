@@ -313,10 +313,11 @@ def read_record(trial: dict[str, Any]) -> dict[str, Any] | None:
         return None
 
 
-def failed_record(trial: dict[str, Any], reason: str) -> dict[str, Any]:
-    """The record of a trial whose worker died before it could write one."""
+def failed_record(trial: dict[str, Any], reason: str, status: str = "failed") -> dict[str, Any]:
+    """The record of a trial that could not write its own: its worker died (``failed``), or the
+    engine's scheduler stopped it early (``stopped``)."""
     record = {key: trial[key] for key in TRIAL_KEYS}
-    record.update(status="failed", reason=reason, wall_seconds=None)
+    record.update(status=status, reason=reason, wall_seconds=None)
     Path(trial["out"]).mkdir(parents=True, exist_ok=True)
     write_record(Path(trial["out"]), record)
     return record

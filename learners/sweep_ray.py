@@ -45,19 +45,13 @@ def _trainable(config: dict[str, Any]) -> dict[str, Any]:
     return {**last, "status_ok": record["status"] == "ok", **metrics}
 
 
-def stopped_record(trial: dict[str, Any], last: dict[str, Any], schedule) -> dict[str, Any]:
-    """The record of a trial ASHA stopped early, from the last metrics it reported."""
-    from learners.sweep import TRIAL_KEYS, write_record
-
+def stopped_reason(last: dict[str, Any], schedule) -> str:
+    """Why ASHA stopped a trial, from the last metrics it reported."""
     step = last.get("training_step")
     loss = last.get("validation_loss")
     at = f" at step {step} of {schedule.max_steps}" if step is not None else ""
     because = f" (validation loss {loss:.3e})" if loss is not None else ""
-    record = {key: trial[key] for key in TRIAL_KEYS}
-    record.update(status="stopped", reason=f"stopped early by ASHA{at}{because}", wall_seconds=None)
-    Path(trial["out"]).mkdir(parents=True, exist_ok=True)
-    write_record(Path(trial["out"]), record)
-    return record
+    return f"stopped early by ASHA{at}{because}"
 
 
 def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: bool, schedule=None) -> None:
@@ -88,7 +82,7 @@ def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: boo
             if result.error is not None:
                 failed_record(trial, f"Ray trial failed: {result.error}")
             elif schedule is not None:  # ended without a record of its own, no error: ASHA stopped it
-                stopped_record(trial, result.metrics or {}, schedule)
+                failed_record(trial, stopped_reason(result.metrics or {}, schedule), status="stopped")
 
 
 def _scheduler(schedule):

@@ -23,10 +23,16 @@ from analysis.carracing_report import (
 )
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
-from collectors.carracing import GEOMETRY, LAG_STATE, StateCarRacing, car_state, track_centerline
+from collectors.carracing import (
+    CARRACING_MODEL,
+    GEOMETRY,
+    LAG_STATE,
+    StateCarRacing,
+    car_state,
+    track_centerline,
+)
 from collectors.carracing_stack import (
     BETA_MAX,
-    CARRACING_MODEL,
     CarRacingStack,
     StackConfig,
     TrackReference,
