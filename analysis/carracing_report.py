@@ -154,7 +154,7 @@ def tracks_figure(logs: dict[str, Log], out: Path) -> Path:
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"track seed {seed}", fontsize=9)
-        ax.legend(fontsize=6.5, loc="lower left", title="score", title_fontsize=6.5)
+        ax.legend(fontsize=6.5, loc="best", title="score", title_fontsize=6.5)  # least over the paths
     fig.suptitle("E3: each controller's driven path over each evaluation track (grey: road; ▶ start)")
     return _save(fig, out)
 
