@@ -399,6 +399,7 @@ def run_sweep(
             f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
         )
     trials = plan_trials(sweep, out)  # every setting is checked before anything is written
+    schedule = asha_schedule(trials) if sweep.scheduler == "asha" else None
     if engine == "ray":
         from collectors.cluster import check_storage
 
@@ -421,7 +422,6 @@ def run_sweep(
         return record is not None and (record["status"] == "ok" or not retry_failed)
 
     pending = [t for t in trials if not finished(t)]
-    schedule = asha_schedule(trials) if sweep.scheduler == "asha" and pending else None
     workers = workers or os.cpu_count() or 1
     settings = len({t["setting_index"] for t in trials})
     print(

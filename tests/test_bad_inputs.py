@@ -88,6 +88,8 @@ def inputs(tmp_path_factory) -> Path:
         sweep + 'search = "random"\n[random]\nridge = { log_uniform = [-1, 1] }\n'
     )
     (d / "sweep_value.toml").write_text(sweep.replace("[0.2, 0.3]", "[0.2, 1.5]"))
+    asha = 'learner = "sac"\nlog = "log.mcap"\nscheduler = "asha"\n[base]\nselect = "last"\n'
+    (d / "sweep_asha_last.toml").write_text(asha)
     mixed = d / "mixed"
     mixed.mkdir()
     shutil.copy(FIXTURES / "bicycle_small.mcap", mixed / "a.mcap")
@@ -234,6 +236,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("sweep log_uniform below 0", "lfbl-learn", ["sweep", "--config", "{in}/sweep_log_uniform.toml", "--out", "sw"]),
     ("sweep value out of domain", "lfbl-learn", ["sweep", "--config", "{in}/sweep_value.toml", "--out", "sw"]),
     ("sweep file missing", "lfbl-learn", ["sweep", "--config", "{in}/none.toml", "--out", "sw"]),
+    ("sweep ASHA without validation", "lfbl-learn", ["sweep", "--config", "{in}/sweep_asha_last.toml", "--out", "sw", "--engine", "ray"]),
     ("sweep workers zero", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw", "--workers", "0"]),
     # lfbl-report
     ("report an empty folder", "lfbl-report", ["{in}/empty"]),
