@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, first_line
 
 
 class EngineMissing(LfblError):
@@ -27,6 +28,24 @@ def import_ray():
     return ray
 
 
+class ClusterUnreachable(LfblError):
+    """``RAY_ADDRESS`` names a cluster that does not answer."""
+
+
+def unreachable(address: str, timeout: float = 5.0) -> str:
+    """Why nothing listens at a ``host:port`` (or ``ray://host:port``) address ('' when something
+    does, or the address is Ray's own ``auto``/``local``): Ray itself retries such an address for
+    minutes."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return ""
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        return first_line(err)
+    return ""
+
+
 @contextlib.contextmanager
 def ray_session(workers: int | None = None) -> Iterator:
     """Ray for the length of a run: the cluster at ``RAY_ADDRESS`` if set, else a local instance of
@@ -35,13 +54,24 @@ def ray_session(workers: int | None = None) -> Iterator:
     address = os.environ.get("RAY_ADDRESS")
     started = not ray.is_initialized()
     if started:
-        ray.init(
-            address=address,
-            num_cpus=None if address else workers,
-            include_dashboard=False,
-            log_to_driver=False,
-            configure_logging=False,
-        )
+        if address and (problem := unreachable(address)):
+            raise ClusterUnreachable(
+                f"no Ray cluster answers at RAY_ADDRESS={address} ({problem}): start it (ray start "
+                "--head) or unset RAY_ADDRESS to run on this machine alone"
+            )
+        try:
+            ray.init(
+                address=address,
+                num_cpus=None if address else workers,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+            )
+        except (ConnectionError, TimeoutError) as err:  # the cluster named is not there
+            raise ClusterUnreachable(
+                f"no Ray cluster answers at RAY_ADDRESS={address} ({first_line(err)}): start it "
+                "(ray start --head) or unset RAY_ADDRESS to run on this machine alone"
+            ) from None
     try:
         yield ray
     finally:

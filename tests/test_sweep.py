@@ -262,3 +262,20 @@ def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
     assert storage_problem(Path("/home/me/runs"), 1, "ext4") == ""  # one machine shares with itself
     assert storage_problem(Path("/mnt/shared/runs"), 3, "nfs4") == ""
     assert storage_problem(Path("/mnt/bucket/runs"), 3, "fuse.s3fs") == ""
+
+
+def test_a_ray_address_nothing_answers_at_is_named_at_once():
+    import socket
+
+    from collectors.cluster import unreachable
+
+    with socket.socket() as free:  # a port nothing listens on: bind it, then let it go
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    assert "refused" in unreachable(f"127.0.0.1:{port}").lower()
+    assert "refused" in unreachable(f"ray://127.0.0.1:{port}").lower()
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        assert unreachable(f"127.0.0.1:{server.getsockname()[1]}") == ""
+    assert unreachable("auto") == "" and unreachable("local") == ""  # Ray's own names: left to Ray
