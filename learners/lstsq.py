@@ -38,7 +38,7 @@ from collectors.corrections import (
     features,
 )
 from lfbl_data.config import Domain
-from lfbl_data.linear import discrete_reference, next_xi, xi
+from lfbl_data.linear import discrete_reference, next_xi, scaled_lstsq, xi
 from lfbl_data.schema import columns
 
 
@@ -99,16 +99,7 @@ def fit_lstsq(
     target = u - offset - np.einsum("nij,nj->ni", gain, accel)
     phi = features(config.features, x)
     design = np.hstack([phi, phi * accel[:, :1], phi * accel[:, 1:]])
-    # Columns differ in scale by orders of magnitude (1/V against V): normalize before solving.
-    scale = np.linalg.norm(design, axis=0)
-    scale[scale == 0] = 1.0
-    scaled = design / scale
-    if config.ridge > 0:
-        lhs = scaled.T @ scaled + config.ridge * np.diag(1.0 / scale**2)
-        weights = np.linalg.solve(lhs, scaled.T @ target)
-    else:
-        weights = np.linalg.lstsq(scaled, target, rcond=None)[0]
-    weights = weights / scale[:, None]  # (3F, 2): columns are input channels
+    weights = scaled_lstsq(design, target, config.ridge)  # (3F, 2): columns are input channels
     f = len(config.features)
     w_offset = weights[:f].T  # (2, F)
     w_gain = np.stack([weights[f : 2 * f].T, weights[2 * f :].T], axis=1)  # (2 rows i, 2 cols j, F)

@@ -94,3 +94,19 @@ def residual(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarr
 def lfbl_loss(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
     """The point-wise discrete LFBL loss ℓ_k = ‖B̄ v_k − H_k‖² per row (NaN where ξ_{k+1} is unknown)."""
     return np.sum(residual(steps, episodes, dt) ** 2, axis=1)
+
+
+def scaled_lstsq(design: np.ndarray, target: np.ndarray, ridge: float = 0.0) -> np.ndarray:
+    """argmin_w ‖design·w − target‖² + ridge·‖w‖², solved on unit-norm columns.
+
+    Regressors differ in scale by orders of magnitude (1/V against V, pedal against speed²), so the
+    columns are normalized before solving and the weights scaled back. A zero column gets weight 0.
+    """
+    scale = np.linalg.norm(design, axis=0)
+    scale[scale == 0] = 1.0
+    scaled = design / scale
+    if ridge > 0:
+        weights = np.linalg.solve(scaled.T @ scaled + ridge * np.diag(1.0 / scale**2), scaled.T @ target)
+    else:
+        weights = np.linalg.lstsq(scaled, target, rcond=None)[0]
+    return (weights.T / scale).T

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from collectors.recorded.sources import SourceError
+from lfbl_data.linear import scaled_lstsq
 
 TERMS = ("throttle", "throttle*V", "brake", "brake*V", "1", "V", "V^2")
 
@@ -52,9 +53,7 @@ def fit_pedal_map(throttle: np.ndarray, brake: np.ndarray, speed: np.ndarray, ac
     design = _terms(throttle, brake, speed)
     if np.ptp(throttle) == 0 and np.ptp(brake) == 0:
         raise SourceError("the throttle and brake never change in the log: no pedal map can be fitted")
-    scale = np.linalg.norm(design, axis=0)
-    scale[scale == 0] = 1.0
-    weights = np.linalg.lstsq(design / scale, accel, rcond=None)[0] / scale
+    weights = scaled_lstsq(design, accel)
     residual = accel - design @ weights
     variance = float(np.var(accel)) or 1.0
     return PedalMap(weights, float(np.sqrt(np.mean(residual**2))), 1.0 - float(np.var(residual)) / variance)
