@@ -8,6 +8,7 @@ its own (MCAP does not checksum metadata), and the file is written under an excl
 
 from __future__ import annotations
 
+import functools
 import platform
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -73,6 +74,7 @@ class EpisodeBatch:
         return int(self.x.shape[0])
 
 
+@functools.cache
 def package_versions() -> dict[str, str]:
     names = ("lfbl", "numpy", "mcap", "polars", "gymnasium", "torch", "d3rlpy")
     versions = {"python": platform.python_version()}
