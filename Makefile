@@ -36,9 +36,10 @@ demo: $(BIN)/.installed
 test: $(BIN)/.installed-ray
 	$(BIN)/python -m pytest -q
 
-# The edit–run loop: everything but the tests marked slow (CarRacing drives, sweeps, corpora).
+# The edit–run loop: everything but the tests marked slow (CarRacing drives, sweeps, corpora), on
+# two worker processes (pytest-xdist; CI's `make test` runs everything in one).
 test-fast: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n 2
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .
