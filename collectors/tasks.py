@@ -44,7 +44,10 @@ def load_task(path: str | Path) -> TaskFile:
         ConfigError: an unknown key, a value out of its domain, or a file that is not TOML.
     """
     path = Path(path)
-    task = load_config(TaskFile, path)
+    try:
+        task = load_config(TaskFile, path)
+    except ConfigError as error:  # several files may be given: name the one at fault
+        raise ConfigError(f"task file {path}: {error}") from None
     if task.name == "E1" and path.stem != "e1":
         task = replace(task, name=path.stem)
     return task

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import polars as pl
@@ -253,8 +254,10 @@ def _threads(args: argparse.Namespace) -> None:
     """One torch thread by default: on a machine whose other cores are busy, torch's default of one
     thread per core made each SAC update several times slower (6.6× for one d3rlpy update, measured)."""
     threads = 1 if getattr(args, "threads", None) is None else args.threads
-    if threads < 1:
-        raise ConfigError(f"--threads must be at least 1, got {threads}")
+    cores = os.cpu_count() or 1
+    if not 1 <= threads <= cores:
+        # more threads than cores only wait on each other (1,000 made 10 SAC updates take 8 s)
+        raise ConfigError(f"--threads must be from 1 to this machine's {cores} cores, got {threads}")
     import torch
 
     torch.set_num_threads(threads)

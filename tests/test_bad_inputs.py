@@ -226,6 +226,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("offline structured", "lfbl-learn", [*SAC, "--set", 'problem.framing="structured"']),
     ("sac without log", "lfbl-learn", ["sac", "--out", "sac"]),
     ("threads zero", "lfbl-learn", [*SAC, "--threads", "0"]),
+    ("threads beyond the cores", "lfbl-learn", [*SAC, "--threads", "100000"]),
     ("resume a missing run", "lfbl-learn", ["sac", "--resume", "{in}/none"]),
     ("resume with --log", "lfbl-learn", ["sac", "--resume", "{in}/sac", "--log", "{in}/log.mcap"]),
     # lfbl-learn preprocess and sweep

@@ -36,10 +36,11 @@ def test_a_task_is_named_by_its_file_unless_it_names_itself(tmp_path):
         ("[task]\nwaypoints = [[10, 1.0]]\n", "waypoint is [step, p_x, p_y]"),
     ],
 )
-def test_a_bad_task_file_is_refused_naming_the_key(tmp_path, text, expected):
+def test_a_bad_task_file_is_refused_naming_the_file_and_the_key(tmp_path, text, expected):
     (tmp_path / "bad.toml").write_text(text)
-    with pytest.raises(ConfigError, match=re.escape(expected)):
+    with pytest.raises(ConfigError, match=re.escape(expected)) as refused:
         load_task(tmp_path / "bad.toml")
+    assert str(refused.value).startswith(f"task file {tmp_path / 'bad.toml'}: ")
 
 
 def test_two_tasks_of_one_name_are_refused(tmp_path):
