@@ -39,6 +39,12 @@ class ExplorationConfig:
     """steps each draw of v is held for"""
     input_noise: Annotated[tuple[float, ...], Domain(length=2, ge=0, le=1e6)] = (0.0, 0.0)
     """standard deviation of Gaussian noise on the applied (a, β̇), per channel"""
+    speed_gain: Annotated[float, Domain(ge=0, le=100)] = 0.0
+    """random policy: pull each episode's speed toward a target drawn from speed_range, with this
+    gain [1/s] (0: off), so the log covers stops and slow starts; v gains gain · (target − V) along
+    the direction of travel"""
+    speed_range: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=0, le=1e3)] = (0.0, 3.0)
+    """random policy: the range target speeds are drawn from [m/s]"""
 
 
 @dataclass(frozen=True)
@@ -121,7 +127,8 @@ MAX_STEPS_IN_MEMORY = 20_000_000
 def make_policy(config: BicycleCollectConfig) -> VirtualInputPolicy:
     """The virtual-input policy the config names; planner policies plan the task once, here."""
     if config.policy == "random":
-        return RandomBallPolicy(config.exploration.v_max, config.exploration.hold_steps)
+        e = config.exploration
+        return RandomBallPolicy(e.v_max, e.hold_steps, e.speed_gain, e.speed_range)
     planner = Planner(config.planner, config.dt, config.steps)
     gain = tracker_gain(config.tracker) if config.policy.endswith("tracked") else None
     task = config.task

@@ -36,17 +36,33 @@ def sample_ball(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RandomBallPolicy:
-    """v uniform on the disc ‖v‖ ≤ v_max, a fresh draw every ``hold_steps`` steps."""
+    """v uniform on the disc ‖v‖ ≤ v_max, a fresh draw every ``hold_steps`` steps.
+
+    With ``speed_gain`` > 0 each episode also draws a target speed s* uniformly from ``speed_range``
+    and v gains a pull speed_gain · (s* − V) along the direction of travel (ψ + β): random draws
+    alone keep the speed near where the episode started, so a log would hold few of the stops,
+    slow starts and speed-guard states that tasks ending at rest visit.
+    """
 
     v_max: float = 1.0
     hold_steps: int = 1
+    speed_gain: float = 0.0
+    speed_range: tuple[float, float] = (0.0, 3.0)
 
     def draw(self, rng: np.random.Generator, steps: int) -> np.ndarray:
         holds = -(-steps // self.hold_steps)
-        return np.repeat(sample_ball(rng, holds, self.v_max), self.hold_steps, axis=0)[:steps]
+        drawn = np.repeat(sample_ball(rng, holds, self.v_max), self.hold_steps, axis=0)[:steps]
+        if self.speed_gain == 0:
+            return drawn
+        target = rng.uniform(*self.speed_range)
+        return np.column_stack([drawn, np.full(steps, target)])
 
     def __call__(self, k: int, x: np.ndarray, drawn: np.ndarray) -> np.ndarray:
-        return drawn
+        if self.speed_gain == 0:
+            return drawn
+        heading = x[:, 2] + x[:, 4]
+        pull = self.speed_gain * (drawn[:, 2] - x[:, 3])
+        return drawn[:, :2] + pull[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
 
 
 class PlanPolicy:

@@ -55,7 +55,7 @@ def _draws(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each episode's random draws from its own generator, in a fixed order (initial state, the
     policy's draws, input noise), so an episode does not depend on the batch it is simulated in:
-    initial states (n, 5), policy draws (steps, n, 2), input noise (steps, n, 2)."""
+    initial states (n, 5), policy draws (steps, n, the policy's width), input noise (steps, n, 2)."""
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     starts = np.stack([initial_states.sample(rng) for rng in rngs])
     drawn = np.stack([policy.draw(rng, steps) for rng in rngs], axis=1)

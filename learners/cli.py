@@ -96,6 +96,7 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
     sac.add_argument("--mode", choices=("offline", "online"), help="overrides the config's mode")
     sac.add_argument("--seed", type=int, help="overrides the config's seed")
     sac.add_argument("--steps", type=int, help="gradient steps in all (with --resume: the new total)")
+    sac.add_argument("--device", choices=("cpu", "cuda"), help="where SAC trains (overrides the config)")
     sac.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
     sac.add_argument(
         "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
@@ -172,11 +173,11 @@ def _lstsq(args: argparse.Namespace) -> None:
 def _sac(args: argparse.Namespace) -> None:
     from collectors.tasks import load_tasks
     from learners.runs import run_sac
-    from learners.sac import PRESETS, SACConfig
+    from learners.sac import PRESETS, SACConfig, torch_device
 
     tasks = load_tasks(args.tasks)
     overrides = list(args.overrides)
-    for name in ("mode", "seed", "steps"):
+    for name in ("mode", "seed", "steps", "device"):
         if getattr(args, name) is not None:
             value = getattr(args, name)
             overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
@@ -190,12 +191,14 @@ def _sac(args: argparse.Namespace) -> None:
                 f"cannot resume: {args.resume} is not an lfbl-learn sac folder (no inputs.json)"
             )
         config = load_config(SACConfig, args.resume / "config.toml", overrides)
+        torch_device(config.device)  # refused before anything is written
         evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
         if args.log is None or args.out is None:
             raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
+        torch_device(config.device)
         evaluation = run_sac(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
     print_comparison(evaluation)
 

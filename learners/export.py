@@ -8,6 +8,7 @@ the collectors). Both files compute the same function (tested).
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import logging
 import warnings
@@ -18,15 +19,26 @@ from torch import nn
 
 
 class SACActor(nn.Module):
-    """A d3rlpy SAC policy's deterministic action: the observation scaler, then the squashed mean."""
+    """A d3rlpy SAC policy's deterministic action, on the CPU whatever device SAC trained on: the
+    observation standardization (d3rlpy's (x − mean) / (std + eps)), then the squashed mean."""
 
     def __init__(self, algo) -> None:
         super().__init__()
-        self.policy = algo.impl.modules.policy
-        self.scaler = algo.config.observation_scaler
+        self.policy = copy.deepcopy(algo.impl.modules.policy).cpu().eval()
+        scaler = algo.config.observation_scaler
+        self.register_buffer("mean", torch.as_tensor(scaler.mean, dtype=torch.float32))
+        self.register_buffer("scale", torch.as_tensor(scaler.std, dtype=torch.float32) + scaler.eps)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.policy(self.scaler.transform(features)).squashed_mu
+        return self.policy((features - self.mean) / self.scale).squashed_mu
+
+
+def export_torchscript(module: nn.Module, inputs: int, path: Path) -> Path:
+    """Write ``module`` (rows × ``inputs`` float32 → rows × outputs) as traced TorchScript."""
+    with warnings.catch_warnings(), torch.no_grad():  # torch.jit's deprecation and tracer notes
+        warnings.simplefilter("ignore")
+        torch.jit.trace(module.eval(), torch.zeros(1, inputs)).save(str(path))
+    return path
 
 
 def export_onnx(module: nn.Module, inputs: int, path: Path) -> Path:

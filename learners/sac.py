@@ -21,7 +21,6 @@ import pickle
 import shutil
 import sys
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +49,7 @@ from learners.evaluate import (
     split_episodes,
     split_steps,
 )
-from learners.export import SACActor, export_onnx
+from learners.export import SACActor, export_onnx, export_torchscript
 from learners.offline import offline_losses
 from learners.problem import (
     LFBLEnv,
@@ -64,7 +63,7 @@ from learners.problem import (
 from learners.quiet_d3rlpy import d3rlpy
 from learners.run_dir import RunDir
 from lfbl_data import Log
-from lfbl_data.config import Domain
+from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError
 from lfbl_data.schema import columns
 
@@ -114,6 +113,9 @@ class SACConfig:
     """fraction of the training episodes set aside to select the best policy on (select = best; a log
     of one training episode selects on its training states)"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where SAC trains: cpu, or cuda (the first GPU torch sees); the exported policy is a CPU file
+    either way. On a GPU the numbers differ from a CPU run's in the last digits."""
     problem: ProblemConfig = ProblemConfig()
 
 
@@ -130,7 +132,24 @@ def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.al
         actor_encoder_factory=encoder,
         critic_encoder_factory=encoder,
         observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=mean, std=std),
-    ).create(device="cpu")
+    ).create(device=torch_device(config.device))
+
+
+def torch_device(device: str) -> str:
+    """d3rlpy's name of ``device``.
+
+    Raises:
+        ConfigError: cuda on a machine where torch sees no CUDA device.
+    """
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+            raise ConfigError(
+                f"device = cuda, but torch {torch.__version__} ({build}) sees no CUDA device here: "
+                "use --device cpu, or install a CUDA build of torch on a machine with a GPU"
+            )
+        return "cuda:0"
+    return "cpu"
 
 
 def _finite(metrics: dict[str, float]) -> str | None:
@@ -452,11 +471,10 @@ class Trainer:
                     f"the best policy {self.best_model} is damaged ({type(err).__name__}); train again"
                 ) from None
             selected = self.best["step"]
-        with warnings.catch_warnings():  # torch.jit.trace's deprecation and tracer notes
-            warnings.simplefilter("ignore")
-            self.algo.save_policy(str(self.run_dir.path / "policy.pt"))
         names = list(observation_features(problem))
-        export_onnx(SACActor(self.algo), len(names), self.run_dir.path / "policy.onnx")
+        actor = SACActor(self.algo)  # a CPU copy: the collectors load it on any machine
+        export_torchscript(actor, len(names), self.run_dir.path / "policy.pt")
+        export_onnx(actor, len(names), self.run_dir.path / "policy.onnx")
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
         kind = "structured-policy" if structured else "residual-policy"

@@ -75,3 +75,35 @@ def test_clip_keeps_beta_inside_its_limit_and_flags_it():
 def test_controller_works_on_a_single_state():
     u = LinearizingController(BicycleParams())(np.array([0, 0, 0, 1.0, 0.1]), np.array([0.5, 0.5])).u_cmd
     assert u.shape == (2,)
+
+
+def test_the_speed_pull_drives_the_speed_to_its_target_geometrically():
+    # model = plant, so the linearized car answers v exactly; v is held over each step, so
+    # V_k+1 = V_k + Δt·gain·(s* − V_k): V_k = s* + (V0 − s*)(1 − gain·Δt)^k
+    from collectors.collect_bicycle import BicycleCollectConfig, rollout_batches
+    from lfbl_data.config import load_config
+
+    overrides = [
+        "episodes=3",
+        "steps=100",
+        "plant.l_r=0.5",
+        "exploration.v_max=0",
+        "exploration.speed_gain=1.5",
+        "exploration.speed_range=[2.0,2.0]",
+        "initial.V=[1.0,1.0]",
+        "initial.beta=[0.0,0.0]",
+    ]
+    config = load_config(BicycleCollectConfig, overrides=overrides)
+    controller = LinearizingController(config.model, config.controller)
+    (batch,) = rollout_batches(config, controller)
+    expected = 2.0 - (1.0 - 1.5 * config.dt) ** np.arange(100)
+    assert_allclose(batch.x[:, :, 3], np.broadcast_to(expected, (3, 100)), rtol=1e-6)
+
+
+def test_the_speed_pull_off_leaves_the_random_draws_unchanged():
+    from collectors.policies import RandomBallPolicy
+
+    plain, pulled_off = RandomBallPolicy(1.0, 2), RandomBallPolicy(1.0, 2, speed_gain=0.0, speed_range=(1, 2))
+    a, b = plain.draw(np.random.default_rng(3), 9), pulled_off.draw(np.random.default_rng(3), 9)
+    assert_array_equal(a, b)
+    assert a.shape == (9, 2)

@@ -4,12 +4,13 @@ through the loaders the collectors use."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from numpy.testing import assert_allclose
 
 from collectors.carracing_stack import load_pedal_map
 from collectors.corrections import load_correction
-from learners.export import export_onnx
+from learners.export import SACActor, export_onnx
 from learners.preprocess import PedalNet
 from tests.helpers import FIXTURES
 from tests.test_bad_inputs import invoke
@@ -49,3 +50,26 @@ def test_a_pedal_net_maps_the_same_from_torchscript_and_onnx(tmp_path):
     from_script = load_pedal_map(tmp_path / "model.pt")(inputs)
     assert_allclose(load_pedal_map(tmp_path / "model.onnx")(inputs), from_script, atol=1e-5)
     assert from_script.shape == (300, 2) and (from_script >= 0).all() and (from_script <= 1).all()
+
+
+def test_the_exported_actor_is_d3rlpys_greedy_policy():
+    from learners.sac import SACConfig, make_algo
+
+    rng = np.random.default_rng(2)
+    mean, std = rng.normal(size=7), rng.uniform(0.5, 2.0, size=7)
+    algo = make_algo(SACConfig(seed=0), mean, std)
+    algo.create_impl((7,), 2)
+    features = (rng.normal(size=(50, 7)) * std + mean).astype(np.float32)
+    with torch.no_grad():
+        ours = SACActor(algo)(torch.as_tensor(features)).numpy()
+    assert_allclose(ours, algo.predict(features), atol=1e-6)
+
+
+def test_cuda_is_refused_in_one_line_where_torch_sees_none(monkeypatch):
+    from learners.sac import torch_device
+    from lfbl_data.config import ConfigError
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match="sees no CUDA device here: use --device cpu"):
+        torch_device("cuda")
+    assert torch_device("cpu") == "cpu"
