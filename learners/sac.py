@@ -239,9 +239,9 @@ class Trainer:
         problem = self.config.problem
         plan = start = None
         if problem.reward == "tracking":
-            from collectors.collect_bicycle import BicycleCollectConfig
+            from collectors.tasks import E1
 
-            task = BicycleCollectConfig().task
+            task = E1.task
             start = np.asarray(task.start)
             plan = e1_plan(self.log.dt, problem.episode_steps, start, task.goal_xi())
         return LFBLEnv(

@@ -21,6 +21,11 @@ def test_the_shipped_e1_file_is_the_default_task():
     assert load_task(TASKS / "e1.toml") == E1
 
 
+@pytest.mark.parametrize("path", sorted(TASKS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_task_loads_under_its_file_name(path):
+    assert load_task(path).name == ("E1" if path.stem == "e1" else path.stem)
+
+
 def test_a_task_is_named_by_its_file_unless_it_names_itself(tmp_path):
     (tmp_path / "my-stop.toml").write_text("steps = 100\n[task]\ngoal = [1.0, 2.0]\n")
     assert load_task(tmp_path / "my-stop.toml").name == "my-stop"
