@@ -115,7 +115,7 @@ class SACConfig:
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
     device: Literal["cpu", "cuda"] = "cpu"
     """where SAC trains: cpu, or cuda (the first GPU torch sees); the exported policy is a CPU file
-    either way. On a GPU the numbers differ from a CPU run's in the last digits."""
+    either way"""
     problem: ProblemConfig = ProblemConfig()
 
 
