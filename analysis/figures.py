@@ -106,23 +106,28 @@ def learning_curves_figure(curves: dict[str, pl.DataFrame], nominal: float, orac
     return _save(fig, out)
 
 
-def seed_spread_figure(rows: list[dict], out: Path) -> Path:
-    """Gap closed on E1 per learner kind, one point per seed, with the mean."""
-    kinds = sorted({r["kind"] for r in rows})
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(kinds), 4.0))
-    for i, kind in enumerate(kinds):
-        values = [100 * r["gap_closed"] for r in rows if r["kind"] == kind]
-        ax.plot(
-            np.full(len(values), i) + np.linspace(-0.08, 0.08, len(values)), values, "o", color=LEARNED[i % 7]
-        )
-        ax.hlines(np.mean(values), i - 0.25, i + 0.25, color="k")
-    ax.axhline(100, color=COLORS["oracle"], ls=":", label="oracle")
-    ax.plot([], [], "k-", label="mean over seeds")
-    ax.legend(fontsize=8, loc="lower left")
-    ax.set_xticks(range(len(kinds)), kinds)
-    ax.set_ylabel("nominal-to-oracle gap closed, E1 return [%]")
-    ax.grid(alpha=0.3, axis="y")
-    ax.set_title("Seed spread")
+def seed_spread_figure(spread: dict[str, dict[str, dict]], out: Path) -> Path:
+    """One panel per task: the open-loop gap closed per learner kind, a point per seed, the mean."""
+    tasks = list(spread)
+    width = max(len(kinds) for kinds in spread.values())
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(0.6 + (1.0 + 1.2 * width) * len(tasks), 4.0), squeeze=False
+    )
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for i, s in enumerate(spread[task].values()):
+            values = 100 * np.array(list(s["gap_closed"].values()))
+            ax.plot(i + np.linspace(-0.08, 0.08, len(values)), values, "o", color=LEARNED[i % 7])
+            ax.hlines(100 * s["mean"], i - 0.25, i + 0.25, color="k")
+        ax.axhline(100, color=COLORS["oracle"], ls=":")
+        ax.set_xticks(range(len(spread[task])), list(spread[task]))
+        ax.set_xlim(-0.6, width - 0.4)
+        ax.set_title(task)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].set_ylabel("nominal-to-oracle gap closed, open loop [%]")
+    axes[0][0].plot([], [], "k-", label="mean over seeds")
+    axes[0][0].plot([], [], ":", color=COLORS["oracle"], label="oracle")
+    axes[0][0].legend(fontsize=8, loc="best")
+    fig.suptitle("Seed spread on every task")
     return _save(fig, out)
 
 

@@ -156,6 +156,9 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
             metrics["tasks"] = {t.name: _task_section(chosen[1], found, t, out, figures) for t in tasks}
             replayed |= {t.name: read_log(out / "replays" / f"{t.name}-oracle-planner.mcap") for t in tasks}
         figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
+        spread = metrics["seed_spread"] = seed_spread(found, metrics["controllers"], metrics.get("tasks", {}))
+        if spread:
+            figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
     carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
     found.missing += problems
     recorded, recorded_figures = build_recorded_section(
@@ -231,17 +234,29 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
             results["oracle"]["heldout_loss"],
             out / "learning_curves.png",
         )
-    spread = [
-        {
-            "kind": found.kinds[n][0],
-            "seed": found.kinds[n][1],
-            "gap_closed": results[n]["gap_closed"]["e1_planner_return"],
-        }
-        for n in found.learners
-    ]
-    if any(sum(r["kind"] == k for r in spread) > 1 for k in {r["kind"] for r in spread}):
-        figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
     return results
+
+
+def seed_spread(found: RunContents, e1: dict, tasks: dict) -> dict[str, dict[str, dict]]:
+    """Per task (E1 first) and learner kind run with two or more seeds: the open-loop gap closed by
+    each seed, and their mean, standard deviation, min and max."""
+    gaps = {"E1": {n: e1[n]["gap_closed"]["e1_planner_return"] for n in found.learners}}
+    gaps |= {t: {n: r[n]["gap_closed"]["planner"] for n in found.learners} for t, r in tasks.items()}
+    spread: dict[str, dict[str, dict]] = {}
+    for task, by_learner in gaps.items():
+        for kind in sorted({found.kinds[n][0] for n in by_learner}):
+            seeds = {found.kinds[n][1]: g for n, g in by_learner.items() if found.kinds[n][0] == kind}
+            if len(seeds) < 2:
+                continue
+            values = np.array(list(seeds.values()))
+            spread.setdefault(task, {})[kind] = {
+                "gap_closed": seeds,
+                "mean": float(values.mean()),
+                "std": float(values.std(ddof=1)),
+                "min": float(values.min()),
+                "max": float(values.max()),
+            }
+    return spread
 
 
 def _task_section(log: Log, found: RunContents, task: TaskFile, out: Path, figures: dict[str, Path]) -> dict:
@@ -304,6 +319,25 @@ def _tasks_markdown(tasks: dict) -> list[str]:
     return lines
 
 
+def _spread_markdown(spread: dict) -> list[str]:
+    """The seed spread of each learner kind run with several seeds, on every task."""
+    if not spread:
+        return []
+    lines = [
+        "## Seed spread: open-loop gap closed over seeds, per task",
+        "",
+        "| task | learner | seeds | mean | std | min | max |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for task, kinds in spread.items():
+        for kind, s in kinds.items():
+            lines.append(
+                f"| {task} | {kind} | {len(s['gap_closed'])} | {_percent(s['mean'])} | {_percent(s['std'])} "
+                f"| {_percent(s['min'])} | {_percent(s['max'])} |"
+            )
+    return [*lines, "", "![seed_spread](seed_spread.png)", ""]
+
+
 def _markdown(m: dict) -> str:
     lines = [f"# lfbl report: {m['run']}", ""]
     if m["missing"] or m["warnings"]:
@@ -333,6 +367,7 @@ def _markdown(m: dict) -> str:
             "",
         ]
     lines += _tasks_markdown(m.get("tasks", {}))
+    lines += _spread_markdown(m.get("seed_spread", {}))
     for name, p in m.get("preprocess", {}).items():
         lines += [
             f"## Preprocessing net `{name}` (CarRacing)",
@@ -347,7 +382,7 @@ def _markdown(m: dict) -> str:
     if "recorded" in m:
         lines += recorded_markdown(m["recorded"])
     for key, name in m["figures"].items():
-        if not key.startswith(("carracing_", "recorded_", "task_")):
+        if not key.startswith(("carracing_", "recorded_", "task_", "seed_spread")):
             lines += [f"![{key}]({name})", ""]
     if m["logs"]:
         lines += [

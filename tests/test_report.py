@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from analysis.report import build_report
@@ -109,3 +110,14 @@ def test_cli_prints_where_the_report_is(tmp_path, full_run):
     assert result.returncode == 0, result.stderr
     assert f"report: {run / 'report' / 'report.md'}" in result.stdout
     assert "lstsq" in result.stdout
+
+
+def test_the_seed_spread_is_reported_per_task_from_each_seeds_gap(full_run):
+    metrics = json.loads((full_run / "report" / "metrics.json").read_text())
+    spread = metrics["seed_spread"]["E1"]["sac-offline"]
+    gaps = [metrics["controllers"][f"sac-{s}"]["gap_closed"]["e1_planner_return"] for s in (0, 1)]
+    assert sorted(spread["gap_closed"].values()) == pytest.approx(sorted(gaps))
+    assert spread["mean"] == pytest.approx(np.mean(gaps))
+    assert spread["std"] == pytest.approx(np.std(gaps, ddof=1))
+    assert set(metrics["seed_spread"]) == {"E1"}  # lstsq has one seed: no spread; no --task given
+    assert (full_run / "report" / "report.md").read_text().count("(seed_spread.png)") == 1
