@@ -93,8 +93,8 @@ def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def load_sweep(path: Path) -> Sweep:
-    """Read and check a sweep file; every problem is a :class:`ConfigError` naming the fix."""
+def _read_sweep_file(path: Path) -> dict:
+    """The sweep file's TOML table, its top-level keys checked."""
     try:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -106,6 +106,11 @@ def load_sweep(path: Path) -> Sweep:
     known = {"learner", "log", "seeds", "search", "scheduler", "samples", "seed", "base", "grid", "random"}
     if unknown := sorted(set(data) - known):
         raise ConfigError(f"sweep file '{path}': unknown key(s) {unknown}; the keys are {sorted(known)}")
+    return data
+
+
+def _checked_trials(path: Path, data: dict) -> tuple[list[int], str, str]:
+    """The learner, log, seeds, search and scheduler checked; returns (seeds, search, scheduler)."""
     if data.get("learner") not in LEARNERS:
         raise ConfigError(
             f"sweep file '{path}': learner must be one of {LEARNERS}, got {data.get('learner')!r}"
@@ -130,6 +135,13 @@ def load_sweep(path: Path) -> Sweep:
             f"sweep file '{path}': scheduler = 'asha' stops trials on the metrics they report as they "
             "train; only sac does (lstsq fits in one solve): use scheduler = 'fifo'"
         )
+    return seeds, search, scheduler
+
+
+def load_sweep(path: Path) -> Sweep:
+    """Read and check a sweep file; every problem is a :class:`ConfigError` naming the fix."""
+    data = _read_sweep_file(path)
+    seeds, search, scheduler = _checked_trials(path, data)
     grid = _flatten(data.get("grid", {}))
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
