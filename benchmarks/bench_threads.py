@@ -2,7 +2,7 @@
 
 Why ``lfbl-learn`` uses one torch thread by default: torch's default (one thread per core) waits on
 a core that other work holds. A busy core is a separate process spinning in Python. Each figure is
-the best of three timed runs of ``--updates`` updates on random transitions (the project's 64×64
+the best of three timed runs of ``--updates`` updates on random transitions (the default 256×256
 networks, batch 256, 8 observation features, 2 actions); the baseline is one thread, idle core.
 
     python benchmarks/bench_threads.py [--updates 200]
@@ -56,7 +56,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=200)
     args = parser.parse_args()
-    print(f"{os.cpu_count()} cores; ms per SAC update (batch 256, 64×64 networks)")
+    print(f"{os.cpu_count()} cores; ms per SAC update (batch 256, {SACConfig().hidden_units} hidden units)")
     rows = []
     for busy in (False, True):
         stop = multiprocessing.Event()

@@ -92,9 +92,9 @@ class SACConfig:
     initial_temperature: Annotated[float, Domain(gt=0, le=1e6)] = 0.1
     gamma: Annotated[float, Domain(ge=0, lt=1)] = 0.0
     """discount; 0 is natural for the one-step LFBL reward"""
-    hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (64, 64)
-    """actor and critic MLP sizes (smaller than d3rlpy's 256×256 default: cheaper per update; see
-    docs/experiments.md)"""
+    hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (256, 256)
+    """actor and critic MLP sizes (d3rlpy's default; 64×64 updates twice as fast but places the
+    correction less precisely: docs/experiments.md)"""
     random_steps: Annotated[int, Domain(ge=0)] = 1000
     """online: uniform random actions before the first update"""
     buffer_size: Annotated[int, Domain(ge=1, le=100_000_000)] = 1_000_000
