@@ -214,22 +214,23 @@ def _print_summary(summary: dict, out: Path) -> None:
         )
 
 
+def _collect(args: argparse.Namespace, kind: str, config_class: type, collect) -> None:
+    """One collector's command: fanned out (--workers, --vary, --engine) or in this process."""
+    if _fan_out(args, kind, config_class):
+        return
+    config = load_config(config_class, args.config, _overrides(args))
+    summary = collect(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    _print_summary(summary, args.out)
+
+
 def _collect_carracing(args: argparse.Namespace) -> None:
     from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
 
-    if _fan_out(args, "carracing", CarRacingCollectConfig):
-        return
-    config = load_config(CarRacingCollectConfig, args.config, _overrides(args))
-    summary = collect_carracing(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
-    _print_summary(summary, args.out)
+    _collect(args, "carracing", CarRacingCollectConfig, collect_carracing)
 
 
 def _collect_bicycle(args: argparse.Namespace) -> None:
-    if _fan_out(args, "bicycle", BicycleCollectConfig):
-        return
-    config = load_config(BicycleCollectConfig, args.config, _overrides(args))
-    summary = collect_bicycle(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
-    _print_summary(summary, args.out)
+    _collect(args, "bicycle", BicycleCollectConfig, collect_bicycle)
 
 
 def _recover(args: argparse.Namespace) -> None:

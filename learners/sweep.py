@@ -43,7 +43,6 @@ import os
 import shutil
 import sys
 import time
-import tomllib
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -55,7 +54,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from lfbl_data.config import ConfigError, as_override, load_config
+from lfbl_data.config import ConfigError, as_override, load_config, read_toml
 
 LEARNERS = ("lstsq", "sac")
 DISTRIBUTIONS = ("uniform", "log_uniform", "integer", "choice")
@@ -95,14 +94,7 @@ def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def _read_sweep_file(path: Path) -> dict:
     """The sweep file's TOML table, its top-level keys checked."""
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"sweep file '{path}' does not exist") from None
-    except IsADirectoryError:
-        raise ConfigError(f"sweep file '{path}' is a folder: give a .toml file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"sweep file '{path}' is not valid TOML: {err}") from None
+    data = read_toml(path, "sweep file")
     known = {"learner", "log", "seeds", "search", "scheduler", "samples", "seed", "base", "grid", "random"}
     if unknown := sorted(set(data) - known):
         raise ConfigError(f"sweep file '{path}': unknown key(s) {unknown}; the keys are {sorted(known)}")

@@ -254,6 +254,22 @@ def apply_override(data: dict[str, Any], override: str) -> None:
     node[leaf] = _parse_value(text.strip())
 
 
+def read_toml(path: str | Path, what: str) -> dict:
+    """The TOML table in ``path``; ``what`` names the file in the error (e.g. "sweep file").
+
+    Raises:
+        ConfigError: the file is missing, a folder, or not valid UTF-8 TOML.
+    """
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{what} '{path}' does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} '{path}' is a folder: give a .toml file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{what} '{path}' is not valid TOML: {err}") from None
+
+
 def load_config(
     cls: type[T],
     path: Path | str | list[Path | str] | None = None,
@@ -263,14 +279,7 @@ def load_config(
     data: dict[str, Any] = {}
     paths = path if isinstance(path, list) else [] if path is None else [path]
     for one in paths:
-        try:
-            _merge(data, tomllib.loads(Path(one).read_text()))
-        except FileNotFoundError:
-            raise ConfigError(f"config file '{one}' does not exist") from None
-        except IsADirectoryError:
-            raise ConfigError(f"config file '{one}' is a folder: give a .toml file") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise ConfigError(f"config file '{one}' is not valid TOML: {err}") from None
+        _merge(data, read_toml(one, "config file"))
     for override in overrides:
         apply_override(data, override)
     return from_dict(cls, data)
