@@ -421,3 +421,24 @@ def test_gps_longitude_and_latitude_are_projected_to_metres(tmp_path, sources, i
         ]
     )
     assert code == 2 and "go together" in err, err
+
+
+def test_time_stamps_that_run_back_or_repeat_are_sorted_merged_and_named(tmp_path, sources):
+    lines = (sources["dir"] / "drive.csv").read_text().splitlines()
+    header, rows = lines[0], lines[1:]
+    # a clock that jumps back 100 rows after row 1,000: those 100 stamps repeat, 99 come after a later one
+    replayed = [header, *rows[:1000], *rows[900:]]
+    (tmp_path / "jump.csv").write_text("\n".join(replayed) + "\n")
+    summary = _import("csv", tmp_path / "jump.csv", CSV_MAP, tmp_path / "jump.mcap")
+    # the commands are in every row, the odometry in every other one: one warning per pair of counts
+    clock = {w.split(":")[0]: w for w in summary["warnings"] if "time stamp" in w}
+    assert set(clock) == {
+        "position_x, position_y, heading, velocity_x, velocity_y, yaw_rate",
+        "steering, accel",
+    }
+    assert "99 samples came after a later time stamp" in clock["steering, accel"]
+    assert "100 repeated an earlier one" in clock["steering, accel"]
+    assert summary["steps"] > 5000  # the data itself is whole: the repeats hold the same values
+    assert set(clock.values()) <= set(
+        json.loads(read_log(tmp_path / "jump.mcap").run.extra["import_warnings"])
+    )

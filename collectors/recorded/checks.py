@@ -12,6 +12,7 @@ import numpy as np
 
 from collectors.recorded.align import Cut, Grid
 from collectors.recorded.mapping import ImportMap
+from collectors.recorded.sources import Series
 from collectors.recorded.state import body_velocity
 
 RATIO = (0.8, 1.25)
@@ -35,6 +36,21 @@ def _episode_arrays(grid: Grid, cut: Cut, dt: float) -> dict[str, np.ndarray]:
         for name, value in values.items():
             parts.setdefault(name, []).append(value)
     return {name: np.concatenate(v) for name, v in parts.items()}
+
+
+def clock_warnings(signals: dict[str, Series]) -> list[str]:
+    """A warning per set of signals whose source time stamps ran backwards or repeated (they were
+    sorted and merged to the last sample, which may hide a clock jump or two sources on one topic)."""
+    counts: dict[tuple[int, int], list[str]] = {}
+    for name, series in signals.items():
+        if series.out_of_order or series.repeated:
+            counts.setdefault((series.out_of_order, series.repeated), []).append(name)
+    return [
+        f"{', '.join(names)}: {back:,} samples came after a later time stamp (sorted into place) and "
+        f"{same:,} repeated an earlier one (the last of each kept); if the source's clock jumped, cut "
+        "the log there or pick another time field (time.field, time.stamp)"
+        for (back, same), names in counts.items()
+    ]
 
 
 def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:

@@ -16,7 +16,7 @@ import numpy as np
 
 from collectors.bicycle import BicycleParams
 from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
-from collectors.recorded.checks import consistency_warnings
+from collectors.recorded.checks import clock_warnings, consistency_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.pedals import PedalMap, fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
@@ -154,7 +154,7 @@ def import_recording(
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
-    warnings = consistency_warnings(grid, cut, mapping)
+    warnings = clock_warnings(recording.signals) + consistency_warnings(grid, cut, mapping)
     info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings)
     with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
         writer.write(batch)

@@ -29,6 +29,10 @@ class Series:
 
     time_ns: np.ndarray
     values: np.ndarray
+    out_of_order: int = 0
+    """samples the source held after a later time stamp (sorted into place)"""
+    repeated: int = 0
+    """samples whose time stamp an earlier one had (the last of each was kept)"""
 
 
 @dataclass
@@ -62,10 +66,11 @@ def _sorted(time_ns: np.ndarray, values: np.ndarray) -> Series:
     """Samples in time order, repeated time stamps merged to the last one, non-finite values dropped."""
     finite = np.isfinite(values).reshape(len(values), -1).all(axis=1)
     time_ns, values = time_ns[finite], values[finite]
+    out_of_order = int(np.sum(time_ns[1:] < np.maximum.accumulate(time_ns)[:-1]))
     order = np.argsort(time_ns, kind="stable")
     time_ns, values = time_ns[order], values[order]
     last = np.append(time_ns[1:] != time_ns[:-1], True)
-    return Series(time_ns[last], values[last])
+    return Series(time_ns[last], values[last], out_of_order, int(len(last) - last.sum()))
 
 
 def read_csv(path: Path, mapping: ImportMap) -> Recording:
