@@ -108,9 +108,15 @@ toward the steer at up to 3 rad/s) and the rear wheels' rim speed [units/s] (whe
 lock under brake). Learned corrections may take features of it (``collectors.corrections``)."""
 
 
+def rear_rim_speed(omega_rl, omega_rr):
+    """The rear wheels' mean rim speed [units/s] from their angular speeds (numbers, arrays or polars
+    expressions alike)."""
+    return WHEEL_RADIUS * 0.5 * (omega_rl + omega_rr)
+
+
 def lag_state(previous_command: np.ndarray, extra: np.ndarray) -> np.ndarray:
     """The :data:`LAG_STATE` from the previous (steer, gas, brake) and :func:`car_state`'s extra."""
-    rear = WHEEL_RADIUS * 0.5 * (extra[3] + extra[4])
+    rear = rear_rim_speed(extra[3], extra[4])
     return np.array([previous_command[1], previous_command[2], previous_command[0], extra[5], rear])
 
 

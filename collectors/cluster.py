@@ -46,6 +46,13 @@ def unreachable(address: str, timeout: float = 5.0) -> str:
     return ""
 
 
+def _unreachable_cluster(address: str, problem: str) -> ClusterUnreachable:
+    return ClusterUnreachable(
+        f"no Ray cluster answers at RAY_ADDRESS={address} ({problem}): start it (ray start --head) "
+        "or unset RAY_ADDRESS to run on this machine alone"
+    )
+
+
 @contextlib.contextmanager
 def ray_session(workers: int | None = None) -> Iterator:
     """Ray for the length of a run: the cluster at ``RAY_ADDRESS`` if set, else a local instance of
@@ -55,10 +62,7 @@ def ray_session(workers: int | None = None) -> Iterator:
     started = not ray.is_initialized()
     if started:
         if address and (problem := unreachable(address)):
-            raise ClusterUnreachable(
-                f"no Ray cluster answers at RAY_ADDRESS={address} ({problem}): start it (ray start "
-                "--head) or unset RAY_ADDRESS to run on this machine alone"
-            )
+            raise _unreachable_cluster(address, problem)
         try:
             ray.init(
                 address=address,
@@ -68,10 +72,7 @@ def ray_session(workers: int | None = None) -> Iterator:
                 configure_logging=False,
             )
         except (ConnectionError, TimeoutError) as err:  # the cluster named is not there
-            raise ClusterUnreachable(
-                f"no Ray cluster answers at RAY_ADDRESS={address} ({first_line(err)}): start it "
-                "(ray start --head) or unset RAY_ADDRESS to run on this machine alone"
-            ) from None
+            raise _unreachable_cluster(address, first_line(err)) from None
     try:
         yield ray
     finally:

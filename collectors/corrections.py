@@ -27,7 +27,7 @@ import numpy as np
 import polars as pl
 
 from collectors.bicycle import BicycleParams, steering_angle
-from collectors.carracing import CARRACING_MODEL, LAG_STATE, WHEEL_RADIUS
+from collectors.carracing import CARRACING_MODEL, LAG_STATE, rear_rim_speed
 from collectors.controller import (
     ControllerConfig,
     LinearizingController,
@@ -99,8 +99,8 @@ LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 
 COMMANDS = ("gas", "brake", "steer")
 """CarRacing's logged command, in the order the lag state holds its previous value"""
-REAR_RIM_SPEED = WHEEL_RADIUS * 0.5 * (pl.col("extra.omega_rl") + pl.col("extra.omega_rr"))
-"""the rear wheels' rim speed from a log's wheel speeds (:func:`collectors.carracing.lag_state`)"""
+REAR_RIM_SPEED = rear_rim_speed(pl.col("extra.omega_rl"), pl.col("extra.omega_rr"))
+"""the rear wheels' rim speed from a log's wheel speeds (as :func:`collectors.carracing.lag_state`)"""
 
 
 def has_lag_state(steps: pl.DataFrame) -> bool:
