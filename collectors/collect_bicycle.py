@@ -25,8 +25,9 @@ from collectors.policies import (
 )
 from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 from lfbl_data.config import Domain, to_toml
+from lfbl_data.encode import EpisodeBatch
 from lfbl_data.run_info import RUN_RECORD, RunInfo
-from lfbl_data.writer import EpisodeBatch, LogWriter
+from lfbl_data.writer import LogWriter
 
 
 @dataclass(frozen=True)

@@ -54,8 +54,9 @@ from collectors.corrections import correction_path, learned_controller
 from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
 from lfbl_data.config import Domain, to_toml
+from lfbl_data.encode import EpisodeBatch
 from lfbl_data.run_info import RUN_RECORD, RunInfo
-from lfbl_data.writer import EpisodeBatch, LogWriter
+from lfbl_data.writer import LogWriter
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import numpy as np
 from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
 from collectors.controller import LinearizingController, clip_input
 from collectors.policies import VirtualInputPolicy
-from lfbl_data.writer import EpisodeBatch
+from lfbl_data.encode import EpisodeBatch
 
 
 @dataclass(frozen=True)

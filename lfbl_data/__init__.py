@@ -2,9 +2,10 @@
 the linear reference model and the discrete LFBL loss). It imports nothing else of the project."""
 
 from lfbl_data.config import ConfigError, load_config
+from lfbl_data.encode import EpisodeBatch
 from lfbl_data.linear import discrete_reference, lfbl_loss, xi
 from lfbl_data.reader import Log, LogFormatError, LogSalvageWarning, read_log, recover
-from lfbl_data.writer import EpisodeBatch, LogWriter
+from lfbl_data.writer import LogWriter
 
 __all__ = [
     "ConfigError",

@@ -5,7 +5,9 @@ was most of the collector's time. A log is written an episode at a time anyway (
 :mod:`lfbl_data.writer`), so this writer takes a chunk's messages as arrays (channel ids, log times,
 payloads), packs every message header in one numpy call, joins headers and payloads in one
 ``bytes.join``, compresses the chunk with one zstd call and writes its message indexes as numpy
-arrays. Every other record (header, schemas, channels, metadata, chunk index, statistics, summary
+arrays. The CRC, the compression and the writes run on a writer thread (zlib and zstd release the
+GIL), so the next episode is encoded while the last one is compressed; at most ``IN_FLIGHT`` chunks
+wait there. Every other record (header, schemas, channels, metadata, chunk index, statistics, summary
 offsets, footer) is mcap's own record class, written as ``mcap.Writer`` writes it; the tests read
 the files back with mcap's seeking and non-seeking readers with CRCs checked.
 """
@@ -13,8 +15,11 @@ the files back with mcap's seeking and non-seeking readers with CRCs checked.
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import BinaryIO
 
 import numpy as np
@@ -49,15 +54,23 @@ _MESSAGE = np.dtype(
 """A message record's fixed part (31 bytes, packed); the payload follows it."""
 _MESSAGE_FIXED = _MESSAGE.itemsize - 9  # the record length counts everything after opcode and length
 _INDEX_ENTRY = np.dtype([("log", "<u8"), ("offset", "<u8")])
+IN_FLIGHT = 4
+"""Chunks that may wait for the writer thread (what a killed writer loses beyond the chunk being
+encoded; bounds the memory they hold)."""
 
 
 class ChunkWriter:
     """Write an MCAP file: :meth:`register_schema`, :meth:`register_channel`, :meth:`add_metadata`,
     :meth:`add_chunk` any number of times, then :meth:`finish`. Schemas and channels registered before
-    a chunk go into it (and into the summary), as ``mcap.Writer`` does."""
+    a chunk go into it (and into the summary), as ``mcap.Writer`` does. Each chunk is flushed to the
+    stream once written; :meth:`flush` waits for the queued ones. An error on the writer thread (a full
+    disk) is raised by the next call, and nothing is written after it."""
 
     def __init__(self, stream: BinaryIO, profile: str, library: str) -> None:
         self._stream = stream
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-writer")
+        self._in_flight: deque[Future] = deque()
+        self._failed = threading.Event()
         self._offset = 0
         self._compressor = zstandard.ZstdCompressor(
             level=1
@@ -73,6 +86,27 @@ class ChunkWriter:
         self._write_record(Header(profile=profile, library=library))
 
     # -- records --------------------------------------------------------------------------------
+    def _submit(self, write: Callable[..., None], *args) -> None:
+        """Queue ``write(*args)`` for the writer thread (writes run in the order queued)."""
+        while self._in_flight and (self._in_flight[0].done() or len(self._in_flight) >= IN_FLIGHT):
+            self._in_flight.popleft().result()  # raises what the writer thread raised
+        self._in_flight.append(self._thread.submit(self._guarded, write, *args))
+
+    def _guarded(self, write: Callable[..., None], *args) -> None:
+        if self._failed.is_set():  # after a failed write the file's offsets are unknown: stop
+            return
+        try:
+            write(*args)
+        except BaseException:
+            self._failed.set()
+            raise
+
+    def flush(self) -> None:
+        """Wait until every queued write is in the stream, then flush it."""
+        while self._in_flight:
+            self._in_flight.popleft().result()
+        self._stream.flush()
+
     def _write(self, data: bytes) -> None:
         self._stream.write(data)
         self._offset += len(data)
@@ -104,6 +138,9 @@ class ChunkWriter:
         return channel.id
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._submit(self._write_metadata, name, values)
+
+    def _write_metadata(self, name: str, values: dict[str, str]) -> None:
         builder = RecordBuilder()
         Metadata(name=name, metadata=values).write(builder)
         data = builder.end()
@@ -137,7 +174,11 @@ class ChunkWriter:
         for i, payload in enumerate(payloads):  # two appends a message: the only per-message Python
             records.append(fixed[i * width : (i + 1) * width])
             records.append(payload)
-        data = b"".join(records)
+        self._submit(self._write_chunk, b"".join(records), channel, log_time, starts)
+
+    def _write_chunk(
+        self, data: bytes, channel: np.ndarray, log_time: np.ndarray, starts: np.ndarray
+    ) -> None:
         compressed = self._compressor.compress(data)
         start_time, end_time = int(log_time.min()), int(log_time.max())
         chunk = Chunk(
@@ -166,6 +207,7 @@ class ChunkWriter:
                 uncompressed_size=len(data),
             )
         )
+        self._stream.flush()
 
     def _write_indexes(self, channel: np.ndarray, log_time: np.ndarray, starts: np.ndarray) -> dict[int, int]:
         """A chunk's message index records, one per channel (each entry: log time, offset of the
@@ -193,7 +235,14 @@ class ChunkWriter:
     # -- the end --------------------------------------------------------------------------------
     def finish(self) -> None:
         """Write the data end, the summary (schemas, channels, statistics, chunk and metadata
-        indexes, summary offsets), the footer and the closing magic."""
+        indexes, summary offsets), the footer and the closing magic, once every chunk is written."""
+        try:
+            self._submit(self._write_summary)
+            self.flush()
+        finally:
+            self._thread.shutdown()
+
+    def _write_summary(self) -> None:
         self._write_record(DataEnd(data_section_crc=0))
         summary_start = self._offset
         builder = RecordBuilder()

@@ -22,9 +22,10 @@ from collectors.recorded.pedals import PedalMap, fit_pedal_map
 from collectors.recorded.sources import SourceError, read_source
 from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
+from lfbl_data.encode import EpisodeBatch
 from lfbl_data.files import check_output, sha256_of
 from lfbl_data.run_info import RUN_RECORD, RunInfo
-from lfbl_data.writer import EpisodeBatch, LogWriter
+from lfbl_data.writer import LogWriter
 
 
 def _sha256(path: Path) -> str:

@@ -1,0 +1,308 @@
+"""A batch of episodes as log messages: JSON-encoded topic by topic in bulk, ordered for writing.
+
+polars encodes each per-step topic of a whole batch in one call (Rust, shortest round-trip floats);
+the messages written once an episode (its end, its paths as Foxglove scenes, a CarRacing track) are
+encoded per episode. :func:`batch_messages` returns them as one :class:`Messages` table ordered by
+episode, then log time, which the writer cuts into one chunk per episode.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import orjson
+import polars as pl
+
+from lfbl_data import schema
+
+NS = 1_000_000_000
+
+
+@dataclass
+class EpisodeBatch:
+    """Episodes of one plant, padded to a common length ``T``; arrays are indexed [episode, step, ...].
+
+    Steps at or past ``length[e]`` are padding and are never written. ``final_*`` hold the state after
+    each episode's last step.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    u_cmd: np.ndarray
+    v: np.ndarray
+    y: np.ndarray
+    ydot: np.ndarray
+    clipped: np.ndarray
+    speed_guard: np.ndarray
+    length: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    seed: np.ndarray
+    final_x: np.ndarray
+    final_y: np.ndarray
+    final_ydot: np.ndarray
+    dt: float
+    xi_ref: np.ndarray | None = None
+    """the planner's ξ_ref,k at each step (n, T, 4), when a plan is followed"""
+    v_ref: np.ndarray | None = None
+    """the planner's v_ref,k (n, T, 2)"""
+    goal: np.ndarray | None = None
+    """ξ_ref,N, where each plan ends (n, 4)"""
+    carracing: dict[str, np.ndarray] | None = None
+    """CarRacing only: ``command`` (n, T, 3), ``extra`` (n, T, 7), ``reward`` (n, T), ``tiles`` (n, T),
+    ``recovering`` (n, T; optional)"""
+    tracks: list[tuple[np.ndarray, float]] | None = None
+    """CarRacing only: per episode its track's centreline (k, 2) and half width"""
+    start_ns: np.ndarray | None = None
+    """log time of each episode's first step [ns] (recorded logs keep their source's clock); None:
+    episodes follow each other one step apart from the file's start"""
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.x.shape[0])
+
+
+@dataclass
+class Rows:
+    """The valid (episode, step) rows of a batch, flattened in episode order, with their log times."""
+
+    episode: np.ndarray
+    step: np.ndarray
+    time: np.ndarray
+
+
+@dataclass
+class Messages:
+    """A batch's messages in write order: by episode, then log time (ties keep the order of
+    :func:`batch_messages`: step, reference, CarRacing, pose, then the episode's own messages)."""
+
+    episode: np.ndarray
+    channel: np.ndarray
+    time: np.ndarray
+    sequence: np.ndarray
+    payloads: list[bytes]
+
+    def episodes(self) -> Iterator[slice]:
+        """Each episode's messages, episode after episode."""
+        bounds = [0, *(np.flatnonzero(np.diff(self.episode)) + 1).tolist(), len(self.episode)]
+        return (slice(lo, hi) for lo, hi in itertools.pairwise(bounds))
+
+
+def json_payloads(frame: pl.DataFrame) -> list[bytes]:
+    """One JSON object per row of ``frame``."""
+    # polars encodes each row in Rust, with shortest round-trip floats, and hands the payloads back as
+    # bytes (under 1 µs a message; a dict dumped per step costs several, write_ndjson + splitlines 1.7×).
+    return frame.select(pl.struct(pl.all()).struct.json_encode().cast(pl.Binary)).to_series().to_list()
+
+
+def _struct(names: tuple[str, ...], values: np.ndarray) -> pl.Series:
+    return pl.DataFrame({n: values[:, i] for i, n in enumerate(names)}).to_struct()
+
+
+def _timestamp(ns: np.ndarray) -> pl.Series:
+    return pl.DataFrame({"sec": ns // NS, "nsec": ns % NS}).to_struct()
+
+
+def _steps(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    columns = {"episode": rows.episode, "step": rows.step, "t": rows.step * batch.dt}
+    for group, fields in schema.STEP_GROUPS.items():
+        columns[group] = _struct(fields, getattr(batch, group)[valid])
+    columns["clipped"] = batch.clipped[valid]
+    columns["speed_guard"] = batch.speed_guard[valid]
+    return json_payloads(pl.DataFrame(columns))
+
+
+def _references(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    return json_payloads(
+        pl.DataFrame(
+            {
+                "episode": rows.episode,
+                "step": rows.step,
+                "xi_ref": _struct(schema.XI_FIELDS, batch.xi_ref[valid]),
+                "v_ref": _struct(schema.VIRTUAL_FIELDS, batch.v_ref[valid]),
+            }
+        )
+    )
+
+
+def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    c = batch.carracing
+    return json_payloads(
+        pl.DataFrame(
+            {
+                "episode": rows.episode,
+                "step": rows.step,
+                **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
+                "reward": c["reward"][valid],
+                "tiles": c["tiles"][valid].astype(np.int64),
+                "recovering": c["recovering"][valid] if "recovering" in c else np.zeros(len(rows.step), bool),
+            }
+        )
+    )
+
+
+def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
+    """Foxglove PoseInFrame messages of states ``x`` (k, 5) at ``times``: the car's position and yaw."""
+    half_yaw = 0.5 * x[:, 2]
+    zeros = np.zeros(len(x))
+    pose = pl.DataFrame(
+        {
+            "position": _struct(("x", "y", "z"), np.c_[x[:, :2], zeros]),
+            "orientation": _struct(
+                ("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]
+            ),
+        }
+    ).to_struct("pose")
+    return json_payloads(pl.DataFrame({"timestamp": _timestamp(times), "frame_id": "world", "pose": pose}))
+
+
+def step_topics(
+    batch: EpisodeBatch, valid: np.ndarray, rows: Rows, pose_every: int
+) -> list[tuple[str, np.ndarray, list[bytes]]]:
+    """The batch's per-step messages: (topic, the rows they belong to, payloads)."""
+    every = np.arange(len(rows.step))
+    topics = [(schema.STEP_TOPIC, every, _steps(batch, valid, rows))]
+    if batch.xi_ref is not None:
+        topics.append((schema.REFERENCE_TOPIC, every, _references(batch, valid, rows)))
+    if batch.carracing is not None:
+        topics.append((schema.CARRACING_TOPIC, every, _carracing(batch, valid, rows)))
+    posed = np.flatnonzero(rows.step % pose_every == 0)
+    topics.append((schema.POSE_TOPIC, posed, _poses(batch.x[valid][posed], rows.time[posed])))
+    return topics
+
+
+def _episode_ends(batch: EpisodeBatch, numbers: np.ndarray) -> list[bytes]:
+    """The ``/lfbl/episode`` messages: how each episode ended and its state after the last step."""
+    final = pl.DataFrame(
+        {g: _struct(f, getattr(batch, f"final_{g}")) for g, f in schema.FINAL_GROUPS.items()}
+    ).to_struct("final")
+    columns = {
+        "episode": numbers,
+        "seed": np.asarray(batch.seed, dtype=np.int64),
+        "steps": np.asarray(batch.length, dtype=np.int64),
+        "terminated": np.asarray(batch.terminated, dtype=bool),
+        "truncated": np.asarray(batch.truncated, dtype=bool),
+        "final": final,
+    }
+    if batch.goal is not None:
+        columns["goal"] = _struct(schema.XI_FIELDS, batch.goal)
+    return json_payloads(pl.DataFrame(columns))
+
+
+def _tracks(batch: EpisodeBatch, numbers: np.ndarray, starts: np.ndarray) -> list[tuple[str, list[bytes]]]:
+    """CarRacing's ``/lfbl/track`` messages and their scenes, one each an episode."""
+    tracks, scenes = [], []
+    for (centerline, half_width), episode, start in zip(
+        batch.tracks, numbers.tolist(), starts.tolist(), strict=True
+    ):
+        track = {
+            "episode": episode,
+            "half_width": float(half_width),
+            "tiles": len(centerline),
+            "centerline": [{"x": px, "y": py} for px, py in np.asarray(centerline).tolist()],
+        }
+        tracks.append(orjson.dumps(track))
+        loop = np.vstack([centerline, centerline[:1]])
+        scenes.append(orjson.dumps(_line_strip(start, f"track-{episode}", loop, TRACK)))
+    return [(schema.TRACK_TOPIC, tracks), (schema.TRACK_SCENE_TOPIC, scenes)]
+
+
+def _paths(batch: EpisodeBatch, numbers: np.ndarray, ends: np.ndarray) -> list[tuple[str, list[bytes]]]:
+    """The driven path (and the plan followed) of each episode as Foxglove scenes."""
+    driven, planned = [], []
+    for e, (episode, end) in enumerate(zip(numbers.tolist(), ends.tolist(), strict=True)):
+        path = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
+        driven.append(orjson.dumps(_line_strip(end, f"driven-{episode}", path, DRIVEN)))
+        if batch.xi_ref is not None:
+            plan = np.vstack([batch.xi_ref[e, : batch.length[e]][:, [0, 2]], batch.goal[e, [0, 2]]])
+            planned.append(orjson.dumps(_line_strip(end, f"plan-{episode}", plan, PLANNED)))
+    return [(schema.PATH_TOPIC, driven)] + ([(schema.PLAN_TOPIC, planned)] if planned else [])
+
+
+def batch_messages(
+    batch: EpisodeBatch,
+    rows: Rows,
+    valid: np.ndarray,
+    numbers: np.ndarray,
+    starts: np.ndarray,
+    pose_every: int,
+) -> Messages:
+    """Every message of the batch: its per-step topics, then per episode (at its first step) its track
+    and (after its last step) its end and paths, in write order. ``numbers``: the episodes' numbers in
+    the log; ``starts``: their first steps' log times [ns]."""
+    ends = starts + batch.length * round(batch.dt * NS)
+    episodes, times, sequences, channels, payloads = [], [], [], [], []
+
+    def add(topic: str, episode: np.ndarray, time: np.ndarray, sequence: np.ndarray, encoded: list[bytes]):
+        episodes.append(episode)
+        times.append(time)
+        sequences.append(sequence)
+        channels.append(np.full(len(encoded), schema.CHANNEL_IDS[topic]))
+        payloads.extend(encoded)
+
+    for topic, indices, encoded in step_topics(batch, valid, rows, pose_every):
+        add(topic, rows.episode[indices], rows.time[indices], rows.step[indices], encoded)
+    once = _tracks(batch, numbers, starts) if batch.tracks is not None else []
+    once += [(schema.EPISODE_TOPIC, _episode_ends(batch, numbers)), *_paths(batch, numbers, ends)]
+    zeros = np.zeros(len(numbers), dtype=np.int64)
+    for topic, encoded in once:
+        at = starts if topic in (schema.TRACK_TOPIC, schema.TRACK_SCENE_TOPIC) else ends
+        add(topic, numbers, at, zeros, encoded)
+    episode, time = np.concatenate(episodes), np.concatenate(times)
+    order = np.lexsort((time, episode))  # stable: ties keep the order added
+    return Messages(
+        episode=episode[order],
+        channel=np.concatenate(channels)[order],
+        time=time[order],
+        sequence=np.concatenate(sequences)[order],
+        payloads=[payloads[i] for i in order.tolist()],
+    )
+
+
+DRIVEN = {"r": 0.1, "g": 0.4, "b": 0.9, "a": 1.0}
+PLANNED = {"r": 0.9, "g": 0.5, "b": 0.1, "a": 1.0}
+TRACK = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
+
+
+def _line_strip(t_ns: int, entity: str, points: np.ndarray, color: dict) -> dict:
+    """A Foxglove SceneUpdate holding one line strip (type 0) through ``points`` (k, 2)."""
+    stamp = {"sec": t_ns // NS, "nsec": t_ns % NS}
+    finite = points[np.isfinite(points).all(axis=1)]
+    return {
+        "deletions": [],
+        "entities": [
+            {
+                "timestamp": stamp,
+                "frame_id": "world",
+                "id": entity,
+                "lifetime": {"sec": 0, "nsec": 0},
+                "frame_locked": False,
+                "metadata": [],
+                "arrows": [],
+                "cubes": [],
+                "spheres": [],
+                "cylinders": [],
+                "lines": [
+                    {
+                        "type": 0,
+                        "pose": {
+                            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                        },
+                        "thickness": 0.05,
+                        "scale_invariant": False,
+                        "points": [{"x": px, "y": py, "z": 0.0} for px, py in finite.tolist()],
+                        "color": color,
+                        "colors": [],
+                        "indices": [],
+                    }
+                ],
+                "triangles": [],
+                "texts": [],
+                "models": [],
+            }
+        ],
+    }
