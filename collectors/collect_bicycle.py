@@ -210,10 +210,9 @@ def collect_bicycle(
     metadata = {RUN_RECORD: run_info(config, "lfbl-collect bicycle", extra_metadata).to_metadata()}
     writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
     bar = tqdm(total=count, unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with writer as log:
+    with writer as log, bar:  # the bar is closed before an error is reported
         for batch in rollout_batches(config, controller, first, count, policy):
             log.write(batch, on_episode=lambda: (bar.update(), on_episode and on_episode()))
-    bar.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
     seconds = time.perf_counter() - start
     return {

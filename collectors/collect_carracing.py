@@ -385,11 +385,10 @@ def collect_carracing(
     began = time.perf_counter()
     writer = LogWriter(out, metadata, pose_every=config.pose_every, first_episode=first, overwrite=overwrite)
     bar = tqdm(total=len(seeds), unit="episode", disable=not progress, file=sys.stderr, mininterval=1.0)
-    with writer as log:
+    with writer as log, bar:  # the bar is closed before an error is reported
         for seed in seeds:
             episode = run_episode(env, int(seed), driver, config.steps)
             log.write(episode, on_episode=lambda: (bar.update(), on_episode and on_episode()))
-    bar.close()
     env.close()
     out.with_suffix(".config.toml").write_text(to_toml(config))
     return {

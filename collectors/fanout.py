@@ -109,10 +109,9 @@ def run_jobs(
     (``ray``: a local Ray instance, or the cluster at ``RAY_ADDRESS``); return the totals. A share
     that fails raises after the others finish (its ``.part`` file keeps every episode it completed)."""
     began = time.perf_counter()
-    bar = tqdm(total=sum(j.count for j in jobs), unit="episode", disable=not progress, file=sys.stderr)
     run = _run_on_ray if engine == "ray" else _run_on_processes
-    summaries, errors = run(jobs, workers, bar)
-    bar.close()
+    with tqdm(total=sum(j.count for j in jobs), unit="episode", disable=not progress, file=sys.stderr) as bar:
+        summaries, errors = run(jobs, workers, bar)
     if errors:
         raise CollectionFailed("collection failed in " + "; ".join(errors))
     return {

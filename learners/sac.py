@@ -360,48 +360,48 @@ class Trainer:
         gets each evaluation's metrics.csv row as training goes (a sweep reports them to Ray Tune)."""
         c = self.config
         self._prepare(resume, inputs)
+        began = time.perf_counter() - self.wall
+        metrics: dict[str, float] = {}
         bar = tqdm(
             total=c.steps,
             initial=self.step,
             unit="step",
             disable=not progress,
             file=sys.stderr,
-            mininterval=1.0,
+            mininterval=1,
         )
-        began = time.perf_counter() - self.wall
-        metrics: dict[str, float] = {}
-        while self.step < c.steps:
-            if self.env is not None:
-                self._act()
-                if self.step < c.random_steps:
-                    self.step += 1
-                    bar.update()
-                    continue
-            batch = self.buffer.sample(c.batch_size)
-            metrics = self.algo.update(batch)
-            self.step += 1
-            bar.update()
-            bad = _finite(metrics)
-            if bad is not None:
-                raise TrainingDiverged(
-                    f"{bad} became {metrics[bad]} at step {self.step}; the last good checkpoint "
-                    f"({self.checkpoint}) is kept"
-                )
-            self.wall = time.perf_counter() - began
-            if self.step % c.eval_every == 0 or self.step == c.steps:
-                row = {
-                    "step": self.step,
-                    "wall_seconds": round(self.wall, 3),
-                    **{k: metrics[k] for k in LOSSES},
-                }
-                self.run_dir.append_metrics(self._evaluate(row))
-                if on_evaluation is not None:
-                    on_evaluation(row)
-                if np.isfinite(row["heldout_loss"]):
-                    bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
-            if self.step % c.checkpoint_every == 0 or self.step == c.steps:
-                self._save()
-        bar.close()
+        with bar:  # closed before an error is reported
+            while self.step < c.steps:
+                if self.env is not None:
+                    self._act()
+                    if self.step < c.random_steps:
+                        self.step += 1
+                        bar.update()
+                        continue
+                batch = self.buffer.sample(c.batch_size)
+                metrics = self.algo.update(batch)
+                self.step += 1
+                bar.update()
+                bad = _finite(metrics)
+                if bad is not None:
+                    raise TrainingDiverged(
+                        f"{bad} became {metrics[bad]} at step {self.step}; the last good checkpoint "
+                        f"({self.checkpoint}) is kept"
+                    )
+                self.wall = time.perf_counter() - began
+                if self.step % c.eval_every == 0 or self.step == c.steps:
+                    row = {
+                        "step": self.step,
+                        "wall_seconds": round(self.wall, 3),
+                        **{k: metrics[k] for k in LOSSES},
+                    }
+                    self.run_dir.append_metrics(self._evaluate(row))
+                    if on_evaluation is not None:
+                        on_evaluation(row)
+                    if np.isfinite(row["heldout_loss"]):
+                        bar.set_postfix(heldout_loss=f"{row['heldout_loss']:.2e}")
+                if self.step % c.checkpoint_every == 0 or self.step == c.steps:
+                    self._save()
         return self.export()
 
     def _evaluate(self, row: dict) -> dict:

@@ -362,7 +362,7 @@ def run_local(
     bar = tqdm(total=len(trials), unit="trial", disable=not progress, file=sys.stderr)
     failed = 0
     context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked torch threads
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with bar, ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = {pool.submit(run_trial, trial): trial for trial in trials}
         for future in as_completed(futures):
             try:
@@ -372,7 +372,6 @@ def run_local(
             failed += record["status"] != "ok"
             bar.update()
             bar.set_postfix(failed=failed)
-    bar.close()
 
 
 def engine_of(name: str) -> Engine:

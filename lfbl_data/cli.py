@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 import typing
 from collections.abc import Callable
@@ -20,6 +21,8 @@ USER_ERRORS = (
     PermissionError,
 )
 """What a user can fix: reported as one line. Anything else is a bug and keeps its traceback."""
+FULL_OR_READ_ONLY = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+"""OSErrors of the machine, not of lfbl (a full disk or quota, a read-only mount): one line too."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -35,6 +38,12 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
         return main() or 0
     except USER_ERRORS as err:
         print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr)  # one line, always
+        return 2
+    except OSError as err:
+        if err.errno not in FULL_OR_READ_ONLY:
+            raise
+        where = f" writing {err.filename}" if err.filename else ""
+        print(f"{prog}: error: {err.strerror}{where}: free space or write to another folder", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

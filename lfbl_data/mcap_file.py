@@ -102,10 +102,11 @@ class ChunkWriter:
             raise
 
     def flush(self) -> None:
-        """Wait until every queued write is in the stream, then flush it."""
+        """Wait until every queued write is in the stream, then flush it (not after a failed write)."""
         while self._in_flight:
             self._in_flight.popleft().result()
-        self._stream.flush()
+        if not self._failed.is_set():
+            self._stream.flush()
 
     def _write(self, data: bytes) -> None:
         self._stream.write(data)

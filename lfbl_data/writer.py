@@ -8,9 +8,10 @@ its own (MCAP does not checksum metadata), and the file is written under an excl
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import platform
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
@@ -68,7 +69,20 @@ class LogWriter:
         self.overwrite = overwrite
         check_output(self.path, overwrite)
         self.part_path = exclusive_part(self.path)
+        self._failed = False
         self._file = open(self.part_path, "wb")
+        with self._writes():
+            self._start(metadata, first_episode)
+        self.pose_every = pose_every
+        self.first_episode = first_episode
+        self.episodes_written = 0
+        self.steps_written = 0
+        self.clipped_steps = 0
+        self._clock_ns = 0
+        self._closed = False
+
+    def _start(self, metadata: dict[str, dict[str, str]] | None, first_episode: int) -> None:
+        """The header, schemas, channels and metadata records, flushed (a readable file from the start)."""
         self._mcap = ChunkWriter(self._file, profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
         self._channels = {}
         schema_ids: dict[str, int] = {}  # the three scene topics share one SceneUpdate schema
@@ -88,14 +102,20 @@ class LogWriter:
         self._add_metadata("lfbl.format", file_info)
         for name, record in (metadata or {}).items():
             self._add_metadata(name, record)
-        self._mcap.flush()  # a readable file from the start
-        self.pose_every = pose_every
-        self.first_episode = first_episode
-        self.episodes_written = 0
-        self.steps_written = 0
-        self.clipped_steps = 0
-        self._clock_ns = 0
-        self._closed = False
+        self._mcap.flush()
+
+    @contextlib.contextmanager
+    def _writes(self) -> Iterator[None]:
+        """Report a failed write (a full disk, a read-only or lost mount) as one error naming the file."""
+        try:
+            yield
+        except OSError as err:
+            self._failed = True
+            raise LogWriteError(
+                f"could not write {self.part_path} ({err.strerror or err}): free space or write to another "
+                "folder; the episodes written before the failure stay readable in that file "
+                "('lfbl-collect recover' rewrites it as a complete log)"
+            ) from None
 
     def __enter__(self) -> LogWriter:
         return self
@@ -123,12 +143,13 @@ class LogWriter:
         )
         messages = batch_messages(batch, rows, valid, numbers, starts, self.pose_every)
         for chunk in messages.episodes():
-            self._mcap.add_chunk(
-                messages.channel[chunk],
-                messages.time[chunk],
-                messages.payloads[chunk],
-                messages.sequence[chunk],
-            )
+            with self._writes():
+                self._mcap.add_chunk(
+                    messages.channel[chunk],
+                    messages.time[chunk],
+                    messages.payloads[chunk],
+                    messages.sequence[chunk],
+                )
             self.episodes_written += 1
             if on_episode is not None:
                 on_episode()
@@ -165,9 +186,10 @@ class LogWriter:
         time_ns = np.asarray(time_ns, dtype=np.int64)
         for lo in range(0, len(payloads), RAW_CHUNK):
             hi = min(lo + RAW_CHUNK, len(payloads))
-            self._mcap.add_chunk(
-                np.full(hi - lo, channel), time_ns[lo:hi], payloads[lo:hi], np.arange(lo, hi)
-            )
+            with self._writes():
+                self._mcap.add_chunk(
+                    np.full(hi - lo, channel), time_ns[lo:hi], payloads[lo:hi], np.arange(lo, hi)
+                )
 
     def _add_metadata(self, name: str, record: dict[str, str]) -> None:
         self._mcap.add_metadata(name, {**record, "crc32": metadata_crc(name, record)})
@@ -178,20 +200,24 @@ class LogWriter:
         if self._closed:
             return self.path if complete else self.part_path
         self._closed = True
-        self._add_metadata(
-            "lfbl.end",
-            {
-                "complete": str(complete).lower(),
-                "episodes": str(self.episodes_written),
-                "steps": str(self.steps_written),
-            },
-        )
-        self._mcap.finish()
-        self._file.close()
+        if self._failed:  # nothing more is written after a failed write; the .part keeps what was
+            with contextlib.suppress(OSError):
+                self._mcap.finish()
+                self._file.close()
+            return self.part_path
+        end = {"complete": str(complete).lower(), "episodes": str(self.episodes_written)}
+        with self._writes():
+            self._add_metadata("lfbl.end", {**end, "steps": str(self.steps_written)})
+            self._mcap.finish()
+            self._file.close()
         if complete:
             publish(self.part_path, self.path, self.overwrite)
             return self.path
         return self.part_path
+
+
+class LogWriteError(LfblError, OSError):
+    """The log file could not be written (a full disk, a read-only or lost mount)."""
 
 
 class NonFiniteValue(LfblError, ValueError):

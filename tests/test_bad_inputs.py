@@ -9,18 +9,22 @@ is still empty afterwards.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
+import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pytest
 
 from analysis.cli import main as report_main
 from collectors.cli import main as collect_main
 from learners.cli import main as learn_main
+from lfbl_data.cli import run_command
 from tests.helpers import FIXTURES
 
 MAINS: dict[str, Callable[[list[str]], int]] = {
@@ -312,3 +316,54 @@ def test_a_refused_sweep_leaves_nothing_so_the_fixed_file_runs(inputs, tmp_path)
         fixed.unlink()
     assert code == 0, err
     assert len(list((out / "trials").iterdir())) == 4  # 2 settings × 2 seeds, none counted twice
+
+
+def test_a_full_disk_is_one_line_and_the_episodes_before_it_stay_readable(tmp_path, monkeypatch):
+    """The collector's file system fills up mid-run: one line naming the .part file, exit 2, and
+    the .part holds the whole episodes written before, each equal to the same run's full log."""
+    from lfbl_data import LogSalvageWarning, read_log
+    from lfbl_data.mcap_file import ChunkWriter
+
+    argv = ["bicycle", "--episodes", "12", "--seed", "3"]
+    assert invoke("lfbl-collect", [*argv, "--out", str(tmp_path / "whole.mcap")])[0] == 0
+    reference = read_log(tmp_path / "whole.mcap")
+    write, calls = ChunkWriter._write, []
+
+    def fill_up(self, data):
+        calls.append(len(data))
+        if sum(calls) > 60_000:  # the disk is full after about six episodes
+            raise OSError(errno.ENOSPC, "No space left on device")
+        write(self, data)
+
+    monkeypatch.setattr(ChunkWriter, "_write", fill_up)
+    code, _, err = invoke("lfbl-collect", [*argv, "--out", str(tmp_path / "full.mcap")])
+    assert code == 2 and "Traceback" not in err, err
+    (line,) = [line for line in err.splitlines() if "error" in line]  # after the closed progress bar
+    assert err.rstrip().endswith(line)
+    assert "full.mcap.part (No space left on device)" in line and "recover" in line
+    with pytest.warns(LogSalvageWarning):
+        kept = read_log(tmp_path / "full.mcap.part")
+    assert 0 < kept.episodes.height < 12
+    want = reference.steps.filter(pl.col("episode").is_in(kept.episodes["episode"].implode()))
+    assert kept.steps.drop("complete").equals(want.drop("complete"))
+
+
+@pytest.mark.parametrize("number", [errno.ENOSPC, errno.EDQUOT, errno.EROFS])
+def test_a_full_or_read_only_file_system_is_one_line_anywhere(number, capsys):
+    def fails():
+        raise OSError(number, os.strerror(number), "runs/x/metrics.csv")
+
+    assert run_command("lfbl-learn", fails) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert (
+        line
+        == f"lfbl-learn: error: {os.strerror(number)} writing runs/x/metrics.csv: free space or write to another folder"
+    )
+
+
+def test_other_os_errors_keep_their_traceback():
+    def fails():
+        raise OSError(errno.EBADF, "Bad file descriptor")
+
+    with pytest.raises(OSError, match="Bad file descriptor"):
+        run_command("lfbl-learn", fails)
