@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from lfbl_data.config import to_toml
-from lfbl_data.files import json_safe
+from lfbl_data.files import check_parents, json_safe
 
 
 class RunDir:
@@ -17,6 +17,7 @@ class RunDir:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        check_parents(self.path)
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} is a file: --out names the learner's output folder")
 

@@ -55,6 +55,7 @@ import polars as pl
 from tqdm import tqdm
 
 from lfbl_data.config import ConfigError, as_override, load_config, read_toml
+from lfbl_data.files import check_parents
 
 LEARNERS = ("lstsq", "sac")
 DISTRIBUTIONS = ("uniform", "log_uniform", "integer", "choice")
@@ -256,6 +257,26 @@ def plan_trials(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
     return trials
 
 
+def _check_device(sweep_file: Path, sweep: Sweep, trials: list[dict[str, Any]], engine: str) -> None:
+    """Refuse ``device = cuda`` where the trials could not use it: Ray Tune gives each trial one CPU
+    and no GPU, and the local engine needs CUDA on this machine."""
+    if sweep.learner != "sac":
+        return
+    from learners.sac import SACConfig, torch_device
+
+    if all(load_config(SACConfig, overrides=t["overrides"]).device == "cpu" for t in trials):
+        return
+    if engine == "ray":
+        raise ConfigError(
+            f"sweep file '{sweep_file}': device = cuda, but Ray Tune trials are given one CPU and no "
+            "GPU: sweep on the CPU (device = cpu, the default), or with --engine local on a GPU machine"
+        )
+    try:
+        torch_device("cuda")
+    except ConfigError as err:
+        raise ConfigError(f"sweep file '{sweep_file}': {err}") from None
+
+
 def run_trial(trial: dict[str, Any], on_evaluation: Callable[[dict], object] | None = None) -> dict[str, Any]:
     """Run one trial in its own folder and write its trial.json; never raises (a failure is recorded).
     A SAC trial passes each evaluation's metrics row to ``on_evaluation`` as it trains.
@@ -391,6 +412,7 @@ def run_sweep(
     progress: bool = True,
 ) -> pl.DataFrame:
     """Run (or resume) a sweep into ``out``; return the per-trial table (also in trials.csv)."""
+    check_parents(out)
     sweep = load_sweep(sweep_file)
     if sweep.scheduler == "asha" and engine != "ray":
         raise ConfigError(
@@ -402,6 +424,7 @@ def run_sweep(
             f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
         )
     trials = plan_trials(sweep, out)  # every setting is checked before anything is written
+    _check_device(sweep_file, sweep, trials, engine)
     schedule = asha_schedule(trials) if sweep.scheduler == "asha" else None
     if engine == "ray":
         from collectors.cluster import check_storage

@@ -23,8 +23,21 @@ def part_path(path: Path) -> Path:
     return path.with_name(path.name + ".part")
 
 
+def check_parents(path: Path) -> None:
+    """Refuse an output under a file: the folder it goes in cannot be made where a file stands."""
+    for parent in Path(path).parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(
+                    f"{parent} is a file, so {path} cannot be made inside it: give an output path in a folder"
+                )
+            return
+
+
 def check_output(path: Path, overwrite: bool) -> None:
-    """Refuse an output that exists (unless ``overwrite``) or is being written by another command."""
+    """Refuse an output that exists (unless ``overwrite``), is under a file, or is being written by
+    another command."""
+    check_parents(path)
     if path.is_dir():
         raise FileExistsError(f"{path} is a folder: give a file name ending in .mcap")
     if path.exists() and not overwrite:

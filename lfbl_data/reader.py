@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
 from lfbl_data.errors import LfblError, first_line
-from lfbl_data.files import UNBOUNDED_CHUNK, exclusive_part, publish
+from lfbl_data.files import UNBOUNDED_CHUNK, check_parents, exclusive_part, publish
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
 from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
 
@@ -502,6 +502,7 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
     source, target = Path(source), Path(target)
     if not source.is_file():
         raise FileNotFoundError(f"log file '{source}' does not exist")
+    check_parents(target)
     if target.exists() and source.resolve() == target.resolve():
         raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
     if target.exists() and not overwrite:

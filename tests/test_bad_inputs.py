@@ -94,6 +94,8 @@ def inputs(tmp_path_factory) -> Path:
     (d / "sweep_value.toml").write_text(sweep.replace("[0.2, 0.3]", "[0.2, 1.5]"))
     asha = 'learner = "sac"\nlog = "log.mcap"\nscheduler = "asha"\n[base]\nselect = "last"\n'
     (d / "sweep_asha_last.toml").write_text(asha)
+    (d / "sweep_fixed_ok.toml").write_text(sweep)
+    (d / "sweep_cuda.toml").write_text('learner = "sac"\nlog = "log.mcap"\n[base]\ndevice = "cuda"\n')
     mixed = d / "mixed"
     mixed.mkdir()
     shutil.copy(FIXTURES / "bicycle_small.mcap", mixed / "a.mcap")
@@ -163,6 +165,10 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("unknown engine", "lfbl-collect", [*COLLECT, "--engine", "spark"]),
     ("out not mcap", "lfbl-collect", ["bicycle", "--out", "o.txt", "--quiet"]),
     ("out is a folder", "lfbl-collect", ["bicycle", "--out", "{in}/folder.mcap", "--quiet"]),
+    ("out under a file", "lfbl-collect", ["bicycle", "--out", "{in}/image.png/x.mcap", "--quiet"]),
+    ("recover into a file's folder", "lfbl-collect", ["recover", "{in}/log.mcap", "{in}/image.png/r.mcap"]),
+    ("learner out under a file", "lfbl-learn", ["lstsq", "--log", "{in}/log.mcap", "--out", "{in}/image.png/l"]),
+    ("sweep out under a file", "lfbl-learn", ["sweep", "--config", "{in}/sweep_fixed_ok.toml", "--out", "{in}/image.png/s"]),
     ("binary config", "lfbl-collect", [*COLLECT, "--config", "{in}/binary.toml"]),
     ("missing config", "lfbl-collect", [*COLLECT, "--config", "{in}/none.toml"]),
     ("folder as config", "lfbl-collect", [*COLLECT, "--config", "{in}/empty"]),
@@ -242,6 +248,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("sweep value out of domain", "lfbl-learn", ["sweep", "--config", "{in}/sweep_value.toml", "--out", "sw"]),
     ("sweep file missing", "lfbl-learn", ["sweep", "--config", "{in}/none.toml", "--out", "sw"]),
     ("sweep ASHA without validation", "lfbl-learn", ["sweep", "--config", "{in}/sweep_asha_last.toml", "--out", "sw", "--engine", "ray"]),
+    ("sweep on cuda on Ray", "lfbl-learn", ["sweep", "--config", "{in}/sweep_cuda.toml", "--out", "sw", "--engine", "ray"]),
     ("sweep workers zero", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw", "--workers", "0"]),
     # lfbl-report
     ("report an empty folder", "lfbl-report", ["{in}/empty"]),
@@ -367,3 +374,16 @@ def test_other_os_errors_keep_their_traceback():
 
     with pytest.raises(OSError, match="Bad file descriptor"):
         run_command("lfbl-learn", fails)
+
+
+def test_a_cuda_sweep_on_the_local_engine_is_refused_where_torch_sees_no_gpu(inputs, tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "sw"
+    code, _, err = invoke(
+        "lfbl-learn", ["sweep", "--config", str(inputs / "sweep_cuda.toml"), "--out", str(out)]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "sweep_cuda.toml': device = cuda" in err and "sees no CUDA device" in err
+    assert not out.exists()
