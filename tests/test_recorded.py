@@ -12,6 +12,7 @@ from pathlib import Path
 
 import jsonschema
 import numpy as np
+import polars as pl
 import pytest
 from mcap.reader import SeekingReader
 from numpy.testing import assert_allclose
@@ -312,6 +313,7 @@ WRONG_UNITS = [
     ('signals.velocity_frame="world"', "signals.velocity_frame"),
     ("signals.yaw_rate.scale=-1.0", "sign is flipped"),
     ('signals.yaw_rate.unit="rad/s"', "signals.yaw_rate is 57.3×"),
+    ("signals.accel.scale=100.0", "signals.accel reaches"),  # e.g. cm/s² read as m/s²
 ]
 
 
@@ -442,3 +444,60 @@ def test_time_stamps_that_run_back_or_repeat_are_sorted_merged_and_named(tmp_pat
     assert set(clock.values()) <= set(
         json.loads(read_log(tmp_path / "jump.mcap").run.extra["import_warnings"])
     )
+
+
+def _edited_csv(tmp_path: Path, sources, name: str, column: str, edit) -> Path:
+    """The synthetic drive's CSV with ``edit`` applied to one column (polars expression → expression)."""
+    frame = pl.read_csv(sources["dir"] / "drive.csv", infer_schema_length=None)
+    frame.with_columns(edit(pl.col(column)).alias(column)).write_csv(tmp_path / name)
+    return tmp_path / name
+
+
+def test_a_clock_that_starts_before_zero_is_shifted_and_the_steps_are_the_same(tmp_path, sources, imported):
+    """A CSV timed from an event (negative times) imports as the same drive; MCAP's unsigned log
+    times start at 0, so the whole clock moves by the amount named in the warning and the run record."""
+    early = _edited_csv(tmp_path, sources, "early.csv", "time_ms", lambda t: t - 3_600_000.0)
+    summary = _import("csv", early, CSV_MAP, tmp_path / "early.mcap")
+    (shift,) = [w for w in summary["warnings"] if "clock starts" in w]
+    log, reference = read_log(tmp_path / "early.mcap"), read_log(imported["csv"])
+    moved = int(log.run.extra["clock_shift_ns"])
+    assert moved > 3_600 * 10**9 - 10**9 and f"{moved / 1e9:.6g} s before 0" in shift
+    assert log.steps.drop("t").equals(reference.steps.drop("t"))
+    assert read_log(imported["csv"]).run.extra["clock_shift_ns"] == "0"
+
+
+def test_a_steering_angle_beyond_a_quarter_turn_is_refused_in_one_line(tmp_path, sources):
+    """Degrees declared as radians (or a scale off by 1,000) give angles no wheel reaches."""
+    text = CSV_MAP.read_text().replace(
+        'steering = { field = "steer_deg", unit = "deg" }', 'steering = { field = "steer_deg", unit = "rad" }'
+    )
+    assert text != CSV_MAP.read_text()
+    (tmp_path / "map.toml").write_text(text)
+    code, err = invoke(
+        [
+            "csv",
+            str(sources["dir"] / "drive.csv"),
+            "--map",
+            str(tmp_path / "map.toml"),
+            "--out",
+            str(tmp_path / "o.mcap"),
+        ]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "signals.steering reaches" in err and "degrees read as radians" in err
+    assert not (tmp_path / "o.mcap").exists() and not (tmp_path / "o.mcap.part").exists()
+
+
+def test_infinite_samples_are_dropped_and_counted(tmp_path, sources):
+    rows = pl.int_range(pl.len())
+    spiky = _edited_csv(
+        tmp_path,
+        sources,
+        "spiky.csv",
+        "accel",
+        lambda a: pl.when(rows % 500 == 7).then(float("inf")).otherwise(a),
+    )
+    summary = _import("csv", spiky, CSV_MAP, tmp_path / "spiky.mcap")
+    (warning,) = [w for w in summary["warnings"] if "±inf" in w]
+    expected = pl.read_csv(tmp_path / "spiky.csv", infer_schema_length=None)["accel"].is_infinite().sum()
+    assert warning.startswith(f"accel: {expected:,} samples were ±inf") and expected > 5

@@ -12,7 +12,7 @@ import numpy as np
 
 from collectors.recorded.align import Cut, Grid
 from collectors.recorded.mapping import ImportMap
-from collectors.recorded.sources import Series
+from collectors.recorded.sources import Series, SourceError
 from collectors.recorded.state import body_velocity
 
 RATIO = (0.8, 1.25)
@@ -51,6 +51,44 @@ def clock_warnings(signals: dict[str, Series]) -> list[str]:
         "the log there or pick another time field (time.field, time.stamp)"
         for (back, same), names in counts.items()
     ]
+
+
+STEERING_LIMIT = 0.5 * np.pi
+"""No front wheel steers a quarter turn or more: beyond it, the unit or scale is wrong."""
+ACCEL_LIMIT = 30.0
+"""A commanded acceleration beyond 3 g [m/s²] in more than 1 % of the samples is flagged."""
+
+
+def value_warnings(signals: dict[str, Series]) -> list[str]:
+    """A warning per signal with ±inf samples (dropped) and for an acceleration beyond any car's."""
+    warnings = [
+        f"{name}: {series.infinite:,} samples were ±inf and were dropped (as empty cells are)"
+        for name, series in signals.items()
+        if series.infinite
+    ]
+    if "accel" in signals and len(values := np.abs(signals["accel"].values)):
+        if (top := float(np.percentile(values, 99))) > ACCEL_LIMIT:
+            warnings.append(
+                f"signals.accel reaches {top:.3g} m/s² in 1 % of its samples, beyond what a car does: "
+                "check its unit and scale"
+            )
+    return warnings
+
+
+def check_steering(signals: dict[str, Series]) -> None:
+    """Refuse a steering angle no front wheel reaches (a unit read wrongly, e.g. degrees as radians).
+
+    Raises:
+        SourceError: some steering sample is at or beyond ±90°.
+    """
+    if "steering" not in signals or not len(signals["steering"].values):
+        return
+    top = float(np.abs(signals["steering"].values).max())
+    if top >= STEERING_LIMIT:
+        raise SourceError(
+            f"signals.steering reaches {top:.4g} rad ({np.degrees(top):.4g}°), at or beyond the ±90° no "
+            "front wheel steers: check its unit (degrees read as radians?) and scale"
+        )
 
 
 def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:

@@ -16,10 +16,10 @@ import numpy as np
 
 from collectors.bicycle import BicycleParams
 from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
-from collectors.recorded.checks import clock_warnings, consistency_warnings
+from collectors.recorded.checks import check_steering, clock_warnings, consistency_warnings, value_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.pedals import PedalMap, fit_pedal_map
-from collectors.recorded.sources import SourceError, read_source
+from collectors.recorded.sources import SourceError, clock_from_zero, read_source
 from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
 from lfbl_data.encode import EpisodeBatch
@@ -93,6 +93,7 @@ def _run_info(
     pedal_map: PedalMap | None,
     command: str,
     warnings: list[str],
+    clock_shift_ns: int,
 ) -> RunInfo:
     """The imported log's ``lfbl.run`` record: the model, the mapping, the source and its digest."""
     valid = np.arange(batch.u.shape[1])[None, :] < batch.length[:, None]
@@ -103,6 +104,7 @@ def _run_info(
         "source_sha256": _sha256(Path(source)),
         "signals": json.dumps({k: asdict(s) for k, s in mapped(mapping.signals).items()}),
         "episode_start_ns": json.dumps(batch.start_ns.tolist()),
+        "clock_shift_ns": str(clock_shift_ns),
     }
     if pedal_map is not None:
         extra["pedal_map"] = json.dumps(pedal_map.to_json())
@@ -141,6 +143,8 @@ def import_recording(
         raise FileExistsError(f"--out {out} is the source itself: give another file name")
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
     recording = read_source(kind, Path(source), mapping)
+    check_steering(recording.signals)
+    shift = clock_from_zero(recording)
     grid = to_grid(recording.signals, mapping)
     derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
@@ -155,8 +159,14 @@ def import_recording(
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
-    warnings = clock_warnings(recording.signals) + consistency_warnings(grid, cut, mapping)
-    info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings)
+    warnings = clock_warnings(recording.signals) + value_warnings(recording.signals)
+    if shift:
+        warnings.append(
+            f"the source's clock starts {shift / 1e9:.6g} s before 0: every time was shifted by that much "
+            "(MCAP log times start at 0; the run record keeps it as clock_shift_ns)"
+        )
+    warnings += consistency_warnings(grid, cut, mapping)
+    info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings, shift)
     with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
         writer.write(batch)
         for raw in recording.raw:

@@ -33,6 +33,8 @@ class Series:
     """samples the source held after a later time stamp (sorted into place)"""
     repeated: int = 0
     """samples whose time stamp an earlier one had (the last of each was kept)"""
+    infinite: int = 0
+    """samples whose value was ±inf (dropped, as an empty cell is)"""
 
 
 @dataclass
@@ -65,12 +67,27 @@ def to_si(name: str, signal: Signal, values: np.ndarray) -> np.ndarray:
 def _sorted(time_ns: np.ndarray, values: np.ndarray) -> Series:
     """Samples in time order, repeated time stamps merged to the last one, non-finite values dropped."""
     finite = np.isfinite(values).reshape(len(values), -1).all(axis=1)
+    infinite = int(np.isinf(values).reshape(len(values), -1).any(axis=1).sum())
     time_ns, values = time_ns[finite], values[finite]
     out_of_order = int(np.sum(time_ns[1:] < np.maximum.accumulate(time_ns)[:-1]))
     order = np.argsort(time_ns, kind="stable")
     time_ns, values = time_ns[order], values[order]
     last = np.append(time_ns[1:] != time_ns[:-1], True)
-    return Series(time_ns[last], values[last], out_of_order, int(len(last) - last.sum()))
+    return Series(time_ns[last], values[last], out_of_order, int(len(last) - last.sum()), infinite)
+
+
+def clock_from_zero(recording: Recording) -> int:
+    """Shift every time of ``recording`` (in place) so that none is negative, as MCAP's unsigned log
+    times need (a CSV's time may count from an event); returns the shift [ns] (0: none needed)."""
+    times = [s.time_ns for s in recording.signals.values()] + [r.time_ns for r in recording.raw]
+    earliest = min((int(t.min()) for t in times if len(t)), default=0)
+    if earliest >= 0:
+        return 0
+    for series in recording.signals.values():
+        series.time_ns = series.time_ns - earliest
+    for raw in recording.raw:
+        raw.time_ns = raw.time_ns - earliest
+    return -earliest
 
 
 def read_csv(path: Path, mapping: ImportMap) -> Recording:
