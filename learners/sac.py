@@ -142,14 +142,21 @@ def torch_device(device: str) -> str:
         ConfigError: cuda on a machine where torch sees no CUDA device.
     """
     if device == "cuda":
-        if not torch.cuda.is_available():
-            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+        if missing := cuda_missing():
             raise ConfigError(
-                f"device = cuda, but torch {torch.__version__} ({build}) sees no CUDA device here: "
-                "use --device cpu, or install a CUDA build of torch on a machine with a GPU"
+                f"device = cuda, but {missing}: use --device cpu, or install a CUDA build of torch on a "
+                "machine with a GPU"
             )
         return "cuda:0"
     return "cpu"
+
+
+def cuda_missing() -> str:
+    """Why torch cannot train on a GPU here ('' when it can)."""
+    if torch.cuda.is_available():
+        return ""
+    build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+    return f"torch {torch.__version__} ({build}) sees no CUDA device here"
 
 
 def _finite(metrics: dict[str, float]) -> str | None:

@@ -262,19 +262,16 @@ def _check_device(sweep_file: Path, sweep: Sweep, trials: list[dict[str, Any]], 
     and no GPU, and the local engine needs CUDA on this machine."""
     if sweep.learner != "sac":
         return
-    from learners.sac import SACConfig, torch_device
+    from learners.sac import SACConfig, cuda_missing
 
     if all(load_config(SACConfig, overrides=t["overrides"]).device == "cpu" for t in trials):
         return
-    if engine == "ray":
+    why = "Ray Tune trials are given one CPU and no GPU" if engine == "ray" else cuda_missing()
+    if why:
         raise ConfigError(
-            f"sweep file '{sweep_file}': device = cuda, but Ray Tune trials are given one CPU and no "
-            "GPU: sweep on the CPU (device = cpu, the default), or with --engine local on a GPU machine"
+            f"sweep file '{sweep_file}': device = cuda, but {why}: sweep on the CPU (device = \"cpu\", "
+            "the default)" + (", or with --engine local on a GPU machine" if engine == "ray" else "")
         )
-    try:
-        torch_device("cuda")
-    except ConfigError as err:
-        raise ConfigError(f"sweep file '{sweep_file}': {err}") from None
 
 
 def run_trial(trial: dict[str, Any], on_evaluation: Callable[[dict], object] | None = None) -> dict[str, Any]:
