@@ -67,6 +67,15 @@ class TaskConfig:
         if any(len(w) != 3 or not np.isfinite(w).all() or w[0] < 0 for w in self.waypoints):
             raise ValueError("each task waypoint is [step, p_x, p_y]: a step ≥ 0 and two finite numbers")
 
+    def check_waypoints(self, steps: int) -> None:
+        """Refuse a waypoint outside an episode of ``steps`` steps (plans pass them at 1 … steps − 1)."""
+        for step, _, _ in self.waypoints:
+            if not 0 < step < steps:
+                raise ValueError(
+                    f"task.waypoints: step {step:g} is outside the episode's steps 1 … {steps - 1}: "
+                    "give each waypoint a step inside it, or more steps"
+                )
+
     def goal_xi(self) -> np.ndarray:
         return np.array([self.goal[0], self.goal_velocity[0], self.goal[1], self.goal_velocity[1]])
 
@@ -113,6 +122,8 @@ class BicycleCollectConfig:
     tracker: TrackerConfig = TrackerConfig()
 
     def __post_init__(self) -> None:
+        if self.policy != "random":
+            self.task.check_waypoints(self.steps)
         in_memory = min(self.batch, self.episodes) * self.steps
         if in_memory > MAX_STEPS_IN_MEMORY:
             raise ValueError(

@@ -33,6 +33,9 @@ class TaskFile:
     """the episode's length in plant steps (250 × 0.02 s = E1's 5 s)"""
     task: TaskConfig = TaskConfig()
 
+    def __post_init__(self) -> None:
+        self.task.check_waypoints(self.steps)
+
 
 E1 = TaskFile()
 

@@ -223,7 +223,7 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "", base: T | No
     try:
         return dataclasses.replace(base, **values)
     except ValueError as err:  # a dataclass's own __post_init__ check
-        raise ConfigError(f"config '{prefix.rstrip('.') or 'top level'}': {err}") from None
+        raise ConfigError(f"config '{prefix.rstrip('.')}': {err}" if prefix else str(err)) from None
 
 
 def _parse_value(text: str) -> Any:

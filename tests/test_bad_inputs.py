@@ -95,6 +95,7 @@ def inputs(tmp_path_factory) -> Path:
     asha = 'learner = "sac"\nlog = "log.mcap"\nscheduler = "asha"\n[base]\nselect = "last"\n'
     (d / "sweep_asha_last.toml").write_text(asha)
     (d / "sweep_fixed_ok.toml").write_text(sweep)
+    (d / "late_waypoint.toml").write_text("steps = 100\n[task]\nwaypoints = [[150, 1.0, 1.0]]\n")
     (d / "sweep_cuda.toml").write_text('learner = "sac"\nlog = "log.mcap"\n[base]\ndevice = "cuda"\n')
     mixed = d / "mixed"
     mixed.mkdir()
@@ -155,6 +156,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("negative noise", "lfbl-collect", [*COLLECT, "--set", "exploration.input_noise=[-1,0]"]),
     ("task start short", "lfbl-collect", [*COLLECT, "--set", "task.start=[1,2]"]),
     ("waypoint short", "lfbl-collect", [*COLLECT, "--set", "task.waypoints=[[1,2]]"]),
+    ("waypoint past the end", "lfbl-collect", [*COLLECT, "--set", 'policy="planner"', "--set", "task.waypoints=[[400,1,1]]"]),
     ("unknown key", "lfbl-collect", [*COLLECT, "--set", "plant.wheels=4"]),
     ("override without =", "lfbl-collect", [*COLLECT, "--set", "dt"]),
     ("table as value", "lfbl-collect", [*COLLECT, "--set", "plant=1"]),
@@ -257,6 +259,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("report a PNG", "lfbl-report", ["{in}/image.png"]),
     ("report a text file", "lfbl-report", ["{in}/notes.mcap"]),
     ("report nothing", "lfbl-report", []),
+    ("report a task's waypoint past its end", "lfbl-report", ["{in}/log.mcap", "--task", "{in}/late_waypoint.toml"]),
 ]  # fmt: skip
 
 
