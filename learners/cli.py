@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from lfbl_data.cli import Parser, add_config_command, run_command
@@ -137,7 +138,10 @@ def print_comparison(d: dict) -> None:
             f"held-out one-step LFBL loss          {loss['nominal']:.3e}   {loss['learned']:.3e}"
             f"   ({100 * d['loss_cut']['learned']:.1f} % cut)"
         )
-        print(f"{steps}-step open-loop position error    {error['nominal']:.3e}   {error['learned']:.3e}")
+        if np.isfinite(error["nominal"]):
+            print(f"{steps}-step open-loop position error    {error['nominal']:.3e}   {error['learned']:.3e}")
+        else:
+            print(f"{steps}-step open-loop position error    n/a (no held-out episode has {steps} steps)")
     if "evaluate_by" in d:  # a CarRacing learner: drive the stack with it
         print(
             f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"
@@ -207,6 +211,7 @@ def _preprocess(args: argparse.Namespace) -> None:
     from learners.preprocess import (
         TEST_PROFILE,
         PreprocessConfig,
+        check_samples,
         fit_preprocess,
         track_acceleration,
         training_samples,
@@ -221,6 +226,7 @@ def _preprocess(args: argparse.Namespace) -> None:
     if log.plant_kind != "carracing":
         raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
     samples = training_samples(log)
+    check_samples(samples)
     run = RunDir(args.out)
     run.write_config(config, log=str(args.log))
     print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)

@@ -38,6 +38,7 @@ from collectors.corrections import (
     features,
 )
 from lfbl_data.config import Domain
+from lfbl_data.errors import LfblError
 from lfbl_data.linear import discrete_reference, next_xi, scaled_lstsq, xi
 from lfbl_data.schema import columns
 
@@ -94,7 +95,10 @@ def fit_lstsq(
     u = steps.select(columns("u")).to_numpy()[usable]
     accel = accel[usable]
     if len(x) < 3 * len(config.features):
-        raise ValueError(f"only {len(x)} usable steps for {3 * len(config.features)} unknowns per channel")
+        raise LfblError(
+            f"the log has only {len(x)} usable steps for {3 * len(config.features)} unknowns per channel: "
+            "collect more (or longer) episodes, or fit fewer features"
+        )
     offset, gain, _ = nominal_terms(x, model, controller.speed_floor)
     target = u - offset - np.einsum("nij,nj->ni", gain, accel)
     phi = features(config.features, x)

@@ -87,7 +87,8 @@ def offline_scores(
     rows, error = {}, {}
     for name, controller in controllers.items():
         rows[name], v = offline_losses(controller, heldout, episodes, dt)
-        error[name] = float(np.mean(open_loop_error(heldout, v, horizon, dt)))
+        errors = open_loop_error(heldout, v, horizon, dt)
+        error[name] = float(np.mean(errors)) if len(errors) else float("nan")  # no episode that long
     loss = {name: float(np.nanmean(r)) for name, r in rows.items()}
     cut = {k: 1.0 - loss[k] / loss["nominal"] for k in loss if k != "nominal"}
     summary = {

@@ -30,6 +30,7 @@ from collectors.carracing import GEOMETRY, StateCarRacing, car_state
 from learners.export import export_onnx
 from lfbl_data import Log
 from lfbl_data.config import Domain
+from lfbl_data.errors import LfblError
 from lfbl_data.holds import hold_samples
 
 
@@ -70,6 +71,26 @@ def training_samples(log: Log) -> pl.DataFrame:
     holds = hold_samples(log.steps, log.episodes, hold_steps, log.dt)
     stopped_braking = (pl.col("speed") < 0.5) & (pl.col("command.brake") > 0)
     return holds.filter((pl.col("on_road") == 1.0) & ~stopped_braking)
+
+
+MIN_HOLDS = 50
+"""Holds the net is fitted on at the least (``make e2`` records over 5,000)."""
+
+
+def check_samples(samples: pl.DataFrame) -> None:
+    """Refuse holds too few, or too alike, to fit and hold out from (their standardization would be NaN).
+
+    Raises:
+        LfblError: fewer than ``MIN_HOLDS`` holds, or an input that never varies.
+    """
+    if samples.height < MIN_HOLDS:
+        raise LfblError(
+            f"the log holds {samples.height} usable holds (on the road, not braking at a stop); the "
+            f"preprocessing net needs at least {MIN_HOLDS}: collect more episodes (make e2 records 5,000+)"
+        )
+    for name in ("accel", "speed"):
+        if float(samples[name].std()) == 0.0:
+            raise LfblError(f"the holds' {name} never varies: collect with exploration that varies it")
 
 
 def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -> tuple[PedalNet, dict]:

@@ -23,8 +23,10 @@ import pytest
 
 from analysis.cli import main as report_main
 from collectors.cli import main as collect_main
+from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
 from learners.cli import main as learn_main
 from lfbl_data.cli import run_command
+from lfbl_data.config import load_config
 from tests.helpers import FIXTURES
 
 MAINS: dict[str, Callable[[list[str]], int]] = {
@@ -54,6 +56,8 @@ def inputs(tmp_path_factory) -> Path:
     """Input files the cases point at (never inside a case's working folder)."""
     d = tmp_path_factory.mktemp("inputs")
     shutil.copy(FIXTURES / "bicycle_small.mcap", d / "log.mcap")
+    tiny = load_config(CarRacingCollectConfig, overrides=["episodes=2", "steps=5"])
+    collect_carracing(tiny, d / "carracing_tiny.mcap", progress=False)  # too short to learn from
     (d / "image.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 8)
     (d / "notes.mcap").write_text("time,x\n0,1\n")
     (d / "binary.toml").write_bytes(bytes(range(256)))
@@ -243,6 +247,8 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("resume with --log", "lfbl-learn", ["sac", "--resume", "{in}/sac", "--log", "{in}/log.mcap"]),
     # lfbl-learn preprocess and sweep
     ("preprocess a bicycle log", "lfbl-learn", ["preprocess", "--log", "{in}/log.mcap", "--out", "pre"]),
+    ("preprocess a log of too few holds", "lfbl-learn", ["preprocess", "--log", "{in}/carracing_tiny.mcap", "--out", "pre"]),
+    ("lstsq on too few steps", "lfbl-learn", ["lstsq", "--log", "{in}/carracing_tiny.mcap", "--out", "l"]),
     ("preprocess hidden zero", "lfbl-learn", ["preprocess", "--log", "{in}/log.mcap", "--out", "pre", "--set", "hidden=0"]),
     ("sweep unknown key", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw"]),
     ("sweep repeated seeds", "lfbl-learn", ["sweep", "--config", "{in}/sweep_seeds.toml", "--out", "sw"]),
