@@ -99,6 +99,8 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
     files = [correction_path(m).resolve() for m in members]
     if len(files) < 2:
         raise LfblError("an ensemble needs at least two members: give --members DIR DIR ...")
+    if repeated := next((f for f in files if files.count(f) > 1), None):
+        raise LfblError(f"{repeated} is given twice in --members: an ensemble averages different members")
     correction = ensemble_of(files)  # every member checked before anything is written
     log = read_learning_log(log_path)
     learned = with_correction(model_of(log), controller_of(log), correction)

@@ -245,6 +245,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("threads beyond the cores", "lfbl-learn", [*SAC, "--threads", "100000"]),
     ("resume a missing run", "lfbl-learn", ["sac", "--resume", "{in}/none"]),
     ("resume with --log", "lfbl-learn", ["sac", "--resume", "{in}/sac", "--log", "{in}/log.mcap"]),
+    ("ensemble of one member twice", "lfbl-learn", ["ensemble", "--members", "{in}/policy", "{in}/policy", "--log", "{in}/log.mcap", "--out", "e"]),
     # lfbl-learn preprocess and sweep
     ("preprocess a bicycle log", "lfbl-learn", ["preprocess", "--log", "{in}/log.mcap", "--out", "pre"]),
     ("preprocess a log of too few holds", "lfbl-learn", ["preprocess", "--log", "{in}/carracing_tiny.mcap", "--out", "pre"]),
