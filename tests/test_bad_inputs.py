@@ -266,6 +266,7 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("report a PNG", "lfbl-report", ["{in}/image.png"]),
     ("report a text file", "lfbl-report", ["{in}/notes.mcap"]),
     ("report nothing", "lfbl-report", []),
+    ("report with a cache that is a file", "lfbl-report", ["{in}/log.mcap", "--cache", "{in}/image.png"]),
     ("report a task's waypoint past its end", "lfbl-report", ["{in}/log.mcap", "--task", "{in}/late_waypoint.toml"]),
 ]  # fmt: skip
 
