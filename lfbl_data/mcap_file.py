@@ -155,7 +155,8 @@ class ChunkWriter:
         payloads: Sequence[bytes],
         sequence: np.ndarray | None = None,
     ) -> None:
-        """Write one chunk holding these messages (in the order given) and its message indexes."""
+        """Write one chunk holding these messages (in the order given) and its message indexes. The
+        writer thread reads ``channel`` and ``log_time`` later: do not change them after the call."""
         n = len(payloads)
         if n == 0:
             return
