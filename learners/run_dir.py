@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from lfbl_data.config import to_toml
 from lfbl_data.files import check_parents, json_safe
+
+LOCK = ".lfbl-learn.lock"
+"""The file whose lock a command holds while it writes a learner's folder."""
+_held: dict[Path, TextIO] = {}
+"""The folders this process holds the lock of (a lock is per open file, so each is taken once)."""
 
 
 class RunDir:
@@ -21,9 +27,32 @@ class RunDir:
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} is a file: --out names the learner's output folder")
 
+    def claim(self) -> None:
+        """Make the folder and hold its lock while this process runs, so a second command writing the
+        same folder is refused instead of mixing its files with this one's. The operating system drops
+        the lock with the process, also a killed one: no stale lock to delete.
+
+        Raises:
+            FileExistsError: another process holds the folder's lock.
+        """
+        key = self.path.resolve()
+        if key in _held:
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        lock = open(self.path / LOCK, "a")  # held open for the life of the process
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            raise FileExistsError(
+                f"another command is writing {self.path} (it holds {self.path / LOCK}): wait for it to "
+                "finish, or give another --out"
+            ) from None
+        _held[key] = lock
+
     def _file(self, name: str) -> Path:
         """The path of a file in the folder, made on the first write (a refused run leaves none)."""
-        self.path.mkdir(parents=True, exist_ok=True)
+        self.claim()
         return self.path / name
 
     def write_config(self, config: Any, **extra: Any) -> None:

@@ -333,6 +333,8 @@ class Trainer:
         c = self.config
         if resume and not (self.checkpoint / "state.json").is_file():
             raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.checkpoint}")
+        if resume:
+            self.run_dir.claim()  # before its checkpoint is read: no other command may write it now
         self._seed_everything()
         if c.mode == "offline":
             self.buffer = self._offline_buffer()

@@ -398,3 +398,27 @@ def test_a_cuda_sweep_on_the_local_engine_is_refused_where_torch_sees_no_gpu(inp
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "sweep_cuda.toml': device = cuda" in err and "sees no CUDA device" in err
     assert not out.exists()
+
+
+def test_a_second_learner_on_the_same_folder_is_refused_until_the_first_ends(inputs, tmp_path):
+    """The first command holds the folder's lock while it runs; killed, it holds nothing."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "lstsq"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"from learners.run_dir import RunDir; RunDir({str(out)!r}).claim(); "
+         "print('held', flush=True); import time; time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, _, err = invoke("lfbl-learn", ["lstsq", "--log", str(inputs / "log.mcap"), "--out", str(out)])
+        assert code == 2 and "another command is writing" in err and len(err.strip().splitlines()) == 1, err
+        assert not (out / "config.toml").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    code, _, err = invoke("lfbl-learn", ["lstsq", "--log", str(inputs / "log.mcap"), "--out", str(out)])
+    assert code == 0, err
+    assert (out / "correction.json").is_file()
