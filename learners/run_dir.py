@@ -13,8 +13,6 @@ from lfbl_data.files import check_parents, json_safe
 
 LOCK = ".lfbl-learn.lock"
 """The file whose lock a command holds while it writes a learner's folder."""
-_held: dict[Path, TextIO] = {}
-"""The folders this process holds the lock of (a lock is per open file, so each is taken once)."""
 
 
 class RunDir:
@@ -26,20 +24,20 @@ class RunDir:
         check_parents(self.path)
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} is a file: --out names the learner's output folder")
+        self._lock: TextIO | None = None
 
     def claim(self) -> None:
-        """Make the folder and hold its lock while this process runs, so a second command writing the
-        same folder is refused instead of mixing its files with this one's. The operating system drops
-        the lock with the process, also a killed one: no stale lock to delete.
+        """Make the folder and hold its lock for as long as this object lives, so a second command
+        writing the same folder is refused instead of mixing its files with this one's. The operating
+        system drops the lock with the process, also a killed one: no stale lock to delete.
 
         Raises:
-            FileExistsError: another process holds the folder's lock.
+            FileExistsError: another command (or another RunDir of this folder) holds its lock.
         """
-        key = self.path.resolve()
-        if key in _held:
+        if self._lock is not None:
             return
         self.path.mkdir(parents=True, exist_ok=True)
-        lock = open(self.path / LOCK, "a")  # held open for the life of the process
+        lock = open(self.path / LOCK, "a")  # closed (and the lock dropped) with this object
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -48,7 +46,7 @@ class RunDir:
                 f"another command is writing {self.path} (it holds {self.path / LOCK}): wait for it to "
                 "finish, or give another --out"
             ) from None
-        _held[key] = lock
+        self._lock = lock
 
     def _file(self, name: str) -> Path:
         """The path of a file in the folder, made on the first write (a refused run leaves none)."""

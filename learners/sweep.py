@@ -54,6 +54,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
+from learners.run_dir import RunDir
 from lfbl_data.config import ConfigError, as_override, load_config, read_toml
 from lfbl_data.files import check_parents
 
@@ -434,7 +435,8 @@ def run_sweep(
             f"{out} holds a different sweep (its sweep.toml differs from {sweep_file}): "
             "give another --out, or delete the folder to start over"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    folder = RunDir(out)
+    folder.claim()  # held until this function returns: a second sweep into this folder is refused
     recorded.write_text(text)
     (out / "plan.json").write_text(
         json.dumps({"learner": sweep.learner, "log": str(sweep.log), "trials": trials}, indent=2)

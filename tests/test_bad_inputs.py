@@ -407,7 +407,7 @@ def test_a_second_learner_on_the_same_folder_is_refused_until_the_first_ends(inp
 
     out = tmp_path / "lstsq"
     holder = subprocess.Popen(
-        [sys.executable, "-c", f"from learners.run_dir import RunDir; RunDir({str(out)!r}).claim(); "
+        [sys.executable, "-c", f"from learners.run_dir import RunDir; run = RunDir({str(out)!r}); run.claim(); "
          "print('held', flush=True); import time; time.sleep(60)"],
         stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
     )  # fmt: skip
