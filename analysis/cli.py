@@ -40,8 +40,10 @@ def _run_report(run: Path, tasks: tuple = ()) -> None:
     print(f"lfbl-report: replaying controllers and drawing figures for {run} ...", flush=True)
     report = build_report(run, tasks)
     metrics = json.loads((report.parent / "metrics.json").read_text())
-    for line in metrics["missing"] + metrics["warnings"]:
+    for line in metrics["missing"]:
         print(f"lfbl-report: missing: {line}")
+    for line in metrics["warnings"]:
+        print(f"lfbl-report: warning: {line}")
     for name, r in metrics.get("controllers", {}).items():
         closed = r["gap_closed"]["e1_planner_return"]
         print(

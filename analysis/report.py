@@ -43,6 +43,7 @@ from learners.evaluate import (
     one_step_loss,
     plant_of,
 )
+from learners.runs import log_digest
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.errors import LfblError
 from lfbl_data.files import json_safe
@@ -109,6 +110,25 @@ def discover(run: Path, cache: Path) -> RunContents:
     return found
 
 
+def fitted_elsewhere(found: RunContents, log_path: Path) -> list[str]:
+    """A line per learner whose inputs.json names another log than the one the report scores it on
+    (copied from another run, or fitted on another log): its numbers here are a transfer, not its
+    own held-out episodes."""
+    digest, lines = None, []
+    for name, correction in found.learners.items():
+        try:
+            inputs = json.loads((correction.parent / "inputs.json").read_text())
+        except (OSError, ValueError):
+            continue  # a learner from before inputs.json: nothing to compare
+        digest = digest or log_digest(log_path)
+        if inputs.get("log_sha256") not in (None, digest):
+            lines.append(
+                f"learn/{name} was fitted on {inputs.get('log')}, not on logs/{log_path.name}: its "
+                "held-out loss and returns here are on another log's episodes"
+            )
+    return lines
+
+
 def training_log(found: RunContents) -> tuple[str, Log] | None:
     """The bicycle log learners learn from: the first with random exploration, else the first."""
     bicycle = {n: log for n, log in found.logs.items() if _simulated(log)}
@@ -150,6 +170,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     chosen = training_log(found)
     if chosen is not None:
         metrics["training_log"] = chosen[0]
+        found.warnings += fitted_elsewhere(found, run / "logs" / chosen[0])
         metrics["controllers"] = _replay_section(chosen[1], found, out, figures)
         replayed = {"E1": read_log(out / "replays" / "oracle-planner.mcap")}
         if tasks:

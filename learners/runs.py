@@ -44,6 +44,7 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tup
     config = resolved_target(config, log)
     correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
     run = RunDir(out)
+    run.write_json("inputs.json", log_inputs(log_path))
     run.write_config(config, log=str(log_path))
     run.write_json("correction.json", correction.to_json())
     learned = LinearizingController(model, controller_of(log), correction=correction)
@@ -106,6 +107,7 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
     learned = with_correction(model_of(log), controller_of(log), correction)
     heldout = common_heldout(log, {str(i): f for i, f in enumerate(files)})
     run = RunDir(out)
+    run.write_json("inputs.json", log_inputs(log_path))
     out_dir = Path(out).resolve()
     relative = [os.path.relpath(f, out_dir) for f in files]
     run.write_json("correction.json", {"kind": "ensemble", "members": relative})
@@ -117,6 +119,12 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
     evaluation = {**evaluate(learned, log, heldout, tasks), "members": relative}
     run.write_json("evaluation.json", evaluation)
     return evaluation
+
+
+def log_inputs(log_path: Path) -> dict[str, str]:
+    """What a learner learned from, written to its folder's inputs.json: the log and its SHA-256 (a
+    resumed run checks it; the report names a learner fitted on another log)."""
+    return {"log": str(Path(log_path).resolve()), "log_sha256": log_digest(Path(log_path))}
 
 
 def log_digest(path: Path) -> str:
@@ -166,9 +174,7 @@ def run_sac(
         raise FileNotFoundError("lfbl-learn sac needs a log to learn from")
     log = read_learning_log(log_path)
     trainer = Trainer(config, log, out)
-    inputs = (
-        None if resume else {"log": str(Path(log_path).resolve()), "log_sha256": log_digest(Path(log_path))}
-    )
+    inputs = None if resume else log_inputs(log_path)
     result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation)
     if not quiet:
         loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "

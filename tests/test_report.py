@@ -121,3 +121,21 @@ def test_the_seed_spread_is_reported_per_task_from_each_seeds_gap(full_run):
     assert spread["std"] == pytest.approx(np.std(gaps, ddof=1))
     assert set(metrics["seed_spread"]) == {"E1"}  # lstsq has one seed: no spread; no --task given
     assert (full_run / "report" / "report.md").read_text().count("(seed_spread.png)") == 1
+
+
+def test_a_learner_fitted_on_another_log_is_named(tmp_path, full_run):
+    """A learner folder copied from another run is scored on this run's log, with a warning that
+    its numbers are on another log's episodes; one fitted on this log gets none."""
+    from learners.runs import log_inputs
+
+    run = tmp_path / "other"
+    collect(run / "logs" / "train.mcap", episodes=10)
+    for name, log in (("copied", full_run / "logs" / "train.mcap"), ("own", run / "logs" / "train.mcap")):
+        shutil.copytree(full_run / "learn" / "lstsq", run / "learn" / name)
+        (run / "learn" / name / "inputs.json").write_text(json.dumps(log_inputs(log)))
+    build_report(run)
+    warnings = json.loads((run / "report" / "metrics.json").read_text())["warnings"]
+    assert [w for w in warnings if "was fitted on" in w] == [
+        f"learn/copied was fitted on {(full_run / 'logs' / 'train.mcap').resolve()}, not on logs/train.mcap: "
+        "its held-out loss and returns here are on another log's episodes"
+    ]
