@@ -213,7 +213,7 @@ def coverage_figure(training: Log, episodes: dict[str, Log], out: Path) -> Path:
     ax.hist2d(x[:, 0], x[:, 1], bins=60, cmap="Greys", cmin=1)
     for i, (name, log) in enumerate(episodes.items()):
         path = log.steps.select("x.V", "x.beta").to_numpy()
-        inside = _covered(x, path)
+        inside = covered_share(x, path)
         ax.plot(
             path[:, 0],
             path[:, 1],
@@ -232,7 +232,7 @@ def coverage_figure(training: Log, episodes: dict[str, Log], out: Path) -> Path:
     return _save(fig, out)
 
 
-def _covered(data: np.ndarray, path: np.ndarray, bins: int = 30) -> float:
+def covered_share(data: np.ndarray, path: np.ndarray, bins: int = 30) -> float:
     """Fraction of ``path``'s (V, β) points in a cell of a ``bins``² grid that holds training states."""
     low, high = data.min(axis=0), data.max(axis=0)
     span = np.where(high > low, high - low, 1.0)

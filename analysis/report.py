@@ -21,6 +21,7 @@ import polars as pl
 from analysis.carracing_report import build_carracing_section, carracing_markdown
 from analysis.figures import (
     coverage_figure,
+    covered_share,
     learning_curves_figure,
     paths_figure,
     preprocess_figure,
@@ -110,6 +111,27 @@ def discover(run: Path, cache: Path) -> RunContents:
     return found
 
 
+COVERED = 0.5
+"""A task with less of its (V, β) path inside the training log's states than this is named."""
+
+
+def coverage_warnings(training: tuple[str, Log], replayed: dict[str, Log]) -> list[str]:
+    """A line per task whose oracle replay mostly visits (V, β) where the training log has no states:
+    every learner extrapolates there, so its numbers on that task say little about the method."""
+    name, log = training
+    data = log.steps.select("x.V", "x.beta").to_numpy()
+    lines = []
+    for task, oracle in replayed.items():
+        share = covered_share(data, oracle.steps.select("x.V", "x.beta").to_numpy())
+        if share < COVERED:
+            lines.append(
+                f"{task}: only {100 * share:.0f} % of its steps (the oracle's replay) lie where "
+                f"logs/{name} has states (V, β); the learners extrapolate on the rest (coverage.png): "
+                "collect data that covers the task"
+            )
+    return lines
+
+
 def fitted_elsewhere(found: RunContents, log_path: Path) -> list[str]:
     """A line per learner whose inputs.json names another log than the one the report scores it on
     (copied from another run, or fitted on another log): its numbers here are a transfer, not its
@@ -177,6 +199,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
             metrics["tasks"] = {t.name: _task_section(chosen[1], found, t, out, figures) for t in tasks}
             replayed |= {t.name: read_log(out / "replays" / f"{t.name}-oracle-planner.mcap") for t in tasks}
         figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
+        found.warnings += coverage_warnings(chosen, replayed)
         spread = metrics["seed_spread"] = seed_spread(found, metrics["controllers"], metrics.get("tasks", {}))
         if spread:
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")

@@ -139,3 +139,17 @@ def test_a_learner_fitted_on_another_log_is_named(tmp_path, full_run):
         f"learn/copied was fitted on {(full_run / 'logs' / 'train.mcap').resolve()}, not on logs/train.mcap: "
         "its held-out loss and returns here are on another log's episodes"
     ]
+
+
+def test_a_task_the_log_does_not_cover_is_named(tmp_path):
+    """A log recorded at 50–60 m/s holds no state E1 visits (1 m/s down to rest): the report says the
+    learners would extrapolate on all of it."""
+    run = tmp_path / "fast"
+    config = load_config(BicycleCollectConfig, overrides=["episodes=6", "initial.V=[50, 60]"])
+    collect_bicycle(config, run / "logs" / "train.mcap", progress=False)
+    build_report(run)
+    warnings = json.loads((run / "report" / "metrics.json").read_text())["warnings"]
+    assert [w for w in warnings if w.startswith("E1: only")] == [
+        "E1: only 0 % of its steps (the oracle's replay) lie where logs/train.mcap has states (V, β); the "
+        "learners extrapolate on the rest (coverage.png): collect data that covers the task"
+    ]
