@@ -23,15 +23,21 @@ def part_path(path: Path) -> Path:
     return path.with_name(path.name + ".part")
 
 
+def file_in_the_way(folder: Path) -> Path | None:
+    """The file that stands where ``folder``, or the nearest of its parents that exists, must be a
+    folder (None: nothing stops ``folder`` being made)."""
+    for existing in (folder, *folder.parents):
+        if existing.exists():
+            return None if existing.is_dir() else existing
+    return None
+
+
 def check_parents(path: Path) -> None:
     """Refuse an output under a file: the folder it goes in cannot be made where a file stands."""
-    for parent in Path(path).parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise NotADirectoryError(
-                    f"{parent} is a file, so {path} cannot be made inside it: give an output path in a folder"
-                )
-            return
+    if (blocker := file_in_the_way(Path(path).parent)) is not None:
+        raise NotADirectoryError(
+            f"{blocker} is a file, so {path} cannot be made inside it: give an output path in a folder"
+        )
 
 
 def check_output(path: Path, overwrite: bool) -> None:

@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from lfbl_data import schema
 from lfbl_data.errors import LfblError, first_line
-from lfbl_data.files import UNBOUNDED_CHUNK, check_parents, exclusive_part, publish
+from lfbl_data.files import UNBOUNDED_CHUNK, check_parents, exclusive_part, file_in_the_way, publish
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
 from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
 
@@ -369,8 +369,8 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
         return read_log_folder(path, cache_dir)
     if not path.is_file():
         raise FileNotFoundError(f"log file '{path}' does not exist")
-    if cache_dir is not None:
-        _check_cache_folder(Path(cache_dir))
+    if cache_dir is not None and (blocker := file_in_the_way(Path(cache_dir))) is not None:
+        raise NotADirectoryError(f"the cache folder {cache_dir} cannot be made: {blocker} is a file")
     cached = _cache_paths(path, cache_dir) if cache_dir is not None else None
     if cached is not None and (log := _load_cache(path, cached)) is not None:
         return log
@@ -453,14 +453,6 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         salvage=salvage,
         tracks=pl.concat(tracks).sort("episode", maintain_order=True),
     )
-
-
-def _check_cache_folder(folder: Path) -> None:
-    for existing in (folder, *folder.parents):
-        if existing.exists():
-            if not existing.is_dir():
-                raise NotADirectoryError(f"the cache folder {folder} cannot be made: {existing} is a file")
-            return
 
 
 def _fingerprint(path: Path) -> str:

@@ -203,11 +203,16 @@ class LogWriter:
         if self._failed:  # nothing more is written after a failed write; the .part keeps what was
             with contextlib.suppress(OSError):
                 self._mcap.finish()
+            with contextlib.suppress(OSError):  # its unwritten buffer fails again: close it anyway
                 self._file.close()
             return self.part_path
-        end = {"complete": str(complete).lower(), "episodes": str(self.episodes_written)}
+        end = {
+            "complete": str(complete).lower(),
+            "episodes": str(self.episodes_written),
+            "steps": str(self.steps_written),
+        }
         with self._writes():
-            self._add_metadata("lfbl.end", {**end, "steps": str(self.steps_written)})
+            self._add_metadata("lfbl.end", end)
             self._mcap.finish()
             self._file.close()
         if complete:
