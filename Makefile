@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test test-fast lint bench e1 e2 e3 recorded sweep-e1 fixtures clean
+.PHONY: demo test test-fast lint bench e1 e2 e3 recorded real-car sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +22,9 @@ $(BIN)/.installed-ray: $(BIN)/.installed
 
 # Each target owns its run folder and replaces its logs when run again (--overwrite).
 # The main job on a small default config: collect exploration data on E1's mismatch (the nominal
-# controller believes l_r = 0.5 on a plant with l_r = 1.0), learn the correction by least squares
-# and by offline SAC, then replay nominal, learned and oracle controllers and write the report.
+# controller believes l_r = 0.5 on a plant with l_r = 1.0), learn the correction by least squares,
+# by offline SAC and by direct LFBL, then replay nominal, learned and oracle controllers and write
+# the report.
 SAC_STEPS ?= 3000
 demo: $(BIN)/.installed
 	$(BIN)/lfbl-collect bicycle --overwrite --out $(RUN)/logs/train.mcap --episodes 200 --seed $(SEED) \
@@ -31,6 +32,7 @@ demo: $(BIN)/.installed
 	$(BIN)/lfbl-learn lstsq --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS)
+	$(BIN)/lfbl-learn direct --log $(RUN)/logs/train.mcap --out $(RUN)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(RUN)
 
 test: $(BIN)/.installed-ray
@@ -107,7 +109,24 @@ recorded: $(BIN)/.installed
 	$(BIN)/lfbl-learn lstsq --log $(REC)/logs/drive.mcap --out $(REC)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --log $(REC)/logs/drive.mcap --out $(REC)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS) --quiet
+	$(BIN)/lfbl-learn direct --log $(REC)/logs/drive.mcap --out $(REC)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(REC)
+
+# Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository
+# linklab-uva/deep-dynamics (GPL-3.0, not in this project). REAL_DATA names its deep_dynamics/data
+# folder; each log is imported, learned from by every learner at its defaults, and reported offline.
+REAL ?= runs/real
+REAL_LOGS ?= LVMS_23_01_04_B Putnam_park2023_run4_2
+real-car: $(BIN)/.installed
+	@[ -n "$(REAL_DATA)" ] || { echo "make real-car needs REAL_DATA=DIR, the deep_dynamics/data folder of a clone of linklab-uva/deep-dynamics"; exit 2; }
+	@for name in $(REAL_LOGS); do \
+	  run=$(REAL)/$$name && \
+	  $(BIN)/lfbl-import csv $(REAL_DATA)/$$name.csv --map examples/import/iac_dallara_csv.toml \
+	    --out $$run/logs/drive.mcap --overwrite $(REAL_IMPORT) && \
+	  $(BIN)/lfbl-learn lstsq --log $$run/logs/drive.mcap --out $$run/learn/lstsq --set seed=$(SEED) && \
+	  $(BIN)/lfbl-learn sac --log $$run/logs/drive.mcap --out $$run/learn/sac-offline --seed $(SEED) --quiet && \
+	  $(BIN)/lfbl-learn direct --log $$run/logs/drive.mcap --out $$run/learn/direct --seed $(SEED) --quiet && \
+	  $(BIN)/lfbl-report $$run || exit 1; done
 
 # Seed robustness of the E1 learners (README table): 5 seeds each, on the demo's training log.
 sweep-e1: $(BIN)/.installed

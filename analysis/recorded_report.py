@@ -19,11 +19,10 @@ import polars as pl
 
 from analysis.figures import color_of
 from collectors.controller import LinearizingController, nominal_terms
-from collectors.corrections import learned_controller
+from collectors.corrections import correction_state, learned_controller
 from learners.evaluate import controller_of, model_of
 from learners.offline import affine_terms, offline_scores
 from lfbl_data import Log
-from lfbl_data.schema import columns
 
 SPEED_BINS = 8
 SLIP_BINS = 8
@@ -67,9 +66,9 @@ def build_recorded_section(
     heldout = heldout_of(log)
     model, config = model_of(log), controller_of(log)
     controllers = {"nominal": LinearizingController(model, config)}
-    controllers |= {n: learned_controller(model, config, path) for n, path in learners.items()}
+    controllers |= {n: learned_controller(model, config, path, measured=True) for n, path in learners.items()}
     scores, losses = offline_scores(controllers, heldout, log.episodes, log.dt)
-    x = heldout.select(columns("x")).to_numpy()
+    x = correction_state(heldout)  # x first, then what a correction may also read (measured signals)
     best = min(losses, key=lambda n: np.nanmean(losses[n]))
     figures = {
         "recorded_loss": loss_figure(losses, x, best, out / "recorded_loss.png"),
@@ -191,13 +190,23 @@ def recorded_markdown(m: dict) -> list[str]:
         f"No simulator: each controller is scored by the virtual input it implies for the logged input "
         f"(docs/recorded.md). Speeds {m['speed_range'][0]:.1f}–{m['speed_range'][1]:.1f} m/s.",
         "",
-        f"| controller | held-out one-step LFBL loss | loss cut vs nominal | {m['open_loop_steps']}-step "
-        "open-loop position error [m] |",
-        "| --- | --- | --- | --- |",
+        f"| controller | held-out one-step LFBL loss | loss cut vs nominal | per-episode median (std) | "
+        f"10 %-trimmed mean | {m['open_loop_steps']}-step open-loop position error [m] |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for name, loss in m["heldout_loss"].items():
         cut = "—" if name == "nominal" else f"{100 * m['loss_cut'][name]:.1f} %"
-        lines.append(f"| {name} | {loss:.3e} | {cut} | {m['open_loop_error'][name]:.4f} |")
+        if name != "nominal" and m["loss_cut"][name] < 0:
+            cut += " **worse than nominal**"
+        spread = m.get("episode_loss", {}).get(name)
+        episodes = (
+            f"{spread['median']:.3e} ({spread['std']:.1e}) | {spread['step_trimmed_mean']:.3e}"
+            if spread
+            else "— | —"
+        )
+        lines.append(f"| {name} | {loss:.3e} | {cut} | {episodes} | {m['open_loop_error'][name]:.4f} |")
+    if "heldout_episodes" in m:
+        lines += ["", f"Held-out episodes: {', '.join(map(str, m['heldout_episodes']))}."]
     lines += ["", f"Where `{m['best']}` is still most wrong (mean loss per speed × slip cell):", ""]
     for cell in m["still_wrong"]:
         speed, slip = cell["speed"], cell["slip"]

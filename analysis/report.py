@@ -66,12 +66,20 @@ class RunContents:
 
 
 def _learner_kind(folder: Path) -> tuple[str, int]:
-    """(kind, seed) of a learner folder, from its config.toml (sac-offline, sac-online, lstsq)."""
+    """(kind, seed) of a learner folder, from its config.toml (sac-offline, sac-online, direct, lstsq)."""
     try:
         config = tomllib.loads((folder / "config.toml").read_text())
     except (OSError, tomllib.TOMLDecodeError):
         return folder.name, 0
-    kind = f"sac-{config['mode']}" if "mode" in config else "ensemble" if "members" in config else "lstsq"
+    kind = (
+        f"sac-{config['mode']}"
+        if "mode" in config
+        else "ensemble"
+        if "members" in config
+        else "direct"
+        if "polish_iterations" in config
+        else "lstsq"
+    )
     return kind, int(config.get("seed", 0))
 
 
@@ -105,6 +113,8 @@ def discover(run: Path, cache: Path) -> RunContents:
         if (folder / "metrics.csv").is_file() and folder.name not in found.preprocess:
             # A CarRacing learner has no held-out replay: its column is all NaN, which polars reads as text.
             metrics = pl.read_csv(folder / "metrics.csv", schema_overrides={"heldout_loss": pl.Float64})
+            if not {"step", "heldout_loss"} <= set(metrics.columns):
+                continue  # a learner of its own kind: no learning curve to draw
             curve = metrics.filter(pl.col("heldout_loss").is_not_nan())
             if curve.height > 1:
                 found.curves[folder.name] = curve
@@ -211,6 +221,11 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     if recorded:
         metrics["recorded"] = recorded
         figures.update(recorded_figures)
+        found.warnings += [
+            f"learn/{name}: its held-out loss is {1 - cut:.3g}× the nominal model's (worse than none)"
+            for name, cut in recorded["loss_cut"].items()
+            if cut < 0
+        ]
     if carracing:
         metrics["carracing"] = carracing
         figures.update(carracing_figures)

@@ -37,9 +37,11 @@ from collectors.controller import (
 )
 from lfbl_data.errors import LfblError, first_line
 from lfbl_data.linear import next_values
-from lfbl_data.schema import columns
+from lfbl_data.schema import MEASURED_GROUPS, columns
 
 SPEED_FLOOR = ControllerConfig().speed_floor
+MEASURED = MEASURED_GROUPS["measured"]
+"""A recorded car's measured signals, in the order the correction state holds them."""
 
 
 class CorrectionFileError(LfblError):
@@ -67,6 +69,20 @@ def _lag(x: np.ndarray, name: str) -> np.ndarray:
     return x[..., LAG_START + LAG_STATE.index(name)]
 
 
+MEASURED_START = LAG_START + len(LAG_STATE)
+"""the column of a recorded car's measured signals in a state the features see (after the lag slots,
+which are NaN on such a log)"""
+
+
+def _measured(x: np.ndarray, name: str) -> np.ndarray:
+    if x.shape[-1] < MEASURED_START + len(MEASURED):
+        raise CorrectionFileError(
+            f"feature '{name}' is a signal a recorded car measured, which only an imported log gives "
+            "(lfbl-import): use the model-state features on other plants"
+        )
+    return x[..., MEASURED_START + MEASURED.index(name)]
+
+
 def _wheel_angle_lag(x: np.ndarray) -> np.ndarray:
     """The front wheels' joint angle minus the angle the commanded slip β asks for."""
     return _lag(x, "wheel_angle") - steering_angle(x[..., 4], CARRACING_MODEL)
@@ -76,6 +92,7 @@ FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "one": lambda x, v: np.ones(x.shape[:-1]),
     "V": lambda x, v: x[..., 3],
     "V_sin_beta": lambda x, v: x[..., 3] * np.sin(x[..., 4]),
+    "V2_sin_beta": lambda x, v: x[..., 3] ** 2 * np.sin(x[..., 4]),
     "sin_beta": lambda x, v: np.sin(x[..., 4]),
     "cos_beta": lambda x, v: np.cos(x[..., 4]),
     "cos_theta": lambda x, v: np.cos(_theta(x)),
@@ -88,10 +105,16 @@ FEATURES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "prev_brake": lambda x, v: _lag(x, "prev_brake"),
     "wheel_angle_lag": lambda x, v: _wheel_angle_lag(x),
     "rear_wheel_slip": lambda x, v: _lag(x, "rear_wheel_speed") - x[..., 3],
+    **{name: (lambda n: lambda x, v: _measured(x, n))(name) for name in MEASURED},
+    "V_yaw_rate": lambda x, v: x[..., 3] * _measured(x, "yaw_rate"),
 }
 """Features by name; ``…_over_V`` use the controller's guarded speed, so they stay finite at V = 0;
 ``prev_gas`` … ``rear_wheel_slip`` read CarRacing's lag state (the rear wheels' rim speed minus V is
-their slip)."""
+their slip); ``yaw_rate`` … ``wheel_rr`` (:data:`MEASURED`) and ``V_yaw_rate`` a recorded car's
+measured signals."""
+
+MEASURED_FEATURES = (*MEASURED, "V_yaw_rate")
+"""Features only an imported log has."""
 
 LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 """CarRacing's actuator lag as features."""
@@ -109,11 +132,29 @@ def has_lag_state(steps: pl.DataFrame) -> bool:
     return column in steps.columns and steps[column].null_count() < steps.height
 
 
+def has_measured(steps: pl.DataFrame) -> bool:
+    """Whether the steps carry a recorded car's measured signals (an imported log's)."""
+    column = "measured.yaw_rate"
+    return column in steps.columns and steps[column].null_count() < steps.height
+
+
+def _measured_columns(steps: pl.DataFrame, shift: int = 0) -> np.ndarray:
+    """The measured group per row (NaN where the source had no such signal), ``shift`` rows later
+    within each episode (the last row's values after its end)."""
+    values = [pl.col(f"measured.{n}").cast(pl.Float64) for n in MEASURED]
+    if shift:
+        values = [v.shift(-shift).over("episode").fill_null(v) for v in values]
+    return steps.select(values).fill_null(float("nan")).to_numpy()
+
+
 def correction_state(steps: pl.DataFrame) -> np.ndarray:
     """Per logged step, the state a correction sees: the model's x, and on a CarRacing log its lag
     state after it (the previous step's command, 0 at an episode's start; the wheels' joint angle and
-    rear rim speed as logged)."""
+    rear rim speed as logged); on an imported log the lag slots are NaN and the measured signals
+    follow (:data:`MEASURED_START`)."""
     x = steps.select(columns("x")).to_numpy()
+    if has_measured(steps):
+        return np.hstack([x, np.full((len(x), len(LAG_STATE)), np.nan), _measured_columns(steps)])
     if not has_lag_state(steps):
         return x
     previous = [pl.col(f"command.{c}").shift(1).over("episode").fill_null(0.0) for c in COMMANDS]
@@ -125,6 +166,9 @@ def next_correction_state(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.nda
     """:func:`correction_state` one step later, per row (NaN where the log has no next state); after
     an episode's last step the lag's wheel readings are the last step's (the log ends there)."""
     x_next = next_values(steps, episodes, columns("x"))
+    if has_measured(steps):
+        lag = np.full((len(x_next), len(LAG_STATE)), np.nan)
+        return np.hstack([x_next, lag, _measured_columns(steps, shift=1)])
     if not has_lag_state(steps):
         return x_next
     later = [pl.col("extra.steer_angle"), REAR_RIM_SPEED]
@@ -427,16 +471,27 @@ def with_correction(
 
 
 def learned_controller(
-    model: BicycleParams, config: ControllerConfig, path: str | Path | None, lag_state: bool = False
+    model: BicycleParams,
+    config: ControllerConfig,
+    path: str | Path | None,
+    lag_state: bool = False,
+    measured: bool = False,
 ) -> LinearizingController:
     """The linearizing controller of ``model`` with the correction at ``path`` (none if None), for a
-    plant that gives CarRacing's lag state (``lag_state``) or not.
+    plant that gives CarRacing's lag state (``lag_state``) or not, and a recorded car's measured
+    signals (``measured``: scoring on an imported log) or not.
 
     Raises:
-        CorrectionFileError: the file is not a correction, or it takes lag features the plant lacks.
+        CorrectionFileError: the file is not a correction, or it takes features the plant lacks.
     """
     correction = None if path is None else load_correction(path)
-    needs = [n for n in getattr(correction, "names", ()) if n in LAG_FEATURES]
+    names = getattr(correction, "names", ())
+    if (needs := [n for n in names if n in MEASURED_FEATURES]) and not measured:
+        raise CorrectionFileError(
+            f"the correction '{path}' takes signals only a recorded car's log has ({', '.join(needs)}): "
+            "score it offline with lfbl-report on that log; to drive a plant here, learn it without them"
+        )
+    needs = [n for n in names if n in LAG_FEATURES]
     if needs and not lag_state:
         raise CorrectionFileError(
             f"the correction '{path}' takes CarRacing's lag features ({', '.join(needs)}), which only the "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_log_and_out(pre)
 
     _add_sac(commands)
+    _add_direct(commands)
     _add_sweep(commands)
     ensemble = commands.add_parser(
         "ensemble",
@@ -107,6 +109,30 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
     _add_tasks(sac)
 
 
+def _add_direct(commands: argparse._SubParsersAction) -> None:
+    from learners.direct import DirectConfig
+
+    direct = add_config_command(
+        commands,
+        "direct",
+        help="gradient descent on the discrete LFBL loss itself (torch; an MLP or linear correction)",
+        description="Fit the correction that minimizes the held-out criterion itself: the discrete LFBL "
+        "loss of the virtual input the corrected law implies for each logged input. Early stopping on "
+        "validation episodes; writes metrics.csv, checkpoint.pt, policy.pt, policy.onnx and "
+        "correction.json; --resume continues a run from its checkpoint.",
+        config=DirectConfig(),
+    )
+    direct.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
+    direct.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
+    direct.add_argument("--seed", type=int, help="overrides the config's seed")
+    direct.add_argument(
+        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
+    )
+    direct.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_threads(direct)
+    _add_tasks(direct)
+
+
 def _add_sweep(commands: argparse._SubParsersAction) -> None:
     sweep = commands.add_parser(
         "sweep",
@@ -131,17 +157,31 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
 
 
 def print_comparison(d: dict) -> None:
+    _print_scores(d)
+    for warning in d.get("warnings", []):
+        print(f"lfbl-learn: warning: {warning}", file=sys.stderr)
+
+
+def _print_scores(d: dict) -> None:
     if "open_loop_error" in d:  # scored offline, on the held-out logged steps
         loss, error, steps = d["heldout_loss"], d["open_loop_error"], d["open_loop_steps"]
         print(f"offline, on {d['heldout_steps']:,} held-out steps       nominal      learned")
+        ratio = loss["learned"] / loss["nominal"]
+        change = f"{100 * (1 - ratio):.1f} % cut" if ratio <= 1 else f"{ratio:.3g}× the nominal's: worse"
         print(
-            f"held-out one-step LFBL loss          {loss['nominal']:.3e}   {loss['learned']:.3e}"
-            f"   ({100 * d['loss_cut']['learned']:.1f} % cut)"
+            f"held-out one-step LFBL loss          {loss['nominal']:.3e}   {loss['learned']:.3e}   ({change})"
         )
         if np.isfinite(error["nominal"]):
             print(f"{steps}-step open-loop position error    {error['nominal']:.3e}   {error['learned']:.3e}")
         else:
             print(f"{steps}-step open-loop position error    n/a (no held-out episode has {steps} steps)")
+        if "episode_loss" in d:
+            n, m = d["episode_loss"]["nominal"], d["episode_loss"]["learned"]
+            print(f"per episode: median loss               {n['median']:.3e}   {m['median']:.3e}")
+            print(f"             std over episodes         {n['std']:.3e}   {m['std']:.3e}")
+            trimmed = f"{n['step_trimmed_mean']:.3e}   {m['step_trimmed_mean']:.3e}"
+            print(f"steps' 10 %-trimmed mean loss        {trimmed}")
+            print(f"held-out episodes: {', '.join(map(str, d['heldout_episodes']))}")
     if "evaluate_by" in d:  # a CarRacing learner: drive the stack with it
         print(
             f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"
@@ -204,6 +244,36 @@ def _sac(args: argparse.Namespace) -> None:
         config = load_config(SACConfig, files, overrides)
         torch_device(config.device)
         evaluation = run_sac(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
+    print_comparison(evaluation)
+
+
+def _resumable(args: argparse.Namespace, prog: str) -> None:
+    """Refuse --resume mixed with a new run's arguments, or a new run without its log and folder."""
+    if args.resume is not None:
+        if args.log or args.out or args.config:
+            raise FileExistsError(
+                "--resume DIR takes its log and config from DIR: drop --log, --out, --config"
+            )
+        if not (args.resume / "inputs.json").is_file():
+            raise FileNotFoundError(f"cannot resume: {args.resume} is not an {prog} folder (no inputs.json)")
+    elif args.log is None or args.out is None:
+        raise FileNotFoundError(f"{prog} needs --log PATH.mcap and --out DIR (or --resume DIR)")
+
+
+def _direct(args: argparse.Namespace) -> None:
+    from collectors.tasks import load_tasks
+    from learners.direct import DirectConfig
+    from learners.runs import run_direct
+
+    tasks = load_tasks(args.tasks)
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    _resumable(args, "lfbl-learn direct")
+    if args.resume is not None:
+        config = load_config(DirectConfig, args.resume / "config.toml", overrides)
+        evaluation = run_direct(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
+    else:
+        config = load_config(DirectConfig, args.config, overrides)
+        evaluation = run_direct(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
     print_comparison(evaluation)
 
 
@@ -277,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {
         "lstsq": _lstsq,
         "sac": _sac,
+        "direct": _direct,
         "preprocess": _preprocess,
         "sweep": _sweep,
         "ensemble": _ensemble,

@@ -26,6 +26,7 @@ from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
 from lfbl_data.linear import step_loss, xi_from_outputs
 from lfbl_data.schema import columns
+from lfbl_data.splits import heldout_episodes
 from lfbl_data.tracking import episode_return
 
 
@@ -103,15 +104,7 @@ def common_heldout(log: Log, learners: dict[str, Path]) -> pl.DataFrame:
 def split_steps(steps: pl.DataFrame, fraction: float, seed: int) -> tuple[pl.DataFrame, pl.DataFrame]:
     """(kept steps, set-aside steps) of a step frame: a seeded random ``fraction`` of its whole
     episodes set aside, at least one episode on each side (see :func:`split_episodes`)."""
-    episodes = steps["episode"].unique().sort().to_numpy()
-    if len(episodes) < 2:
-        raise LfblError(
-            f"the log holds {len(episodes)} episode(s); learning needs at least 2 (one is held out for "
-            "evaluation): collect more episodes"
-        )
-    rng = np.random.default_rng(seed)
-    count = min(len(episodes) - 1, max(1, round(fraction * len(episodes))))
-    held = rng.choice(episodes, size=count, replace=False) if count else np.array([], dtype=int)
+    held = heldout_episodes(steps["episode"].unique().sort().to_numpy(), fraction, seed)
     is_held = pl.col("episode").is_in(held.tolist())
     return steps.filter(~is_held), steps.filter(is_held)
 

@@ -108,9 +108,13 @@ def fit_lstsq(
     w_offset = weights[:f].T  # (2, F)
     w_gain = np.stack([weights[f : 2 * f].T, weights[2 * f :].T], axis=1)  # (2 rows i, 2 cols j, F)
     residual = target - design @ weights
+    correction = LinearStructuredCorrection(tuple(config.features), w_offset, w_gain)
+    ratio = np.abs(np.linalg.det(gain + correction(x)[1]) / np.linalg.det(gain))
     stats = {
         "rows": len(x),
         "fit_seconds": time.perf_counter() - began,
         "residual_rms": float(np.sqrt(np.mean(residual**2))),
+        "min_det_ratio": float(ratio.min()),
+        "median_det_ratio": float(np.median(ratio)),
     }
-    return LinearStructuredCorrection(tuple(config.features), w_offset, w_gain), stats
+    return correction, stats

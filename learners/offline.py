@@ -57,6 +57,14 @@ def offline_losses(controller: LinearizingController, steps: pl.DataFrame, episo
     return step_loss(v, xi(steps), next_xi(steps, episodes), dt), v
 
 
+def unsolved_rows(controller: LinearizingController, steps: pl.DataFrame, v: np.ndarray) -> np.ndarray:
+    """|u_k − c(x_k, v_k)| per row where it is over 1e-6 (1 + |u_k|): where the implied v did not
+    solve the controller's law (a residual correction that is not invertible there); 0 elsewhere."""
+    u = steps.select(columns("u")).to_numpy()
+    error = np.abs(u - controller(correction_state(steps), v).u_cmd).max(axis=1)
+    return np.where(error > 1e-6 * (1.0 + np.abs(u).max(axis=1)), error, 0.0)
+
+
 def open_loop_error(steps: pl.DataFrame, v: np.ndarray, horizon: int, dt: float) -> np.ndarray:
     """Position error [m] of the double integrator driven by ``v`` (one row per step of ``steps``)
     ``horizon`` steps after each start ξ_s, against the logged position; one value per start whose
@@ -84,18 +92,42 @@ def offline_scores(
 ) -> tuple[dict, dict[str, np.ndarray]]:
     """Held-out one-step LFBL loss and ``horizon``-step open-loop position error of each controller,
     and how much of the nominal loss the others cut; with each controller's loss per held-out row."""
-    rows, error = {}, {}
+    rows, error, unsolved = {}, {}, {}
     for name, controller in controllers.items():
         rows[name], v = offline_losses(controller, heldout, episodes, dt)
+        missed = unsolved_rows(controller, heldout, v)
+        unsolved[name] = {
+            "steps": int((missed > 0).sum()),
+            "largest_input_error": float(missed.max(initial=0)),
+        }
         errors = open_loop_error(heldout, v, horizon, dt)
         error[name] = float(np.mean(errors)) if len(errors) else float("nan")  # no episode that long
     loss = {name: float(np.nanmean(r)) for name, r in rows.items()}
     cut = {k: 1.0 - loss[k] / loss["nominal"] for k in loss if k != "nominal"}
+    episode = heldout["episode"].to_numpy()
     summary = {
         "heldout_loss": loss,
         "open_loop_error": error,
         "open_loop_steps": horizon,
         "loss_cut": cut,
         "heldout_steps": int(heldout.height),
+        "heldout_episodes": sorted(int(e) for e in np.unique(episode)),
+        "episode_loss": {name: episode_spread(r, episode) for name, r in rows.items()},
+        "implied_v_unsolved": unsolved,
     }
     return summary, rows
+
+
+def episode_spread(loss: np.ndarray, episode: np.ndarray, trim: float = 0.1) -> dict[str, float]:
+    """The per-episode mean loss's median, ``trim``-trimmed mean, standard deviation, min and max, and
+    the trimmed mean of the steps (a handful of glitch steps can decide a plain mean)."""
+    means = np.array([np.nanmean(loss[episode == e]) for e in np.unique(episode)])
+    finite = np.sort(loss[np.isfinite(loss)])
+    cut = int(trim * len(finite))
+    return {
+        "median": float(np.median(means)),
+        "std": float(np.std(means)),
+        "min": float(np.min(means)),
+        "max": float(np.max(means)),
+        "step_trimmed_mean": float(np.mean(finite[: len(finite) - cut])) if len(finite) else float("nan"),
+    }

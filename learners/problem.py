@@ -67,8 +67,10 @@ class ProblemConfig:
     reward_transform: Literal["linear", "log"] = "log"
     """linear: r = −reward_scale·ℓ; log: r = −log(1 + reward_scale·ℓ) (same maximizer, since ℓ is
     a deterministic function of the action given (x, v), but a range the critic can fit)"""
-    residual_scale: Annotated[tuple[float, ...], Domain(length=2, gt=0, le=1e6)] = (1.0, 2.0)
-    """Δu = residual_scale ⊙ a for a ∈ [−1, 1]² (residual framing) [m/s², rad/s]"""
+    residual_scale: Annotated[tuple[float, ...] | None, Domain(length=2, gt=0, le=1e6)] = None
+    """Δu = residual_scale ⊙ a for a ∈ [−1, 1]² (residual framing) [m/s², rad/s]; None: (1, 2) on
+    simulated plants, on a recorded car 2× the spread (standard deviation) of each logged input (a
+    real car's slip rate may stay within ±0.16 rad/s, where a scale of 2 leaves the policy no room)"""
     structured_scale: Annotated[float, Domain(gt=0, le=1e6)] = 1.0
     """Δβ, Δα = structured_scale·a for a ∈ [−1, 1]⁶ (structured framing)"""
     v_max: Annotated[float, Domain(gt=0, le=1e6)] = 1.0
@@ -88,6 +90,8 @@ class ProblemConfig:
 
 SIMULATED_REWARD_SCALE = 1e7
 """``reward_scale`` on simulated plants (see the module docstring)."""
+SIMULATED_RESIDUAL_SCALE = (1.0, 2.0)
+"""``residual_scale`` on simulated plants [m/s², rad/s]."""
 
 
 def resolved_problem(
@@ -100,7 +104,12 @@ def resolved_problem(
     if scale is None:
         median = float(np.nanmedian(lfbl_loss(train, episodes, dt))) if recorded else 0.0
         scale = float(f"{1.0 / median:.2g}") if median > 0 else SIMULATED_REWARD_SCALE
-    return dataclasses.replace(config, relabel=relabel, reward_scale=scale)
+    residual = config.residual_scale
+    if residual is None:
+        spread = train.select(columns("u")).to_numpy().std(axis=0) if recorded else None
+        residual = tuple(float(f"{2 * s:.2g}") for s in spread) if recorded else SIMULATED_RESIDUAL_SCALE
+        residual = tuple(r if r > 0 else 1.0 for r in residual)
+    return dataclasses.replace(config, relabel=relabel, reward_scale=scale, residual_scale=residual)
 
 
 def lfbl_reward(loss: np.ndarray, config: ProblemConfig) -> np.ndarray:
@@ -143,7 +152,9 @@ def residual_transitions(
     loss = step_loss(v, xi(steps), xi_next, dt)
     u = steps.select(columns("u")).to_numpy()
     nominal = LinearizingController(model)(x, v).u_cmd
-    actions = np.clip((u - nominal) / np.asarray(config.residual_scale), -1.0, 1.0)
+    actions = np.clip(
+        (u - nominal) / np.asarray(config.residual_scale or SIMULATED_RESIDUAL_SCALE), -1.0, 1.0
+    )
     episode = steps["episode"].to_numpy()
     episode_end = np.append(episode[1:] != episode[:-1], True)
     v_next = np.where(episode_end[:, None], 0.0, np.roll(v, -1, axis=0))
@@ -254,7 +265,7 @@ class LFBLEnv(gym.Wrapper):
         """The input the corrected controller applies for the current x, v and ``action``."""
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         if self.config.framing == "residual":
-            du = np.asarray(self.config.residual_scale) * a
+            du = np.asarray(self.config.residual_scale or SIMULATED_RESIDUAL_SCALE) * a
             controller = LinearizingController(self.model, self.controller, residual=lambda x, v: du)
         else:
             s = self.config.structured_scale

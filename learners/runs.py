@@ -11,7 +11,7 @@ import warnings
 from pathlib import Path
 
 from collectors.controller import LinearizingController
-from collectors.corrections import has_lag_state, learned_controller
+from collectors.corrections import has_lag_state, has_measured, learned_controller
 from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
 from learners.offline import offline_scores
@@ -48,7 +48,9 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tup
     run.write_config(config, log=str(log_path))
     run.write_json("correction.json", correction.to_json())
     learned = LinearizingController(model, controller_of(log), correction=correction)
-    evaluation = {**evaluate(learned, log, heldout, tasks), "fit": stats}
+    evaluation = with_warnings(
+        {**evaluate(learned, log, heldout, tasks), "fit": stats}, *lstsq_warnings(stats)
+    )
     run.write_json("evaluation.json", evaluation)
     learned = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
     run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned}, first=True)
@@ -58,6 +60,22 @@ def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tup
             f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
         )
     return evaluation
+
+
+def lstsq_warnings(stats: dict) -> list[str]:
+    """A warning when the fitted α nears singular on the steps it was fitted on."""
+    ratio = stats["min_det_ratio"]
+    if ratio >= NEAR_SINGULAR:
+        return []
+    return [
+        f"the fitted correction's α is near singular: det α / det α_m falls to {ratio:.2g} on its own "
+        "training steps, so it asks for huge inputs there; on a measured log try lfbl-learn direct (it "
+        "fits the loss itself and keeps α well conditioned), or raise ridge"
+    ]
+
+
+NEAR_SINGULAR = 0.05
+"""lstsq warns where |det α_p / det α_m| falls below this on its training steps."""
 
 
 def resolved_target(config, log: Log):
@@ -85,6 +103,37 @@ def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = (
     scores, _ = offline_scores({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
     scores["gap_closed_heldout_loss"] = scores["loss_cut"]["learned"]  # the oracle's loss taken as 0
     return {**scores, "evaluate_by": DRIVE_IT} if kind.evaluation == "drive" else scores
+
+
+def nominal_warnings(evaluation: dict) -> list[str]:
+    """Warnings when the learned correction scores worse than the nominal model on held-out steps, and
+    where its implied virtual input did not solve its law."""
+    warnings = []
+    unsolved = evaluation.get("implied_v_unsolved", {}).get("learned", {"steps": 0})
+    if unsolved["steps"]:
+        warnings.append(
+            f"the virtual input the learned correction implies did not converge on {unsolved['steps']:,} of "
+            f"{evaluation['heldout_steps']:,} held-out steps (input error up to "
+            f"{unsolved['largest_input_error']:.3g}): its law is not invertible there, and its scores "
+            "there are of the last iterate"
+        )
+    loss = evaluation.get("heldout_loss", {})
+    learned, nominal = loss.get("learned", float("nan")), loss.get("nominal", float("nan"))
+    if not learned > nominal:  # NaN compares False: a missing score warns elsewhere
+        return warnings
+    warnings.append(
+        f"the learned correction is worse than the nominal model on the held-out steps (loss "
+        f"{learned:.3e}, {learned / nominal:.3g}× the nominal's {nominal:.3e}): drive with the nominal "
+        "model (no --controller), or try lfbl-learn direct, which starts from the nominal and keeps it "
+        "unless the data beats it"
+    )
+    return warnings
+
+
+def with_warnings(evaluation: dict, *more: str) -> dict:
+    """``evaluation`` with its ``warnings`` (the learner's own, then the nominal check), as written to
+    evaluation.json and printed by lfbl-learn."""
+    return {**evaluation, "warnings": [*more, *nominal_warnings(evaluation)]}
 
 
 def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = ()) -> dict:
@@ -116,7 +165,7 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
         "# lfbl-learn ensemble: the mean of these corrections\n"
         f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n"
     )
-    evaluation = {**evaluate(learned, log, heldout, tasks), "members": relative}
+    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "members": relative})
     run.write_json("evaluation.json", evaluation)
     return evaluation
 
@@ -154,6 +203,37 @@ def resumed_log(out: Path) -> Path:
     return log
 
 
+def run_direct(
+    config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False, tasks: tuple = ()
+) -> dict:
+    """Fit the direct-LFBL correction (a :class:`~learners.direct.DirectConfig`) in ``out``, or continue
+    it (``resume``), then evaluate it like every learner."""
+    from learners.direct import DirectTrainer
+
+    if resume:
+        log_path = resumed_log(out)
+    log = read_learning_log(log_path)
+    trainer = DirectTrainer(config, log, out)
+    result = trainer.run(resume=resume, progress=not quiet, inputs=None if resume else log_inputs(log_path))
+    if not quiet:
+        print(
+            f"trained {result['epochs']} epochs in {result['wall_seconds']:.0f} s (epoch "
+            f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× the "
+            f"nominal's); wrote {trainer.run_dir.correction}"
+        )
+    learned = learned_controller(
+        model_of(log),
+        controller_of(log),
+        trainer.run_dir.correction,
+        lag_state=has_lag_state(log.steps),
+        measured=has_measured(log.steps),
+    )
+    heldout = trainer.heldout_steps
+    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
+    trainer.run_dir.write_json("evaluation.json", evaluation)
+    return evaluation
+
+
 def run_sac(
     config,
     log_path: Path | None,
@@ -188,9 +268,13 @@ def run_sac(
             f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {trainer.run_dir.correction}"
         )
     learned = learned_controller(
-        model_of(log), controller_of(log), trainer.run_dir.correction, lag_state=has_lag_state(log.steps)
+        model_of(log),
+        controller_of(log),
+        trainer.run_dir.correction,
+        lag_state=has_lag_state(log.steps),
+        measured=has_measured(log.steps),
     )
     heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
-    evaluation = {**evaluate(learned, log, heldout, tasks), "training": result}
+    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

@@ -56,6 +56,8 @@ class EpisodeBatch:
     ``recovering`` (n, T; optional)"""
     tracks: list[tuple[np.ndarray, float]] | None = None
     """CarRacing only: per episode its track's centreline (k, 2) and half width"""
+    measured: dict[str, np.ndarray] | None = None
+    """recorded cars only: per field of the step's ``measured`` group that the source has, (n, T)"""
     start_ns: np.ndarray | None = None
     """log time of each episode's first step [ns] (recorded logs keep their source's clock); None:
     episodes follow each other one step apart from the file's start"""
@@ -110,6 +112,9 @@ def _steps(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
     columns = {"episode": rows.episode, "step": rows.step, "t": rows.step * batch.dt}
     for group, fields in schema.STEP_GROUPS.items():
         columns[group] = _struct(fields, getattr(batch, group)[valid])
+    if batch.measured:  # only the fields the source has: the others are left out of each message
+        names = [n for n in schema.MEASURED_GROUPS["measured"] if n in batch.measured]
+        columns["measured"] = _struct(tuple(names), np.stack([batch.measured[n][valid] for n in names], -1))
     columns["clipped"] = batch.clipped[valid]
     columns["speed_guard"] = batch.speed_guard[valid]
     return json_payloads(pl.DataFrame(columns))

@@ -14,6 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 UNBOUNDED_CHUNK = 1 << 62
 """An MCAP chunk size no episode reaches: chunks then end only where the writer flushes (at every
 episode's end), so each episode is one chunk and a cut or a bad CRC costs at most that episode."""
@@ -96,6 +98,8 @@ def json_safe(value: Any) -> Any:
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):  # numpy scalars (an int64 count) are not JSON numbers
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value

@@ -292,7 +292,7 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
 def _decode(
     payloads: dict[str, list[bytes]], steps: pl.DataFrame
 ) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
-    steps = steps.unnest(list(schema.STEP_GROUPS), separator=".")
+    steps = steps.unnest([*schema.STEP_GROUPS, *schema.MEASURED_GROUPS], separator=".")
     episodes = _frame(payloads[schema.EPISODE_TOPIC], schema.episode_polars_schema())
     episodes = episodes.unnest("final", "goal", separator=".").unnest(
         [f"final.{g}" for g in schema.FINAL_GROUPS], separator="."

@@ -46,6 +46,8 @@ class Field:
     """its JSON type: number, integer or boolean"""
     unit: str = ""
     doc: str = ""
+    required: bool = True
+    """every message holds it (optional: only where the source measured it)"""
 
 
 @dataclass(frozen=True)
@@ -112,7 +114,7 @@ def _object(members: tuple) -> dict:
     return {
         "type": "object",
         "properties": {m.name: _json(m) for m in members},
-        "required": [m.name for m in members if not isinstance(m, Group) or m.required],
+        "required": [m.name for m in members if getattr(m, "required", True)],
     }
 
 
@@ -150,6 +152,31 @@ XI = _fields(
     ("p_y", "m", "position y"),
     ("v_y", "m/s", "velocity y"),
 )
+MEASURED = tuple(
+    Field(name, unit=unit, doc=doc, required=False)
+    for name, unit, doc in (
+        ("yaw_rate", "rad/s", "yaw rate ψ̇ (measured, or the heading's rate)"),
+        ("lateral_velocity", "m/s", "body-frame lateral velocity at the reference point"),
+        ("beta_velocity", "rad", "slip angle from the measured velocities, atan(v_y / v_x)"),
+        ("beta_steering", "rad", "kinematic slip angle from the steering, atan(l_r / (l_f + l_r) · tan δ)"),
+        ("steering", "rad", "front-wheel angle δ"),
+        (
+            "prev_accel",
+            "m/s²",
+            "the previous step's applied acceleration (this step's at an episode's start)",
+        ),
+        ("prev_slip_rate", "rad/s", "the previous step's applied slip rate"),
+        ("accel_x", "m/s²", "measured longitudinal acceleration (body frame)"),
+        ("accel_y", "m/s²", "measured lateral acceleration (body frame)"),
+        ("roll", "rad", "roll angle"),
+        ("wheel_fl", "m/s", "front-left wheel speed"),
+        ("wheel_fr", "m/s", "front-right wheel speed"),
+        ("wheel_rl", "m/s", "rear-left wheel speed"),
+        ("wheel_rr", "m/s", "rear-right wheel speed"),
+    )
+)
+"""What a recorded car measured beyond x, on the grid (lfbl-import; the first seven are always
+written, the rest where the mapping names them); learners take them as features."""
 EPISODE, STEP = (
     Field("episode", "integer", doc="episode number"),
     Field("step", "integer", doc="step in the episode"),
@@ -170,6 +197,12 @@ STEP_MESSAGE = Message(
         Group("v", VIRTUAL, "the virtual input v: the output acceleration the linear reference asks for"),
         Group("y", OUTPUT, "the output y: the position"),
         Group("ydot", OUTPUT_RATE, "ẏ: the velocity of the position"),
+        Group(
+            "measured",
+            MEASURED,
+            "what a recorded car measured beyond x (lfbl-import only; fields where measured)",
+            required=False,
+        ),
         Field("clipped", "boolean", doc="a limit changed u"),
         Field("speed_guard", "boolean", doc="|V| was under the controller's speed floor"),
     ),
@@ -274,9 +307,11 @@ CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPIC_SCHE
 records (they sit in the first episode's chunk) can still place every message of a later chunk."""
 
 STEP_GROUPS: dict[str, tuple[str, ...]] = {
-    m.name: m.names for m in STEP_MESSAGE.members if isinstance(m, Group)
+    m.name: m.names for m in STEP_MESSAGE.members if isinstance(m, Group) and m.required
 }
-"""The groups of a step and their fields, as the writer fills them from an ``EpisodeBatch``."""
+"""The groups every step has and their fields, as the writer fills them from an ``EpisodeBatch``."""
+MEASURED_GROUPS = {"measured": STEP_MESSAGE.group("measured").names}
+"""The step's optional group of a recorded car's measured signals."""
 REFERENCE_GROUPS = {m.name: m.names for m in REFERENCE_MESSAGE.members if isinstance(m, Group)}
 CARRACING_GROUPS = {m.name: m.names for m in CARRACING_MESSAGE.members if isinstance(m, Group)}
 FINAL_GROUPS = {g.name: g.names for g in EPISODE_MESSAGE.group("final").members}
@@ -343,7 +378,7 @@ def column(group: str, field: str) -> str:
 
 def columns(group: str) -> list[str]:
     """Frame columns of a message group (``x``, ``u``, ``xi_ref``, ...), in field order."""
-    fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **CARRACING_GROUPS, **STEP_GROUPS}[group]
+    fields = {**FINAL_GROUPS, **REFERENCE_GROUPS, **CARRACING_GROUPS, **MEASURED_GROUPS, **STEP_GROUPS}[group]
     return [column(group, f) for f in fields]
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from collectors.recorded.mapping import ImportMap, units_table
 from lfbl_data.cli import Parser, add_set_argument, run_command
 from lfbl_data.config import describe, load_config
+from lfbl_data.files import json_safe
 
 SOURCES = {
     "ros2": "a ROS 2 bag: its folder (metadata.yaml), or one .mcap or .db3 file; read without a ROS install",
@@ -59,10 +60,10 @@ def _print_summary(summary: dict) -> None:
     )
     if summary["pedal_map"] is not None:
         fit = summary["pedal_map"]
-        print(f"pedal map fitted on the log: RMSE {fit['rmse']:.3f} m/s², R² {fit['r2']:.3f}")
+        held = "" if fit["heldout_r2"] is None else f", held-out R² {fit['heldout_r2']:.3f}"
+        fitted = f"RMSE {fit['rmse']:.3f} m/s², R² {fit['r2']:.3f}{held}"
+        print(f"pedal map fitted on the training episodes: {fitted}")
     print(f"wrote {summary['path']} in {summary['seconds']:.2f} s")
-    for warning in summary["warnings"]:
-        print(f"lfbl-import: warning: {warning}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,7 +78,12 @@ def main(argv: list[str] | None = None) -> int:
         mapping = load_config(ImportMap, args.map, args.overrides)
         command = f"lfbl-import {args.command} {args.source} --map {args.map}"
         summary = import_recording(args.command, args.source, mapping, args.out, args.overwrite, command)
-        print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
+        if args.json:
+            print(json.dumps(json_safe(summary), indent=2))
+        else:
+            _print_summary(summary)
+        for warning in summary["warnings"]:  # on stderr, so --json stays pure JSON
+            print(f"lfbl-import: warning: {warning}", file=sys.stderr)
 
     return run_command("lfbl-import", run)
 

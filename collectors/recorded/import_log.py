@@ -7,6 +7,7 @@ be redone with another mapping.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict
@@ -18,13 +19,15 @@ from collectors.bicycle import BicycleParams
 from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
 from collectors.recorded.checks import check_steering, clock_warnings, consistency_warnings, value_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
-from collectors.recorded.pedals import PedalMap, fit_pedal_map
+from collectors.recorded.outliers import repair_outliers
+from collectors.recorded.pedals import PedalMap, fit_pedal_map, pedal_warnings
 from collectors.recorded.sources import SourceError, clock_from_zero, read_source
 from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
 from lfbl_data.encode import EpisodeBatch
 from lfbl_data.files import check_output, sha256_of
 from lfbl_data.run_info import RUN_RECORD, RunInfo
+from lfbl_data.splits import heldout_episodes
 from lfbl_data.writer import LogWriter
 
 
@@ -44,17 +47,25 @@ def _accelerations(
     slices: list[dict[str, np.ndarray]], mapping: ImportMap, model: BicycleParams, dt: float
 ) -> tuple[list[np.ndarray], PedalMap | None]:
     """Each episode's applied acceleration per grid time: the command, or the pedal map's value for
-    the pedals sent (the map fitted here, on every episode)."""
+    the pedals sent (the map fitted on the episodes the learners train on by default, and scored on
+    the ones they hold out)."""
     if "accel" in slices[0]:
         return [s["accel"] for s in slices], None
     speeds = [episode_signals(s, np.zeros(len(s["heading"])), mapping, model).x[:, 3] for s in slices]
     pedals = {p: [s.get(p, np.zeros(len(s["throttle"]))) for s in slices] for p in ("throttle", "brake")}
-    # The acceleration achieved over each step, as the plant holds the pedals over it.
-    pedal_map = fit_pedal_map(
-        *(np.concatenate([p[:-1] for p in pedals[name]]) for name in ("throttle", "brake")),
-        np.concatenate([v[:-1] for v in speeds]),
-        np.concatenate([np.diff(v) / dt for v in speeds]),
-    )
+    held = set(heldout_episodes(np.arange(len(slices))).tolist()) if len(slices) > 1 else set()
+
+    def steps(episodes: list[int]) -> tuple[np.ndarray, ...]:
+        """pedals, speed and the acceleration achieved over each step (the plant holds the pedals)."""
+        return (
+            *(np.concatenate([pedals[n][e][:-1] for e in episodes]) for n in ("throttle", "brake")),
+            np.concatenate([speeds[e][:-1] for e in episodes]),
+            np.concatenate([np.diff(speeds[e]) / dt for e in episodes]),
+        )
+
+    pedal_map = fit_pedal_map(*steps([e for e in range(len(slices)) if e not in held]))
+    if held:
+        pedal_map = dataclasses.replace(pedal_map, heldout_r2=pedal_map.r2_on(*steps(sorted(held))))
     throttle, brake = pedals["throttle"], pedals["brake"]
     return [pedal_map(t, b, v) for t, b, v in zip(throttle, brake, speeds, strict=True)], pedal_map
 
@@ -80,6 +91,7 @@ def _batch(episodes: list[EpisodeSignals], start_ns: np.ndarray, dt: float) -> E
         final_y=np.stack([e.y[-1] for e in episodes]),
         final_ydot=np.stack([e.ydot[-1] for e in episodes]),
         dt=dt,
+        measured={n: _pad([e.measured[n] for e in episodes], horizon) for n in episodes[0].measured},
         start_ns=start_ns,
     )
 
@@ -128,6 +140,23 @@ def _run_info(
     )
 
 
+def _repair_warnings(shift: int, outliers: dict[str, int]) -> list[str]:
+    """What the import changed in the source's values: a shifted clock, repaired glitches."""
+    warnings = []
+    if shift:
+        warnings.append(
+            f"the source's clock starts {shift / 1e9:.6g} s before 0: every time was shifted by that much "
+            "(MCAP log times start at 0; the run record keeps it as clock_shift_ns)"
+        )
+    if outliers:
+        counts = ", ".join(f"{name} {count}" for name, count in outliers.items())
+        warnings.append(
+            f"replaced one-sample spikes (glitches) by their neighbours' mean: {counts} samples "
+            "(outliers.repair = false keeps them; the run record counts them as outliers_repaired)"
+        )
+    return warnings
+
+
 def import_recording(
     kind: str, source: Path, mapping: ImportMap, out: Path, overwrite: bool = False, command: str = ""
 ) -> dict:
@@ -145,7 +174,10 @@ def import_recording(
     recording = read_source(kind, Path(source), mapping)
     check_steering(recording.signals)
     shift = clock_from_zero(recording)
-    grid = to_grid(recording.signals, mapping)
+    signals, outliers = recording.signals, {}
+    if mapping.outliers.repair:
+        signals, outliers = repair_outliers(signals, mapping.outliers.threshold)
+    grid = to_grid(signals, mapping)
     derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
     if not cut.episodes:
@@ -160,13 +192,11 @@ def import_recording(
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
     warnings = clock_warnings(recording.signals) + value_warnings(recording.signals)
-    if shift:
-        warnings.append(
-            f"the source's clock starts {shift / 1e9:.6g} s before 0: every time was shifted by that much "
-            "(MCAP log times start at 0; the run record keeps it as clock_shift_ns)"
-        )
+    warnings += _repair_warnings(shift, outliers)
     warnings += consistency_warnings(grid, cut, mapping)
+    warnings += pedal_warnings(pedal_map) if pedal_map is not None else []
     info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings, shift)
+    info.extra["outliers_repaired"] = json.dumps(outliers)
     with LogWriter(out, metadata={RUN_RECORD: info.to_metadata()}, overwrite=overwrite) as writer:
         writer.write(batch)
         for raw in recording.raw:
@@ -180,6 +210,7 @@ def import_recording(
         "lost": cut.lost,
         "stale": grid.stale,
         "pedal_map": pedal_map.to_json() if pedal_map is not None else None,
+        "outliers_repaired": outliers,
         "warnings": warnings,
         "seconds": time.perf_counter() - began,
     }

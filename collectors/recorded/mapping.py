@@ -72,6 +72,20 @@ class Signals:
     """the throttle pedal (instead of accel: a pedal map fitted on the log turns pedals into a)"""
     brake: Signal | None = None
     """the brake pedal (with throttle)"""
+    accel_x: Signal | None = None
+    """measured longitudinal acceleration (an IMU's, body frame); a feature for the learners, not u"""
+    accel_y: Signal | None = None
+    """measured lateral acceleration (body frame, left); a feature"""
+    roll: Signal | None = None
+    """roll angle (or the track's bank); a feature"""
+    wheel_fl: Signal | None = None
+    """front-left wheel speed; a feature (as are wheel_fr, wheel_rl, wheel_rr)"""
+    wheel_fr: Signal | None = None
+    """front-right wheel speed"""
+    wheel_rl: Signal | None = None
+    """rear-left wheel speed"""
+    wheel_rr: Signal | None = None
+    """rear-right wheel speed"""
     velocity_frame: Literal["body", "world"] = "body"
     """the frame velocity_x and velocity_y are given in"""
 
@@ -87,9 +101,18 @@ KIND: dict[str, str] = {
     "accel": "acceleration",
     "throttle": "pedal",
     "brake": "pedal",
+    "accel_x": "acceleration",
+    "accel_y": "acceleration",
+    "roll": "angle",
+    "wheel_fl": "speed",
+    "wheel_fr": "speed",
+    "wheel_rl": "speed",
+    "wheel_rr": "speed",
 }
 """Each signal's kind of unit."""
 STATES = ("position_x", "position_y", "heading", "velocity_x", "velocity_y", "yaw_rate")
+EXTRAS = ("accel_x", "accel_y", "roll", "wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
+"""Measured signals that only reach the learners, as the step's ``measured`` group."""
 COMMANDS = ("steering", "accel", "throttle", "brake")
 
 
@@ -160,6 +183,17 @@ class Episodes:
 
 
 @dataclass(frozen=True)
+class Outliers:
+    """Per-sample glitches in the state signals (collectors/recorded/outliers.py)."""
+
+    repair: bool = True
+    """replace each one-sample spike (a heading read across the ±π wrap, a position fix that jumps and
+    returns) by its neighbours' mean; false: keep every sample as recorded"""
+    threshold: Annotated[float, Domain(gt=0, le=1e6)] = 8.0
+    """a spike's second difference exceeds this many robust standard deviations of the signal's own"""
+
+
+@dataclass(frozen=True)
 class ImportMap:
     """``lfbl-import``'s mapping file."""
 
@@ -169,6 +203,11 @@ class ImportMap:
     csv: CsvFormat = CsvFormat()
     align: Align = Align()
     episodes: Episodes = Episodes()
+    outliers: Outliers = Outliers()
+    beta: Literal["measured", "steering"] = "measured"
+    """the state's slip angle β: from the measured velocities (atan(v_y / v_x) at the reference
+    point), or the kinematic one the steering angle gives, atan(l_r / (l_f + l_r) · tan δ) (a car
+    whose measured lateral velocity is small and noisy against its steering: docs/recorded.md)"""
     speed_floor: Annotated[float, Domain(gt=0, le=1000)] = 0.1
     """the linearizing controller's V → 0 guard [m/s], as lfbl-collect's controller.speed_floor"""
 

@@ -116,7 +116,7 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
             f"column {missing[0]!r} named by the mapping is not in {path}; its columns: {shown}"
         )
     try:
-        frame = pl.read_csv(path, columns=wanted, infer_schema_length=None, separator=separator)
+        frame = pl.read_csv(path, infer_schema_length=None, separator=separator)
     except pl.exceptions.PolarsError as err:
         raise SourceError(f"{path}: cannot read the mapped columns ({first_line(err)})") from None
     columns = {}
@@ -138,8 +138,21 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
     good = np.isfinite(seconds)
     time_ns = np.round(seconds[good] * 1e9).astype(np.int64)
     series = {name: _sorted(time_ns, to_si(name, s, columns[s.field][good])) for name, s in signals.items()}
-    raw = RawTopic("csv", time_ns, {c: columns[c][good] for c in wanted if c != mapping.time.field})
+    raw = RawTopic("csv", time_ns, {c: v[good] for c, v in _every_number(frame, columns).items()})
+    del raw.values[mapping.time.field]  # each raw message's log time
     return Recording(series, [raw])
+
+
+def _every_number(frame: pl.DataFrame, mapped: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The mapped columns and every other column that holds numbers (text cells become NaN, left out
+    of their messages), so ``lfbl-import log`` can later map a column this import did not."""
+    columns = dict(mapped)
+    for name in frame.columns:
+        if name not in columns:
+            values = frame[name].cast(pl.Float64, strict=False).to_numpy()
+            if np.isfinite(values).any():
+                columns[name] = values
+    return columns
 
 
 def _datetime_seconds(column: pl.Series, path: Path) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 from collectors.bicycle import BicycleParams
 from collectors.controller import decoupling_matrix, drift, guarded_speed
 from collectors.recorded.align import derivative, smooth
-from collectors.recorded.mapping import STATES, ImportMap
+from collectors.recorded.mapping import EXTRAS, STATES, ImportMap
 
 SMOOTHED = (*STATES, "steering")
 """The signals ``align.smooth`` filters: the measured states and the steering angle (pedals and the
@@ -37,6 +37,8 @@ class EpisodeSignals:
     u: np.ndarray
     v: np.ndarray
     speed_guard: np.ndarray
+    measured: dict[str, np.ndarray]
+    """the step's ``measured`` group, M − 1 values per field (lfbl_data.schema.MEASURED)"""
 
 
 def body_velocity(values: dict[str, np.ndarray], frame: str) -> tuple[np.ndarray, np.ndarray]:
@@ -75,13 +77,28 @@ def episode_signals(
     c, s = np.cos(psi), np.sin(psi)
     position = np.stack([values["position_x"] - d * c, values["position_y"] - d * s], axis=-1)
     speed = np.sign(forward) * np.hypot(forward, left)
-    beta = np.arctan(left / np.where(forward == 0, np.inf, forward))
+    beta_cmd = slip_angle_of_steering(values["steering"], model)
+    if mapping.beta == "steering":
+        beta = beta_cmd
+    else:
+        beta = np.arctan(left / np.where(forward == 0, np.inf, forward))
     wrapped = np.mod(psi + np.pi, 2 * np.pi) - np.pi
     x = np.stack([position[:, 0], position[:, 1], wrapped, speed, beta], axis=-1)
     ydot = np.stack([c * forward - s * left, s * forward + c * left], axis=-1)
-    beta_cmd = slip_angle_of_steering(values["steering"], model)
     u = np.stack([accel[:-1], np.diff(beta_cmd) / dt], axis=-1)
     steps = x[:-1]
     v = drift(steps, model) + np.einsum("nij,nj->ni", decoupling_matrix(steps, model), u)
     guard = guarded_speed(steps[:, 3], mapping.speed_floor)[1]
-    return EpisodeSignals(x=x, y=position, ydot=ydot, u=u, v=v, speed_guard=guard)
+    previous = np.concatenate([u[:1], u[:-1]])
+    measured = {
+        "yaw_rate": yaw_rate,
+        "lateral_velocity": left,
+        "beta_velocity": np.arctan(left / np.where(forward == 0, np.inf, forward)),
+        "beta_steering": beta_cmd,
+        "steering": values["steering"],
+        "prev_accel": previous[:, 0],
+        "prev_slip_rate": previous[:, 1],
+        **{name: values[name] for name in EXTRAS if name in values},
+    }
+    measured = {name: value[: len(u)] for name, value in measured.items()}
+    return EpisodeSignals(x=x, y=position, ydot=ydot, u=u, v=v, speed_guard=guard, measured=measured)

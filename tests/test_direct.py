@@ -1,0 +1,176 @@
+"""The direct LFBL learner: its correction against closed forms, the export against the offline scorer,
+exact resume, conditioning by construction, and the E1 mismatch learned to the oracle's precision."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from numpy.testing import assert_allclose
+
+from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.controller import decoupling_matrix, drift, nominal_terms
+from collectors.corrections import CorrectionFileError, learned_controller, load_correction
+from learners.direct import (
+    DEFAULT_INPUTS,
+    DirectConfig,
+    DirectTrainer,
+    feature_names,
+    resolved,
+    step_losses,
+    tensors,
+)
+from learners.evaluate import controller_of, model_of
+from learners.offline import offline_losses
+from learners.runs import run_direct
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from lfbl_data.schema import columns
+
+QUICK = DirectConfig(max_epochs=3, hidden_units=(16,))
+
+
+@pytest.fixture(scope="module")
+def explored_log(tmp_path_factory) -> Path:
+    """E1's mismatch (model l_r 0.5, plant 1.0) with wide exploration: 40 episodes, 10,000 steps."""
+    config = load_config(
+        BicycleCollectConfig, overrides=["episodes=40", "seed=3", "exploration.input_noise=[0.3, 0.6]"]
+    )
+    path = tmp_path_factory.mktemp("logs") / "explored.mcap"
+    return Path(collect_bicycle(config, path, progress=False)["path"])
+
+
+def test_zero_output_is_the_nominal_model(fixture_log, tmp_path):
+    """Before training the correction is exactly zero and implies the nominal model's v = b + A u."""
+    log = read_log(fixture_log)
+    trainer = DirectTrainer(QUICK, log, tmp_path / "run")
+    data = trainer.train
+    x = log.steps.select(columns("x")).to_numpy()
+    u = log.steps.select(columns("u")).to_numpy()
+    model = model_of(log)
+    with torch.no_grad():
+        terms = trainer.module(data.phi).numpy()
+    assert np.abs(terms).max() <= 1e-12  # rounding only: α_p − α_m is computed, not assumed
+    rows = np.flatnonzero(~log.steps["speed_guard"].to_numpy())[:50]
+    from collectors.corrections import features
+
+    phi = torch.as_tensor(features(feature_names(trainer.config), x[rows]), dtype=torch.float64)
+    with torch.no_grad():
+        implied = trainer.module.implied_v(phi, torch.as_tensor(u[rows])).numpy()
+    expected = drift(x[rows], model) + np.einsum("nij,nj->ni", decoupling_matrix(x[rows], model), u[rows])
+    assert_allclose(implied, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_the_exported_correction_is_the_inverse_the_scorer_sees(fixture_log, tmp_path):
+    """TorchScript and ONNX files hold the trained law: the offline scorer's implied v and loss for the
+    loaded correction equal the learner's own, on every held-out step."""
+    run_direct(dataclasses.replace(QUICK, target="discrete"), fixture_log, tmp_path / "run", quiet=True)
+    log = read_log(fixture_log)
+    trainer_config = resolved(dataclasses.replace(QUICK, target="discrete"), log)
+    trainer = DirectTrainer(trainer_config, log, tmp_path / "again")
+    saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    trainer.best, trainer.polished = saved["best"], saved["polished"]
+    trainer.module.load_state_dict(trainer.exported_state()[0])
+    heldout = trainer.heldout_steps.filter(~trainer.heldout_steps["speed_guard"])
+    data = tensors(heldout, log.episodes, log.dt, feature_names(trainer.config), "discrete")
+    with torch.no_grad():
+        own = step_losses(trainer.module, data, trainer.target_map).numpy()
+    for name in ("correction.json", "correction-onnx.json"):
+        controller = learned_controller(model_of(log), controller_of(log), tmp_path / "run" / name)
+        loss, _ = offline_losses(controller, heldout, log.episodes, log.dt)
+        finite = np.isfinite(loss)
+        assert_allclose(loss[finite], own, rtol=1e-4)
+    assert load_correction(tmp_path / "run").names == feature_names(trainer.config)
+
+
+def test_alpha_stays_well_conditioned_whatever_the_network_outputs(fixture_log, tmp_path):
+    """det α_p / det α_m = 1 / det G stays within the bounds the heads allow, even at saturation."""
+    log = read_log(fixture_log)
+    trainer = DirectTrainer(QUICK, log, tmp_path / "run")
+    with torch.no_grad():
+        head = trainer.module.linear
+        head.bias.copy_(torch.tensor([0.0, 0.0, 50.0, 50.0, 50.0, 50.0]))
+        low = trainer.module.min_det(trainer.train.phi)
+        head.bias.copy_(torch.tensor([0.0, 0.0, -50.0, -50.0, 50.0, -50.0]))
+        _, _, (g11, g12, g21, g22), *_ = trainer.module.terms(trainer.train.phi)
+    c = QUICK
+    assert low >= np.exp(-2 * c.gain_range) / (1 + c.coupling_max**2) * (1 - 1e-9)
+    det = (g11 * g22 - g12 * g21).numpy()
+    assert det.min() >= np.exp(-2 * c.gain_range) * (1 - c.coupling_max**2) * (1 - 1e-9)
+
+
+def test_a_resumed_run_takes_the_same_steps(fixture_log, tmp_path):
+    config = dataclasses.replace(QUICK, max_epochs=4)
+    log = read_log(fixture_log)
+    DirectTrainer(config, log, tmp_path / "straight").run(progress=False)
+    DirectTrainer(dataclasses.replace(config, max_epochs=2), log, tmp_path / "resumed").run(progress=False)
+    DirectTrainer(config, log, tmp_path / "resumed").run(resume=True, progress=False)
+
+    def rows(folder: str) -> list[dict]:
+        """The epochs' rows (each run's L-BFGS polish has its own row, lr = nan)."""
+        with open(tmp_path / folder / "metrics.csv") as f:
+            rows = [{k: v for k, v in r.items() if k != "wall_seconds"} for r in csv.DictReader(f)]
+        return [r for r in rows if r["lr"] != "nan"]
+
+    assert rows("straight") == rows("resumed")
+    straight = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["module"]
+    resumed = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["module"]
+    assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_default_inputs_add_the_measured_signals_only_where_a_log_has_them(fixture_log):
+    assert resolved(DirectConfig(), read_log(fixture_log)).inputs == DEFAULT_INPUTS
+
+
+def test_a_correction_on_measured_signals_is_refused_where_the_plant_has_none(fixture_log, tmp_path):
+    run_direct(
+        dataclasses.replace(QUICK, inputs=("V", "yaw_rate")),
+        FIXTURE_IMPORT(tmp_path),
+        tmp_path / "r",
+        quiet=True,
+    )
+    log = read_log(fixture_log)
+    with pytest.raises(CorrectionFileError, match="only a recorded car's log has"):
+        learned_controller(model_of(log), controller_of(log), tmp_path / "r")
+
+
+def FIXTURE_IMPORT(tmp_path: Path) -> Path:
+    """A synthetic drive imported from its CSV (the recorded tests' own drive, 60 s)."""
+    from collectors.recorded.import_log import import_recording
+    from collectors.recorded.mapping import ImportMap
+    from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
+    from tests.helpers import ROOT
+
+    config = SyntheticDrive(seconds=60.0, stop=(30.0, 32.0), gap=(40.0, 40.5))
+    write_csv(tmp_path / "drive.csv", measurements(config, drive(config)))
+    mapping = load_config(ImportMap, ROOT / "examples" / "import" / "racecar_csv.toml")
+    import_recording("csv", tmp_path / "drive.csv", mapping, tmp_path / "drive.mcap")
+    return tmp_path / "drive.mcap"
+
+
+@pytest.mark.slow
+def test_direct_learns_the_e1_mismatch_to_the_oracles_precision(tmp_path, explored_log):
+    """Without lstsq's features: the E1 open-loop gap closed to 99 % and the held-out gap to 99.9 %."""
+    evaluation = run_direct(DirectConfig(max_epochs=150), explored_log, tmp_path / "run", quiet=True)
+    assert evaluation["gap_closed_e1_return"] >= 0.99
+    assert evaluation["gap_closed_heldout_loss"] >= 0.999
+    assert evaluation["warnings"] == []
+
+
+def test_nominal_terms_of_the_export_match_the_controllers(fixture_log, tmp_path):
+    """The exported module's nominal α_m is the controller's, guarded speed included: a zero
+    correction adds exactly nothing at a state below the speed floor."""
+    log = read_log(fixture_log)
+    trainer = DirectTrainer(QUICK, log, tmp_path / "run")
+    x = np.array([[0.0, 0.0, 0.3, 0.05, 0.1], [1.0, 2.0, -2.0, -0.02, -0.3], [0.0, 0.0, 1.0, 3.0, 0.2]])
+    from collectors.corrections import features
+
+    phi = torch.as_tensor(features(feature_names(trainer.config), x), dtype=torch.float64)
+    with torch.no_grad():
+        assert np.abs(trainer.module(phi).numpy()).max() <= 1e-12
+    _, _, guard = nominal_terms(x, model_of(log), controller_of(log).speed_floor)
+    assert guard.tolist() == [True, True, False]

@@ -1,0 +1,194 @@
+"""Synthetic drives shaped like a real racecar's log (a heading read across the ±π wrap, an actuator lag
+the kinematic model lacks, measured signals beyond the state, pedals): the importer's repairs and
+extras, and learners that never end worse than the nominal model without saying so."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from numpy.testing import assert_allclose
+
+from collectors.recorded.cli import main as import_main
+from collectors.recorded.import_log import import_recording
+from collectors.recorded.mapping import ImportMap
+from collectors.recorded.outliers import repair_outliers
+from collectors.recorded.sources import Series
+from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
+from learners.direct import DEFAULT_INPUTS, DirectConfig
+from learners.lstsq import LstsqConfig
+from learners.runs import nominal_warnings, run_direct, run_lstsq
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from lfbl_data.files import json_safe
+from tests.helpers import ROOT
+
+CSV_MAP = ROOT / "examples" / "import" / "racecar_csv.toml"
+LAGGED = SyntheticDrive(seconds=90.0, stop=(40.0, 42.0), gap=(60.0, 60.5), seed=4)
+
+
+def _lagged_csv(path: Path, glitch: bool = True) -> Path:
+    """The synthetic drive whose acceleration reaches the car one step after the log says it was sent
+    (an actuator lag), its heading offset so that it crosses ±π, with one heading sample read wrong
+    there (a real log's glitch), and a measured acceleration column the mapping may add."""
+    states = drive(LAGGED)
+    recorded = measurements(LAGGED, states)
+    commands = recorded["commands"]
+    applied = states["u"][:, 0]
+    commands["accel"] = np.repeat(np.r_[applied[1:], applied[-1]], 2)  # logged one step early
+    odom = recorded["odom"]
+    turn = np.pi - 0.05  # the whole drive turned, so that its heading crosses ±π
+    c, s = np.cos(turn), np.sin(turn)
+    odom["x"], odom["y"] = c * odom["x"] - s * odom["y"], s * odom["x"] + c * odom["y"]
+    odom["yaw"] = np.mod(odom["yaw"] + turn + np.pi, 2 * np.pi) - np.pi
+    if glitch:
+        crossing = int(np.flatnonzero(np.abs(np.diff(odom["yaw"])) > np.pi)[0])
+        odom["yaw"][crossing] = odom["yaw"][crossing] - 0.6
+    odom["ax_meas"] = np.gradient(odom["vx"], odom["t"])
+    write_csv(path, recorded)
+    return path
+
+
+def _import(tmp_path: Path, *overrides: str, glitch: bool = True) -> dict:
+    mapping = load_config(ImportMap, CSV_MAP, list(overrides))
+    source = _lagged_csv(tmp_path / "drive.csv", glitch)
+    return import_recording("csv", source, mapping, tmp_path / "drive.mcap", overwrite=True)
+
+
+def test_a_heading_read_across_the_wrap_is_repaired_and_counted():
+    t = np.arange(50) * 40_000_000
+    heading = np.mod(np.pi - 0.1 + 0.01 * np.arange(50) + np.pi, 2 * np.pi) - np.pi
+    heading[12] = heading[12] - 0.56  # Putnam's CSV: −2.58 between −3.137 and +3.137
+    position = 0.5 * np.arange(50.0)
+    position[30] += 0.8  # a position fix that jumps and returns
+    t_gap = t.copy()
+    t_gap[40:] += 2_000_000_000  # a dropout: the samples either side are no spike
+    signals = {
+        "heading": Series(t, heading),
+        "position_x": Series(t_gap, np.r_[position[:40], position[40:] + 30.0]),
+    }
+    repaired, counts = repair_outliers(signals, threshold=8.0)
+    assert counts == {"heading": 1, "position_x": 1}
+    wrapped = np.mod(np.pi - 0.1 + 0.01 * 12 + np.pi, 2 * np.pi) - np.pi
+    assert repaired["heading"].values[12] == pytest.approx(wrapped, abs=1e-9)
+    assert repaired["position_x"].values[30] == pytest.approx(15.0)
+    assert repaired["position_x"].values[39] == signals["position_x"].values[39]
+
+
+def test_the_import_repairs_glitches_and_says_so(tmp_path):
+    summary = _import(tmp_path)
+    assert summary["outliers_repaired"].get("heading") == 1
+    assert any("one-sample spikes" in w for w in summary["warnings"])
+    log = read_log(tmp_path / "drive.mcap")
+    assert json.loads(log.run.extra["outliers_repaired"])["heading"] == 1
+    (tmp_path / "keep").mkdir()
+    assert _import(tmp_path / "keep", "outliers.repair=false")["outliers_repaired"] == {}
+
+
+def test_the_measured_group_holds_the_signals_and_previous_inputs(tmp_path):
+    _import(tmp_path, 'signals.accel_x={field = "ax_meas", unit = "m/s^2"}')
+    log = read_log(tmp_path / "drive.mcap")
+    steps = log.steps
+    assert steps["measured.accel_x"].null_count() == 0
+    assert steps["measured.wheel_fl"].null_count() == steps.height  # not mapped: absent
+    previous = steps.select(pl.col("u.accel").shift(1).over("episode")).to_series()
+    first = steps["step"] == 0
+    assert_allclose(steps["measured.prev_accel"].filter(~first), previous.filter(~first))
+    assert_allclose(steps["measured.prev_accel"].filter(first), steps["u.accel"].filter(first))
+    assert_allclose(steps["measured.beta_velocity"], steps["x.beta"])
+
+
+def test_the_steering_slip_angle_becomes_the_state_beta(tmp_path):
+    _import(tmp_path, 'beta="steering"')
+    steps = read_log(tmp_path / "drive.mcap").steps
+    assert_allclose(steps["x.beta"], steps["measured.beta_steering"])
+    assert not np.allclose(steps["x.beta"], steps["measured.beta_velocity"])
+
+
+def test_the_previous_input_explains_an_actuator_lag(tmp_path):
+    """With the acceleration logged one step before the car gets it, the direct learner's default
+    inputs on an imported log (the measured group, previous inputs included) cut far more of the
+    held-out loss than the model-state inputs alone, and neither ends worse than the nominal."""
+    _import(tmp_path)
+    quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
+    with_measured = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "all", quiet=True)
+    state_only = dataclasses.replace(quick, inputs=DEFAULT_INPUTS)
+    without = run_direct(state_only, tmp_path / "drive.mcap", tmp_path / "state", quiet=True)
+    assert "prev_accel" in json.dumps(json.loads((tmp_path / "all" / "correction.json").read_text()))
+    assert without["loss_cut"]["learned"] > 0
+    assert with_measured["loss_cut"]["learned"] > without["loss_cut"]["learned"] + 0.2
+    assert with_measured["warnings"] == []
+
+
+def test_pedals_are_fitted_on_training_episodes_and_scored_on_held_out_ones(tmp_path, capsys):
+    states = drive(LAGGED)
+    recorded = measurements(LAGGED, states)
+    rng = np.random.default_rng(0)
+    throttle = recorded["commands"]["throttle"]
+    recorded["commands"]["throttle"] = throttle + rng.normal(0, 0.3, len(throttle))  # a weak pedal signal
+    write_csv(tmp_path / "drive.csv", recorded)
+    (tmp_path / "map.toml").write_text(
+        CSV_MAP.read_text().replace(
+            'accel = { field = "accel", unit = "m/s^2" }',
+            'throttle = { field = "throttle_pct", unit = "%" }\nbrake = { field = "brake", unit = "1" }',
+        )
+    )
+    args = ["csv", str(tmp_path / "drive.csv"), "--map", str(tmp_path / "map.toml")]
+    code = import_main([*args, "--out", str(tmp_path / "d.mcap"), "--json"])
+    out = capsys.readouterr()
+    assert code == 0
+    summary = json.loads(out.out)  # pure JSON, numpy counts included
+    fit = summary["pedal_map"]
+    assert fit["heldout_r2"] is not None and fit["heldout_r2"] < 0.8
+    assert any("held-out acceleration's variance" in w for w in summary["warnings"])
+    assert "held-out acceleration" in out.err
+
+
+def test_numpy_numbers_are_json_numbers():
+    assert json.dumps(json_safe({"n": np.int64(3), "x": np.float32(0.5), "bad": np.float64("nan")})) == (
+        '{"n": 3, "x": 0.5, "bad": null}'
+    )
+
+
+def test_a_learner_worse_than_the_nominal_model_is_warned_about(tmp_path):
+    assert nominal_warnings({"heldout_loss": {"nominal": 1.0, "learned": 0.5}}) == []
+    [warning] = nominal_warnings({"heldout_loss": {"nominal": 1.0, "learned": 3.0}})
+    assert "worse than the nominal model" in warning and "3×" in warning
+    _import(tmp_path)
+    evaluation = run_lstsq(LstsqConfig(), tmp_path / "drive.mcap", tmp_path / "lstsq", quiet=True)
+    written = json.loads((tmp_path / "lstsq" / "evaluation.json").read_text())
+    worse = evaluation["heldout_loss"]["learned"] > evaluation["heldout_loss"]["nominal"]
+    assert any("worse than the nominal" in w for w in written["warnings"]) == worse
+    assert 0 < written["fit"]["min_det_ratio"] <= written["fit"]["median_det_ratio"]
+
+
+def test_import_log_can_map_a_column_the_first_import_did_not(tmp_path):
+    _import(tmp_path)
+    remapped = load_config(ImportMap, CSV_MAP, ['signals.accel_x={field = "ax_meas", unit = "m/s^2"}'])
+    import_recording("log", tmp_path / "drive.mcap", remapped, tmp_path / "again.mcap")
+    steps = read_log(tmp_path / "again.mcap").steps
+    assert steps["measured.accel_x"].null_count() == 0
+
+
+def test_an_implied_v_that_does_not_solve_the_law_is_warned_about(tmp_path):
+    """A residual correction whose law the Newton steps cannot invert (Δu jumps with v): the count of
+    unsolved held-out steps is in the scores and in a warning, not a silent number."""
+    from collectors.controller import LinearizingController
+    from learners.evaluate import controller_of, model_of, split_episodes
+    from learners.offline import offline_scores
+
+    _import(tmp_path)
+    log = read_log(tmp_path / "drive.mcap")
+    model, config = model_of(log), controller_of(log)
+    jumpy = LinearizingController(model, config, residual=lambda x, v: 5.0 * np.sign(v))
+    heldout = split_episodes(log, 0.2, 0)[1]
+    nominal = LinearizingController(model, config)
+    scores, _ = offline_scores({"nominal": nominal, "learned": jumpy}, heldout, log.episodes, log.dt)
+    assert scores["implied_v_unsolved"]["nominal"]["steps"] == 0
+    assert scores["implied_v_unsolved"]["learned"]["steps"] > 0
+    assert scores["heldout_episodes"] == sorted(set(heldout["episode"].to_list()))
+    assert any("did not converge" in w for w in nominal_warnings(scores))
