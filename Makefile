@@ -88,9 +88,10 @@ e3: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
 	$(BIN)/lfbl-learn lstsq --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq $(E3_LSTSQ)
 	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
+	$(BIN)/lfbl-learn direct --log $(E3)/logs/stack-nominal --out $(E3)/learn/direct --seed 0 --quiet
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 3 --controller $(E3)/learn/sac --out $(E3)/logs/stack-sac
 	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)
-	@for c in nominal lstsq sac sac-round2; do \
+	@for c in nominal lstsq sac sac-round2 direct; do \
 	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
 	  echo "drove $(E3_EVAL) with $$c" || exit 1; done

@@ -207,6 +207,13 @@ def recorded_markdown(m: dict) -> list[str]:
         lines.append(f"| {name} | {loss:.3e} | {cut} | {episodes} | {m['open_loop_error'][name]:.4f} |")
     if "heldout_episodes" in m:
         lines += ["", f"Held-out episodes: {', '.join(map(str, m['heldout_episodes']))}."]
+    if "floor_loss" in m:
+        lines += [
+            "",
+            f"Floor: no controller's loss goes below {m['floor_loss']:.3e} on these steps "
+            f"({m['floor_loss'] / m['heldout_loss']['nominal']:.2f}× the nominal's): the part of each step "
+            "no virtual input produces, where the positions and the velocities disagree.",
+        ]
     lines += ["", f"Where `{m['best']}` is still most wrong (mean loss per speed × slip cell):", ""]
     for cell in m["still_wrong"]:
         speed, slip = cell["speed"], cell["slip"]

@@ -182,6 +182,11 @@ def _print_scores(d: dict) -> None:
             trimmed = f"{n['step_trimmed_mean']:.3e}   {m['step_trimmed_mean']:.3e}"
             print(f"steps' 10 %-trimmed mean loss        {trimmed}")
             print(f"held-out episodes: {', '.join(map(str, d['heldout_episodes']))}")
+        if "floor_loss" in d:
+            print(
+                f"no controller goes below {d['floor_loss']:.3e} on these steps (the part of each step no "
+                "virtual input produces: the positions' and velocities' disagreement)"
+            )
     if "evaluate_by" in d:  # a CarRacing learner: drive the stack with it
         print(
             f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"

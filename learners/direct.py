@@ -15,15 +15,16 @@ dynamics do not depend on which way it faces:
 with z the heading-free inputs (V, β and any extra features). Δb is an acceleration scaled by the
 nominal residual's spread; G = diag(e^s) [[1, m₁], [m₂, 1]] with |s| ≤ ``gain_range`` and
 |m| ≤ ``coupling_max`` (tanh-bounded), so det G ≥ e^(s₁+s₂)(1 − coupling_max²) > 0: the corrected α
-is well conditioned by construction. Zero network output is the nominal model, where training starts
-(the last layer is zero-initialized) and where the penalty ``regularization`` pulls.
+is well conditioned by construction. Zero output is the nominal model, where training starts (the
+output layers are zero-initialized) and where the penalty ``regularization`` pulls the MLP part.
 
 ``model = "linear+mlp"`` (the default on CarRacing and recorded cars) maps z linearly plus through a
 small MLP, so the correction extrapolates linearly beyond the logged states; ``"mlp"`` and ``"linear"``
 (the default on the simulated bicycle) use one part alone (the same bounded heads).
 Training: Adam on minibatches of the training episodes, the learning rate cut on a validation plateau,
-the best validation epoch kept (early stopping); every epoch is checkpointed with the optimizer and
-RNG states, so ``--resume`` continues exactly. The export is the inverse law as a TorchScript and an
+the best validation epoch kept (early stopping), then a full-batch L-BFGS polish of it, kept where it
+validates better; every epoch is checkpointed with the optimizer and RNG states, so ``--resume``
+continues exactly. The export is the inverse law as a TorchScript and an
 ONNX module (a ``structured-policy`` correction: features → (Δβ, Δα)).
 """
 
@@ -43,7 +44,15 @@ from torch import nn
 from tqdm import tqdm
 
 from collectors.bicycle import BicycleParams
-from collectors.corrections import FEATURES, MEASURED, correction_state, features, has_measured
+from collectors.corrections import (
+    FEATURES,
+    LAG_FEATURES,
+    MEASURED,
+    correction_state,
+    features,
+    has_lag_state,
+    has_measured,
+)
 from collectors.plants import plant_kind
 from learners.evaluate import controller_of, model_of, split_episodes, split_steps
 from learners.export import export_onnx, export_torchscript
@@ -74,9 +83,15 @@ class DirectConfig:
     inputs: Annotated[tuple[str, ...] | None, Domain(min_length=1, unique=True)] = None
     """the features z the correction sees (names in collectors/corrections.py; heading-free ones keep
     it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log every
-    measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate"""
+    measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate, on a
+    CarRacing log the actuators' lag features"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=4096)] = (64, 64)
-    """the MLP's hidden layers (model = mlp)"""
+    """the MLP's hidden layers (model = mlp or linear+mlp)"""
+    gains: Literal["auto", "learned", "nominal"] = "auto"
+    """learned: the correction may rescale and couple the inputs' effect (G); nominal: it corrects the
+    drift only (G = I); auto: nominal on CarRacing, whose actuators lag (a one-step fit there
+    quartered the slip rate's gain, g₂₂ ≈ 0.28, and its inverse then overdrove the steering: on
+    validation tracks 4000–4005 the stack scored 552–817 against the nominal's 932), learned elsewhere"""
     gain_range: Annotated[float, Domain(gt=0, le=5)] = 1.4
     """|log| of the largest factor the correction may scale an input's effect by (1.4: 0.25× … 4×)"""
     coupling_max: Annotated[float, Domain(ge=0, lt=1)] = 0.5
@@ -133,6 +148,7 @@ class ForwardCorrection(nn.Module):
         )
         self.speed_floor = speed_floor
         self.gain_range, self.coupling_max = config.gain_range, config.coupling_max
+        self.fixed_gains = config.gains == "nominal"
         self.register_buffer("z_mean", torch.as_tensor(z_mean, dtype=torch.float32))
         self.register_buffer("z_std", torch.as_tensor(z_std, dtype=torch.float32))
         self.register_buffer("b_scale", torch.as_tensor(b_scale, dtype=torch.float32))
@@ -161,6 +177,8 @@ class ForwardCorrection(nn.Module):
         raw = self.raw(phi)
         b = torch.stack([-self.drag * speed, speed * speed * sin_beta / self.l_r], dim=-1)
         b = b + self.b_scale * raw[:, :2]
+        if self.fixed_gains:  # G = I: the drift alone is corrected
+            raw = torch.cat([raw[:, :2], torch.zeros_like(raw[:, 2:])], dim=-1)
         scale = torch.exp(self.gain_range * torch.tanh(raw[:, 2:4]))
         coupling = self.coupling_max * torch.tanh(raw[:, 4:6])
         g = (scale[:, 0], scale[:, 0] * coupling[:, 0], scale[:, 1] * coupling[:, 1], scale[:, 1])
@@ -289,13 +307,16 @@ def resolved(config: DirectConfig, log: Log) -> DirectConfig:
         config = dataclasses.replace(config, target="continuous" if simulated else "discrete")
     if config.model == "auto":
         config = dataclasses.replace(config, model="linear" if simulated else "linear+mlp")
+    if config.gains == "auto":
+        config = dataclasses.replace(config, gains="nominal" if log.plant_kind == "carracing" else "learned")
     if config.inputs is None:
-        measured = ()
+        extra: tuple[str, ...] = ()
         if has_measured(log.steps):
             x = correction_state(log.steps)
-            finite = [n for n in MEASURED if np.isfinite(features((n,), x)).all()]
-            measured = (*finite, "V_yaw_rate")
-        config = dataclasses.replace(config, inputs=(*DEFAULT_INPUTS, *measured))
+            extra = (*(n for n in MEASURED if np.isfinite(features((n,), x)).all()), "V_yaw_rate")
+        elif has_lag_state(log.steps):
+            extra = LAG_FEATURES
+        config = dataclasses.replace(config, inputs=(*DEFAULT_INPUTS, *extra))
     return config
 
 

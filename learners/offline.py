@@ -20,7 +20,7 @@ import polars as pl
 
 from collectors.controller import LinearizingController
 from collectors.corrections import correction_state
-from lfbl_data.linear import next_xi, step_loss, xi
+from lfbl_data.linear import discrete_reference, next_xi, step_loss, xi
 from lfbl_data.schema import columns
 
 
@@ -83,6 +83,16 @@ def open_loop_error(steps: pl.DataFrame, v: np.ndarray, horizon: int, dt: float)
     return np.linalg.norm(predicted - y[starts + horizon], axis=1)
 
 
+def floor_losses(steps: pl.DataFrame, episodes: pl.DataFrame, dt: float) -> np.ndarray:
+    """Per row, the least loss any virtual input reaches: min_v ‖B̄ v − H_k‖² = ‖(I − B̄ B̄⁺) H_k‖².
+    H holds four numbers and B̄ v two, so what the positions and velocities disagree on (measurement
+    noise, a sensor offset) is beyond every controller: no score goes below this floor."""
+    a_bar, b_bar = discrete_reference(dt)
+    h = next_xi(steps, episodes) - xi(steps) @ a_bar.T
+    projected = h @ (b_bar @ np.linalg.pinv(b_bar)).T
+    return np.sum((h - projected) ** 2, axis=1)
+
+
 def offline_scores(
     controllers: dict[str, LinearizingController],
     heldout: pl.DataFrame,
@@ -114,6 +124,7 @@ def offline_scores(
         "heldout_episodes": sorted(int(e) for e in np.unique(episode)),
         "episode_loss": {name: episode_spread(r, episode) for name, r in rows.items()},
         "implied_v_unsolved": unsolved,
+        "floor_loss": float(np.nanmean(floor_losses(heldout, episodes, dt))),
     }
     return summary, rows
 

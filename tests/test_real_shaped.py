@@ -192,3 +192,17 @@ def test_an_implied_v_that_does_not_solve_the_law_is_warned_about(tmp_path):
     assert scores["implied_v_unsolved"]["learned"]["steps"] > 0
     assert scores["heldout_episodes"] == sorted(set(heldout["episode"].to_list()))
     assert any("did not converge" in w for w in nominal_warnings(scores))
+
+
+def test_no_controller_goes_below_the_floor(fixture_log):
+    """The floor is the least loss of any virtual input, per step: at or below the logged loss on
+    every step of a simulated log, and well below it on average."""
+    from learners.offline import floor_losses
+    from lfbl_data.linear import lfbl_loss
+
+    log = read_log(fixture_log)
+    floor = floor_losses(log.steps, log.episodes, log.dt)
+    logged = lfbl_loss(log.steps, log.episodes, log.dt)
+    finite = np.isfinite(logged)
+    assert (floor[finite] <= logged[finite] * (1 + 1e-9)).all()
+    assert floor[finite].mean() < 0.5 * logged[finite].mean()
