@@ -60,13 +60,17 @@ LAG_START = 5
 """the column of the lag state in a state the features see (after the model's x)"""
 
 
+def _slot(x: np.ndarray, start: int, names: tuple[str, ...], name: str, where: str) -> np.ndarray:
+    """Column ``name`` of the block ``names`` that starts at column ``start`` of a correction state."""
+    if x.shape[-1] < start + len(names):
+        raise CorrectionFileError(f"feature '{name}' {where}: use the model-state features on other plants")
+    return x[..., start + names.index(name)]
+
+
 def _lag(x: np.ndarray, name: str) -> np.ndarray:
-    if x.shape[-1] < LAG_START + len(LAG_STATE):
-        raise CorrectionFileError(
-            f"feature '{name}' needs CarRacing's lag state ({', '.join(LAG_STATE)}), which only the "
-            "CarRacing stack and its logs give: use the model-state features on other plants"
-        )
-    return x[..., LAG_START + LAG_STATE.index(name)]
+    state = ", ".join(LAG_STATE)
+    where = f"needs CarRacing's lag state ({state}), which only the CarRacing stack and its logs give"
+    return _slot(x, LAG_START, LAG_STATE, name, where)
 
 
 MEASURED_START = LAG_START + len(LAG_STATE)
@@ -75,12 +79,8 @@ which are NaN on such a log)"""
 
 
 def _measured(x: np.ndarray, name: str) -> np.ndarray:
-    if x.shape[-1] < MEASURED_START + len(MEASURED):
-        raise CorrectionFileError(
-            f"feature '{name}' is a signal a recorded car measured, which only an imported log gives "
-            "(lfbl-import): use the model-state features on other plants"
-        )
-    return x[..., MEASURED_START + MEASURED.index(name)]
+    where = "is a signal a recorded car measured, which only an imported log gives (lfbl-import)"
+    return _slot(x, MEASURED_START, MEASURED, name, where)
 
 
 def _wheel_angle_lag(x: np.ndarray) -> np.ndarray:

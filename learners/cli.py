@@ -94,19 +94,26 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
         "policy.pt and correction.json; --resume continues a run from its last checkpoint.",
         config=SACConfig(),
     )
-    sac.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
-    sac.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
+    _add_resumable(sac)
     sac.add_argument("--mode", choices=("offline", "online"), help="overrides the config's mode")
-    sac.add_argument("--seed", type=int, help="overrides the config's seed")
     sac.add_argument("--steps", type=int, help="gradient steps in all (with --resume: the new total)")
     sac.add_argument("--device", choices=("cpu", "cuda"), help="where SAC trains (overrides the config)")
-    sac.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint")
     sac.add_argument(
         "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
     )
-    sac.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_threads(sac)
-    _add_tasks(sac)
+
+
+def _add_resumable(parser: argparse.ArgumentParser) -> None:
+    """The arguments of a learner that checkpoints: a new run's log and folder, or --resume DIR."""
+    parser.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
+    parser.add_argument("--seed", type=int, help="overrides the config's seed")
+    parser.add_argument(
+        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_threads(parser)
+    _add_tasks(parser)
 
 
 def _add_direct(commands: argparse._SubParsersAction) -> None:
@@ -122,15 +129,7 @@ def _add_direct(commands: argparse._SubParsersAction) -> None:
         "correction.json; --resume continues a run from its checkpoint.",
         config=DirectConfig(),
     )
-    direct.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
-    direct.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
-    direct.add_argument("--seed", type=int, help="overrides the config's seed")
-    direct.add_argument(
-        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
-    )
-    direct.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_threads(direct)
-    _add_tasks(direct)
+    _add_resumable(direct)
 
 
 def _add_sweep(commands: argparse._SubParsersAction) -> None:
@@ -158,6 +157,14 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
 
 def print_comparison(d: dict) -> None:
     _print_scores(d)
+    training = d.get("training", {})
+    if "selected_step" in training:  # SAC: which policy was exported (--quiet prints nothing else)
+        chosen = f"step {training['selected_step']:,} of {training['steps']:,}"
+        print(f"exported the policy of {chosen} (best on validation)")
+    if "selected_epoch" in training:
+        polished = ", then polished by L-BFGS" if training["polished"] else ""
+        chosen = f"epoch {training['selected_epoch']} of {training['epochs']}{polished}"
+        print(f"exported {chosen} (best on validation)")
     for warning in d.get("warnings", []):
         print(f"lfbl-learn: warning: {warning}", file=sys.stderr)
 

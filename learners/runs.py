@@ -203,6 +203,18 @@ def resumed_log(out: Path) -> Path:
     return log
 
 
+def exported_controller(log: Log, correction: Path) -> LinearizingController:
+    """The log's nominal controller with a learner's exported correction, as the log's plant gives
+    its features (CarRacing's lag state, an imported log's measured signals)."""
+    return learned_controller(
+        model_of(log),
+        controller_of(log),
+        correction,
+        lag_state=has_lag_state(log.steps),
+        measured=has_measured(log.steps),
+    )
+
+
 def run_direct(
     config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False, tasks: tuple = ()
 ) -> dict:
@@ -221,13 +233,7 @@ def run_direct(
             f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× the "
             f"nominal's); wrote {trainer.run_dir.correction}"
         )
-    learned = learned_controller(
-        model_of(log),
-        controller_of(log),
-        trainer.run_dir.correction,
-        lag_state=has_lag_state(log.steps),
-        measured=has_measured(log.steps),
-    )
+    learned = exported_controller(log, trainer.run_dir.correction)
     heldout = trainer.heldout_steps
     evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
     trainer.run_dir.write_json("evaluation.json", evaluation)
@@ -267,13 +273,7 @@ def run_sac(
         print(
             f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {trainer.run_dir.correction}"
         )
-    learned = learned_controller(
-        model_of(log),
-        controller_of(log),
-        trainer.run_dir.correction,
-        lag_state=has_lag_state(log.steps),
-        measured=has_measured(log.steps),
-    )
+    learned = exported_controller(log, trainer.run_dir.correction)
     heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
     evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
     trainer.run_dir.write_json("evaluation.json", evaluation)
