@@ -197,7 +197,7 @@ def recorded_markdown(m: dict) -> list[str]:
     for name, loss in m["heldout_loss"].items():
         cut = "—" if name == "nominal" else f"{100 * m['loss_cut'][name]:.1f} %"
         if name != "nominal" and m["loss_cut"][name] < 0:
-            cut += " **worse than nominal**"
+            cut = f"{1 - m['loss_cut'][name]:.3g}× the nominal's: **worse than nominal**"
         spread = m.get("episode_loss", {}).get(name)
         episodes = (
             f"{spread['median']:.3e} ({spread['std']:.1e}) | {spread['step_trimmed_mean']:.3e}"

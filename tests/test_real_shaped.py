@@ -206,3 +206,29 @@ def test_no_controller_goes_below_the_floor(fixture_log):
     finite = np.isfinite(logged)
     assert (floor[finite] <= logged[finite] * (1 + 1e-9)).all()
     assert floor[finite].mean() < 0.5 * logged[finite].mean()
+
+
+def test_the_report_marks_a_learner_worse_than_the_nominal():
+    from analysis.recorded_report import recorded_markdown
+
+    spread = {"median": 1.0, "std": 0.1, "min": 0.9, "max": 1.1, "step_trimmed_mean": 0.9}
+    metrics = {
+        "log": "drive.mcap",
+        "heldout_steps": 100,
+        "speed_range": [1.0, 2.0],
+        "open_loop_steps": 25,
+        "heldout_loss": {"nominal": 1.0, "good": 0.5, "bad": 3.0},
+        "loss_cut": {"good": 0.5, "bad": -2.0},
+        "open_loop_error": {"nominal": 1.0, "good": 0.4, "bad": 2.0},
+        "episode_loss": {"nominal": spread, "good": spread, "bad": spread},
+        "heldout_episodes": [3, 7],
+        "floor_loss": 0.25,
+        "best": "good",
+        "still_wrong": [],
+    }
+    lines = recorded_markdown(metrics)
+    [bad] = [line for line in lines if line.startswith("| bad |")]
+    [good] = [line for line in lines if line.startswith("| good |")]
+    assert "3× the nominal's: **worse than nominal**" in bad and "worse" not in good
+    assert any("Held-out episodes: 3, 7." in line for line in lines)
+    assert any("0.25× the nominal's" in line for line in lines)
