@@ -237,21 +237,12 @@ def _sac(args: argparse.Namespace) -> None:
         if getattr(args, name) is not None:
             value = getattr(args, name)
             overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
+    _resumable(args, "lfbl-learn sac")
     if args.resume is not None:
-        if args.log or args.out or args.config:
-            raise FileExistsError(
-                "--resume DIR takes its log and config from DIR: drop --log, --out, --config"
-            )
-        if not (args.resume / "inputs.json").is_file():
-            raise FileNotFoundError(
-                f"cannot resume: {args.resume} is not an lfbl-learn sac folder (no inputs.json)"
-            )
         config = load_config(SACConfig, args.resume / "config.toml", overrides)
         torch_device(config.device)  # refused before anything is written
         evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
-        if args.log is None or args.out is None:
-            raise FileNotFoundError("lfbl-learn sac needs --log PATH.mcap and --out DIR (or --resume DIR)")
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
         torch_device(config.device)

@@ -250,17 +250,17 @@ class Steps:
         return len(self.u)
 
 
-def usable_rows(steps: pl.DataFrame, episodes: pl.DataFrame) -> np.ndarray:
-    """Rows whose successor is in the log and whose speed is above the controller's guard."""
-    return np.isfinite(next_xi(steps, episodes)).all(axis=1) & ~steps["speed_guard"].to_numpy()
-
-
 def tensors(
     steps: pl.DataFrame, episodes: pl.DataFrame, dt: float, names: tuple[str, ...], target: str
 ) -> Steps:
-    rows = usable_rows(steps, episodes)
-    x = correction_state(steps)[rows]
-    phi = features(names, x)
+    """The rows whose successor is in the log (their target is finite) and whose speed is above the
+    controller's guard, as tensors for ``target``."""
+    if target == "discrete":
+        goal = next_xi(steps, episodes) - xi(steps) @ discrete_reference(dt)[0].T
+    else:
+        goal = achieved_acceleration(steps, episodes, dt, "continuous")
+    rows = np.isfinite(goal).all(axis=1) & ~steps["speed_guard"].to_numpy()
+    phi = features(names, correction_state(steps)[rows])
     if bad := [n for n, ok in zip(names, np.isfinite(phi).all(axis=0), strict=True) if not ok]:
         raise LfblError(
             f"the input feature(s) {bad} are not finite on every usable step of this log (a measured "
@@ -268,13 +268,8 @@ def tensors(
             "them from inputs"
         )
     u = steps.select(columns("u")).to_numpy()[rows]
-    if target == "discrete":
-        a_bar = discrete_reference(dt)[0]
-        goal = (next_xi(steps, episodes) - xi(steps) @ a_bar.T)[rows]
-    else:
-        goal = achieved_acceleration(steps, episodes, dt, "continuous")[rows]
     as_tensor = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-    return Steps(as_tensor(phi), as_tensor(u), as_tensor(goal), float("nan"))
+    return Steps(as_tensor(phi), as_tensor(u), as_tensor(goal[rows]), float("nan"))
 
 
 def target_map(target: str, dt: float) -> torch.Tensor:
