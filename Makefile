@@ -29,10 +29,10 @@ SAC_STEPS ?= 3000
 demo: $(BIN)/.installed
 	$(BIN)/lfbl-collect bicycle --overwrite --out $(RUN)/logs/train.mcap --episodes 200 --seed $(SEED) \
 	  --set exploration.input_noise=[0.3,0.6]
-	$(BIN)/lfbl-learn lstsq --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
-	$(BIN)/lfbl-learn sac --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
+	$(BIN)/lfbl-learn lstsq --overwrite --log $(RUN)/logs/train.mcap --out $(RUN)/learn/lstsq --set seed=$(SEED)
+	$(BIN)/lfbl-learn sac --overwrite --log $(RUN)/logs/train.mcap --out $(RUN)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS)
-	$(BIN)/lfbl-learn direct --log $(RUN)/logs/train.mcap --out $(RUN)/learn/direct --seed $(SEED) --quiet
+	$(BIN)/lfbl-learn direct --overwrite --log $(RUN)/logs/train.mcap --out $(RUN)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(RUN)
 
 test: $(BIN)/.installed-ray
@@ -63,7 +63,7 @@ bench: $(BIN)/.installed
 E2 ?= runs/e2
 e2: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing --overwrite --out $(E2)/logs/carracing.mcap --seed $(SEED)
-	$(BIN)/lfbl-learn preprocess --log $(E2)/logs/carracing.mcap --out $(E2)/learn/preprocess --set seed=$(SEED)
+	$(BIN)/lfbl-learn preprocess --overwrite --log $(E2)/logs/carracing.mcap --out $(E2)/learn/preprocess --set seed=$(SEED)
 	$(BIN)/lfbl-report $(E2)
 
 # E3: the full stack on CarRacing. (1) A preprocessing net on holds that speed up on average (pedal
@@ -84,13 +84,13 @@ E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.r
 e3: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing --overwrite --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
 	  --set pedal_max=0.8 --set brake_max=0.6
-	$(BIN)/lfbl-learn preprocess --log $(E3)/logs/holds --out $(E3)/learn/preprocess
+	$(BIN)/lfbl-learn preprocess --overwrite --log $(E3)/logs/holds --out $(E3)/learn/preprocess
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
-	$(BIN)/lfbl-learn lstsq --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq $(E3_LSTSQ)
-	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
-	$(BIN)/lfbl-learn direct --log $(E3)/logs/stack-nominal --out $(E3)/learn/direct --seed 0 --quiet
+	$(BIN)/lfbl-learn lstsq --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq $(E3_LSTSQ)
+	$(BIN)/lfbl-learn sac --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
+	$(BIN)/lfbl-learn direct --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/direct --seed 0 --quiet
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 3 --controller $(E3)/learn/sac --out $(E3)/logs/stack-sac
-	$(BIN)/lfbl-learn sac --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)
+	$(BIN)/lfbl-learn sac --overwrite --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)
 	@for c in nominal lstsq sac sac-round2 direct; do \
 	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
@@ -107,10 +107,10 @@ recorded: $(BIN)/.installed
 	$(BIN)/python -m collectors.recorded.synthetic $(REC)/source --seed $(SEED)
 	$(BIN)/lfbl-import ros2 $(REC)/source/drive_bag --map examples/import/ros2_odometry_ackermann.toml \
 	  --out $(REC)/logs/drive.mcap --overwrite
-	$(BIN)/lfbl-learn lstsq --log $(REC)/logs/drive.mcap --out $(REC)/learn/lstsq --set seed=$(SEED)
-	$(BIN)/lfbl-learn sac --log $(REC)/logs/drive.mcap --out $(REC)/learn/sac-offline --seed $(SEED) \
+	$(BIN)/lfbl-learn lstsq --overwrite --log $(REC)/logs/drive.mcap --out $(REC)/learn/lstsq --set seed=$(SEED)
+	$(BIN)/lfbl-learn sac --overwrite --log $(REC)/logs/drive.mcap --out $(REC)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS) --quiet
-	$(BIN)/lfbl-learn direct --log $(REC)/logs/drive.mcap --out $(REC)/learn/direct --seed $(SEED) --quiet
+	$(BIN)/lfbl-learn direct --overwrite --log $(REC)/logs/drive.mcap --out $(REC)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(REC)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository
@@ -124,9 +124,9 @@ real-car: $(BIN)/.installed
 	  run=$(REAL)/$$name && \
 	  $(BIN)/lfbl-import csv $(REAL_DATA)/$$name.csv --map examples/import/iac_dallara_csv.toml \
 	    --out $$run/logs/drive.mcap --overwrite $(REAL_IMPORT) && \
-	  $(BIN)/lfbl-learn lstsq --log $$run/logs/drive.mcap --out $$run/learn/lstsq --set seed=$(SEED) && \
-	  $(BIN)/lfbl-learn sac --log $$run/logs/drive.mcap --out $$run/learn/sac-offline --seed $(SEED) --quiet && \
-	  $(BIN)/lfbl-learn direct --log $$run/logs/drive.mcap --out $$run/learn/direct --seed $(SEED) --quiet && \
+	  $(BIN)/lfbl-learn lstsq --overwrite --log $$run/logs/drive.mcap --out $$run/learn/lstsq --set seed=$(SEED) && \
+	  $(BIN)/lfbl-learn sac --overwrite --log $$run/logs/drive.mcap --out $$run/learn/sac-offline --seed $(SEED) --quiet && \
+	  $(BIN)/lfbl-learn direct --overwrite --log $$run/logs/drive.mcap --out $$run/learn/direct --seed $(SEED) --quiet && \
 	  $(BIN)/lfbl-report $$run || exit 1; done
 
 # Seed robustness of the E1 learners (README table): 5 seeds each, on the demo's training log.

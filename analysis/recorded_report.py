@@ -66,7 +66,10 @@ def build_recorded_section(
     heldout = heldout_of(log)
     model, config = model_of(log), controller_of(log)
     controllers = {"nominal": LinearizingController(model, config)}
-    controllers |= {n: learned_controller(model, config, path, measured=True) for n, path in learners.items()}
+    controllers |= {
+        n: learned_controller(model, config, path, plant="recorded", measured=True)
+        for n, path in learners.items()
+    }
     scores, losses = offline_scores(controllers, heldout, log.episodes, log.dt)
     x = correction_state(heldout)  # x first, then what a correction may also read (measured signals)
     best = min(losses, key=lambda n: np.nanmean(losses[n]))

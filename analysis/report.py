@@ -270,7 +270,7 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
     replays = _replays(controllers, plant, out, E1)
     rows = {}
     for c in controllers:
-        controller = learned_controller(c.model, controller_of(log), c.correction)
+        controller = learned_controller(c.model, controller_of(log), c.correction, plant=log.plant_kind)
         loss = rows[c.name] = one_step_loss(controller, plant, heldout, log.dt, limits_of(log))
         results[c.name] = {"heldout_loss": float(np.mean(loss))}
         for policy in POLICIES:

@@ -42,7 +42,7 @@ EXPLORATION = ["episodes=400", "seed=100", "exploration.input_noise=[0.3, 0.6]"]
 
 
 def score(log, heldout, correction_path: Path) -> dict:
-    controller = learned_controller(model_of(log), ControllerConfig(), correction_path)
+    controller = learned_controller(model_of(log), ControllerConfig(), correction_path, plant="bicycle")
     return compare(controller, log, heldout).as_dict()
 
 

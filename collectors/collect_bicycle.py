@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -124,12 +124,60 @@ class BicycleCollectConfig:
     def __post_init__(self) -> None:
         if self.policy != "random":
             self.task.check_waypoints(self.steps)
+        if ignored := self.ignored_settings():
+            raise ValueError(
+                f"policy {self.policy!r} does not use {', '.join(ignored)}, so the log would be the same "
+                f"without them: drop them, or choose the policy that uses them ({USED_BY[ignored[0]]})"
+            )
         in_memory = min(self.batch, self.episodes) * self.steps
         if in_memory > MAX_STEPS_IN_MEMORY:
             raise ValueError(
                 f"batch × steps = {in_memory:,} steps would be simulated at once (over "
                 f"{MAX_STEPS_IN_MEMORY:,}, several GB): lower batch"
             )
+
+    def ignored_settings(self) -> list[str]:
+        """The settings changed from their defaults that this config's policy never reads."""
+        planned = self.policy != "random"
+        sections = {
+            "task": not planned,
+            "planner": not planned,
+            "tracker": not self.policy.endswith("tracked"),
+            "initial": planned,  # a plan starts at task.start
+        }
+        ignored = [
+            f"{name}.{key}"
+            for name, unused in sections.items()
+            if unused
+            for key in _changed(getattr(self, name), getattr(BicycleCollectConfig, name))
+        ]
+        if planned:
+            exploring = ("v_max", "hold_steps", "speed_gain", "speed_range")
+            ignored += [
+                f"exploration.{k}" for k in _changed(self.exploration, ExplorationConfig()) if k in exploring
+            ]
+        if (
+            planned
+            and not self.policy.startswith("receding")
+            and self.task.replan_every != TaskConfig().replan_every
+        ):
+            ignored.append("task.replan_every")
+        return ignored
+
+
+def _changed(section: object, default: object) -> list[str]:
+    return [f.name for f in fields(section) if getattr(section, f.name) != getattr(default, f.name)]
+
+
+USED_BY = {
+    **{f"task.{f}": "planner, tracked, receding" for f in ("start", "goal", "goal_velocity", "waypoints")},
+    "task.replan_every": "receding, receding-tracked",
+    **{f"planner.{f.name}": "planner, tracked, receding" for f in fields(PlannerConfig)},
+    **{f"tracker.{f.name}": "tracked, receding-tracked" for f in fields(TrackerConfig)},
+    **{f"initial.{f.name}": "random" for f in fields(InitialStateBox)},
+    **{f"exploration.{f.name}": "random" for f in fields(ExplorationConfig)},
+}
+"""Which policies read each setting a policy may ignore (named in the refusal)."""
 
 
 MAX_STEPS_IN_MEMORY = 20_000_000
@@ -214,7 +262,9 @@ def collect_bicycle(
     ``out.part``: a complete MCAP file with every episode finished before it.
     """
     out = Path(out)
-    controller = learned_controller(config.model, config.controller, config.correction or None)
+    controller = learned_controller(
+        config.model, config.controller, config.correction or None, plant="bicycle"
+    )
     policy = make_policy(config)
     count = config.episodes - first if count is None else count
     start = time.perf_counter()

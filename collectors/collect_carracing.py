@@ -192,7 +192,11 @@ class StackDriver:
 
     def __init__(self, config: CarRacingCollectConfig) -> None:
         controller = learned_controller(
-            CARRACING_MODEL, config.stack.controller, config.correction or None, lag_state=True
+            CARRACING_MODEL,
+            config.stack.controller,
+            config.correction or None,
+            plant="carracing",
+            lag_state=True,
         )
         self.stack = CarRacingStack(config.stack, load_pedal_map(config.preprocess), controller)
         self.config = config

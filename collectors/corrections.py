@@ -18,7 +18,9 @@ back from a log, so a correction may use ``prev_gas``, ``wheel_angle_lag`` and t
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -393,6 +395,7 @@ def ensemble_of(paths: list[Path], where: str = "") -> EnsembleStructured | Ense
     Raises:
         CorrectionFileError: a member is an ensemble itself, or the members mix kinds.
     """
+    check_same_fit(paths)
     loaded = []
     for member in paths:
         correction = load_correction(member)
@@ -470,19 +473,92 @@ def with_correction(
     return LinearizingController(model, config, residual=correction)
 
 
+def fit_record(plant: str, model: BicycleParams) -> dict:
+    """What a correction file records of what it was fitted for (``fitted_for``): the plant kind and
+    the nominal model whose law it corrects. A correction corrects one model's errors on one plant;
+    used with another it adds the wrong terms."""
+    return {"plant": plant, "model": dataclasses.asdict(model)}
+
+
+def _records(path: Path) -> list[tuple[Path, dict]]:
+    """(file, fitted_for) of a correction file, or of each member of an ensemble; files from before
+    the record have none (nothing to check)."""
+    path = correction_path(path)
+    try:
+        spec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []  # load_correction names the problem
+    if not isinstance(spec, dict):
+        return []
+    if spec.get("kind") == "ensemble" and isinstance(spec.get("members"), list):
+        return [r for m in spec["members"] if isinstance(m, str) for r in _records(path.parent / m)]
+    record = spec.get("fitted_for")
+    return [(path, record)] if isinstance(record, dict) else []
+
+
+def _model_changes(record: dict, model: BicycleParams) -> list[str]:
+    fitted = record.get("model") if isinstance(record.get("model"), dict) else {}
+    here = dataclasses.asdict(model)
+    return [
+        f"{k} {fitted.get(k)} (here {here[k]})"
+        for k in here
+        if not (isinstance(fitted.get(k), int | float) and math.isclose(fitted[k], here[k], rel_tol=1e-9))
+    ]
+
+
+def check_fit(path: str | Path, plant: str, model: BicycleParams) -> None:
+    """Refuse a correction (or an ensemble member) fitted for another plant kind or nominal model.
+
+    Raises:
+        CorrectionFileError: naming what differs and what to do.
+    """
+    for file, record in _records(Path(path)):
+        if record.get("plant") != plant:
+            raise CorrectionFileError(
+                f"the correction '{file}' was fitted on a {record.get('plant')} log, and this is the {plant} "
+                f"plant: it corrects another plant's errors; learn one from a {plant} log"
+            )
+        if changes := _model_changes(record, model):
+            raise CorrectionFileError(
+                f"the correction '{file}' was fitted for another nominal model ({', '.join(changes)}): it "
+                "corrects that model's errors, not this one's; use the model it was fitted for (--set "
+                "model.KEY=VALUE), or learn a correction from a log recorded with this model"
+            )
+
+
+def check_same_fit(paths: list[Path]) -> None:
+    """Refuse ensemble members fitted for different plants or nominal models (their mean corrects
+    none of them)."""
+    records = [r for p in paths for r in _records(p)]
+    for file, record in records[1:]:
+        first, base = records[0]
+        try:
+            model = BicycleParams(**base["model"])
+        except (KeyError, TypeError):
+            model = None
+        if record.get("plant") != base.get("plant") or model is None or _model_changes(record, model):
+            raise CorrectionFileError(
+                f"the members '{first}' and '{file}' were fitted for different plants or nominal models: an "
+                "ensemble averages corrections of one model; give members learned from logs of one model"
+            )
+
+
 def learned_controller(
     model: BicycleParams,
     config: ControllerConfig,
     path: str | Path | None,
+    *,
+    plant: str,
     lag_state: bool = False,
     measured: bool = False,
 ) -> LinearizingController:
-    """The linearizing controller of ``model`` with the correction at ``path`` (none if None), for a
-    plant that gives CarRacing's lag state (``lag_state``) or not, and a recorded car's measured
-    signals (``measured``: scoring on an imported log) or not.
+    """The linearizing controller of ``model`` with the correction at ``path`` (none if None), on a
+    ``plant`` kind, which gives CarRacing's lag state (``lag_state``) or not, and a recorded car's
+    measured signals (``measured``: scoring on an imported log) or not.
 
     Raises:
-        CorrectionFileError: the file is not a correction, or it takes features the plant lacks.
+        CorrectionFileError: the file is not a correction, it was fitted for another plant or model
+            (:func:`check_fit`), or it takes features the plant lacks.
     """
     correction = None if path is None else load_correction(path)
     names = getattr(correction, "names", ())
@@ -497,4 +573,6 @@ def learned_controller(
             f"the correction '{path}' takes CarRacing's lag features ({', '.join(needs)}), which only the "
             "CarRacing stack gives: drive it with lfbl-collect carracing --policy stack"
         )
+    if path is not None:
+        check_fit(path, plant, model)
     return with_correction(model, config, correction)

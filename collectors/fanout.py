@@ -55,10 +55,17 @@ def parse_vary(items: list[str]) -> dict[str, list]:
         key, sep, text = item.partition("=")
         try:
             values = tomllib.loads(f"v = {text}")["v"] if sep else None
-        except tomllib.TOMLDecodeError:
+        except (tomllib.TOMLDecodeError, RecursionError):
             values = None
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"--vary '{item}' is not KEY=[VALUE, ...], e.g. --vary plant.l_r=[0.8,1.2]")
+            raise ConfigError(
+                f"--vary '{item[:60]}' is not KEY=[VALUE, ...], e.g. --vary plant.l_r=[0.8,1.2]"
+            )
+        if key.strip() in vary:  # the first list would silently lose to the second
+            raise ConfigError(
+                f"--vary {key.strip()} is given twice: give all its values in one list, e.g. "
+                f"--vary {key.strip()}=[0.8,1.0,1.2]"
+            )
         vary[key.strip()] = values
     return vary
 

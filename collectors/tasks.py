@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Annotated
 
 from collectors.collect_bicycle import TaskConfig
-from lfbl_data.config import ConfigError, Domain, load_config
+from lfbl_data.config import ConfigError, Domain, load_config, read_toml
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,14 @@ def load_task(path: str | Path) -> TaskFile:
     path = Path(path)
     try:
         task = load_config(TaskFile, path)
+        table = read_toml(path, "task file")
     except ConfigError as error:  # several files may be given: name the one at fault
         raise ConfigError(f"task file {path}: {error}") from None
+    if "task" not in table:  # the defaults are E1's: it would be E1 under another name
+        raise ConfigError(
+            f"task file {path} has no [task] table (start, goal, ...): a task file names a task; see "
+            "tasks/*.toml"
+        )
     if task.name == "E1" and path.stem != "e1":
         task = replace(task, name=path.stem)
     return task
@@ -70,8 +76,9 @@ def add_task_argument(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def load_tasks(paths: list[Path] | tuple[Path, ...]) -> tuple[TaskFile, ...]:
-    """Task files in order, refusing two of the same name (their results would overwrite each other)."""
-    tasks = tuple(load_task(p) for p in paths)
+    """Task files in order, refusing two of the same name (their results would overwrite each other);
+    a file equal to E1 (tasks/e1.toml) is E1, which is always scored."""
+    tasks = tuple(t for t in (load_task(p) for p in paths) if t != E1)  # E1 itself: scored anyway
     names = [t.name for t in tasks]
     if repeated := sorted({n for n in names if names.count(n) > 1 or n == "E1"}):
         raise ConfigError(

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from learners.run_dir import RESUMABLE
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 
@@ -17,6 +18,7 @@ from lfbl_data.config import ConfigError, load_config
 def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to learn from")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    _add_overwrite(parser)
     _add_threads(parser)
 
 
@@ -112,8 +114,17 @@ def _add_resumable(parser: argparse.ArgumentParser) -> None:
         "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_overwrite(parser)
     _add_threads(parser)
     _add_tasks(parser)
+
+
+def _add_overwrite(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a run already in --out (every file it wrote is deleted first)",
+    )
 
 
 def _add_direct(commands: argparse._SubParsersAction) -> None:
@@ -223,7 +234,7 @@ def _lstsq(args: argparse.Namespace) -> None:
 
     config = load_config(LstsqConfig, args.config, args.overrides)
     tasks = load_tasks(args.tasks)  # refused before anything is fitted
-    print_comparison(run_lstsq(config, args.log, args.out, tasks=tasks))
+    print_comparison(run_lstsq(config, args.log, args.out, tasks=tasks, overwrite=args.overwrite))
 
 
 def _sac(args: argparse.Namespace) -> None:
@@ -239,26 +250,62 @@ def _sac(args: argparse.Namespace) -> None:
             overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
     _resumable(args, "lfbl-learn sac")
     if args.resume is not None:
-        config = load_config(SACConfig, args.resume / "config.toml", overrides)
+        config = _resumed_config(SACConfig, args.resume, overrides, may_change=("steps", "device"))
         torch_device(config.device)  # refused before anything is written
         evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
         torch_device(config.device)
-        evaluation = run_sac(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
+        evaluation = run_sac(
+            config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite
+        )
     print_comparison(evaluation)
+
+
+def _resumed_config(cls: type, folder: Path, overrides: list[str], may_change: tuple[str, ...]):
+    """The config a run in ``folder`` began with, with ``overrides`` of the settings a resumed run may
+    change (how long it trains, where); any other change is refused, since the checkpoint holds a run
+    of the settings it began with (a resumed offline run has no online environment to restore)."""
+    import dataclasses
+
+    began = load_config(cls, folder / "config.toml")
+    config = load_config(cls, folder / "config.toml", overrides)
+    changed = [
+        f"{f.name} {getattr(began, f.name)!r} → {getattr(config, f.name)!r}"
+        for f in dataclasses.fields(cls)
+        if f.name not in may_change and getattr(began, f.name) != getattr(config, f.name)
+    ]
+    if changed:
+        raise ConfigError(
+            f"--resume continues {folder} with the settings it began with; it may change only "
+            f"{', '.join(may_change)}, not {'; '.join(changed)}: drop those settings, or start a new run "
+            "with --log and --out"
+        )
+    return config
 
 
 def _resumable(args: argparse.Namespace, prog: str) -> None:
     """Refuse --resume mixed with a new run's arguments, or a new run without its log and folder."""
     if args.resume is not None:
-        if args.log or args.out or args.config:
+        if args.log or args.out or args.config or args.overwrite:
             raise FileExistsError(
-                "--resume DIR takes its log and config from DIR: drop --log, --out, --config"
+                "--resume DIR takes its log and config from DIR: drop --log, --out, --config, --overwrite"
             )
         if not (args.resume / "inputs.json").is_file():
             raise FileNotFoundError(f"cannot resume: {args.resume} is not an {prog} folder (no inputs.json)")
+        from learners.run_dir import learner_of
+
+        learner, other = prog.split()[-1], learner_of(args.resume)
+        if other not in (learner, "unknown"):
+            raise FileExistsError(
+                f"cannot resume: {args.resume} holds an lfbl-learn {other} run, not a {learner} run"
+                + (
+                    f": resume it with lfbl-learn {other} --resume {args.resume}"
+                    if other in RESUMABLE
+                    else ""
+                )
+            )
     elif args.log is None or args.out is None:
         raise FileNotFoundError(f"{prog} needs --log PATH.mcap and --out DIR (or --resume DIR)")
 
@@ -272,11 +319,13 @@ def _direct(args: argparse.Namespace) -> None:
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     _resumable(args, "lfbl-learn direct")
     if args.resume is not None:
-        config = load_config(DirectConfig, args.resume / "config.toml", overrides)
+        config = _resumed_config(DirectConfig, args.resume, overrides, may_change=("max_epochs",))
         evaluation = run_direct(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
         config = load_config(DirectConfig, args.config, overrides)
-        evaluation = run_direct(config, args.log, args.out, quiet=args.quiet, tasks=tasks)
+        evaluation = run_direct(
+            config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite
+        )
     print_comparison(evaluation)
 
 
@@ -295,12 +344,14 @@ def _preprocess(args: argparse.Namespace) -> None:
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
+    run = RunDir(args.out)
+    run.check_new("preprocess", args.overwrite)
     log = read_learning_log(args.log)
     if log.plant_kind != "carracing":
         raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
     samples = training_samples(log)
     check_samples(samples)
-    run = RunDir(args.out)
+    run.start("preprocess", args.overwrite)
     run.write_config(config, log=str(args.log))
     print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)
     net, stats = fit_preprocess(samples, config, run.path)
@@ -316,7 +367,8 @@ def _ensemble(args: argparse.Namespace) -> None:
     from collectors.tasks import load_tasks
     from learners.runs import run_ensemble
 
-    print_comparison(run_ensemble(args.members, args.log, args.out, load_tasks(args.tasks)))
+    tasks = load_tasks(args.tasks)
+    print_comparison(run_ensemble(args.members, args.log, args.out, tasks, overwrite=args.overwrite))
 
 
 def _sweep(args: argparse.Namespace) -> None:

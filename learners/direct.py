@@ -54,7 +54,7 @@ from collectors.corrections import (
     has_measured,
 )
 from collectors.plants import plant_kind
-from learners.evaluate import controller_of, model_of, split_episodes, split_steps
+from learners.evaluate import controller_of, fitted_for, model_of, split_episodes, split_steps
 from learners.export import export_onnx, export_torchscript
 from learners.lstsq import achieved_acceleration
 from learners.run_dir import RunDir
@@ -356,6 +356,7 @@ class DirectTrainer:
         self.generator = torch.Generator().manual_seed(config.seed)
         self.epoch, self.wall, self.cuts_since_best = 0, 0.0, 0
         self.polished: dict | None = None
+        self.polish_done = False
         """the L-BFGS polish of the best epoch (:meth:`_polish`), where it validated better"""
         self.best = {"epoch": 0, "loss": self.validation_loss(), "state": self._state_dict()}
 
@@ -421,6 +422,7 @@ class DirectTrainer:
             "generator": self.generator.get_state(),
             "best": self.best,
             "polished": self.polished,
+            "polish_done": self.polish_done,
         }
         tmp = self.checkpoint.with_name("checkpoint.pt.tmp")
         torch.save(state, tmp)
@@ -437,6 +439,9 @@ class DirectTrainer:
             self.generator.set_state(state["generator"])
             self.epoch, self.wall = int(state["epoch"]), float(state["wall"])
             self.cuts_since_best, self.best = int(state["cuts_since_best"]), state["best"]
+            self.polished, self.polish_done = state.get("polished"), bool(state.get("polish_done", False))
+            if not (self.epoch >= 1 and 0 <= int(self.best["epoch"]) <= self.epoch and self.wall >= 0):
+                raise ValueError(f"epoch {self.epoch}, best epoch {self.best['epoch']}")
         except Exception as err:  # torch and pickle raise their own kinds for a damaged file
             raise CheckpointError(
                 f"cannot resume: the checkpoint {self.checkpoint} is damaged or missing "
@@ -451,14 +456,19 @@ class DirectTrainer:
     def _done(self) -> bool:
         return self.epoch >= self.config.max_epochs or self.cuts_since_best >= 3
 
-    def run(self, resume: bool = False, progress: bool = True, inputs: dict | None = None) -> dict:
-        """Train until early stopping (or ``max_epochs``), then export the best validation epoch."""
+    def run(
+        self, resume: bool = False, progress: bool = True, inputs: dict | None = None, overwrite: bool = False
+    ) -> dict:
+        """Train until early stopping (or ``max_epochs``), then export the best validation epoch;
+        ``overwrite`` replaces another run in the folder."""
         if resume:
             if not self.checkpoint.is_file():
                 raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.run_dir.path}")
             self.run_dir.claim()
             self._restore()
+            self.run_dir.resume_metrics("epoch", self.epoch, at_last=1 + self.polish_done)
         else:
+            self.run_dir.start("direct", overwrite)
             if inputs is not None:
                 self.run_dir.write_json("inputs.json", inputs)
             self.run_dir.write_config(self.config)
@@ -512,7 +522,7 @@ class DirectTrainer:
         curvature (correlated inputs such as sin β, V sin β, V² sin β: on a 40-episode E1 log the
         linear model stopped at 90 % of the held-out gap); the polished weights are kept only where
         they validate better. Deterministic, so a resumed run polishes the same way."""
-        if self.config.polish_iterations == 0:
+        if self.config.polish_iterations == 0 or self.polish_done:
             return
         began = time.perf_counter()
         adam = self._state_dict()  # what a resumed run continues from
@@ -537,6 +547,7 @@ class DirectTrainer:
         if np.isfinite(loss) and loss < self.best["loss"]:
             self.polished = {"loss": loss, "state": self._state_dict()}
         self.module.load_state_dict(adam)
+        self.polish_done = True
         self._save()
 
     def exported_state(self) -> tuple[dict, float]:
@@ -561,6 +572,7 @@ class DirectTrainer:
                 "features": names,
                 "policy": policy,
                 "action_scale": [1.0] * 6,
+                "fitted_for": fitted_for(self.log),
             }
             self.run_dir.write_json(name, spec)
         with torch.no_grad():

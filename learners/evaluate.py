@@ -49,6 +49,14 @@ def model_of(log: Log) -> BicycleParams:
     return BicycleParams(**log.run.model)
 
 
+def fitted_for(log: Log) -> dict:
+    """The ``fitted_for`` record a learner writes into its correction.json: the log's plant kind and
+    nominal model, which every command that loads the correction checks."""
+    from collectors.corrections import fit_record
+
+    return fit_record(log.plant_kind, model_of(log))
+
+
 def controller_of(log: Log) -> ControllerConfig:
     """The linearizing controller's settings the log was recorded with (defaults for older logs)."""
     return ControllerConfig(**log.run.controller)

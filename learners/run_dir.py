@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import fcntl
 import json
+import shutil
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -13,6 +14,54 @@ from lfbl_data.files import check_parents, json_safe
 
 LOCK = ".lfbl-learn.lock"
 """The file whose lock a command holds while it writes a learner's folder."""
+
+LEARNER_FILES = {
+    "config.toml",
+    "metrics.csv",
+    "evaluation.json",
+    "correction.json",
+    "correction-onnx.json",
+    "inputs.json",
+    "policy.pt",
+    "policy.onnx",
+    "checkpoint.pt",
+    "checkpoints",
+    "model.pt",
+    "model.onnx",
+    "tracking.csv",
+    "trial.json",
+    LOCK,
+}
+"""Every name an lfbl-learn command writes in its folder (``.tmp`` files beside them too): what
+``--overwrite`` deletes, and what tells a learner's folder from any other."""
+
+RESUMABLE = {"sac": "checkpoints", "direct": "checkpoint.pt"}
+"""The learners that checkpoint, and the entry their checkpoint is."""
+
+
+def learner_of(folder: Path) -> str:
+    """Which learner wrote ``folder``: its inputs.json's ``learner``, else told by its files (folders
+    from before inputs.json named it)."""
+    try:
+        return str(json.loads((folder / "inputs.json").read_text())["learner"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    for name, entry in (*RESUMABLE.items(), ("preprocess", "model.pt")):
+        if (folder / entry).exists():
+            return name
+    try:
+        kind = json.loads((folder / "correction.json").read_text()).get("kind")
+    except (OSError, ValueError, AttributeError):
+        return "unknown"
+    return {"structured-linear": "lstsq", "ensemble": "ensemble"}.get(kind, "unknown")
+
+
+def _entries(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.name != LOCK) if folder.is_dir() else []
+
+
+def _ours(entry: Path) -> bool:
+    return entry.name in LEARNER_FILES or entry.name.removesuffix(".tmp") in LEARNER_FILES
 
 
 class RunDir:
@@ -48,6 +97,45 @@ class RunDir:
             ) from None
         self._lock = lock
 
+    def check_new(self, learner: str, overwrite: bool = False) -> None:
+        """Refuse a folder that a new run of ``learner`` may not write (before any work is done):
+        one holding a run (finished or not, of this learner or another) unless ``overwrite``; one
+        holding anything else either way, since nothing of the user's is deleted.
+
+        Raises:
+            FileExistsError: naming what the folder holds and what to do.
+        """
+        entries = _entries(self.path)
+        if not entries:
+            return
+        if foreign := [e.name for e in entries if not _ours(e)]:
+            raise FileExistsError(
+                f"{self.path} holds files no lfbl-learn command wrote ({', '.join(foreign[:3])}): give a new "
+                "or empty folder as --out"
+            )
+        if overwrite:
+            return
+        old = learner_of(self.path)
+        finished = (self.path / "evaluation.json").exists()
+        what = f"lfbl-learn {old} run" if old != "unknown" else "lfbl-learn run"
+        resume = (
+            f"continue it with --resume {self.path}, or "
+            if not finished and old == learner and learner in RESUMABLE
+            else "give another --out, or "
+        )
+        raise FileExistsError(
+            f"{self.path} already holds {'a finished' if finished else 'an unfinished'} {what}: {resume}"
+            "--overwrite to replace it (its files are deleted)"
+        )
+
+    def start(self, learner: str, overwrite: bool = False) -> None:
+        """Claim the folder for a new run of ``learner`` (:meth:`check_new`), and with ``overwrite``
+        delete every file an old run left, so one folder never mixes two runs' files."""
+        self.claim()  # first: a folder another command is writing is refused as such
+        self.check_new(learner, overwrite)
+        for entry in _entries(self.path):
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+
     def _file(self, name: str) -> Path:
         """The path of a file in the folder, made on the first write (a refused run leaves none)."""
         self.claim()
@@ -69,6 +157,37 @@ class RunDir:
             if new:
                 writer.writeheader()
             writer.writerow(row)
+
+    def resume_metrics(self, key: str, last: int, at_last: int = 1) -> None:
+        """Rewrite metrics.csv to the rows a resumed run continues from: whole rows whose ``key``
+        (step or epoch) is below ``last``, the checkpoint's, and the first ``at_last`` rows at it.
+        Rows written after the checkpoint are written again as the run repeats that work, and a row
+        cut by a kill is dropped, so the new rows never glue onto half a row."""
+        path = self._file("metrics.csv")
+        try:
+            text = path.read_text()
+            lines = text.splitlines()[: None if text.endswith("\n") else -1]  # a cut last row: gone
+            rows = list(csv.reader(lines))
+        except (OSError, UnicodeDecodeError, csv.Error):
+            rows = []
+        if not rows or key not in rows[0]:
+            path.unlink(missing_ok=True)  # the next row writes a new header
+            return
+        header, column = rows[0], rows[0].index(key)
+
+        def key_of(row: list[str]) -> float:
+            try:
+                return float(row[column]) if len(row) == len(header) else float("nan")
+            except ValueError:
+                return float("nan")
+
+        keys = [key_of(row) for row in rows[1:]]
+        before = [row for row, k in zip(rows[1:], keys, strict=True) if k < last]
+        at = [row for row, k in zip(rows[1:], keys, strict=True) if k == last][:at_last]
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows([header, *before, *at])
+        tmp.replace(path)
 
     def write_json(self, name: str, data: dict) -> Path:
         path = self._file(name)

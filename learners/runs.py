@@ -13,40 +13,57 @@ from pathlib import Path
 from collectors.controller import LinearizingController
 from collectors.corrections import has_lag_state, has_measured, learned_controller
 from collectors.plants import plant_kind
-from learners.evaluate import compare, controller_of, model_of, simulated, split_episodes
+from learners.evaluate import compare, controller_of, fitted_for, model_of, simulated, split_episodes
 from learners.offline import offline_scores
 from lfbl_data import Log, read_log
 from lfbl_data.files import sha256_of
 
 
 def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
-    """Read a log (a file or a folder of them), printing any salvage warning as one line."""
+    """Read a log (a file or a folder of them), printing any salvage warning, and a ``.part`` file's
+    (a collector killed or still writing), as one line on stderr."""
+    import sys
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         log = read_log(path)
-    for warning in caught:
-        print(f"{prog}: warning: {warning.message}")
+    path = Path(path)
+    parts = sorted(path.glob("*.mcap.part")) if path.is_dir() else [path] * path.name.endswith(".part")
+    lines = [str(w.message) for w in caught]
+    if parts:
+        lines.append(
+            f"{parts[0]}{f' and {len(parts) - 1} more' if len(parts) > 1 else ''}: a .part file is a log "
+            "whose collector was killed or is still writing it; learning from the episodes it holds now "
+            "(rescue it with lfbl-collect recover PART OUT.mcap, or wait for the collector to finish)"
+        )
+    for line in lines:
+        print(f"{prog}: warning: {line}", file=sys.stderr)
     return log
 
 
 DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does it on unseen tracks)"
 
 
-def run_lstsq(config, log_path: Path, out: Path, quiet: bool = False, tasks: tuple = ()) -> dict:
+def run_lstsq(
+    config, log_path: Path, out: Path, quiet: bool = False, tasks: tuple = (), overwrite: bool = False
+) -> dict:
     """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it
-    (on E1 and on ``tasks``, :class:`collectors.tasks.TaskFile`, where the plant is simulated)."""
+    (on E1 and on ``tasks``, :class:`collectors.tasks.TaskFile`, where the plant is simulated);
+    ``overwrite`` replaces a run already in ``out``."""
     from learners.lstsq import fit_lstsq
     from learners.run_dir import RunDir
 
+    run = RunDir(out)
+    run.check_new("lstsq", overwrite)  # before the work, not after it
     log = read_learning_log(log_path)
     train, heldout = split_episodes(log, config.holdout, config.seed)
     model = model_of(log)
     config = resolved_target(config, log)
     correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
-    run = RunDir(out)
-    run.write_json("inputs.json", log_inputs(log_path))
+    run.start("lstsq", overwrite)
+    run.write_json("inputs.json", log_inputs(log_path, "lstsq"))
     run.write_config(config, log=str(log_path))
-    run.write_json("correction.json", correction.to_json())
+    run.write_json("correction.json", {**correction.to_json(), "fitted_for": fitted_for(log)})
     learned = LinearizingController(model, controller_of(log), correction=correction)
     evaluation = with_warnings(
         {**evaluate(learned, log, heldout, tasks), "fit": stats}, *lstsq_warnings(stats)
@@ -136,12 +153,14 @@ def with_warnings(evaluation: dict, *more: str) -> dict:
     return {**evaluation, "warnings": [*more, *nominal_warnings(evaluation)]}
 
 
-def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = ()) -> dict:
+def run_ensemble(
+    members: list[Path], log_path: Path, out: Path, tasks: tuple = (), overwrite: bool = False
+) -> dict:
     """Average the corrections in ``members`` (learner folders or correction.json files) into one
     ``ensemble`` correction in ``out`` and score it on the steps every member held out."""
     import os
 
-    from collectors.corrections import correction_path, ensemble_of, with_correction
+    from collectors.corrections import check_fit, correction_path, ensemble_of, with_correction
     from learners.evaluate import common_heldout
     from learners.run_dir import RunDir
     from lfbl_data.errors import LfblError
@@ -152,11 +171,15 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
     if repeated := next((f for f in files if files.count(f) > 1), None):
         raise LfblError(f"{repeated} is given twice in --members: an ensemble averages different members")
     correction = ensemble_of(files)  # every member checked before anything is written
+    run = RunDir(out)
+    run.check_new("ensemble", overwrite)
     log = read_learning_log(log_path)
+    for file in files:
+        check_fit(file, log.plant_kind, model_of(log))
     learned = with_correction(model_of(log), controller_of(log), correction)
     heldout = common_heldout(log, {str(i): f for i, f in enumerate(files)})
-    run = RunDir(out)
-    run.write_json("inputs.json", log_inputs(log_path))
+    run.start("ensemble", overwrite)
+    run.write_json("inputs.json", log_inputs(log_path, "ensemble"))
     out_dir = Path(out).resolve()
     relative = [os.path.relpath(f, out_dir) for f in files]
     run.write_json("correction.json", {"kind": "ensemble", "members": relative})
@@ -170,10 +193,14 @@ def run_ensemble(members: list[Path], log_path: Path, out: Path, tasks: tuple = 
     return evaluation
 
 
-def log_inputs(log_path: Path) -> dict[str, str]:
-    """What a learner learned from, written to its folder's inputs.json: the log and its SHA-256 (a
-    resumed run checks it; the report names a learner fitted on another log)."""
-    return {"log": str(Path(log_path).resolve()), "log_sha256": log_digest(Path(log_path))}
+def log_inputs(log_path: Path, learner: str) -> dict[str, str]:
+    """What a learner learned from, written to its folder's inputs.json: which learner, the log and
+    its SHA-256 (a resumed run checks it; the report names a learner fitted on another log)."""
+    return {
+        "learner": learner,
+        "log": str(Path(log_path).resolve()),
+        "log_sha256": log_digest(Path(log_path)),
+    }
 
 
 def log_digest(path: Path) -> str:
@@ -210,23 +237,34 @@ def exported_controller(log: Log, correction: Path) -> LinearizingController:
         model_of(log),
         controller_of(log),
         correction,
+        plant=log.plant_kind,
         lag_state=has_lag_state(log.steps),
         measured=has_measured(log.steps),
     )
 
 
 def run_direct(
-    config, log_path: Path | None, out: Path, resume: bool = False, quiet: bool = False, tasks: tuple = ()
+    config,
+    log_path: Path | None,
+    out: Path,
+    resume: bool = False,
+    quiet: bool = False,
+    tasks: tuple = (),
+    overwrite: bool = False,
 ) -> dict:
     """Fit the direct-LFBL correction (a :class:`~learners.direct.DirectConfig`) in ``out``, or continue
-    it (``resume``), then evaluate it like every learner."""
+    it (``resume``), then evaluate it like every learner; ``overwrite`` replaces a run in ``out``."""
     from learners.direct import DirectTrainer
+    from learners.run_dir import RunDir
 
     if resume:
         log_path = resumed_log(out)
+    else:
+        RunDir(out).check_new("direct", overwrite)
     log = read_learning_log(log_path)
     trainer = DirectTrainer(config, log, out)
-    result = trainer.run(resume=resume, progress=not quiet, inputs=None if resume else log_inputs(log_path))
+    inputs = None if resume else log_inputs(log_path, "direct")
+    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, overwrite=overwrite)
     if not quiet:
         print(
             f"trained {result['epochs']} epochs in {result['wall_seconds']:.0f} s (epoch "
@@ -248,20 +286,26 @@ def run_sac(
     quiet: bool = False,
     tasks: tuple = (),
     on_evaluation=None,
+    overwrite: bool = False,
 ) -> dict:
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction;
     ``on_evaluation`` gets each evaluation's metrics row as training goes."""
+    from learners.run_dir import RunDir
     from learners.sac import Trainer
 
     if resume:
         log_path = resumed_log(out)
+    else:
+        RunDir(out).check_new("sac", overwrite)
     if log_path is None:
         raise FileNotFoundError("lfbl-learn sac needs a log to learn from")
     log = read_learning_log(log_path)
     trainer = Trainer(config, log, out)
-    inputs = None if resume else log_inputs(log_path)
-    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation)
+    inputs = None if resume else log_inputs(log_path, "sac")
+    result = trainer.run(
+        resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation, overwrite=overwrite
+    )
     if not quiet:
         loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
         seconds = f"{result['wall_seconds']:.0f} s"

@@ -41,6 +41,7 @@ from collectors.plants import plant_kind
 from learners.buffer import TransitionBuffer
 from learners.evaluate import (
     controller_of,
+    fitted_for,
     limits_of,
     model_of,
     one_step_loss,
@@ -319,7 +320,13 @@ class Trainer:
         self.step, self.wall = int(state["step"]), float(state["wall_seconds"])
         best = state.get("best", {"step": -1, "loss": float("inf")})  # runs from before selection
         self.best = {"step": int(best["step"]), "loss": float(best["loss"])}
-        self.algo.set_grad_step(int(state["grad_step"]))
+        grad_step = int(state["grad_step"])
+        # a checkpoint is written after a step, never before the first: anything else is damage
+        if not (1 <= self.step and 0 <= grad_step <= self.step and self.best["step"] <= self.step):
+            raise ValueError(f"step {self.step}, grad_step {grad_step}, best step {self.best['step']}")
+        if not (np.isfinite(self.wall) and self.wall >= 0):
+            raise ValueError(f"wall_seconds {self.wall}")
+        self.algo.set_grad_step(grad_step)
 
     def _restore_env(self, path: Path) -> None:
         with open(path, "rb") as f:
@@ -327,7 +334,7 @@ class Trainer:
         self.env, self.obs = saved["env"], saved["obs"]
 
     # -- the loop ---------------------------------------------------------------------------------
-    def _prepare(self, resume: bool, inputs: dict | None) -> None:
+    def _prepare(self, resume: bool, inputs: dict | None, overwrite: bool = False) -> None:
         """The buffer (offline: from the log; online: empty, with the env), the networks, and either the
         checkpoint's state (resume) or a new run's first files."""
         c = self.config
@@ -350,7 +357,9 @@ class Trainer:
         self.algo.create_impl((self.buffer.data["observations"].shape[1],), action_size)
         if resume:
             self._restore()
+            self.run_dir.resume_metrics("step", self.step)
         else:
+            self.run_dir.start("sac", overwrite)
             if inputs is not None:
                 self.run_dir.write_json("inputs.json", inputs)
             self.run_dir.write_config(c)
@@ -363,12 +372,13 @@ class Trainer:
         progress: bool = True,
         inputs: dict | None = None,
         on_evaluation: Callable[[dict], object] | None = None,
+        overwrite: bool = False,
     ) -> dict:
         """Train to ``config.steps``; a new run writes ``inputs`` (what it learns from) as inputs.json
         once its set-up has succeeded, so a refused run leaves no folder behind. ``on_evaluation``
         gets each evaluation's metrics.csv row as training goes (a sweep reports them to Ray Tune)."""
         c = self.config
-        self._prepare(resume, inputs)
+        self._prepare(resume, inputs, overwrite)
         began = time.perf_counter() - self.wall
         metrics: dict[str, float] = {}
         bar = tqdm(
@@ -489,7 +499,7 @@ class Trainer:
         kind = "structured-policy" if structured else "residual-policy"
         for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
-            self.run_dir.write_json(name, spec)
+            self.run_dir.write_json(name, {**spec, "fitted_for": fitted_for(self.log)})
         return {
             "steps": self.step,
             "selected_step": selected,

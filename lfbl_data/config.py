@@ -232,6 +232,8 @@ def _parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+    except RecursionError:
+        raise ConfigError(f"the value '{text[:40]}...' nests arrays too deep to be a setting") from None
 
 
 def as_override(key: str, value: Any) -> str:
@@ -261,6 +263,11 @@ def read_toml(path: str | Path, what: str) -> dict:
         ConfigError: the file is missing, a folder, or not valid UTF-8 TOML.
     """
     try:
+        if Path(path).stat().st_size > MAX_TOML_BYTES:
+            raise ConfigError(
+                f"{what} '{path}' is {Path(path).stat().st_size:,} bytes, over the {MAX_TOML_BYTES:,} a "
+                "settings file may have: is it the file you meant?"
+            )
         return tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"{what} '{path}' does not exist") from None
@@ -268,6 +275,12 @@ def read_toml(path: str | Path, what: str) -> dict:
         raise ConfigError(f"{what} '{path}' is a folder: give a .toml file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{what} '{path}' is not valid TOML: {err}") from None
+    except RecursionError:
+        raise ConfigError(f"{what} '{path}' nests arrays or tables too deep to be settings") from None
+
+
+MAX_TOML_BYTES = 1 << 20
+"""The largest settings file read (lfbl's own are under 2 KB; a sweep's grid is a few KB)."""
 
 
 def load_config(

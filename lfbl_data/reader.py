@@ -132,7 +132,14 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
     found_name = found.name if found else "<none>"
     if schema.is_raw_topic(channel.topic) and found_name == schema.RAW_TITLE:
         return  # an imported source's raw values: kept in the file, not read here
-    if expected is None or found_name != expected["title"] or channel.message_encoding != "json":
+    if expected is not None and (found_name != expected["title"] or channel.message_encoding != "json"):
+        raise LogFormatError(
+            f"{path}: topic '{channel.topic}' has schema '{found_name}' ({channel.message_encoding}) where "
+            f"the lfbl log format {schema.FORMAT_VERSION} has '{expected['title']}' (json): the file was "
+            "written by another program under lfbl's topic names, or by a newer lfbl; read it with the "
+            "program that wrote it"
+        )
+    if expected is None:
         known = ", ".join(schema.TOPIC_SCHEMAS)
         raise LogFormatError(
             f"{path}: topic '{channel.topic}' with schema '{found_name}' ({channel.message_encoding}) "
@@ -367,8 +374,7 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     path = Path(path)
     if path.is_dir():
         return read_log_folder(path, cache_dir)
-    if not path.is_file():
-        raise FileNotFoundError(f"log file '{path}' does not exist")
+    check_source_file(path)
     if cache_dir is not None and (blocker := file_in_the_way(Path(cache_dir))) is not None:
         raise NotADirectoryError(f"the cache folder {cache_dir} cannot be made: {blocker} is a file")
     cached = _cache_paths(path, cache_dir) if cache_dir is not None else None
@@ -502,19 +508,17 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
         FileExistsError: ``target`` exists (and ``overwrite`` is not set) or is the source.
     """
     source, target = Path(source), Path(target)
-    if not source.is_file():
-        raise FileNotFoundError(f"log file '{source}' does not exist")
-    check_parents(target)
-    if target.exists() and source.resolve() == target.resolve():
-        raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
-    if target.exists() and not overwrite:
-        raise FileExistsError(
-            f"{target} already exists: give another output path, or --overwrite to replace it"
-        )
+    _check_recover_paths(source, target, overwrite)
     report = SalvageReport(file_size=source.stat().st_size)
     records = list(checked_file_records(source, report))  # refuses a non-MCAP file before any output
     if report.records == 0:
         raise LogFormatError(f"{source} holds no readable MCAP records: nothing to recover")
+    if not _is_lfbl(records):
+        raise LogFormatError(
+            f"{source} is an MCAP file but not an lfbl log (no lfbl.format or lfbl.run record, no channel "
+            "of an lfbl topic and schema): recover rescues logs lfbl wrote; open this one with the program "
+            "that wrote it"
+        )
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     pending: list[Message | RawMessage] = []
@@ -552,6 +556,62 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
         writer.finish()
     publish(partial, target, overwrite)
     return report
+
+
+def _check_recover_paths(source: Path, target: Path, overwrite: bool) -> None:
+    check_source_file(source)
+    check_parents(target)
+    if target.exists() and source.resolve() == target.resolve():
+        raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
+    if target.exists() and not overwrite:
+        raise FileExistsError(
+            f"{target} already exists: give another output path, or --overwrite to replace it"
+        )
+
+
+def check_source_file(path: Path, what: str = "log file") -> None:
+    """Refuse a source (``what``) that is not a regular file, saying what it is instead.
+
+    Raises:
+        FileNotFoundError, IsADirectoryError, LogFormatError: naming what the path is.
+    """
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        if path.is_symlink():
+            raise FileNotFoundError(
+                f"'{path}' is a symbolic link to nothing: point it at a {what}"
+            ) from None
+        raise FileNotFoundError(f"{what} '{path}' does not exist") from None
+    except OSError as err:  # ELOOP, ENAMETOOLONG, EACCES on a parent
+        raise FileNotFoundError(
+            f"'{path}' cannot be opened ({err.strerror}): give the path of a {what}"
+        ) from None
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(f"'{path}' is a folder: give one log file (each .mcap or .mcap.part in it)")
+    if not stat.S_ISREG(mode):
+        kind = (
+            "a FIFO"
+            if stat.S_ISFIFO(mode)
+            else "a device"
+            if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+            else "a socket"
+        )
+        raise LogFormatError(f"'{path}' is {kind}, not a file: give the path of a {what}")
+
+
+def _is_lfbl(records: list[tuple[bool, McapRecord]]) -> bool:
+    """Whether any record that passed its checks marks an lfbl log: its format or run record, or a
+    schema of an lfbl topic's name (one damaged record is not enough to refuse a rescue)."""
+    titles = {t["title"] for t in schema.TOPIC_SCHEMAS.values()} | {schema.RAW_TITLE}
+    for _, record in records:
+        if isinstance(record, Metadata) and record.name in ("lfbl.format", RUN_RECORD):
+            return True
+        if isinstance(record, Schema) and record.name in titles:
+            return True
+    return False
 
 
 def _episode_channels(records: list[tuple[bool, McapRecord]]) -> set[int]:

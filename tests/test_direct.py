@@ -80,7 +80,9 @@ def test_the_exported_correction_is_the_inverse_the_scorer_sees(fixture_log, tmp
     with torch.no_grad():
         own = step_losses(trainer.module, data, trainer.target_map).numpy()
     for name in ("correction.json", "correction-onnx.json"):
-        controller = learned_controller(model_of(log), controller_of(log), tmp_path / "run" / name)
+        controller = learned_controller(
+            model_of(log), controller_of(log), tmp_path / "run" / name, plant="bicycle"
+        )
         loss, _ = offline_losses(controller, heldout, log.episodes, log.dt)
         finite = np.isfinite(loss)
         assert_allclose(loss[finite], own, rtol=1e-4)
@@ -135,7 +137,7 @@ def test_a_correction_on_measured_signals_is_refused_where_the_plant_has_none(fi
     )
     log = read_log(fixture_log)
     with pytest.raises(CorrectionFileError, match="only a recorded car's log has"):
-        learned_controller(model_of(log), controller_of(log), tmp_path / "r")
+        learned_controller(model_of(log), controller_of(log), tmp_path / "r", plant=log.plant_kind)
 
 
 def FIXTURE_IMPORT(tmp_path: Path) -> Path:

@@ -89,7 +89,9 @@ def test_lstsq_file_drives_the_collector(tmp_path, explored_log):
     x = log.steps.select("x.p_x", "x.p_y", "x.psi", "x.V", "x.beta").to_numpy()[:50]
     for a, b in zip(loaded(x), correction(x), strict=True):
         assert_allclose(a, b)
-    comparison = compare(learned_controller(model_of(log), ControllerConfig(), path), log, log.steps[:2000])
+    comparison = compare(
+        learned_controller(model_of(log), ControllerConfig(), path, plant="bicycle"), log, log.steps[:2000]
+    )
     assert comparison.gap_closed("e1_return") > 0.99
 
 
@@ -197,15 +199,37 @@ def test_paper_preset_runs_online_with_its_tracking_reward(tmp_path, explored_lo
     assert dbeta.shape == (3, 2) and dalpha.shape == (3, 2, 2)
 
 
-def test_a_new_run_into_a_used_folder_starts_its_own_learning_curve(tmp_path):
+def test_a_used_folder_is_replaced_only_with_overwrite_and_then_entirely(tmp_path):
+    """A finished run is not overwritten silently; --overwrite deletes every file of the old run
+    (here SAC's policy and checkpoints under an lstsq run), so one folder never holds two learners."""
     from tests.helpers import FIXTURES
     from tests.test_bad_inputs import invoke
 
-    argv = ["lstsq", "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", str(tmp_path / "lstsq")]
-    for _ in range(2):
-        code, _, err = invoke("lfbl-learn", argv)
-        assert code == 0, err
-    assert len((tmp_path / "lstsq" / "metrics.csv").read_text().splitlines()) == 2  # header + this run
+    log, out = str(FIXTURES / "bicycle_small.mcap"), tmp_path / "run"
+    code, _, err = invoke("lfbl-learn", ["sac", "--log", log, "--out", str(out), "--steps", "20", "--quiet"])
+    assert code == 0, err
+    assert (out / "policy.pt").is_file() and (out / "checkpoints").is_dir()
+    argv = ["lstsq", "--log", log, "--out", str(out)]
+    code, _, err = invoke("lfbl-learn", argv)
+    assert code == 2 and "already holds a finished lfbl-learn sac run" in err and "--overwrite" in err, err
+    assert (out / "policy.pt").is_file()  # nothing touched
+    code, _, err = invoke("lfbl-learn", [*argv, "--overwrite"])
+    assert code == 0, err
+    names = {p.name for p in out.iterdir()} - {".lfbl-learn.lock"}
+    assert names == {"config.toml", "correction.json", "evaluation.json", "inputs.json", "metrics.csv"}
+    assert len((out / "metrics.csv").read_text().splitlines()) == 2  # header + this run
+    assert json.loads((out / "inputs.json").read_text())["learner"] == "lstsq"
+
+
+def test_a_folder_of_other_files_is_never_a_learners_output(tmp_path):
+    from tests.helpers import FIXTURES
+    from tests.test_bad_inputs import invoke
+
+    (tmp_path / "notes.txt").write_text("mine")
+    argv = ["lstsq", "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", str(tmp_path), "--overwrite"]
+    code, _, err = invoke("lfbl-learn", argv)
+    assert code == 2 and "holds files no lfbl-learn command wrote (notes.txt)" in err, err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
 def test_a_heldout_gap_within_the_noise_is_marked_not_significant():

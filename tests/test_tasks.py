@@ -52,8 +52,18 @@ def test_two_tasks_of_one_name_are_refused(tmp_path):
     shutil.copy(TASKS / "slalom.toml", tmp_path / "copy.toml")
     with pytest.raises(ConfigError, match="two tasks are named 'slalom'"):
         load_tasks([TASKS / "slalom.toml", tmp_path / "copy.toml"])
-    with pytest.raises(ConfigError, match="'E1'"):
-        load_tasks([TASKS / "e1.toml"])
+    (tmp_path / "e1.toml").write_text((TASKS / "e1.toml").read_text().replace("5.0, 5.0", "6.0, 5.0"))
+    with pytest.raises(ConfigError, match="'E1'"):  # another task under E1's name
+        load_tasks([tmp_path / "e1.toml"])
+
+
+def test_a_file_of_e1_itself_is_e1_and_a_file_without_a_task_is_refused(tmp_path):
+    assert load_tasks([TASKS / "e1.toml"]) == ()  # E1 is always scored: the file adds nothing
+    assert load_tasks([TASKS / "e1.toml", TASKS / "slalom.toml"])[0].name == "slalom"
+    for text in ("", 'name = "mine"\nsteps = 300\n'):
+        (tmp_path / "t.toml").write_text(text)
+        with pytest.raises(ConfigError, match=r"has no \[task\] table"):
+            load_tasks([tmp_path / "t.toml"])
 
 
 def test_least_squares_is_scored_on_every_task_it_is_given(tmp_path):

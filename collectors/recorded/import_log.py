@@ -168,10 +168,10 @@ def import_recording(
     began = time.perf_counter()
     check_mapping(mapping, kind)
     check_output(Path(out), overwrite)  # before the source is read
+    recording = read_source(kind, Path(source), mapping)  # a source that is no file is refused first
     if Path(out).resolve() == Path(source).resolve():
         raise FileExistsError(f"--out {out} is the source itself: give another file name")
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
-    recording = read_source(kind, Path(source), mapping)
     check_steering(recording.signals)
     shift = clock_from_zero(recording)
     signals, outliers = recording.signals, {}

@@ -181,6 +181,13 @@ class Episodes:
     """longer runs are split into episodes of this length [s] (0: never), so held-out episodes
     sample the whole drive"""
 
+    def __post_init__(self) -> None:
+        if 0 < self.max_duration < self.min_duration:  # every episode would be cut below the minimum
+            raise ValueError(
+                f"episodes.min_duration {self.min_duration} s is over episodes.max_duration "
+                f"{self.max_duration} s: no episode can be both; lower min_duration or raise max_duration"
+            )
+
 
 @dataclass(frozen=True)
 class Outliers:

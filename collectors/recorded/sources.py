@@ -17,6 +17,7 @@ import polars as pl
 
 from collectors.recorded.mapping import GEODETIC, KIND, UNITS, ImportMap, ImportMapError, Signal, mapped
 from lfbl_data.errors import LfblError, first_line
+from lfbl_data.reader import check_source_file
 
 
 class SourceError(LfblError, ValueError):
@@ -392,8 +393,8 @@ def _project(signals: dict[str, Series]) -> None:
 
 def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
     """The recording of a ``csv`` file, a ``ros2`` bag or the raw topics of an imported ``log``."""
-    if not Path(path).exists():
-        raise FileNotFoundError(f"{path} does not exist")
+    if not Path(path).is_dir():  # a folder is refused below (a bag is one)
+        check_source_file(Path(path), {"csv": "CSV file", "ros2": "ROS 2 bag", "log": "log file"}[kind])
     if kind != "ros2" and Path(path).is_dir():
         raise IsADirectoryError(
             f"{path} is a folder: give the {'CSV' if kind == 'csv' else 'log'} file itself"
