@@ -16,6 +16,8 @@ from collectors.bicycle import BicycleParams
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 from collectors.tasks import E1, TaskFile
 from lfbl_data import Log, read_log
+from lfbl_data.files import part_path
+from lfbl_data.writer import LogWriteError
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,12 @@ def replay(
     prefix = "" if task == E1 else f"{task.name}-"
     path = out_dir / f"{prefix}{controller.name}-{policy}.mcap"
     extra = {"replayed_controller": controller.name}
-    collect_bicycle(config, path, progress=False, extra_metadata=extra, overwrite=True)
+    try:
+        collect_bicycle(config, path, progress=False, extra_metadata=extra, overwrite=True)
+    except BaseException as err:  # a replay is the report's own, made again next time: leave no .part
+        part_path(path).unlink(missing_ok=True)
+        if isinstance(err, LogWriteError):
+            raise LogWriteError(f"could not write the replay {path} ({err.reason})") from None
+        raise
     path.with_suffix(".config.toml").unlink()  # the config is in the replay's metadata
     return read_log(path)

@@ -212,20 +212,33 @@ def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
             f"preprocessing net '{path}' does not exist: train one with 'lfbl-learn preprocess' (make e2) "
             "and pass its model.pt or model.onnx (or folder)"
         )
+    probe = PEDAL_PROBE.astype(np.float32)
     try:
         net = load_policy(path)
-        shape = np.shape(net(np.zeros((1, 2), dtype=np.float32)))
+        out = np.asarray(net(probe), dtype=float)
     except Exception as err:  # torch and onnxruntime raise many kinds for a file that is not a net
         first = first_line(err)
         raise PedalMapError(
             f"'{path}' is not a preprocessing net from lfbl-learn preprocess ({first})"
         ) from None
-    if shape != (1, 2):
+    if out.shape != (len(probe), 2):
         raise PedalMapError(
-            f"'{path}' maps (acceleration, speed) to shape {shape}, not (gas, brake): it is not a "
+            f"'{path}' maps (acceleration, speed) to shape {out.shape[1:]}, not (gas, brake): it is not a "
             "preprocessing net from lfbl-learn preprocess"
         )
+    if not np.isfinite(out).all():
+        accel, speed = probe[~np.isfinite(out).all(axis=1)][0]
+        raise PedalMapError(
+            f"the preprocessing net '{path}' gives NaN or inf pedals (first at acceleration {accel:g}, speed "
+            f"{speed:g} units): the file is damaged or its training diverged; train it again with "
+            "lfbl-learn preprocess"
+        )
     return net
+
+
+PEDAL_PROBE = np.stack(np.meshgrid(np.linspace(-400, 400, 21), np.linspace(0, 150, 16)), -1).reshape(-1, 2)
+"""(acceleration, speed) rows a pedal net is checked on when loaded: past every acceleration the
+stack asks for and every speed CarRacing reaches, in its own units."""
 
 
 @dataclass

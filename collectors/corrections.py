@@ -411,6 +411,15 @@ def ensemble_of(paths: list[Path], where: str = "") -> EnsembleStructured | Ense
     return EnsembleStructured(loaded) if structured[0] else EnsembleResidual(loaded)
 
 
+def policy_probe(width: int) -> np.ndarray:
+    """Feature rows a policy is checked on when loaded: zeros, and seeded draws from unit to a
+    hundred times the unit spread (features are physical values: speeds, angles, their products), so
+    a policy that gives NaN or inf for a part of its input range is refused on load."""
+    rng = np.random.default_rng(0)
+    scale = np.repeat([1.0, 10.0, 100.0], 8)[:, None]
+    return np.concatenate([np.zeros((1, width)), scale * rng.standard_normal((24, width))]).astype(np.float32)
+
+
 def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -> PolicyCorrection:
     if not isinstance(spec.get("policy"), str):
         raise CorrectionFileError(f"'{path}': 'policy' must name the TorchScript file beside it")
@@ -418,13 +427,13 @@ def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -
     scale = _array(spec, "action_scale", (actions,), path)
     policy = load_policy(path.parent / spec["policy"])
     try:  # a module of another model fails here, not in the middle of a rollout
-        probe = np.asarray(policy(np.zeros((3, len(names)), dtype=np.float32)), dtype=float)
+        probe = np.asarray(policy(policy_probe(len(names))), dtype=float)
     except Exception as err:  # TorchScript raises its own error types for wrong inputs
         raise CorrectionFileError(
             f"'{path.parent / spec['policy']}' does not take {len(names)} features ({type(err).__name__}): "
             "it is not this correction's policy"
         ) from None
-    if probe.shape != (3, actions) or not np.isfinite(probe).all():
+    if probe.shape != (len(policy_probe(len(names))), actions) or not np.isfinite(probe).all():
         raise CorrectionFileError(
             f"'{path.parent / spec['policy']}' maps {len(names)} features to shape {probe.shape[1:]} "
             f"(finite: {bool(np.isfinite(probe).all())}), but a {kind} needs {actions} finite numbers"

@@ -351,11 +351,12 @@ def _preprocess(args: argparse.Namespace) -> None:
         raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
     samples = training_samples(log)
     check_samples(samples)
-    run.start("preprocess", args.overwrite)
-    run.write_config(config, log=str(args.log))
-    print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)
-    net, stats = fit_preprocess(samples, config, run.path)
-    results = write_results(run.path, stats, track_acceleration(net, TEST_PROFILE))
+    with run.cleaned_on_failure():
+        run.start("preprocess", args.overwrite)
+        run.write_config(config, log=str(args.log))
+        print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)
+        net, stats = fit_preprocess(samples, config, run.path)
+        results = write_results(run.path, stats, track_acceleration(net, TEST_PROFILE))
     print(
         f"held-out pedal RMSE {results['heldout_rmse']:.4f} (best constant predictor "
         f"{results['constant_mse'] ** 0.5:.4f}); closed-loop acceleration tracking RMSE "

@@ -55,7 +55,7 @@ from collectors.corrections import (
 )
 from collectors.plants import plant_kind
 from learners.evaluate import controller_of, fitted_for, model_of, split_episodes, split_steps
-from learners.export import export_onnx, export_torchscript
+from learners.export import export_onnx, export_torchscript, torch_write
 from learners.lstsq import achieved_acceleration
 from learners.run_dir import RunDir
 from lfbl_data import Log
@@ -425,7 +425,8 @@ class DirectTrainer:
             "polish_done": self.polish_done,
         }
         tmp = self.checkpoint.with_name("checkpoint.pt.tmp")
-        torch.save(state, tmp)
+        with torch_write(tmp):
+            torch.save(state, tmp)
         tmp.replace(self.checkpoint)
 
     def _restore(self) -> None:

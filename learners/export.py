@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import errno
 import io
 import logging
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -33,11 +35,29 @@ class SACActor(nn.Module):
         return self.policy((features - self.mean) / self.scale).squashed_mu
 
 
+@contextlib.contextmanager
+def torch_write(path: Path | str) -> Iterator[None]:
+    """Writes by torch (checkpoints, TorchScript, ONNX): torch's C++ file writer reports a write the
+    disk refused (full, a file-size limit) as a RuntimeError; here it is the OSError it is, naming the
+    file, which every command reports as one line."""
+    try:
+        yield
+    except OSError as err:
+        if err.filename is not None:
+            raise
+        raise OSError(err.errno, err.strerror, str(path)) from None  # onnx's save names no file
+    except RuntimeError as err:
+        first = str(err).strip().splitlines()[0][:100] if str(err).strip() else type(err).__name__
+        raise OSError(errno.EIO, f"torch could not finish writing the file ({first})", str(path)) from None
+
+
 def export_torchscript(module: nn.Module, inputs: int, path: Path) -> Path:
     """Write ``module`` (rows × ``inputs`` float32 → rows × outputs) as traced TorchScript."""
     with warnings.catch_warnings(), torch.no_grad():  # torch.jit's deprecation and tracer notes
         warnings.simplefilter("ignore")
-        torch.jit.trace(module.eval(), torch.zeros(1, inputs)).save(str(path))
+        traced = torch.jit.trace(module.eval(), torch.zeros(1, inputs))
+    with torch_write(path):
+        traced.save(str(path))
     return path
 
 
@@ -61,7 +81,8 @@ def export_onnx(module: nn.Module, inputs: int, path: Path) -> Path:
                 output_names=["output"],
                 verbose=False,
             )
-        program.save(str(path))
+        with torch_write(path):
+            program.save(str(path))
     finally:
         quiet.setLevel(level)
     return path

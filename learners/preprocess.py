@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from collectors.carracing import GEOMETRY, StateCarRacing, car_state
-from learners.export import export_onnx
+from learners.export import export_onnx, torch_write
 from lfbl_data import Log
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
@@ -126,7 +126,8 @@ def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -
                 train_mse = float(((net.pedal(x[train]) - p[train]) ** 2).mean())
                 held_mse = float(((net.pedal(x[held]) - p[held]) ** 2).mean())
             writer.writerow([epoch, round(time.perf_counter() - began, 3), train_mse, held_mse, constant])
-    torch.jit.script(net).save(str(out / "model.pt"))
+    with torch_write(out / "model.pt"):
+        torch.jit.script(net).save(str(out / "model.pt"))
     export_onnx(net, 2, out / "model.onnx")
     stats = {
         "train_holds": len(train),

@@ -6,6 +6,8 @@ import csv
 import fcntl
 import json
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -37,6 +39,9 @@ LEARNER_FILES = {
 
 RESUMABLE = {"sac": "checkpoints", "direct": "checkpoint.pt"}
 """The learners that checkpoint, and the entry their checkpoint is."""
+
+RESUME_FILES = {"checkpoint.pt", "checkpoints", "config.toml", "inputs.json", "metrics.csv", LOCK}
+"""What ``--resume`` continues from: kept when a checkpointed run fails."""
 
 
 def learner_of(folder: Path) -> str:
@@ -74,6 +79,8 @@ class RunDir:
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} is a file: --out names the learner's output folder")
         self._lock: TextIO | None = None
+        self.started = False
+        """whether this object began a new run here (:meth:`start`), not resumed one"""
 
     def claim(self) -> None:
         """Make the folder and hold its lock for as long as this object lives, so a second command
@@ -133,8 +140,31 @@ class RunDir:
         delete every file an old run left, so one folder never mixes two runs' files."""
         self.claim()  # first: a folder another command is writing is refused as such
         self.check_new(learner, overwrite)
-        for entry in _entries(self.path):
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        self._delete(_entries(self.path))
+        self.started = True
+
+    @contextmanager
+    def cleaned_on_failure(self) -> Iterator[None]:
+        """Run the body; if it fails (an error, a write refused by the disk, Ctrl-C), delete what it
+        left half-written (``*.tmp``), and of a new run with no checkpoint to resume from, every file
+        it wrote: a failed run leaves no files that look like results."""
+        try:
+            yield
+        except BaseException:
+            entries = _entries(self.path)
+            self._delete([e for e in entries if e.name.endswith(".tmp")])
+            self._delete(list(self.path.glob("checkpoints/incoming")))
+            resumable = (self.path / "checkpoint.pt").exists() or (self.path / "checkpoints/latest").exists()
+            if self.started and not resumable:
+                self._delete([e for e in _entries(self.path) if _ours(e)])
+            elif resumable:  # what --resume needs stays; a half-done export is written again
+                self._delete([e for e in _entries(self.path) if _ours(e) and e.name not in RESUME_FILES])
+            raise
+
+    @staticmethod
+    def _delete(entries: list[Path]) -> None:
+        for entry in entries:
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
 
     def _file(self, name: str) -> Path:
         """The path of a file in the folder, made on the first write (a refused run leaves none)."""

@@ -60,17 +60,20 @@ def run_lstsq(
     model = model_of(log)
     config = resolved_target(config, log)
     correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
-    run.start("lstsq", overwrite)
-    run.write_json("inputs.json", log_inputs(log_path, "lstsq"))
-    run.write_config(config, log=str(log_path))
-    run.write_json("correction.json", {**correction.to_json(), "fitted_for": fitted_for(log)})
-    learned = LinearizingController(model, controller_of(log), correction=correction)
-    evaluation = with_warnings(
-        {**evaluate(learned, log, heldout, tasks), "fit": stats}, *lstsq_warnings(stats)
-    )
-    run.write_json("evaluation.json", evaluation)
-    learned = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
-    run.append_metrics({"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": learned}, first=True)
+    with run.cleaned_on_failure():
+        run.start("lstsq", overwrite)
+        run.write_json("inputs.json", log_inputs(log_path, "lstsq"))
+        run.write_config(config, log=str(log_path))
+        run.write_json("correction.json", {**correction.to_json(), "fitted_for": fitted_for(log)})
+        learned = LinearizingController(model, controller_of(log), correction=correction)
+        evaluation = with_warnings(
+            {**evaluate(learned, log, heldout, tasks), "fit": stats}, *lstsq_warnings(stats)
+        )
+        loss = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
+        run.append_metrics(
+            {"step": 0, "wall_seconds": stats["fit_seconds"], "heldout_loss": loss}, first=True
+        )
+        run.write_json("evaluation.json", evaluation)  # last: a folder with it holds a finished run
     if not quiet:
         print(
             f"fitted {len(correction.names)}×3 weights per channel on {stats['rows']:,} steps "
@@ -178,18 +181,19 @@ def run_ensemble(
         check_fit(file, log.plant_kind, model_of(log))
     learned = with_correction(model_of(log), controller_of(log), correction)
     heldout = common_heldout(log, {str(i): f for i, f in enumerate(files)})
-    run.start("ensemble", overwrite)
-    run.write_json("inputs.json", log_inputs(log_path, "ensemble"))
     out_dir = Path(out).resolve()
     relative = [os.path.relpath(f, out_dir) for f in files]
-    run.write_json("correction.json", {"kind": "ensemble", "members": relative})
     folders = [os.path.relpath(f.parent, out_dir) for f in files]
-    (out_dir / "config.toml").write_text(
-        "# lfbl-learn ensemble: the mean of these corrections\n"
-        f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n"
-    )
-    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "members": relative})
-    run.write_json("evaluation.json", evaluation)
+    with run.cleaned_on_failure():
+        run.start("ensemble", overwrite)
+        run.write_json("inputs.json", log_inputs(log_path, "ensemble"))
+        run.write_json("correction.json", {"kind": "ensemble", "members": relative})
+        (out_dir / "config.toml").write_text(
+            "# lfbl-learn ensemble: the mean of these corrections\n"
+            f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n"
+        )
+        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "members": relative})
+        run.write_json("evaluation.json", evaluation)
     return evaluation
 
 
@@ -264,17 +268,18 @@ def run_direct(
     log = read_learning_log(log_path)
     trainer = DirectTrainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "direct")
-    result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, overwrite=overwrite)
-    if not quiet:
-        print(
-            f"trained {result['epochs']} epochs in {result['wall_seconds']:.0f} s (epoch "
-            f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× the "
-            f"nominal's); wrote {trainer.run_dir.correction}"
-        )
-    learned = exported_controller(log, trainer.run_dir.correction)
-    heldout = trainer.heldout_steps
-    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
-    trainer.run_dir.write_json("evaluation.json", evaluation)
+    with trainer.run_dir.cleaned_on_failure():
+        result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, overwrite=overwrite)
+        if not quiet:
+            print(
+                f"trained {result['epochs']} epochs in {result['wall_seconds']:.0f} s (epoch "
+                f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× "
+                f"the nominal's); wrote {trainer.run_dir.correction}"
+            )
+        learned = exported_controller(log, trainer.run_dir.correction)
+        heldout = trainer.heldout_steps
+        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
+        trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 
 
@@ -303,22 +308,22 @@ def run_sac(
     log = read_learning_log(log_path)
     trainer = Trainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "sac")
-    result = trainer.run(
-        resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation, overwrite=overwrite
-    )
-    if not quiet:
-        loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
-        seconds = f"{result['wall_seconds']:.0f} s"
-        chosen = (
-            ""
-            if result["selected_step"] == result["steps"]
-            else (f" (the policy of step {result['selected_step']}, the best on validation)")
+    with trainer.run_dir.cleaned_on_failure():
+        result = trainer.run(
+            resume=resume, progress=not quiet, inputs=inputs, on_evaluation=on_evaluation, overwrite=overwrite
         )
-        print(
-            f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {trainer.run_dir.correction}"
-        )
-    learned = exported_controller(log, trainer.run_dir.correction)
-    heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
-    evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
-    trainer.run_dir.write_json("evaluation.json", evaluation)
+        if not quiet:
+            loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
+            seconds = f"{result['wall_seconds']:.0f} s"
+            chosen = (
+                ""
+                if result["selected_step"] == result["steps"]
+                else (f" (the policy of step {result['selected_step']}, the best on validation)")
+            )
+            wrote = trainer.run_dir.correction
+            print(f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {wrote}")
+        learned = exported_controller(log, trainer.run_dir.correction)
+        heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
+        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
+        trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

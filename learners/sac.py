@@ -50,7 +50,7 @@ from learners.evaluate import (
     split_episodes,
     split_steps,
 )
-from learners.export import SACActor, export_onnx, export_torchscript
+from learners.export import SACActor, export_onnx, export_torchscript, torch_write
 from learners.offline import offline_losses
 from learners.problem import (
     LFBLEnv,
@@ -276,8 +276,9 @@ class Trainer:
         tmp = self.checkpoint.with_name("incoming")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        self.algo.save_model(str(tmp / "model.pt"))
-        torch.save({"torch": torch.get_rng_state()}, tmp / "rng.pt")
+        with torch_write(tmp):
+            self.algo.save_model(str(tmp / "model.pt"))
+            torch.save({"torch": torch.get_rng_state()}, tmp / "rng.pt")
         self.buffer.save(tmp / "buffer.npz", contents=self.env is not None)
         state = {
             "step": self.step,
@@ -432,7 +433,8 @@ class Trainer:
             if np.isfinite(row["validation_loss"]) and row["validation_loss"] < self.best["loss"]:
                 self.best = {"step": self.step, "loss": row["validation_loss"]}
                 self.best_model.parent.mkdir(parents=True, exist_ok=True)
-                self.algo.save_model(str(self.best_model))
+                with torch_write(self.best_model):
+                    self.algo.save_model(str(self.best_model))
         return row
 
     @property

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import errno
 import sys
 import typing
 from collections.abc import Callable
 from typing import Any
 
 from lfbl_data.config import describe
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, os_error_line
 
 USER_ERRORS = (
     LfblError,
@@ -21,8 +20,6 @@ USER_ERRORS = (
     PermissionError,
 )
 """What a user can fix: reported as one line. Anything else is a bug and keeps its traceback."""
-FULL_OR_READ_ONLY = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
-"""OSErrors of the machine, not of lfbl (a full disk or quota, a read-only mount): one line too."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -39,18 +36,15 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     except USER_ERRORS as err:
         print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr)  # one line, always
         return 2
-    except OSError as err:
-        if err.errno not in FULL_OR_READ_ONLY:
-            raise
-        where = f" writing {err.filename}" if err.filename else ""
-        print(f"{prog}: error: {err.strerror}{where}: free space or write to another folder", file=sys.stderr)
+    except BrokenPipeError:  # output piped into e.g. head, which closed early
+        sys.stderr.close()
+        return 0
+    except OSError as err:  # the machine's, not lfbl's: a full disk, a file-size limit, a dead mount
+        print(f"{prog}: error: {os_error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # output piped into e.g. head, which closed early
-        sys.stderr.close()
-        return 0
 
 
 def add_config_command(

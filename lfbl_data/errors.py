@@ -1,5 +1,7 @@
 """The base of every error lfbl reports to a user as one line (see :mod:`lfbl_data.cli`)."""
 
+import errno
+
 
 class LfblError(Exception):
     """Bad input the user can fix: the message names the problem and the fix."""
@@ -10,3 +12,25 @@ def first_line(err: BaseException, limit: int = 120) -> str:
     in a one-line error: torch, onnxruntime and polars write messages of many lines."""
     lines = str(err).strip().splitlines()
     return (lines[0] if lines else type(err).__name__)[:limit]
+
+
+ADVICE = {
+    errno.ENOSPC: "free space, or write to another disk",
+    errno.EDQUOT: "free space within your quota, or write to another disk",
+    errno.EROFS: "the folder is on a read-only mount: write to another folder",
+    errno.EFBIG: "the file outgrew the file-size limit (ulimit -f): raise it, or write less",
+    errno.EIO: "check the disk (free space, the file-size limit ulimit -f, the mount), then run again",
+}
+"""What to do about the OSErrors a machine raises (any other gets its own message and the file)."""
+
+
+def os_error_line(err: OSError) -> str:
+    """One line for an OSError: what failed, on which file, and what to do."""
+    what = err.strerror or type(err).__name__
+    where = f" on {err.filename}" if err.filename else ""
+    return f"{what}{where}: {os_advice(err)}"
+
+
+def os_advice(err: OSError) -> str:
+    """What to do about an OSError of the machine."""
+    return ADVICE.get(err.errno, "check the path and its permissions, then run the command again")

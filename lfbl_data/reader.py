@@ -490,13 +490,24 @@ def _load_cache(path: Path, cached: dict[str, Path]) -> Log | None:
 
 
 def _store_cache(path: Path, cached: dict[str, Path], log: Log) -> None:
-    cached["meta"].parent.mkdir(parents=True, exist_ok=True)
-    log.steps.write_parquet(cached["steps"])
-    log.episodes.write_parquet(cached["episodes"])
-    log.tracks.write_parquet(cached["tracks"])
+    """Write the Parquet cache; one the disk refuses (full, a file-size limit) is removed with a
+    warning, and the log, already read, is used as it is: a cache only saves the next read."""
     meta = {"fingerprint": _fingerprint(path), "metadata": log.metadata, "salvage": log.salvage.__dict__}
-    # Written last: a cache interrupted before this point is simply not found next time.
-    cached["meta"].write_text(json.dumps(meta))
+    try:
+        cached["meta"].parent.mkdir(parents=True, exist_ok=True)
+        log.steps.write_parquet(cached["steps"])
+        log.episodes.write_parquet(cached["episodes"])
+        log.tracks.write_parquet(cached["tracks"])
+        # Written last: a cache interrupted before this point is simply not found next time.
+        cached["meta"].write_text(json.dumps(meta))
+    except (OSError, pl.exceptions.PolarsError) as err:
+        for file in cached.values():
+            file.unlink(missing_ok=True)
+        warnings.warn(
+            f"the read cache of {path} could not be written in {cached['meta'].parent} ({first_line(err)}); "
+            "read without it (free space there, or give another cache folder)",
+            stacklevel=3,
+        )
 
 
 def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> SalvageReport:
@@ -581,9 +592,7 @@ def check_source_file(path: Path, what: str = "log file") -> None:
         mode = path.stat().st_mode
     except FileNotFoundError:
         if path.is_symlink():
-            raise FileNotFoundError(
-                f"'{path}' is a symbolic link to nothing: point it at a {what}"
-            ) from None
+            raise FileNotFoundError(f"'{path}' is a symbolic link to nothing: point it at a {what}") from None
         raise FileNotFoundError(f"{what} '{path}' does not exist") from None
     except OSError as err:  # ELOOP, ENAMETOOLONG, EACCES on a parent
         raise FileNotFoundError(

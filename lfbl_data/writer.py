@@ -20,7 +20,7 @@ import orjson
 
 from lfbl_data import schema
 from lfbl_data.encode import NS, EpisodeBatch, Rows, batch_messages
-from lfbl_data.errors import LfblError
+from lfbl_data.errors import LfblError, os_advice
 from lfbl_data.files import check_output, exclusive_part, publish
 from lfbl_data.mcap_file import ChunkWriter
 from lfbl_data.scan import metadata_crc
@@ -111,11 +111,13 @@ class LogWriter:
             yield
         except OSError as err:
             self._failed = True
-            raise LogWriteError(
-                f"could not write {self.part_path} ({err.strerror or err}): free space or write to another "
-                "folder; the episodes written before the failure stay readable in that file "
-                "('lfbl-collect recover' rewrites it as a complete log)"
-            ) from None
+            failure = LogWriteError(
+                f"could not write {self.part_path} ({err.strerror or err}): {os_advice(err)}; the episodes "
+                "written before the failure stay readable in that file ('lfbl-collect recover' rewrites it "
+                "as a complete log)"
+            )
+            failure.reason = f"{err.strerror or err}: {os_advice(err)}"
+            raise failure from None
 
     def __enter__(self) -> LogWriter:
         return self
@@ -223,6 +225,9 @@ class LogWriter:
 
 class LogWriteError(LfblError, OSError):
     """The log file could not be written (a full disk, a read-only or lost mount)."""
+
+    reason = ""
+    """the machine's error and what to do, without the part file's rescue"""
 
 
 class NonFiniteValue(LfblError, ValueError):
