@@ -12,6 +12,7 @@ import numpy as np
 import polars as pl
 
 from lfbl_data import Log, lfbl_loss
+from lfbl_data.files import naming
 from lfbl_data.schema import columns
 
 COLORS = {"plan": "0.35", "nominal": "tab:red", "oracle": "tab:green"}
@@ -28,7 +29,8 @@ def color_of(name: str, order: list[str]) -> str:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with naming(path):
+        fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 

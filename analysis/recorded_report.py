@@ -23,6 +23,7 @@ from collectors.corrections import correction_state, learned_controller
 from learners.evaluate import controller_of, model_of
 from learners.offline import affine_terms, offline_scores
 from lfbl_data import Log
+from lfbl_data.files import naming
 
 SPEED_BINS = 8
 SLIP_BINS = 8
@@ -143,7 +144,8 @@ def loss_figure(losses: dict[str, np.ndarray], x: np.ndarray, best: str, path: P
     axes[2].set_ylabel("slip angle β [rad]")
     axes[2].set_title(f"where {best} is still wrong")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with naming(path):
+        fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
@@ -181,7 +183,8 @@ def correction_figure(controllers: dict[str, LinearizingController], x: np.ndarr
         axes[0, 0].legend(fontsize=8, markerscale=4)
     fig.suptitle("the learned corrections' terms at the held-out states (0: the nominal model)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with naming(path):
+        fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 

@@ -47,7 +47,7 @@ from learners.evaluate import (
 from learners.runs import log_digest
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.errors import LfblError
-from lfbl_data.files import json_safe
+from lfbl_data.files import json_safe, write_text
 from lfbl_data.tracking import episode_tracking
 
 POLICIES = {"planner": "open loop", "tracked": "tracked"}
@@ -239,9 +239,9 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
         )
         metrics.setdefault("preprocess", {})[name] = json.loads((folder / "evaluation.json").read_text())
     metrics["figures"] = {k: v.name for k, v in figures.items()}
-    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False))
+    write_text(out / "metrics.json", json.dumps(json_safe(metrics), indent=2, allow_nan=False))
     report = out / "report.md"
-    report.write_text(_markdown(metrics))
+    write_text(report, _markdown(metrics))
     return report
 
 

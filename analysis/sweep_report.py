@@ -8,6 +8,7 @@ import polars as pl
 
 from analysis.figures import robustness_figure
 from learners.sweep import format_summary, summary_table
+from lfbl_data.files import write_text
 
 
 def is_sweep(folder: Path) -> bool:
@@ -48,5 +49,5 @@ def build_sweep_report(folder: Path) -> tuple[Path, str]:
         lines += ["", "## Trials stopped early", ""]
         lines += [f"- {r['id']} ({r['setting']}): {r['reason']}" for r in stopped.iter_rows(named=True)]
     report = out / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    write_text(report, "\n".join(lines) + "\n")
     return report, table

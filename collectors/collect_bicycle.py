@@ -26,6 +26,7 @@ from collectors.policies import (
 from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
 from lfbl_data.config import Domain, to_toml
 from lfbl_data.encode import EpisodeBatch
+from lfbl_data.files import write_text
 from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import LogWriter
 
@@ -66,6 +67,12 @@ class TaskConfig:
     def __post_init__(self) -> None:
         if any(len(w) != 3 or not np.isfinite(w).all() or w[0] < 0 for w in self.waypoints):
             raise ValueError("each task waypoint is [step, p_x, p_y]: a step ≥ 0 and two finite numbers")
+        steps = [int(w[0]) for w in self.waypoints]
+        if repeated := sorted({s for s in steps if steps.count(s) > 1}):
+            raise ValueError(
+                f"task.waypoints: {steps.count(repeated[0])} waypoints are at step {repeated[0]}: the car is "
+                "at one place at each step; give each waypoint its own step"
+            )
 
     def check_waypoints(self, steps: int) -> None:
         """Refuse a waypoint outside an episode of ``steps`` steps (plans pass them at 1 … steps − 1)."""
@@ -274,7 +281,7 @@ def collect_bicycle(
     with writer as log, bar:  # the bar is closed before an error is reported
         for batch in rollout_batches(config, controller, first, count, policy):
             log.write(batch, on_episode=lambda: (bar.update(), on_episode and on_episode()))
-    out.with_suffix(".config.toml").write_text(to_toml(config))
+    write_text(out.with_suffix(".config.toml"), to_toml(config))
     seconds = time.perf_counter() - start
     return {
         "path": str(out),

@@ -55,6 +55,7 @@ from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
 from lfbl_data.config import Domain, to_toml
 from lfbl_data.encode import EpisodeBatch
+from lfbl_data.files import write_text
 from lfbl_data.run_info import RUN_RECORD, RunInfo
 from lfbl_data.writer import LogWriter
 
@@ -394,7 +395,7 @@ def collect_carracing(
             episode = run_episode(env, int(seed), driver, config.steps)
             log.write(episode, on_episode=lambda: (bar.update(), on_episode and on_episode()))
     env.close()
-    out.with_suffix(".config.toml").write_text(to_toml(config))
+    write_text(out.with_suffix(".config.toml"), to_toml(config))
     return {
         "path": str(out),
         "episodes": log.episodes_written,

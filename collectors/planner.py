@@ -227,7 +227,10 @@ class Planner:
         """Name the constraint that cannot be met: without the bound the problem is always feasible
         (the double integrator is controllable), so the bound is what fails; say by how much."""
         if not np.isfinite(self.config.v_max):
-            return f"the planner's QP ended with status '{status}' (unbounded v): check start and goal"
+            return (
+                f"the planner's QP ended with status '{status}' (unbounded v): check the start, goal and "
+                "waypoints"
+            )
         free = Planner(dataclasses.replace(self.config, v_max=float("inf")), self.dt, horizon)
         free_v = free.plan(start, goal, waypoints, horizon).v
         circle = self.config.v_norm == "2"

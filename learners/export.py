@@ -19,6 +19,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from lfbl_data.files import naming
+
 
 class SACActor(nn.Module):
     """A d3rlpy SAC policy's deterministic action, on the CPU whatever device SAC trained on: the
@@ -41,11 +43,8 @@ def torch_write(path: Path | str) -> Iterator[None]:
     disk refused (full, a file-size limit) as a RuntimeError; here it is the OSError it is, naming the
     file, which every command reports as one line."""
     try:
-        yield
-    except OSError as err:
-        if err.filename is not None:
-            raise
-        raise OSError(err.errno, err.strerror, str(path)) from None  # onnx's save names no file
+        with naming(path):  # onnx's save names no file
+            yield
     except RuntimeError as err:
         first = str(err).strip().splitlines()[0][:100] if str(err).strip() else type(err).__name__
         raise OSError(errno.EIO, f"torch could not finish writing the file ({first})", str(path)) from None

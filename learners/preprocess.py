@@ -31,6 +31,7 @@ from learners.export import export_onnx, torch_write
 from lfbl_data import Log
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
+from lfbl_data.files import naming, write_text
 from lfbl_data.holds import hold_samples
 
 
@@ -109,7 +110,7 @@ def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -
     out.mkdir(parents=True, exist_ok=True)
     constant = float(((p[held] - p[train].mean()) ** 2).mean())  # the best constant predictor's MSE
     began = time.perf_counter()
-    with open(out / "metrics.csv", "w", newline="") as f:
+    with naming(out / "metrics.csv"), open(out / "metrics.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["epoch", "wall_seconds", "train_mse", "heldout_mse", "constant_mse"])
         for epoch in range(1, config.epochs + 1):
@@ -178,12 +179,13 @@ TEST_PROFILE = np.concatenate(
 
 
 def write_results(out: Path, stats: dict, tracking: pl.DataFrame) -> dict:
-    tracking.write_csv(out / "tracking.csv")
+    with naming(out / "tracking.csv"):
+        tracking.write_csv(out / "tracking.csv")
     error = (tracking["achieved"] - tracking["desired"]).to_numpy()
     results = {
         **stats,
         "tracking_rmse": float(np.sqrt(np.mean(error**2))),
         "tracking_mean_abs_error": float(np.mean(np.abs(error))),
     }
-    (out / "evaluation.json").write_text(json.dumps(results, indent=2))
+    write_text(out / "evaluation.json", json.dumps(results, indent=2))
     return results

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from lfbl_data.config import to_toml
-from lfbl_data.files import check_parents, json_safe
+from lfbl_data.files import check_parents, json_safe, naming
 
 LOCK = ".lfbl-learn.lock"
 """The file whose lock a command holds while it writes a learner's folder."""
@@ -175,14 +175,16 @@ class RunDir:
         text = to_toml(config)
         if extra:
             text += "\n# inputs\n" + "".join(f"# {k} = {v}\n" for k, v in extra.items())
-        self._file("config.toml").write_text(text)
+        path = self._file("config.toml")
+        with naming(path):
+            path.write_text(text)
 
     def append_metrics(self, row: dict[str, float | int], first: bool = False) -> None:
         """Append one row to metrics.csv; ``first`` starts the file anew (a new run into a folder that
         held another must not continue the old run's curve). The header comes with the first row."""
         path = self._file("metrics.csv")
         new = first or not path.exists()
-        with open(path, "w" if first else "a", newline="") as f:
+        with naming(path), open(path, "w" if first else "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(row))
             if new:
                 writer.writeheader()
@@ -215,14 +217,15 @@ class RunDir:
         before = [row for row, k in zip(rows[1:], keys, strict=True) if k < last]
         at = [row for row, k in zip(rows[1:], keys, strict=True) if k == last][:at_last]
         tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w", newline="") as f:
+        with naming(tmp), open(tmp, "w", newline="") as f:
             csv.writer(f).writerows([header, *before, *at])
         tmp.replace(path)
 
     def write_json(self, name: str, data: dict) -> Path:
         path = self._file(name)
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False))
+        with naming(tmp):
+            tmp.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False))
         tmp.replace(path)
         return path
 

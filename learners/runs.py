@@ -16,7 +16,7 @@ from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, simulated, split_episodes
 from learners.offline import offline_scores
 from lfbl_data import Log, read_log
-from lfbl_data.files import sha256_of
+from lfbl_data.files import sha256_of, write_text
 
 
 def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
@@ -188,9 +188,10 @@ def run_ensemble(
         run.start("ensemble", overwrite)
         run.write_json("inputs.json", log_inputs(log_path, "ensemble"))
         run.write_json("correction.json", {"kind": "ensemble", "members": relative})
-        (out_dir / "config.toml").write_text(
+        write_text(
+            out_dir / "config.toml",
             "# lfbl-learn ensemble: the mean of these corrections\n"
-            f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n"
+            f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n",
         )
         evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "members": relative})
         run.write_json("evaluation.json", evaluation)

@@ -66,6 +66,7 @@ from learners.run_dir import RunDir
 from lfbl_data import Log
 from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError
+from lfbl_data.files import naming, write_text
 from lfbl_data.schema import columns
 
 LOSSES = ("critic_loss", "actor_loss", "temp", "temp_loss")
@@ -287,9 +288,9 @@ class Trainer:
             "best": self.best,
         }
         if self.env is not None:
-            with open(tmp / "env.pkl", "wb") as f:
+            with naming(tmp / "env.pkl"), open(tmp / "env.pkl", "wb") as f:
                 pickle.dump({"env": self.env, "obs": self.obs}, f)
-        (tmp / "state.json").write_text(json.dumps(state))
+        write_text(tmp / "state.json", json.dumps(state))
         old = self.checkpoint.with_name("previous")
         shutil.rmtree(old, ignore_errors=True)
         if self.checkpoint.exists():

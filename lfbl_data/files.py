@@ -8,9 +8,11 @@ user asked for it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,24 @@ import numpy as np
 UNBOUNDED_CHUNK = 1 << 62
 """An MCAP chunk size no episode reaches: chunks then end only where the writer flushes (at every
 episode's end), so each episode is one chunk and a cut or a bad CRC costs at most that episode."""
+
+
+@contextlib.contextmanager
+def naming(path: Path | str) -> Iterator[None]:
+    """An OSError of a write to ``path`` carries its file name (``write()`` on an open file names
+    none), so the one-line error says which file the disk refused."""
+    try:
+        yield
+    except OSError as err:
+        if err.filename is not None:
+            raise
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from None
+
+
+def write_text(path: Path, text: str) -> None:
+    """``path.write_text(text)``, a refused write naming the file (:func:`naming`)."""
+    with naming(path):
+        Path(path).write_text(text)
 
 
 def part_path(path: Path) -> Path:

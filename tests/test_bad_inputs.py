@@ -27,7 +27,7 @@ from collectors.collect_carracing import CarRacingCollectConfig, collect_carraci
 from learners.cli import main as learn_main
 from lfbl_data.cli import run_command
 from lfbl_data.config import load_config
-from tests.helpers import FIXTURES
+from tests.helpers import FIXTURES, ROOT
 
 MAINS: dict[str, Callable[[list[str]], int]] = {
     "lfbl-collect": collect_main,
@@ -366,25 +366,54 @@ def test_a_full_disk_is_one_line_and_the_episodes_before_it_stay_readable(tmp_pa
     assert kept.steps.drop("complete").equals(want.drop("complete"))
 
 
-@pytest.mark.parametrize("number", [errno.ENOSPC, errno.EDQUOT, errno.EROFS])
-def test_a_full_or_read_only_file_system_is_one_line_anywhere(number, capsys):
+@pytest.mark.parametrize(
+    ("number", "advice"),
+    [
+        (errno.ENOSPC, "free space"),
+        (errno.EDQUOT, "quota"),
+        (errno.EROFS, "read-only"),
+        (errno.EFBIG, "ulimit -f"),
+        (errno.EBADF, "check the path"),
+    ],
+)
+def test_every_os_error_is_one_line_naming_the_file(number, advice, capsys):
     def fails():
         raise OSError(number, os.strerror(number), "runs/x/metrics.csv")
 
     assert run_command("lfbl-learn", fails) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert (
-        line
-        == f"lfbl-learn: error: {os.strerror(number)} writing runs/x/metrics.csv: free space or write to another folder"
-    )
+    assert line.startswith(f"lfbl-learn: error: {os.strerror(number)} on runs/x/metrics.csv: "), line
+    assert advice in line
 
 
-def test_other_os_errors_keep_their_traceback():
-    def fails():
-        raise OSError(errno.EBADF, "Bad file descriptor")
+def _file_size_limit(kilobytes: int):
+    """A preexec_fn: the child may write files of at most ``kilobytes`` (``ulimit -f``)."""
+    import resource
 
-    with pytest.raises(OSError, match="Bad file descriptor"):
-        run_command("lfbl-learn", fails)
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (kilobytes * 1024, kilobytes * 1024))
+
+
+@pytest.mark.parametrize(("learner", "kilobytes"), [("lstsq", 1), ("sac", 8), ("direct", 8)])
+def test_a_write_the_disk_refuses_is_one_line_and_leaves_no_half_written_files(learner, kilobytes, tmp_path):
+    """EFBIG (a file-size limit) in the middle of a learner: one line naming the file; no .tmp left,
+    and a run with no checkpoint to resume from leaves none of its files."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    argv = [learner, "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", str(out)]
+    argv += ["--steps", "50", "--quiet"] if learner == "sac" else ["--quiet"] if learner == "direct" else []
+    result = subprocess.run(
+        [sys.executable, "-m", "learners.cli", *argv],
+        capture_output=True, text=True, cwd=ROOT, preexec_fn=_file_size_limit(kilobytes),
+    )  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert f" on {out}" in line and ("ulimit -f" in line), line
+    left = {p.relative_to(out).as_posix() for p in out.rglob("*")} - {".lfbl-learn.lock"}
+    assert not [name for name in left if name.endswith(".tmp") or "incoming" in name], left
+    if not (out / "checkpoint.pt").exists() and not (out / "checkpoints" / "latest").exists():
+        assert not left, left
 
 
 def test_a_cuda_sweep_on_the_local_engine_is_refused_where_torch_sees_no_gpu(inputs, tmp_path, monkeypatch):

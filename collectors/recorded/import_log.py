@@ -180,6 +180,13 @@ def import_recording(
     grid = to_grid(signals, mapping)
     derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
+    span = (grid.time_ns[-1] - grid.time_ns[0]) / 1e9 if len(grid.time_ns) else 0.0
+    if not cut.episodes and span < mapping.episodes.min_duration:
+        raise SourceError(
+            f"the whole recording in {source} spans {span:.3g} s with time.unit = {mapping.time.unit!r}, "
+            f"less than one episode's episodes.min_duration {mapping.episodes.min_duration} s: is time.unit "
+            "the unit of the time column (s, ms, us, ns)?"
+        )
     if not cut.episodes:
         lost = ", ".join(f"{count} {reason}" for reason, count in cut.lost.items())
         raise SourceError(
@@ -191,7 +198,7 @@ def import_recording(
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
-    warnings = clock_warnings(recording.signals) + value_warnings(recording.signals)
+    warnings = recording.warnings + clock_warnings(recording.signals) + value_warnings(recording.signals)
     warnings += _repair_warnings(shift, outliers)
     warnings += consistency_warnings(grid, cut, mapping)
     warnings += pedal_warnings(pedal_map) if pedal_map is not None else []

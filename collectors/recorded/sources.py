@@ -9,7 +9,7 @@ a bag embeds are taken from the bag).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +53,8 @@ class RawTopic:
 class Recording:
     signals: dict[str, Series]
     raw: list[RawTopic]
+    warnings: list[str] = field(default_factory=list)
+    """what reading the source found (an imported log cut short)"""
 
 
 def to_si(name: str, signal: Signal, values: np.ndarray) -> np.ndarray:
@@ -73,7 +75,7 @@ def _sorted(time_ns: np.ndarray, values: np.ndarray) -> Series:
     out_of_order = int(np.sum(time_ns[1:] < np.maximum.accumulate(time_ns)[:-1]))
     order = np.argsort(time_ns, kind="stable")
     time_ns, values = time_ns[order], values[order]
-    last = np.append(time_ns[1:] != time_ns[:-1], True)
+    last = np.append(time_ns[1:] != time_ns[:-1], True)[: len(time_ns)]  # none: no sample left
     return Series(time_ns[last], values[last], out_of_order, int(len(last) - last.sum()), infinite)
 
 
@@ -129,9 +131,12 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
         try:
             columns[column] = frame[column].cast(pl.Float64, strict=True).to_numpy()
         except pl.exceptions.PolarsError:
-            bad = frame[column].drop_nulls().head(1).to_list()
+            text = frame[column].cast(pl.String).drop_nulls()
+            bad = text.filter(text.cast(pl.Float64, strict=False).is_null())
+            count, first = bad.len(), bad.head(1).to_list()[0]
             raise SourceError(
-                f"{path}: column {column!r} is not numeric (e.g. {bad[0]!r}); map a numeric column"
+                f"{path}: column {column!r} holds {count:,} cell(s) that are not numbers (e.g. {first!r}); "
+                "map a numeric column, or leave cells without a value empty"
             ) from None
     seconds = columns[mapping.time.field] * UNITS["time"].get(mapping.time.unit, 1.0)
     if not np.isfinite(seconds).any():
@@ -292,6 +297,43 @@ def _read_topics(
     return raw
 
 
+def _raw_messages(
+    path: Path, topics: set[str]
+) -> tuple[dict[str, list[int]], dict[str, list[dict]], list[str]]:
+    """Times and decoded messages of ``topics`` in an imported log, through lfbl's checked scan: a log
+    cut short or damaged gives the messages that pass their checks, and a warning (as read_log)."""
+    import orjson
+    from mcap.records import Channel, Message
+
+    from lfbl_data.reader import checked_file_records
+    from lfbl_data.scan import RawMessage, ScanReport
+
+    report = ScanReport(file_size=Path(path).stat().st_size)
+    channels: dict[int, str] = {}
+    stamps: dict[str, list[int]] = {t: [] for t in topics}
+    messages: dict[str, list[dict]] = {t: [] for t in topics}
+    try:
+        for _, record in checked_file_records(Path(path), report):
+            if isinstance(record, Channel) and record.topic in topics:
+                channels[record.id] = record.topic
+            elif isinstance(record, RawMessage | Message) and record.channel_id in channels:
+                topic = channels[record.channel_id]
+                stamps[topic].append(record.log_time)
+                messages[topic].append(orjson.loads(record.data))
+    except (ValueError, orjson.JSONDecodeError) as err:
+        raise SourceError(
+            f"{path} is not a readable log written by lfbl-import ({first_line(err)})"
+        ) from None
+    damage = []
+    if report.damage or not report.complete:
+        what = f"has {len(report.damage)} damaged stretch(es)" if report.damage else "is cut short"
+        damage.append(
+            f"{path} {what}: the raw topics' messages that pass their checks are imported ('lfbl-collect "
+            "recover' rewrites the log)"
+        )
+    return stamps, messages, damage
+
+
 def read_imported(path: Path, mapping: ImportMap) -> Recording:
     """The mapping's signals from the raw topics of a log lfbl-import wrote (``/lfbl/raw/odom`` for a
     bag's ``/odom``, ``/lfbl/raw/csv`` for a CSV's columns), so an import can be redone with another
@@ -300,26 +342,18 @@ def read_imported(path: Path, mapping: ImportMap) -> Recording:
     Raises:
         SourceError: the file is not an imported log; ImportMapError: a field it does not hold.
     """
-    import orjson
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
 
     from lfbl_data.schema import raw_topic
 
     signals = mapped(mapping.signals)
     topics = {raw_topic(s.topic or "csv") for s in signals.values()}
-    stamps: dict[str, list[int]] = {t: [] for t in topics}
-    messages: dict[str, list[dict]] = {t: [] for t in topics}
-    try:
-        with open(path, "rb") as f:
-            for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(topics=list(topics)):
-                stamps[channel.topic].append(message.log_time)
-                messages[channel.topic].append(orjson.loads(message.data))
-    except (McapError, ValueError, orjson.JSONDecodeError) as err:
+    stamps, messages, damage = _raw_messages(path, topics)
+    if (empty := [t for t in topics if not messages[t]]) and damage:
         raise SourceError(
-            f"{path} is not a readable log written by lfbl-import ({first_line(err)})"
-        ) from None
-    if empty := [t for t in topics if not messages[t]]:
+            f"{path} is cut short or damaged before its raw topic {empty[0]} (lfbl-import writes it after "
+            "the steps), so there is nothing to map again: import the source itself with lfbl-import csv|ros2"
+        )
+    if empty:
         raise SourceError(
             f"{path} holds no raw topic {empty[0]}: import the source with lfbl-import csv|ros2"
         )
@@ -342,7 +376,7 @@ def read_imported(path: Path, mapping: ImportMap) -> Recording:
             raise ImportMapError(f"field {s.field!r} of signals.{name} is not in {path}'s {topic}")
         column = column if s.unit == "quaternion" else column[:, 0]
         series[name] = _sorted(np.asarray(stamps[topic], dtype=np.int64), to_si(name, s, column))
-    return Recording(series, raw)
+    return Recording(series, raw, damage)
 
 
 def _leaves(message: dict, prefix: str = "") -> dict[str, object]:
@@ -406,6 +440,18 @@ def read_source(kind: str, path: Path, mapping: ImportMap) -> Recording:
     for name, series in recording.signals.items():
         if len(series.time_ns) < 2:
             raise SourceError(
-                f"{path}: signals.{name} has {len(series.time_ns)} usable sample(s); an import needs many"
+                f"{path}: signals.{name} has {len(series.time_ns)} usable sample(s){_why(series)}"
             )
     return recording
+
+
+def _why(series: Series) -> str:
+    """Why a signal has too few samples, and what to check."""
+    if series.repeated:
+        return (
+            f": {series.repeated + len(series.time_ns):,} samples share {len(series.time_ns)} time stamp(s); "
+            "check that time.field names the time column and that it changes from row to row"
+        )
+    if series.infinite:
+        return f": {series.infinite:,} of its values are ±inf; map a column of finite numbers"
+    return ": its column is empty or holds no numbers; map a column with values"
