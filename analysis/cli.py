@@ -41,9 +41,15 @@ def _run_report(run: Path, tasks: tuple = ()) -> None:
     report = build_report(run, tasks)
     metrics = json.loads((report.parent / "metrics.json").read_text())
     for line in metrics["missing"]:
-        print(f"lfbl-report: missing: {line}")
+        print(f"lfbl-report: missing: {line}", file=sys.stderr)
     for line in metrics["warnings"]:
-        print(f"lfbl-report: warning: {line}")
+        print(f"lfbl-report: warning: {line}", file=sys.stderr)
+    if scored := metrics.get("controllers", {}).get("nominal", {}).get("heldout_scored"):
+        note = metrics["controllers"]["nominal"].get("heldout_gap_note")
+        print(
+            f"  held-out loss on the {scored['episodes']} episodes ({scored['steps']:,} steps) every learner "
+            "held out, the same for every controller" + (f"; its gap closed {note}" if note else "")
+        )
     for name, r in metrics.get("controllers", {}).items():
         closed = r["gap_closed"]["e1_planner_return"]
         print(

@@ -39,6 +39,7 @@ from learners.evaluate import (
     controller_of,
     gap_closed,
     gap_significant,
+    heldout_gap_note,
     limits_of,
     model_of,
     one_step_loss,
@@ -276,9 +277,19 @@ def _replay_section(log: Log, found: RunContents, out: Path, figures: dict[str, 
         for policy in POLICIES:
             results[c.name][f"e1_{policy}"] = replay_metrics(replays[policy][c.name])
     significant = gap_significant(rows["nominal"] - rows["oracle"], heldout["episode"].to_numpy())
+    losses = [results[k]["heldout_loss"] for k in ("nominal", "oracle")]
+    note = heldout_gap_note(*losses, significant)
     for r in results.values():
         r["gap_closed"] = _gaps(r, results["nominal"], results["oracle"])
         r["heldout_gap_significant"] = significant
+        if note:  # not a meaningful figure: none given, and the reason
+            r["gap_closed"]["heldout_loss"] = None
+            r["heldout_gap_note"] = note
+    results["nominal"]["heldout_scored"] = {
+        "episodes": heldout["episode"].n_unique(),
+        "steps": heldout.height,
+        "list": sorted(heldout["episode"].unique().to_list()),
+    }
     for policy, label in POLICIES.items():
         figures[f"paths_{policy}"] = paths_figure(
             replays[policy], out / f"paths_{policy}.png", f"E1, plan followed {label}"
@@ -339,6 +350,11 @@ def _task_section(log: Log, found: RunContents, task: TaskFile, out: Path, figur
         replays["planner"], out / f"task_{task.name}.png", f"task {task.name}, plan followed open loop"
     )
     return results
+
+
+def _heldout_gap(r: dict) -> str:
+    gap = r["gap_closed"]["heldout_loss"]
+    return "n/a" if gap is None else f"{100 * gap:.1f} %"
 
 
 def _gaps(r: dict, nominal: dict, oracle: dict) -> dict[str, float]:
@@ -413,16 +429,17 @@ def _markdown(m: dict) -> str:
             lines.append(
                 f"| {name} | {r['heldout_loss']:.3e} | {r['e1_planner']['tracking_return']:.2f} | "
                 f"{r['e1_planner']['final_position_error']:.4f} | {r['e1_tracked']['tracking_return']:.2f} | "
-                f"{100 * r['gap_closed']['e1_planner_return']:.1f} % | "
-                f"{100 * r['gap_closed']['heldout_loss']:.1f} %"
-                f"{'' if r.get('heldout_gap_significant', True) else ' (n.s.)'} |"
+                f"{100 * r['gap_closed']['e1_planner_return']:.1f} % | {_heldout_gap(r)} |"
             )
+        scored = m["controllers"]["nominal"]["heldout_scored"]
+        note = m["controllers"]["nominal"].get("heldout_gap_note", "")
         lines += [
             "",
+            f"Held-out loss: on the {scored['episodes']} episodes ({scored['steps']:,} steps) that every "
+            f"learner held out ({', '.join(map(str, scored['list']))}), the same steps for every row. "
             "Return: −Σ‖ξ_k − ξ_ref,k‖ over the episode. Gap closed: (controller − nominal) / (oracle − "
-            "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error); "
-            "n.s.: nominal and oracle held-out losses differ by less than twice the standard error over "
-            "the held-out episodes, so that ratio is noise.",
+            "nominal); above 100 % beats the oracle (which still carries the zero-order-hold error)."
+            + (f" Held-out gap closed {note}." if note else ""),
             "",
         ]
     lines += _tasks_markdown(m.get("tasks", {}))

@@ -211,6 +211,9 @@ def _print_scores(d: dict) -> None:
         )
     if "open_loop_error" in d or "evaluate_by" in d:
         return
+    episodes = d["heldout_episodes"]
+    print(f"held-out: {d['heldout_steps']:,} steps of episode(s) {', '.join(map(str, episodes[:12]))}"
+          + (f" and {len(episodes) - 12} more" if len(episodes) > 12 else ""))  # fmt: skip
     print("                  nominal      learned      oracle")
     loss = d["heldout_loss"]
     print(f"held-out loss   {loss['nominal']:.3e}   {loss['learned']:.3e}   {loss['oracle']:.3e}")
@@ -219,10 +222,10 @@ def _print_scores(d: dict) -> None:
     for name, t in d.get("tasks", {}).items():
         r = {k: t[k]["return"] for k in ("nominal", "learned", "oracle")}
         print(f"{name + ' return':<15} {r['nominal']:9.2f}    {r['learned']:9.2f}    {r['oracle']:9.2f}")
-    noise = "" if d.get("heldout_gap_significant", True) else " (not significant: within 2 standard errors)"
+    gap = d["gap_closed_heldout_loss"]
+    heldout = f"{100 * gap:.2f} %" if gap is not None else d.get("heldout_gap_note", "n/a")
     print(
-        f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, "
-        f"held-out loss {100 * d['gap_closed_heldout_loss']:.2f} %{noise}"
+        f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, held-out loss {heldout}"
         + "".join(f", {n} return {100 * t['gap_closed_return']:.2f} %" for n, t in d.get("tasks", {}).items())
     )
 

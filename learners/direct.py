@@ -121,8 +121,11 @@ class DirectConfig:
     """fraction of the training episodes that select the epoch (early stopping)"""
     holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of episodes held out for evaluation"""
+    split_seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
+    """seed of the held-out split of the log's episodes, apart from ``seed`` so that every learner of a
+    run (any seed) is scored on the same held-out episodes; change it to see another split"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
-    """seed of the splits, the initialization and the minibatch order"""
+    """seed of the validation split, the initialization and the minibatch order"""
 
     def __post_init__(self) -> None:
         if unknown := [name for name in self.inputs or () if name not in FEATURES]:
@@ -323,7 +326,7 @@ class DirectTrainer:
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoint.pt"
-        train, self.heldout_steps = split_episodes(log, config.holdout, config.seed)
+        train, self.heldout_steps = split_episodes(log, config.holdout, config.split_seed)
         fit, validation = split_steps(train, config.validation, config.seed + 1)
         names = feature_names(config)
         self.train = tensors(fit, log.episodes, log.dt, names, config.target)

@@ -87,7 +87,8 @@ def _held_episodes(log: Log, folder: Path) -> set[int]:
     if isinstance(config.get("members"), list):
         sets = [_held_episodes(log, (folder / m).resolve()) for m in config["members"]]
         return set.intersection(*sets) if sets else set()
-    _, theirs = split_episodes(log, float(config.get("holdout", 0.2)), int(config.get("seed", 0)))
+    seed = config.get("split_seed", config.get("seed", 0))  # runs before split_seed split by seed
+    _, theirs = split_episodes(log, float(config.get("holdout", 0.2)), int(seed))
     return set(theirs["episode"].unique().to_list())
 
 
@@ -165,15 +166,37 @@ class Comparison:
             }
             for name, results in self.tasks.items()
         }
+        loss = self.heldout_loss
+        note = heldout_gap_note(loss["nominal"], loss["oracle"], self.heldout_gap_significant)
         return {
-            "heldout_loss": self.heldout_loss,
+            "heldout_loss": loss,
             "e1_return": self.e1_return,
             "e1_final_position_error": self.e1_final_error,
             "gap_closed_e1_return": self.gap_closed("e1_return"),
-            "gap_closed_heldout_loss": self.gap_closed("heldout_loss"),
+            "gap_closed_heldout_loss": None if note else self.gap_closed("heldout_loss"),
             "heldout_gap_significant": self.heldout_gap_significant,
+            **({"heldout_gap_note": note} if note else {}),
             **({"tasks": tasks} if tasks else {}),
         }
+
+
+MIN_RELATIVE_GAP = 0.1
+"""A held-out gap closed is given only where the oracle's loss is at least this fraction below the
+nominal's: nearer, it divides by a difference as small as what clipping and the speed guard add
+(at low speed a learner "closed" 115–176 % of a 1–2 % gap while failing E1)."""
+
+
+def heldout_gap_note(nominal: float, oracle: float, significant: bool) -> str:
+    """Why the held-out loss's gap closed is not a meaningful figure ("" where it is)."""
+    if not significant:
+        return "n/a: the nominal and oracle losses differ within 2 standard errors over the held-out episodes"
+    if not nominal - oracle >= MIN_RELATIVE_GAP * nominal:
+        cut = 100 * (1 - oracle / nominal) if nominal else 0.0
+        return (
+            f"n/a: the oracle's loss is only {cut:.1f} % below the nominal's (under "
+            f"{100 * MIN_RELATIVE_GAP:.0f} %), too small a gap to divide by; compare the losses themselves"
+        )
+    return ""
 
 
 def task_episode(

@@ -57,8 +57,11 @@ class LstsqConfig:
     continuous on the simulated bicycle, discrete on CarRacing and recorded cars"""
     holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of episodes held out for evaluation"""
+    split_seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
+    """seed of the held-out split of the log's episodes, apart from ``seed`` so that every learner of a
+    run (any seed) is scored on the same held-out episodes; change it to see another split"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
-    """seed of the held-out split"""
+    """the run's seed, recorded (least squares draws no random numbers; a sweep sets it per trial)"""
 
     def __post_init__(self) -> None:
         if unknown := [name for name in self.features if name not in FEATURES]:

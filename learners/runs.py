@@ -13,7 +13,7 @@ from pathlib import Path
 from collectors.controller import LinearizingController
 from collectors.corrections import has_lag_state, has_measured, learned_controller
 from collectors.plants import plant_kind
-from learners.evaluate import compare, controller_of, fitted_for, model_of, simulated, split_episodes
+from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
 from learners.offline import offline_scores
 from lfbl_data import Log, read_log
 from lfbl_data.files import sha256_of, write_text
@@ -56,7 +56,7 @@ def run_lstsq(
     run = RunDir(out)
     run.check_new("lstsq", overwrite)  # before the work, not after it
     log = read_learning_log(log_path)
-    train, heldout = split_episodes(log, config.holdout, config.seed)
+    train, heldout = split_episodes(log, config.holdout, config.split_seed)
     model = model_of(log)
     config = resolved_target(config, log)
     correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
@@ -118,7 +118,9 @@ def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = (
     CarRacing correction is also to be driven."""
     kind = plant_kind(log.plant_kind)
     if kind.simulated:
-        return compare(learned, log, heldout, tasks).as_dict()
+        episodes = sorted(heldout["episode"].unique().to_list())
+        scores = compare(learned, log, heldout, tasks).as_dict()
+        return {**scores, "heldout_steps": heldout.height, "heldout_episodes": episodes}
     nominal = LinearizingController(model_of(log), controller_of(log))
     scores, _ = offline_scores({"nominal": nominal, "learned": learned}, heldout, log.episodes, log.dt)
     scores["gap_closed_heldout_loss"] = scores["loss_cut"]["learned"]  # the oracle's loss taken as 0
@@ -137,6 +139,18 @@ def nominal_warnings(evaluation: dict) -> list[str]:
             f"{unsolved['largest_input_error']:.3g}): its law is not invertible there, and its scores "
             "there are of the last iterate"
         )
+    returns = {"E1": evaluation.get("e1_return", {})}
+    returns |= {
+        name: {k: t[k]["return"] for k in t if k != "gap_closed_return"}
+        for name, t in evaluation.get("tasks", {}).items()
+    }
+    for task, r in returns.items():
+        if r and r["learned"] < r["nominal"]:
+            warnings.append(
+                f"the learned correction tracks {task} worse than the nominal model (open-loop return "
+                f"{r['learned']:.2f} against {r['nominal']:.2f}): drive {task} with the nominal model, or "
+                "learn from a log whose states cover the task"
+            )
     loss = evaluation.get("heldout_loss", {})
     learned, nominal = loss.get("learned", float("nan")), loss.get("nominal", float("nan"))
     if not learned > nominal:  # NaN compares False: a missing score warns elsewhere
@@ -324,7 +338,7 @@ def run_sac(
             wrote = trainer.run_dir.correction
             print(f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {wrote}")
         learned = exported_controller(log, trainer.run_dir.correction)
-        heldout = trainer.heldout if simulated(log) else trainer.heldout_steps
+        heldout = trainer.heldout_steps  # every held-out step, as every learner is scored
         evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
         trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

@@ -106,8 +106,12 @@ class SACConfig:
     checkpoint_every: Annotated[int, Domain(ge=1)] = 1000
     holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
     """fraction of the log's episodes held out for evaluation"""
+    split_seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
+    """seed of the held-out split of the log's episodes, apart from ``seed`` so that every learner of a
+    run (any seed) is scored on the same held-out episodes; change it to see another split"""
     eval_states: Annotated[int, Domain(ge=1)] = 4000
-    """held-out states scored per evaluation"""
+    """held-out states scored per evaluation while training (the learning curve; the final scores in
+    evaluation.json use every held-out state)"""
     select: Literal["best", "last"] = "best"
     """the policy exported: best — the lowest validation loss among the evaluations (validation
     episodes are split off the training ones, never the held-out ones); last — the final one"""
@@ -192,7 +196,7 @@ class Trainer:
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
-        self.train_steps, heldout = split_episodes(log, config.holdout, config.seed)
+        self.train_steps, heldout = split_episodes(log, config.holdout, config.split_seed)
         recorded = plant_kind(log.plant_kind).evaluation == "offline"
         problem = resolved_problem(config.problem, recorded, self.train_steps, log.episodes, log.dt)
         self.config = config = dataclasses.replace(config, problem=problem)

@@ -157,6 +157,21 @@ def _repair_warnings(shift: int, outliers: dict[str, int]) -> list[str]:
     return warnings
 
 
+def _why_no_episode(source: Path, grid, cut, mapping: ImportMap) -> str:
+    span = (grid.time_ns[-1] - grid.time_ns[0]) / 1e9 if len(grid.time_ns) else 0.0
+    if span < mapping.episodes.min_duration:
+        return (
+            f"the whole recording in {source} spans {span:.3g} s with time.unit = {mapping.time.unit!r}, "
+            f"less than one episode's episodes.min_duration {mapping.episodes.min_duration} s: is time.unit "
+            "the unit of the time column (s, ms, us, ns)?"
+        )
+    lost = ", ".join(f"{count} {reason}" for reason, count in cut.lost.items())
+    return (
+        f"no episode of at least {mapping.episodes.min_duration} s survives in {source} (grid times "
+        f"lost: {lost}); lower episodes.min_speed or episodes.min_duration, or raise align.max_staleness"
+    )
+
+
 def import_recording(
     kind: str, source: Path, mapping: ImportMap, out: Path, overwrite: bool = False, command: str = ""
 ) -> dict:
@@ -180,19 +195,8 @@ def import_recording(
     grid = to_grid(signals, mapping)
     derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
-    span = (grid.time_ns[-1] - grid.time_ns[0]) / 1e9 if len(grid.time_ns) else 0.0
-    if not cut.episodes and span < mapping.episodes.min_duration:
-        raise SourceError(
-            f"the whole recording in {source} spans {span:.3g} s with time.unit = {mapping.time.unit!r}, "
-            f"less than one episode's episodes.min_duration {mapping.episodes.min_duration} s: is time.unit "
-            "the unit of the time column (s, ms, us, ns)?"
-        )
     if not cut.episodes:
-        lost = ", ".join(f"{count} {reason}" for reason, count in cut.lost.items())
-        raise SourceError(
-            f"no episode of at least {mapping.episodes.min_duration} s survives in {source} (grid times "
-            f"lost: {lost}); lower episodes.min_speed or episodes.min_duration, or raise align.max_staleness"
-        )
+        raise SourceError(_why_no_episode(source, grid, cut, mapping))
     dt = 1.0 / mapping.align.rate
     slices = [{n: v[a : b + 1] for n, v in grid.values.items()} for a, b in cut.episodes]
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
