@@ -211,6 +211,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
             replayed |= {t.name: read_log(out / "replays" / f"{t.name}-oracle-planner.mcap") for t in tasks}
         figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
         found.warnings += coverage_warnings(chosen, replayed)
+        found.warnings += worse_than_nominal(metrics["controllers"], metrics.get("tasks", {}))
         spread = metrics["seed_spread"] = seed_spread(found, metrics["controllers"], metrics.get("tasks", {}))
         if spread:
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
@@ -350,6 +351,26 @@ def _task_section(log: Log, found: RunContents, task: TaskFile, out: Path, figur
         replays["planner"], out / f"task_{task.name}.png", f"task {task.name}, plan followed open loop"
     )
     return results
+
+
+def worse_than_nominal(e1: dict, tasks: dict) -> list[str]:
+    """A line per learner and task (E1 first) it tracks worse than the nominal model, open loop or
+    through the tracker: there the learned correction makes the car worse than none."""
+    runs = {"E1": {n: {p: r[f"e1_{p}"] for p in POLICIES} for n, r in e1.items()}} | tasks
+    lines = []
+    for task, results in runs.items():
+        nominal = results["nominal"]
+        for name, r in results.items():
+            for policy, label in POLICIES.items():
+                if (
+                    name not in ("nominal", "oracle")
+                    and r[policy]["tracking_return"] < nominal[policy]["tracking_return"]
+                ):
+                    lines.append(
+                        f"learn/{name} tracks {task} ({label}) worse than the nominal model: return "
+                        f"{r[policy]['tracking_return']:.2f} against {nominal[policy]['tracking_return']:.2f}"
+                    )
+    return lines
 
 
 def _heldout_gap(r: dict) -> str:

@@ -376,7 +376,8 @@ def _ensemble(args: argparse.Namespace) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> None:
-    from learners.sweep import format_summary, run_sweep, summary_table
+    from learners.sweep import format_summary, summary_table
+    from learners.sweep_run import run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")

@@ -28,7 +28,8 @@ The output folder::
 A trial never raises: a learner that fails or diverges is recorded as failed with its reason, and the
 sweep goes on. Running the same sweep into the same folder again skips finished trials (ok or failed;
 ``--retry-failed`` re-runs the failed ones) and starts interrupted ones over. Engines: a local process
-pool (default) and Ray Tune (:mod:`learners.sweep_ray`); both run :func:`run_trial`.
+pool (default, :func:`run_local`) and Ray Tune (:mod:`learners.sweep_ray`); both run :func:`run_trial`,
+and :mod:`learners.sweep_run` runs a sweep on either (engines depend on this core, never back).
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ import itertools
 import json
 import math
 import multiprocessing
-import os
 import shutil
 import sys
 import time
@@ -54,9 +54,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from learners.run_dir import RunDir
 from lfbl_data.config import ConfigError, as_override, load_config, read_toml
-from lfbl_data.files import check_parents
 
 LEARNERS = ("lstsq", "sac")
 DISTRIBUTIONS = ("uniform", "log_uniform", "integer", "choice")
@@ -258,7 +256,7 @@ def plan_trials(sweep: Sweep, out: Path) -> list[dict[str, Any]]:
     return trials
 
 
-def _check_device(sweep_file: Path, sweep: Sweep, trials: list[dict[str, Any]], engine: str) -> None:
+def check_device(sweep_file: Path, sweep: Sweep, trials: list[dict[str, Any]], engine: str) -> None:
     """Refuse ``device = cuda`` where the trials could not use it: Ray Tune gives each trial one CPU
     and no GPU, and the local engine needs CUDA on this machine."""
     if sweep.learner != "sac":
@@ -391,76 +389,6 @@ def run_local(
             failed += record["status"] != "ok"
             bar.update()
             bar.set_postfix(failed=failed)
-
-
-def engine_of(name: str) -> Engine:
-    if name == "local":
-        return run_local
-    from learners.sweep_ray import run_ray
-
-    return run_ray
-
-
-def run_sweep(
-    sweep_file: Path,
-    out: Path,
-    engine: str = "local",
-    workers: int | None = None,
-    retry_failed: bool = False,
-    progress: bool = True,
-) -> pl.DataFrame:
-    """Run (or resume) a sweep into ``out``; return the per-trial table (also in trials.csv)."""
-    check_parents(out)
-    sweep = load_sweep(sweep_file)
-    if sweep.scheduler == "asha" and engine != "ray":
-        raise ConfigError(
-            f"sweep file '{sweep_file}': scheduler = 'asha' stops trials early through Ray Tune: add "
-            "--engine ray (or use scheduler = 'fifo')"
-        )
-    if not sweep.log.exists():
-        raise FileNotFoundError(
-            f"the sweep's log '{sweep.log}' does not exist (set log = ... in {sweep_file})"
-        )
-    trials = plan_trials(sweep, out)  # every setting is checked before anything is written
-    _check_device(sweep_file, sweep, trials, engine)
-    schedule = asha_schedule(trials) if sweep.scheduler == "asha" else None
-    if engine == "ray":
-        from collectors.cluster import check_storage
-
-        check_storage(out)
-    text = Path(sweep_file).read_text()
-    recorded = out / "sweep.toml"
-    if recorded.exists() and recorded.read_text() != text:
-        raise FileExistsError(
-            f"{out} holds a different sweep (its sweep.toml differs from {sweep_file}): "
-            "give another --out, or delete the folder to start over"
-        )
-    folder = RunDir(out)
-    folder.claim()  # held until this function returns: a second sweep into this folder is refused
-    recorded.write_text(text)
-    (out / "plan.json").write_text(
-        json.dumps({"learner": sweep.learner, "log": str(sweep.log), "trials": trials}, indent=2)
-    )
-
-    def finished(trial: dict[str, Any]) -> bool:
-        record = read_record(trial)
-        return record is not None and (record["status"] == "ok" or not retry_failed)
-
-    pending = [t for t in trials if not finished(t)]
-    workers = workers or os.cpu_count() or 1
-    settings = len({t["setting_index"] for t in trials})
-    print(
-        f"sweep: {len(trials)} trials ({settings} settings × {len(sweep.seeds)} seeds) of lfbl-learn "
-        f"{sweep.learner}; {len(trials) - len(pending)} finished, running {len(pending)} on the {engine} "
-        f"engine with {workers} worker(s)",
-        flush=True,
-    )
-    if pending:
-        engine_of(engine)(pending, workers, out, progress, schedule)
-    table = trial_table([read_record(t) or failed_record(t, "the engine returned no record") for t in trials])
-    table.write_csv(out / "trials.csv")
-    summary_table(table).write_csv(out / "summary.csv")
-    return table
 
 
 def trial_table(records: list[dict[str, Any]]) -> pl.DataFrame:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from collectors.cluster import import_ray, ray_session
+from learners.sweep import METRICS, failed_record, read_record, run_trial
 
 
 def progress_metrics(row: dict[str, Any]) -> dict[str, float]:
@@ -31,8 +32,6 @@ def _trainable(config: dict[str, Any]) -> dict[str, Any]:
     """One trial; its metrics go back to Tune as it trains and at its end (schedulers, searchers,
     ``ResultGrid.get_best_result(metric=...)``)."""
     from ray import tune
-
-    from learners.sweep import METRICS, run_trial
 
     last: dict[str, float] = {}
 
@@ -58,8 +57,6 @@ def run_ray(trials: list[dict[str, Any]], workers: int, out: Path, progress: boo
     """Run the trials as Tune trials (ASHA early stopping with a :class:`learners.sweep.Schedule`)."""
     import_ray()  # the one-line error if Ray is missing
     from ray import tune
-
-    from learners.sweep import failed_record, read_record
 
     if schedule is not None:
         # A trial that fails before its first evaluation reports no validation loss; ASHA passes over

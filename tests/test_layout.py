@@ -46,3 +46,33 @@ def test_no_function_in_the_packages_is_over_sixty_lines():
         if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno - node.lineno >= 60
     ]
     assert not long, long
+
+
+def _imported_modules(tree: ast.AST, known: set[str]) -> set[str]:
+    """The project modules a module imports (function-level imports too), by dotted name."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            for alias in node.names:  # a submodule by name, else the module the name is in
+                sub = f"{node.module}.{alias.name}"
+                names.add(sub if sub in known else node.module)
+    return names & known
+
+
+def test_no_two_modules_import_each_other():
+    """No import circle between modules (a lazy import hides one from Python, not from a reader)."""
+    paths = {
+        ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): path
+        for package in LAYERS
+        for path in _modules(package)
+    }
+    graph = {
+        name: _imported_modules(ast.parse(path.read_text()), set(paths)) - {name}
+        for name, path in paths.items()
+    }
+    circles = sorted(
+        {tuple(sorted((a, b))) for a, deps in graph.items() for b in deps if a in graph.get(b, set())}
+    )
+    assert not circles, circles

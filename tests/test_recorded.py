@@ -183,7 +183,7 @@ def test_the_registry_names_each_plant_and_how_it_is_scored():
 
 
 def test_a_sweep_runs_on_a_recorded_log(tmp_path, imported):
-    from learners.sweep import run_sweep
+    from learners.sweep_run import run_sweep
 
     shutil.copy(imported["csv"], tmp_path / "rec.mcap")
     (tmp_path / "s.toml").write_text(
