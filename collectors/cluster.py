@@ -105,12 +105,12 @@ def filesystem_of(path: Path, mounts: str) -> str:
 
 
 def storage_problem(path: Path, nodes: int, filesystem: str) -> str:
-    """Why a cluster of ``nodes`` cannot share a run folder on ``filesystem`` ('' when it can)."""
+    """Why a cluster of ``nodes`` machines cannot share a run folder on ``filesystem`` ('' when it can)."""
     if nodes <= 1 or filesystem.startswith("fuse") or filesystem in SHARED_FILESYSTEMS:
         return ""
     return (
-        f"the run folder {path} is on this machine's own {filesystem} disk, but the Ray cluster has "
-        f"{nodes} nodes, whose workers could not write there: give --out on a filesystem every node "
+        f"the run folder {path} is on this machine's own {filesystem} disk, but the Ray cluster spans "
+        f"{nodes} machines, whose workers could not write there: give --out on a filesystem every node "
         "mounts (NFS, CephFS, Lustre, a FUSE bucket), or run without RAY_ADDRESS on this machine alone"
     )
 
@@ -123,7 +123,8 @@ def check_storage(out: Path) -> None:
     if not address or not mounts.is_file():
         return
     with ray_session() as ray:
-        nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
+        # nodes on one machine (several raylets, as ray.cluster_utils starts them) share its disks
+        nodes = len({node.get("NodeManagerAddress") for node in ray.nodes() if node.get("Alive")})
     folder = Path(out).resolve()
     while not folder.exists():  # the folder is made later: its filesystem is its parent's
         folder = folder.parent

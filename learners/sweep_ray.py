@@ -31,6 +31,7 @@ def progress_metrics(row: dict[str, Any]) -> dict[str, float]:
 def _trainable(config: dict[str, Any]) -> dict[str, Any]:
     """One trial; its metrics go back to Tune as it trains and at its end (schedulers, searchers,
     ``ResultGrid.get_best_result(metric=...)``)."""
+    import ray
     from ray import tune
 
     last: dict[str, float] = {}
@@ -41,7 +42,8 @@ def _trainable(config: dict[str, Any]) -> dict[str, Any]:
 
     record = run_trial(config["trial"], on_evaluation=report)
     metrics = {m: record.get(m) for m in METRICS if record.get(m) is not None}
-    return {**last, "status_ok": record["status"] == "ok", **metrics}
+    node = ray.get_runtime_context().get_node_id()  # where it ran: a cluster's trials spread over nodes
+    return {**last, "status_ok": record["status"] == "ok", "node_id": node, **metrics}
 
 
 def stopped_reason(last: dict[str, Any], schedule) -> str:

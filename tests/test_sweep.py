@@ -259,7 +259,7 @@ def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
     assert filesystem_of(Path("/mnt/my disk/x"), MOUNTS) == "xfs"  # /proc/mounts escapes spaces
     assert filesystem_of(Path("/mnt/sharedfoo"), MOUNTS) == "ext4"  # a prefix of a name is not a parent
     problem = storage_problem(Path("/home/me/runs"), 3, "ext4")
-    assert "3 nodes" in problem and "--out" in problem
+    assert "3 machines" in problem and "--out" in problem
     assert storage_problem(Path("/home/me/runs"), 1, "ext4") == ""  # one machine shares with itself
     assert storage_problem(Path("/mnt/shared/runs"), 3, "nfs4") == ""
     assert storage_problem(Path("/mnt/bucket/runs"), 3, "fuse.s3fs") == ""
