@@ -360,6 +360,8 @@ class DirectTrainer:
         self.epoch, self.wall, self.cuts_since_best = 0, 0.0, 0
         self.polished: dict | None = None
         self.polish_done = False
+        self.epoch_rows: list[dict] = []
+        """the metrics.csv rows of the current epoch (a checkpoint keeps them)"""
         """the L-BFGS polish of the best epoch (:meth:`_polish`), where it validated better"""
         self.best = {"epoch": 0, "loss": self.validation_loss(), "state": self._state_dict()}
 
@@ -426,6 +428,7 @@ class DirectTrainer:
             "best": self.best,
             "polished": self.polished,
             "polish_done": self.polish_done,
+            "metrics_rows": self.epoch_rows,  # this epoch's rows, written again if a kill cut them
         }
         tmp = self.checkpoint.with_name("checkpoint.pt.tmp")
         with torch_write(tmp):
@@ -444,6 +447,7 @@ class DirectTrainer:
             self.epoch, self.wall = int(state["epoch"]), float(state["wall"])
             self.cuts_since_best, self.best = int(state["cuts_since_best"]), state["best"]
             self.polished, self.polish_done = state.get("polished"), bool(state.get("polish_done", False))
+            self.epoch_rows = list(state.get("metrics_rows", []))
             if not (self.epoch >= 1 and 0 <= int(self.best["epoch"]) <= self.epoch and self.wall >= 0):
                 raise ValueError(f"epoch {self.epoch}, best epoch {self.best['epoch']}")
         except Exception as err:  # torch and pickle raise their own kinds for a damaged file
@@ -470,7 +474,7 @@ class DirectTrainer:
                 raise FileNotFoundError(f"nothing to resume: no checkpoint in {self.run_dir.path}")
             self.run_dir.claim()
             self._restore()
-            self.run_dir.resume_metrics("epoch", self.epoch, at_last=1 + self.polish_done)
+            self.run_dir.resume_metrics("epoch", self.epoch, self.epoch_rows)
         else:
             self.run_dir.start("direct", overwrite)
             if inputs is not None:
@@ -515,7 +519,10 @@ class DirectTrainer:
             "validation_loss": validation,
             "heldout_loss": self.heldout_loss(),
         }
-        self.run_dir.append_metrics({**row, "lr": lr}, first=first)
+        row = {**row, "lr": lr}
+        same = self.epoch_rows and self.epoch_rows[-1]["epoch"] == self.epoch
+        self.epoch_rows = [*self.epoch_rows, row] if same else [row]
+        self.run_dir.append_metrics(row, first=first)
 
     def _objective(self, data: Steps) -> torch.Tensor:
         loss = step_losses(self.module, data, self.target_map).mean() / data.nominal

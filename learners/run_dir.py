@@ -190,11 +190,12 @@ class RunDir:
                 writer.writeheader()
             writer.writerow(row)
 
-    def resume_metrics(self, key: str, last: int, at_last: int = 1) -> None:
-        """Rewrite metrics.csv to the rows a resumed run continues from: whole rows whose ``key``
-        (step or epoch) is below ``last``, the checkpoint's, and the first ``at_last`` rows at it.
-        Rows written after the checkpoint are written again as the run repeats that work, and a row
-        cut by a kill is dropped, so the new rows never glue onto half a row."""
+    def resume_metrics(self, key: str, last: int, saved: list[dict] | None = None) -> None:
+        """Rewrite metrics.csv to what a resumed run continues from: the whole rows whose ``key``
+        (step or epoch) is below ``last``, the checkpoint's, then the rows at ``last`` as the
+        checkpoint ``saved`` them (the file's own where it saved none). Rows written after the
+        checkpoint are written again as the run repeats that work, and a row cut by a kill is
+        replaced by its saved copy: nothing glued onto half a row, no step's row lost."""
         path = self._file("metrics.csv")
         try:
             text = path.read_text()
@@ -202,10 +203,11 @@ class RunDir:
             rows = list(csv.reader(lines))
         except (OSError, UnicodeDecodeError, csv.Error):
             rows = []
-        if not rows or key not in rows[0]:
+        header = rows[0] if rows and key in rows[0] else list(saved[0]) if saved else None
+        if header is None:
             path.unlink(missing_ok=True)  # the next row writes a new header
             return
-        header, column = rows[0], rows[0].index(key)
+        column = header.index(key)
 
         def key_of(row: list[str]) -> float:
             try:
@@ -213,12 +215,16 @@ class RunDir:
             except ValueError:
                 return float("nan")
 
-        keys = [key_of(row) for row in rows[1:]]
-        before = [row for row, k in zip(rows[1:], keys, strict=True) if k < last]
-        at = [row for row, k in zip(rows[1:], keys, strict=True) if k == last][:at_last]
+        body = [(key_of(row), row) for row in rows[1:]] if rows and rows[0] == header else []
+        kept = [row for k, row in body if k < last]
+        at_last = (
+            [[str(r.get(h, "")) for h in header] for r in saved]
+            if saved
+            else [r for k, r in body if k == last]
+        )
         tmp = path.with_name(path.name + ".tmp")
         with naming(tmp), open(tmp, "w", newline="") as f:
-            csv.writer(f).writerows([header, *before, *at])
+            csv.writer(f).writerows([header, *kept, *at_last])
         tmp.replace(path)
 
     def write_json(self, name: str, data: dict) -> Path:

@@ -222,6 +222,8 @@ class Trainer:
         self.env: LFBLEnv | None = None
         self.step = 0
         self.wall = 0.0
+        self.step_rows: list[dict] = []
+        """the metrics.csv rows of the current step (a checkpoint keeps them)"""
 
     # -- set-up -----------------------------------------------------------------------------------
     def _offline_buffer(self) -> TransitionBuffer:
@@ -290,6 +292,8 @@ class Trainer:
             "grad_step": self.algo.grad_step,
             "wall_seconds": self.wall,
             "best": self.best,
+            # this step's metrics.csv row, which a resumed run writes again if a kill cut it
+            "metrics_rows": [r for r in self.step_rows if r["step"] == self.step],
         }
         if self.env is not None:
             with naming(tmp / "env.pkl"), open(tmp / "env.pkl", "wb") as f:
@@ -326,6 +330,7 @@ class Trainer:
         self.step, self.wall = int(state["step"]), float(state["wall_seconds"])
         best = state.get("best", {"step": -1, "loss": float("inf")})  # runs from before selection
         self.best = {"step": int(best["step"]), "loss": float(best["loss"])}
+        self.step_rows = list(state.get("metrics_rows", []))
         grad_step = int(state["grad_step"])
         # a checkpoint is written after a step, never before the first: anything else is damage
         if not (1 <= self.step and 0 <= grad_step <= self.step and self.best["step"] <= self.step):
@@ -363,14 +368,15 @@ class Trainer:
         self.algo.create_impl((self.buffer.data["observations"].shape[1],), action_size)
         if resume:
             self._restore()
-            self.run_dir.resume_metrics("step", self.step)
+            self.run_dir.resume_metrics("step", self.step, self.step_rows)
         else:
             self.run_dir.start("sac", overwrite)
             if inputs is not None:
                 self.run_dir.write_json("inputs.json", inputs)
             self.run_dir.write_config(c)
             row = {"step": 0, "wall_seconds": 0.0, **dict.fromkeys(LOSSES, float("nan"))}
-            self.run_dir.append_metrics(self._evaluate(row), first=True)
+            self.step_rows = [self._evaluate(row)]
+            self.run_dir.append_metrics(self.step_rows[0], first=True)
 
     def run(
         self,
@@ -420,7 +426,8 @@ class Trainer:
                         "wall_seconds": round(self.wall, 3),
                         **{k: metrics[k] for k in LOSSES},
                     }
-                    self.run_dir.append_metrics(self._evaluate(row))
+                    self.step_rows = [self._evaluate(row)]
+                    self.run_dir.append_metrics(self.step_rows[0])
                     if on_evaluation is not None:
                         on_evaluation(row)
                     if np.isfinite(row["heldout_loss"]):

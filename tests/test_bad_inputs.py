@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from polars.testing import assert_frame_equal
 
 from analysis.cli import main as report_main
 from collectors.cli import main as collect_main
@@ -101,6 +102,8 @@ def inputs(tmp_path_factory) -> Path:
     (d / "sweep_fixed_ok.toml").write_text(sweep)
     (d / "late_waypoint.toml").write_text("steps = 100\n[task]\nwaypoints = [[150, 1.0, 1.0]]\n")
     (d / "sweep_cuda.toml").write_text('learner = "sac"\nlog = "log.mcap"\n[base]\ndevice = "cuda"\n')
+    _fitted_elsewhere(d)
+    _foreign_files(d)
     mixed = d / "mixed"
     mixed.mkdir()
     shutil.copy(FIXTURES / "bicycle_small.mcap", mixed / "a.mcap")
@@ -110,6 +113,45 @@ def inputs(tmp_path_factory) -> Path:
     )
     assert code == 0, err
     return d
+
+
+def _fitted_elsewhere(d: Path) -> None:
+    """A least-squares correction fitted on the fixture log, and copies that say they were fitted on
+    CarRacing, on a recorded car, and for another nominal model."""
+    code, _, err = invoke("lfbl-learn", ["lstsq", "--log", str(d / "log.mcap"), "--out", str(d / "fit")])
+    assert code == 0, err
+    spec = json.loads((d / "fit" / "correction.json").read_text())
+    for name, change in (
+        ("fit_carracing", {"plant": "carracing"}),
+        ("fit_recorded", {"plant": "recorded"}),
+        ("fit_other_model", {"model": {**spec["fitted_for"]["model"], "l_r": 0.8}}),
+        ("fit_other_model_2", {"model": {**spec["fitted_for"]["model"], "l_r": 0.8}}),
+    ):
+        (d / name).mkdir()
+        _write_json(d / name / "correction.json", {**spec, "fitted_for": {**spec["fitted_for"], **change}})
+
+
+def _foreign_files(d: Path) -> None:
+    """Files that are no lfbl log: another program's MCAP (one on lfbl's step topic), a FIFO, a
+    symbolic-link loop, a TOML nested too deep, task files without a task."""
+    from mcap.writer import Writer
+
+    for name, topic in (("foreign.mcap", "/camera"), ("foreign_step.mcap", "/lfbl/step")):
+        with open(d / name, "wb") as f:
+            writer = Writer(f)
+            writer.start()
+            channel = writer.register_channel(
+                topic, "json", writer.register_schema("Image", "jsonschema", b"{}")
+            )
+            writer.add_message(channel, 1, b"{}", 1)
+            writer.finish()
+    os.mkfifo(d / "fifo.mcap")
+    (d / "loop_a.mcap").symlink_to(d / "loop_b.mcap")
+    (d / "loop_b.mcap").symlink_to(d / "loop_a.mcap")
+    (d / "deep.toml").write_text("v = " + "[" * 200_000 + "]" * 200_000 + "\n")
+    (d / "empty_task.toml").write_text("")
+    (d / "no_task.toml").write_text('name = "mine"\nsteps = 300\n')
+    (d / "same_step.toml").write_text("steps = 250\n[task]\nwaypoints = [[100, 1.0, 1.0], [100, 2.0, 2.0]]\n")
 
 
 @pytest.fixture(scope="module")
@@ -259,6 +301,34 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("sweep ASHA without validation", "lfbl-learn", ["sweep", "--config", "{in}/sweep_asha_last.toml", "--out", "sw", "--engine", "ray"]),
     ("sweep on cuda on Ray", "lfbl-learn", ["sweep", "--config", "{in}/sweep_cuda.toml", "--out", "sw", "--engine", "ray"]),
     ("sweep workers zero", "lfbl-learn", ["sweep", "--config", "{in}/sweep_key.toml", "--out", "sw", "--workers", "0"]),
+    # a correction, policy or ensemble used where it does not fit (issue 27)
+    ("correction of another model", "lfbl-collect", [*COLLECT, "--controller", "{in}/fit", "--set", "model.l_r=1.0"]),
+    ("correction says another model", "lfbl-collect", [*COLLECT, "--controller", "{in}/fit_other_model"]),
+    ("correction fitted on CarRacing", "lfbl-collect", [*COLLECT, "--controller", "{in}/fit_carracing"]),
+    ("correction fitted on a recorded car", "lfbl-collect", [*COLLECT, "--controller", "{in}/fit_recorded"]),
+    ("ensemble of two models", "lfbl-learn", ["ensemble", "--members", "{in}/fit", "{in}/fit_other_model", "--log", "{in}/log.mcap", "--out", "e"]),
+    ("ensemble for another log's model", "lfbl-learn", ["ensemble", "--members", "{in}/fit_other_model", "{in}/fit_other_model_2", "--log", "{in}/log.mcap", "--out", "e"]),
+    ("random policy with task settings", "lfbl-collect", [*COLLECT, "--set", "task.waypoints=[[100,1,1]]", "--set", "planner.v_max=0.5"]),
+    ("planner with exploration settings", "lfbl-collect", [*COLLECT, "--policy", "planner", "--set", "exploration.v_max=2"]),
+    ("open-loop planner with a tracker setting", "lfbl-collect", [*COLLECT, "--policy", "planner", "--set", "tracker.position_weight=3"]),
+    ("two waypoints at one step", "lfbl-collect", [*COLLECT, "--policy", "planner", "--set", "task.waypoints=[[100,1,1],[100,2,2]]"]),
+    ("vary one key twice", "lfbl-collect", ["bicycle", "--out", "fan", "--quiet", "--vary", "plant.l_r=[1.0,1.2]", "--vary", "plant.l_r=[0.8]"]),
+    ("config nested too deep", "lfbl-collect", [*COLLECT, "--config", "{in}/deep.toml"]),
+    ("set nested too deep", "lfbl-collect", [*COLLECT, "--set", "dt=" + "[" * 100_000]),
+    ("task file empty", "lfbl-learn", [*LSTSQ, "--task", "{in}/empty_task.toml"]),
+    ("task file without a task", "lfbl-learn", [*LSTSQ, "--task", "{in}/no_task.toml"]),
+    ("task nested too deep", "lfbl-learn", [*LSTSQ, "--task", "{in}/deep.toml"]),
+    ("report a task with two waypoints at one step", "lfbl-report", ["{in}/log.mcap", "--task", "{in}/same_step.toml"]),
+    ("recover another program's MCAP", "lfbl-collect", ["recover", "{in}/foreign.mcap", "r.mcap"]),
+    ("recover a FIFO", "lfbl-collect", ["recover", "{in}/fifo.mcap", "r.mcap"]),
+    ("recover a device", "lfbl-collect", ["recover", "/dev/zero", "r.mcap"]),
+    ("recover a symlink loop", "lfbl-collect", ["recover", "{in}/loop_a.mcap", "r.mcap"]),
+    ("recover a folder", "lfbl-collect", ["recover", "{in}/empty", "r.mcap"]),
+    ("learn from a FIFO", "lfbl-learn", ["lstsq", "--log", "{in}/fifo.mcap", "--out", "l"]),
+    ("learn from a device", "lfbl-learn", ["lstsq", "--log", "/dev/zero", "--out", "l"]),
+    ("learn from a foreign MCAP on lfbl's step topic", "lfbl-learn", ["lstsq", "--log", "{in}/foreign_step.mcap", "--out", "l"]),
+    ("lstsq over a finished run", "lfbl-learn", ["lstsq", "--log", "{in}/log.mcap", "--out", "{in}/fit"]),
+    ("sac over a finished lstsq run", "lfbl-learn", [*SAC[:4], "{in}/fit", "--quiet"]),
     # lfbl-report
     ("report an empty folder", "lfbl-report", ["{in}/empty"]),
     ("report mixed logs", "lfbl-report", ["{in}/mixed"]),
@@ -274,15 +344,42 @@ CASES: list[tuple[str, str, list[str]]] = [
 @pytest.mark.parametrize(("name", "prog", "argv"), CASES, ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_no_file(name, prog, argv, inputs, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    before = {p: p.stat().st_mtime_ns for p in inputs.rglob("*")}
+    before = {p: p.lstat().st_mtime_ns for p in inputs.rglob("*")}
     code, _, err = invoke(prog, [a.replace("{in}", str(inputs)) for a in argv])
     lines = err.strip().splitlines()
     assert code == 2, f"{name}: exit {code}\n{err}"
     assert len(lines) == 1 and lines[0].startswith(f"{prog}"), f"{name}: stderr was\n{err}"
     assert "error" in lines[0] and "Traceback" not in err
     assert list(tmp_path.iterdir()) == [], f"{name} left {list(tmp_path.iterdir())}"
-    assert {p: p.stat().st_mtime_ns for p in inputs.rglob("*") if p in before} == before, name
+    assert {p: p.lstat().st_mtime_ns for p in inputs.rglob("*") if p in before} == before, name
     assert not [p for p in inputs.rglob("*") if p not in before], f"{name} wrote into the inputs"
+
+
+RESUME_CASES = [
+    (
+        "another learner's run",
+        ["direct", "--resume", "{run}"],
+        "holds an lfbl-learn sac run, not a direct run",
+    ),
+    ("offline as online", ["sac", "--resume", "{run}", "--mode", "online"], "not mode 'offline' → 'online'"),
+    ("another setting", ["sac", "--resume", "{run}", "--set", "batch_size=64"], "not batch_size 16 → 64"),
+    (
+        "with --overwrite",
+        ["sac", "--resume", "{run}", "--overwrite"],
+        "drop --log, --out, --config, --overwrite",
+    ),
+    ("a new run into it", [*SAC[:4], "{run}"], "already holds a finished lfbl-learn sac run"),
+]
+
+
+@pytest.mark.parametrize(("name", "argv", "says"), RESUME_CASES, ids=[c[0] for c in RESUME_CASES])
+def test_a_run_folder_is_resumed_only_as_it_began(name, argv, says, sac_run, inputs):
+    before = {p: p.lstat().st_mtime_ns for p in sac_run.rglob("*")}
+    code, _, err = invoke(
+        "lfbl-learn", [a.replace("{run}", str(sac_run)).replace("{in}", str(inputs)) for a in argv]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1 and says in err, err
+    assert {p: p.lstat().st_mtime_ns for p in sac_run.rglob("*")} == before
 
 
 def _damage(run: Path, name: str) -> None:
@@ -290,7 +387,9 @@ def _damage(run: Path, name: str) -> None:
     path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
 
 
-@pytest.mark.parametrize("damaged", ["model.pt", "state.json", "buffer.npz", "rng.pt", "inputs.json", "log"])
+@pytest.mark.parametrize(
+    "damaged", ["model.pt", "state.json", "buffer.npz", "rng.pt", "inputs.json", "log", "step", "grad_step"]
+)
 def test_resume_refuses_a_damaged_checkpoint_or_a_changed_log(damaged, sac_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(sac_run, run)
@@ -300,6 +399,9 @@ def test_resume_refuses_a_damaged_checkpoint_or_a_changed_log(damaged, sac_run, 
     (run / "inputs.json").write_text(json.dumps({**inputs, "log": str(log)}))
     if damaged == "inputs.json":
         (run / "inputs.json").write_text("{")
+    elif damaged in ("step", "grad_step"):  # a state that parses but no run could have written
+        state = run / "checkpoints" / "latest" / "state.json"
+        state.write_text(json.dumps({**json.loads(state.read_text()), damaged: -1}))
     elif damaged == "log":
         data = bytearray(log.read_bytes())
         data[len(data) // 2] ^= 0xFF  # a different log at the same path
@@ -317,6 +419,29 @@ def test_resume_of_an_intact_run_still_works(sac_run, tmp_path):
     code, _, err = invoke("lfbl-learn", ["sac", "--resume", str(run), "--steps", "30", "--quiet"])
     assert code == 0, err
     assert np.isfinite(json.loads((run / "evaluation.json").read_text())["heldout_loss"]["learned"])
+    assert pl.read_csv(run / "metrics.csv")["step"].to_list() == [0, 10, 20, 30]
+
+
+@pytest.mark.parametrize("cut", ["mid-row", "after the checkpoint"])
+def test_resume_rewrites_metrics_to_the_checkpoint(cut, sac_run, tmp_path):
+    """A metrics.csv cut mid-row by a kill, or holding rows evaluated after the last checkpoint: the
+    resumed run keeps the whole rows up to its checkpoint and writes each later step once."""
+    run = tmp_path / "run"
+    shutil.copytree(sac_run, run)
+    state = run / "checkpoints" / "latest" / "state.json"
+    assert json.loads(state.read_text())["step"] == 20
+    text = (run / "metrics.csv").read_text()
+    if cut == "mid-row":
+        text = text[: text.rindex("\n20,") + 6]  # the kill left half of step 20's row
+    else:
+        text += text.splitlines()[-1].replace("20,", "25,", 1) + "\n"  # a row the checkpoint never saw
+    (run / "metrics.csv").write_text(text)
+    code, _, err = invoke("lfbl-learn", ["sac", "--resume", str(run), "--steps", "30", "--quiet"])
+    assert code == 0, err
+    steps = pl.read_csv(run / "metrics.csv")["step"].to_list()
+    assert steps == [0, 10, 20, 30], steps
+    intact = pl.read_csv(sac_run / "metrics.csv")
+    assert_frame_equal(pl.read_csv(run / "metrics.csv").head(3), intact)  # step 20's row, as it was
 
 
 @pytest.mark.slow

@@ -73,3 +73,20 @@ def test_cuda_is_refused_in_one_line_where_torch_sees_none(monkeypatch):
     with pytest.raises(ConfigError, match="sees no CUDA device here: use --device cpu"):
         torch_device("cuda")
     assert torch_device("cpu") == "cpu"
+
+
+class _NaNAbove(torch.nn.Module):
+    """A pedal net that is finite at rest and NaN for fast cars: a zero probe would pass it."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pedals = torch.sigmoid(x)
+        return torch.where(x[:, 1:2] > 100.0, torch.full_like(pedals, float("nan")), pedals)
+
+
+def test_a_pedal_net_that_gives_nan_anywhere_in_its_range_is_refused_on_load(tmp_path):
+    from collectors.carracing_stack import PedalMapError
+
+    torch.jit.script(_NaNAbove()).save(str(tmp_path / "model.pt"))
+    assert np.isfinite(torch.jit.load(str(tmp_path / "model.pt"))(torch.zeros(1, 2)).numpy()).all()
+    with pytest.raises(PedalMapError, match=r"gives NaN or inf pedals \(first at acceleration .*, speed 110"):
+        load_pedal_map(tmp_path / "model.pt")

@@ -35,7 +35,7 @@ from collectors.recorded.synthetic import (
 from learners.lstsq import LstsqConfig
 from learners.runs import run_lstsq
 from lfbl_data import read_log
-from lfbl_data.config import load_config
+from lfbl_data.config import ConfigError, load_config
 from lfbl_data.schema import columns
 from tests.helpers import ROOT
 from tests.test_foxglove import parse_like_foxglove
@@ -241,6 +241,80 @@ def test_a_bad_mapping_gets_one_clear_line(name, kind, edit, expected, sources, 
     assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert expected in err, err
     assert not (tmp_path / "o.mcap").exists() and not (tmp_path / "o.mcap.part").exists()
+
+
+def _csv_rows(path: Path) -> tuple[list[str], list[list[str]]]:
+    import csv
+
+    rows = list(csv.reader(path.open()))
+    return rows[0], rows[1:]
+
+
+def _csv_with(source: Path, out: Path, edit) -> Path:
+    """The CSV with ``edit(header, row_index, row)`` applied to each data row."""
+    import csv
+
+    header, rows = _csv_rows(source)
+    with out.open("w", newline="") as f:
+        csv.writer(f).writerows([header, *(edit(header, i, list(r)) for i, r in enumerate(rows))])
+    return out
+
+
+def _one_cell(header, i, row):
+    if i == 700 and row[header.index("vx")]:
+        row[header.index("vx")] = "n/a"
+    return row
+
+
+def _column(name, value):
+    return lambda header, i, row: [value(c) if j == header.index(name) else c for j, c in enumerate(row)]
+
+
+BAD_CSVS = [
+    ("one n/a cell", _one_cell, "column 'vx' holds 1 cell(s) that are not numbers (e.g. 'n/a')"),
+    (
+        "every time stamp zero",
+        _column("time_ms", lambda c: "0"),
+        "share 1 time stamp(s); check that time.field",
+    ),
+    ("seconds mapped as ms", _column("time_ms", lambda c: str(float(c) / 1000)), "is time.unit the unit"),
+    (
+        "a column of nan",
+        _column("vx", lambda c: "nan"),
+        "velocity_x has 0 usable sample(s): its column is empty",
+    ),
+]
+
+
+@pytest.mark.parametrize(("name", "edit", "expected"), BAD_CSVS, ids=[b[0] for b in BAD_CSVS])
+def test_a_bad_csv_gets_one_line_that_names_its_problem(name, edit, expected, sources, tmp_path):
+    source = _csv_with(sources["dir"] / "drive.csv", tmp_path / "bad.csv", edit)
+    code, err = invoke(["csv", str(source), "--map", str(CSV_MAP), "--out", str(tmp_path / "o.mcap")])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert expected in err, err
+
+
+def test_an_imported_log_cut_short_is_mapped_again_from_what_survives(imported, tmp_path):
+    """Cut at 95 %: the raw topic's checked messages are imported, with a warning; cut at 60 %, before
+    the raw topic, one line says so (not an MCAP parser's record length)."""
+    data = imported["csv"].read_bytes()
+    for share, ok in ((0.95, True), (0.6, False)):
+        cut = tmp_path / f"cut{share}.mcap"
+        cut.write_bytes(data[: int(len(data) * share)])
+        code, err = invoke(
+            ["log", str(cut), "--map", str(CSV_MAP), "--out", str(tmp_path / f"o{share}.mcap")]
+        )
+        if ok:
+            assert code == 0 and "is cut short: the raw topics' messages that pass their checks" in err, err
+            assert read_log(tmp_path / f"o{share}.mcap").steps.height > 0
+        else:
+            assert code == 2 and len(err.strip().splitlines()) == 1, err
+            assert "cut short or damaged before its raw topic /lfbl/raw/csv" in err, err
+
+
+def test_min_duration_over_max_duration_is_refused():
+    with pytest.raises(ConfigError, match=r"min_duration 25\.0 s is over episodes\.max_duration 20\.0 s"):
+        load_config(ImportMap, CSV_MAP, ["episodes.min_duration=25", "episodes.max_duration=20"])
 
 
 def test_a_bag_without_commands_and_a_file_that_is_no_bag_get_one_clear_line(sources, tmp_path):

@@ -153,3 +153,32 @@ def test_a_task_the_log_does_not_cover_is_named(tmp_path):
         "E1: only 0 % of its steps (the oracle's replay) lie where logs/train.mcap has states (V, β); the "
         "learners extrapolate on the rest (coverage.png): collect data that covers the task"
     ]
+
+
+def test_the_report_and_every_evaluation_json_agree_on_episodes_and_numbers(tmp_path):
+    """Three learners of one run (two SAC seeds among them) hold out the same episodes (one split
+    per log), all of them scored: the report's nominal, oracle and learned numbers equal each
+    learner's evaluation.json to the printed digit."""
+    from learners.runs import run_lstsq, run_sac
+
+    run = tmp_path / "run"
+    log = collect(run / "logs" / "train.mcap", episodes=20)
+    run_lstsq(LstsqConfig(), log, run / "learn" / "lstsq", quiet=True)
+    for seed in (0, 1):
+        config = load_config(
+            SACConfig, overrides=[f"seed={seed}", "steps=60", "eval_every=30", "hidden_units=[16, 16]"]
+        )
+        run_sac(config, log, run / "learn" / f"sac-{seed}", quiet=True)
+    build_report(run)
+    report = json.loads((run / "report" / "metrics.json").read_text())["controllers"]
+    scored = report["nominal"]["heldout_scored"]
+    assert scored["episodes"] == 4 and scored["steps"] == 4 * 250  # 20 % of 20 episodes, every step
+    for name in ("lstsq", "sac-0", "sac-1"):
+        evaluation = json.loads((run / "learn" / name / "evaluation.json").read_text())
+        assert evaluation["heldout_episodes"] == scored["list"], name
+        assert evaluation["heldout_steps"] == scored["steps"], name
+        for controller, ours in (("nominal", "nominal"), ("oracle", "oracle"), ("learned", name)):
+            loss = evaluation["heldout_loss"][controller]
+            assert f"{loss:.3e}" == f"{report[ours]['heldout_loss']:.3e}", (name, controller)
+            e1 = evaluation["e1_return"][controller]
+            assert f"{e1:.2f}" == f"{report[ours]['e1_planner']['tracking_return']:.2f}", (name, controller)
