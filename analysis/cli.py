@@ -47,8 +47,8 @@ def _run_report(run: Path, tasks: tuple = ()) -> None:
     if scored := metrics.get("controllers", {}).get("nominal", {}).get("heldout_scored"):
         note = metrics["controllers"]["nominal"].get("heldout_gap_note")
         print(
-            f"  held-out loss on the {scored['episodes']} episodes ({scored['steps']:,} steps) every learner "
-            "held out, the same for every controller" + (f"; its gap closed {note}" if note else "")
+            f"  held-out: {scored['episodes']} episodes ({scored['steps']:,} steps), the same for every row"
+            + (f"; gap closed {note}" if note else "")
         )
     for name, r in metrics.get("controllers", {}).items():
         closed = r["gap_closed"]["e1_planner_return"]

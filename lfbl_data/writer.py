@@ -198,7 +198,8 @@ class LogWriter:
 
     def close(self, complete: bool = True) -> Path:
         """Finish the file. A complete file is renamed to its final name; an incomplete one keeps
-        ``.part`` (it is still a valid, indexed MCAP file holding every episode written)."""
+        ``.part`` (it is still a valid, indexed MCAP file holding every episode written), unless it
+        holds no episode: then it is deleted, as it has nothing to rescue."""
         if self._closed:
             return self.path if complete else self.part_path
         self._closed = True
@@ -220,6 +221,8 @@ class LogWriter:
         if complete:
             publish(self.part_path, self.path, self.overwrite)
             return self.path
+        if self.episodes_written == 0:  # failed before its first episode: nothing to rescue
+            self.part_path.unlink(missing_ok=True)
         return self.part_path
 
 

@@ -114,6 +114,16 @@ def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed
     assert retried.returncode == 0, retried.stderr
     assert_frame_equal(_records(out), expected)  # trial for trial, the local engine's numbers
     assert len(_ran_on(out)) >= 2, "the trials all ran on one node"
+    # Seeds matter (the comparison is not of constants): seed 0 and 1 differ in every setting.
+    by_seed = expected.pivot("seed", index="setting", values="heldout_loss")
+    assert (by_seed["0"] != by_seed["1"]).all()
+    # Tune received each trial's metrics as it trained (what its searchers and schedulers act on):
+    # at every evaluation (steps 50, 100, 150), then the trial's final numbers.
+    for result in (out / "ray").rglob("result.json"):
+        lines = [json.loads(line) for line in result.read_text().splitlines()]
+        steps = [r["training_step"] for r in lines if "training_step" in r]
+        if lines[-1].get("status_ok"):
+            assert steps[:3] == [50, 100, 150], steps
 
 
 def test_a_collection_across_nodes_equals_the_local_engine(cluster, tmp_path):

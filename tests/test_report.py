@@ -132,7 +132,7 @@ def test_a_learner_fitted_on_another_log_is_named(tmp_path, full_run):
     collect(run / "logs" / "train.mcap", episodes=10)
     for name, log in (("copied", full_run / "logs" / "train.mcap"), ("own", run / "logs" / "train.mcap")):
         shutil.copytree(full_run / "learn" / "lstsq", run / "learn" / name)
-        (run / "learn" / name / "inputs.json").write_text(json.dumps(log_inputs(log)))
+        (run / "learn" / name / "inputs.json").write_text(json.dumps(log_inputs(log, "lstsq")))
     build_report(run)
     warnings = json.loads((run / "report" / "metrics.json").read_text())["warnings"]
     assert [w for w in warnings if "was fitted on" in w] == [

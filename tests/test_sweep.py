@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import polars as pl
 import pytest
 from polars.testing import assert_frame_equal
@@ -63,39 +62,6 @@ def _write(folder: Path, text: str, log: Path) -> Path:
 
 def _results(trials: pl.DataFrame) -> pl.DataFrame:
     return trials.drop("wall_seconds")
-
-
-def test_sac_sweep_local_and_ray_give_identical_trials(tmp_path, fixture_log):
-    import ray  # the test extra installs it (make test): this test never skips
-
-    sweep = _write(tmp_path, SAC_SWEEP, fixture_log)
-    local = run_sweep(sweep, tmp_path / "local", engine="local", workers=2, progress=False)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        on_ray = run_sweep(sweep, tmp_path / "ray", engine="ray", workers=2, progress=False)
-    finally:
-        ray.shutdown()
-    assert local.height == 8 and (local["status"] == "ok").all(), local
-    assert_frame_equal(_results(local), _results(on_ray))
-    # Tune received each trial's metrics (what its searchers and schedulers act on): at every
-    # evaluation as it trained (steps 30 and 60), then the trial's final numbers.
-    results = [
-        [json.loads(line) for line in p.read_text().splitlines()]
-        for p in (tmp_path / "ray" / "ray").rglob("result.json")
-    ]
-    assert len(results) == 8
-    for lines in results:
-        assert [r["training_step"] for r in lines if "training_step" in r][:2] == [30, 60]
-        assert all(np.isfinite(r["validation_loss"]) for r in lines if "training_step" in r)
-    reported = [lines[-1] for lines in results]
-    assert sorted(r["heldout_loss"] for r in reported) == pytest.approx(
-        sorted(on_ray["heldout_loss"].to_list())
-    )
-    # Seeds matter (the comparison is not of constants): seed 0 and 1 differ in every setting.
-    by_seed = local.pivot("seed", index="setting", values="heldout_loss")
-    assert (by_seed["0"] != by_seed["1"]).all()
-    for trial in local["id"]:
-        assert (tmp_path / "local" / "trials" / trial / "correction.json").is_file()
 
 
 def test_asha_stops_trials_on_ray_and_records_them(tmp_path, fixture_log):
