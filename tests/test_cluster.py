@@ -122,7 +122,7 @@ def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed
     for result in (out / "ray").rglob("result.json"):
         lines = [json.loads(line) for line in result.read_text().splitlines()]
         steps = [r["training_step"] for r in lines if "training_step" in r]
-        if lines[-1].get("status_ok"):
+        if lines and lines[-1].get("status_ok"):  # the killed trial may have reported nothing
             assert steps[:3] == [50, 100, 150], steps
 
 
