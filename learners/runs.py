@@ -274,13 +274,8 @@ def run_direct(
     """Fit the direct-LFBL correction (a :class:`~learners.direct.DirectConfig`) in ``out``, or continue
     it (``resume``), then evaluate it like every learner; ``overwrite`` replaces a run in ``out``."""
     from learners.direct import DirectTrainer
-    from learners.run_dir import RunDir
 
-    if resume:
-        log_path = resumed_log(out)
-    else:
-        RunDir(out).check_new("direct", overwrite)
-    log = read_learning_log(log_path)
+    log_path, log = _checkpointed_log("direct", log_path, out, resume, overwrite)
     trainer = DirectTrainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "direct")
     with trainer.run_dir.cleaned_on_failure():
@@ -291,10 +286,31 @@ def run_direct(
                 f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× "
                 f"the nominal's); wrote {trainer.run_dir.correction}"
             )
-        learned = exported_controller(log, trainer.run_dir.correction)
-        heldout = trainer.heldout_steps
-        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
-        trainer.run_dir.write_json("evaluation.json", evaluation)
+        return _evaluated(trainer, log, tasks, result)
+
+
+def _checkpointed_log(
+    learner: str, log_path: Path | None, out: Path, resume: bool, overwrite: bool
+) -> tuple[Path, Log]:
+    """The log of a learner that checkpoints: the one a resumed run began on, or a new run's (its
+    folder checked before the log is read)."""
+    from learners.run_dir import RunDir
+
+    if resume:
+        log_path = resumed_log(out)
+    else:
+        RunDir(out).check_new(learner, overwrite)
+    if log_path is None:
+        raise FileNotFoundError(f"lfbl-learn {learner} needs a log to learn from")
+    return log_path, read_learning_log(log_path)
+
+
+def _evaluated(trainer, log: Log, tasks: tuple, result: dict) -> dict:
+    """The exported correction scored like every learner's, on every held-out step; written to
+    evaluation.json last (a folder with it holds a finished run)."""
+    learned = exported_controller(log, trainer.run_dir.correction)
+    evaluation = with_warnings({**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result})
+    trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 
 
@@ -311,16 +327,9 @@ def run_sac(
     """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction;
     ``on_evaluation`` gets each evaluation's metrics row as training goes."""
-    from learners.run_dir import RunDir
     from learners.sac import Trainer
 
-    if resume:
-        log_path = resumed_log(out)
-    else:
-        RunDir(out).check_new("sac", overwrite)
-    if log_path is None:
-        raise FileNotFoundError("lfbl-learn sac needs a log to learn from")
-    log = read_learning_log(log_path)
+    log_path, log = _checkpointed_log("sac", log_path, out, resume, overwrite)
     trainer = Trainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "sac")
     with trainer.run_dir.cleaned_on_failure():
@@ -337,8 +346,4 @@ def run_sac(
             )
             wrote = trainer.run_dir.correction
             print(f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {wrote}")
-        learned = exported_controller(log, trainer.run_dir.correction)
-        heldout = trainer.heldout_steps  # every held-out step, as every learner is scored
-        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "training": result})
-        trainer.run_dir.write_json("evaluation.json", evaluation)
-    return evaluation
+        return _evaluated(trainer, log, tasks, result)
