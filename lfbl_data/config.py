@@ -21,6 +21,7 @@ import dataclasses
 import inspect
 import itertools
 import math
+import stat
 import textwrap
 import tomllib
 import types
@@ -263,6 +264,10 @@ def read_toml(path: str | Path, what: str) -> dict:
         ConfigError: the file is missing, a folder, or not valid UTF-8 TOML.
     """
     try:
+        if not stat.S_ISREG(Path(path).stat().st_mode) and not Path(path).is_dir():  # a FIFO never ends
+            raise ConfigError(
+                f"{what} '{path}' is not a regular file (a FIFO or a device): give a .toml file"
+            )
         if Path(path).stat().st_size > MAX_TOML_BYTES:
             raise ConfigError(
                 f"{what} '{path}' is {Path(path).stat().st_size:,} bytes, over the {MAX_TOML_BYTES:,} a "

@@ -286,6 +286,14 @@ BAD_CSVS = [
 ]
 
 
+def test_a_binary_file_given_as_a_csv_is_named_so(tmp_path):
+    (tmp_path / "garbage.csv").write_bytes(np.random.default_rng(0).bytes(3000))
+    code, err = invoke(
+        ["csv", str(tmp_path / "garbage.csv"), "--map", str(CSV_MAP), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "is not a text file" in err, err
+
+
 @pytest.mark.parametrize(("name", "edit", "expected"), BAD_CSVS, ids=[b[0] for b in BAD_CSVS])
 def test_a_bad_csv_gets_one_line_that_names_its_problem(name, edit, expected, sources, tmp_path):
     source = _csv_with(sources["dir"] / "drive.csv", tmp_path / "bad.csv", edit)

@@ -102,6 +102,10 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
     signals = mapped(mapping.signals)
     wanted = list(dict.fromkeys([mapping.time.field, *(s.field for s in signals.values())]))
     separator = mapping.csv.separator
+    with open(path, "rb") as f:
+        first = f.read(4096)
+    if b"\x00" in first or first.decode("utf-8", errors="replace").count("\ufffd") > 8:  # not text
+        raise SourceError(f"{path} is not a text file (its first line holds binary bytes): give a CSV file")
     try:
         header = pl.read_csv(path, n_rows=0, separator=separator).columns
     except (pl.exceptions.PolarsError, UnicodeDecodeError) as err:
