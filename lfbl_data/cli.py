@@ -34,7 +34,10 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     try:
         return main() or 0
     except USER_ERRORS as err:
-        print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr)  # one line, always
+        # Python's own OSErrors read "[Errno 2] No such file or directory: 'x'": say what to do too
+        raw = isinstance(err, OSError) and err.errno is not None and str(err).startswith("[Errno")
+        message = os_error_line(err) if raw else str(err)
+        print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)  # one line, always
         return 2
     except BrokenPipeError:  # output piped into e.g. head, which closed early
         sys.stderr.close()
