@@ -169,7 +169,13 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
 def print_comparison(d: dict) -> None:
     _print_scores(d)
     training = d.get("training", {})
-    if "selected_step" in training:  # SAC: which policy was exported (--quiet prints nothing else)
+    if training.get("exported") == "nominal":  # SAC that never beat the nominal on validation
+        print(
+            f"exported the nominal model (a zero correction): no SAC policy beat it on validation (the "
+            f"best, step {training['selected_step']:,}, scored {training['best_validation_vs_nominal']:.3g}× "
+            "the nominal's)"
+        )
+    elif "selected_step" in training:  # SAC: which policy was exported (--quiet prints nothing else)
         chosen = f"step {training['selected_step']:,} of {training['steps']:,}"
         print(f"exported the policy of {chosen} (best on validation)")
     if "selected_epoch" in training:

@@ -309,7 +309,18 @@ def _evaluated(trainer, log: Log, tasks: tuple, result: dict) -> dict:
     """The exported correction scored like every learner's, on every held-out step; written to
     evaluation.json last (a folder with it holds a finished run)."""
     learned = exported_controller(log, trainer.run_dir.correction)
-    evaluation = with_warnings({**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result})
+    fallback = (
+        [
+            f"no SAC policy beat the nominal model on the validation steps (the best, step "
+            f"{result['selected_step']:,}, scored {result['best_validation_vs_nominal']:.3g}× its loss): "
+            "correction.json is the nominal model (a zero correction); train longer, rescale "
+            "problem.residual_scale, or try lfbl-learn direct"
+        ]
+        if result.get("exported") == "nominal"
+        else []
+    )
+    scores = {**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result}
+    evaluation = with_warnings(scores, *fallback)
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 
@@ -340,7 +351,9 @@ def run_sac(
             loss = f"held-out LFBL loss {result['heldout_loss']:.3e}; "
             seconds = f"{result['wall_seconds']:.0f} s"
             chosen = (
-                ""
+                " (exported the nominal model: no policy beat it on validation)"
+                if result.get("exported") == "nominal"
+                else ""
                 if result["selected_step"] == result["steps"]
                 else (f" (the policy of step {result['selected_step']}, the best on validation)")
             )

@@ -112,9 +112,11 @@ class SACConfig:
     eval_states: Annotated[int, Domain(ge=1)] = 4000
     """held-out states scored per evaluation while training (the learning curve; the final scores in
     evaluation.json use every held-out state)"""
-    select: Literal["best", "last"] = "best"
-    """the policy exported: best — the lowest validation loss among the evaluations (validation
-    episodes are split off the training ones, never the held-out ones); last — the final one"""
+    select: Literal["best", "best-step", "last"] = "best"
+    """what is exported: best — the policy of the lowest validation loss among the evaluations
+    (validation episodes are split off the training ones, never the held-out ones), or the nominal
+    model (a zero correction, with a warning) where no policy beat it there; best-step — that policy
+    even if the nominal validates better; last — the final policy"""
     validation: Annotated[float, Domain(gt=0, lt=1)] = 0.1
     """fraction of the training episodes set aside to select the best policy on (select = best; a log
     of one training episode selects on its training states)"""
@@ -204,7 +206,7 @@ class Trainer:
         """every held-out step (the offline scores need each step's successor)"""
         self.validation_steps = self.train_steps
         """the steps the best policy is selected on (every step, as heldout_steps)"""
-        if config.select == "best" and self.train_steps["episode"].n_unique() > 1:
+        if config.select != "last" and self.train_steps["episode"].n_unique() > 1:
             self.train_steps, self.validation_steps = split_steps(
                 self.train_steps, config.validation, config.seed
             )
@@ -440,7 +442,7 @@ class Trainer:
         """``row`` with the held-out and validation losses; keeps the policy of the best validation
         loss so far in checkpoints/best/ (select = best)."""
         row["heldout_loss"] = self.heldout_loss()
-        if self.config.select == "best":
+        if self.config.select != "last":
             row["validation_loss"] = self.validation_loss()
             if np.isfinite(row["validation_loss"]) and row["validation_loss"] < self.best["loss"]:
                 self.best = {"step": self.step, "loss": row["validation_loss"]}
@@ -474,6 +476,12 @@ class Trainer:
         """The same on the validation steps, which select the exported policy."""
         return self._loss(self.validation, self.validation_steps)
 
+    def nominal_validation_loss(self) -> float:
+        """The nominal model's loss (no correction) on the validation steps: what an exported policy
+        must beat (select = best)."""
+        nominal = with_correction(model_of(self.log), controller_of(self.log), None)
+        return self._controller_loss(nominal, self.validation, self.validation_steps)
+
     def _loss(self, sample, every) -> float:
         problem = self.config.problem
         if problem.framing == "residual":
@@ -484,6 +492,9 @@ class Trainer:
             scale = [problem.structured_scale] * 6
             correction = PolicyStructured(observation_features(problem), self.algo.predict, scale)
         controller = with_correction(model_of(self.log), controller_of(self.log), correction)
+        return self._controller_loss(controller, sample, every)
+
+    def _controller_loss(self, controller, sample, every) -> float:
         if not simulated(self.log):
             loss, _ = offline_losses(controller, every, self.log.episodes, self.log.dt)
             return float(np.nanmean(loss))
@@ -496,7 +507,7 @@ class Trainer:
         numbers."""
         problem = self.config.problem
         selected = self.step
-        if self.config.select == "best" and self.best["step"] >= 0:
+        if self.config.select != "last" and self.best["step"] >= 0:
             try:
                 self.algo.load_model(str(self.best_model))
             except Exception as err:  # torch raises its own kinds for a damaged file
@@ -511,15 +522,26 @@ class Trainer:
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
         kind = "structured-policy" if structured else "residual-policy"
+        nominal = self.nominal_validation_loss() if self.config.select == "best" else float("inf")
+        fallback = not self.best["loss"] < nominal  # no policy beat the nominal model on validation
         for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
+            spec = NOMINAL_CORRECTION if fallback else spec
             self.run_dir.write_json(name, {**spec, "fitted_for": fitted_for(self.log)})
-        return {
-            "steps": self.step,
-            "selected_step": selected,
-            "wall_seconds": self.wall,
-            "heldout_loss": self.heldout_loss(),
-        }
+        result = {"steps": self.step, "selected_step": selected, "wall_seconds": self.wall}
+        if fallback:
+            ratio = self.best["loss"] / nominal if nominal > 0 else float("inf")
+            result |= {"exported": "nominal", "best_validation_vs_nominal": ratio}
+        return {**result, "heldout_loss": self.heldout_loss()}
+
+
+NOMINAL_CORRECTION = {
+    "kind": "structured-linear",
+    "features": ["one"],
+    "offset": [[0.0], [0.0]],
+    "gain": [[[0.0], [0.0]], [[0.0], [0.0]]],
+}
+"""The zero correction: the nominal model itself, exported where no SAC policy beat it."""
 
 
 PRESETS = {"paper": Path(__file__).parent / "presets" / "paper.toml"}

@@ -31,6 +31,7 @@ steps = 150
 eval_every = 50
 checkpoint_every = 150
 batch_size = 32
+select = "best-step"   # each seed's own policy, even where the nominal validates better
 [grid]
 critic_learning_rate = [1e-4, 3e-4]
 """

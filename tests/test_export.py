@@ -28,7 +28,8 @@ def test_a_sac_policy_acts_the_same_from_torchscript_and_onnx(tmp_path):
         "30",
         "--quiet",
     ]
-    code, _, err = invoke("lfbl-learn", [*argv, "--set", "batch_size=16", "--set", "eval_every=10"])
+    settings = ["--set", "batch_size=16", "--set", "eval_every=10", "--set", 'select="best-step"']
+    code, _, err = invoke("lfbl-learn", [*argv, *settings])
     assert code == 0, err
     assert (out / "policy.pt").is_file() and (out / "policy.onnx").is_file()
     torchscript = load_correction(out / "correction.json")

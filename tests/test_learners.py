@@ -259,6 +259,23 @@ def test_the_exported_policy_is_the_best_on_validation_or_the_last(tmp_path, fix
     assert result["heldout_loss"] == pytest.approx(float(best["heldout_loss"]), rel=1e-6)
 
 
+def test_sac_exports_the_nominal_model_where_no_policy_beats_it_on_validation(tmp_path, fixture_log):
+    """20 steps are not enough to beat the nominal model on the fixture log: the export is the zero
+    correction, said in a warning; "best-step" exports the best policy anyway."""
+    from learners.runs import run_sac
+
+    evaluation = run_sac(tiny("offline", steps=20, eval_every=10), fixture_log, tmp_path / "s", quiet=True)
+    assert evaluation["training"]["exported"] == "nominal"
+    assert evaluation["training"]["best_validation_vs_nominal"] >= 1.0
+    assert json.loads((tmp_path / "s" / "correction.json").read_text())["kind"] == "structured-linear"
+    assert evaluation["heldout_loss"]["learned"] == evaluation["heldout_loss"]["nominal"]
+    assert any("no SAC policy beat the nominal model" in w for w in evaluation["warnings"])
+    config = tiny("offline", steps=20, eval_every=10, select='"best-step"')
+    kept = run_sac(config, fixture_log, tmp_path / "b", quiet=True)
+    assert "exported" not in kept["training"]
+    assert json.loads((tmp_path / "b" / "correction.json").read_text())["kind"] == "residual-policy"
+
+
 def test_an_ensemble_is_the_mean_of_its_members_and_refuses_mixed_kinds(tmp_path, fixture_log):
     from collectors.corrections import CorrectionFileError, EnsembleStructured
     from learners.runs import run_ensemble, run_lstsq
@@ -276,7 +293,8 @@ def test_an_ensemble_is_the_mean_of_its_members_and_refuses_mixed_kinds(tmp_path
         "../a/correction.json",
         "../b/correction.json",
     ]
-    Trainer(tiny("offline", steps=20), read_log(fixture_log), tmp_path / "sac").run(progress=False)
+    policy = tiny("offline", steps=20, select='"best-step"')  # a policy even where it loses to the nominal
+    Trainer(policy, read_log(fixture_log), tmp_path / "sac").run(progress=False)
     with pytest.raises(CorrectionFileError, match="mix structured corrections"):
         run_ensemble([tmp_path / "a", tmp_path / "sac"], fixture_log, tmp_path / "mixed")
     with pytest.raises(CorrectionFileError, match="is itself an ensemble"):
