@@ -377,6 +377,23 @@ def test_an_import_is_redone_from_the_logs_raw_topics_alone(tmp_path, imported):
         assert read_log(tmp_path / f"{kind}-25hz.mcap").dt == pytest.approx(0.04)
 
 
+def test_a_bag_import_keeps_every_number_of_its_topics_so_a_new_field_can_be_mapped_later(
+    tmp_path, sources, imported
+):
+    """Imported without the yaw rate, the bag's log still holds /odom's every number: lfbl-import log
+    maps twist.twist.angular.z from it, equal to an import of the bag with that field mapped."""
+    text = ROS_MAP.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("yaw_rate ="))
+    (tmp_path / "no_yaw.toml").write_text(text.replace(line + "\n", ""))
+    first = tmp_path / "no_yaw.mcap"
+    _import("ros2", sources["dir"] / "bag_mcap", tmp_path / "no_yaw.toml", first)
+    _import("log", first, ROS_MAP, tmp_path / "again.mcap")
+    again, direct = read_log(tmp_path / "again.mcap"), read_log(imported["mcap"])
+    measured = direct.steps["measured.yaw_rate"].to_numpy()
+    assert_allclose(again.steps["measured.yaw_rate"].to_numpy(), measured)
+    assert not np.allclose(read_log(first).steps["measured.yaw_rate"].to_numpy(), measured)  # derived
+
+
 def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_path):
     out = tmp_path / "o.mcap"
     out.write_bytes(b"keep me")

@@ -9,6 +9,7 @@ a bag embeds are taken from the bag).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -229,6 +230,22 @@ def _number(value: object, path: str, topic: str) -> list[float]:
     raise ImportMapError(f"field {path!r} of topic {topic} is a {type(value).__name__}, not a number")
 
 
+def _numeric_leaves(message: object, prefix: str = "") -> Iterator[tuple[str, list[float]]]:
+    """(dotted path, numbers) of every number in a decoded message: scalars, and quaternions as
+    (x, y, z, w); strings and arrays (covariances, images) are left out."""
+    for name in getattr(message, "__dataclass_fields__", {}):
+        value = getattr(message, name)
+        path = f"{prefix}{name}"
+        if isinstance(value, bool | str | bytes | list | tuple | np.ndarray) or value is None:
+            continue
+        if isinstance(value, int | float | np.number):
+            yield path, [float(value)]
+        elif set(getattr(value, "__dataclass_fields__", {})) == {"x", "y", "z", "w"}:  # a quaternion
+            yield path, _number(value, path, "")
+        else:
+            yield from _numeric_leaves(value, path + ".")
+
+
 def read_ros2(path: Path, mapping: ImportMap) -> Recording:
     """The mapping's signals from a ROS 2 bag (a folder with metadata.yaml, or an .mcap/.db3 file).
 
@@ -279,6 +296,7 @@ def _read_topics(
     the ``fields_of`` its topic, as columns per topic."""
     stamps: dict[str, list[int]] = {c.topic: [] for c in connections}
     values = {c.topic: {f: [] for f in fields_of[c.topic]} for c in connections}
+    extra: dict[str, dict[str, int]] = {}
     for connection, received, data in reader.messages(connections=connections):
         topic = connection.topic
         try:
@@ -291,6 +309,13 @@ def _read_topics(
         stamps[topic].append(received)
         for f in fields_of[topic]:
             values[topic][f].append(_number(_field(message, f, topic, connection.msgtype), f, topic))
+        # every other number of the topic too, so lfbl-import log can map a field this import did not
+        leaves = dict(_numeric_leaves(message))
+        if topic not in extra:  # one message type per topic: its first message names the fields
+            extra[topic] = {f: len(v) for f, v in leaves.items() if f not in values[topic]}
+            values[topic] |= {f: [] for f in extra[topic]}
+        for f, width in extra[topic].items():
+            values[topic][f].append(leaves.get(f, [float("nan")] * width))
     raw = []
     for topic, times in stamps.items():
         if not times:
