@@ -31,7 +31,7 @@ from analysis.figures import (
 from analysis.recorded_report import build_recorded_section, recorded_markdown
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
-from collectors.corrections import learned_controller
+from collectors.corrections import CorrectionFileError, check_fit, learned_controller
 from collectors.plants import plant_kind
 from collectors.tasks import E1, TaskFile
 from learners.evaluate import (
@@ -162,6 +162,21 @@ def fitted_elsewhere(found: RunContents, log_path: Path) -> list[str]:
     return lines
 
 
+def drop_misfits(found: RunContents, log: Log) -> list[str]:
+    """Leave out every learner fitted for another plant or nominal model than the log it would be
+    scored on (a folder copied from another run): its correction corrects another model's errors.
+    One line each, for the report's missing list."""
+    lines = []
+    for name, path in list(found.learners.items()):
+        try:
+            check_fit(path, log.plant_kind, model_of(log))
+        except CorrectionFileError as err:
+            for table in (found.learners, found.kinds, found.curves):
+                table.pop(name, None)
+            lines.append(f"learn/{name} is left out: {err}")
+    return lines
+
+
 def training_log(found: RunContents) -> tuple[str, Log] | None:
     """The bicycle log learners learn from: the first with random exploration, else the first."""
     bicycle = {n: log for n, log in found.logs.items() if _simulated(log)}
@@ -201,6 +216,11 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     for name, log in found.logs.items():
         metrics["logs"][name] = summarize(log)
     chosen = training_log(found)
+    scoring = (
+        chosen[1] if chosen else next((g for g in found.logs.values() if g.plant_kind == "recorded"), None)
+    )
+    if scoring is not None:
+        found.missing += drop_misfits(found, scoring)
     if chosen is not None:
         metrics["training_log"] = chosen[0]
         found.warnings += fitted_elsewhere(found, run / "logs" / chosen[0])

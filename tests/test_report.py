@@ -182,3 +182,23 @@ def test_the_report_and_every_evaluation_json_agree_on_episodes_and_numbers(tmp_
             assert f"{loss:.3e}" == f"{report[ours]['heldout_loss']:.3e}", (name, controller)
             e1 = evaluation["e1_return"][controller]
             assert f"{e1:.2f}" == f"{report[ours]['e1_planner']['tracking_return']:.2f}", (name, controller)
+
+
+def test_a_learner_fitted_for_another_model_is_left_out_and_the_rest_reported(tmp_path, full_run):
+    from learners.runs import run_lstsq
+
+    run = tmp_path / "other-model"
+    config = load_config(BicycleCollectConfig, overrides=["episodes=10", "model.l_r=0.8"])
+    collect_bicycle(config, run / "logs" / "train.mcap", progress=False)
+    shutil.copytree(full_run / "learn" / "lstsq", run / "learn" / "copied")  # fitted for l_r 0.5
+    (run / "learn" / "copied" / "correction.json").write_text(
+        json.dumps({**json.loads((full_run / "learn" / "lstsq" / "correction.json").read_text()),
+                    "fitted_for": {"plant": "bicycle", "model": {"l_r": 0.5, "l_f": 1.0, "accel_gain": 1.0,
+                                                                   "slip_rate_gain": 1.0, "drag": 0.0}}})
+    )  # fmt: skip
+    run_lstsq(LstsqConfig(), run / "logs" / "train.mcap", run / "learn" / "own", quiet=True)
+    build_report(run)
+    metrics = json.loads((run / "report" / "metrics.json").read_text())
+    assert set(metrics["controllers"]) == {"nominal", "oracle", "own"}
+    (line,) = [m for m in metrics["missing"] if m.startswith("learn/copied is left out")]
+    assert "fitted for another nominal model (l_r 0.5 (here 0.8))" in line
