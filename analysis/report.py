@@ -162,10 +162,13 @@ def fitted_elsewhere(found: RunContents, log_path: Path) -> list[str]:
     return lines
 
 
-def drop_misfits(found: RunContents, log: Log) -> list[str]:
-    """Leave out every learner fitted for another plant or nominal model than the log it would be
-    scored on (a folder copied from another run): its correction corrects another model's errors.
-    One line each, for the report's missing list."""
+def drop_misfits(found: RunContents, log: Log | None) -> list[str]:
+    """Leave out every learner fitted for another plant or nominal model than the log it is scored
+    on (``log``, the bicycle training log, or else the first recorded log): its correction corrects
+    another model's errors (a folder copied from another run). One line each, for the missing list."""
+    log = log or next((g for g in found.logs.values() if g.plant_kind == "recorded"), None)
+    if log is None:
+        return []
     lines = []
     for name, path in list(found.learners.items()):
         try:
@@ -216,11 +219,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     for name, log in found.logs.items():
         metrics["logs"][name] = summarize(log)
     chosen = training_log(found)
-    scoring = (
-        chosen[1] if chosen else next((g for g in found.logs.values() if g.plant_kind == "recorded"), None)
-    )
-    if scoring is not None:
-        found.missing += drop_misfits(found, scoring)
+    found.missing += drop_misfits(found, chosen[1] if chosen else None)
     if chosen is not None:
         metrics["training_log"] = chosen[0]
         found.warnings += fitted_elsewhere(found, run / "logs" / chosen[0])
