@@ -37,8 +37,8 @@ LEARNER_FILES = {
 """Every name an lfbl-learn command writes in its folder (``.tmp`` files beside them too): what
 ``--overwrite`` deletes, and what tells a learner's folder from any other."""
 
-RESUMABLE = {"sac": "checkpoints", "direct": "checkpoint.pt"}
-"""The learners that checkpoint, and the entry their checkpoint is."""
+RESUMABLE = {"sac": "checkpoints/latest", "direct": "checkpoint.pt"}
+"""The learners that checkpoint, and where their checkpoint is (what ``--resume`` continues from)."""
 
 RESUME_FILES = {"checkpoint.pt", "checkpoints", "config.toml", "inputs.json", "metrics.csv", LOCK}
 """What ``--resume`` continues from: kept when a checkpointed run fails."""
@@ -154,7 +154,7 @@ class RunDir:
             entries = _entries(self.path)
             self._delete([e for e in entries if e.name.endswith(".tmp")])
             self._delete(list(self.path.glob("checkpoints/incoming")))
-            resumable = (self.path / "checkpoint.pt").exists() or (self.path / "checkpoints/latest").exists()
+            resumable = any((self.path / entry).exists() for entry in RESUMABLE.values())
             if self.started and not resumable:
                 self._delete([e for e in _entries(self.path) if _ours(e)])
             elif resumable:  # what --resume needs stays; a half-done export is written again
