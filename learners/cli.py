@@ -69,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
     _add_sac(commands)
     _add_direct(commands)
+    _add_probe(commands)
     _add_sweep(commands)
     ensemble = commands.add_parser(
         "ensemble",
@@ -141,6 +142,23 @@ def _add_direct(commands: argparse._SubParsersAction) -> None:
         config=DirectConfig(),
     )
     _add_resumable(direct)
+
+
+def _add_probe(commands: argparse._SubParsersAction) -> None:
+    from learners.probe import ProbeConfig
+
+    probe = add_config_command(
+        commands,
+        "probe",
+        help="how much of the nominal's loss the log's signals can explain (a linear probe; writes nothing)",
+        description="Fit the nominal model's error per step by ridge regression on the correction's inputs "
+        "and on the previous steps' (history), and print each fit's held-out LFBL loss × the nominal's, "
+        "beside the floor no virtual input goes below: where more history stops helping, the rest is not "
+        "predictable from these signals. Scored on the held-out episodes the learners use (split_seed).",
+        config=ProbeConfig(),
+    )
+    probe.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to probe")
+    probe.add_argument("--json", action="store_true", help="print the result as JSON instead")
 
 
 def _add_sweep(commands: argparse._SubParsersAction) -> None:
@@ -338,6 +356,17 @@ def _direct(args: argparse.Namespace) -> None:
     print_comparison(evaluation)
 
 
+def _probe(args: argparse.Namespace) -> None:
+    import json
+
+    from learners.probe import ProbeConfig, probe, probe_lines
+    from learners.runs import read_learning_log
+
+    config = load_config(ProbeConfig, args.config, list(args.overrides))
+    result = probe(read_learning_log(args.log), config)
+    print(json.dumps(result, indent=2) if args.json else "\n".join(probe_lines(result)))
+
+
 def _preprocess(args: argparse.Namespace) -> None:
     from learners.preprocess import (
         TEST_PROFILE,
@@ -414,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
         "lstsq": _lstsq,
         "sac": _sac,
         "direct": _direct,
+        "probe": _probe,
         "preprocess": _preprocess,
         "sweep": _sweep,
         "ensemble": _ensemble,
