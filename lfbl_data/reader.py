@@ -46,9 +46,11 @@ class SalvageReport(ScanReport):
     def describe(self, path: Path | str, recovered_from: str | None = None) -> str:
         parts = []
         if not self.complete:
-            lost = self.file_size - self.bytes_read
+            # never negative: a file still being written can grow past the size it had when the read began
+            size = max(self.file_size, self.bytes_read)
             parts.append(
-                f"{path} was cut short (no MCAP footer): lost the last {lost} of {self.file_size} bytes"
+                f"{path} was cut short (no MCAP footer): the last {size - self.bytes_read} of {size} bytes "
+                "were not read (cut mid-record, or still being written)"
             )
         if self.damage:
             parts.append(
@@ -220,6 +222,7 @@ def _scan(
     steps = _StepDecoder()
     try:
         payloads, metadata = _scan_records(path, report, steps)
+        report.file_size = max(report.file_size, path.stat().st_size)  # it may have grown while read
     finally:
         frame = steps.frame()  # the worker thread always ends, also when the scan raised
     return payloads, frame, _checked_metadata(metadata, report), report

@@ -97,7 +97,7 @@ def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
     for offset in offsets:
         cut = tmp_path / "cut.mcap"
         cut.write_bytes(data[:offset])
-        with pytest.warns(LogSalvageWarning, match="lost the last"):
+        with pytest.warns(LogSalvageWarning, match="bytes were not read"):
             log = read_log(cut)
         expected = sum(steps for end, steps in ends if end <= offset)
         assert log.steps.height == expected, offset
@@ -106,6 +106,31 @@ def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
             whole.head(expected).drop("terminated", "truncated", "complete"),
         )
         assert log.salvage.bytes_read <= offset
+
+
+def test_a_part_that_grows_while_read_never_reports_negative_bytes(tmp_path, monkeypatch):
+    """A collector still writing appends to the .part while it is read (after the reader took its
+    size): the warning counts the bytes not read from the size after the read, never a negative."""
+    import lfbl_data.reader as reader
+
+    batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=4, steps=60)
+    data = write(tmp_path / "full.mcap", batch).read_bytes()
+    (first, _), (second, _) = chunk_ends(tmp_path / "full.mcap")[:2]
+    part = tmp_path / "log.mcap.part"
+    part.write_bytes(data[:first])
+    scan = reader._scan_records
+
+    def growing(path, report, steps):
+        with open(path, "ab") as f:  # the next episode's chunk lands once the size was taken
+            f.write(data[first:second])
+        return scan(path, report, steps)
+
+    monkeypatch.setattr(reader, "_scan_records", growing)
+    with pytest.warns(LogSalvageWarning) as caught:
+        log = read_log(part)
+    assert log.steps["episode"].n_unique() == 2 and log.salvage.bytes_read > first
+    size = part.stat().st_size
+    assert f"the last {size - log.salvage.bytes_read} of {size} bytes were not read" in str(caught[0].message)
 
 
 @pytest.mark.slow
