@@ -1,7 +1,8 @@
 """What each CarRacing driver costs per step, beside the pursuit baseline's cost in the same run.
 
 Both drive the same track (seed 3) for the same steps in fast state mode; the env's own step is
-timed apart and subtracted, so the figures are the policy's own cost (planning, tracking, the
+timed apart and subtracted, and the first step (where the stack compiles its QP) is printed apart, so
+the figures are the policy's own cost (planning, tracking, the
 linearizing controller, the pedal net for the stack; the aim point and the speed profile for pursuit).
 
     python benchmarks/bench_drivers.py [--steps 1000] [--preprocess runs/e3/learn/preprocess]
@@ -22,8 +23,10 @@ from lfbl_data.config import as_override, load_config
 FIXTURE_NET = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "pedal_net.pt"
 
 
-def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float]:
-    """(policy seconds per step, env seconds per step) over one drive of ``steps`` steps."""
+def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float, float]:
+    """(policy seconds per step after the first, env seconds per step, the first step's policy
+    seconds: the stack builds and compiles its planner's QP there, once per process) over one drive
+    of ``steps`` steps."""
     config = load_config(
         CarRacingCollectConfig, overrides=[f'policy="{policy}"', as_override("preprocess", str(preprocess))]
     )
@@ -31,7 +34,7 @@ def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float]:
     env = StateCarRacing()
     env.reset(seed=3)
     driver.reset(3, track_centerline(env))
-    policy_time = env_time = 0.0
+    policy_time = env_time = first = 0.0
     command = np.zeros(3)
     for k in range(steps):
         x, ydot, extra = car_state(env)
@@ -39,11 +42,14 @@ def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float]:
         command = driver(k, x, ydot, lag_state(command, extra)).command
         stepped = time.perf_counter()
         _, _, done, _, _ = env.step(np.asarray(command, dtype=np.float32))
-        policy_time += stepped - began
+        if k == 0:
+            first = stepped - began
+        else:
+            policy_time += stepped - began
         env_time += time.perf_counter() - stepped
         if done:
             break
-    return policy_time / (k + 1), env_time / (k + 1)
+    return policy_time / max(k, 1), env_time / (k + 1), first
 
 
 def main() -> None:
@@ -51,11 +57,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--preprocess", type=Path, default=FIXTURE_NET, help="the stack's pedal net")
     args = parser.parse_args()
-    pursuit, env = per_step("pursuit", args.steps, args.preprocess)
-    stack, _ = per_step("stack", args.steps, args.preprocess)
+    pursuit, env, _ = per_step("pursuit", args.steps, args.preprocess)
+    stack, _, first = per_step("stack", args.steps, args.preprocess)
     print(f"env.step (fast mode), for scale        {1e3 * env:7.3f} ms/step")
     print(f"pursuit baseline (baseline)            {1e3 * pursuit:7.3f} ms/step   1.0×")
     print(f"linearized stack (plan, track, FL, net) {1e3 * stack:6.3f} ms/step  {stack / pursuit:5.1f}×")
+    print(f"  its first step (imports cvxpy, compiles the planner's QP once) {1e3 * first:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -7,11 +7,13 @@ Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hol
                 waypoints: (p_x, p_y) at step k equal to w (or within a tolerance, ∞-norm),
                 ‖v_k‖_∞ ≤ v_max (a box), or ‖v_k‖₂ ≤ v_max (the friction circle: a second-order cone).
 
-The QP is built once per structure (horizon, waypoint steps, whether v is bounded) as Clarabel's
-own data (P, A and the cones over z = (ξ_0 … ξ_N, v_0 … v_{N−1})); a new start, goal, waypoint
-position or bound changes only the vectors q and b, which Clarabel updates in place before it
-re-solves. (A parameterized cvxpy problem did the same at about 5 ms of canonicalization per solve,
-four times Clarabel's own solve.)
+The QP is written once in cvxpy (:meth:`Planner._model`) and compiled once per structure (horizon,
+waypoint steps, whether v is bounded) to Clarabel's own data (P, A and the cones over z = (ξ, v)) by
+cvxpy's ``get_problem_data``; q and b are affine in the solve's data θ (start, goal, waypoint
+positions, bound), and their maps are read off the compiled program once. A new start, goal,
+waypoint position or bound then changes only q and b, which Clarabel updates in place before it
+re-solves. (Solving the parameterized cvxpy problem each time cost about 5 ms of canonicalization
+per solve, four times Clarabel's own solve.)
 With q = 0 and no bound the plan is the minimum-energy control, which :func:`minimum_energy_plan`
 gives in closed form (the test and benchmark baseline).
 
@@ -75,13 +77,16 @@ class Plan:
 
 @dataclass
 class _Structure:
-    """One QP structure in Clarabel's form: minimize ½ zᵀPz + qᵀz subject to Az + s = b, s in the
-    cones (equalities first, then the inequality rows); the solver keeps its factorization symbolics
-    between solves."""
+    """One QP structure compiled to Clarabel's form: minimize ½ zᵀPz + qᵀz subject to Az + s = b, s in
+    the cones. q and b are affine in the parameters θ (start, goal, waypoint positions, bound): q = q₀ +
+    Q θ, b = b₀ + M θ, found once from cvxpy's compiled program; the solver keeps its factorization
+    symbolics between solves."""
 
     solver: clarabel.DefaultSolver
-    base_q: np.ndarray
-    equalities: int
+    q: tuple[np.ndarray, sp.csr_matrix]
+    b: tuple[np.ndarray, sp.csr_matrix]
+    columns: tuple[slice, slice]
+    """where ξ and v lie in z"""
     horizon: int
 
 
@@ -108,80 +113,71 @@ class Planner:
             self._problems[key] = self._build(horizon, waypoint_steps, bounded)
         return self._problems[key]
 
-    def _build(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool) -> _Structure:
+    def _model(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool):
+        """The plan as a cvxpy problem over ξ_0 … ξ_N and v_0 … v_{N−1}, with the data of a solve as
+        parameters: (problem, variables, parameters in θ's order)."""
+        import cvxpy as cp  # here, not at the top: it takes most of a second to import, once per process
+
         c = self.config
         a_bar, b_bar = discrete_reference(self.dt)
-        n_xi, n = 4 * (horizon + 1), 4 * (horizon + 1) + 2 * horizon
-        xi = np.arange(n_xi).reshape(horizon + 1, 4)  # column of each ξ_k entry in z
-        v = n_xi + np.arange(2 * horizon).reshape(horizon, 2)
-        eye4 = sp.identity(4, format="csr")
-        start = sp.csr_matrix((np.ones(4), (np.arange(4), xi[0])), shape=(4, n))
-        goal = sp.csr_matrix((np.ones(4), (np.arange(4), xi[horizon])), shape=(4, n))
-        # ξ_{k+1} − Ā ξ_k − B̄ v_k = 0 for every k, as one block-banded matrix.
-        shift = sp.kron(sp.eye(horizon, horizon + 1, k=1), eye4) - sp.kron(
-            sp.eye(horizon, horizon + 1), a_bar
+        xi, v = cp.Variable((horizon + 1, 4)), cp.Variable((horizon, 2))
+        start, goal = cp.Parameter(4), cp.Parameter(4)
+        parameters = [start, goal]
+        # Written so that cvxpy adds no variable beyond ξ and v: each variable squared whole, the goal in
+        # a linear term (Σ_k ‖ξ_k − ξ_f‖² less its constant; k = N adds nothing, as ξ_N = ξ_f), bounds
+        # as plain rows and cones.
+        cost = c.input_weight * cp.sum_squares(v)
+        if c.state_weight > 0:
+            cost += c.state_weight * (cp.sum_squares(xi) - 2 * cp.sum(xi @ goal))
+        constraints = [xi[0] == start, xi[horizon] == goal, xi[1:] == xi[:-1] @ a_bar.T + v @ b_bar.T]
+        if waypoint_steps:
+            positions = cp.Parameter((len(waypoint_steps), 2))
+            parameters.append(positions)
+            passed = xi[list(waypoint_steps)][:, [0, 2]]
+            if c.waypoint_tolerance == 0:
+                constraints.append(passed == positions)
+            else:
+                tolerance = c.waypoint_tolerance
+                constraints += [passed <= positions + tolerance, passed >= positions - tolerance]
+        if bounded:
+            v_max = cp.Parameter(nonneg=True)
+            parameters.append(v_max)
+            if c.v_norm == "2":  # the friction circle: ‖v_k‖₂ ≤ v_max, one cone per step
+                constraints.append(cp.SOC(v_max * np.ones(horizon), v, axis=1))
+            else:
+                constraints += [v <= v_max, v >= -v_max]
+        return cp.Problem(cp.Minimize(cost), constraints), (xi, v), parameters
+
+    def _build(self, horizon: int, waypoint_steps: tuple[int, ...], bounded: bool) -> _Structure:
+        import cvxpy as cp
+
+        problem, (xi, v), parameters = self._model(horizon, waypoint_steps, bounded)
+        for p in parameters:
+            p.value = np.zeros(p.shape)
+        data = problem.get_problem_data(cp.CLARABEL)[0]  # Clarabel's own form at θ = 0
+        compiled = data["param_prob"]
+        q_map, b_map = _affine_maps(compiled, parameters)
+        dims = data["dims"]
+        cones = [clarabel.ZeroConeT(dims.zero)] + (
+            [clarabel.NonnegativeConeT(dims.nonneg)] if dims.nonneg else []
         )
-        dynamics = sp.hstack([shift, -sp.kron(sp.identity(horizon), b_bar)])
-        positions = [xi[step, [0, 2]] for step in waypoint_steps]
-        rows = sp.csr_matrix(
-            (
-                np.ones(2 * len(positions)),
-                (np.arange(2 * len(positions)), np.ravel(positions or np.zeros((0, 2)))),
-            ),
-            shape=(2 * len(positions), n),
-        )
-        equalities = [start, dynamics, goal] + ([rows] if c.waypoint_tolerance == 0 else [])
-        inequalities = [rows, -rows] if c.waypoint_tolerance > 0 else []
-        pick = sp.csr_matrix(
-            (np.ones(2 * horizon), (np.arange(2 * horizon), v.ravel())), shape=(2 * horizon, n)
-        )
-        circle = bounded and c.v_norm == "2"
-        if bounded and not circle:
-            inequalities += [pick, -pick]
-        cones_of_v = []
-        if circle:  # per step, s = (v_max, v_x, v_y) − (0, −v) … in the cone ‖(s_1, s_2)‖ ≤ s_0
-            rows_per_step = [
-                sp.vstack([sp.csr_matrix((1, n)), -pick[2 * k : 2 * k + 2]]) for k in range(horizon)
-            ]
-            inequalities += rows_per_step
-            cones_of_v = [clarabel.SecondOrderConeT(3)] * horizon
-        a = sp.vstack(equalities + inequalities, format="csc")
-        n_eq = sum(m.shape[0] for m in equalities)
-        n_soc = 3 * len(cones_of_v)
-        weights = np.zeros(n)
-        weights[v.ravel()] = 2 * c.input_weight
-        weights[xi[:horizon].ravel()] = 2 * c.state_weight
-        n_nonneg = a.shape[0] - n_eq - n_soc
-        cones = (
-            [clarabel.ZeroConeT(n_eq)]
-            + ([clarabel.NonnegativeConeT(n_nonneg)] if n_nonneg else [])
-            + cones_of_v
-        )
+        cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.presolve_enable = False  # keeps the data updatable
         solver = clarabel.DefaultSolver(
-            sp.diags(weights, format="csc"), np.zeros(n), a, np.zeros(a.shape[0]), cones, settings
+            sp.csc_matrix(data["P"]), data["c"], sp.csc_matrix(data["A"]), data["b"], cones, settings
         )
-        return _Structure(solver, np.zeros(n), n_eq, horizon)
+        offset = compiled.var_id_to_col
+        where = tuple(slice(offset[x.id], offset[x.id] + x.size) for x in (xi, v))
+        return _Structure(solver, q_map, b_map, where, horizon)
 
     def _vectors(self, structure: _Structure, start, goal, waypoints: np.ndarray, bounded: bool):
-        """q and b of a solve: the goal enters q (the state weight) and b (the end), the start and
-        waypoints b."""
-        c, horizon = self.config, structure.horizon
-        q = structure.base_q.copy()
-        q[: 4 * horizon] = -2 * c.state_weight * np.tile(goal, horizon)
-        b = [np.asarray(start, float), np.zeros(4 * horizon), np.asarray(goal, float)]
-        flat = waypoints.ravel()
-        if c.waypoint_tolerance == 0:
-            b.append(flat)
-        else:
-            b += [flat + c.waypoint_tolerance, -flat + c.waypoint_tolerance]
-        if bounded and c.v_norm == "2":
-            b.append(np.tile([c.v_max, 0.0, 0.0], horizon))
-        elif bounded:
-            b.append(np.full(4 * horizon, c.v_max))
-        return q, np.concatenate(b)
+        """q and b of a solve, affine in θ = (start, goal, waypoint positions, bound)."""
+        theta = [np.asarray(start, float), np.asarray(goal, float), waypoints.ravel(order="F")]
+        theta = np.concatenate(theta + ([np.array([self.config.v_max])] if bounded else []))
+        (q0, q_map), (b0, b_map) = structure.q, structure.b
+        return q0 + q_map @ theta, b0 + b_map @ theta
 
     def plan(
         self,
@@ -218,9 +214,11 @@ class Planner:
                 raise PlanInfeasible(f"the bounded plan is infeasible ({status})")
             raise PlanInfeasible(self._explain(start, goal, waypoints, horizon, status))
         x = np.asarray(solution.x)
-        split = 4 * (horizon + 1)
+        xi, v = (x[where] for where in structure.columns)  # cvxpy lays matrices out column by column
         return Plan(
-            xi=x[:split].reshape(horizon + 1, 4), v=x[split:].reshape(horizon, 2), solve_seconds=seconds
+            xi=xi.reshape(horizon + 1, 4, order="F"),
+            v=v.reshape(horizon, 2, order="F"),
+            solve_seconds=seconds,
         )
 
     def _explain(self, start, goal, waypoints, horizon, status) -> str:
@@ -242,6 +240,30 @@ class Planner:
             f"needs {needed:.3g}. "
             "Raise v_max, lengthen the horizon, or move the goal"
         )
+
+
+def _affine_maps(compiled, parameters: list) -> tuple[tuple, tuple]:
+    """((q₀, Q), (b₀, M)) with q = q₀ + Q θ and b = b₀ + M θ, θ the parameters' values in order, each
+    flattened column by column; read off cvxpy's compiled program (its parameter tensors), where b is
+    the last column of the stacked [A | b] whose nonzeros the tensor maps θ to. The planner's tests
+    check both against cvxpy's own compiled data at a random θ."""
+    columns = np.concatenate([compiled.param_id_to_col[p.id] + np.arange(p.size) for p in parameters])
+    constant = compiled.param_id_to_col[-1]
+    n = compiled.x.size
+    q_tensor = sp.csr_matrix(compiled.q)[:n]
+    reduced = compiled.reduced_A
+    reduced.cache(False)
+    indices, indptr, (m, _) = reduced.problem_data_index
+    last = slice(indptr[n], indptr[n + 1])  # the b column's entries in the flat [A | b] data
+    pick = sp.csr_matrix(
+        (np.ones(last.stop - last.start), (indices[last], np.arange(last.stop - last.start))),
+        shape=(m, last.stop - last.start),
+    )
+    b_tensor = pick @ sp.csr_matrix(reduced.reduced_mat)[last]
+    return (
+        (q_tensor[:, constant].toarray().ravel(), q_tensor[:, columns]),
+        (b_tensor[:, constant].toarray().ravel(), b_tensor[:, columns]),
+    )
 
 
 def minimum_energy_plan(start: np.ndarray, goal: np.ndarray, horizon: int, dt: float) -> Plan:

@@ -201,3 +201,32 @@ def test_references_are_logged_with_the_plan(tmp_path):
 def test_receding_horizon_reaches_the_goal_despite_the_mismatch(tmp_path, policy):
     tracking = e1_tracking(tmp_path, policy, 0.5)
     assert tracking["final_position_error"][0] < 0.05
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        PlannerConfig(v_max=3.0, v_norm="2", state_weight=0.5),
+        PlannerConfig(v_max=3.0, waypoint_tolerance=0.2),
+    ],
+)
+def test_the_compiled_maps_give_cvxpy_own_data_for_any_plan(config):
+    """q and b from the maps read off once equal what cvxpy compiles for the same data, and P and A
+    do not move with it (the parameters enter q and b alone)."""
+    import cvxpy as cp
+
+    planner = Planner(config, 0.05, 30)
+    structure = planner._problem(30, (10, 20), True)
+    problem, _, parameters = planner._model(30, (10, 20), True)
+    rng = np.random.default_rng(3)
+    start, goal, positions = rng.normal(size=4), rng.normal(size=4), rng.normal(size=(2, 2))
+    for p, value in zip(parameters, (start, goal, positions, 3.0), strict=True):
+        p.value = value
+    data = problem.get_problem_data(cp.CLARABEL)[0]
+    q, b = planner._vectors(structure, start, goal, positions, True)
+    assert_allclose(q, data["c"], atol=1e-12)
+    assert_allclose(b, data["b"], atol=1e-12)
+    for p in parameters:
+        p.value = np.zeros(p.shape)
+    base = problem.get_problem_data(cp.CLARABEL)[0]
+    assert (abs(base["A"] - data["A"]).max(), abs(base["P"] - data["P"]).max()) == (0, 0)
