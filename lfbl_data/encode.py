@@ -1,9 +1,10 @@
-"""A batch of episodes as log messages: JSON-encoded topic by topic in bulk, ordered for writing.
+"""A batch of episodes as log messages, encoded topic by topic in bulk, ordered for writing.
 
-polars encodes each per-step topic of a whole batch in one call (Rust, shortest round-trip floats);
-the messages written once an episode (its end, its paths as Foxglove scenes, a CarRacing track) are
-encoded per episode. :func:`batch_messages` returns them as one :class:`Messages` table ordered by
-episode, then log time, which the writer cuts into one chunk per episode.
+The per-step topics are ROS 2 CDR, a whole batch's messages of a topic one numpy array
+(:mod:`lfbl_data.cdr`); the Foxglove poses are JSON encoded by polars in one call (Rust, shortest
+round-trip floats); the messages written once an episode (its end, its paths as Foxglove scenes, a
+CarRacing track) are encoded per episode. :func:`batch_messages` returns them as one :class:`Messages`
+table ordered by episode, then log time, which the writer cuts into one chunk per episode.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import orjson
 import polars as pl
 
-from lfbl_data import schema
+from lfbl_data import cdr, schema
 
 NS = 1_000_000_000
 
@@ -110,43 +111,31 @@ def _timestamp(ns: np.ndarray) -> pl.Series:
 
 def _steps(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
     columns = {"episode": rows.episode, "step": rows.step, "t": rows.step * batch.dt}
-    for group, fields in schema.STEP_GROUPS.items():
-        columns[group] = _struct(fields, getattr(batch, group)[valid])
-    if batch.measured:  # only the fields the source has: the others are left out of each message
-        names = [n for n in schema.MEASURED_GROUPS["measured"] if n in batch.measured]
-        columns["measured"] = _struct(tuple(names), np.stack([batch.measured[n][valid] for n in names], -1))
-    columns["clipped"] = batch.clipped[valid]
-    columns["speed_guard"] = batch.speed_guard[valid]
-    return json_payloads(pl.DataFrame(columns))
+    columns |= {group: getattr(batch, group)[valid] for group in schema.STEP_GROUPS}
+    columns |= {"clipped": batch.clipped[valid], "speed_guard": batch.speed_guard[valid]}
+    return cdr.encode(schema.STEP_MESSAGE, columns)
+
+
+def _measured(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    """A recorded car's signals, NaN for those the source does not have."""
+    unmeasured = np.full(valid.shape, np.nan)
+    names = schema.MEASURED_GROUPS["measured"]
+    columns = {name: batch.measured.get(name, unmeasured)[valid] for name in names}
+    return cdr.encode(schema.MEASURED_MESSAGE, {"episode": rows.episode, "step": rows.step, **columns})
 
 
 def _references(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
-    return json_payloads(
-        pl.DataFrame(
-            {
-                "episode": rows.episode,
-                "step": rows.step,
-                "xi_ref": _struct(schema.XI_FIELDS, batch.xi_ref[valid]),
-                "v_ref": _struct(schema.VIRTUAL_FIELDS, batch.v_ref[valid]),
-            }
-        )
-    )
+    columns = {"episode": rows.episode, "step": rows.step, "xi_ref": batch.xi_ref[valid]}
+    return cdr.encode(schema.REFERENCE_MESSAGE, columns | {"v_ref": batch.v_ref[valid]})
 
 
 def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
     c = batch.carracing
-    return json_payloads(
-        pl.DataFrame(
-            {
-                "episode": rows.episode,
-                "step": rows.step,
-                **{g: _struct(f, c[g][valid]) for g, f in schema.CARRACING_GROUPS.items()},
-                "reward": c["reward"][valid],
-                "tiles": c["tiles"][valid].astype(np.int64),
-                "recovering": c["recovering"][valid] if "recovering" in c else np.zeros(len(rows.step), bool),
-            }
-        )
-    )
+    recovering = c["recovering"][valid] if "recovering" in c else np.zeros(len(rows.step), bool)
+    columns = {"episode": rows.episode, "step": rows.step, "reward": c["reward"][valid]}
+    columns |= {group: c[group][valid] for group in schema.CARRACING_GROUPS}
+    columns |= {"tiles": c["tiles"][valid], "recovering": recovering}
+    return cdr.encode(schema.CARRACING_MESSAGE, columns)
 
 
 def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
@@ -170,6 +159,8 @@ def step_topics(
     """The batch's per-step messages: (topic, the rows they belong to, payloads)."""
     every = np.arange(len(rows.step))
     topics = [(schema.STEP_TOPIC, every, _steps(batch, valid, rows))]
+    if batch.measured:
+        topics.append((schema.MEASURED_TOPIC, every, _measured(batch, valid, rows)))
     if batch.xi_ref is not None:
         topics.append((schema.REFERENCE_TOPIC, every, _references(batch, valid, rows)))
     if batch.carracing is not None:

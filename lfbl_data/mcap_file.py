@@ -126,9 +126,14 @@ class ChunkWriter:
         self._unwritten.append(schema)
         return schema.id
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+    def register_channel(
+        self, topic: str, message_encoding: str, schema_id: int, channel_id: int | None = None
+    ) -> int:
+        """Declare a channel under ``channel_id`` (default: the next free id)."""
+        channel_id = channel_id or max(self.channels, default=0) + 1
+        assert channel_id not in self.channels, f"channel {channel_id} is declared twice"
         channel = Channel(
-            id=len(self.channels) + 1,
+            id=channel_id,
             topic=topic,
             message_encoding=message_encoding,
             schema_id=schema_id,

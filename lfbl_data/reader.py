@@ -10,16 +10,18 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections import defaultdict
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 from mcap.records import Channel, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from lfbl_data import schema
+from lfbl_data import cdr, schema
 from lfbl_data.errors import LfblError, first_line
 from lfbl_data.files import UNBOUNDED_CHUNK, check_parents, exclusive_part, file_in_the_way, publish
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
@@ -129,24 +131,29 @@ class Log:
 
 
 def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> None:
-    expected = schema.TOPIC_SCHEMAS.get(channel.topic)
+    """Refuse a channel that is not an lfbl topic under its schema (format 3's, or the JSON one of
+    formats 1–2) before any of its messages is decoded."""
     found = schemas.get(channel.schema_id)
     found_name = found.name if found else "<none>"
-    if schema.is_raw_topic(channel.topic) and found_name == schema.RAW_TITLE:
+    if schema.is_raw_topic(channel.topic) and schema.is_raw_title(found_name):
         return  # an imported source's raw values: kept in the file, not read here
-    if expected is not None and (found_name != expected["title"] or channel.message_encoding != "json"):
-        raise LogFormatError(
-            f"{path}: topic '{channel.topic}' has schema '{found_name}' ({channel.message_encoding}) where "
-            f"the lfbl log format {schema.FORMAT_VERSION} has '{expected['title']}' (json): the file was "
-            "written by another program under lfbl's topic names, or by a newer lfbl; read it with the "
-            "program that wrote it"
-        )
-    if expected is None:
-        known = ", ".join(schema.TOPIC_SCHEMAS)
+    spec = schema.TOPICS.get(channel.topic)
+    if spec is None:
+        known = ", ".join(schema.TOPICS)
         raise LogFormatError(
             f"{path}: topic '{channel.topic}' with schema '{found_name}' ({channel.message_encoding}) "
             f"is not part of the lfbl log format {schema.FORMAT_VERSION} (known topics: {known}); "
             "write logs with lfbl-collect, or drop that topic"
+        )
+    accepted = {(spec.name, spec.message_encoding)}
+    if channel.topic in schema.LEGACY_TITLES:
+        accepted.add((schema.LEGACY_TITLES[channel.topic], "json"))
+    if (found_name, channel.message_encoding) not in accepted:
+        raise LogFormatError(
+            f"{path}: topic '{channel.topic}' has schema '{found_name}' ({channel.message_encoding}) where "
+            f"the lfbl log format {schema.FORMAT_VERSION} has '{spec.name}' ({spec.message_encoding}): the "
+            "file was written by another program under lfbl's topic names, or by a newer lfbl; read it with "
+            "the program that wrote it"
         )
 
 
@@ -178,15 +185,14 @@ def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -
     return kept
 
 
-class _StepDecoder:
-    """Parses ``/lfbl/step`` payloads in batches on a worker thread while the scan goes on: polars
-    parses JSON without holding the GIL, so parsing overlaps the Python record walk (the two cost
-    about the same)."""
+class _JsonSteps:
+    """Parses format 1–2 ``/lfbl/step`` JSON payloads in batches on a worker thread while the scan goes
+    on: polars parses JSON without holding the GIL, so parsing overlaps the Python record walk."""
 
     batch = 20_000
 
     def __init__(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._pool: ThreadPoolExecutor | None = None
         self._pending: list[bytes] = []
         self._parts: list[Future] = []
 
@@ -197,97 +203,127 @@ class _StepDecoder:
 
     def _submit(self) -> None:
         if self._pending:
-            self._parts.append(self._pool.submit(_frame, self._pending, schema.step_polars_schema()))
+            self._pool = self._pool or ThreadPoolExecutor(max_workers=1)
+            self._parts.append(self._pool.submit(_frame, self._pending, schema.legacy_step_polars_schema()))
             self._pending = []
 
     def frame(self) -> pl.DataFrame:
-        """Every step parsed, in file order."""
+        """Every step parsed, in file order, its groups unnested (``x.V``)."""
         self._submit()
         try:
             parts = [part.result() for part in self._parts]
         finally:
-            self._pool.shutdown()
-        return pl.concat(parts) if parts else pl.DataFrame(schema=schema.step_polars_schema())
+            if self._pool is not None:
+                self._pool.shutdown()
+        frame = pl.concat(parts) if parts else pl.DataFrame(schema=schema.legacy_step_polars_schema())
+        return frame.unnest([*schema.STEP_GROUPS, *schema.MEASURED_GROUPS], separator=".")
 
 
-def _scan(
-    path: Path,
-) -> tuple[dict[str, list[bytes]], pl.DataFrame, dict[str, dict[str, str]], SalvageReport]:
-    """Read every record that passes its checks: message payloads by topic (the steps already parsed),
-    metadata, the report.
+class _Payloads:
+    """A scan's messages by topic, decoded as they come where that keeps memory small: a CDR topic's
+    messages chunk by chunk into numpy records, format 1–2 JSON steps on :class:`_JsonSteps`' thread;
+    the other JSON topics (a few messages an episode) are kept as bytes and parsed at the end."""
+
+    def __init__(self) -> None:
+        self.records: defaultdict[str, list[np.ndarray]] = defaultdict(list)
+        self.json: defaultdict[str, list[bytes]] = defaultdict(list)
+        self.json_steps = _JsonSteps()
+
+    def add(self, topic: str, encoding: str, payloads: list[bytes]) -> None:
+        if schema.is_raw_topic(topic):
+            return  # an imported source's raw values: kept in the file, not read here
+        if encoding == "cdr" and topic in schema.MESSAGE_OF:
+            try:
+                self.records[topic].append(cdr.decode(schema.MESSAGE_OF[topic], payloads))
+            except cdr.CdrError as err:
+                raise LogFormatError(f"messages do not match the lfbl log format ({err})") from None
+        elif topic == schema.STEP_TOPIC:
+            self.json_steps.add(payloads)
+        else:
+            self.json[topic] += payloads
+
+    def frame(self, message: schema.Message) -> pl.DataFrame:
+        """A per-step topic as a flat frame (``xi_ref.p_x``), from CDR or (formats 1–2) JSON."""
+        if self.records[message.topic]:
+            return cdr.frame(message, np.concatenate(self.records[message.topic]))
+        frame = _frame(self.json[message.topic], message.polars_schema)
+        return frame.unnest([m.name for m in message.members if isinstance(m, schema.Group)], separator=".")
+
+    def steps(self) -> pl.DataFrame:
+        """The step rows, a recorded car's measured signals in their columns (null where not measured)."""
+        legacy = self.json_steps.frame()  # empty but for formats 1–2; ends the worker thread
+        if not self.records[schema.STEP_TOPIC]:
+            return legacy
+        steps = self.frame(schema.STEP_MESSAGE)
+        measured = self.frame(schema.MEASURED_MESSAGE).rename(
+            {name: schema.column("measured", name) for name in schema.MEASURED_GROUPS["measured"]}
+        )
+        measured = measured.with_columns(pl.col(schema.columns("measured")).fill_nan(None))
+        joined = steps.join(measured, on=["episode", "step"], how="left", maintain_order="left")
+        return joined.select(legacy.columns)
+
+
+def _scan(path: Path) -> tuple[_Payloads, dict[str, dict[str, str]], SalvageReport]:
+    """Read every record that passes its checks: messages by topic, metadata, the report."""
+    report = SalvageReport(file_size=path.stat().st_size)
+    payloads = _Payloads()
+    try:
+        metadata = _scan_records(path, report, payloads)
+        report.file_size = max(report.file_size, path.stat().st_size)  # it may have grown while read
+    except BaseException:
+        payloads.json_steps.frame()  # the worker thread always ends, also when the scan raised
+        raise
+    return payloads, _checked_metadata(metadata, report), report
+
+
+def _fixed_topic(channel_id: int, metadata: dict[str, dict[str, str]]) -> tuple[str, str] | None:
+    """(topic, message encoding) of a channel whose record was lost: fixed since format 2."""
+    version = metadata.get("lfbl.format", {}).get("version")
+    topic = {i: t for t, i in schema.CHANNEL_IDS.items()}.get(channel_id)
+    if version in (None, "1") or topic is None:
+        return None
+    return topic, schema.TOPICS[topic].message_encoding if version != "2" else "json"
+
+
+def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dict[str, dict[str, str]]:
+    """The scan's loop: hands each chunk's messages to ``payloads`` by topic (those of a channel not
+    yet known wait for the end); returns the metadata records as read (their CRC keys still in).
 
     Channels and schemas are taken from the data section; the summary's copies only fill in those a
     damaged chunk took away (never replace one already read)."""
-    report = SalvageReport(file_size=path.stat().st_size)
-    steps = _StepDecoder()
-    try:
-        payloads, metadata = _scan_records(path, report, steps)
-        report.file_size = max(report.file_size, path.stat().st_size)  # it may have grown while read
-    finally:
-        frame = steps.frame()  # the worker thread always ends, also when the scan raised
-    return payloads, frame, _checked_metadata(metadata, report), report
-
-
-def _step_channel(channels: dict[int, Channel], metadata: dict[str, dict[str, str]]) -> int | None:
-    """The channel id of ``/lfbl/step`` as far as the scan has seen (fixed since format 2)."""
-    for channel in channels.values():
-        if channel.topic == schema.STEP_TOPIC:
-            return channel.id
-    version = metadata.get("lfbl.format", {}).get("version")
-    return schema.CHANNEL_IDS[schema.STEP_TOPIC] if version not in (None, "1") else None
-
-
-def _scan_records(
-    path: Path, report: SalvageReport, steps: _StepDecoder
-) -> tuple[dict[str, list[bytes]], dict[str, dict[str, str]]]:
-    """The scan's loop: hands step payloads to ``steps``; returns every other topic's payloads and
-    the metadata records as read (their CRC keys still in)."""
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    by_channel: dict[int, list[bytes]] = {}
-    step_channel = None
+    waiting: dict[int, list[bytes]] = {}
     for _, record in checked_file_records(path, report, grouped=True):
         if isinstance(record, ChunkPayloads):
-            step_channel = step_channel or _step_channel(channels, metadata)
-            for channel_id, payloads in record.by_channel.items():
-                if channel_id == step_channel:
-                    steps.add(payloads)
+            for channel_id, data in record.by_channel.items():
+                if (channel := channels.get(channel_id)) is not None:
+                    payloads.add(channel.topic, channel.message_encoding, data)
                 else:
-                    by_channel.setdefault(channel_id, []).extend(payloads)
+                    waiting.setdefault(channel_id, []).extend(data)
         elif isinstance(record, Message | RawMessage):  # a message outside any chunk
-            by_channel.setdefault(record.channel_id, []).append(record.data)
+            waiting.setdefault(record.channel_id, []).append(record.data)
         elif isinstance(record, Schema):
             schemas.setdefault(record.id, record)
-        elif isinstance(record, Channel):
-            channels.setdefault(record.id, record)
+        elif isinstance(record, Channel) and record.id not in channels:
+            _check_channel(path, record, schemas)
+            channels[record.id] = record
         elif isinstance(record, Metadata):
             metadata[record.name] = dict(record.metadata)
     if report.records == 0:
         raise LogFormatError(f"{path} holds no readable MCAP records; give a log written by lfbl-collect")
-    for channel in channels.values():
-        _check_channel(path, channel, schemas)
-    if step_channel is not None and channels.get(step_channel, None) is not None:
-        if channels[step_channel].topic != schema.STEP_TOPIC:  # a foreign file that reused the id
-            raise LogFormatError(f"{path}: channel {step_channel} is not {schema.STEP_TOPIC}")
-    topic_of = {i: c.topic for i, c in channels.items()}
-    if metadata.get("lfbl.format", {}).get("version") not in (None, "1"):  # checked by _check_format
-        topic_of = {i: t for t, i in schema.CHANNEL_IDS.items()} | topic_of
-    payloads: dict[str, list[bytes]] = {topic: [] for topic in schema.TOPIC_SCHEMAS}
     orphans = 0
-    for channel_id, data in by_channel.items():
-        topic = topic_of.get(channel_id)
-        if topic is None:
+    for channel_id, data in waiting.items():
+        channel = channels.get(channel_id)
+        known = (channel.topic, channel.message_encoding) if channel else _fixed_topic(channel_id, metadata)
+        if known is None:
             orphans += len(data)
-        elif schema.is_raw_topic(topic):
-            continue
-        elif topic == schema.STEP_TOPIC:  # steps seen before their channel was known
-            steps.add(data)
         else:
-            payloads[topic] += data
+            payloads.add(*known, data)
     if orphans:
         report.damage.append(f"{orphans} messages whose channel definition was lost, dropped")
-    return payloads, metadata
+    return metadata
 
 
 def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
@@ -299,20 +335,14 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
         raise LogFormatError(f"messages do not match the lfbl log format ({first_line(err)})") from None
 
 
-def _decode(
-    payloads: dict[str, list[bytes]], steps: pl.DataFrame
-) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
-    steps = steps.unnest([*schema.STEP_GROUPS, *schema.MEASURED_GROUPS], separator=".")
-    episodes = _frame(payloads[schema.EPISODE_TOPIC], schema.episode_polars_schema())
+def _decode(payloads: _Payloads) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
+    steps = payloads.steps()
+    episodes = _frame(payloads.json[schema.EPISODE_TOPIC], schema.episode_polars_schema())
     episodes = episodes.unnest("final", "goal", separator=".").unnest(
         [f"final.{g}" for g in schema.FINAL_GROUPS], separator="."
     )
-    references = _frame(payloads[schema.REFERENCE_TOPIC], schema.reference_polars_schema()).unnest(
-        list(schema.REFERENCE_GROUPS), separator="."
-    )
-    carracing = _frame(payloads[schema.CARRACING_TOPIC], schema.carracing_polars_schema()).unnest(
-        list(schema.CARRACING_GROUPS), separator="."
-    )
+    references = payloads.frame(schema.REFERENCE_MESSAGE)
+    carracing = payloads.frame(schema.CARRACING_MESSAGE)
     ends = episodes.select("episode", (pl.col("steps") - 1).alias("step"), "terminated", "truncated")
     keys = ["episode", "step"]
     steps = (
@@ -325,7 +355,7 @@ def _decode(
             pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
         )
     )
-    tracks = _frame(payloads[schema.TRACK_TOPIC], schema.track_polars_schema())
+    tracks = _frame(payloads.json[schema.TRACK_TOPIC], schema.track_polars_schema())
     return steps, episodes, tracks
 
 
@@ -384,9 +414,9 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     if cached is not None and (log := _load_cache(path, cached)) is not None:
         return log
     try:
-        payloads, step_frame, metadata, report = _scan(path)
+        payloads, metadata, report = _scan(path)
         _check_format(path, metadata, report)
-        steps, episodes, tracks = _decode(payloads, step_frame)
+        steps, episodes, tracks = _decode(payloads)
     except LogFormatError as err:
         raise LogFormatError(str(err) if str(path) in str(err) else f"{path}: {err}") from None
     report.partial_episodes, report.lost_episodes = _episodes_lost(steps, episodes, metadata)
@@ -617,11 +647,11 @@ def check_source_file(path: Path, what: str = "log file") -> None:
 def _is_lfbl(records: list[tuple[bool, McapRecord]]) -> bool:
     """Whether any record that passed its checks marks an lfbl log: its format or run record, or a
     schema of an lfbl topic's name (one damaged record is not enough to refuse a rescue)."""
-    titles = {t["title"] for t in schema.TOPIC_SCHEMAS.values()} | {schema.RAW_TITLE}
+    titles = {spec.name for spec in schema.TOPICS.values()} | set(schema.LEGACY_TITLES.values())
     for _, record in records:
         if isinstance(record, Metadata) and record.name in ("lfbl.format", RUN_RECORD):
             return True
-        if isinstance(record, Schema) and record.name in titles:
+        if isinstance(record, Schema) and (record.name in titles or schema.is_raw_title(record.name)):
             return True
     return False
 

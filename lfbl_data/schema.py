@@ -1,12 +1,14 @@
 """The log contract: one table per message, from which everything else is generated.
 
-Each topic's message is declared once below, as :class:`Message` of :class:`Field` (name, JSON type,
-unit, meaning) and :class:`Group` (a named sub-object of fields). From that one declaration come the
-JSON schema embedded in every log (:attr:`Message.json_schema`), the polars schema the reader parses
-with (:attr:`Message.polars_schema`), the field tuples the writer fills from an ``EpisodeBatch``
-(``STEP_GROUPS`` and the like) and the README's log table (:func:`markdown_table`, checked by a
-test). One ``/lfbl/step`` message per plant step holds the whole step as named groups with flat
-numeric fields, so Foxglove plots ``/lfbl/step.x.V`` and the reader turns one message into one row.
+Each topic's message is declared once below, as :class:`Message` of :class:`Field` (name, type, unit,
+meaning) and :class:`Group` (a named sub-message of fields). From that one declaration come the
+schema embedded in every log (ROS 2 ``ros2msg`` text for the per-step topics, :attr:`Message.ros2msg`,
+whose messages are CDR; JSON schema for the rest, :attr:`Message.json_schema`), the numpy layout of a
+CDR message (:mod:`lfbl_data.cdr`), the polars schema of the JSON topics and of format 1–2 logs, the
+field tuples the writer fills from an ``EpisodeBatch`` (``STEP_GROUPS`` and the like) and the log
+table of docs/log-format.md (:func:`markdown_table`, checked by a test). One ``/lfbl/step`` message
+per plant step holds the whole step as named groups of flat numeric fields, so Foxglove plots
+``/lfbl/step.x.V`` and the reader turns one message into one row.
 """
 
 from __future__ import annotations
@@ -18,11 +20,12 @@ import polars as pl
 
 from lfbl_data import foxglove
 
-FORMAT_VERSION = "2"
+FORMAT_VERSION = "3"
 """Bumped when the layout or a field's meaning changes. 2: one chunk per episode, CRC'd metadata,
-the CarRacing track's scene on its own topic."""
-READABLE_VERSIONS = ("1", "2")
-"""Formats this reader reads (format 1 differs only in ways the reader does not depend on)."""
+the CarRacing track's scene on its own topic. 3: the per-step topics as ROS 2 CDR (ros2msg schemas),
+a recorded car's measured signals on ``/lfbl/measured``, channels only for the topics a log writes."""
+READABLE_VERSIONS = ("1", "2", "3")
+"""Formats this reader reads (format 1 differs from 2 only in ways the reader does not depend on)."""
 
 STEP_TOPIC = "/lfbl/step"
 EPISODE_TOPIC = "/lfbl/episode"
@@ -31,10 +34,13 @@ POSE_TOPIC = "/lfbl/pose"
 PATH_TOPIC = "/lfbl/path"
 PLAN_TOPIC = "/lfbl/plan"
 CARRACING_TOPIC = "/lfbl/carracing"
+MEASURED_TOPIC = "/lfbl/measured"
 TRACK_TOPIC = "/lfbl/track"
 TRACK_SCENE_TOPIC = "/lfbl/track/scene"
 RAW_PREFIX = "/lfbl/raw"
 RAW_TITLE = "lfbl.Raw"
+ROS2_PACKAGE = "lfbl"
+"""The package of lfbl's ROS 2 message types: ``lfbl/msg/Step``."""
 
 
 @dataclass(frozen=True)
@@ -43,7 +49,7 @@ class Field:
 
     name: str
     kind: str = "number"
-    """its JSON type: number, integer or boolean"""
+    """its JSON type: number, integer or boolean (in CDR: float64, int64, bool)"""
     unit: str = ""
     doc: str = ""
     required: bool = True
@@ -58,6 +64,8 @@ class Group:
     members: tuple[Field | Group, ...]
     doc: str = ""
     required: bool = True
+    type: str = ""
+    """its ROS 2 message type (``State``: ``lfbl/State``), for groups of CDR messages"""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -83,6 +91,25 @@ class Message:
     rate: str
     """when the message is written (for the README's table)"""
     members: tuple[Field | Group | Points, ...]
+    cdr: bool = False
+    """written as a ROS 2 CDR message with a ros2msg schema (format 3's per-step topics); else JSON"""
+
+    @property
+    def ros2_name(self) -> str:
+        """The ROS 2 type name, the schema name in a log: ``lfbl/msg/Step``."""
+        return f"{ROS2_PACKAGE}/msg/{self.title.removeprefix('lfbl.')}"
+
+    @property
+    def ros2msg(self) -> str:
+        """The ``ros2msg`` schema: this message's fields, then each group's type after a line of '='
+        (the layout ROS 2 bags and Foxglove use); units and meanings as comments."""
+        text, types = _ros2_fields(self.members), {}
+        for member in self.members:
+            if isinstance(member, Group):
+                types.setdefault(member.type, _ros2_fields(member.members))
+        for name, fields in types.items():
+            text += f"{'=' * 80}\nMSG: {ROS2_PACKAGE}/{name}\n{fields}"
+        return text
 
     @property
     def json_schema(self) -> dict:
@@ -98,6 +125,25 @@ class Message:
 
     def group(self, name: str) -> Group:
         return next(m for m in self.members if isinstance(m, Group) and m.name == name)
+
+
+_ROS2 = {"number": "float64", "integer": "int64", "boolean": "bool"}
+
+
+def ros2_field(name: str) -> str:
+    """A field's ROS 2 name: lower case, as ROS 2 requires (``x.V`` is ``/lfbl/step.x.v`` in Foxglove)."""
+    return name.lower()
+
+
+def _ros2_fields(members: tuple) -> str:
+    assert len({ros2_field(m.name) for m in members}) == len(members), "ROS 2 names must stay distinct"
+    lines = []
+    for m in members:
+        kind = f"{ROS2_PACKAGE}/{m.type}" if isinstance(m, Group) else _ROS2[m.kind]
+        unit = f" [{m.unit}]" if getattr(m, "unit", "") else ""
+        comment = f"{m.doc}{unit}".strip()
+        lines.append(f"{kind} {ros2_field(m.name)}" + (f"  # {comment}" if comment else ""))
+    return "\n".join(lines) + "\n"
 
 
 def _json(member: Field | Group | Points) -> dict:
@@ -191,22 +237,37 @@ STEP_MESSAGE = Message(
         EPISODE,
         STEP,
         Field("t", unit="s", doc="time since the episode's start"),
-        Group("x", STATE, "the state x; for CarRacing the model's state at the hull's centre of mass"),
-        Group("u", INPUT, "the input the plant received, after exploration noise and clipping"),
-        Group("u_cmd", INPUT, "the input the linearizing controller asked for"),
-        Group("v", VIRTUAL, "the virtual input v: the output acceleration the linear reference asks for"),
-        Group("y", OUTPUT, "the output y: the position"),
-        Group("ydot", OUTPUT_RATE, "ẏ: the velocity of the position"),
         Group(
-            "measured",
-            MEASURED,
-            "what a recorded car measured beyond x (lfbl-import only; fields where measured)",
-            required=False,
+            "x",
+            STATE,
+            "the state x; for CarRacing the model's state at the hull's centre of mass",
+            type="State",
         ),
+        Group("u", INPUT, "the input the plant received, after exploration noise and clipping", type="Input"),
+        Group("u_cmd", INPUT, "the input the linearizing controller asked for", type="Input"),
+        Group(
+            "v",
+            VIRTUAL,
+            "the virtual input v: the output acceleration the linear reference asks for",
+            type="Virtual",
+        ),
+        Group("y", OUTPUT, "the output y: the position", type="Output"),
+        Group("ydot", OUTPUT_RATE, "ẏ: the velocity of the position", type="OutputRate"),
         Field("clipped", "boolean", doc="a limit changed u"),
         Field("speed_guard", "boolean", doc="|V| was under the controller's speed floor"),
     ),
+    cdr=True,
 )
+MEASURED_MESSAGE = Message(
+    MEASURED_TOPIC,
+    "lfbl.Measured",
+    "What a recorded car measured beyond x at a step (NaN: not measured there).",
+    "every step (lfbl-import)",
+    (EPISODE, STEP, *MEASURED),
+    cdr=True,
+)
+"""Format 3 keeps a recorded car's signals on a topic of their own (format 1–2: the step's optional
+``measured`` group), so a collected log's steps carry no empty fields."""
 EPISODE_MESSAGE = Message(
     EPISODE_TOPIC,
     "lfbl.Episode",
@@ -231,7 +292,13 @@ REFERENCE_MESSAGE = Message(
     "lfbl.Reference",
     "The planner's reference in force at a step.",
     "every step, when a plan is followed",
-    (EPISODE, STEP, Group("xi_ref", XI, "ξ_ref,k"), Group("v_ref", VIRTUAL, "v_ref,k")),
+    (
+        EPISODE,
+        STEP,
+        Group("xi_ref", XI, "ξ_ref,k", type="Xi"),
+        Group("v_ref", VIRTUAL, "v_ref,k", type="Virtual"),
+    ),
+    cdr=True,
 )
 CARRACING_MESSAGE = Message(
     CARRACING_TOPIC,
@@ -245,6 +312,7 @@ CARRACING_MESSAGE = Message(
             "command",
             _fields(("steer", "", "−1 (left) … 1"), ("gas", "", "0 … 1"), ("brake", "", "0 … 1")),
             "the command sent to the env",
+            type="Command",
         ),
         Group(
             "extra",
@@ -258,11 +326,13 @@ CARRACING_MESSAGE = Message(
                 ("on_road", "", "fraction of wheels on road tiles"),
             ),
             "the car beyond x",
+            type="CarRacingExtra",
         ),
         Field("reward", doc="the env's reward for the step"),
         Field("tiles", "integer", doc="track tiles visited so far"),
         Field("recovering", "boolean", doc="the stack was recovering from a spin, not following a plan"),
     ),
+    cdr=True,
 )
 TRACK_MESSAGE = Message(
     TRACK_TOPIC,
@@ -277,7 +347,15 @@ TRACK_MESSAGE = Message(
     ),
 )
 
-MESSAGES = (STEP_MESSAGE, EPISODE_MESSAGE, REFERENCE_MESSAGE, CARRACING_MESSAGE, TRACK_MESSAGE)
+MESSAGES = (
+    STEP_MESSAGE,
+    EPISODE_MESSAGE,
+    REFERENCE_MESSAGE,
+    CARRACING_MESSAGE,
+    TRACK_MESSAGE,
+    MEASURED_MESSAGE,
+)
+MESSAGE_OF = {m.topic: m for m in MESSAGES}
 FOXGLOVE_TOPICS = {
     POSE_TOPIC: ("foxglove.PoseInFrame", "5 Hz (every pose_every steps)", "the car in frame `world`"),
     PATH_TOPIC: ("foxglove.SceneUpdate", "episode end", "the driven path as a line strip (blue)"),
@@ -294,24 +372,59 @@ FOXGLOVE_TOPICS = {
 }
 """Topics of Foxglove's own types (their schemas: :mod:`lfbl_data.foxglove`)."""
 
-_ORDER = (STEP_TOPIC, EPISODE_TOPIC, REFERENCE_TOPIC, POSE_TOPIC, PATH_TOPIC, PLAN_TOPIC)
-TOPIC_SCHEMAS: dict[str, dict] = {
-    topic: next((m.json_schema for m in MESSAGES if m.topic == topic), None)
-    or foxglove.schema_of(FOXGLOVE_TOPICS[topic][0])
-    for topic in (*_ORDER, CARRACING_TOPIC, TRACK_TOPIC, TRACK_SCENE_TOPIC)
-}
-"""Every topic an lfbl log may hold, with its schema, in channel order; the reader refuses any other."""
 
-CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPIC_SCHEMAS)}
+@dataclass(frozen=True)
+class TopicSchema:
+    """How format 3 writes a topic: its schema record and its messages' encoding."""
+
+    name: str
+    encoding: str
+    """the schema's encoding: ros2msg or jsonschema"""
+    data: bytes
+    message_encoding: str
+    """cdr or json"""
+
+
+def schema_bytes(schema: dict) -> bytes:
+    return json.dumps(schema, separators=(",", ":")).encode()
+
+
+def _topic_schema(topic: str) -> TopicSchema:
+    message = MESSAGE_OF.get(topic)
+    if message is not None and message.cdr:
+        return TopicSchema(message.ros2_name, "ros2msg", message.ros2msg.encode(), "cdr")
+    json_schema = message.json_schema if message else foxglove.schema_of(FOXGLOVE_TOPICS[topic][0])
+    return TopicSchema(json_schema["title"], "jsonschema", schema_bytes(json_schema), "json")
+
+
+_ORDER = (STEP_TOPIC, EPISODE_TOPIC, REFERENCE_TOPIC, POSE_TOPIC, PATH_TOPIC, PLAN_TOPIC)
+TOPICS: dict[str, TopicSchema] = {
+    topic: _topic_schema(topic)
+    for topic in (*_ORDER, CARRACING_TOPIC, TRACK_TOPIC, TRACK_SCENE_TOPIC, MEASURED_TOPIC)
+}
+"""Every topic an lfbl log may hold, with its schema, in channel order; the reader refuses any other
+(but a recorded source's raw topics)."""
+JSON_SCHEMAS: dict[str, dict] = {
+    topic: json.loads(spec.data) for topic, spec in TOPICS.items() if spec.encoding == "jsonschema"
+}
+"""The JSON schemas of the topics written as JSON (the Foxglove scene and pose, an episode's end, a
+track)."""
+LEGACY_TITLES: dict[str, str] = {m.topic: m.title for m in MESSAGES if m.topic != MEASURED_TOPIC}
+"""Formats 1–2 wrote every lfbl topic as JSON, its schema named by the message's title."""
+
+CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPICS)}
 """Since format 2 the writer gives each topic this channel id, so a reader that lost the channel
-records (they sit in the first episode's chunk) can still place every message of a later chunk."""
+records (they sit in the chunk of the topic's first message) can still place every message of a later
+chunk."""
+RAW_CHANNELS = max(CHANNEL_IDS.values()) + 1
+"""The first channel id of a recorded source's raw topics."""
 
 STEP_GROUPS: dict[str, tuple[str, ...]] = {
     m.name: m.names for m in STEP_MESSAGE.members if isinstance(m, Group) and m.required
 }
 """The groups every step has and their fields, as the writer fills them from an ``EpisodeBatch``."""
-MEASURED_GROUPS = {"measured": STEP_MESSAGE.group("measured").names}
-"""The step's optional group of a recorded car's measured signals."""
+MEASURED_GROUPS = {"measured": tuple(f.name for f in MEASURED)}
+"""A recorded car's measured signals (format 3: ``/lfbl/measured``; 1–2: the step's ``measured`` group)."""
 REFERENCE_GROUPS = {m.name: m.names for m in REFERENCE_MESSAGE.members if isinstance(m, Group)}
 CARRACING_GROUPS = {m.name: m.names for m in CARRACING_MESSAGE.members if isinstance(m, Group)}
 FINAL_GROUPS = {g.name: g.names for g in EPISODE_MESSAGE.group("final").members}
@@ -327,6 +440,15 @@ def is_raw_topic(topic: str) -> bool:
     return topic.startswith(RAW_PREFIX + "/")
 
 
+def raw_title(name: str) -> str:
+    """A raw topic's schema name, one per source (``lfbl.Raw.odom``; formats 1–2: ``lfbl.Raw`` for all)."""
+    return ".".join([RAW_TITLE, *filter(None, name.split("/"))])
+
+
+def is_raw_title(title: str) -> bool:
+    return title == RAW_TITLE or title.startswith(RAW_TITLE + ".")
+
+
 def raw_schema(name: str, fields: dict[str, bool]) -> dict:
     """The JSON schema of a raw topic: each field (a dotted path; True: a quaternion) nested by its path;
     a field is left out of a message where the source has no value (an empty CSV cell)."""
@@ -340,19 +462,19 @@ def raw_schema(name: str, fields: dict[str, bool]) -> dict:
             _object(tuple(Field(k) for k in "xyzw")) if quaternion else {"type": "number"}
         )
     return {
-        "title": RAW_TITLE,
+        "title": raw_title(name),
         "description": f"The recorded source {name}'s values as they were read, in its own units.",
         **root,
     }
 
 
-def schema_bytes(schema: dict) -> bytes:
-    return json.dumps(schema, separators=(",", ":")).encode()
-
-
-def step_polars_schema() -> pl.Schema:
-    """The polars schema of a decoded ``/lfbl/step`` message, so parsing never has to guess types."""
-    return STEP_MESSAGE.polars_schema
+def legacy_step_polars_schema() -> pl.Schema:
+    """The polars schema of a format 1–2 ``/lfbl/step`` JSON message (with its optional ``measured``
+    group), so parsing never has to guess types."""
+    fields = dict(STEP_MESSAGE.polars_schema)
+    tail = {name: fields.pop(name) for name in ("clipped", "speed_guard")}
+    measured = pl.Struct({name: pl.Float64() for name in MEASURED_GROUPS["measured"]})
+    return pl.Schema({**fields, "measured": measured, **tail})
 
 
 def episode_polars_schema() -> pl.Schema:
@@ -392,21 +514,21 @@ def _content(member: Field | Group | Points, described: bool = False) -> str:
 
 
 def markdown_table() -> str:
-    """The README's log table, generated from the declarations above (a test keeps them equal)."""
-    rows = ["| topic | schema | rate | content |", "| --- | --- | --- | --- |"]
-    for topic in TOPIC_SCHEMAS:
-        message = next((m for m in MESSAGES if m.topic == topic), None)
+    """docs/log-format.md's table, generated from the declarations above (a test keeps them equal)."""
+    rows = ["| topic | schema (encoding) | rate | content |", "| --- | --- | --- | --- |"]
+    for topic, spec in TOPICS.items():
+        message = MESSAGE_OF.get(topic)
         if message is None:
-            kind, rate, content = FOXGLOVE_TOPICS[topic]
+            _, rate, content = FOXGLOVE_TOPICS[topic]
         else:
-            kind, rate = message.title, message.rate
+            rate = message.rate
             content = "; ".join(
                 _content(m, described=True) if isinstance(m, Group) else f"`{_content(m)}`"
                 for m in message.members
             )
-        rows.append(f"| `{topic}` | `{kind}` | {rate} | {content} |")
+        rows.append(f"| `{topic}` | `{spec.name}` ({spec.message_encoding}) | {rate} | {content} |")
     return "\n".join(rows)
 
 
-if __name__ == "__main__":  # python -m lfbl_data.schema: the README's log table
+if __name__ == "__main__":  # python -m lfbl_data.schema: docs/log-format.md's table
     print(markdown_table())

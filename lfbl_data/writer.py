@@ -82,18 +82,9 @@ class LogWriter:
         self._closed = False
 
     def _start(self, metadata: dict[str, dict[str, str]] | None, first_episode: int) -> None:
-        """The header, schemas, channels and metadata records, flushed (a readable file from the start)."""
+        """The header and metadata records, flushed (a readable file from the start)."""
         self._mcap = ChunkWriter(self._file, profile="lfbl", library=f"lfbl {package_versions()['lfbl']}")
-        self._channels = {}
-        schema_ids: dict[str, int] = {}  # the three scene topics share one SceneUpdate schema
-        for topic, topic_schema in schema.TOPIC_SCHEMAS.items():
-            title = topic_schema["title"]
-            if title not in schema_ids:
-                schema_ids[title] = self._mcap.register_schema(
-                    title, "jsonschema", schema.schema_bytes(topic_schema)
-                )
-            self._channels[topic] = self._mcap.register_channel(topic, "json", schema_ids[title])
-            assert self._channels[topic] == schema.CHANNEL_IDS[topic], "mcap numbered channels differently"
+        self._schema_ids: dict[str, int] = {}  # the three scene topics share one SceneUpdate schema
         file_info = {
             "version": schema.FORMAT_VERSION,
             "first_episode": str(first_episode),
@@ -118,6 +109,19 @@ class LogWriter:
             )
             failure.reason = f"{err.strerror or err}: {os_advice(err)}"
             raise failure from None
+
+    def _register(self, channel_ids: np.ndarray) -> None:
+        """Declare the channels of these ids not yet declared (their schema and channel records go into
+        the next chunk): a log declares only the topics it writes, each under its fixed id."""
+        topics = {i: t for t, i in schema.CHANNEL_IDS.items()}
+        for channel_id in np.unique(channel_ids).tolist():
+            if channel_id in self._mcap.channels:
+                continue
+            topic = topics[channel_id]
+            spec = schema.TOPICS[topic]
+            if spec.name not in self._schema_ids:
+                self._schema_ids[spec.name] = self._mcap.register_schema(spec.name, spec.encoding, spec.data)
+            self._mcap.register_channel(topic, spec.message_encoding, self._schema_ids[spec.name], channel_id)
 
     def __enter__(self) -> LogWriter:
         return self
@@ -145,6 +149,7 @@ class LogWriter:
         )
         messages = batch_messages(batch, rows, valid, numbers, starts, self.pose_every)
         for chunk in messages.episodes():
+            self._register(messages.channel[chunk])
             with self._writes():
                 self._mcap.add_chunk(
                     messages.channel[chunk],
@@ -165,10 +170,10 @@ class LogWriter:
         {x, y, z, w} object. Written in chunks of ``RAW_CHUNK`` messages."""
         topic = schema.raw_topic(name)
         shapes = {path: (np.ndim(c) == 2) for path, c in columns.items()}
-        schema_id = self._mcap.register_schema(
-            schema.RAW_TITLE, "jsonschema", schema.schema_bytes(schema.raw_schema(name, shapes))
-        )
-        channel = self._mcap.register_channel(topic, "json", schema_id)
+        raw = schema.raw_schema(name, shapes)
+        schema_id = self._mcap.register_schema(raw["title"], "jsonschema", schema.schema_bytes(raw))
+        channel_id = max([schema.RAW_CHANNELS - 1, *self._mcap.channels]) + 1
+        channel = self._mcap.register_channel(topic, "json", schema_id, channel_id)
         values = {path: np.asarray(c, dtype=float).tolist() for path, c in columns.items()}
         payloads = []
         for i in range(len(time_ns)):

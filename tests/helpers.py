@@ -50,3 +50,47 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
     )
+
+
+def check_against_schemas(path: Path) -> dict[str, list]:
+    """Every message of a log under the format's schema for its topic, decoded by libraries that are
+    not lfbl's: a JSON payload validated by ``jsonschema`` (a raw topic's against the schema the file
+    embeds), a CDR payload decoded by ``mcap-ros2-support``. Returns the decoded messages by topic."""
+    import json
+
+    import jsonschema
+    from mcap.decoder import DecoderFactory as BaseFactory
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from lfbl_data import schema as lfbl_schema
+
+    class JsonDecoder(BaseFactory):
+        def decoder_for(self, message_encoding, schema):
+            return json.loads if message_encoding == "json" else None
+
+    decoded: dict[str, list] = {}
+    validators: dict[bytes, jsonschema.Draft7Validator] = {}
+
+    def validate(value, schema_data: bytes) -> None:
+        if schema_data not in validators:
+            validators[schema_data] = jsonschema.Draft7Validator(json.loads(schema_data))
+        validators[schema_data].validate(value)
+
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoder()], validate_crcs=True)
+        for sch, channel, _, value in reader.iter_decoded_messages(log_time_order=False):
+            if lfbl_schema.is_raw_topic(channel.topic):
+                assert lfbl_schema.is_raw_title(sch.name) and channel.message_encoding == "json"
+                validate(value, sch.data)
+            else:
+                spec = lfbl_schema.TOPICS[channel.topic]
+                assert (sch.name, sch.encoding, sch.data) == (spec.name, spec.encoding, spec.data), (
+                    channel.topic
+                )
+                assert channel.message_encoding == spec.message_encoding, channel.topic
+                if spec.encoding == "jsonschema":
+                    assert json.loads(sch.data) == lfbl_schema.JSON_SCHEMAS[channel.topic]
+                    validate(value, sch.data)
+            decoded.setdefault(channel.topic, []).append(value)
+    return decoded

@@ -1,17 +1,18 @@
-"""The foxglove.* schemas lfbl embeds: equal to Foxglove's published ones (descriptions aside), and
-parseable by the rules Foxglove's ``parseJsonSchema`` applies; every message validates against them."""
+"""The schemas lfbl embeds: the foxglove.* ones equal to Foxglove's published ones (descriptions
+aside) and parseable by the rules Foxglove's ``parseJsonSchema`` applies, every JSON message valid
+under its schema and every CDR message decoded by mcap-ros2-support; a log declares the topics it
+writes and no other."""
 
 from __future__ import annotations
 
 import json
 
-import jsonschema
 import pytest
 from mcap.reader import SeekingReader
 
 from lfbl_data import foxglove
-from lfbl_data.schema import TOPIC_SCHEMAS
-from tests.helpers import FIXTURES
+from lfbl_data.schema import JSON_SCHEMAS, TOPICS
+from tests.helpers import FIXTURES, check_against_schemas
 
 PUBLISHED = FIXTURES / "foxglove"
 IGNORED = {"description", "$comment"}
@@ -54,15 +55,14 @@ def test_schema_equals_foxglove_published_one(title):
 
 def test_every_embedded_schema_parses_and_every_message_validates(fixture_log):
     with open(fixture_log, "rb") as f:
-        reader = SeekingReader(f, validate_crcs=True)
-        summary = reader.get_summary()
-        embedded = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
-        validators = {t: jsonschema.Draft7Validator(s) for t, s in embedded.items()}
-        for topic, schema in embedded.items():
-            assert schema == TOPIC_SCHEMAS[topic]
-            parse_like_foxglove(schema, topic)
-        for _, channel, message in reader.iter_messages():
-            validators[channel.topic].validate(json.loads(message.data))
+        summary = SeekingReader(f, validate_crcs=True).get_summary()
+    for channel in summary.channels.values():
+        embedded = summary.schemas[channel.schema_id]
+        if embedded.encoding == "jsonschema":
+            assert json.loads(embedded.data) == JSON_SCHEMAS[channel.topic]
+            parse_like_foxglove(json.loads(embedded.data), channel.topic)
+    decoded = check_against_schemas(fixture_log)
+    assert len(decoded["/lfbl/step"]) == 600 and len(decoded["/lfbl/episode"]) == 6
 
 
 def test_the_checker_rejects_what_foxglove_rejects():
@@ -74,19 +74,21 @@ def test_the_checker_rejects_what_foxglove_rejects():
         parse_like_foxglove({"type": "array"})
 
 
-def _topics_written(path) -> set[str]:
+def _topics(path) -> tuple[set[str], set[str]]:
+    """(declared, written): the topics a log has channels for, and those it has messages on."""
     with open(path, "rb") as f:
         summary = SeekingReader(f, validate_crcs=True).get_summary()
     counts = summary.statistics.channel_message_counts
-    return {c.topic for c in summary.channels.values() if counts.get(c.id, 0) > 0}
+    declared = {c.topic for c in summary.channels.values()}
+    return declared, {c.topic for c in summary.channels.values() if counts.get(c.id, 0) > 0}
 
 
 ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path"}
 
 
-def test_every_declared_topic_receives_messages_in_the_logs_that_declare_it(tmp_path, fixture_log):
-    """The README's topic table, as data: which topics each kind of log fills (the CarRacing track
-    scene was once declared and never written)."""
+def test_a_log_declares_exactly_the_topics_it_writes(tmp_path, fixture_log):
+    """The topic table, as data: which topics each kind of log fills; none is declared and left empty
+    (format 2 declared all nine in every log; the CarRacing track scene was once never written)."""
     from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
     from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
     from lfbl_data.config import load_config
@@ -104,17 +106,17 @@ def test_every_declared_topic_receives_messages_in_the_logs_that_declare_it(tmp_
             ALWAYS | {"/lfbl/carracing", "/lfbl/track", "/lfbl/track/scene"},
         ),
     }
-    declared = set(TOPIC_SCHEMAS)
     for kind, (path, expected) in logs.items():
-        assert _topics_written(path) == expected, kind
-    assert set().union(*(expected for _, expected in logs.values())) == declared
+        assert _topics(path) == (expected, expected), kind
+    collected = set(TOPICS) - {"/lfbl/measured"}  # written by lfbl-import (tests/test_cdr.py)
+    assert set().union(*(expected for _, expected in logs.values())) == collected
 
 
-def test_the_readme_log_table_is_the_one_the_schema_declares():
+def test_the_documented_log_table_is_the_one_the_schema_declares():
     from lfbl_data.schema import markdown_table
     from tests.helpers import ROOT
 
-    assert markdown_table() in (ROOT / "README.md").read_text(), "run python -m lfbl_data.schema"
+    assert markdown_table() in (ROOT / "docs" / "log-format.md").read_text(), "run python -m lfbl_data.schema"
 
 
 def test_json_and_polars_schemas_come_from_the_same_declaration():
@@ -122,4 +124,5 @@ def test_json_and_polars_schemas_come_from_the_same_declaration():
 
     for message in MESSAGES:
         assert list(message.json_schema["properties"]) == list(message.polars_schema)
-        assert TOPIC_SCHEMAS[message.topic] == message.json_schema
+        if not message.cdr:
+            assert JSON_SCHEMAS[message.topic] == message.json_schema

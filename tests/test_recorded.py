@@ -10,7 +10,6 @@ import json
 import shutil
 from pathlib import Path
 
-import jsonschema
 import numpy as np
 import polars as pl
 import pytest
@@ -37,7 +36,7 @@ from learners.runs import run_lstsq
 from lfbl_data import read_log
 from lfbl_data.config import ConfigError, load_config
 from lfbl_data.schema import columns
-from tests.helpers import ROOT
+from tests.helpers import ROOT, check_against_schemas
 from tests.test_foxglove import parse_like_foxglove
 
 EXAMPLES = ROOT / "examples" / "import"
@@ -147,20 +146,22 @@ def test_a_pedal_map_fitted_on_the_log_turns_pedals_into_the_acceleration(tmp_pa
 
 def test_the_imported_log_opens_in_foxglove_with_its_raw_topics(imported):
     with open(imported["mcap"], "rb") as f:
-        reader = SeekingReader(f, validate_crcs=True)
-        summary = reader.get_summary()
-        embedded = {c.topic: json.loads(summary.schemas[c.schema_id].data) for c in summary.channels.values()}
-        validators = {t: jsonschema.Draft7Validator(s) for t, s in embedded.items()}
-        for topic, schema in embedded.items():
-            parse_like_foxglove(schema, topic)
-        seen: dict[str, int] = {}
-        for _, channel, message in reader.iter_messages():
-            validators[channel.topic].validate(json.loads(message.data))
-            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+        summary = SeekingReader(f, validate_crcs=True).get_summary()
+    schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    for topic, embedded in schemas.items():
+        if embedded.encoding == "jsonschema":
+            parse_like_foxglove(json.loads(embedded.data), topic)
+    raw = {t: s.name for t, s in schemas.items() if t.startswith("/lfbl/raw/")}
+    assert raw == {"/lfbl/raw/odom": "lfbl.Raw.odom", "/lfbl/raw/drive": "lfbl.Raw.drive"}  # one name each
+    seen = {topic: len(values) for topic, values in check_against_schemas(imported["mcap"]).items()}
     assert {"/lfbl/raw/odom", "/lfbl/raw/drive", "/lfbl/pose", "/lfbl/path", "/lfbl/step"} <= set(seen)
-    odom = embedded["/lfbl/raw/odom"]["properties"]
+    assert seen["/lfbl/measured"] == seen["/lfbl/step"]
+    odom = json.loads(schemas["/lfbl/raw/odom"].data)["properties"]
     assert set(odom["pose"]["properties"]["pose"]["properties"]["orientation"]["properties"]) == set("xyzw")
     assert seen["/lfbl/raw/odom"] == 6001 - 50  # every odometry message the bag held, the gap left out
+    from tests.test_cdr import assert_rows_match_read_log
+
+    assert assert_rows_match_read_log(imported["mcap"]) == {"/lfbl/step", "/lfbl/measured"}
 
 
 def test_the_import_is_fast_for_ten_thousand_samples(tmp_path):

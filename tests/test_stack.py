@@ -7,11 +7,9 @@ import dataclasses
 import json
 from types import SimpleNamespace
 
-import jsonschema
 import numpy as np
 import polars as pl
 import pytest
-from mcap.reader import make_reader
 from numpy.testing import assert_allclose
 
 from analysis.carracing_report import (
@@ -45,9 +43,8 @@ from collectors.collect_carracing import CarRacingCollectConfig, StackDriver, ru
 from collectors.controller import LinearizingController
 from collectors.corrections import CorrectionFileError, PolicyResidual, correction_state, features
 from lfbl_data import lfbl_loss, read_log
-from lfbl_data.schema import TOPIC_SCHEMAS
 from lfbl_data.writer import LogWriter
-from tests.helpers import FIXTURES, run_cli
+from tests.helpers import FIXTURES, check_against_schemas, run_cli
 
 pytestmark = pytest.mark.slow  # make test-fast skips this module
 
@@ -130,15 +127,8 @@ def test_a_spinning_car_is_recovered_and_then_planned_for_again(pedal_net):
 
 
 def _check_against_schemas(path) -> int:
-    """Every message's channel carries the format's schema for its topic, and its payload validates."""
-    checked = 0
-    with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
-            expected = TOPIC_SCHEMAS[channel.topic]
-            assert json.loads(schema.data) == expected, channel.topic
-            jsonschema.validate(json.loads(message.data), expected)
-            checked += 1
-    return checked
+    """Every message's channel carries the format's schema for its topic, and its payload decodes."""
+    return sum(map(len, check_against_schemas(path).values()))
 
 
 def test_a_stack_log_passes_the_schema_checks_of_the_bicycle_logs(tmp_path, fixture_log):
