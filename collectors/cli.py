@@ -11,7 +11,7 @@ from pathlib import Path
 from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
-from lfbl_data.reader import recover
+from lfbl_data.recover import recover
 
 
 def _parser() -> argparse.ArgumentParser:

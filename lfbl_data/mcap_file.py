@@ -8,8 +8,10 @@ payloads), packs every message header in one numpy call, joins headers and paylo
 arrays. The CRC, the compression and the writes run on a writer thread (zlib and zstd release the
 GIL), so the next episode is encoded while the last one is compressed; at most ``IN_FLIGHT`` chunks
 wait there. Every other record (header, schemas, channels, metadata, chunk index, statistics, summary
-offsets, footer) is mcap's own record class, written as ``mcap.Writer`` writes it; the tests read
-the files back with mcap's seeking and non-seeking readers with CRCs checked.
+offsets, footer) is mcap's own record class, written as ``mcap.Writer`` writes it; the data end
+carries the data section's CRC (which ``mcap.Writer`` leaves 0), so a changed byte in a message index
+or a record's framing is found too. The tests read the files back with mcap's seeking and
+non-seeking readers with CRCs checked.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ class ChunkWriter:
         self._in_flight: deque[Future] = deque()
         self._failed = threading.Event()
         self._offset = 0
+        self._data_crc = 0  # CRC-32 of the data section, every byte before DataEnd
         self._compressor = zstandard.ZstdCompressor(
             level=1
         )  # measured: faster than 3, and no larger on these logs
@@ -111,6 +114,7 @@ class ChunkWriter:
     def _write(self, data: bytes) -> None:
         self._stream.write(data)
         self._offset += len(data)
+        self._data_crc = zlib.crc32(data, self._data_crc)
 
     def _write_record(self, record) -> int:
         """Write one mcap record; return its offset."""
@@ -159,9 +163,11 @@ class ChunkWriter:
         log_time: np.ndarray,
         payloads: Sequence[bytes],
         sequence: np.ndarray | None = None,
+        publish_time: np.ndarray | None = None,
     ) -> None:
-        """Write one chunk holding these messages (in the order given) and its message indexes. The
-        writer thread reads ``channel`` and ``log_time`` later: do not change them after the call."""
+        """Write one chunk holding these messages (in the order given) and its message indexes
+        (publish time: the log time unless given). The writer thread reads ``channel`` and
+        ``log_time`` later: do not change them after the call."""
         n = len(payloads)
         if n == 0:
             return
@@ -171,7 +177,8 @@ class ChunkWriter:
         head["length"] = _MESSAGE_FIXED + lengths
         head["channel"] = channel
         head["sequence"] = 0 if sequence is None else sequence
-        head["log"] = head["pub"] = log_time
+        head["log"] = log_time
+        head["pub"] = log_time if publish_time is None else publish_time
         prefix = self._definitions()
         sizes = _MESSAGE.itemsize + lengths
         starts = len(prefix) + np.concatenate(([0], np.cumsum(sizes)[:-1]))
@@ -250,7 +257,7 @@ class ChunkWriter:
             self._thread.shutdown()
 
     def _write_summary(self) -> None:
-        self._write_record(DataEnd(data_section_crc=0))
+        self._write_record(DataEnd(data_section_crc=self._data_crc))
         summary_start = self._offset
         builder = RecordBuilder()
         groups = [

@@ -19,11 +19,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 from mcap.records import Channel, McapRecord, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
 
 from lfbl_data import cdr, schema
 from lfbl_data.errors import LfblError, first_line
-from lfbl_data.files import UNBOUNDED_CHUNK, check_parents, exclusive_part, file_in_the_way, publish
+from lfbl_data.files import file_in_the_way
 from lfbl_data.run_info import RUN_RECORD, RunInfo, RunInfoError
 from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
 
@@ -60,6 +59,13 @@ class SalvageReport(ScanReport):
                 + "; ".join(self.damage[:3])
                 + ("; ..." if len(self.damage) > 3 else "")
             )
+        if self.bad_indexes:
+            parts.append(
+                f"the message indexes of {len(self.bad_indexes)} chunk(s) (at byte {self.bad_indexes[0]}"
+                f"{', ...' if len(self.bad_indexes) > 1 else ''}) do not match their messages: a reader that "
+                f"trusts them (Foxglove, mcap's SeekingReader) would lose or refuse {self.unindexed} "
+                "message(s); lfbl read every message from the chunks themselves"
+            )
         if self.lost_episodes:
             parts.append(f"episode(s) {_ranges(self.lost_episodes)} are lost")
         if self.partial_episodes:
@@ -67,8 +73,8 @@ class SalvageReport(ScanReport):
         if recovered_from is not None and self.complete and not self.damage:
             return f"{path} was recovered from {recovered_from}, where " + "; ".join(parts)
         return "; ".join(parts) + (
-            ". Every value kept passed its CRC check; run 'lfbl-collect recover' to rewrite it as a "
-            "complete file."
+            ". Every value kept passed its CRC check; run 'lfbl-collect recover IN OUT' to rewrite it as a "
+            "complete file with its indexes rebuilt."
         )
 
 
@@ -173,13 +179,14 @@ def checked_file_records(
 
 
 def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
-    """The metadata without their ``crc32`` keys. Since format 2 every lfbl record carries one (the
-    scan has checked it), so there an lfbl record without one is damaged (its key was garbled)."""
+    """The metadata without their ``crc32`` keys. Since format 2 the writer gives every record one (the
+    scan has checked it), so there a record without one is damaged: its key was garbled, or it is not a
+    record at all (a chunk whose opcode was flipped to metadata's)."""
     checked = metadata.get("lfbl.format", {}).get("version") not in (None, "1")
     kept = {}
     for name, values in metadata.items():
-        if checked and name.startswith("lfbl.") and "crc32" not in values:
-            report.damage.append(f"metadata record {name!r} lost its CRC key, dropped")
+        if checked and "crc32" not in values:
+            report.damage.append(f"metadata record {name!r} has no CRC key (damaged), dropped")
             continue
         kept[name] = {k: v for k, v in values.items() if k != "crc32"}
     return kept
@@ -285,6 +292,26 @@ def _fixed_topic(channel_id: int, metadata: dict[str, dict[str, str]]) -> tuple[
     return topic, schema.TOPICS[topic].message_encoding if version != "2" else "json"
 
 
+def infer_format(channels: dict[int, Channel], schemas: dict[int, Schema], metadata: dict) -> str | None:
+    """The format a log's channels and metadata show, for one whose ``lfbl.format`` record was lost:
+    3 (ROS 2 lfbl types), 2 (lfbl's JSON titles, CRC'd metadata), 1 (no CRCs), None (not lfbl's)."""
+    names = {schemas[c.schema_id].name for c in channels.values() if c.schema_id in schemas}
+    if names & {spec.name for spec in schema.TOPICS.values() if spec.message_encoding == "cdr"}:
+        return "3"
+    if names & set(schema.LEGACY_TITLES.values()):
+        return "2" if any("crc32" in values for values in metadata.values()) else "1"
+    return None
+
+
+def _rebuild_format(metadata: dict, channels: dict, schemas: dict, report: SalvageReport) -> None:
+    """Put back a lost ``lfbl.format`` record from what the channels show (marked ``rebuilt``)."""
+    if "lfbl.format" in metadata or (version := infer_format(channels, schemas, metadata)) is None:
+        return
+    rebuilt = {"version": version, "rebuilt": "true"}
+    metadata["lfbl.format"] = {**rebuilt, "crc32": metadata_crc("lfbl.format", rebuilt)}
+    report.damage.append(f"its 'lfbl.format' record is lost: read as format {version}, as its channels show")
+
+
 def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dict[str, dict[str, str]]:
     """The scan's loop: hands each chunk's messages to ``payloads`` by topic (those of a channel not
     yet known wait for the end); returns the metadata records as read (their CRC keys still in).
@@ -295,6 +322,7 @@ def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dic
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     waiting: dict[int, list[bytes]] = {}
+    outside = 0
     for _, record in checked_file_records(path, report, grouped=True):
         if isinstance(record, ChunkPayloads):
             for channel_id, data in record.by_channel.items():
@@ -302,8 +330,8 @@ def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dic
                     payloads.add(channel.topic, channel.message_encoding, data)
                 else:
                     waiting.setdefault(channel_id, []).extend(data)
-        elif isinstance(record, Message | RawMessage):  # a message outside any chunk
-            waiting.setdefault(record.channel_id, []).append(record.data)
+        elif isinstance(record, Message):  # outside any chunk: lfbl writes none (a flipped opcode)
+            outside += 1
         elif isinstance(record, Schema):
             schemas.setdefault(record.id, record)
         elif isinstance(record, Channel) and record.id not in channels:
@@ -313,6 +341,11 @@ def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dic
             metadata[record.name] = dict(record.metadata)
     if report.records == 0:
         raise LogFormatError(f"{path} holds no readable MCAP records; give a log written by lfbl-collect")
+    if outside:
+        report.damage.append(
+            f"{outside} message record(s) outside any chunk, which lfbl never writes, dropped"
+        )
+    _rebuild_format(metadata, channels, schemas, report)
     orphans = 0
     for channel_id, data in waiting.items():
         channel = channels.get(channel_id)
@@ -422,11 +455,11 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     report.partial_episodes, report.lost_episodes = _episodes_lost(steps, episodes, metadata)
     if report.partial_episodes:
         steps = steps.with_columns(pl.col("complete") & ~pl.col("episode").is_in(report.partial_episodes))
-    if not report.complete or report.damage or report.lost_episodes:
+    if not report.complete or report.damage or report.lost_episodes or report.bad_indexes:
         source = metadata.get("lfbl.recovered", {}).get("source")
         warnings.warn(report.describe(path, source), LogSalvageWarning, stacklevel=2)
     log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report, tracks=tracks)
-    if cached is not None and report.complete and not report.damage:
+    if cached is not None and report.complete and not report.damage and not report.bad_indexes:
         _store_cache(path, cached, log)
     return log
 
@@ -483,6 +516,8 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         partial_episodes=sorted(partial),
         lost_episodes=sorted(lost),
         damage=[f"{f.name}: {d}" for f, r in zip(files, reports, strict=True) for d in r.damage],
+        bad_indexes=[at for r in reports for at in r.bad_indexes],
+        unindexed=sum(r.unindexed for r in reports),
     )
     metadata = {**logs[0].metadata, "lfbl.sources": {"files": json.dumps([f.name for f in files])}}
     return Log(
@@ -543,76 +578,6 @@ def _store_cache(path: Path, cached: dict[str, Path], log: Log) -> None:
         )
 
 
-def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> SalvageReport:
-    """Rewrite a cut or damaged log as a complete, indexed MCAP file holding every record that passes
-    its checks, one chunk per episode as the writer lays them out.
-
-    Raises:
-        LogFormatError: the source is not an MCAP file.
-        FileExistsError: ``target`` exists (and ``overwrite`` is not set) or is the source.
-    """
-    source, target = Path(source), Path(target)
-    _check_recover_paths(source, target, overwrite)
-    report = SalvageReport(file_size=source.stat().st_size)
-    records = list(checked_file_records(source, report))  # refuses a non-MCAP file before any output
-    if report.records == 0:
-        raise LogFormatError(f"{source} holds no readable MCAP records: nothing to recover")
-    if not _is_lfbl(records):
-        raise LogFormatError(
-            f"{source} is an MCAP file but not an lfbl log (no lfbl.format or lfbl.run record, no channel "
-            "of an lfbl topic and schema): recover rescues logs lfbl wrote; open this one with the program "
-            "that wrote it"
-        )
-    schemas: dict[int, int] = {}
-    channels: dict[int, int] = {}
-    pending: list[Message | RawMessage] = []
-    partial = exclusive_part(target)
-    with open(partial, "wb") as out:
-        writer = Writer(out, chunk_size=UNBOUNDED_CHUNK, compression=CompressionType.ZSTD)
-        writer.start(profile="lfbl", library="lfbl recover")
-        for _, record in records:
-            if isinstance(record, Schema) and record.id not in schemas:
-                schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-            elif isinstance(record, Channel) and record.id not in channels and record.schema_id in schemas:
-                channels[record.id] = writer.register_channel(
-                    record.topic, record.message_encoding, schemas[record.schema_id], record.metadata
-                )
-            elif isinstance(record, Message | RawMessage):
-                pending.append(record)
-            elif isinstance(record, Metadata):
-                writer.add_metadata(record.name, dict(record.metadata))
-        episode_channels = _episode_channels(records)
-        for message in pending:  # after the summary's channels, which may replace lost ones
-            if (channel := channels.get(message.channel_id)) is not None:
-                writer.add_message(
-                    channel, message.log_time, message.data, message.publish_time, message.sequence
-                )
-                if message.channel_id in episode_channels:
-                    writer.flush()  # an episode ends with its /lfbl/episode message: one chunk each
-        recovered = {
-            "source": str(source),
-            "bytes_kept": str(report.bytes_read),
-            "skipped": str(len(report.damage)),
-        }
-        writer.add_metadata(
-            "lfbl.recovered", {**recovered, "crc32": metadata_crc("lfbl.recovered", recovered)}
-        )
-        writer.finish()
-    publish(partial, target, overwrite)
-    return report
-
-
-def _check_recover_paths(source: Path, target: Path, overwrite: bool) -> None:
-    check_source_file(source)
-    check_parents(target)
-    if target.exists() and source.resolve() == target.resolve():
-        raise FileExistsError(f"recover would overwrite its input {source}: give another output path")
-    if target.exists() and not overwrite:
-        raise FileExistsError(
-            f"{target} already exists: give another output path, or --overwrite to replace it"
-        )
-
-
 def check_source_file(path: Path, what: str = "log file") -> None:
     """Refuse a source (``what``) that is not a regular file, saying what it is instead.
 
@@ -642,19 +607,3 @@ def check_source_file(path: Path, what: str = "log file") -> None:
             else "a socket"
         )
         raise LogFormatError(f"'{path}' is {kind}, not a file: give the path of a {what}")
-
-
-def _is_lfbl(records: list[tuple[bool, McapRecord]]) -> bool:
-    """Whether any record that passed its checks marks an lfbl log: its format or run record, or a
-    schema of an lfbl topic's name (one damaged record is not enough to refuse a rescue)."""
-    titles = {spec.name for spec in schema.TOPICS.values()} | set(schema.LEGACY_TITLES.values())
-    for _, record in records:
-        if isinstance(record, Metadata) and record.name in ("lfbl.format", RUN_RECORD):
-            return True
-        if isinstance(record, Schema) and (record.name in titles or schema.is_raw_title(record.name)):
-            return True
-    return False
-
-
-def _episode_channels(records: list[tuple[bool, McapRecord]]) -> set[int]:
-    return {r.id for _, r in records if isinstance(r, Channel) and r.topic == schema.EPISODE_TOPIC}

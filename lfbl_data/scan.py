@@ -8,6 +8,10 @@ parsing each body and unpacking chunks stays with mcap's record classes.
 
 Where the bytes are checked:
 - chunks: their ``uncompressed_crc`` (zlib CRC-32 of the records inside);
+- each chunk's message indexes (no CRC of their own), against the messages the chunk holds: a reader
+  that trusts them (Foxglove, mcap's ``SeekingReader``) would lose or refuse the messages they miss;
+- the data section (every byte before ``DataEnd``, message indexes included): the ``DataEnd``
+  record's ``data_section_crc``, where the writer set one (format 3);
 - the summary (schemas and channels repeated at the end): the footer's ``summary_crc``; a summary that
   fails it is ignored;
 - metadata records, which MCAP does not checksum: lfbl's writer adds a ``crc32`` key over the record's
@@ -24,6 +28,7 @@ from dataclasses import dataclass, field
 from io import BytesIO
 from typing import NamedTuple
 
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -49,7 +54,6 @@ _PARSERS: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
 }
 """The record kinds a reader of lfbl logs needs, parsed by mcap's classes."""
 _SKIPPED = {
-    Opcode.MESSAGE_INDEX,
     Opcode.CHUNK_INDEX,
     Opcode.METADATA_INDEX,
     Opcode.STATISTICS,
@@ -57,8 +61,9 @@ _SKIPPED = {
     Opcode.ATTACHMENT,
     Opcode.ATTACHMENT_INDEX,
 }
-"""Records that only serve seeking readers: stepped over by their length, never parsed (parsing
-the message indexes cost more than decoding the messages)."""
+"""Records that only serve seeking readers: stepped over by their length, never parsed (the summary's
+are covered by its CRC). Message indexes are checked, with numpy, by :class:`_IndexCheck`."""
+_INDEX_ENTRY = np.dtype([("log", "<u8"), ("offset", "<u8")])
 
 # A damaged body can raise almost anything from mcap's parsers; each is the same fact: unreadable.
 _PARSE_ERRORS = (
@@ -91,6 +96,10 @@ class ScanReport:
     records: int = 0
     damage: list[str] = field(default_factory=list)
     """One line per damaged stretch that was skipped (byte offset and what was there)."""
+    bad_indexes: list[int] = field(default_factory=list)
+    """Byte offsets of the chunks whose message indexes do not match their messages."""
+    unindexed: int = 0
+    """Messages those indexes miss or misplace: what a reader that trusts them would lose or refuse."""
 
 
 def metadata_crc(name: str, values: dict[str, str]) -> str:
@@ -138,15 +147,19 @@ class ChunkPayloads(NamedTuple):
     by_channel: dict[int, list[bytes]]
 
 
-def _chunk_records(chunk: Chunk, grouped: bool = False) -> list[McapRecord | RawMessage | ChunkPayloads]:
+def _chunk_records(
+    chunk: Chunk, grouped: bool = False
+) -> tuple[list[McapRecord | RawMessage | ChunkPayloads], _IndexCheck | None]:
     """The records of a chunk whose CRC checks: schemas and channels parsed by mcap; messages as
     :class:`RawMessage` (one ``unpack_from`` each, several times faster than mcap's ``Message``) or,
-    ``grouped``, as one :class:`ChunkPayloads` (faster still: no object per message)."""
+    ``grouped``, as one :class:`ChunkPayloads` (faster still: no object per message); and the check
+    its message indexes must pass."""
     data = _checked_chunk_data(chunk)
     if data is None:  # lz4 and the like: not written by lfbl; mcap's own path handles them
-        return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0)
+        return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0), None
     records: list[McapRecord | RawMessage | ChunkPayloads] = []
     by_channel: defaultdict[int, list[bytes]] = defaultdict(list)
+    counts: defaultdict[int, int] = defaultdict(int)
     pos, end_of_data, unpack = 0, len(data), struct.unpack_from
     head = _MESSAGE_HEAD.unpack_from
     message = Opcode.MESSAGE
@@ -162,13 +175,59 @@ def _chunk_records(chunk: Chunk, grouped: bool = False) -> list[McapRecord | Raw
             if grouped:
                 by_channel[channel].append(data[pos + 31 : end])
             else:
+                counts[channel] += 1
                 records.append(RawMessage(*unpack("<HIQQ", data, pos + _FRAME), data[pos + 31 : end]))
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             records.append(_parse(data, pos, opcode, end))
         pos = end
     if by_channel:
         records.append(ChunkPayloads(dict(by_channel)))
-    return records
+        counts.update((c, len(p)) for c, p in by_channel.items())
+    return records, _IndexCheck(data, dict(counts))
+
+
+class _IndexCheck:
+    """A chunk's message index records against its messages. An index is right when it lists each of
+    its channel's messages once, by the offset of its record and its log time (checked with numpy at
+    the offsets it gives); every channel with messages needs one."""
+
+    def __init__(self, data: bytes, counts: dict[int, int]) -> None:
+        self._data = np.frombuffer(data, np.uint8)
+        self._counts = counts
+        self._right: dict[int, bool] = {}
+
+    def add(self, body: bytes) -> None:
+        """One message index record's body (after opcode and length)."""
+        if len(body) < 6:
+            self._right[-1] = False
+            return
+        channel, length = struct.unpack_from("<HI", body)
+        if 6 + length != len(body) or length % _INDEX_ENTRY.itemsize or channel in self._right:
+            self._right[channel] = False
+            return
+        entries = np.frombuffer(body, _INDEX_ENTRY, offset=6)
+        self._right[channel] = len(entries) == self._counts.get(channel, -1) and self._points_at(
+            channel, entries
+        )
+
+    def _points_at(self, channel: int, entries: np.ndarray) -> bool:
+        offsets = entries["offset"]
+        if (offsets > len(self._data) - 31).any() or len(np.unique(offsets)) != len(offsets):
+            return False
+        at = offsets.astype(np.int64)[:, None]
+        found_channel = self._data[at + np.arange(9, 11)].copy().view("<u2")[:, 0]
+        found_log = self._data[at + np.arange(15, 23)].copy().view("<u8")[:, 0]
+        return bool(
+            (self._data[offsets] == Opcode.MESSAGE).all()
+            and (found_channel == channel).all()
+            and (found_log == entries["log"]).all()
+        )
+
+    def missed(self) -> int:
+        """Messages of this chunk that its indexes miss or misplace (0: they are right)."""
+        wrong = {c for c in self._counts if not self._right.get(c, False)}
+        extra = any(not ok or c not in self._counts for c, ok in self._right.items())
+        return sum(self._counts[c] for c in wrong) or int(extra)
 
 
 def _checked_chunk_data(chunk: Chunk) -> bytes | None:
@@ -197,7 +256,7 @@ def _resync(data: bytes, start: int) -> int | None:
             try:
                 chunk = _parse(data, pos, Opcode.CHUNK, frame[1])
                 if isinstance(chunk, Chunk) and chunk.uncompressed_crc != 0:
-                    _chunk_records(chunk)
+                    _checked_chunk_data(chunk)
                     return pos
             except _PARSE_ERRORS:
                 pass
@@ -216,51 +275,51 @@ def _summary_intact(data: bytes, footer: Footer, footer_pos: int) -> bool:
 def checked_records(
     data: bytes, report: ScanReport, grouped: bool = False
 ) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
-    """Every record of an MCAP file that passes its checks, chunks unpacked, in file order, as
-    ``(in_summary, record)``; damaged stretches are skipped and described in ``report.damage``.
-    A chunk's messages come as :class:`RawMessage` records, or ``grouped`` as one
-    :class:`ChunkPayloads` per chunk.
-
-    Raises:
-        NotMcapError: the data do not start with the MCAP magic.
-    """
+    """Every record of an MCAP file that passes its checks, chunks unpacked (messages as
+    :class:`RawMessage`, or ``grouped`` one :class:`ChunkPayloads` a chunk), in file order, as
+    ``(in_summary, record)``; what is skipped is described in ``report``. Raises NotMcapError: the
+    data do not start with the MCAP magic."""
     if not data.startswith(MAGIC):
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
+    indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
     while pos < len(data):
         frame = _frame(data, pos)
-        if frame is not None and frame[0] in _SKIPPED:
+        if frame is not None and frame[0] == Opcode.MESSAGE_INDEX and indexes is not None:
+            indexes[1].add(data[pos + _FRAME : frame[1]])
             pos = report.bytes_read = frame[1]
             continue
+        indexes = _close_indexes(indexes, report)
+        if frame is not None and frame[0] in _SKIPPED | {Opcode.MESSAGE_INDEX}:
+            pos = report.bytes_read = frame[1]  # a dropped chunk's indexes, or a summary record
+            continue
         if frame is None or frame[0] not in _PARSERS:
-            resumed = _resync(data, pos + 1)
-            if resumed is None:
-                if frame is not None:
-                    report.damage.append(f"byte {pos}: a record of unknown kind {frame[0]:#04x}")
+            if (resumed := _skip_damage(data, pos, frame, report)) is None:
                 return  # a cut (or damaged) tail: everything before it has been yielded
-            report.damage.append(f"bytes {pos}–{resumed}: unreadable records, skipped to the next chunk")
             pos = resumed
             continue
         opcode, end = frame
         try:
             record = _parse(data, pos, opcode, end)
-            inner = _chunk_records(record, grouped) if isinstance(record, Chunk) else [record]
+            inner, check = _chunk_records(record, grouped) if isinstance(record, Chunk) else ([record], None)
         except _PARSE_ERRORS as err:
             what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
             report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")
             pos = end
             continue
+        if check is not None:
+            indexes = (pos, check)
         if isinstance(record, DataEnd):
             in_summary = True
+            if record.data_section_crc not in (0, zlib.crc32(data[:pos])):
+                report.damage.append(
+                    "the data section fails its CRC check (a byte outside the chunks changed)"
+                )
         if isinstance(record, Footer):
-            intact = _summary_intact(data, record, pos)
-            if not intact:
-                report.damage.append("the summary section fails its CRC check; it was not used")
-            for kept in summary if intact else []:
-                yield True, kept
-            report.complete = data[end:] == MAGIC
-            report.bytes_read = end + len(MAGIC) if report.complete else end
+            if not in_summary:
+                report.damage.append("no data end record before the footer: it was damaged")
+            yield from _summary(data, record, pos, end, summary, report)
             return
         for one in inner:
             if isinstance(one, Metadata) and not metadata_intact(one):
@@ -271,5 +330,36 @@ def checked_records(
                 summary.append(one)  # held back until the footer's CRC vouches for it
             else:
                 yield False, one
-        pos = end
-        report.bytes_read = pos
+        pos = report.bytes_read = end
+    _close_indexes(indexes, report)
+
+
+def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport) -> int | None:
+    """Where to go on after an unreadable record at ``pos``: the next chunk that checks, or None."""
+    resumed = _resync(data, pos + 1)
+    if resumed is None:
+        if frame is not None:
+            report.damage.append(f"byte {pos}: a record of unknown kind {frame[0]:#04x}")
+        return None
+    report.damage.append(f"bytes {pos}–{resumed}: unreadable records, skipped to the next chunk")
+    return resumed
+
+
+def _summary(
+    data: bytes, footer: Footer, pos: int, end: int, summary: list, report: ScanReport
+) -> Iterator[tuple[bool, McapRecord]]:
+    """The summary's records held back, if the footer's CRC vouches for them; the file's end."""
+    intact = _summary_intact(data, footer, pos)
+    if not intact:
+        report.damage.append("the summary section fails its CRC check; it was not used")
+    for kept in summary if intact else []:
+        yield True, kept
+    report.complete = data[end:] == MAGIC
+    report.bytes_read = end + len(MAGIC) if report.complete else end
+
+
+def _close_indexes(indexes: tuple[int, _IndexCheck] | None, report: ScanReport) -> None:
+    """Count what a chunk's message indexes (now all read) miss."""
+    if indexes is not None and (missed := indexes[1].missed()):
+        report.bad_indexes.append(indexes[0])
+        report.unindexed += missed

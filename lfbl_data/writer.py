@@ -2,8 +2,10 @@
 
 Rules: one zstd chunk per episode (the chunk is closed at every episode's end and never in between,
 so a SIGKILL, a cut or a bad CRC loses at most one episode), every metadata record carries a CRC of
-its own (MCAP does not checksum metadata), and the file is written under an exclusively created
-``NAME.part`` and moved to ``NAME`` only when it is complete (:mod:`lfbl_data.files`).
+its own (MCAP does not checksum metadata) and is written twice, at the start and at the end (a
+damaged ``lfbl.format`` or ``lfbl.run`` record costs nothing), a topic's channel is declared where
+it is first written, and the file is written under an exclusively created ``NAME.part`` and moved to
+``NAME`` only when it is complete (:mod:`lfbl_data.files`).
 """
 
 from __future__ import annotations
@@ -90,8 +92,8 @@ class LogWriter:
             "first_episode": str(first_episode),
             **package_versions(),
         }
-        self._add_metadata("lfbl.format", file_info)
-        for name, record in (metadata or {}).items():
+        self._records = {"lfbl.format": file_info, **(metadata or {})}
+        for name, record in self._records.items():
             self._add_metadata(name, record)
         self._mcap.flush()
 
@@ -220,6 +222,8 @@ class LogWriter:
             "steps": str(self.steps_written),
         }
         with self._writes():
+            for name, record in self._records.items():  # a second copy: one damaged record costs nothing
+                self._add_metadata(name, record)
             self._add_metadata("lfbl.end", end)
             self._mcap.finish()
             self._file.close()

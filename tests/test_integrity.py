@@ -229,3 +229,114 @@ def test_report_json_is_pure_json_with_warnings_on_stderr(small_log, tmp_path):
     assert result.returncode == 0, result.stderr
     assert np.isfinite(json.loads(result.stdout)[str(cut)]["steps"])
     assert "cut short" in result.stderr
+
+
+def _damage(data: bytes, offset: int, value: int) -> bytes:
+    damaged = bytearray(data)
+    damaged[offset] = value
+    return bytes(damaged)
+
+
+def _read_and_recover(path: Path, tmp_path: Path, reference) -> tuple[str, object]:
+    """(read_log's warning, the recovered log): every row kept unchanged, the recovered file read by
+    mcap's SeekingReader (which trusts the indexes) with every message lfbl's own reader gets."""
+    log, text = read_quietly(path)
+    assert log is not None, "refused"
+    assert_values_unchanged(log, reference)
+    fixed = path.with_name(path.stem + "-fixed.mcap")
+    recover(path, fixed, overwrite=True)
+    again, _ = read_quietly(fixed)
+    with open(fixed, "rb") as f:
+        indexed = list(SeekingReader(f, validate_crcs=True).iter_messages())
+    with open(fixed, "rb") as f:
+        streamed = list(NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert len(indexed) == len(streamed) and again.steps.height == sum(
+        c.topic == STEP_TOPIC for _, c, _ in indexed
+    )
+    assert_values_unchanged(again, reference)
+    return text, again
+
+
+def _message_indexes(data: bytes) -> list[tuple[int, int]]:
+    return [(s, e) for op, s, e in top_level_records(data) if op == 0x07]
+
+
+def test_a_wrong_message_index_is_named_with_what_an_indexed_reader_would_lose(small_log, tmp_path):
+    """One byte of a message index set to 0x0B: lfbl still reads every step, but says what Foxglove,
+    which trusts the index, loses, and names recover; recover's file has every message indexed."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    start, _ = _message_indexes(data)[0]  # the first chunk's /lfbl/step index
+    bad = tmp_path / "index.mcap"
+    bad.write_bytes(_damage(data, start + 9 + 6 + 8, 0x0B))  # the first entry's offset
+    text, again = _read_and_recover(bad, tmp_path, reference)
+    assert "message indexes of 1 chunk(s)" in text and "would lose or refuse 8 message(s)" in text
+    assert "lfbl-collect recover" in text
+    assert again.steps.height == reference.steps.height and not again.salvage.damage
+
+
+def test_a_message_index_turned_into_a_message_is_dropped_not_read(small_log, tmp_path):
+    """The opcode of a message index flipped to a message's: a bare message on /lfbl/step that lfbl
+    never writes. Format 2 refused the whole log and recover copied the garbage."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    start, _ = _message_indexes(data)[0]
+    bad = tmp_path / "opcode.mcap"
+    bad.write_bytes(_damage(data, start, 0x05))
+    text, again = _read_and_recover(bad, tmp_path, reference)
+    assert "outside any chunk" in text and "message indexes of 1 chunk(s)" in text
+    assert again.steps.height == reference.steps.height
+
+
+def test_a_chunk_turned_into_metadata_loses_its_episode_and_adds_no_record(small_log, tmp_path):
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    chunk = next(s for op, s, _ in top_level_records(data) if op == 0x06)
+    bad = tmp_path / "meta.mcap"
+    bad.write_bytes(_damage(data, chunk, 0x0C))
+    log, text = read_quietly(bad)
+    assert "" not in log.metadata and set(log.metadata) == set(reference.metadata)
+    assert "no CRC key" in text and "episode(s) 0 are lost" in text
+    _, again = _read_and_recover(bad, tmp_path, reference)
+    assert "" not in again.metadata and again.episodes["episode"].to_list() == [1, 2]
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_a_damaged_format_record_no_longer_makes_the_log_unreadable(small_log, tmp_path, cut):
+    """The lfbl.format record's value damaged: a complete log reads it from its second copy, a .part
+    (no second copy yet) from what its channels show; recover writes a log that reads cleanly."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    meta = [(s, e) for op, s, e in top_level_records(data) if op == 0x0C]
+    start, end = meta[0]
+    assert b"lfbl.format" in data[start:end]
+    damaged = _damage(data, data.index(b"version", start) + 2, 0x21)  # its key garbled: the CRC fails
+    if cut:
+        damaged = damaged[: next(e for op, _, e in top_level_records(data) if op == 0x06) + 1]
+    bad = tmp_path / "format.mcap"
+    bad.write_bytes(damaged)
+    text, again = _read_and_recover(bad, tmp_path, reference)
+    assert "'lfbl.format' fails its CRC" in text
+    if cut:
+        assert "read as format 3" in text
+    assert (
+        again.metadata["lfbl.format"]["version"] == "3"
+        and again.metadata["lfbl.run"] == reference.metadata["lfbl.run"]
+    )
+
+
+@pytest.mark.slow
+def test_no_changed_byte_goes_unreported(small_log, tmp_path):
+    """A changed byte anywhere in a log (every byte outside the chunks, metadata and schema records,
+    every 31st inside them): the log is refused in one line or read with a warning, never silently; what is
+    read is unchanged. The data section's CRC covers what no other check does: message indexes, the
+    header, record framing."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    bad = tmp_path / "bad.mcap"
+    silent = []
+    bulky = [(s, e) for op, s, e in top_level_records(data) if op in (0x03, 0x06, 0x0C)]
+    offsets = [o for o in range(len(data)) if o % 31 == 0 or not any(s + 9 < o < e for s, e in bulky)]
+    for offset in offsets:
+        bad.write_bytes(_damage(data, offset, data[offset] ^ 0x01))
+        log, text = read_quietly(bad)
+        if log is not None:
+            assert_values_unchanged(log, reference)
+            if not text:
+                silent.append(offset)
+    assert silent == []
