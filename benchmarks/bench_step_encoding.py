@@ -1,17 +1,15 @@
-"""What the step topic's JSON costs against a fixed-layout binary encoding of the same fields.
+"""Format 2's JSON steps beside format 3's ROS 2 CDR steps: size, CPU time to collect and to read.
 
-A question for the log contract, not a feature: the binary layout here (a 4-byte header, then every
-field at its natural alignment, as ROS 2 CDR lays out a message of fixed-size fields) is written only
-by this script. On the 64,000 steps of the collector's default 256 episodes it times, for each
-encoding of ``/lfbl/step`` (the other topics stay JSON):
+Format 3 writes ``/lfbl/step`` as CDR (:mod:`lfbl_data.cdr`); format 2 wrote it as JSON, encoded by
+polars' ``json_encode`` and parsed by ``read_ndjson``. This script puts format 2's step encoding back
+for its JSON rounds (the reader still reads format 2), so both formats are written and read by
+today's code and differ only in the step encoding. On the collector's default 256 episodes it times,
+each round both formats one after the other:
 
-- encoding the steps (lfbl: polars ``json_encode``; binary: one numpy structured array);
-- decoding them (lfbl: polars ``read_ndjson`` against the step schema; binary: ``np.frombuffer``);
-- the whole collection (rollout, encoding, lfbl's chunk writer) and mcap's Writer on the same
-  messages, already encoded: the ratio the log contract's target is set on;
-- mcap's NonSeekingReader iterating the file, and lfbl's CRC-checked record walk over it.
-
-Each line is the median of the rounds; every round times both encodings, one after the other.
+- the whole collection (rollout + encoding + writing), in CPU-seconds per 10⁶ steps (the writer
+  thread's included), and in wall time against mcap's Writer on the same messages, already encoded;
+- ``read_log`` cold, in CPU-seconds per 10⁶ steps, and against mcap's NonSeekingReader iterating
+  the same file (decoding nothing), the ratio the log contract's goal is set on.
 
     python benchmarks/bench_step_encoding.py [--rounds 5]
 """
@@ -19,60 +17,59 @@ Each line is the median of the rounds; every round times both encodings, one aft
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import statistics
 import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import polars as pl
 from bench_collect import writer_floor
 from mcap.reader import NonSeekingReader
 
 import lfbl_data.encode as encode
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from lfbl_data import schema
+from lfbl_data import read_log, schema
 from lfbl_data.config import load_config
-from lfbl_data.scan import ChunkPayloads, ScanReport, checked_records
 
-FIELDS = [("episode", "<i8"), ("step", "<i8"), ("t", "<f8")]
-FIELDS += [(f"{g}.{f}", "<f8") for g, fields in schema.STEP_GROUPS.items() for f in fields]
-FIELDS += [("clipped", "u1"), ("speed_guard", "u1")]
-BINARY = np.dtype([("header", "<u4"), *FIELDS])
-JSON_STEPS = encode._steps
+CDR_STEPS = encode._steps
 
 
-def binary_steps(batch, valid, rows) -> list[bytes]:
-    record = np.zeros(len(rows.step), BINARY)
-    record["header"] = 0x0100  # CDR's little-endian encapsulation
-    record["episode"], record["step"], record["t"] = rows.episode, rows.step, rows.step * batch.dt
+def json_steps(batch, valid, rows) -> list[bytes]:
+    """Format 2's /lfbl/step: one JSON object a step, groups as sub-objects, encoded by polars."""
+    columns = {"episode": rows.episode, "step": rows.step, "t": rows.step * batch.dt}
     for group, fields in schema.STEP_GROUPS.items():
         values = getattr(batch, group)[valid]
-        for i, field in enumerate(fields):
-            record[f"{group}.{field}"] = values[:, i]
-    record["clipped"], record["speed_guard"] = batch.clipped[valid], batch.speed_guard[valid]
-    data, size = record.tobytes(), BINARY.itemsize
-    return [data[i : i + size] for i in range(0, len(data), size)]
+        columns[group] = pl.DataFrame({f: values[:, i] for i, f in enumerate(fields)}).to_struct()
+    columns |= {"clipped": batch.clipped[valid], "speed_guard": batch.speed_guard[valid]}
+    return encode.json_payloads(pl.DataFrame(columns))
 
 
-def step_payloads(path: Path) -> list[bytes]:
-    data = path.read_bytes()
-    step = schema.CHANNEL_IDS[schema.STEP_TOPIC]
-    chunks = checked_records(data, ScanReport(file_size=len(data)), grouped=True)
-    return [p for _, r in chunks if isinstance(r, ChunkPayloads) for p in r.by_channel.get(step, [])]
+@contextlib.contextmanager
+def step_format(name: str):
+    """Write /lfbl/step as format 3 does (``cdr``) or as format 2 did (``json``)."""
+    if name == "cdr":
+        yield
+        return
+    spec = schema.TOPICS[schema.STEP_TOPIC]
+    legacy = schema.STEP_MESSAGE.json_schema
+    schema.TOPICS[schema.STEP_TOPIC] = schema.TopicSchema(
+        legacy["title"], "jsonschema", json.dumps(legacy).encode(), "json"
+    )
+    encode._steps = json_steps
+    try:
+        yield
+    finally:
+        schema.TOPICS[schema.STEP_TOPIC], encode._steps = spec, CDR_STEPS
 
 
-DECODERS = {
-    "json": lambda lines: pl.read_ndjson(b"\n".join(lines), schema=schema.step_polars_schema()),
-    "binary": lambda lines: pl.from_numpy(np.frombuffer(b"".join(lines), BINARY)[[n for n, _ in FIELDS]]),
-}
-
-
-def timed(fn, *args, **kwargs) -> float:
-    start = time.perf_counter()
+def cpu(fn, *args, **kwargs) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of every thread of this process)."""
+    wall, used = time.perf_counter(), time.process_time()
     fn(*args, **kwargs)
-    return time.perf_counter() - start
+    return time.perf_counter() - wall, time.process_time() - used
 
 
 def iterate_only(path: Path) -> None:
@@ -87,45 +84,50 @@ def encoded_messages(path: Path) -> list:
 
 
 def one_round(config, out: Path, r: int, times: defaultdict) -> None:
-    """Collect, write with mcap, iterate, walk and decode once with each step encoding."""
-    for name, steps in (("json", JSON_STEPS), ("binary", binary_steps)):
-        encode._steps = steps
+    for name in ("json", "cdr"):
         path = out / f"{name}-{r}.mcap"
-        times[name, COLLECT].append(timed(collect_bicycle, config, path, progress=False))
-        times[name, WRITER].append(timed(writer_floor, encoded_messages(path)))
-        times[name, ITERATE].append(timed(iterate_only, path))
-        times[name, WALK].append(timed(step_payloads, path))
-        lines = step_payloads(path)
-        times[name, DECODE].append(timed(DECODERS[name], lines))
-        times[name, BYTES].append(statistics.mean(map(len, lines)))
-    encode._steps = JSON_STEPS
-
-
-COLLECT, WRITER = "collection (rollout + encode + write)", "mcap Writer, messages pre-encoded"
-ITERATE, WALK = "mcap NonSeekingReader, iterate only", "lfbl record walk (CRCs checked)"
-DECODE, BYTES = "decode the steps", "bytes a step"
+        with step_format(name):
+            times[name, "collect"].append(cpu(collect_bicycle, config, path, progress=False))
+        times[name, "writer"].append(cpu(writer_floor, encoded_messages(path)))
+        times[name, "iterate"].append(cpu(iterate_only, path))
+        times[name, "read"].append(cpu(read_log, path))
+        times[name, "bytes"].append((path.stat().st_size, 0.0))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=5, help="rounds, each timing both encodings")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds, each timing both formats")
     args = parser.parse_args()
     config = load_config(BicycleCollectConfig, overrides=["episodes=256"])
+    steps = config.episodes * config.steps
     times: defaultdict = defaultdict(list)
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             one_round(config, Path(tmp), r, times)
-    median = {key: statistics.median(values) for key, values in times.items()}
-    print(f"/lfbl/step encodings, {config.episodes * config.steps:,} steps, median of {args.rounds} rounds")
-    print(f"{'':<42}{'JSON (lfbl)':>14}{'binary':>14}")
-    for what in (BYTES, COLLECT, WRITER, ITERATE, WALK, DECODE):
-        unit = "" if what == BYTES else " s"
-        print(f"{what:<42}{median['json', what]:>12.3f}{unit:<2}{median['binary', what]:>12.3f}{unit:<2}")
-    for name in ("json", "binary"):
-        read = median[name, WALK] + median[name, DECODE]
+
+    def median(name: str, what: str, part: int) -> float:
+        return statistics.median(t[part] for t in times[name, what])
+
+    def ratio(name: str, base: str, what: str) -> str:
+        ratios = [b[0] / w[0] for b, w in zip(times[name, base], times[name, what], strict=True)]
+        return f"{statistics.median(ratios):.2f}× (rounds {min(ratios):.2f}–{max(ratios):.2f}×)"
+
+    per = 1e6 / steps
+    print(f"{steps:,} steps (bicycle, random v), median of {args.rounds} rounds")
+    print(f"{'':<52}{'format 2 (JSON)':>17}{'format 3 (CDR)':>17}")
+    rows = [
+        ("file size [bytes a step]", lambda n: median(n, "bytes", 0) / steps),
+        ("collection [CPU-s per 10⁶ steps]", lambda n: median(n, "collect", 1) * per),
+        ("collection [wall s per 10⁶ steps]", lambda n: median(n, "collect", 0) * per),
+        ("read_log cold [CPU-s per 10⁶ steps]", lambda n: median(n, "read", 1) * per),
+        ("mcap NonSeekingReader, iterate only [CPU-s per 10⁶]", lambda n: median(n, "iterate", 1) * per),
+    ]
+    for label, value in rows:
+        print(f"{label:<52}{value('json'):>17.2f}{value('cdr'):>17.2f}")
+    for name, title in (("json", "format 2"), ("cdr", "format 3")):
         print(
-            f"{name}: collection at {median[name, WRITER] / median[name, COLLECT]:.2f}× the Writer's rate; "
-            f"record walk + step decoding at {median[name, ITERATE] / read:.2f}× the iterate-only rate"
+            f"{title}: read_log cold at {ratio(name, 'iterate', 'read')} the iterate-only rate; "
+            f"collection at {ratio(name, 'writer', 'collect')} the mcap Writer's rate"
         )
 
 

@@ -153,6 +153,20 @@ def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
     return json_payloads(pl.DataFrame({"timestamp": _timestamp(times), "frame_id": "world", "pose": pose}))
 
 
+def _transforms(x: np.ndarray, times: np.ndarray) -> list[bytes]:
+    """Foxglove FrameTransform messages world → car at ``times``, so a 3D panel can follow the car."""
+    half_yaw = 0.5 * x[:, 2]
+    zeros = np.zeros(len(x))
+    columns = {
+        "timestamp": _timestamp(times),
+        "parent_frame_id": "world",
+        "child_frame_id": "car",
+        "translation": _struct(("x", "y", "z"), np.c_[x[:, :2], zeros]),
+        "rotation": _struct(("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]),
+    }
+    return json_payloads(pl.DataFrame(columns))
+
+
 def step_topics(
     batch: EpisodeBatch, valid: np.ndarray, rows: Rows, pose_every: int
 ) -> list[tuple[str, np.ndarray, list[bytes]]]:
@@ -167,6 +181,7 @@ def step_topics(
         topics.append((schema.CARRACING_TOPIC, every, _carracing(batch, valid, rows)))
     posed = np.flatnonzero(rows.step % pose_every == 0)
     topics.append((schema.POSE_TOPIC, posed, _poses(batch.x[valid][posed], rows.time[posed])))
+    topics.append((schema.TF_TOPIC, posed, _transforms(batch.x[valid][posed], rows.time[posed])))
     return topics
 
 
@@ -201,20 +216,19 @@ def _tracks(batch: EpisodeBatch, numbers: np.ndarray, starts: np.ndarray) -> lis
             "centerline": [{"x": px, "y": py} for px, py in np.asarray(centerline).tolist()],
         }
         tracks.append(orjson.dumps(track))
-        loop = np.vstack([centerline, centerline[:1]])
-        scenes.append(orjson.dumps(_line_strip(start, f"track-{episode}", loop, TRACK)))
+        scenes.append(orjson.dumps(_road(start, np.asarray(centerline, dtype=float), float(half_width))))
     return [(schema.TRACK_TOPIC, tracks), (schema.TRACK_SCENE_TOPIC, scenes)]
 
 
-def _paths(batch: EpisodeBatch, numbers: np.ndarray, ends: np.ndarray) -> list[tuple[str, list[bytes]]]:
+def _paths(batch: EpisodeBatch, ends: np.ndarray) -> list[tuple[str, list[bytes]]]:
     """The driven path (and the plan followed) of each episode as Foxglove scenes."""
     driven, planned = [], []
-    for e, (episode, end) in enumerate(zip(numbers.tolist(), ends.tolist(), strict=True)):
+    for e, end in enumerate(ends.tolist()):
         path = np.vstack([batch.x[e, : batch.length[e], :2], batch.final_x[e, :2]])
-        driven.append(orjson.dumps(_line_strip(end, f"driven-{episode}", path, DRIVEN)))
+        driven.append(orjson.dumps(_scene(end, "driven", [_line(path, DRIVEN)])))
         if batch.xi_ref is not None:
             plan = np.vstack([batch.xi_ref[e, : batch.length[e]][:, [0, 2]], batch.goal[e, [0, 2]]])
-            planned.append(orjson.dumps(_line_strip(end, f"plan-{episode}", plan, PLANNED)))
+            planned.append(orjson.dumps(_scene(end, "plan", [_line(plan, PLANNED)])))
     return [(schema.PATH_TOPIC, driven)] + ([(schema.PLAN_TOPIC, planned)] if planned else [])
 
 
@@ -242,10 +256,11 @@ def batch_messages(
     for topic, indices, encoded in step_topics(batch, valid, rows, pose_every):
         add(topic, rows.episode[indices], rows.time[indices], rows.step[indices], encoded)
     once = _tracks(batch, numbers, starts) if batch.tracks is not None else []
-    once += [(schema.EPISODE_TOPIC, _episode_ends(batch, numbers)), *_paths(batch, numbers, ends)]
+    once.append((schema.START_TOPIC, _start_markers(batch, numbers, starts)))
+    once += [(schema.EPISODE_TOPIC, _episode_ends(batch, numbers)), *_paths(batch, ends)]
     zeros = np.zeros(len(numbers), dtype=np.int64)
     for topic, encoded in once:
-        at = starts if topic in (schema.TRACK_TOPIC, schema.TRACK_SCENE_TOPIC) else ends
+        at = starts if topic in (schema.TRACK_TOPIC, schema.TRACK_SCENE_TOPIC, schema.START_TOPIC) else ends
         add(topic, numbers, at, zeros, encoded)
     episode, time = np.concatenate(episodes), np.concatenate(times)
     order = np.lexsort((time, episode))  # stable: ties keep the order added
@@ -263,42 +278,83 @@ PLANNED = {"r": 0.9, "g": 0.5, "b": 0.1, "a": 1.0}
 TRACK = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 1.0}
 
 
-def _line_strip(t_ns: int, entity: str, points: np.ndarray, color: dict) -> dict:
-    """A Foxglove SceneUpdate holding one line strip (type 0) through ``points`` (k, 2)."""
-    stamp = {"sec": t_ns // NS, "nsec": t_ns % NS}
+_IDENTITY = {
+    "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+    "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+}
+ROAD = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 0.35}
+START = {"r": 0.1, "g": 0.7, "b": 0.2, "a": 1.0}
+
+
+def _line(points: np.ndarray, color: dict, thickness: float = 0.05) -> dict:
+    """A Foxglove line strip (type 0) through ``points`` (k, 2), its thickness in world units."""
     finite = points[np.isfinite(points).all(axis=1)]
     return {
-        "deletions": [],
-        "entities": [
-            {
-                "timestamp": stamp,
-                "frame_id": "world",
-                "id": entity,
-                "lifetime": {"sec": 0, "nsec": 0},
-                "frame_locked": False,
-                "metadata": [],
-                "arrows": [],
-                "cubes": [],
-                "spheres": [],
-                "cylinders": [],
-                "lines": [
-                    {
-                        "type": 0,
-                        "pose": {
-                            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-                        },
-                        "thickness": 0.05,
-                        "scale_invariant": False,
-                        "points": [{"x": px, "y": py, "z": 0.0} for px, py in finite.tolist()],
-                        "color": color,
-                        "colors": [],
-                        "indices": [],
-                    }
-                ],
-                "triangles": [],
-                "texts": [],
-                "models": [],
-            }
-        ],
+        "type": 0,
+        "pose": _IDENTITY,
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": [{"x": px, "y": py, "z": 0.0} for px, py in finite.tolist()],
+        "color": color,
+        "colors": [],
+        "indices": [],
     }
+
+
+def _scene(
+    t_ns: int, entity: str, lines: list[dict], texts: list[dict] = (), spheres: list[dict] = ()
+) -> dict:
+    """A Foxglove SceneUpdate of one entity. Every episode's entity of a kind has the same id
+    (``driven``, ``plan``, ``track``, ``start``), so each replaces the last one in a 3D panel."""
+    stamp = {"sec": t_ns // NS, "nsec": t_ns % NS}
+    entity = {
+        "timestamp": stamp,
+        "frame_id": "world",
+        "id": entity,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
+        "metadata": [],
+        "arrows": [],
+        "cubes": [],
+        "spheres": list(spheres),
+        "cylinders": [],
+        "lines": lines,
+        "triangles": [],
+        "texts": list(texts),
+        "models": [],
+    }
+    return {"deletions": [], "entities": [entity]}
+
+
+def _road(t_ns: int, centerline: np.ndarray, half_width: float) -> dict:
+    """A CarRacing track: the road surface at its true width, both edges and the centreline."""
+    loop = np.vstack([centerline, centerline[:1]])
+    tangent = np.roll(loop, -1, axis=0) - np.roll(loop, 1, axis=0)
+    tangent[[0, -1]] = loop[1] - loop[-2]  # the loop's seam: one tangent for both ends
+    normal = np.c_[-tangent[:, 1], tangent[:, 0]] / np.maximum(np.hypot(*tangent.T), 1e-12)[:, None]
+    lines = [
+        _line(loop, ROAD, thickness=2 * half_width),
+        _line(loop + half_width * normal, TRACK, thickness=0.3),
+        _line(loop - half_width * normal, TRACK, thickness=0.3),
+        _line(loop, TRACK),
+    ]
+    return _scene(t_ns, "track", lines)
+
+
+def _start_markers(batch: EpisodeBatch, numbers: np.ndarray, starts: np.ndarray) -> list[bytes]:
+    """Where each episode starts: a sphere at its first position and its number beside it."""
+    markers = []
+    for e, (episode, start) in enumerate(zip(numbers.tolist(), starts.tolist(), strict=True)):
+        px, py = (float(v) for v in batch.x[e, 0, :2])
+        pose = {"position": {"x": px, "y": py, "z": 0.0}, "orientation": _IDENTITY["orientation"]}
+        sphere = {"pose": pose, "size": {"x": 0.5, "y": 0.5, "z": 0.5}, "color": START}
+        text = {
+            "pose": pose,
+            "billboard": True,
+            "font_size": 14.0,
+            "scale_invariant": True,
+            "color": START,
+            "text": f"episode {episode} (seed {int(batch.seed[e])})",
+        }
+        markers.append(orjson.dumps(_scene(start, "start", [], [text], [sphere])))
+    return markers

@@ -36,6 +36,13 @@ TYPES: dict[str, tuple[tuple[str, str | Enum], ...]] = {
     "foxglove.Color": (("r", "number"), ("g", "number"), ("b", "number"), ("a", "number")),
     "foxglove.KeyValuePair": (("key", "string"), ("value", "string")),
     "foxglove.PoseInFrame": (("timestamp", "time"), ("frame_id", "string"), *_POSED),
+    "foxglove.FrameTransform": (
+        ("timestamp", "time"),
+        ("parent_frame_id", "string"),
+        ("child_frame_id", "string"),
+        ("translation", "foxglove.Vector3"),
+        ("rotation", "foxglove.Quaternion"),
+    ),
     "foxglove.SceneEntityDeletion": (
         ("timestamp", "time"),
         ("type", Enum("foxglove.SceneEntityDeletionType", (("MATCHING_ID", 0), ("ALL", 1)))),
@@ -107,7 +114,7 @@ TYPES: dict[str, tuple[tuple[str, str | Enum], ...]] = {
         ("entities", "[foxglove.SceneEntity]"),
     ),
 }
-"""Every type reachable from the two lfbl writes (``PoseInFrame`` and ``SceneUpdate``)."""
+"""Every type reachable from the three lfbl writes (``PoseInFrame``, ``FrameTransform``, ``SceneUpdate``)."""
 
 _NSEC = {"minimum": 0, "maximum": 999_999_999}
 _BOUNDS = {("time", "sec"): {"minimum": 0}, ("time", "nsec"): _NSEC, ("duration", "nsec"): _NSEC}

@@ -148,7 +148,7 @@ class ChunkPayloads(NamedTuple):
 
 
 def _chunk_records(
-    chunk: Chunk, grouped: bool = False
+    chunk: Chunk, grouped: bool = False, check_indexes: bool = True
 ) -> tuple[list[McapRecord | RawMessage | ChunkPayloads], _IndexCheck | None]:
     """The records of a chunk whose CRC checks: schemas and channels parsed by mcap; messages as
     :class:`RawMessage` (one ``unpack_from`` each, several times faster than mcap's ``Message``) or,
@@ -159,7 +159,8 @@ def _chunk_records(
         return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0), None
     records: list[McapRecord | RawMessage | ChunkPayloads] = []
     by_channel: defaultdict[int, list[bytes]] = defaultdict(list)
-    counts: defaultdict[int, int] = defaultdict(int)
+    starts: list[int] = []  # each message's offset, for the index check
+    channels: list[int] = []
     pos, end_of_data, unpack = 0, len(data), struct.unpack_from
     head = _MESSAGE_HEAD.unpack_from
     message = Opcode.MESSAGE
@@ -172,62 +173,85 @@ def _chunk_records(
         if end > end_of_data:
             raise ValueError("a record runs past the end of its chunk")
         if opcode == message:
+            if check_indexes:
+                starts.append(pos)
+                channels.append(channel)
             if grouped:
                 by_channel[channel].append(data[pos + 31 : end])
             else:
-                counts[channel] += 1
                 records.append(RawMessage(*unpack("<HIQQ", data, pos + _FRAME), data[pos + 31 : end]))
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             records.append(_parse(data, pos, opcode, end))
         pos = end
     if by_channel:
         records.append(ChunkPayloads(dict(by_channel)))
-        counts.update((c, len(p)) for c, p in by_channel.items())
-    return records, _IndexCheck(data, dict(counts))
+    if not check_indexes:
+        return records, None
+    return records, _IndexCheck(data, np.array(starts, dtype=np.uint64), np.array(channels))
 
 
 class _IndexCheck:
-    """A chunk's message index records against its messages. An index is right when it lists each of
-    its channel's messages once, by the offset of its record and its log time (checked with numpy at
-    the offsets it gives); every channel with messages needs one."""
+    """A chunk's message index records against its messages. An index is right when it lists its
+    channel's messages, each once, by the offset of its record and its log time; every channel with
+    messages needs one. Checked with numpy when the chunk's index records have all been read: one
+    comparison of them all in the order lfbl writes them (by channel, then offset), channel by channel
+    only where that fails."""
 
-    def __init__(self, data: bytes, counts: dict[int, int]) -> None:
-        self._data = np.frombuffer(data, np.uint8)
-        self._counts = counts
-        self._right: dict[int, bool] = {}
+    def __init__(self, data: bytes, starts: np.ndarray, channels: np.ndarray) -> None:
+        self._data, self._starts, self._channels = data, starts, channels
+        self._records: list[tuple[int, bytes]] = []
+        self._malformed = False
 
     def add(self, body: bytes) -> None:
         """One message index record's body (after opcode and length)."""
         if len(body) < 6:
-            self._right[-1] = False
+            self._malformed = True
             return
         channel, length = struct.unpack_from("<HI", body)
-        if 6 + length != len(body) or length % _INDEX_ENTRY.itemsize or channel in self._right:
-            self._right[channel] = False
+        if 6 + length != len(body) or length % _INDEX_ENTRY.itemsize:
+            self._malformed = True
             return
-        entries = np.frombuffer(body, _INDEX_ENTRY, offset=6)
-        self._right[channel] = len(entries) == self._counts.get(channel, -1) and self._points_at(
-            channel, entries
-        )
+        self._records.append((channel, body[6:]))
 
-    def _points_at(self, channel: int, entries: np.ndarray) -> bool:
-        offsets = entries["offset"]
-        if (offsets > len(self._data) - 31).any() or len(np.unique(offsets)) != len(offsets):
-            return False
-        at = offsets.astype(np.int64)[:, None]
-        found_channel = self._data[at + np.arange(9, 11)].copy().view("<u2")[:, 0]
-        found_log = self._data[at + np.arange(15, 23)].copy().view("<u8")[:, 0]
-        return bool(
-            (self._data[offsets] == Opcode.MESSAGE).all()
-            and (found_channel == channel).all()
-            and (found_log == entries["log"]).all()
-        )
+    def _logged(self) -> np.ndarray:
+        """Every message's log time, read from its record (bytes 15–22)."""
+        at = self._starts.astype(np.int64)[:, None] + np.arange(15, 23)
+        return np.frombuffer(self._data, np.uint8)[at].copy().view("<u8")[:, 0]
 
     def missed(self) -> int:
         """Messages of this chunk that its indexes miss or misplace (0: they are right)."""
-        wrong = {c for c in self._counts if not self._right.get(c, False)}
-        extra = any(not ok or c not in self._counts for c, ok in self._right.items())
-        return sum(self._counts[c] for c in wrong) or int(extra)
+        if not len(self._starts):
+            return int(bool(self._records) or self._malformed)
+        entries = np.frombuffer(b"".join(body for _, body in self._records), _INDEX_ENTRY)
+        sizes = [len(body) // _INDEX_ENTRY.itemsize for _, body in self._records]
+        labels = np.repeat(np.array([c for c, _ in self._records], dtype=self._channels.dtype), sizes)
+        order = np.argsort(self._channels, kind="stable")
+        logged = self._logged()
+        if (
+            not self._malformed
+            and np.array_equal(labels, self._channels[order])
+            and np.array_equal(entries["offset"], self._starts[order])
+            and np.array_equal(entries["log"], logged[order])
+        ):
+            return 0
+        return self._missed_by_channel(entries, labels, logged)
+
+    def _missed_by_channel(self, entries: np.ndarray, labels: np.ndarray, logged: np.ndarray) -> int:
+        """The slow path: each channel's messages against its own index record (in any order)."""
+        found = [c for c, _ in self._records]
+        missed = int(
+            self._malformed or len(found) != len(set(found)) or not set(found) <= set(self._channels)
+        )
+        for channel in np.unique(self._channels).tolist():
+            mine = self._channels == channel
+            got = np.sort(entries[labels == channel], order="offset")
+            if not (
+                found.count(channel) == 1
+                and np.array_equal(got["offset"], self._starts[mine])
+                and np.array_equal(got["log"], logged[mine])
+            ):
+                missed += int(mine.sum())
+        return missed
 
 
 def _checked_chunk_data(chunk: Chunk) -> bytes | None:
@@ -283,6 +307,7 @@ def checked_records(
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
+    vouched = _data_crc_holds(data)  # then the indexes are as written: no check of their own
     indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
     while pos < len(data):
         frame = _frame(data, pos)
@@ -302,7 +327,8 @@ def checked_records(
         opcode, end = frame
         try:
             record = _parse(data, pos, opcode, end)
-            inner, check = _chunk_records(record, grouped) if isinstance(record, Chunk) else ([record], None)
+            chunked = isinstance(record, Chunk)
+            inner, check = _chunk_records(record, grouped, not vouched) if chunked else ([record], None)
         except _PARSE_ERRORS as err:
             what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
             report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")
@@ -312,14 +338,12 @@ def checked_records(
             indexes = (pos, check)
         if isinstance(record, DataEnd):
             in_summary = True
-            if record.data_section_crc not in (0, zlib.crc32(data[:pos])):
+            if not vouched and record.data_section_crc not in (0, zlib.crc32(memoryview(data)[:pos])):
                 report.damage.append(
-                    "the data section fails its CRC check (a byte outside the chunks changed)"
+                    "the data section fails its CRC check: a byte outside the chunks changed"
                 )
         if isinstance(record, Footer):
-            if not in_summary:
-                report.damage.append("no data end record before the footer: it was damaged")
-            yield from _summary(data, record, pos, end, summary, report)
+            yield from _summary(data, record, pos, end, summary if in_summary else None, report)
             return
         for one in inner:
             if isinstance(one, Metadata) and not metadata_intact(one):
@@ -334,6 +358,20 @@ def checked_records(
     _close_indexes(indexes, report)
 
 
+def _data_crc_holds(data: bytes) -> bool:
+    """Whether the file ends in a footer after a data end whose CRC vouches for every byte before it
+    (the data section as its writer wrote it, message indexes included)."""
+    footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
+    if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or not data.endswith(MAGIC):
+        return False
+    (summary_start,) = struct.unpack_from("<Q", data, footer_at + _FRAME)
+    end_at = (summary_start or footer_at) - _FRAME - 4  # the data end record: frame and a CRC
+    if not len(MAGIC) <= end_at < footer_at or data[end_at] != Opcode.DATA_END:
+        return False
+    (crc,) = struct.unpack_from("<I", data, end_at + _FRAME)
+    return crc != 0 and zlib.crc32(memoryview(data)[:end_at]) == crc
+
+
 def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport) -> int | None:
     """Where to go on after an unreadable record at ``pos``: the next chunk that checks, or None."""
     resumed = _resync(data, pos + 1)
@@ -346,9 +384,13 @@ def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: S
 
 
 def _summary(
-    data: bytes, footer: Footer, pos: int, end: int, summary: list, report: ScanReport
+    data: bytes, footer: Footer, pos: int, end: int, summary: list | None, report: ScanReport
 ) -> Iterator[tuple[bool, McapRecord]]:
-    """The summary's records held back, if the footer's CRC vouches for them; the file's end."""
+    """The summary's records held back, if the footer's CRC vouches for them; the file's end.
+    ``summary`` None: no data end came before the footer (it was damaged)."""
+    if summary is None:
+        report.damage.append("no data end record before the footer: it was damaged")
+        summary = []
     intact = _summary_intact(data, footer, pos)
     if not intact:
         report.damage.append("the summary section fails its CRC check; it was not used")

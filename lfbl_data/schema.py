@@ -37,6 +37,8 @@ CARRACING_TOPIC = "/lfbl/carracing"
 MEASURED_TOPIC = "/lfbl/measured"
 TRACK_TOPIC = "/lfbl/track"
 TRACK_SCENE_TOPIC = "/lfbl/track/scene"
+TF_TOPIC = "/lfbl/tf"
+START_TOPIC = "/lfbl/start"
 RAW_PREFIX = "/lfbl/raw"
 RAW_TITLE = "lfbl.Raw"
 ROS2_PACKAGE = "lfbl"
@@ -358,7 +360,11 @@ MESSAGES = (
 MESSAGE_OF = {m.topic: m for m in MESSAGES}
 FOXGLOVE_TOPICS = {
     POSE_TOPIC: ("foxglove.PoseInFrame", "5 Hz (every pose_every steps)", "the car in frame `world`"),
-    PATH_TOPIC: ("foxglove.SceneUpdate", "episode end", "the driven path as a line strip (blue)"),
+    PATH_TOPIC: (
+        "foxglove.SceneUpdate",
+        "episode end",
+        "the driven path as a line strip (blue; each episode's replaces the last)",
+    ),
     PLAN_TOPIC: (
         "foxglove.SceneUpdate",
         "episode end, when a plan is followed",
@@ -367,7 +373,17 @@ FOXGLOVE_TOPICS = {
     TRACK_SCENE_TOPIC: (
         "foxglove.SceneUpdate",
         "episode start (CarRacing)",
-        "the centreline as a line strip (grey)",
+        "the road at its true width (grey), its edges and centreline",
+    ),
+    TF_TOPIC: (
+        "foxglove.FrameTransform",
+        "with each pose",
+        "frame `car` in frame `world` (a camera can follow it)",
+    ),
+    START_TOPIC: (
+        "foxglove.SceneUpdate",
+        "episode start",
+        "a marker and the episode's number where it starts",
     ),
 }
 """Topics of Foxglove's own types (their schemas: :mod:`lfbl_data.foxglove`)."""
@@ -400,7 +416,15 @@ def _topic_schema(topic: str) -> TopicSchema:
 _ORDER = (STEP_TOPIC, EPISODE_TOPIC, REFERENCE_TOPIC, POSE_TOPIC, PATH_TOPIC, PLAN_TOPIC)
 TOPICS: dict[str, TopicSchema] = {
     topic: _topic_schema(topic)
-    for topic in (*_ORDER, CARRACING_TOPIC, TRACK_TOPIC, TRACK_SCENE_TOPIC, MEASURED_TOPIC)
+    for topic in (
+        *_ORDER,
+        CARRACING_TOPIC,
+        TRACK_TOPIC,
+        TRACK_SCENE_TOPIC,
+        MEASURED_TOPIC,
+        TF_TOPIC,
+        START_TOPIC,
+    )
 }
 """Every topic an lfbl log may hold, with its schema, in channel order; the reader refuses any other
 (but a recorded source's raw topics)."""

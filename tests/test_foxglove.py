@@ -47,7 +47,7 @@ def parse_like_foxglove(node: dict, path: str = "root") -> None:
         assert kind in ("number", "integer", "boolean", "string"), f"{path}: type {kind!r}"
 
 
-@pytest.mark.parametrize("title", ["foxglove.SceneUpdate", "foxglove.PoseInFrame"])
+@pytest.mark.parametrize("title", ["foxglove.SceneUpdate", "foxglove.PoseInFrame", "foxglove.FrameTransform"])
 def test_schema_equals_foxglove_published_one(title):
     published = json.loads((PUBLISHED / f"{title.removeprefix('foxglove.')}.json").read_text())
     assert structure(foxglove.schema_of(title)) == structure(published)
@@ -83,7 +83,7 @@ def _topics(path) -> tuple[set[str], set[str]]:
     return declared, {c.topic for c in summary.channels.values() if counts.get(c.id, 0) > 0}
 
 
-ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path"}
+ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path", "/lfbl/tf", "/lfbl/start"}
 
 
 def test_a_log_declares_exactly_the_topics_it_writes(tmp_path, fixture_log):
@@ -126,3 +126,35 @@ def test_json_and_polars_schemas_come_from_the_same_declaration():
         assert list(message.json_schema["properties"]) == list(message.polars_schema)
         if not message.cdr:
             assert JSON_SCHEMAS[message.topic] == message.json_schema
+
+
+def _ros2_paths(message) -> set[str]:
+    """Every plottable message path of a CDR message, as Foxglove names it (lower-case fields)."""
+    from lfbl_data import cdr
+    from lfbl_data.schema import ros2_field
+
+    return {
+        f"{message.topic}." + ".".join(ros2_field(part) for part in name.split("."))
+        for name, _ in cdr.fields(message)
+    }
+
+
+def test_the_example_layout_shows_only_topics_and_fields_a_log_has():
+    """examples/foxglove/lfbl-layout.json: every plotted path is a field of a CDR message (by its
+    Foxglove name), every 3D topic is a scene or pose topic, and the camera follows the car's frame."""
+    from lfbl_data.schema import MESSAGES
+    from tests.helpers import ROOT
+
+    layout = json.loads((ROOT / "examples" / "foxglove" / "lfbl-layout.json").read_text())
+    paths = set().union(*(_ros2_paths(m) for m in MESSAGES if m.cdr))
+    panels = layout["configById"]
+    plotted = [p["value"] for key, panel in panels.items() if key.startswith("Plot!") for p in panel["paths"]]
+    assert plotted and set(plotted) <= paths, set(plotted) - paths
+    scene = panels["3D!lfbl"]
+    shown = {TOPICS[t].name for t in scene["topics"]}
+    assert shown <= {"foxglove.SceneUpdate", "foxglove.PoseInFrame"} and scene["followTf"] == "car"
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
