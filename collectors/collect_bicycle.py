@@ -16,6 +16,7 @@ from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimi
 from collectors.controller import ControllerConfig, LinearizingController
 from collectors.corrections import correction_path, learned_controller
 from collectors.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from collectors.plants import PLANTS
 from collectors.policies import (
     PlanPolicy,
     RandomBallPolicy,
@@ -210,6 +211,7 @@ def run_info(config: BicycleCollectConfig, command: str, extra: dict[str, str] |
     """What a bicycle log is recorded with (its ``lfbl.run`` record)."""
     return RunInfo(
         plant_kind="bicycle",
+        units=PLANTS["bicycle"].units,
         command=command,
         policy=config.policy,
         seed=config.seed,

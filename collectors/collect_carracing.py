@@ -51,6 +51,7 @@ from collectors.carracing_stack import (
     load_pedal_map,
 )
 from collectors.corrections import correction_path, learned_controller
+from collectors.plants import PLANTS
 from collectors.policies import sample_ball
 from collectors.rollout import episode_seeds
 from lfbl_data.config import Domain, to_toml
@@ -372,6 +373,7 @@ def collect_carracing(
     seeds = episode_track_seeds(config, first, config.episodes - first if count is None else count)
     info = RunInfo(
         plant_kind="carracing",
+        units=PLANTS["carracing"].units,
         command="lfbl-collect carracing",
         policy=config.policy,
         seed=config.seed,

@@ -29,6 +29,8 @@ class PlantKind:
     """``module:function`` that records this plant (None: it is imported, not simulated)"""
     config: str | None = None
     """``module:Class`` of the collector's config"""
+    units: str = "SI: lengths in m, time in s, angles in rad"
+    """the units its logs' values are in (written into each log's ``lfbl.run`` record)"""
 
     @property
     def simulated(self) -> bool:
@@ -65,9 +67,14 @@ PLANTS: dict[str, PlantKind] = {
             "drive",
             "collectors.collect_carracing:collect_carracing",
             "collectors.collect_carracing:CarRacingCollectConfig",
+            "CarRacing's own: lengths in its world units (not m; the road is 13.3 wide), speeds in "
+            "units/s, time in s, angles in rad",
         ),
         PlantKind(
-            "recorded", "a real car's drive, imported by lfbl-import from a ROS 2 bag or a CSV", "offline"
+            "recorded",
+            "a real car's drive, imported by lfbl-import from a ROS 2 bag or a CSV",
+            "offline",
+            units="SI: lengths in m, time in s, angles in rad (the import's mapping converts the source)",
         ),
     )
 }

@@ -87,10 +87,12 @@ def decode(message: Message, payloads: list[bytes]) -> np.ndarray:
     return records
 
 
-def frame(message: Message, records: np.ndarray) -> pl.DataFrame:
-    """The records as a frame, a column per field (bool fields as booleans)."""
+def frame(message: Message, parts: list[np.ndarray]) -> pl.DataFrame:
+    """Decoded records (one array a chunk) as a frame, a column per field (bool fields as booleans).
+    Each column is gathered from the parts on its own, so the records and the frame are never both
+    whole in memory twice over."""
     columns = {}
     for name, kind in fields(message):
-        values = records[name]
-        columns[name] = values.astype(bool) if kind == "boolean" else np.ascontiguousarray(values)
+        column = np.concatenate([part[name] for part in parts])
+        columns[name] = column.astype(bool) if kind == "boolean" else column
     return pl.DataFrame(columns)

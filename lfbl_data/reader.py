@@ -9,6 +9,8 @@ NDJSON and parsed by polars in one call against a fixed schema.
 from __future__ import annotations
 
 import json
+import mmap
+import os
 import warnings
 from collections import defaultdict
 from collections.abc import Iterator
@@ -166,16 +168,23 @@ def _check_channel(path: Path, channel: Channel, schemas: dict[int, Schema]) -> 
 def checked_file_records(
     path: Path, report: ScanReport, grouped: bool = False
 ) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
-    """:func:`~lfbl_data.scan.checked_records` of a file, refusing one that is not MCAP."""
+    """:func:`~lfbl_data.scan.checked_records` of a file, refusing one that is not MCAP. The file is
+    mapped into memory, not read (the scan releases what it has passed: memory stays bounded)."""
     try:
-        data = path.read_bytes()
+        file = open(path, "rb")
     except IsADirectoryError:
         raise LogFormatError(f"{path} is a folder, not an MCAP file") from None
-    try:
-        yield from checked_records(data, report, grouped)
-    except NotMcapError as err:
-        kind = "is empty" if not data else f"is not an MCAP file: it {err}"
-        raise LogFormatError(f"{path} {kind}; give a log written by lfbl-collect") from None
+    with file:
+        size = os.fstat(file.fileno()).st_size
+        data = mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        try:
+            yield from checked_records(data, report, grouped)
+        except NotMcapError as err:
+            kind = "is empty" if not size else f"is not an MCAP file: it {err}"
+            raise LogFormatError(f"{path} {kind}; give a log written by lfbl-collect") from None
+        finally:
+            if size:
+                data.close()
 
 
 def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
@@ -237,8 +246,8 @@ class _Payloads:
         self.json_steps = _JsonSteps()
 
     def add(self, topic: str, encoding: str, payloads: list[bytes]) -> None:
-        if schema.is_raw_topic(topic):
-            return  # an imported source's raw values: kept in the file, not read here
+        if schema.is_raw_topic(topic) or topic in schema.FOXGLOVE_TOPICS:
+            return  # kept in the file for Foxglove and lfbl-import, not read here
         if encoding == "cdr" and topic in schema.MESSAGE_OF:
             try:
                 self.records[topic].append(cdr.decode(schema.MESSAGE_OF[topic], payloads))
@@ -251,8 +260,8 @@ class _Payloads:
 
     def frame(self, message: schema.Message) -> pl.DataFrame:
         """A per-step topic as a flat frame (``xi_ref.p_x``), from CDR or (formats 1–2) JSON."""
-        if self.records[message.topic]:
-            return cdr.frame(message, np.concatenate(self.records[message.topic]))
+        if parts := self.records.pop(message.topic, None):  # freed as the frame is built
+            return cdr.frame(message, parts)
         frame = _frame(self.json[message.topic], message.polars_schema)
         return frame.unnest([m.name for m in message.members if isinstance(m, schema.Group)], separator=".")
 
@@ -262,9 +271,12 @@ class _Payloads:
         if not self.records[schema.STEP_TOPIC]:
             return legacy
         steps = self.frame(schema.STEP_MESSAGE)
-        measured = self.frame(schema.MEASURED_MESSAGE).rename(
-            {name: schema.column("measured", name) for name in schema.MEASURED_GROUPS["measured"]}
-        )
+        names = {name: schema.column("measured", name) for name in schema.MEASURED_GROUPS["measured"]}
+        if not self.records[schema.MEASURED_TOPIC]:  # a collected log: the columns, null
+            return steps.with_columns(pl.lit(None, pl.Float64).alias(c) for c in names.values()).select(
+                legacy.columns
+            )
+        measured = self.frame(schema.MEASURED_MESSAGE).rename(names)
         measured = measured.with_columns(pl.col(schema.columns("measured")).fill_nan(None))
         joined = steps.join(measured, on=["episode", "step"], how="left", maintain_order="left")
         return joined.select(legacy.columns)
@@ -368,25 +380,29 @@ def _frame(lines: list[bytes], polars_schema: pl.Schema) -> pl.DataFrame:
         raise LogFormatError(f"messages do not match the lfbl log format ({first_line(err)})") from None
 
 
+def _joined(steps: pl.DataFrame, topic: pl.DataFrame) -> pl.DataFrame:
+    """``steps`` with a per-step topic's columns (null where it has no message); a topic with no
+    message at all adds its columns as nulls without a join (a join copies every column)."""
+    if topic.height == 0:
+        columns = (pl.lit(None, dtype).alias(name) for name, dtype in topic.schema.items())
+        return steps.with_columns(c for c in columns if c.meta.output_name() not in ("episode", "step"))
+    return steps.join(topic, on=["episode", "step"], how="left", maintain_order="left")
+
+
 def _decode(payloads: _Payloads) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
     steps = payloads.steps()
     episodes = _frame(payloads.json[schema.EPISODE_TOPIC], schema.episode_polars_schema())
     episodes = episodes.unnest("final", "goal", separator=".").unnest(
         [f"final.{g}" for g in schema.FINAL_GROUPS], separator="."
     )
-    references = payloads.frame(schema.REFERENCE_MESSAGE)
-    carracing = payloads.frame(schema.CARRACING_MESSAGE)
     ends = episodes.select("episode", (pl.col("steps") - 1).alias("step"), "terminated", "truncated")
-    keys = ["episode", "step"]
-    steps = (
-        steps.join(ends, on=keys, how="left", maintain_order="left")
-        .join(references, on=keys, how="left", maintain_order="left")
-        .join(carracing, on=keys, how="left", maintain_order="left")
-        .with_columns(
-            pl.col("terminated").fill_null(False),
-            pl.col("truncated").fill_null(False),
-            pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
-        )
+    steps = _joined(steps, ends)
+    for message in (schema.REFERENCE_MESSAGE, schema.CARRACING_MESSAGE):
+        steps = _joined(steps, payloads.frame(message))
+    steps = steps.with_columns(
+        pl.col("terminated").fill_null(False),
+        pl.col("truncated").fill_null(False),
+        pl.col("episode").is_in(episodes["episode"].implode()).alias("complete"),
     )
     tracks = _frame(payloads.json[schema.TRACK_TOPIC], schema.track_polars_schema())
     return steps, episodes, tracks
@@ -521,12 +537,21 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
     )
     metadata = {**logs[0].metadata, "lfbl.sources": {"files": json.dumps([f.name for f in files])}}
     return Log(
-        steps=pl.concat(steps).sort("episode", "step", maintain_order=True),
+        steps=_in_order(pl.concat(steps, rechunk=False)),
         episodes=pl.concat(episodes).sort("episode", maintain_order=True),
         metadata=metadata,
         salvage=salvage,
         tracks=pl.concat(tracks).sort("episode", maintain_order=True),
     )
+
+
+def _in_order(steps: pl.DataFrame) -> pl.DataFrame:
+    """The steps by episode, then step; sorted (a copy of every column) only where the files' episodes
+    interleave: a fan-out's files hold consecutive episode ranges, so their concatenation is in order."""
+    episode, step = steps["episode"], steps["step"]
+    new_episode = episode.diff().fill_null(1)
+    ordered = ((new_episode > 0) | ((new_episode == 0) & (step.diff().fill_null(1) > 0))).all()
+    return steps if ordered else steps.sort("episode", "step", maintain_order=True)
 
 
 def _fingerprint(path: Path) -> str:

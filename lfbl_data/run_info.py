@@ -49,6 +49,8 @@ class RunInfo:
     """the collector's resolved config, as TOML"""
     correction: str = ""
     """the learned correction the controller ran with (a correction.json's text; empty: nominal)"""
+    units: str = ""
+    """the units the log's values are in (CarRacing's are its own, not SI); empty in logs before format 3"""
     extra: dict[str, str] = field(default_factory=dict)
     """collector-specific keys (CarRacing's hold_steps and geometry, a replay's controller name)"""
 
@@ -67,6 +69,8 @@ class RunInfo:
             "config": self.config,
             "correction": self.correction,
         }
+        if self.units:
+            record["units"] = self.units
         if self.plant is not None:
             record["plant"] = json.dumps(self.plant)
         return record
@@ -110,5 +114,6 @@ class RunInfo:
             plant=table("plant", None) if "plant" in record else None,
             config=record.get("config", ""),
             correction=record.get("correction", ""),
+            units=record.get("units", ""),
             extra={k: v for k, v in record.items() if k not in known},
         )

@@ -20,6 +20,7 @@ Where the bytes are checked:
 
 from __future__ import annotations
 
+import mmap
 import struct
 import zlib
 from collections import defaultdict
@@ -303,13 +304,15 @@ def checked_records(
     :class:`RawMessage`, or ``grouped`` one :class:`ChunkPayloads` a chunk), in file order, as
     ``(in_summary, record)``; what is skipped is described in ``report``. Raises NotMcapError: the
     data do not start with the MCAP magic."""
-    if not data.startswith(MAGIC):
+    if data[: len(MAGIC)] != MAGIC:
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
     vouched = _data_crc_holds(data)  # then the indexes are as written: no check of their own
     indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
+    released = 0
     while pos < len(data):
+        released = _release(data, released, pos)
         frame = _frame(data, pos)
         if frame is not None and frame[0] == Opcode.MESSAGE_INDEX and indexes is not None:
             indexes[1].add(data[pos + _FRAME : frame[1]])
@@ -338,10 +341,7 @@ def checked_records(
             indexes = (pos, check)
         if isinstance(record, DataEnd):
             in_summary = True
-            if not vouched and record.data_section_crc not in (0, zlib.crc32(memoryview(data)[:pos])):
-                report.damage.append(
-                    "the data section fails its CRC check: a byte outside the chunks changed"
-                )
+            _check_data_crc(data, record, pos, vouched, report)
         if isinstance(record, Footer):
             yield from _summary(data, record, pos, end, summary if in_summary else None, report)
             return
@@ -362,14 +362,47 @@ def _data_crc_holds(data: bytes) -> bool:
     """Whether the file ends in a footer after a data end whose CRC vouches for every byte before it
     (the data section as its writer wrote it, message indexes included)."""
     footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
-    if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or not data.endswith(MAGIC):
+    if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or data[-len(MAGIC) :] != MAGIC:
         return False
     (summary_start,) = struct.unpack_from("<Q", data, footer_at + _FRAME)
     end_at = (summary_start or footer_at) - _FRAME - 4  # the data end record: frame and a CRC
     if not len(MAGIC) <= end_at < footer_at or data[end_at] != Opcode.DATA_END:
         return False
     (crc,) = struct.unpack_from("<I", data, end_at + _FRAME)
-    return crc != 0 and zlib.crc32(memoryview(data)[:end_at]) == crc
+    if crc == 0:
+        return False
+    found = 0
+    for lo in range(0, end_at, _RELEASE):
+        with memoryview(data) as view:
+            found = zlib.crc32(view[lo : min(end_at, lo + _RELEASE)], found)
+        _release(data, lo, min(end_at, lo + _RELEASE), at_least=0)
+    return found == crc
+
+
+_RELEASE = 1 << 26
+"""Bytes of a mapped file read before the scan lets the kernel drop them from memory (64 MiB)."""
+
+
+def _release(data: bytes | mmap.mmap, start: int, end: int, at_least: int = _RELEASE) -> int:
+    """Let the kernel drop a mapped file's pages in [start, end) from this process's memory (read
+    again from the file if needed), so a scan holds about the stretch it is at, not the whole file;
+    returns where the pages are released up to (``start`` is one, page-aligned)."""
+    if not isinstance(data, mmap.mmap) or end - start < at_least:
+        return start
+    stop = end - end % mmap.PAGESIZE
+    if stop > start:
+        data.madvise(mmap.MADV_DONTNEED, start, stop - start)
+    return stop
+
+
+def _check_data_crc(
+    data: bytes | mmap.mmap, end: DataEnd, pos: int, vouched: bool, report: ScanReport
+) -> None:
+    if vouched or end.data_section_crc == 0:
+        return
+    with memoryview(data) as view:
+        if zlib.crc32(view[:pos]) != end.data_section_crc:
+            report.damage.append("the data section fails its CRC check: a byte outside the chunks changed")
 
 
 def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport) -> int | None:

@@ -242,7 +242,8 @@ STEP_MESSAGE = Message(
         Group(
             "x",
             STATE,
-            "the state x; for CarRacing the model's state at the hull's centre of mass",
+            "the state x; for CarRacing the model's state at the hull's centre of mass, in CarRacing's "
+            "own units (the run record's units)",
             type="State",
         ),
         Group("u", INPUT, "the input the plant received, after exploration noise and clipping", type="Input"),

@@ -94,6 +94,7 @@ def test_bicycle_steps_and_references_decode_equal_by_two_other_readers(tmp_path
     from lfbl_data.config import load_config
 
     assert assert_rows_match_read_log(fixture_log) == {schema.STEP_TOPIC}
+    assert read_log(fixture_log).run.units == "SI: lengths in m, time in s, angles in rad"
     planned = load_config(BicycleCollectConfig, overrides=['policy="planner"', "episodes=2", "steps=80"])
     path = collect_bicycle(planned, tmp_path / "planned.mcap", progress=False)["path"]
     assert assert_rows_match_read_log(path) == {schema.STEP_TOPIC, schema.REFERENCE_TOPIC}
@@ -106,6 +107,7 @@ def test_carracing_steps_decode_equal_by_two_other_readers(tmp_path):
     config = load_config(CarRacingCollectConfig, overrides=["episodes=1", "steps=40"])
     path = collect_carracing(config, tmp_path / "c.mcap", progress=False)["path"]
     assert assert_rows_match_read_log(path) == {schema.STEP_TOPIC, schema.CARRACING_TOPIC}
+    assert read_log(path).run.units.startswith("CarRacing's own: lengths in its world units (not m")
 
 
 def test_format_2_and_format_3_of_one_collection_read_to_the_same_frames(fixture_log):
@@ -113,7 +115,7 @@ def test_format_2_and_format_3_of_one_collection_read_to_the_same_frames(fixture
     assert (old.metadata["lfbl.format"]["version"], new.metadata["lfbl.format"]["version"]) == ("2", "3")
     assert_frame_equal(old.steps, new.steps, check_exact=True)
     assert_frame_equal(old.episodes, new.episodes, check_exact=True)
-    assert old.metadata["lfbl.run"] == new.metadata["lfbl.run"]
+    assert old.metadata["lfbl.run"] == {k: v for k, v in new.metadata["lfbl.run"].items() if k != "units"}
     assert new.steps.select(pl.col("^measured\\..*$").is_null().all()).row(0) == (True,) * 14
 
 

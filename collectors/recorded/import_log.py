@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from collectors.bicycle import BicycleParams
+from collectors.plants import PLANTS
 from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
 from collectors.recorded.checks import check_steering, clock_warnings, consistency_warnings, value_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
@@ -124,6 +125,7 @@ def _run_info(
         extra["import_warnings"] = json.dumps(warnings)
     return RunInfo(
         plant_kind="recorded",
+        units=PLANTS["recorded"].units,
         command=command or f"lfbl-import {kind} {source}",
         policy="recorded",
         seed=0,
