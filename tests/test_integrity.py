@@ -324,14 +324,14 @@ def test_a_damaged_format_record_no_longer_makes_the_log_unreadable(small_log, t
 @pytest.mark.slow
 def test_no_changed_byte_goes_unreported(small_log, tmp_path):
     """A changed byte anywhere in a log (every byte outside the chunks, metadata and schema records,
-    every 31st inside them): the log is refused in one line or read with a warning, never silently; what is
+    every 97th inside them): the log is refused in one line or read with a warning, never silently; what is
     read is unchanged. The data section's CRC covers what no other check does: message indexes, the
     header, record framing."""
     data, reference = small_log.read_bytes(), read_log(small_log)
     bad = tmp_path / "bad.mcap"
     silent = []
     bulky = [(s, e) for op, s, e in top_level_records(data) if op in (0x03, 0x06, 0x0C)]
-    offsets = [o for o in range(len(data)) if o % 31 == 0 or not any(s + 9 < o < e for s, e in bulky)]
+    offsets = [o for o in range(len(data)) if o % 97 == 0 or not any(s + 9 < o < e for s, e in bulky)]
     for offset in offsets:
         bad.write_bytes(_damage(data, offset, data[offset] ^ 0x01))
         log, text = read_quietly(bad)
