@@ -239,7 +239,9 @@ def _recover(args: argparse.Namespace) -> None:
         "was complete" if report.complete else f"was cut after byte {report.bytes_read} of {report.file_size}"
     )
     if report.damage:
-        state += f" and damaged in {len(report.damage)} place(s), skipped ({report.damage[0]})"
+        state += f" and damaged in {len(report.damage)} place(s), left out ({report.damage[0]})"
+    if report.bad_indexes:
+        state += f"; the message indexes of {len(report.bad_indexes)} chunk(s) were wrong: written anew"
     print(
         f"{args.source} {state}; wrote the {report.records} records that passed their checks to {args.target}"
     )

@@ -57,7 +57,7 @@ class SalvageReport(ScanReport):
             )
         if self.damage:
             parts.append(
-                f"{path} is damaged in {len(self.damage)} place(s), which were skipped: "
+                f"{path} is damaged in {len(self.damage)} place(s) (what fails a check is left out): "
                 + "; ".join(self.damage[:3])
                 + ("; ..." if len(self.damage) > 3 else "")
             )
