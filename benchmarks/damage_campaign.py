@@ -1,5 +1,6 @@
-"""A damage campaign: small logs of three kinds, cut, flipped and opcode-changed, each read by lfbl and
-(with ``--mcap-core``) by ``@mcap/core``, the TypeScript MCAP reader the Foxglove app is built on.
+"""A damage campaign: small logs of four kinds (a random, a planned and a CarRacing log of format 3,
+the test fixture of format 2), cut, flipped and opcode-changed, each read by lfbl and (with
+``--mcap-core``) by ``@mcap/core``, the TypeScript MCAP reader the Foxglove app is built on.
 Every damaged file is also recovered (``lfbl-collect recover``) and the recovered file read again.
 
 It prints, over all files: tracebacks (any error but lfbl's one-line refusal), changed rows (a row
@@ -33,6 +34,7 @@ from lfbl_data.config import load_config
 from lfbl_data.scan import MAGIC
 
 OPCODES = list(range(0x01, 0x11))
+FORMAT_2 = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "bicycle_small_format2.mcap"
 
 
 def logs(folder: Path) -> dict[str, Path]:
@@ -43,6 +45,7 @@ def logs(folder: Path) -> dict[str, Path]:
         "bicycle": Path(collect_bicycle(bicycle, folder / "bicycle.mcap", progress=False)["path"]),
         "planned": Path(collect_bicycle(planned, folder / "planned.mcap", progress=False)["path"]),
         "carracing": Path(collect_carracing(racing, folder / "carracing.mcap", progress=False)["path"]),
+        "format 2": FORMAT_2,  # a log lfbl wrote before format 3 (no data CRC): read as old logs are
     }
 
 
@@ -130,7 +133,7 @@ def main() -> None:
         for i in range(args.files):
             name = list(sources)[i % len(sources)]
             kind, data = damaged(sources[name].read_bytes(), rng)
-            path = folder / f"{i:05d}-{name}-{kind}.mcap"
+            path = folder / f"{i:05d}-{name.replace(' ', '')}-{kind}.mcap"
             path.write_bytes(data)
             log, warned, error = lfbl_read(path)
             counts[kind] += 1
@@ -160,14 +163,14 @@ def main() -> None:
         if args.mcap_core is None:
             return
         for name, path in sources.items():
-            shutil.copy(path, folder / f"reference-{name}.mcap")
+            shutil.copy(path, folder / f"reference-{name.replace(' ', '')}.mcap")
         paths = (
             [p for p, *_ in cases]
             + [f for *_, f in cases if f]
-            + [folder / f"reference-{n}.mcap" for n in sources]
+            + [folder / f"reference-{n.replace(' ', '')}.mcap" for n in sources]
         )
         core = mcap_core(args.mcap_core, paths)
-        whole = {n: core[str(folder / f"reference-{n}.mcap")] for n in sources}
+        whole = {n: core[str(folder / f"reference-{n.replace(' ', '')}.mcap")] for n in sources}
         silent, silent_names, bad_recoveries, core_lost = 0, [], 0, 0
         for path, name, quiet, fixed in cases:
             row = core[str(path)]

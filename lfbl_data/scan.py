@@ -308,7 +308,7 @@ def checked_records(
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
-    vouched = _data_crc_holds(data)  # then the indexes are as written: no check of their own
+    vouched = _opening(data, report)  # then the indexes are as written: no check of their own
     indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
     released = 0
     while pos < len(data):
@@ -320,6 +320,7 @@ def checked_records(
             continue
         indexes = _close_indexes(indexes, report)
         if frame is not None and frame[0] in _SKIPPED | {Opcode.MESSAGE_INDEX}:
+            _out_of_place(frame[0], pos, in_summary, report)
             pos = report.bytes_read = frame[1]  # a dropped chunk's indexes, or a summary record
             continue
         if frame is None or frame[0] not in _PARSERS:
@@ -356,6 +357,13 @@ def checked_records(
                 yield False, one
         pos = report.bytes_read = end
     _close_indexes(indexes, report)
+
+
+def _opening(data: bytes | mmap.mmap, report: ScanReport) -> bool:
+    """Check that the file begins with its header record; whether its data CRC vouches for it."""
+    if data[len(MAGIC) : len(MAGIC) + 1] != bytes([Opcode.HEADER]):
+        report.damage.append("the header record is damaged (the file does not begin with one)")
+    return _data_crc_holds(data)
 
 
 def _data_crc_holds(data: bytes) -> bool:
@@ -403,6 +411,15 @@ def _check_data_crc(
     with memoryview(data) as view:
         if zlib.crc32(view[:pos]) != end.data_section_crc:
             report.damage.append("the data section fails its CRC check: a byte outside the chunks changed")
+
+
+def _out_of_place(opcode: int, pos: int, in_summary: bool, report: ScanReport) -> None:
+    """A record lfbl steps over: in the data section only a message index belongs there (a summary
+    kind or an attachment there is another record whose opcode changed)."""
+    if not in_summary and opcode != Opcode.MESSAGE_INDEX:
+        report.damage.append(
+            f"byte {pos}: a record of kind {opcode:#04x} in the data section (damaged), skipped"
+        )
 
 
 def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport) -> int | None:

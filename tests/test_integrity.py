@@ -340,3 +340,19 @@ def test_no_changed_byte_goes_unreported(small_log, tmp_path):
             if not text:
                 silent.append(offset)
     assert silent == []
+
+
+@pytest.mark.parametrize(("which", "opcode"), [("header", 0x0E), ("header", 0x0B), ("metadata", 0x0A)])
+def test_a_format_2_record_turned_into_a_summary_kind_is_reported(tmp_path, which, opcode):
+    """Format 2 has no data CRC: a header or metadata record whose opcode became a summary kind was
+    stepped over in silence (the damage campaign found them; @mcap/core refuses those files)."""
+    from tests.helpers import FIXTURES
+
+    old = FIXTURES / "bicycle_small_format2.mcap"
+    data, reference = old.read_bytes(), read_log(old)
+    start = next(s for op, s, _ in top_level_records(data) if op == {"header": 0x01, "metadata": 0x0C}[which])
+    bad = tmp_path / "old.mcap"
+    bad.write_bytes(_damage(data, start, opcode))
+    log, text = read_quietly(bad)
+    assert log is not None and text, "read in silence"
+    assert_values_unchanged(log, reference)
