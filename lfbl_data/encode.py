@@ -138,31 +138,30 @@ def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes
     return cdr.encode(schema.CARRACING_MESSAGE, columns)
 
 
-def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
-    """Foxglove PoseInFrame messages of states ``x`` (k, 5) at ``times``: the car's position and yaw."""
+def _placement(x: np.ndarray) -> tuple[pl.Series, pl.Series]:
+    """The car's position (z = 0) and its yaw as a quaternion, of states ``x`` (k, 5)."""
     half_yaw = 0.5 * x[:, 2]
     zeros = np.zeros(len(x))
-    pose = pl.DataFrame(
-        {
-            "position": _struct(("x", "y", "z"), np.c_[x[:, :2], zeros]),
-            "orientation": _struct(
-                ("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]
-            ),
-        }
-    ).to_struct("pose")
+    position = _struct(("x", "y", "z"), np.c_[x[:, :2], zeros])
+    return position, _struct(("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)])
+
+
+def _poses(x: np.ndarray, times: np.ndarray) -> list[bytes]:
+    """Foxglove PoseInFrame messages of states ``x`` (k, 5) at ``times``: the car's position and yaw."""
+    position, orientation = _placement(x)
+    pose = pl.DataFrame({"position": position, "orientation": orientation}).to_struct("pose")
     return json_payloads(pl.DataFrame({"timestamp": _timestamp(times), "frame_id": "world", "pose": pose}))
 
 
 def _transforms(x: np.ndarray, times: np.ndarray) -> list[bytes]:
     """Foxglove FrameTransform messages world → car at ``times``, so a 3D panel can follow the car."""
-    half_yaw = 0.5 * x[:, 2]
-    zeros = np.zeros(len(x))
+    translation, rotation = _placement(x)
     columns = {
         "timestamp": _timestamp(times),
         "parent_frame_id": "world",
         "child_frame_id": "car",
-        "translation": _struct(("x", "y", "z"), np.c_[x[:, :2], zeros]),
-        "rotation": _struct(("x", "y", "z", "w"), np.c_[zeros, zeros, np.sin(half_yaw), np.cos(half_yaw)]),
+        "translation": translation,
+        "rotation": rotation,
     }
     return json_payloads(pl.DataFrame(columns))
 

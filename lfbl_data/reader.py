@@ -187,18 +187,21 @@ def checked_file_records(
                 data.close()
 
 
-def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
-    """The metadata without their ``crc32`` keys. Since format 2 the writer gives every record one (the
-    scan has checked it), so there a record without one is damaged: its key was garbled, or it is not a
+def without_crc_less(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
+    """The metadata records but those without a ``crc32`` key where the format gives every record one
+    (since format 2; the scan has checked the key): such a record is damaged, its key garbled, or not a
     record at all (a chunk whose opcode was flipped to metadata's)."""
-    checked = metadata.get("lfbl.format", {}).get("version") not in (None, "1")
-    kept = {}
-    for name, values in metadata.items():
-        if checked and "crc32" not in values:
-            report.damage.append(f"metadata record {name!r} has no CRC key (damaged), dropped")
-            continue
-        kept[name] = {k: v for k, v in values.items() if k != "crc32"}
-    return kept
+    if metadata.get("lfbl.format", {}).get("version") in (None, "1"):
+        return metadata
+    dropped = [name for name, values in metadata.items() if "crc32" not in values]
+    report.damage += [f"metadata record {name!r} has no CRC key (damaged), dropped" for name in dropped]
+    return {name: values for name, values in metadata.items() if name not in dropped}
+
+
+def _checked_metadata(metadata: dict[str, dict[str, str]], report: ScanReport) -> dict[str, dict[str, str]]:
+    """The metadata that passes its checks, without their ``crc32`` keys."""
+    kept = without_crc_less(metadata, report)
+    return {name: {k: v for k, v in values.items() if k != "crc32"} for name, values in kept.items()}
 
 
 class _JsonSteps:
@@ -298,7 +301,7 @@ def _scan(path: Path) -> tuple[_Payloads, dict[str, dict[str, str]], SalvageRepo
 def _fixed_topic(channel_id: int, metadata: dict[str, dict[str, str]]) -> tuple[str, str] | None:
     """(topic, message encoding) of a channel whose record was lost: fixed since format 2."""
     version = metadata.get("lfbl.format", {}).get("version")
-    topic = {i: t for t, i in schema.CHANNEL_IDS.items()}.get(channel_id)
+    topic = schema.TOPIC_OF_CHANNEL.get(channel_id)
     if version in (None, "1") or topic is None:
         return None
     return topic, schema.TOPICS[topic].message_encoding if version != "2" else "json"
@@ -315,7 +318,7 @@ def infer_format(channels: dict[int, Channel], schemas: dict[int, Schema], metad
     return None
 
 
-def _rebuild_format(metadata: dict, channels: dict, schemas: dict, report: SalvageReport) -> None:
+def rebuild_format(metadata: dict, channels: dict, schemas: dict, report: ScanReport) -> None:
     """Put back a lost ``lfbl.format`` record from what the channels show (marked ``rebuilt``)."""
     if "lfbl.format" in metadata or (version := infer_format(channels, schemas, metadata)) is None:
         return
@@ -357,7 +360,7 @@ def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dic
         report.damage.append(
             f"{outside} message record(s) outside any chunk, which lfbl never writes, dropped"
         )
-    _rebuild_format(metadata, channels, schemas, report)
+    rebuild_format(metadata, channels, schemas, report)
     orphans = 0
     for channel_id, data in waiting.items():
         channel = channels.get(channel_id)

@@ -24,7 +24,8 @@ from lfbl_data.reader import (
     SalvageReport,
     check_source_file,
     checked_file_records,
-    infer_format,
+    rebuild_format,
+    without_crc_less,
 )
 from lfbl_data.run_info import RUN_RECORD
 from lfbl_data.scan import RawMessage, metadata_crc
@@ -81,15 +82,8 @@ def _metadata(
     for record in records:
         if isinstance(record, Metadata):
             found.setdefault(record.name, dict(record.metadata))
-    version = found.get("lfbl.format", {}).get("version") or infer_format(channels, schemas, found)
-    if "lfbl.format" not in found and version is not None:
-        rebuilt = {"version": version, "rebuilt": "true"}
-        found["lfbl.format"] = {**rebuilt, "crc32": metadata_crc("lfbl.format", rebuilt)}
-        report.damage.append(f"its 'lfbl.format' record was lost: rebuilt as format {version}")
-    if version not in (None, "1"):  # every record carries a CRC key since format 2
-        dropped = [name for name, values in found.items() if "crc32" not in values]
-        report.damage += [f"metadata record {name!r} has no CRC key (damaged), dropped" for name in dropped]
-        found = {name: values for name, values in found.items() if name not in dropped}
+    rebuild_format(found, channels, schemas, report)
+    found = without_crc_less(found, report)
     return {name: found[name] for name in sorted(found, key=lambda n: n != "lfbl.format")}
 
 
@@ -98,7 +92,6 @@ def _channels(
 ) -> set[int]:
     """Declare the channels the kept messages use, each under its id; a format 3 channel whose record
     was lost is declared anew from its fixed id. Returns the ids declared."""
-    topics = {i: t for t, i in schema.CHANNEL_IDS.items()}
     schema_ids: dict[tuple[str, str, bytes], int] = {}
     for channel_id in sorted({m.channel_id for m in messages}):
         channel = channels.get(channel_id)
@@ -106,8 +99,8 @@ def _channels(
             kept = schemas[channel.schema_id]
             spec = (kept.name, kept.encoding, kept.data)
             topic, encoding = channel.topic, channel.message_encoding
-        elif version == "3" and channel_id in topics:
-            topic = topics[channel_id]
+        elif version == "3" and channel_id in schema.TOPIC_OF_CHANNEL:
+            topic = schema.TOPIC_OF_CHANNEL[channel_id]
             described = schema.TOPICS[topic]
             spec = (described.name, described.encoding, described.data)
             encoding = described.message_encoding

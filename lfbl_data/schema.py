@@ -441,6 +441,7 @@ CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPICS)}
 """Since format 2 the writer gives each topic this channel id, so a reader that lost the channel
 records (they sit in the chunk of the topic's first message) can still place every message of a later
 chunk."""
+TOPIC_OF_CHANNEL: dict[int, str] = {i: topic for topic, i in CHANNEL_IDS.items()}
 RAW_CHANNELS = max(CHANNEL_IDS.values()) + 1
 """The first channel id of a recorded source's raw topics."""
 

@@ -115,11 +115,10 @@ class LogWriter:
     def _register(self, channel_ids: np.ndarray) -> None:
         """Declare the channels of these ids not yet declared (their schema and channel records go into
         the next chunk): a log declares only the topics it writes, each under its fixed id."""
-        topics = {i: t for t, i in schema.CHANNEL_IDS.items()}
         for channel_id in np.unique(channel_ids).tolist():
             if channel_id in self._mcap.channels:
                 continue
-            topic = topics[channel_id]
+            topic = schema.TOPIC_OF_CHANNEL[channel_id]
             spec = schema.TOPICS[topic]
             if spec.name not in self._schema_ids:
                 self._schema_ids[spec.name] = self._mcap.register_schema(spec.name, spec.encoding, spec.data)
