@@ -7,6 +7,10 @@ folder (time, peak resident memory, the steps frame's size in memory), and ``lfb
 memory at most 2× the steps frame, time linear in steps.
 
     python benchmarks/bench_scale.py [--steps 100000 1000000 10000000] [--direct-steps 1000000]
+        [--direct-set max_epochs=2 polish_iterations=0]
+
+``--direct-set`` passes settings to ``lfbl-learn direct`` (its epochs pass over every step, so a
+10⁷-step log at the default 300 epochs takes hours: fewer epochs bound it).
 """
 
 from __future__ import annotations
@@ -86,6 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[100_000, 1_000_000, 10_000_000])
     parser.add_argument("--direct-steps", type=int, default=1_000_000, help="largest log direct learns from")
+    parser.add_argument("--direct-set", nargs="*", default=[], help="settings for lfbl-learn direct (KEY=VALUE)")
     args = parser.parse_args()
     base = child(BASELINE)["peak"]
     print(f"a process with lfbl imported: {gb(base)} resident")
@@ -108,7 +113,7 @@ def main() -> None:
             for learner in learners:
                 argv = [learner, "--log", str(logs), "--out", str(folder / learner), "--set", "seed=0"]
                 if learner == "direct":
-                    argv.append("--quiet")
+                    argv += [*(x for setting in args.direct_set for x in ("--set", setting)), "--quiet"]
                 learned = child(LEARN, *argv)
                 print(
                     f"{'':>19}lfbl-learn {learner}: {learned['seconds']:7.1f} s, peak {gb(learned['peak'])}",

@@ -1,7 +1,9 @@
-"""A damage campaign: small logs of four kinds (a random, a planned and a CarRacing log of format 3,
-the test fixture of format 2), cut, flipped and opcode-changed, each read by lfbl and (with
-``--mcap-core``) by ``@mcap/core``, the TypeScript MCAP reader the Foxglove app is built on.
-Every damaged file is also recovered (``lfbl-collect recover``) and the recovered file read again.
+"""A damage campaign: small logs of five kinds (a random, a planned, a CarRacing and an imported log
+of format 3, the test fixture of format 2), cut, flipped and opcode-changed, each read by lfbl and
+(with ``--mcap-core``) by ``@mcap/core``, the TypeScript MCAP reader the Foxglove app is built on.
+Every damaged file is also recovered (``lfbl-collect recover``) and the recovered file read again; an
+imported log's raw topics are also mapped again (``lfbl-import log``), which must refuse in one line,
+warn, or give the undamaged log's raw values.
 
 It prints, over all files: tracebacks (any error but lfbl's one-line refusal), changed rows (a row
 read that differs from the undamaged log's), files lfbl reads without a warning while @mcap/core
@@ -29,22 +31,33 @@ from mcap.reader import NonSeekingReader
 
 from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
 from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+from collectors.recorded.import_log import import_recording
+from collectors.recorded.mapping import ImportMap
+from collectors.recorded.sources import read_source
+from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
 from lfbl_data import LogFormatError, read_log, recover
 from lfbl_data.config import load_config
+from lfbl_data.errors import LfblError
 from lfbl_data.scan import MAGIC
 
 OPCODES = list(range(0x01, 0x11))
-FORMAT_2 = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "bicycle_small_format2.mcap"
+ROOT = Path(__file__).resolve().parents[1]
+FORMAT_2 = ROOT / "tests" / "fixtures" / "bicycle_small_format2.mcap"
+CSV_MAP = load_config(ImportMap, ROOT / "examples" / "import" / "racecar_csv.toml")
 
 
 def logs(folder: Path) -> dict[str, Path]:
     bicycle = load_config(BicycleCollectConfig, overrides=["episodes=3", "steps=8"])
     planned = load_config(BicycleCollectConfig, overrides=['policy="planner"', "episodes=2", "steps=20"])
     racing = load_config(CarRacingCollectConfig, overrides=["episodes=1", "steps=30"])
+    synthetic = SyntheticDrive(seconds=6.0)
+    write_csv(folder / "drive.csv", measurements(synthetic, drive(synthetic)))
+    import_recording("csv", folder / "drive.csv", CSV_MAP, folder / "imported.mcap")
     return {
         "bicycle": Path(collect_bicycle(bicycle, folder / "bicycle.mcap", progress=False)["path"]),
         "planned": Path(collect_bicycle(planned, folder / "planned.mcap", progress=False)["path"]),
         "carracing": Path(collect_carracing(racing, folder / "carracing.mcap", progress=False)["path"]),
+        "imported": folder / "imported.mcap",  # its raw topic /lfbl/raw/csv as well as its steps
         "format 2": FORMAT_2,  # a log lfbl wrote before format 3 (no data CRC): read as old logs are
     }
 
@@ -92,6 +105,24 @@ def lfbl_read(path: Path):
     return log, bool(caught), ""
 
 
+def raw_read(path: Path):
+    """(raw values by column or None, warned, traceback text or '') of ``lfbl-import log``'s reading."""
+    try:
+        recording = read_source("log", path, CSV_MAP)
+    except LfblError:
+        return None, True, ""
+    except Exception as err:
+        return None, True, f"{type(err).__name__}: {err}"
+    return recording.raw[0].values, bool(recording.warnings), ""
+
+
+def changed_raw(values: dict, reference: dict) -> bool:
+    """Whether raw values read without a warning differ from the undamaged log's."""
+    return values.keys() != reference.keys() or not all(
+        np.array_equal(values[k], reference[k], equal_nan=True) for k in reference
+    )
+
+
 def changed_rows(log, reference) -> int:
     got = log.steps.drop("complete")
     want = reference.steps.drop("complete").join(got.select("episode", "step"), on=["episode", "step"])
@@ -129,6 +160,7 @@ def main() -> None:
         folder = Path(tmp)
         sources = logs(folder)
         references = {name: read_log(path) for name, path in sources.items()}
+        raw_reference = raw_read(sources["imported"])[0]
         counts, cases = collections.Counter(), []
         for i in range(args.files):
             name = list(sources)[i % len(sources)]
@@ -140,6 +172,14 @@ def main() -> None:
             counts["tracebacks"] += bool(error)
             counts["refused"] += log is None and not error
             counts["changed rows"] += changed_rows(log, references[name]) if log is not None else 0
+            if name == "imported":
+                values, raw_warned, error = raw_read(path)
+                counts["tracebacks"] += bool(error)
+                counts["raw changed silently"] += values is not None and not raw_warned and changed_raw(
+                    values, raw_reference
+                )
+                if error:
+                    print(f"{path.name}: lfbl-import log: {error}")
             fixed = path.with_suffix(".fixed.mcap")
             try:
                 recover(path, fixed)
@@ -158,7 +198,8 @@ def main() -> None:
         print(f"{args.files} damaged files ({kinds})")
         print(
             f"lfbl: {counts['tracebacks']} tracebacks, {counts['changed rows']} changed rows, "
-            f"{counts['refused']} refused in one line"
+            f"{counts['refused']} refused in one line; lfbl-import log: "
+            f"{counts['raw changed silently']} files whose raw values changed without a warning"
         )
         if args.mcap_core is None:
             return

@@ -131,7 +131,12 @@ class ChunkWriter:
         return schema.id
 
     def register_channel(
-        self, topic: str, message_encoding: str, schema_id: int, channel_id: int | None = None
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        channel_id: int | None = None,
+        metadata: dict[str, str] | None = None,
     ) -> int:
         """Declare a channel under ``channel_id`` (default: the next free id)."""
         channel_id = channel_id or max(self.channels, default=0) + 1
@@ -141,7 +146,7 @@ class ChunkWriter:
             topic=topic,
             message_encoding=message_encoding,
             schema_id=schema_id,
-            metadata={},
+            metadata=dict(metadata or {}),
         )
         self.channels[channel.id] = channel
         self._unwritten.append(channel)

@@ -108,7 +108,8 @@ def _channels(
             continue  # neither its record nor a fixed id tells what it is: its messages are dropped
         if spec not in schema_ids:
             schema_ids[spec] = writer.register_schema(*spec)
-        writer.register_channel(topic, encoding, schema_ids[spec], channel_id)
+        metadata = channel.metadata if channel is not None else {}  # a raw topic's fields (lfbl_data.raw)
+        writer.register_channel(topic, encoding, schema_ids[spec], channel_id, metadata)
     return set(writer.channels)
 
 

@@ -466,32 +466,10 @@ def is_raw_topic(topic: str) -> bool:
     return topic.startswith(RAW_PREFIX + "/")
 
 
-def raw_title(name: str) -> str:
-    """A raw topic's schema name, one per source (``lfbl.Raw.odom``; formats 1–2: ``lfbl.Raw`` for all)."""
-    return ".".join([RAW_TITLE, *filter(None, name.split("/"))])
-
-
 def is_raw_title(title: str) -> bool:
-    return title == RAW_TITLE or title.startswith(RAW_TITLE + ".")
-
-
-def raw_schema(name: str, fields: dict[str, bool]) -> dict:
-    """The JSON schema of a raw topic: each field (a dotted path; True: a quaternion) nested by its path;
-    a field is left out of a message where the source has no value (an empty CSV cell)."""
-    root: dict = {"type": "object", "properties": {}}
-    for path, quaternion in fields.items():
-        node = root
-        *parents, leaf = path.split(".")
-        for part in parents:
-            node = node["properties"].setdefault(part, {"type": "object", "properties": {}})
-        node["properties"][leaf] = (
-            _object(tuple(Field(k) for k in "xyzw")) if quaternion else {"type": "number"}
-        )
-    return {
-        "title": raw_title(name),
-        "description": f"The recorded source {name}'s values as they were read, in its own units.",
-        **root,
-    }
+    """A raw topic's schema name: ``lfbl/msg/RawOdom`` (CDR, :mod:`lfbl_data.raw`); before, JSON named
+    ``lfbl.Raw.odom`` (format 3's first logs) or ``lfbl.Raw`` (formats 1–2)."""
+    return title.startswith((f"{ROS2_PACKAGE}/msg/Raw", RAW_TITLE))
 
 
 def legacy_step_polars_schema() -> pl.Schema:

@@ -18,13 +18,13 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 import numpy as np
-import orjson
 
 from lfbl_data import schema
 from lfbl_data.encode import NS, EpisodeBatch, Rows, batch_messages
 from lfbl_data.errors import LfblError, os_advice
 from lfbl_data.files import check_output, exclusive_part, publish
 from lfbl_data.mcap_file import ChunkWriter
+from lfbl_data.raw import RawLayout
 from lfbl_data.scan import metadata_crc
 
 RAW_CHUNK = 20_000
@@ -166,31 +166,17 @@ class LogWriter:
 
     def write_raw(self, name: str, time_ns: np.ndarray, columns: dict[str, np.ndarray]) -> None:
         """A recorded source's values as they were read, on ``/lfbl/raw/NAME`` (``NAME``: a bag's topic
-        or ``csv``): one message per sample, each field nested by its dotted path, so Foxglove plots
-        ``/lfbl/raw/odom.twist.twist.linear.x`` by the bag's own path; a quaternion (four columns) is an
-        {x, y, z, w} object. Written in chunks of ``RAW_CHUNK`` messages."""
-        topic = schema.raw_topic(name)
-        shapes = {path: (np.ndim(c) == 2) for path, c in columns.items()}
-        raw = schema.raw_schema(name, shapes)
-        schema_id = self._mcap.register_schema(raw["title"], "jsonschema", schema.schema_bytes(raw))
+        or ``csv``): one CDR message per sample (:mod:`lfbl_data.raw`), each field nested by its dotted
+        path, so Foxglove plots ``/lfbl/raw/odom.twist.twist.linear.x`` by the bag's own path; a
+        quaternion (four columns) is an {x, y, z, w} group; an empty CSV cell is NaN. Written in chunks
+        of ``RAW_CHUNK`` messages."""
+        layout = RawLayout.of(name, columns)
+        schema_id = self._mcap.register_schema(layout.schema_name, "ros2msg", layout.ros2msg.encode())
         channel_id = max([schema.RAW_CHANNELS - 1, *self._mcap.channels]) + 1
-        channel = self._mcap.register_channel(topic, "json", schema_id, channel_id)
-        values = {path: np.asarray(c, dtype=float).tolist() for path, c in columns.items()}
-        payloads = []
-        for i in range(len(time_ns)):
-            message: dict = {}
-            for path, column in values.items():
-                value = column[i]
-                if shapes[path]:
-                    value = dict(zip("xyzw", value, strict=True))
-                elif value != value:  # NaN: an empty CSV cell, left out of the message
-                    continue
-                node = message
-                *parents, leaf = path.split(".")
-                for part in parents:
-                    node = node.setdefault(part, {})
-                node[leaf] = value
-            payloads.append(orjson.dumps(message))
+        channel = self._mcap.register_channel(
+            schema.raw_topic(name), "cdr", schema_id, channel_id, metadata=layout.metadata
+        )
+        payloads = layout.encode(columns)
         time_ns = np.asarray(time_ns, dtype=np.int64)
         for lo in range(0, len(payloads), RAW_CHUNK):
             hi = min(lo + RAW_CHUNK, len(payloads))

@@ -54,8 +54,9 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 def check_against_schemas(path: Path) -> dict[str, list]:
     """Every message of a log under the format's schema for its topic, decoded by libraries that are
-    not lfbl's: a JSON payload validated by ``jsonschema`` (a raw topic's against the schema the file
-    embeds), a CDR payload decoded by ``mcap-ros2-support``. Returns the decoded messages by topic."""
+    not lfbl's: a JSON payload validated by ``jsonschema``, a CDR payload (a raw topic's under the
+    ros2msg schema the file embeds) decoded by ``mcap-ros2-support``. Returns the decoded messages by
+    topic."""
     import json
 
     import jsonschema
@@ -63,6 +64,7 @@ def check_against_schemas(path: Path) -> dict[str, list]:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
+    from lfbl_data import raw as lfbl_raw
     from lfbl_data import schema as lfbl_schema
 
     class JsonDecoder(BaseFactory):
@@ -81,8 +83,11 @@ def check_against_schemas(path: Path) -> dict[str, list]:
         reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoder()], validate_crcs=True)
         for sch, channel, _, value in reader.iter_decoded_messages(log_time_order=False):
             if lfbl_schema.is_raw_topic(channel.topic):
-                assert lfbl_schema.is_raw_title(sch.name) and channel.message_encoding == "json"
-                validate(value, sch.data)
+                assert lfbl_schema.is_raw_title(sch.name) and channel.message_encoding == "cdr"
+                assert (sch.encoding, sch.name) == (
+                    "ros2msg",
+                    lfbl_raw.RawLayout.of_channel(channel.topic, channel.metadata).schema_name,
+                )
             else:
                 spec = lfbl_schema.TOPICS[channel.topic]
                 assert (sch.name, sch.encoding, sch.data) == (spec.name, spec.encoding, spec.data), (

@@ -42,7 +42,7 @@ def decoded_by_rosbags(path) -> dict[str, pl.DataFrame]:
     store, rows = typestore(), {}
     with open(path, "rb") as f:
         for sch, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
-            if channel.message_encoding == "cdr":
+            if channel.message_encoding == "cdr" and not schema.is_raw_topic(channel.topic):
                 spec = schema.MESSAGE_OF[channel.topic]
                 value = store.deserialize_cdr(message.data, sch.name)
                 rows.setdefault(channel.topic, []).append(_flat(value, spec))
@@ -66,6 +66,32 @@ def assert_rows_match_read_log(path) -> set[str]:
         ours = steps.select(decoded.columns).join(decoded.select("episode", "step"), on=["episode", "step"])
         assert_frame_equal(ours, decoded, check_exact=True)
     return set(topics)
+
+
+def assert_raw_topics_match_lfbl(path) -> set[str]:
+    """rosbags, under the ros2msg each raw topic embeds, reads every raw message equal to the columns
+    lfbl decodes for it (``lfbl-import log``'s source), field by field through the source's names."""
+    from lfbl_data.raw import RawLayout
+
+    store, decoded, payloads = get_typestore(Stores.EMPTY), {}, {}
+    with open(path, "rb") as f:
+        for sch, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False):
+            if schema.is_raw_topic(channel.topic):
+                if channel.topic not in payloads:
+                    store.register(get_types_from_msg(sch.data.decode(), sch.name))
+                    payloads[channel.topic] = (RawLayout.of_channel(channel.topic, channel.metadata), [])
+                payloads[channel.topic][1].append(message.data)
+                decoded.setdefault(channel.topic, []).append(store.deserialize_cdr(message.data, sch.name))
+    for topic, (layout, data) in payloads.items():
+        columns = layout.decode(data)
+        for source, name, width in zip(layout.paths, layout.names, layout.widths, strict=True):
+            values = []
+            for value in decoded[topic]:
+                for part in name.split("."):
+                    value = getattr(value, part)
+                values.append([getattr(value, k) for k in "xyzw"] if width == 4 else value)
+            np.testing.assert_array_equal(np.asarray(values), columns[source])
+    return set(payloads)
 
 
 def test_rosbags_parses_every_definition_and_serializes_the_same_bytes():

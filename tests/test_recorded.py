@@ -152,16 +152,18 @@ def test_the_imported_log_opens_in_foxglove_with_its_raw_topics(imported):
         if embedded.encoding == "jsonschema":
             parse_like_foxglove(json.loads(embedded.data), topic)
     raw = {t: s.name for t, s in schemas.items() if t.startswith("/lfbl/raw/")}
-    assert raw == {"/lfbl/raw/odom": "lfbl.Raw.odom", "/lfbl/raw/drive": "lfbl.Raw.drive"}  # one name each
-    seen = {topic: len(values) for topic, values in check_against_schemas(imported["mcap"]).items()}
+    assert raw == {"/lfbl/raw/odom": "lfbl/msg/RawOdom", "/lfbl/raw/drive": "lfbl/msg/RawDrive"}  # one each
+    decoded = check_against_schemas(imported["mcap"])  # the raw topics by mcap-ros2-support too
+    seen = {topic: len(values) for topic, values in decoded.items()}
     assert {"/lfbl/raw/odom", "/lfbl/raw/drive", "/lfbl/pose", "/lfbl/path", "/lfbl/step"} <= set(seen)
     assert seen["/lfbl/measured"] == seen["/lfbl/step"]
-    odom = json.loads(schemas["/lfbl/raw/odom"].data)["properties"]
-    assert set(odom["pose"]["properties"]["pose"]["properties"]["orientation"]["properties"]) == set("xyzw")
+    odom = decoded["/lfbl/raw/odom"][0]  # a bag's own paths: Foxglove plots /lfbl/raw/odom.twist.twist…
+    assert {"x", "y", "z", "w"} <= set(dir(odom.pose.pose.orientation)) and odom.twist.twist.linear.x > 0
     assert seen["/lfbl/raw/odom"] == 6001 - 50  # every odometry message the bag held, the gap left out
-    from tests.test_cdr import assert_rows_match_read_log
+    from tests.test_cdr import assert_raw_topics_match_lfbl, assert_rows_match_read_log
 
     assert assert_rows_match_read_log(imported["mcap"]) == {"/lfbl/step", "/lfbl/measured"}
+    assert assert_raw_topics_match_lfbl(imported["mcap"]) == {"/lfbl/raw/odom", "/lfbl/raw/drive"}
 
 
 def test_the_import_is_fast_for_ten_thousand_samples(tmp_path):
@@ -601,3 +603,77 @@ def test_infinite_samples_are_dropped_and_counted(tmp_path, sources):
     (warning,) = [w for w in summary["warnings"] if "±inf" in w]
     expected = pl.read_csv(tmp_path / "spiky.csv", infer_schema_length=None)["accel"].is_infinite().sum()
     assert warning.startswith(f"accel: {expected:,} samples were ±inf") and expected > 5
+
+
+def test_csv_columns_named_like_a_real_cars_keep_their_names_for_lfbl_import_log(tmp_path, sources):
+    """Columns named as the IAC logs name theirs ("vx(m/s)", "# time(s)") and two that differ only in
+    case: the raw topic's ROS 2 fields are lower-case names two decoders that are not lfbl's read, each
+    source name is its field's comment, and lfbl-import log maps the source's names again."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    frame = pl.read_csv(sources["dir"] / "drive.csv")
+    names = {c: f"{c}({'ms' if c == 'time_ms' else 'u'})" for c in frame.columns}
+    names["time_ms"] = "# time(ms)"
+    renamed = frame.rename(names).with_columns(pl.col("x(u)").alias("X(u)") * 2)
+    renamed.write_csv(tmp_path / "iac-like.csv")
+    text = CSV_MAP.read_text().replace('field = "time_ms"', 'field = "# time(ms)"')
+    for column in frame.columns:
+        text = text.replace(f'field = "{column}"', f'field = "{names[column]}"')
+    (tmp_path / "map.toml").write_text(text)
+    first, again = tmp_path / "first.mcap", tmp_path / "again.mcap"
+    _import("csv", tmp_path / "iac-like.csv", tmp_path / "map.toml", first)
+    _import("log", first, tmp_path / "map.toml", again)
+    every = [*columns("x"), *columns("u"), *columns("v")]
+    assert_allclose(
+        read_log(again).steps.select(every).to_numpy(), read_log(first).steps.select(every).to_numpy()
+    )
+    with open(first, "rb") as f:
+        summary = SeekingReader(f, validate_crcs=True).get_summary()
+    (sch,) = [summary.schemas[c.schema_id] for c in summary.channels.values() if c.topic == "/lfbl/raw/csv"]
+    text = sch.data.decode()
+    assert "float64 vx_u  # vx(u)" in text and "float64 x_u_2  # X(u)" in text
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg(text, sch.name))
+    by_mcap_ros2 = check_against_schemas(first)["/lfbl/raw/csv"]
+    with open(first, "rb") as f:
+        from mcap.reader import make_reader
+
+        messages = [m for _, c, m in make_reader(f).iter_messages(topics=["/lfbl/raw/csv"])]
+    rows = renamed.filter(pl.col("# time(ms)").is_not_null())
+    for i in (0, 1, len(messages) - 1):
+        value = store.deserialize_cdr(messages[i].data, sch.name)
+        expected = rows.row(i, named=True)
+        for source, field in (("x(u)", "x_u"), ("X(u)", "x_u_2"), ("accel(u)", "accel_u")):
+            want = np.nan if expected[source] is None else expected[source]
+            assert_allclose([getattr(value, field), getattr(by_mcap_ros2[i], field)], [want, want])
+
+
+def test_a_recovered_import_keeps_its_raw_topics_mappable(imported, tmp_path):
+    """recover keeps each raw channel's field list (its metadata), so lfbl-import log maps the
+    recovered log as it maps the original."""
+    from lfbl_data.recover import recover
+
+    recover(imported["mcap"], tmp_path / "recovered.mcap")
+    _import("log", tmp_path / "recovered.mcap", ROS_MAP, tmp_path / "again.mcap")
+    every = [*columns("x"), *columns("u"), *columns("v")]
+    first, again = read_log(imported["mcap"]), read_log(tmp_path / "again.mcap")
+    assert_allclose(again.steps.select(every).to_numpy(), first.steps.select(every).to_numpy(), atol=1e-12)
+
+
+def test_an_earlier_logs_json_raw_topic_reads_back_as_columns():
+    """The first format-3 logs (and formats 1–2) hold raw topics as JSON: a field a message leaves
+    out (an empty CSV cell) is NaN there, a quaternion object four columns."""
+    import orjson
+    from mcap.records import Channel
+
+    from collectors.recorded.sources import _raw_topic
+
+    channel = Channel(id=20, topic="/lfbl/raw/odom", message_encoding="json", schema_id=1, metadata={})
+    messages = [
+        {"twist": {"linear": {"x": 1.5}}, "pose": {"orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}},
+        {"pose": {"orientation": {"x": 0, "y": 0, "z": 1, "w": 0}}},
+    ]
+    raw = _raw_topic(channel, np.array([1, 2]), [orjson.dumps(m) for m in messages])
+    assert raw.name == "odom"
+    assert_allclose(raw.values["twist.linear.x"], [1.5, np.nan])
+    assert_allclose(raw.values["pose.orientation"], [[0, 0, 0, 1], [0, 0, 1, 0]])

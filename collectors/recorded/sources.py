@@ -326,30 +326,35 @@ def _read_topics(
     return raw
 
 
-def _raw_messages(
-    path: Path, topics: set[str]
-) -> tuple[dict[str, list[int]], dict[str, list[dict]], list[str]]:
-    """Times and decoded messages of ``topics`` in an imported log, through lfbl's checked scan: a log
-    cut short or damaged gives the messages that pass their checks, and a warning (as read_log)."""
-    import orjson
+def _raw_topics(path: Path, topics: set[str]) -> tuple[dict[str, RawTopic], list[str]]:
+    """The raw ``topics`` of an imported log as columns by the source's names, through lfbl's checked
+    scan: a log cut short or damaged gives the messages that pass their checks, and a warning (as
+    read_log). Format 3's raw topics are CDR (:mod:`lfbl_data.raw`); earlier logs' are JSON."""
     from mcap.records import Channel, Message
 
+    from lfbl_data.cdr import CdrError
     from lfbl_data.reader import checked_file_records
     from lfbl_data.scan import RawMessage, ScanReport
 
     report = ScanReport(file_size=Path(path).stat().st_size)
-    channels: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
     stamps: dict[str, list[int]] = {t: [] for t in topics}
-    messages: dict[str, list[dict]] = {t: [] for t in topics}
+    payloads: dict[str, list[bytes]] = {t: [] for t in topics}
     try:
         for _, record in checked_file_records(Path(path), report):
             if isinstance(record, Channel) and record.topic in topics:
-                channels[record.id] = record.topic
+                channels[record.id] = record
             elif isinstance(record, RawMessage | Message) and record.channel_id in channels:
-                topic = channels[record.channel_id]
+                topic = channels[record.channel_id].topic
                 stamps[topic].append(record.log_time)
-                messages[topic].append(orjson.loads(record.data))
-    except (ValueError, orjson.JSONDecodeError) as err:
+                payloads[topic].append(record.data)
+        found = {c.topic: c for c in channels.values()}
+        raw = {
+            t: _raw_topic(found[t], np.asarray(stamps[t], dtype=np.int64), payloads[t])
+            for t in sorted(topics)
+            if payloads[t]
+        }
+    except (ValueError, CdrError) as err:
         raise SourceError(
             f"{path} is not a readable log written by lfbl-import ({first_line(err)})"
         ) from None
@@ -360,7 +365,19 @@ def _raw_messages(
             f"{path} {what}: the raw topics' messages that pass their checks are imported ('lfbl-collect "
             "recover' rewrites the log)"
         )
-    return stamps, messages, damage
+    return raw, damage
+
+
+def _raw_topic(channel, time_ns: np.ndarray, payloads: list[bytes]) -> RawTopic:
+    from lfbl_data.raw import RawLayout
+    from lfbl_data.schema import RAW_PREFIX
+
+    name = channel.topic.removeprefix(RAW_PREFIX + "/")
+    if channel.message_encoding == "cdr":
+        return RawTopic(name, time_ns, RawLayout.of_channel(channel.topic, channel.metadata).decode(payloads))
+    import orjson
+
+    return RawTopic(name, time_ns, _json_columns([orjson.loads(p) for p in payloads]))
 
 
 def read_imported(path: Path, mapping: ImportMap) -> Recording:
@@ -376,8 +393,8 @@ def read_imported(path: Path, mapping: ImportMap) -> Recording:
 
     signals = mapped(mapping.signals)
     topics = {raw_topic(s.topic or "csv") for s in signals.values()}
-    stamps, messages, damage = _raw_messages(path, topics)
-    if (empty := [t for t in topics if not messages[t]]) and damage:
+    raw, damage = _raw_topics(path, topics)
+    if (empty := sorted(topics - set(raw))) and damage:
         raise SourceError(
             f"{path} is cut short or damaged before its raw topic {empty[0]} (lfbl-import writes it after "
             "the steps), so there is nothing to map again: import the source itself with lfbl-import csv|ros2"
@@ -387,29 +404,25 @@ def read_imported(path: Path, mapping: ImportMap) -> Recording:
             f"{path} holds no raw topic {empty[0]}: import the source with lfbl-import csv|ros2"
         )
     series = {}
-    raw = [_raw_of_messages(t, stamps[t], messages[t]) for t in sorted(topics)]
     for name, s in signals.items():
-        topic = raw_topic(s.topic or "csv")
-        rows = []
-        for message in messages[topic]:
-            value = message
-            for part in s.field.split("."):
-                value = value.get(part) if isinstance(value, dict) else None
-            rows.append(
-                [value[k] for k in "xyzw"]
-                if isinstance(value, dict)
-                else [value if value is not None else np.nan]
+        topic = raw[raw_topic(s.topic or "csv")]
+        column = topic.values.get(s.field)
+        if column is None or np.isnan(column).all():
+            raise ImportMapError(
+                f"field {s.field!r} of signals.{name} is not in {path}'s {raw_topic(topic.name)}"
             )
-        column = np.asarray(rows, dtype=float)
-        if np.isnan(column).all():
-            raise ImportMapError(f"field {s.field!r} of signals.{name} is not in {path}'s {topic}")
-        column = column if s.unit == "quaternion" else column[:, 0]
-        series[name] = _sorted(np.asarray(stamps[topic], dtype=np.int64), to_si(name, s, column))
-    return Recording(series, raw, damage)
+        if (s.unit == "quaternion") != (column.ndim == 2):
+            kind = "a quaternion" if column.ndim == 2 else "a number"
+            raise ImportMapError(
+                f"signals.{name}: field {s.field!r} of {raw_topic(topic.name)} is {kind}; set its unit "
+                f"accordingly ({'quaternion' if column.ndim == 2 else 'not quaternion'})"
+            )
+        series[name] = _sorted(topic.time_ns, to_si(name, s, column))
+    return Recording(series, list(raw.values()), damage)
 
 
 def _leaves(message: dict, prefix: str = "") -> dict[str, object]:
-    """A raw message's values by dotted path; a quaternion {x, y, z, w} is one leaf."""
+    """A JSON raw message's values by dotted path; a quaternion {x, y, z, w} is one leaf."""
     out: dict[str, object] = {}
     for key, value in message.items():
         path = f"{prefix}{key}"
@@ -420,10 +433,8 @@ def _leaves(message: dict, prefix: str = "") -> dict[str, object]:
     return out
 
 
-def _raw_of_messages(topic: str, stamps: list[int], messages: list[dict]) -> RawTopic:
-    """An imported log's raw topic back as columns, to be written into the re-imported log."""
-    from lfbl_data.schema import RAW_PREFIX
-
+def _json_columns(messages: list[dict]) -> dict[str, np.ndarray]:
+    """Earlier logs' JSON raw messages as columns (a field a message leaves out is NaN there)."""
     rows = [_leaves(m) for m in messages]
     paths = list(dict.fromkeys(p for row in rows for p in row))
     columns = {}
@@ -433,7 +444,7 @@ def _raw_of_messages(topic: str, stamps: list[int], messages: list[dict]) -> Raw
             columns[path] = np.array([[v[k] for k in "xyzw"] if v else [np.nan] * 4 for v in values], float)
         else:
             columns[path] = np.array([np.nan if v is None else v for v in values], float)
-    return RawTopic(topic.removeprefix(RAW_PREFIX + "/"), np.asarray(stamps, dtype=np.int64), columns)
+    return columns
 
 
 EARTH_RADIUS = 6_371_008.8
