@@ -90,7 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[100_000, 1_000_000, 10_000_000])
     parser.add_argument("--direct-steps", type=int, default=1_000_000, help="largest log direct learns from")
-    parser.add_argument("--direct-set", nargs="*", default=[], help="settings for lfbl-learn direct (KEY=VALUE)")
+    parser.add_argument("--direct-set", nargs="*", default=[], help="lfbl-learn direct settings: KEY=VALUE")
     args = parser.parse_args()
     base = child(BASELINE)["peak"]
     print(f"a process with lfbl imported: {gb(base)} resident")

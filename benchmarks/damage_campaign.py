@@ -175,8 +175,8 @@ def main() -> None:
             if name == "imported":
                 values, raw_warned, error = raw_read(path)
                 counts["tracebacks"] += bool(error)
-                counts["raw changed silently"] += values is not None and not raw_warned and changed_raw(
-                    values, raw_reference
+                counts["raw changed silently"] += (
+                    values is not None and not raw_warned and changed_raw(values, raw_reference)
                 )
                 if error:
                     print(f"{path.name}: lfbl-import log: {error}")

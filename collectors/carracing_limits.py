@@ -11,8 +11,8 @@ never reaches grass and each limit is the tyres' and the engine's, not the track
   ``ramp`` seconds; the largest lateral acceleration (perpendicular to the velocity, a 0.5 s moving
   mean) before the nose turns ``SLIDING`` away from the velocity.
 
-These are the numbers the E3 stack's constraints (``StackConfig.accel_max``, ``brake_max``,
-``lateral_accel``) should be derived from (issue #12); units are CarRacing's world units.
+These are the numbers the E3 stack's limits (``StackConfig.accel_limit``, ``brake_limit``,
+``lateral_limit``, functions of speed) are derived from (issues #12, #26); units are CarRacing's world units.
 """
 
 from __future__ import annotations

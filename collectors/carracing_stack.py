@@ -2,9 +2,10 @@
 
 Per step, from the car's measured position and velocity:
 
-1. Reference: the centreline with a speed profile that keeps the lateral acceleration V²κ under
-   ``lateral_accel`` and the longitudinal one under ``accel_max``/``brake_max`` (forward and backward
-   passes around the closed track), advanced in time from the car's progress along the track.
+1. Reference: the racing line with a speed profile that keeps the lateral acceleration V²κ under
+   ``lateral_limit`` and the longitudinal one under ``accel_limit``/``brake_limit``, each a function
+   of speed (forward and backward passes around the closed track), advanced in time from the car's
+   progress along the track.
 2. Plan: every ``replan_every`` steps the receding-horizon planner (the constrained DLQR QP of
    :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
    reference's state at the horizon, through the reference's positions (within a tolerance) with
@@ -24,6 +25,7 @@ Per step, from the car's measured position and velocity:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,7 +40,7 @@ from collectors.controller import ControllerConfig, LinearizingController, clip_
 from collectors.corrections import load_policy
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
 from collectors.racing_line import racing_line
-from lfbl_data.config import Domain
+from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError, first_line
 
 
@@ -64,18 +66,38 @@ BETA_MAX = float(slip_of_steering(np.asarray(GEOMETRY.steer_max), CARRACING_MODE
 class StackConfig:
     """The CarRacing stack's reference, planner, tracker and limits (Box2D units and seconds)."""
 
-    top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 95.0
-    """the speed profile's cap [units/s]: under the car's measured top speed (100), where full gas
-    only spins the rear wheels and a bend at full gas spins the car (the preprocessing net must
-    have seen such speeds: make e3 trains it on holds that speed up on average)"""
-    lateral_accel: Annotated[float, Domain(gt=0, le=1e4)] = 180.0
-    """largest V²κ the speed profile allows [units/s²]: the cornering grip measured at 40 units/s
-    (``python -m collectors.carracing_limits``; 180–217 from 40 to 80 units/s)"""
-    accel_max: Annotated[float, Domain(gt=0, le=1e4)] = 45.0
-    """largest speed-up the speed profile asks for [units/s²]"""
-    brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 80.0
-    """largest slow-down the speed profile asks for [units/s²] (the car brakes at 107–151 at brake
-    0.4–0.6, the range the preprocessing net is trained on)"""
+    top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 100.0
+    """the speed profile's cap [units/s]: the car's measured top speed (100), which it approaches
+    only slowly (``accel_limit``); at 95 with a constant speed-up limit of 45 the profile asked
+    for more than the engine gives above 80 (the preprocessing net must have seen such speeds:
+    make e3 trains it on holds that speed up on average)"""
+    accel_limit: tuple[tuple[float, float], ...] = (
+        (0.0, 43.8),
+        (80.0, 43.8),
+        (82.5, 39.4),
+        (87.5, 29.8),
+        (92.5, 28.3),
+        (97.5, 21.7),
+    )
+    """the largest speed-up the speed profile asks for, as a function of speed: (speed [units/s],
+    limit [units/s²]) knots, linear between them and flat beyond (one knot: a constant). The default
+    is the car's full-gas acceleration in 5-unit speed bands (``python -m collectors.carracing_limits``;
+    a constant 45 asked for more than the engine gives above 80)"""
+    brake_limit: tuple[tuple[float, float], ...] = ((0.0, 80.0),)
+    """the largest slow-down the speed profile asks for, as ``accel_limit``: a constant 80, which the
+    preprocessing net's under-braking sets, not the brakes (they give 107–151 at brake 0.4–0.6, the
+    range the net is trained on; 100 changed nothing on the tuning tracks)"""
+    lateral_limit: tuple[tuple[float, float], ...] = (
+        (30.0, 111.0),
+        (40.0, 180.0),
+        (50.0, 212.0),
+        (60.0, 216.0),
+        (90.0, 218.0),
+    )
+    """the largest V²κ the speed profile allows, as ``accel_limit``: the measured cornering grip (111 at
+    30 units/s, where the steering lock limits it; 180 at 40, 212 at 50, 216–218 from 60 to 90).
+    1.1× and 1.2× of it lapped faster on the tuning tracks and spun on validation tracks; a constant
+    180 (the grip at 40) left 1.4 points a track on validation"""
     curvature_window: Annotated[int, Domain(ge=1, le=100)] = 3
     """curvature from the line's points this many tiles before and after"""
     line: Literal["centre", "racing"] = "racing"
@@ -93,8 +115,8 @@ class StackConfig:
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
     v_max: Annotated[float, Domain(gt=0, le=1e4)] = 180.0
-    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: the measured cornering grip, as
-    ``lateral_accel``"""
+    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: the cornering grip measured at 40
+    units/s (``lateral_limit`` there)"""
     v_norm: Literal["inf", "2"] = "2"
     """inf: a box on each axis of v; 2: the friction circle ‖v‖₂ ≤ v_max (v is the car's
     acceleration; ``python -m collectors.carracing_limits`` measures the grip it may use)"""
@@ -118,7 +140,40 @@ class StackConfig:
     limits: InputLimits = InputLimits(accel=120.0, slip_rate=3.0)
     """u is clipped to these before it is applied (|a| [units/s²]: the engine gives 44, the brakes up
     to 219, and the preprocessing net under-brakes, so the law may ask for more than the profile's
-    ``brake_max``; |β̇| [rad/s]: CarRacing's steering joint turns at 3 rad/s at most)"""
+    ``brake_limit``; |β̇| [rad/s]: CarRacing's steering joint turns at 3 rad/s at most)"""
+
+    def __post_init__(self) -> None:
+        for name in ("accel_limit", "brake_limit", "lateral_limit"):
+            knots = getattr(self, name)
+            speeds = [k[0] for k in knots if len(k) == 2]
+            if (
+                not knots
+                or len(speeds) != len(knots)
+                or speeds != sorted(set(speeds))
+                or any(k[0] < 0 or k[1] <= 0 for k in knots)
+            ):
+                raise ConfigError(
+                    f"stack.{name} needs [speed, limit] pairs in rising speed with limits above 0 (one pair "
+                    f"for a constant, e.g. [[0, 80]]), got {[list(k) for k in knots]}"
+                )
+
+    def accel_at(self, speed):
+        """The speed-up limit at ``speed`` [units/s²]."""
+        return np.interp(speed, *_knots(self.accel_limit))
+
+    def brake_at(self, speed):
+        """The slow-down limit at ``speed`` [units/s²]."""
+        return np.interp(speed, *_knots(self.brake_limit))
+
+    def lateral_at(self, speed):
+        """The cornering limit on V²κ at ``speed`` [units/s²]."""
+        return np.interp(speed, *_knots(self.lateral_limit))
+
+
+@functools.cache
+def _knots(knots: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, np.ndarray]:
+    at, value = np.asarray(knots, dtype=float).T
+    return at, value
 
 
 def curvature(points: np.ndarray, window: int) -> np.ndarray:
@@ -134,18 +189,22 @@ def curvature(points: np.ndarray, window: int) -> np.ndarray:
 def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
     """The fastest speed at each centreline point that respects the lateral and longitudinal limits
     (a closed track: each pass runs twice around so the lap's start and end agree)."""
-    kappa = np.abs(curvature(points, config.curvature_window))
-    speed = np.minimum(config.top_speed, np.sqrt(config.lateral_accel / np.maximum(kappa, 1e-9)))
+    kappa = np.maximum(np.abs(curvature(points, config.curvature_window)), 1e-9)
+    speed = np.full(len(points), config.top_speed)
+    for _ in range(30):  # V = √(lateral(V)/κ): a fixed point, reached from above (the limit rises with V)
+        speed = np.minimum(config.top_speed, np.sqrt(config.lateral_at(speed) / kappa))
     step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)  # point i → i+1
     n = len(points)
     for _ in range(2):
         for i in range(2 * n - 1, -1, -1):  # braking: reach each point slow enough
             j, k = i % n, (i + 1) % n
-            speed[j] = min(speed[j], math.sqrt(speed[k] ** 2 + 2 * config.brake_max * step[j]))
+            brake = float(config.brake_at(speed[k]))
+            speed[j] = min(speed[j], math.sqrt(speed[k] ** 2 + 2 * brake * step[j]))
     for _ in range(2):
         for i in range(2 * n):  # speeding up: no faster than the engine allows
             j, k = i % n, (i + 1) % n
-            speed[k] = min(speed[k], math.sqrt(speed[j] ** 2 + 2 * config.accel_max * step[j]))
+            accel = float(config.accel_at(speed[j]))
+            speed[k] = min(speed[k], math.sqrt(speed[j] ** 2 + 2 * accel * step[j]))
     return speed
 
 
@@ -175,9 +234,9 @@ class TrackReference:
         along = float(np.dot(position - self.points[i], self.tangent[i]))
         return self.arc[i] + along
 
-    def states(self, s: float, speed: float, steps: int, dt: float, accel: float, brake: float) -> np.ndarray:
+    def states(self, s: float, speed: float, steps: int, dt: float, config: StackConfig) -> np.ndarray:
         """ξ at ``steps`` + 1 times dt apart from arc length s, starting at ``speed`` and moving toward
-        the profile no faster than ``accel`` and ``brake`` allow, along the centreline."""
+        the profile no faster than the config's speed-up and slow-down limits allow, along the line."""
         lap, n = self.arc[-1], len(self.points)
         out = np.empty((steps + 1, 4))
         for k in range(steps + 1):
@@ -188,7 +247,9 @@ class TrackReference:
             out[k] = (position[0], velocity[0], position[1], velocity[1])
             target = (1 - t) * self.speed[i] + t * self.speed[(i + 1) % n]
             s += speed * dt
-            speed = float(np.clip(target, speed - brake * dt, speed + accel * dt))
+            speed = float(
+                np.clip(target, speed - config.brake_at(speed) * dt, speed + config.accel_at(speed) * dt)
+            )
         return out
 
 
@@ -315,7 +376,7 @@ class CarRacingStack:
     def _replan(self, xi: np.ndarray, position: np.ndarray, speed: float) -> None:
         c = self.config
         s = self.reference.progress(position)
-        ahead = self.reference.states(s, speed, c.horizon, GEOMETRY.dt, c.accel_max, c.brake_max)
+        ahead = self.reference.states(s, speed, c.horizon, GEOMETRY.dt, c)
         waypoints = tuple(
             Waypoint(step, (ahead[step, 0], ahead[step, 2]))
             for step in range(c.waypoint_every, c.horizon, c.waypoint_every)

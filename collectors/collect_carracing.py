@@ -114,6 +114,9 @@ class CarRacingCollectConfig:
     tuned on track seeds 1–5 with the three settings below"""
     pursuit_brake_max: Annotated[float, Domain(gt=0, le=1e4)] = 40.0
     """pursuit: the speed profile's largest slow-down [units/s²]"""
+    pursuit_accel_max: Annotated[float, Domain(gt=0, le=1e4)] = 45.0
+    """pursuit: the speed profile's largest speed-up [units/s²] (the stack's constant until its
+    limits became functions of speed; the baseline keeps what it was tuned with)"""
     pursuit_top_speed: Annotated[float, Domain(gt=0, le=1e3)] = 120.0
     """pursuit: the speed profile's cap [units/s]"""
     pursuit_preview: Annotated[int, Domain(ge=0, le=100)] = 4
@@ -224,7 +227,7 @@ class StackDriver:
 
 class PursuitDriver:
     """The baseline the stack has to beat: pure pursuit of the centreline (:func:`follow_steer`) at a
-    curvature speed profile (``pursuit_*``, and the stack's ``accel_max`` and ``curvature_window``),
+    curvature speed profile (``pursuit_*``, and the stack's ``curvature_window``), constant limits,
     its speed held by a proportional pedal. No model, no linearization, no plan."""
 
     planned = False
@@ -236,8 +239,9 @@ class PursuitDriver:
         self.centerline = centerline
         profile = dataclasses.replace(
             self.config.stack,
-            lateral_accel=self.config.pursuit_lateral_accel,
-            brake_max=self.config.pursuit_brake_max,
+            lateral_limit=((0.0, self.config.pursuit_lateral_accel),),
+            accel_limit=((0.0, self.config.pursuit_accel_max),),
+            brake_limit=((0.0, self.config.pursuit_brake_max),),
             top_speed=self.config.pursuit_top_speed,
             line="centre",
         )

@@ -60,7 +60,7 @@ def test_the_line_is_shorter_and_its_profile_laps_faster(track):
         return float(np.sum(np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)))
 
     assert length(line) < length(track)
-    config = StackConfig(lateral_accel=100.0)
+    config = StackConfig(lateral_limit=((0.0, 100.0),))
 
     def lap_time(points):
         step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)

@@ -37,6 +37,7 @@ from collectors.carracing_stack import (
     curvature,
     load_pedal_map,
     slip_of_steering,
+    speed_profile,
     steer_command,
 )
 from collectors.collect_carracing import CarRacingCollectConfig, StackDriver, run_episode
@@ -74,12 +75,56 @@ def test_curvature_of_a_circle_and_a_profile_within_its_limits():
     angle = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     circle = 30.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
     assert_allclose(curvature(circle, 3), 1 / 30.0, rtol=1e-3)  # counter-clockwise: positive
-    config = StackConfig(top_speed=50.0, lateral_accel=20.0, line="centre")
+    config = StackConfig(top_speed=50.0, lateral_limit=((0.0, 20.0),), line="centre")
     reference = TrackReference(circle, config)
     assert_allclose(reference.speed, np.sqrt(20.0 * 30.0), rtol=1e-3)  # V²κ = lateral limit, under the cap
-    ahead = reference.states(0.0, 0.0, 40, 0.02, config.accel_max, config.brake_max)
+    ahead = reference.states(0.0, 0.0, 40, 0.02, config)
     speeds = np.hypot(ahead[:, 1], ahead[:, 3])
-    assert speeds[0] == 0 and np.all(np.diff(speeds) <= config.accel_max * 0.02 + 1e-9)
+    assert speeds[0] == 0 and np.all(np.diff(speeds) <= config.accel_at(speeds[:-1]) * 0.02 + 1e-9)
+
+
+def test_a_lateral_limit_that_rises_with_speed_gives_the_fixed_point_on_a_circle():
+    """Grip 100 + 2V on a circle of radius R: V²/R = 100 + 2V, so V = R + √(R² + 100 R)."""
+    angle = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    radius = 20.0
+    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    config = StackConfig(top_speed=1000.0, lateral_limit=((0.0, 100.0), (500.0, 1100.0)), line="centre")
+    exact = radius + np.sqrt(radius**2 + 100.0 * radius)
+    assert_allclose(TrackReference(circle, config).speed, exact, rtol=2e-3)
+
+
+def test_a_profile_speeds_up_and_brakes_within_limits_that_depend_on_speed():
+    """On a stadium, each step's speed-up stays within accel_at of the speed it starts from and each
+    slow-down within brake_at of the speed it ends at, and both limits are reached somewhere."""
+    from tests.test_racing_line import stadium
+
+    points = stadium(radius=15.0, straight=400.0, spacing=2.0)
+    config = StackConfig(
+        top_speed=200.0,
+        accel_limit=((0.0, 40.0), (60.0, 40.0), (90.0, 10.0)),
+        brake_limit=((20.0, 30.0), (80.0, 90.0)),
+        lateral_limit=((0.0, 150.0),),
+        line="centre",
+    )
+    speed = speed_profile(points, config)
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    ahead = np.roll(speed, -1)
+    gain = ahead**2 - speed**2
+    assert np.all(gain <= 2 * config.accel_at(speed) * step + 1e-6)
+    assert np.all(-gain <= 2 * config.brake_at(ahead) * step + 1e-6)
+    assert np.isclose(gain, 2 * config.accel_at(speed) * step, rtol=1e-6).any()
+    assert np.isclose(-gain, 2 * config.brake_at(ahead) * step, rtol=1e-6).any()
+    assert speed.max() > 90.0  # past the last accel knot: the flat 10 beyond it still speeds up
+
+
+@pytest.mark.parametrize(
+    "knots", [(), ((50.0, 10.0), (40.0, 20.0)), ((0.0, -5.0),), ((0.0, 1.0, 2.0),)], ids=str
+)
+def test_a_limit_that_is_not_rising_speed_and_positive_pairs_is_refused_in_one_line(knots):
+    from lfbl_data.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"stack\.brake_limit needs \[speed, limit\] pairs"):
+        StackConfig(brake_limit=knots)
 
 
 @pytest.fixture(scope="module")
