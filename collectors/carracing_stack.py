@@ -25,6 +25,7 @@ Per step, from the car's measured position and velocity:
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 from collections.abc import Callable
@@ -221,6 +222,7 @@ class TrackReference:
         self.length = np.linalg.norm(segment, axis=1)
         self.tangent = segment / np.maximum(self.length[:, None], 1e-9)
         self.arc = np.concatenate([[0.0], np.cumsum(self.length)])  # arc length at each point; [-1]: lap
+        self._lists = (self.arc.tolist(), self.length.tolist(), self.speed.tolist())
         self.index = 0
 
     def progress(self, position: np.ndarray) -> float:
@@ -236,21 +238,41 @@ class TrackReference:
 
     def states(self, s: float, speed: float, steps: int, dt: float, config: StackConfig) -> np.ndarray:
         """ξ at ``steps`` + 1 times dt apart from arc length s, starting at ``speed`` and moving toward
-        the profile no faster than the config's speed-up and slow-down limits allow, along the line."""
-        lap, n = self.arc[-1], len(self.points)
-        out = np.empty((steps + 1, 4))
+        the profile no faster than the config's speed-up and slow-down limits allow, along the line.
+        The speeds are stepped in plain floats (this runs every replan), the positions in one go."""
+        lap, n = float(self.arc[-1]), len(self.points)
+        arc, length, profile = self._lists
+        accel, brake = _curve(config.accel_limit), _curve(config.brake_limit)
+        at, speeds = np.empty(steps + 1), np.empty(steps + 1)
         for k in range(steps + 1):
-            i = int(np.searchsorted(self.arc, s % lap, side="right") - 1) % n
-            t = (s % lap - self.arc[i]) / max(self.length[i], 1e-9)
-            position = (1 - t) * self.points[i] + t * self.points[(i + 1) % n]
-            velocity = speed * self.tangent[i]
-            out[k] = (position[0], velocity[0], position[1], velocity[1])
-            target = (1 - t) * self.speed[i] + t * self.speed[(i + 1) % n]
+            at[k], speeds[k] = s, speed
+            along = s % lap
+            i = (bisect.bisect_right(arc, along) - 1) % n
+            t = (along - arc[i]) / max(length[i], 1e-9)
+            target = (1 - t) * profile[i] + t * profile[(i + 1) % n]
             s += speed * dt
-            speed = float(
-                np.clip(target, speed - config.brake_at(speed) * dt, speed + config.accel_at(speed) * dt)
-            )
-        return out
+            speed = min(max(target, speed - _interp(speed, *brake) * dt), speed + _interp(speed, *accel) * dt)
+        along = at % lap
+        i = (np.searchsorted(self.arc, along, side="right") - 1) % n
+        t = ((along - self.arc[i]) / np.maximum(self.length[i], 1e-9))[:, None]
+        position = (1 - t) * self.points[i] + t * self.points[(i + 1) % n]
+        velocity = speeds[:, None] * self.tangent[i]
+        return np.stack([position[:, 0], velocity[:, 0], position[:, 1], velocity[:, 1]], axis=1)
+
+
+@functools.cache
+def _curve(knots: tuple[tuple[float, float], ...]) -> tuple[list[float], list[float]]:
+    return [float(k[0]) for k in knots], [float(k[1]) for k in knots]
+
+
+def _interp(x: float, xs: list[float], ys: list[float]) -> float:
+    """``np.interp`` for one float (flat beyond the ends), without numpy's per-call cost."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    j = bisect.bisect_right(xs, x)
+    return ys[j - 1] + (x - xs[j - 1]) / (xs[j] - xs[j - 1]) * (ys[j] - ys[j - 1])
 
 
 def within_bound(v: np.ndarray, bound: float, norm: Literal["inf", "2"]) -> np.ndarray:
