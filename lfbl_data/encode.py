@@ -18,6 +18,7 @@ import orjson
 import polars as pl
 
 from lfbl_data import cdr, schema
+from lfbl_data.linear import step_loss, xi_from_outputs
 
 NS = 1_000_000_000
 
@@ -80,7 +81,8 @@ class Rows:
 @dataclass
 class Messages:
     """A batch's messages in write order: by episode, then log time (ties keep the order of
-    :func:`batch_messages`: step, reference, CarRacing, pose, then the episode's own messages)."""
+    :func:`batch_messages`: step, measured, reference, CarRacing, loss, pose, then the episode's own
+    messages)."""
 
     episode: np.ndarray
     channel: np.ndarray
@@ -138,6 +140,17 @@ def _carracing(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes
     return cdr.encode(schema.CARRACING_MESSAGE, columns)
 
 
+def _losses(batch: EpisodeBatch, valid: np.ndarray, rows: Rows) -> list[bytes]:
+    """Each step's discrete LFBL loss, ξ_{k+1} from the next step or, after the last, the final state."""
+    xi_now = xi_from_outputs(batch.y, batch.ydot)
+    xi_next = np.roll(xi_now, -1, axis=1)
+    last = np.asarray(batch.length) - 1
+    episodes = np.arange(batch.n_episodes)
+    xi_next[episodes, last] = xi_from_outputs(batch.final_y, batch.final_ydot)
+    loss = step_loss(batch.v[valid], xi_now[valid], xi_next[valid], batch.dt)
+    return cdr.encode(schema.LOSS_MESSAGE, {"episode": rows.episode, "step": rows.step, "loss": loss})
+
+
 def _placement(x: np.ndarray) -> tuple[pl.Series, pl.Series]:
     """The car's position (z = 0) and its yaw as a quaternion, of states ``x`` (k, 5)."""
     half_yaw = 0.5 * x[:, 2]
@@ -178,6 +191,7 @@ def step_topics(
         topics.append((schema.REFERENCE_TOPIC, every, _references(batch, valid, rows)))
     if batch.carracing is not None:
         topics.append((schema.CARRACING_TOPIC, every, _carracing(batch, valid, rows)))
+    topics.append((schema.LOSS_TOPIC, every, _losses(batch, valid, rows)))
     posed = np.flatnonzero(rows.step % pose_every == 0)
     topics.append((schema.POSE_TOPIC, posed, _poses(batch.x[valid][posed], rows.time[posed])))
     topics.append((schema.TF_TOPIC, posed, _transforms(batch.x[valid][posed], rows.time[posed])))

@@ -249,7 +249,7 @@ class _Payloads:
         self.json_steps = _JsonSteps()
 
     def add(self, topic: str, encoding: str, payloads: list[bytes]) -> None:
-        if schema.is_raw_topic(topic) or topic in schema.FOXGLOVE_TOPICS:
+        if schema.is_raw_topic(topic) or topic in schema.VIEW_TOPICS:
             return  # kept in the file for Foxglove and lfbl-import, not read here
         if encoding == "cdr" and topic in schema.MESSAGE_OF:
             try:

@@ -39,6 +39,7 @@ TRACK_TOPIC = "/lfbl/track"
 TRACK_SCENE_TOPIC = "/lfbl/track/scene"
 TF_TOPIC = "/lfbl/tf"
 START_TOPIC = "/lfbl/start"
+LOSS_TOPIC = "/lfbl/loss"
 RAW_PREFIX = "/lfbl/raw"
 RAW_TITLE = "lfbl.Raw"
 ROS2_PACKAGE = "lfbl"
@@ -349,6 +350,23 @@ TRACK_MESSAGE = Message(
         Points("centerline", "units", "the centreline in driving order"),
     ),
 )
+LOSS_MESSAGE = Message(
+    LOSS_TOPIC,
+    "lfbl.Loss",
+    "The step's discrete LFBL loss, written for viewers (lfbl recomputes it from the steps).",
+    "every step",
+    (
+        EPISODE,
+        STEP,
+        Field(
+            "loss",
+            doc="ℓ_k = ‖B̄ v_k − H_k‖², H_k = ξ_{k+1} − Ā ξ_k: the step against the linear reference's",
+        ),
+    ),
+    cdr=True,
+)
+"""Since format 3 (its later logs): what Foxglove plots as the step loss; the reader skips it and
+``lfbl_data.lfbl_loss`` computes the same numbers from the steps."""
 
 MESSAGES = (
     STEP_MESSAGE,
@@ -357,6 +375,7 @@ MESSAGES = (
     CARRACING_MESSAGE,
     TRACK_MESSAGE,
     MEASURED_MESSAGE,
+    LOSS_MESSAGE,
 )
 MESSAGE_OF = {m.topic: m for m in MESSAGES}
 FOXGLOVE_TOPICS = {
@@ -388,6 +407,8 @@ FOXGLOVE_TOPICS = {
     ),
 }
 """Topics of Foxglove's own types (their schemas: :mod:`lfbl_data.foxglove`)."""
+VIEW_TOPICS = {*FOXGLOVE_TOPICS, LOSS_TOPIC}
+"""Topics written for viewers, which the reader skips."""
 
 
 @dataclass(frozen=True)
@@ -425,6 +446,7 @@ TOPICS: dict[str, TopicSchema] = {
         MEASURED_TOPIC,
         TF_TOPIC,
         START_TOPIC,
+        LOSS_TOPIC,
     )
 }
 """Every topic an lfbl log may hold, with its schema, in channel order; the reader refuses any other
@@ -434,7 +456,9 @@ JSON_SCHEMAS: dict[str, dict] = {
 }
 """The JSON schemas of the topics written as JSON (the Foxglove scene and pose, an episode's end, a
 track)."""
-LEGACY_TITLES: dict[str, str] = {m.topic: m.title for m in MESSAGES if m.topic != MEASURED_TOPIC}
+LEGACY_TITLES: dict[str, str] = {
+    m.topic: m.title for m in MESSAGES if m.topic not in (MEASURED_TOPIC, LOSS_TOPIC)
+}
 """Formats 1–2 wrote every lfbl topic as JSON, its schema named by the message's title."""
 
 CHANNEL_IDS: dict[str, int] = {topic: i + 1 for i, topic in enumerate(TOPICS)}

@@ -12,7 +12,7 @@ from mcap.writer import Writer
 from polars.testing import assert_frame_equal
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from lfbl_data import cdr, read_log, schema
+from lfbl_data import cdr, lfbl_loss, read_log, schema
 from lfbl_data.reader import LogFormatError
 from tests.helpers import FIXTURES, check_against_schemas
 
@@ -50,8 +50,11 @@ def decoded_by_rosbags(path) -> dict[str, pl.DataFrame]:
 
 
 def assert_rows_match_read_log(path) -> set[str]:
-    """rosbags and mcap-ros2-support read every CDR message equal to read_log's row for it."""
-    steps = read_log(path).steps
+    """rosbags and mcap-ros2-support read every CDR message equal to read_log's row for it (the
+    viewers' /lfbl/loss equal to lfbl_loss of read_log's frames). Returns the topics read, but the
+    loss, which every log has."""
+    log = read_log(path)
+    steps = log.steps.with_columns(pl.Series("loss", lfbl_loss(log.steps, log.episodes, log.dt)))
     by_mcap_ros2 = check_against_schemas(path)
     topics = decoded_by_rosbags(path)
     for topic, decoded in topics.items():
@@ -65,7 +68,8 @@ def assert_rows_match_read_log(path) -> set[str]:
             decoded = decoded.with_columns(pl.exclude("episode", "step").fill_nan(None))
         ours = steps.select(decoded.columns).join(decoded.select("episode", "step"), on=["episode", "step"])
         assert_frame_equal(ours, decoded, check_exact=True)
-    return set(topics)
+    assert topics[schema.LOSS_TOPIC].height == steps.height
+    return set(topics) - {schema.LOSS_TOPIC}
 
 
 def assert_raw_topics_match_lfbl(path) -> set[str]:

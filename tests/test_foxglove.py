@@ -83,7 +83,7 @@ def _topics(path) -> tuple[set[str], set[str]]:
     return declared, {c.topic for c in summary.channels.values() if counts.get(c.id, 0) > 0}
 
 
-ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path", "/lfbl/tf", "/lfbl/start"}
+ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path", "/lfbl/tf", "/lfbl/start", "/lfbl/loss"}
 
 
 def test_a_log_declares_exactly_the_topics_it_writes(tmp_path, fixture_log):
