@@ -169,7 +169,9 @@ def checked_file_records(
     path: Path, report: ScanReport, grouped: bool = False
 ) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
     """:func:`~lfbl_data.scan.checked_records` of a file, refusing one that is not MCAP. The file is
-    mapped into memory, not read (the scan releases what it has passed: memory stays bounded)."""
+    mapped into memory, not read (the scan releases what it has passed: memory stays bounded), and
+    the scan stops where another program cuts the file while it is read (instead of touching a page
+    that is gone, which would kill the process)."""
     try:
         file = open(path, "rb")
     except IsADirectoryError:
@@ -178,7 +180,8 @@ def checked_file_records(
         size = os.fstat(file.fileno()).st_size
         data = mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
         try:
-            yield from checked_records(data, report, grouped)
+            live_size = (lambda: os.fstat(file.fileno()).st_size) if size else None
+            yield from checked_records(data, report, grouped, live_size)
         except NotMcapError as err:
             kind = "is empty" if not size else f"is not an MCAP file: it {err}"
             raise LogFormatError(f"{path} {kind}; give a log written by lfbl-collect") from None

@@ -298,21 +298,28 @@ def _summary_intact(data: bytes, footer: Footer, footer_pos: int) -> bool:
 
 
 def checked_records(
-    data: bytes, report: ScanReport, grouped: bool = False
+    data: bytes,
+    report: ScanReport,
+    grouped: bool = False,
+    live_size: Callable[[], int] | None = None,
 ) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
     """Every record of an MCAP file that passes its checks, chunks unpacked (messages as
     :class:`RawMessage`, or ``grouped`` one :class:`ChunkPayloads` a chunk), in file order, as
-    ``(in_summary, record)``; what is skipped is described in ``report``. Raises NotMcapError: the
-    data do not start with the MCAP magic."""
+    ``(in_summary, record)``; what is skipped is described in ``report``. ``live_size``: the mapped
+    file's size now; where it falls under the map's, the scan stops before touching what is gone (a
+    mapped page past a file's end kills the process). Raises NotMcapError: the data do not start
+    with the MCAP magic."""
     if data[: len(MAGIC)] != MAGIC:
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
-    vouched = _opening(data, report)  # then the indexes are as written: no check of their own
+    vouched = _opening(data, report, live_size)  # then the indexes are as written: no check of their own
     indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
     released = 0
     while pos < len(data):
         released = _release(data, released, pos)
+        if _shrank(data, live_size, pos, report):
+            return
         frame = _frame(data, pos)
         if frame is not None and frame[0] == Opcode.MESSAGE_INDEX and indexes is not None:
             indexes[1].add(data[pos + _FRAME : frame[1]])
@@ -346,27 +353,47 @@ def checked_records(
         if isinstance(record, Footer):
             yield from _summary(data, record, pos, end, summary if in_summary else None, report)
             return
-        for one in inner:
-            if isinstance(one, Metadata) and not metadata_intact(one):
-                report.damage.append(f"byte {pos}: metadata record {one.name!r} fails its CRC, dropped")
-                continue
-            report.records += 1
-            if in_summary:
-                summary.append(one)  # held back until the footer's CRC vouches for it
-            else:
-                yield False, one
+        yield from _kept(inner, pos, summary if in_summary else None, report)
         pos = report.bytes_read = end
     _close_indexes(indexes, report)
 
 
-def _opening(data: bytes | mmap.mmap, report: ScanReport) -> bool:
+def _kept(
+    records: list, pos: int, summary: list | None, report: ScanReport
+) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
+    """A record's contents that pass their checks (a metadata record its CRC key); in the summary
+    (``summary`` not None) held back until the footer's CRC vouches for them."""
+    for one in records:
+        if isinstance(one, Metadata) and not metadata_intact(one):
+            report.damage.append(f"byte {pos}: metadata record {one.name!r} fails its CRC, dropped")
+            continue
+        report.records += 1
+        if summary is not None:
+            summary.append(one)
+        else:
+            yield False, one
+
+
+def _shrank(data: bytes, live_size: Callable[[], int] | None, pos: int, report: ScanReport) -> bool:
+    """Whether the file is now shorter than it was mapped (another program cut it while it was read);
+    then the scan ends at ``pos``, keeping what it has read."""
+    if live_size is None or (size := live_size()) >= len(data):
+        return False
+    report.damage.append(
+        f"the file shrank from {len(data):,} to {size:,} bytes while it was read (another program cut "
+        f"it): the records from byte {pos:,} on were not read"
+    )
+    return True
+
+
+def _opening(data: bytes | mmap.mmap, report: ScanReport, live_size: Callable[[], int] | None) -> bool:
     """Check that the file begins with its header record; whether its data CRC vouches for it."""
     if data[len(MAGIC) : len(MAGIC) + 1] != bytes([Opcode.HEADER]):
         report.damage.append("the header record is damaged (the file does not begin with one)")
-    return _data_crc_holds(data)
+    return _data_crc_holds(data, live_size)
 
 
-def _data_crc_holds(data: bytes) -> bool:
+def _data_crc_holds(data: bytes, live_size: Callable[[], int] | None = None) -> bool:
     """Whether the file ends in a footer after a data end whose CRC vouches for every byte before it
     (the data section as its writer wrote it, message indexes included)."""
     footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
@@ -381,6 +408,8 @@ def _data_crc_holds(data: bytes) -> bool:
         return False
     found = 0
     for lo in range(0, end_at, _RELEASE):
+        if live_size is not None and live_size() < len(data):
+            return False  # cut while read: the main walk says so, and where
         with memoryview(data) as view:
             found = zlib.crc32(view[lo : min(end_at, lo + _RELEASE)], found)
         _release(data, lo, min(end_at, lo + _RELEASE), at_least=0)

@@ -356,3 +356,35 @@ def test_a_format_2_record_turned_into_a_summary_kind_is_reported(tmp_path, whic
     log, text = read_quietly(bad)
     assert log is not None and text, "read in silence"
     assert_values_unchanged(log, reference)
+
+
+CUT_WHILE_READ = """
+import os, sys
+from pathlib import Path
+from lfbl_data.reader import checked_file_records
+from lfbl_data.scan import ScanReport
+path = Path(sys.argv[1])
+report = ScanReport(file_size=path.stat().st_size)
+records = checked_file_records(path, report)
+for _ in range(20):
+    next(records)
+os.truncate(path, path.stat().st_size // 3)  # another program cuts the file under the reader
+rest = sum(1 for _ in records)
+print(rest, "|".join(report.damage))
+"""
+
+
+def test_a_log_cut_by_another_program_while_it_is_read_ends_the_scan_not_the_process(tmp_path):
+    """The reader maps the file; touching a mapped page past a file's new end kills the process
+    (SIGBUS). The scan checks the file's size as it goes and stops where it was cut, with a line."""
+    import subprocess
+    import sys
+
+    config = load_config(BicycleCollectConfig, overrides=["episodes=64", "steps=200"])
+    path = Path(collect_bicycle(config, tmp_path / "big.mcap", progress=False)["path"])
+    size = path.stat().st_size
+    result = subprocess.run(
+        [sys.executable, "-c", CUT_WHILE_READ, str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, (result.returncode, result.stderr[-500:])  # −7: killed by SIGBUS
+    assert f"the file shrank from {size:,} to {size // 3:,} bytes while it was read" in result.stdout
