@@ -21,7 +21,7 @@ import numpy as np
 import polars as pl
 
 from analysis.figures import LEARNED, _save
-from collectors.carracing_stack import StackConfig, TrackReference
+from collectors.carracing_stack import StackConfig, TrackReference, limit_lap_time
 from collectors.collect_carracing import CarRacingCollectConfig
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.config import ConfigError, from_dict
@@ -237,7 +237,8 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     if not logs:
         return {}, {}, problems
     losses = {name: stack_loss(log) for name, log in logs.items()}
-    tables = {name: episode_scores(log, losses[name]) for name, log in logs.items()}
+    limits = limit_laps(logs)
+    tables = {name: with_limit(episode_scores(log, losses[name]), limits) for name, log in logs.items()}
     metrics = {name: controller_metrics(t) for name, t in tables.items()}
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
@@ -245,6 +246,29 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
         "carracing_speed": speed_figure(logs, out / "carracing_speed.png"),
     }
     return metrics, figures, problems
+
+
+def limit_laps(logs: dict[str, Log]) -> pl.DataFrame:
+    """Per track seed, the lap the stack's limits allow (its speed profile on its line from a standing
+    start, :func:`~collectors.carracing_stack.limit_lap_time`); empty without the stack's settings."""
+    settings = stack_settings(logs)
+    rows: dict[int, float] = {}
+    for log in logs.values() if settings is not None else ():
+        tracks = log.tracks.join(log.episodes.select("episode", "seed"), on="episode")
+        for seed, centerline in zip(tracks["seed"].to_list(), tracks["centerline"], strict=True):
+            if seed not in rows:
+                points = centerline.struct.unnest().select("x", "y").to_numpy()
+                rows[seed] = limit_lap_time(TrackReference(points, settings).points, settings)
+    return pl.DataFrame(
+        {"track_seed": list(rows), "limit_lap": list(rows.values())},
+        schema={"track_seed": pl.Int64, "limit_lap": pl.Float64},
+    )
+
+
+def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
+    """The per-track table with the limit's lap and the gap to it (lap time − limit lap) [s]."""
+    joined = table.join(limits, on="track_seed", how="left", maintain_order="left")
+    return joined.with_columns((pl.col("lap_time") - pl.col("limit_lap")).alias("gap_to_limit"))
 
 
 def controller_metrics(t: pl.DataFrame) -> dict:
@@ -257,6 +281,9 @@ def controller_metrics(t: pl.DataFrame) -> dict:
         "laps_completed": int(t["lap_completed"].sum()),
         "episodes": t.height,
         "mean_lap_time": float(t["lap_time"].mean()) if t["lap_time"].drop_nulls().len() else None,
+        "mean_gap_to_limit": (
+            float(t["gap_to_limit"].mean()) if t["gap_to_limit"].drop_nulls().len() else None
+        ),
         "mean_step_loss": float(loss.mean()) if loss.len() else float("nan"),
         "off_track": int(t["off_track"].sum()),
         "wheel_off": int(t["wheel_off"].sum()),
@@ -267,6 +294,10 @@ def controller_metrics(t: pl.DataFrame) -> dict:
     }
 
 
+def _seconds(value: float | None, sign: str = "") -> str:
+    return "—" if value is None else f"{value:{sign}.2f}"
+
+
 def carracing_markdown(metrics: dict) -> list[str]:
     lines = [
         "## E3: CarRacing evaluation tracks",
@@ -275,30 +306,33 @@ def carracing_markdown(metrics: dict) -> list[str]:
         f"outside the road's half width. Stuck: under {STUCK_SPEED:g} units/s for {STUCK_STEPS} steps. "
         "Recoveries: the stack's spin recoveries (`stack.spin_slip`).",
         "",
-        "| controller | mean ± std score | min | laps | mean lap [s] | off: all / any / centre | stuck "
-        "| recoveries | mean LFBL loss per step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "Gap to the limit: the lap time minus the lap the stack's limits allow on that track (its speed "
+        "profile on its line from a standing start).",
+        "",
+        "| controller | mean ± std score | min | laps | mean lap [s] | gap to the limit [s] "
+        "| off: all / any / centre | stuck | recoveries | mean LFBL loss per step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
-        lap = f"{m['mean_lap_time']:.2f}" if m["mean_lap_time"] is not None else "—"
         loss = f"{m['mean_step_loss']:.3e}" if np.isfinite(m["mean_step_loss"]) else "— (not linearized)"
         lines.append(
             f"| {name} | {m['mean_score']:.1f} ± {m['std_score']:.1f} | {m['min_score']:.1f} "
-            f"| {m['laps_completed']}/{m['episodes']} | {lap} | {m['off_track']} / {m['wheel_off']} / "
+            f"| {m['laps_completed']}/{m['episodes']} | {_seconds(m['mean_lap_time'])} "
+            f"| {_seconds(m['mean_gap_to_limit'], '+')} | {m['off_track']} / {m['wheel_off']} / "
             f"{m['centre_off']} | {m['stuck']} | {m['recoveries']} | {loss} |"
         )
     lines += [
         "",
-        "| controller | track seed | score | tiles | lap | lap time [s] | off: all / any / centre | stuck "
-        "| recoveries |",
-        "|---|---:|---:|---:|---|---:|---:|---:|---:|",
+        "| controller | track seed | score | tiles | lap | lap time [s] | limit lap [s] | gap [s] "
+        "| off: all / any / centre | stuck | recoveries |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         for r in m["per_track"]:
-            lap_time = f"{r['lap_time']:.2f}" if r["lap_time"] is not None else "—"
             lines.append(
                 f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
-                f"| {'yes' if r['lap_completed'] else 'no'} | {lap_time} "
+                f"| {'yes' if r['lap_completed'] else 'no'} | {_seconds(r['lap_time'])} "
+                f"| {_seconds(r['limit_lap'])} | {_seconds(r['gap_to_limit'], '+')} "
                 f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
                 f"| {r['recoveries']} |"
             )

@@ -209,6 +209,21 @@ def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
     return speed
 
 
+def limit_lap_time(points: np.ndarray, config: StackConfig) -> float:
+    """The lap of the speed profile on the closed line ``points`` from a standing start at its first
+    point, as CarRacing starts: the fastest lap the limits the stack plans with allow [s]."""
+    speed = speed_profile(points, config)
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    start = speed.copy()
+    start[0] = 0.0
+    for i in range(len(points) - 1):
+        start[i + 1] = min(
+            start[i + 1], math.sqrt(start[i] ** 2 + 2 * float(config.accel_at(start[i])) * step[i])
+        )
+    end = np.append(start[1:], speed[0])  # the last segment closes the lap at the flying speed
+    return float(np.sum(step / np.maximum(0.5 * (start + end), 1e-9)))
+
+
 class TrackReference:
     """The centreline (or the racing line) driven at its speed profile, as ξ = (p_x, ṗ_x, p_y, ṗ_y)
     over time."""

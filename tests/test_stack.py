@@ -16,8 +16,10 @@ from analysis.carracing_report import (
     centre_distance,
     controller_metrics,
     episode_scores,
+    limit_laps,
     stack_loss,
     stack_settings,
+    with_limit,
 )
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
@@ -35,6 +37,7 @@ from collectors.carracing_stack import (
     StackConfig,
     TrackReference,
     curvature,
+    limit_lap_time,
     load_pedal_map,
     slip_of_steering,
     speed_profile,
@@ -115,6 +118,43 @@ def test_a_profile_speeds_up_and_brakes_within_limits_that_depend_on_speed():
     assert np.isclose(gain, 2 * config.accel_at(speed) * step, rtol=1e-6).any()
     assert np.isclose(-gain, 2 * config.brake_at(ahead) * step, rtol=1e-6).any()
     assert speed.max() > 90.0  # past the last accel knot: the flat 10 beyond it still speeds up
+
+
+def test_the_limit_lap_is_the_standing_start_lap_of_a_circle_in_closed_form():
+    """Grip a_lat on a circle of radius R: top speed v = √(a_lat R), reached after v²/(2a) at a
+    constant a; the lap is v/a + (2πR − v²/(2a))/v."""
+    radius, lateral, accel = 30.0, 120.0, 40.0
+    angle = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    config = StackConfig(
+        top_speed=1e3, lateral_limit=((0.0, lateral),), accel_limit=((0.0, accel),), line="centre"
+    )
+    v = np.sqrt(lateral * radius)
+    exact = v / accel + (2 * np.pi * radius - v * v / (2 * accel)) / v
+    assert limit_lap_time(circle, config) == pytest.approx(exact, rel=1e-5)
+
+
+def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_with(tmp_path):
+    """A stack lap of tuning track 3: the report's limit lap is limit_lap_time on the stack's own line
+    and settings, and the car, starting at rest like the limit, does not beat it."""
+    out = tmp_path / "run" / "eval" / "nominal.mcap"
+    result = run_cli(
+        "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
+        "--track-seeds", "3", "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    log = read_log(out)
+    settings = stack_settings({"nominal": log})
+    centre = log.tracks["centerline"][0].struct.unnest().select("x", "y").to_numpy()
+    limit = limit_lap_time(TrackReference(centre, settings).points, settings)
+    row = with_limit(episode_scores(log, stack_loss(log)), limit_laps({"nominal": log})).row(0, named=True)
+    assert row["limit_lap"] == pytest.approx(limit) and row["lap_completed"]
+    assert row["gap_to_limit"] == pytest.approx(row["lap_time"] - limit)
+    assert 0 < row["gap_to_limit"] < 0.3 * limit
+    report = run_cli("analysis.cli", str(tmp_path / "run"))
+    assert report.returncode == 0, report.stderr
+    text = (tmp_path / "run" / "report" / "report.md").read_text()
+    assert f"| {limit:.2f} | {row['gap_to_limit']:+.2f} |" in text
 
 
 @pytest.mark.parametrize(
