@@ -271,6 +271,13 @@ def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
     return joined.with_columns((pl.col("lap_time") - pl.col("limit_lap")).alias("gap_to_limit"))
 
 
+def _mean_gap(t: pl.DataFrame) -> float | None:
+    """The mean gap to the limit over completed laps; None where the table has none (no stack
+    settings to take the limit from, or no lap completed)."""
+    gaps = t["gap_to_limit"].drop_nulls() if "gap_to_limit" in t.columns else pl.Series([], dtype=pl.Float64)
+    return float(gaps.mean()) if gaps.len() else None
+
+
 def controller_metrics(t: pl.DataFrame) -> dict:
     """One controller's numbers over its evaluation tracks (the per-track rows included)."""
     loss = t["mean_step_loss"].drop_nans().drop_nulls()
@@ -281,9 +288,7 @@ def controller_metrics(t: pl.DataFrame) -> dict:
         "laps_completed": int(t["lap_completed"].sum()),
         "episodes": t.height,
         "mean_lap_time": float(t["lap_time"].mean()) if t["lap_time"].drop_nulls().len() else None,
-        "mean_gap_to_limit": (
-            float(t["gap_to_limit"].mean()) if t["gap_to_limit"].drop_nulls().len() else None
-        ),
+        "mean_gap_to_limit": _mean_gap(t),
         "mean_step_loss": float(loss.mean()) if loss.len() else float("nan"),
         "off_track": int(t["off_track"].sum()),
         "wheel_off": int(t["wheel_off"].sum()),
@@ -332,7 +337,7 @@ def carracing_markdown(metrics: dict) -> list[str]:
             lines.append(
                 f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
                 f"| {'yes' if r['lap_completed'] else 'no'} | {_seconds(r['lap_time'])} "
-                f"| {_seconds(r['limit_lap'])} | {_seconds(r['gap_to_limit'], '+')} "
+                f"| {_seconds(r.get('limit_lap'))} | {_seconds(r.get('gap_to_limit'), '+')} "
                 f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
                 f"| {r['recoveries']} |"
             )
