@@ -258,7 +258,7 @@ def limit_laps(logs: dict[str, Log]) -> pl.DataFrame:
         for seed, centerline in zip(tracks["seed"].to_list(), tracks["centerline"], strict=True):
             if seed not in rows:
                 points = centerline.struct.unnest().select("x", "y").to_numpy()
-                rows[seed] = limit_lap_time(TrackReference(points, settings).points, settings)
+                rows[seed] = limit_lap_time(TrackReference(points, settings), settings)
     return pl.DataFrame(
         {"track_seed": list(rows), "limit_lap": list(rows.values())},
         schema={"track_seed": pl.Int64, "limit_lap": pl.Float64},

@@ -160,21 +160,15 @@ class StackConfig:
 
     def accel_at(self, speed):
         """The speed-up limit at ``speed`` [units/s²]."""
-        return np.interp(speed, *_knots(self.accel_limit))
+        return np.interp(speed, *_curve(self.accel_limit))
 
     def brake_at(self, speed):
         """The slow-down limit at ``speed`` [units/s²]."""
-        return np.interp(speed, *_knots(self.brake_limit))
+        return np.interp(speed, *_curve(self.brake_limit))
 
     def lateral_at(self, speed):
         """The cornering limit on V²κ at ``speed`` [units/s²]."""
-        return np.interp(speed, *_knots(self.lateral_limit))
-
-
-@functools.cache
-def _knots(knots: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, np.ndarray]:
-    at, value = np.asarray(knots, dtype=float).T
-    return at, value
+        return np.interp(speed, *_curve(self.lateral_limit))
 
 
 def curvature(points: np.ndarray, window: int) -> np.ndarray:
@@ -207,21 +201,6 @@ def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
             accel = float(config.accel_at(speed[j]))
             speed[k] = min(speed[k], math.sqrt(speed[j] ** 2 + 2 * accel * step[j]))
     return speed
-
-
-def limit_lap_time(points: np.ndarray, config: StackConfig) -> float:
-    """The lap of the speed profile on the closed line ``points`` from a standing start at its first
-    point, as CarRacing starts: the fastest lap the limits the stack plans with allow [s]."""
-    speed = speed_profile(points, config)
-    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
-    start = speed.copy()
-    start[0] = 0.0
-    for i in range(len(points) - 1):
-        start[i + 1] = min(
-            start[i + 1], math.sqrt(start[i] ** 2 + 2 * float(config.accel_at(start[i])) * step[i])
-        )
-    end = np.append(start[1:], speed[0])  # the last segment closes the lap at the flying speed
-    return float(np.sum(step / np.maximum(0.5 * (start + end), 1e-9)))
 
 
 class TrackReference:
@@ -288,6 +267,19 @@ def _interp(x: float, xs: list[float], ys: list[float]) -> float:
         return ys[-1]
     j = bisect.bisect_right(xs, x)
     return ys[j - 1] + (x - xs[j - 1]) / (xs[j] - xs[j - 1]) * (ys[j] - ys[j - 1])
+
+
+def limit_lap_time(reference: TrackReference, config: StackConfig) -> float:
+    """The lap of the reference's speed profile from a standing start at its line's first point, as
+    CarRacing starts: the fastest lap the limits the stack plans with (``config``) allow [s]."""
+    speed, step = reference.speed, reference.length
+    start = speed.copy()
+    start[0] = 0.0
+    for i in range(len(speed) - 1):
+        reachable = math.sqrt(start[i] ** 2 + 2 * float(config.accel_at(start[i])) * step[i])
+        start[i + 1] = min(start[i + 1], reachable)
+    end = np.append(start[1:], speed[0])  # the last segment closes the lap at the flying speed
+    return float(np.sum(step / np.maximum(0.5 * (start + end), 1e-9)))
 
 
 def within_bound(v: np.ndarray, bound: float, norm: Literal["inf", "2"]) -> np.ndarray:

@@ -18,7 +18,7 @@ from lfbl_data.schema import Field, Group, Message
 
 HEADER = b"\x00\x01\x00\x00"
 """CDR_LE: representation 0x0001 (plain CDR, little endian), options 0."""
-_HEADER_WORD = int.from_bytes(HEADER, "little")
+HEADER_WORD = int.from_bytes(HEADER, "little")
 _NUMPY = {"number": "<f8", "integer": "<i8", "boolean": "u1"}
 
 
@@ -57,13 +57,18 @@ def encode(message: Message, values: dict[str, np.ndarray]) -> list[bytes]:
     """One CDR payload per row: ``values`` holds each field's (n,) array and each group's (n, fields)."""
     n = len(values[message.members[0].name])
     record = np.zeros(n, layout(message))
-    record["header"] = _HEADER_WORD
+    record["header"] = HEADER_WORD
     for member in message.members:
         if isinstance(member, Group):
             for i, f in enumerate(member.members):
                 record[f"{member.name}.{f.name}"] = values[member.name][:, i]
         else:
             record[member.name] = values[member.name]
+    return payloads_of(record)
+
+
+def payloads_of(record: np.ndarray) -> list[bytes]:
+    """One payload per row of a structured array (its first field the CDR header)."""
     data, size = record.tobytes(), record.itemsize
     return [data[i : i + size] for i in range(0, len(data), size)]
 
@@ -74,16 +79,22 @@ def decode(message: Message, payloads: list[bytes]) -> np.ndarray:
     Raises:
         CdrError: a payload of another size or encapsulation.
     """
-    dtype = layout(message)
+    return records_of(layout(message), payloads, message.topic, message.ros2_name)
+
+
+def records_of(dtype: np.dtype, payloads: list[bytes], topic: str, type_name: str) -> np.ndarray:
+    """``payloads`` as records of ``dtype`` (its first field the CDR header), checked.
+
+    Raises:
+        CdrError: a payload of another size or encapsulation.
+    """
     data = b"".join(payloads)
     if len(data) != dtype.itemsize * len(payloads):
         sizes = sorted({len(p) for p in payloads} - {dtype.itemsize})
-        raise CdrError(
-            f"{message.topic} messages of {sizes[0]} bytes where {message.ros2_name} has {dtype.itemsize}"
-        )
+        raise CdrError(f"{topic} messages of {sizes[0]} bytes where {type_name} has {dtype.itemsize}")
     records = np.frombuffer(data, dtype)
-    if (records["header"] != _HEADER_WORD).any():
-        raise CdrError(f"{message.topic} messages that are not little-endian plain CDR")
+    if (records[dtype.names[0]] != HEADER_WORD).any():
+        raise CdrError(f"{topic} messages that are not little-endian plain CDR")
     return records
 
 

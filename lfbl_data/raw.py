@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lfbl_data.cdr import HEADER, CdrError
+from lfbl_data.cdr import HEADER, HEADER_WORD, CdrError, payloads_of, records_of
 from lfbl_data.schema import RAW_PREFIX, ROS2_PACKAGE
 
 FIELDS_KEY = "lfbl.fields"
@@ -122,7 +122,7 @@ class RawLayout:
         """One CDR payload per row of the source's columns (each (n,) or (n, 4))."""
         n = len(next(iter(columns.values())))
         record = np.zeros(n, self.dtype)
-        record[_HEADER_FIELD] = int.from_bytes(HEADER, "little")
+        record[_HEADER_FIELD] = HEADER_WORD
         for path, (name, width) in zip(self.paths, self._columns(), strict=True):
             values = np.asarray(columns[path], dtype=float)
             if width == 4:
@@ -130,8 +130,7 @@ class RawLayout:
                     record[f"{name}.{k}"] = values[:, i]
             else:
                 record[name] = values
-        data, size = record.tobytes(), record.itemsize
-        return [data[i : i + size] for i in range(0, len(data), size)]
+        return payloads_of(record)
 
     def decode(self, payloads: list[bytes]) -> dict[str, np.ndarray]:
         """The source's columns back from this layout's payloads.
@@ -139,13 +138,7 @@ class RawLayout:
         Raises:
             CdrError: a payload of another size or encapsulation.
         """
-        dtype = self.dtype
-        data = b"".join(payloads)
-        if len(data) != dtype.itemsize * len(payloads):
-            raise CdrError(f"{RAW_PREFIX}/{self.source} messages of another size than its fields declare")
-        records = np.frombuffer(data, dtype)
-        if (records[_HEADER_FIELD] != int.from_bytes(HEADER, "little")).any():
-            raise CdrError(f"{RAW_PREFIX}/{self.source} messages that are not little-endian plain CDR")
+        records = records_of(self.dtype, payloads, f"{RAW_PREFIX}/{self.source}", self.schema_name)
         out = {}
         for path, (name, width) in zip(self.paths, self._columns(), strict=True):
             if width == 4:

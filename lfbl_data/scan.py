@@ -393,7 +393,7 @@ def _opening(data: bytes | mmap.mmap, report: ScanReport, live_size: Callable[[]
     return _data_crc_holds(data, live_size)
 
 
-def _data_crc_holds(data: bytes, live_size: Callable[[], int] | None = None) -> bool:
+def _data_crc_holds(data: bytes, live_size: Callable[[], int] | None) -> bool:
     """Whether the file ends in a footer after a data end whose CRC vouches for every byte before it
     (the data section as its writer wrote it, message indexes included)."""
     footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY

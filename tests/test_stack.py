@@ -131,7 +131,7 @@ def test_the_limit_lap_is_the_standing_start_lap_of_a_circle_in_closed_form():
     )
     v = np.sqrt(lateral * radius)
     exact = v / accel + (2 * np.pi * radius - v * v / (2 * accel)) / v
-    assert limit_lap_time(circle, config) == pytest.approx(exact, rel=1e-5)
+    assert limit_lap_time(TrackReference(circle, config), config) == pytest.approx(exact, rel=1e-5)
 
 
 def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_with(tmp_path):
@@ -146,7 +146,7 @@ def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_wi
     log = read_log(out)
     settings = stack_settings({"nominal": log})
     centre = log.tracks["centerline"][0].struct.unnest().select("x", "y").to_numpy()
-    limit = limit_lap_time(TrackReference(centre, settings).points, settings)
+    limit = limit_lap_time(TrackReference(centre, settings), settings)
     row = with_limit(episode_scores(log, stack_loss(log)), limit_laps({"nominal": log})).row(0, named=True)
     assert row["limit_lap"] == pytest.approx(limit) and row["lap_completed"]
     assert row["gap_to_limit"] == pytest.approx(row["lap_time"] - limit)
