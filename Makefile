@@ -67,11 +67,12 @@ e2: $(BIN)/.installed
 	$(BIN)/lfbl-report $(E2)
 
 # E3: the full stack on CarRacing. (1) A preprocessing net on holds that speed up on average (pedal
-# up to 0.8, brake up to 0.6), so it has seen the stack's speeds; (2) stack episodes with exploration
-# on v and u on training tracks; (3) least squares and offline SAC on them; (4) one more round:
-# collect under the SAC correction, learn SAC again on those logs; (5) drive every controller on 10
-# track seeds used nowhere else (1000-1009), and the pursuit baseline, and report scores, paths, speeds
-# and per-step LFBL loss.
+# up to 0.8, brake up to 0.6), then fitted again with random pedal holds the stack drives at its own
+# speeds (pedal_holds); (2) stack episodes with exploration on v and u on training tracks; (3) least
+# squares, offline SAC and direct LFBL on them; (4) one more round: collect under the SAC correction,
+# learn SAC again on those logs; (5) drive every controller (and direct at half weight) on 10 track
+# seeds used nowhere else (1000-1009), and the pursuit baseline, and report scores, paths, speeds,
+# the gap to the limit and per-step LFBL loss.
 E3 ?= runs/e3
 E3_EVAL ?= 1000-1009
 E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet --overwrite
@@ -84,7 +85,11 @@ E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.r
 e3: $(BIN)/.installed
 	$(BIN)/lfbl-collect carracing --overwrite --out $(E3)/logs/holds --workers 2 --seed 1 --quiet \
 	  --set pedal_max=0.8 --set brake_max=0.6
-	$(BIN)/lfbl-learn preprocess --overwrite --log $(E3)/logs/holds --out $(E3)/learn/preprocess
+	$(BIN)/lfbl-learn preprocess --overwrite --log $(E3)/logs/holds --out $(E3)/learn/preprocess-holds
+	$(BIN)/lfbl-collect carracing --policy stack --preprocess $(E3)/learn/preprocess-holds --workers 2 --quiet \
+	  --overwrite --episodes 100 --seed 5 --set pedal_holds=0.3 --set pedal_max=0.8 --set brake_max=0.6 \
+	  --out $(E3)/logs/pedal
+	$(BIN)/lfbl-learn preprocess --overwrite --log $(E3)/logs/holds $(E3)/logs/pedal --out $(E3)/learn/preprocess
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 2 --out $(E3)/logs/stack-nominal
 	$(BIN)/lfbl-learn lstsq --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/lstsq $(E3_LSTSQ)
 	$(BIN)/lfbl-learn sac --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/sac --seed 0 $(E3_SAC)
@@ -95,6 +100,8 @@ e3: $(BIN)/.installed
 	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \
 	  echo "drove $(E3_EVAL) with $$c" || exit 1; done
+	$(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/direct-w0.5 \
+	  --controller $(E3)/learn/direct --set correction_weight=0.5
 	$(BIN)/lfbl-collect carracing --policy pursuit --workers 2 --quiet --overwrite --track-seeds $(E3_EVAL) \
 	  --out $(E3)/eval/pursuit
 	$(BIN)/lfbl-report $(E3)

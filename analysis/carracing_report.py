@@ -80,8 +80,9 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
     """Per episode: track seed, score, tiles visited of the track's, lap completed, lap time [s] (null
     when not completed), off-track moments counted three ways (all four wheels off the road, any
     wheel off, the car's centre farther from the centreline than the road's half width), stuck
-    moments (under STUCK_SPEED for STUCK_STEPS steps), the stack's spin recoveries, and the mean of
-    ``loss`` (the LFBL loss of each step, from :func:`stack_loss`)."""
+    moments (under STUCK_SPEED for STUCK_STEPS steps), the stack's spin recoveries, the mean of
+    ``loss`` (the LFBL loss of each step, from :func:`stack_loss`), and how it drove: mean speed,
+    corner speed (the slowest tenth of the steps' speeds) and the share of steps with the brake on."""
     half_width = log.tracks["half_width"].max() if log.tracks.height else np.inf
     slow = pl.col("x.V") < STUCK_SPEED
     run = slow.cast(pl.Int32).rolling_sum(STUCK_STEPS, min_samples=1).over("episode") >= STUCK_STEPS
@@ -99,6 +100,9 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
         _moments(pl.col("stuck")).alias("stuck"),
         _moments(pl.col("recovering").fill_null(False)).alias("recoveries"),
         pl.col("loss").filter(pl.col("loss").is_finite()).mean().alias("mean_step_loss"),
+        pl.col("x.V").mean().alias("mean_speed"),
+        pl.col("x.V").quantile(0.1).alias("corner_speed"),
+        (pl.col("command.brake") > 0).mean().alias("braking_share"),
     )
     table = (
         per.join(log.episodes.select("episode", "seed", "steps", "terminated"), on="episode")
@@ -123,6 +127,9 @@ def episode_scores(log: Log, loss: np.ndarray) -> pl.DataFrame:
         "stuck",
         "recoveries",
         "mean_step_loss",
+        "mean_speed",
+        "corner_speed",
+        "braking_share",
     )
 
 
@@ -341,5 +348,38 @@ def carracing_markdown(metrics: dict) -> list[str]:
                 f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
                 f"| {r['recoveries']} |"
             )
+    lines += versus_nominal(metrics)
     figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
     return [*lines, *(line for figure in figures for line in ("", figure)), ""]
+
+
+def versus_nominal(metrics: dict) -> list[str]:
+    """What each other stack controller changed against the nominal stack, track by track: score and
+    lap time, mean and corner speed, the share of steps braking (none without a nominal drive)."""
+    if "nominal" not in metrics:
+        return []
+    base = {r["track_seed"]: r for r in metrics["nominal"]["per_track"]}
+    lines = [
+        "",
+        "Against the nominal stack, per track (corner speed: the slowest tenth of the steps' speeds; "
+        "braking: the share of steps with the brake on, nominal → this controller):",
+        "",
+        "| controller | track seed | Δ score | Δ lap time [s] | Δ mean speed | Δ corner speed | braking |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, m in metrics.items():
+        if name == "nominal" or not np.isfinite(m["mean_step_loss"]):
+            continue  # the nominal itself, and drivers that do not linearize (pursuit)
+        rows = [(r, base[r["track_seed"]]) for r in m["per_track"] if r["track_seed"] in base]
+        for r, b in rows:
+            lap = None if r["lap_time"] is None or b["lap_time"] is None else r["lap_time"] - b["lap_time"]
+            lines.append(
+                f"| {name} | {r['track_seed']} | {r['score'] - b['score']:+.1f} | {_seconds(lap, '+')} "
+                f"| {r['mean_speed'] - b['mean_speed']:+.1f} | {r['corner_speed'] - b['corner_speed']:+.1f} "
+                f"| {b['braking_share']:.0%} → {r['braking_share']:.0%} |"
+            )
+        gains = [r["score"] - b["score"] for r, b in rows]
+        if gains:
+            ahead = f"ahead on {sum(g > 0 for g in gains)}/{len(gains)}"
+            lines.append(f"| {name}: mean | | {np.mean(gains):+.2f} ({ahead}) | | | | |")
+    return lines

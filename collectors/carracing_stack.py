@@ -84,10 +84,12 @@ class StackConfig:
     limit [units/s²]) knots, linear between them and flat beyond (one knot: a constant). The default
     is the car's full-gas acceleration in 5-unit speed bands (``python -m collectors.carracing_limits``;
     a constant 45 asked for more than the engine gives above 80)"""
-    brake_limit: tuple[tuple[float, float], ...] = ((0.0, 80.0),)
-    """the largest slow-down the speed profile asks for, as ``accel_limit``: a constant 80, which the
-    preprocessing net's under-braking sets, not the brakes (they give 107–151 at brake 0.4–0.6, the
-    range the net is trained on; 100 changed nothing on the tuning tracks)"""
+    brake_limit: tuple[tuple[float, float], ...] = ((0.0, 150.0),)
+    """the largest slow-down the speed profile asks for, as ``accel_limit``: a constant 150, what the
+    brakes give at 0.6 (``python -m collectors.carracing_limits``), the top of the range the
+    preprocessing net is trained on. It needs a net fitted at the stack's speeds (``make e3``'s
+    ``pedal_holds`` step): a net fitted on hold-random logs alone, which seldom pass 70 units/s,
+    under-brakes below 70 and over-brakes above 90, and held the stack to 80"""
     lateral_limit: tuple[tuple[float, float], ...] = (
         (30.0, 111.0),
         (40.0, 180.0),
@@ -115,9 +117,10 @@ class StackConfig:
     """plan steps between the reference positions the plan passes through"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
-    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 180.0
-    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: the cornering grip measured at 40
-    units/s (``lateral_limit`` there)"""
+    v_max: Annotated[float, Domain(gt=0, le=1e4)] = 200.0
+    """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: between the cornering grip at 40
+    units/s (180) and at 60–90 (216–218); 200 lapped fastest of 180, 200 and 218 on the tuning
+    tracks with the braking limit at 150"""
     v_norm: Literal["inf", "2"] = "2"
     """inf: a box on each axis of v; 2: the friction circle ‖v‖₂ ≤ v_max (v is the car's
     acceleration; ``python -m collectors.carracing_limits`` measures the grip it may use)"""
@@ -138,10 +141,10 @@ class StackConfig:
     car is aligned with it again (0: never)"""
     recover_speed: Annotated[float, Domain(gt=0, le=1e3)] = 15.0
     """the speed [units/s] a recovery brakes to and rejoins the track at"""
-    limits: InputLimits = InputLimits(accel=120.0, slip_rate=3.0)
-    """u is clipped to these before it is applied (|a| [units/s²]: the engine gives 44, the brakes up
-    to 219, and the preprocessing net under-brakes, so the law may ask for more than the profile's
-    ``brake_limit``; |β̇| [rad/s]: CarRacing's steering joint turns at 3 rad/s at most)"""
+    limits: InputLimits = InputLimits(accel=200.0, slip_rate=3.0)
+    """u is clipped to these before it is applied (|a| [units/s²]: the engine gives 44 and the brakes
+    up to 219; the law's feedback asks beyond the profile's ``brake_limit``, and a clip at 120 cut
+    braking at 150 short; |β̇| [rad/s]: CarRacing's steering joint turns at 3 rad/s at most)"""
 
     def __post_init__(self) -> None:
         for name in ("accel_limit", "brake_limit", "lateral_limit"):

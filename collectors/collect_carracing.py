@@ -86,11 +86,21 @@ class CarRacingCollectConfig:
     correction: str = ""
     """stack: a learned correction (correction.json or its folder from lfbl-learn) added to the
     nominal controller"""
+    correction_weight: Annotated[float, Domain(ge=0, le=1)] = 1.0
+    """stack: the learned law's share w, u = (1 − w)·u_nominal + w·u_learned (w scales Δβ, Δα or Δu).
+    A correction that cuts the one-step loss can still spin the car at full weight where it
+    extrapolates: choose w on validation drives"""
     exploration: Annotated[float, Domain(ge=0, le=1e4)] = 0.0
     """stack: radius of the random offset added to v, held for hold_steps steps [units/s²]"""
     input_noise: Annotated[tuple[float, float], Domain(length=2, ge=0, le=1e4)] = (0.0, 0.0)
     """stack: half-widths of the uniform random offset added to u = (a, β̇), held for hold_steps
     steps [units/s², rad/s]: what lets a learner see the plant answer other inputs than the law's"""
+    pedal_holds: Annotated[float, Domain(ge=0, le=1)] = 0.0
+    """stack: the share of holds whose gas and brake are a random held pedal, drawn as hold-random
+    draws it (uniform on [−brake_max, pedal_max]), in place of the preprocessing net's; the stack
+    still steers. Holds at the speeds and on the lines the stack drives, for fitting the pedal net
+    there (``lfbl-learn preprocess``); the LFBL learners refuse such a log (its u is not what drove the
+    car on those holds)"""
     stack: StackConfig = StackConfig()
     steer: Literal["zero", "random", "follow"] = "follow"
     """zero: straight (the paper); random: held random steer; follow: pure pursuit of the centreline"""
@@ -141,6 +151,16 @@ class CarRacingCollectConfig:
             raise ValueError(
                 f"--controller corrects the stack's linearizing law; the {self.policy} policy has none: "
                 "add --policy stack (or leave --controller out)"
+            )
+        if self.pedal_holds > 0 and self.policy != "stack":
+            raise ValueError(
+                f"pedal_holds replaces some of the stack's pedals; the {self.policy} policy has none (its "
+                "holds are all random already): add --policy stack, or leave pedal_holds out"
+            )
+        if self.correction_weight != 1.0 and not self.correction:
+            raise ValueError(
+                "correction_weight weighs a learned correction against the nominal law: add --controller "
+                "DIR (a correction from lfbl-learn), or leave correction_weight out"
             )
         if self.policy == "stack" and not self.preprocess:
             raise ValueError(
@@ -202,6 +222,7 @@ class StackDriver:
             config.correction or None,
             plant="carracing",
             lag_state=True,
+            weight=config.correction_weight,
         )
         self.stack = CarRacingStack(config.stack, load_pedal_map(config.preprocess), controller)
         self.config = config
@@ -214,11 +235,18 @@ class StackDriver:
         self.v_noise = np.repeat(sample_ball(rng, holds, c.exploration), c.hold_steps, axis=0)
         u_noise = rng.uniform(-1.0, 1.0, (holds, 2)) * np.asarray(c.input_noise)
         self.u_noise = np.repeat(u_noise, c.hold_steps, axis=0)
+        if c.pedal_holds > 0:  # drawn after the noises, so a drive without pedal holds is unchanged
+            pedal = rng.uniform(-c.brake_max, c.pedal_max, holds)
+            held = np.where(rng.random(holds) < c.pedal_holds, pedal, np.nan)
+            self.pedal = np.repeat(held, c.hold_steps)
 
     def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray, lag: np.ndarray) -> DriverStep:
         c = self.config
         v_noise = self.v_noise[k] if c.exploration > 0 else None
-        return self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None, lag)
+        step = self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None, lag)
+        if c.pedal_holds > 0 and not np.isnan(self.pedal[k]) and not step.recovering:
+            step.command[1:] = (max(self.pedal[k], 0.0), max(-self.pedal[k], 0.0))
+        return step
 
     def final_state(self, x: np.ndarray, ydot: np.ndarray) -> np.ndarray:
         """The stack logs its model's state (measured direction of travel, commanded slip)."""

@@ -377,7 +377,29 @@ class EnsembleResidual:
         return np.mean([m(x, v) for m in self.members], axis=0)
 
 
-STRUCTURED = (LinearStructuredCorrection, PolicyStructured, EnsembleStructured)
+class WeightedStructured:
+    """w·(Δβ, Δα) of a structured correction: the law u = (1 − w)·u_nominal + w·u_learned, as
+    β_m + wΔβ + (α_m + wΔα)·v is (implements StructuredCorrection)."""
+
+    def __init__(self, correction, weight: float) -> None:
+        self.correction, self.weight = correction, weight
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        delta_beta, delta_alpha = self.correction(x)
+        return self.weight * delta_beta, self.weight * delta_alpha
+
+
+class WeightedResidual:
+    """w·Δu(x, v) of a residual correction: again u = (1 − w)·u_nominal + w·u_learned."""
+
+    def __init__(self, correction, weight: float) -> None:
+        self.correction, self.weight = correction, weight
+
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return self.weight * self.correction(x, v)
+
+
+STRUCTURED = (LinearStructuredCorrection, PolicyStructured, EnsembleStructured, WeightedStructured)
 """The correction types that act on the controller's (Δβ, Δα) hook; the others add Δu."""
 
 
@@ -560,10 +582,12 @@ def learned_controller(
     plant: str,
     lag_state: bool = False,
     measured: bool = False,
+    weight: float = 1.0,
 ) -> LinearizingController:
     """The linearizing controller of ``model`` with the correction at ``path`` (none if None), on a
     ``plant`` kind, which gives CarRacing's lag state (``lag_state``) or not, and a recorded car's
-    measured signals (``measured``: scoring on an imported log) or not.
+    measured signals (``measured``: scoring on an imported log) or not; ``weight`` w < 1 drives the
+    blend u = (1 − w)·u_nominal + w·u_learned.
 
     Raises:
         CorrectionFileError: the file is not a correction, it was fitted for another plant or model
@@ -584,4 +608,7 @@ def learned_controller(
         )
     if path is not None:
         check_fit(path, plant, model)
+    if correction is not None and weight != 1.0:
+        kind = WeightedStructured if isinstance(correction, STRUCTURED) else WeightedResidual
+        correction = kind(correction, weight)
     return with_correction(model, config, correction)

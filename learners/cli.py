@@ -60,12 +60,23 @@ def _parser() -> argparse.ArgumentParser:
         commands,
         "preprocess",
         help="the CarRacing preprocessing net: (desired acceleration, speed) → (gas, brake)",
-        description="Fit the preprocessing net on the holds of a 'lfbl-collect carracing' log; write "
-        "metrics.csv (learning curve), model.pt (TorchScript), evaluation.json (held-out error, the "
+        description="Fit the preprocessing net on the holds of one or more 'lfbl-collect carracing' logs; "
+        "write metrics.csv (learning curve), model.pt (TorchScript), evaluation.json (held-out error, the "
         "best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
         config=PreprocessConfig(),
     )
-    _add_log_and_out(pre)
+    pre.add_argument(
+        "--log",
+        required=True,
+        type=Path,
+        nargs="+",
+        metavar="PATH",
+        help="log(s) to learn from: a hold-random log, and a stack log driven with pedal_holds > 0 for "
+        "holds at the stack's speeds",
+    )
+    pre.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    _add_overwrite(pre)
+    _add_threads(pre)
 
     _add_sac(commands)
     _add_direct(commands)
@@ -384,14 +395,17 @@ def _preprocess(args: argparse.Namespace) -> None:
     config = load_config(PreprocessConfig, args.config, args.overrides)
     run = RunDir(args.out)
     run.check_new("preprocess", args.overwrite)
-    log = read_learning_log(args.log)
-    if log.plant_kind != "carracing":
-        raise LogFormatError(f"{args.log} is not a CarRacing log: record one with 'lfbl-collect carracing'")
-    samples = training_samples(log)
+    samples = []
+    for path in args.log:
+        log = read_learning_log(path, pedal_holds=True)
+        if log.plant_kind != "carracing":
+            raise LogFormatError(f"{path} is not a CarRacing log: record one with 'lfbl-collect carracing'")
+        samples.append(training_samples(log))
+    samples = pl.concat(samples)
     check_samples(samples)
     with run.cleaned_on_failure():
         run.start("preprocess", args.overwrite)
-        run.write_config(config, log=str(args.log))
+        run.write_config(config, log=" ".join(str(p) for p in args.log))
         print(f"fitting the preprocessing net on {samples.height:,} holds ...", flush=True)
         net, stats = fit_preprocess(samples, config, run.path)
         results = write_results(run.path, stats, track_acceleration(net, TEST_PROFILE))

@@ -71,7 +71,7 @@ def training_samples(log: Log) -> pl.DataFrame:
     hold_steps = int(log.run.extra.get("hold_steps", 10))
     holds = hold_samples(log.steps, log.episodes, hold_steps, log.dt)
     stopped_braking = (pl.col("speed") < 0.5) & (pl.col("command.brake") > 0)
-    return holds.filter((pl.col("on_road") == 1.0) & ~stopped_braking)
+    return holds.filter((pl.col("on_road") == 1.0) & pl.col("held") & ~stopped_braking)
 
 
 MIN_HOLDS = 50

@@ -16,17 +16,36 @@ from collectors.plants import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
 from learners.offline import offline_scores
 from lfbl_data import Log, read_log
+from lfbl_data.errors import LfblError
 from lfbl_data.files import sha256_of, write_text
 
 
-def read_learning_log(path: Path, prog: str = "lfbl-learn") -> Log:
+def read_learning_log(path: Path, prog: str = "lfbl-learn", pedal_holds: bool = False) -> Log:
     """Read a log (a file or a folder of them), printing any salvage warning, and a ``.part`` file's
-    (a collector killed or still writing), as one line on stderr."""
+    (a collector killed or still writing), as one line on stderr.
+
+    Raises:
+        LfblError: the log was driven with random pedal holds (``pedal_holds``) and ``pedal_holds`` is
+            False: on those holds the car answered the random pedal, not the law's u.
+    """
     import sys
+    import tomllib
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         log = read_log(path)
+    share = 0.0
+    if log.plant_kind == "carracing" and log.run.config:
+        try:
+            share = tomllib.loads(log.run.config).get("pedal_holds", 0.0)
+        except tomllib.TOMLDecodeError:
+            pass  # another version's settings: nothing to refuse on
+    if share and not pedal_holds:
+        raise LfblError(
+            f"{path} was driven with pedal_holds = {share}: on those holds a random pedal, not the "
+            "linearizing law's u, drove the car, so its steps do not measure the law; fit the pedal net "
+            "on it (lfbl-learn preprocess), and learn corrections from a log collected without pedal_holds"
+        )
     path = Path(path)
     parts = sorted(path.glob("*.mcap.part")) if path.is_dir() else [path] * path.name.endswith(".part")
     lines = [str(w.message) for w in caught]

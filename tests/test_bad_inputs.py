@@ -238,6 +238,9 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("policy of another model", "lfbl-collect", [*COLLECT, "--controller", "{in}/other_model"]),
     # lfbl-collect carracing
     ("stack without net", "lfbl-collect", [*RACING, "--policy", "stack"]),
+    ("pedal holds on hold-random", "lfbl-collect", [*RACING, "--set", "pedal_holds=0.3"]),
+    ("correction weight without a correction", "lfbl-collect", [*RACING, "--set", "correction_weight=0.5"]),
+    ("pedal holds out of range", "lfbl-collect", [*RACING, "--policy", "stack", "--set", "pedal_holds=1.5"]),
     ("missing net", "lfbl-collect", [*RACING, "--policy", "stack", "--preprocess", "{in}/none.pt"]),
     ("garbage net", "lfbl-collect", [*RACING, "--policy", "stack", "--preprocess", "{in}/garbage.pt"]),
     ("track seeds text", "lfbl-collect", [*RACING, "--track-seeds", "5-a"]),

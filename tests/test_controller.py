@@ -134,3 +134,36 @@ def test_exact_l_r_correction_returns_the_loss_to_the_floor(tmp_path):
 
     log, loss = logged_loss(tmp_path, run_batch(plant, model, correction=exact))
     assert (loss / zoh_floor(log, plant)).max() < 1.25
+
+
+def test_a_weighted_correction_drives_the_blend_of_the_nominal_and_learned_laws(tmp_path):
+    """correction_weight w: u = (1 − w)·u_nominal + w·u_learned, through either hook."""
+    import json
+
+    from collectors.corrections import (
+        PolicyResidual,
+        WeightedResidual,
+        learned_controller,
+        with_correction,
+    )
+
+    model, x = BicycleParams(l_r=0.5), random_states(64, seed=3)
+    v = np.random.default_rng(4).normal(size=(64, 2))
+    rng = np.random.default_rng(5)
+    spec = {"kind": "structured-linear", "features": ["one", "V"], "offset": rng.normal(size=(2, 2)).tolist()}
+    spec["gain"] = rng.normal(size=(2, 2, 2)).tolist()
+    (tmp_path / "correction.json").write_text(json.dumps(spec))
+    nominal = LinearizingController(model, ControllerConfig())(x, v).u_cmd
+
+    def law(w):
+        return learned_controller(model, ControllerConfig(), tmp_path, plant="bicycle", weight=w)(x, v).u_cmd
+
+    learned = law(1.0)
+    assert np.abs(learned - nominal).max() > 0.1  # the correction does change the law
+    assert_allclose(law(0.0), nominal, atol=1e-12)
+    assert_allclose(law(0.3), 0.7 * nominal + 0.3 * learned, rtol=1e-12, atol=1e-12)
+
+    residual = PolicyResidual(("V", "sin_beta"), lambda phi: np.tanh(phi), np.array([2.0, 0.5]))
+    full = with_correction(model, ControllerConfig(), residual)(x, v).u_cmd
+    part = with_correction(model, ControllerConfig(), WeightedResidual(residual, 0.3))(x, v).u_cmd
+    assert_allclose(part, 0.7 * nominal + 0.3 * full, rtol=1e-12, atol=1e-12)

@@ -19,6 +19,7 @@ from analysis.carracing_report import (
     limit_laps,
     stack_loss,
     stack_settings,
+    versus_nominal,
     with_limit,
 )
 from analysis.report import build_report
@@ -46,7 +47,9 @@ from collectors.carracing_stack import (
 from collectors.collect_carracing import CarRacingCollectConfig, StackDriver, run_episode
 from collectors.controller import LinearizingController
 from collectors.corrections import CorrectionFileError, PolicyResidual, correction_state, features
+from learners.preprocess import training_samples
 from lfbl_data import lfbl_loss, read_log
+from lfbl_data.holds import hold_samples
 from lfbl_data.writer import LogWriter
 from tests.helpers import FIXTURES, check_against_schemas, run_cli
 
@@ -359,3 +362,58 @@ def test_the_pursuit_baseline_laps_a_track_and_the_report_counts_off_track_three
     report = run_cli("analysis.cli", str(tmp_path / "run"))  # a driver without LFBL loss prints "—"
     assert report.returncode == 0, report.stderr
     assert "CarRacing pursuit" in report.stdout and "mean LFBL loss per step —" in report.stdout
+
+
+def test_pedal_holds_are_held_random_pedals_the_pedal_net_fits_on_and_the_lfbl_learners_refuse(tmp_path):
+    """``pedal_holds``: a random held pedal on a share of holds while the stack steers, so the pedal
+    net sees the speeds the stack drives at; such a log is for ``lfbl-learn preprocess`` only."""
+    stack = ["collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET), "--quiet"]
+    pedal_log, plain_log, holds_log = (tmp_path / f"{name}.mcap" for name in ("pedal", "plain", "holds"))
+    settings = ["--track-seeds", "3", "--set", "steps=300", "--set", "pedal_max=0.8"]
+    settings += ["--set", "brake_max=0.6"]
+    for out, share in ((pedal_log, "0.5"), (plain_log, "0.0")):
+        result = run_cli(*stack, *settings, "--out", str(out), "--set", f"pedal_holds={share}")
+        assert result.returncode == 0, result.stderr
+    pedal, plain = read_log(pedal_log), read_log(plain_log)
+    held = training_samples(pedal)
+    holds = len(hold_samples(pedal.steps, pedal.episodes, 10, pedal.dt))
+    assert 0.3 * holds < held.height < 0.7 * holds  # about half the holds, the rest the net's pedal
+    pedal_value = held["command.gas"] - held["command.brake"]
+    assert pedal_value.min() >= -0.6 and pedal_value.max() <= 0.8 and pedal_value.n_unique() == held.height
+    assert held["speed"].max() > 40  # at the stack's speeds, not only from rest
+    assert training_samples(plain).height < 0.1 * holds  # the net's own pedal varies within a hold
+
+    refused = run_cli("learners.cli", "direct", "--log", str(pedal_log), "--out", str(tmp_path / "d"))
+    assert refused.returncode == 2 and "pedal_holds = 0.5" in refused.stderr
+    assert "lfbl-learn preprocess" in refused.stderr
+    assert refused.stderr.count("\n") == 1
+
+    result = run_cli("collectors.cli", "carracing", "--episodes", "2", "--set", "steps=300", "--out",
+                     str(holds_log), "--quiet")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    fit = run_cli("learners.cli", "preprocess", "--log", str(holds_log), str(pedal_log), "--out",
+                  str(tmp_path / "pre"), "--set", "epochs=5")  # fmt: skip
+    assert fit.returncode == 0, fit.stderr
+    both = training_samples(read_log(holds_log)).height + held.height
+    assert f"on {both:,} holds" in fit.stdout
+    assert str(pedal_log) in (tmp_path / "pre" / "config.toml").read_text()
+
+
+def test_the_report_says_per_track_what_a_learned_controller_changed_against_the_nominal():
+    def track(seed, score, lap, speed, corner, braking):
+        return dict(track_seed=seed, score=score, lap_time=lap, mean_speed=speed, corner_speed=corner,
+                    braking_share=braking)  # fmt: skip
+
+    nominal = [track(1, 930.0, 14.0, 70.0, 44.0, 0.20), track(2, 925.0, 15.0, 68.0, 40.0, 0.25)]
+    learned = [track(1, 931.5, 13.7, 71.0, 44.5, 0.18), track(2, 880.0, None, 60.0, 30.0, 0.30)]
+    metrics = {
+        "nominal": {"per_track": nominal, "mean_step_loss": 0.4},
+        "direct": {"per_track": learned, "mean_step_loss": 0.3},
+        "pursuit": {"per_track": learned, "mean_step_loss": float("nan")},  # not linearized: left out
+    }
+    lines = versus_nominal(metrics)
+    assert "| direct | 1 | +1.5 | -0.30 | +1.0 | +0.5 | 20% → 18% |" in lines
+    assert "| direct | 2 | -45.0 | — | -8.0 | -10.0 | 25% → 30% |" in lines  # no lap: no lap-time change
+    assert "| direct: mean | | -21.75 (ahead on 1/2) | | | | |" in lines
+    assert not any(line.startswith("| pursuit") for line in lines)
+    assert versus_nominal({"direct": metrics["direct"]}) == []  # nothing to compare with
