@@ -124,6 +124,11 @@ class StackConfig:
     v_norm: Literal["inf", "2"] = "2"
     """inf: a box on each axis of v; 2: the friction circle ‖v‖₂ ≤ v_max (v is the car's
     acceleration; ``python -m collectors.carracing_limits`` measures the grip it may use)"""
+    steer_lead: Annotated[float, Domain(ge=0, le=1)] = 0.035
+    """the steer command leads the model's slip β by this times β̇ [s]: CarRacing's steering joint
+    follows its command with a lag (at most 3 rad/s), so a command at β itself turns in late; 0.035
+    and 0.05 lapped faster than 0 on the tuning tracks (+0.39, +0.49), and 0.035 kept every wheel on
+    the road on the validation tracks"""
     saturate: bool = True
     """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
     the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than
@@ -506,7 +511,7 @@ class CarRacingStack:
         gas, brake = np.asarray(self.pedal_map(np.array([[u[0], x[3]]], dtype=np.float32)))[0].tolist()
         self.k += 1
         return DriverStep(
-            command=np.array([steer_command(self.beta), gas, brake]),
+            command=np.array([steer_command(self.beta + c.steer_lead * u[1]), gas, brake]),
             state=state,
             u=u,
             u_cmd=u_cmd,

@@ -417,3 +417,17 @@ def test_the_report_says_per_track_what_a_learned_controller_changed_against_the
     assert "| direct: mean | | -21.75 (ahead on 1/2) | | | | |" in lines
     assert not any(line.startswith("| pursuit") for line in lines)
     assert versus_nominal({"direct": metrics["direct"]}) == []  # nothing to compare with
+
+
+def test_the_steer_command_leads_the_models_slip_by_steer_lead_times_its_rate(pedal_net):
+    env = StateCarRacing()
+    env.reset(seed=3)
+    centre = track_centerline(env)
+    for lead in (0.0, 0.035):
+        stack = CarRacingStack(StackConfig(steer_lead=lead), pedal_net)
+        stack.reset(centre)
+        x, ydot, _ = car_state(env)
+        for _ in range(3):  # the same state each time: only the lead differs
+            step = stack(x, ydot)
+        assert abs(step.u[1]) > 0.01  # the law does turn the wheels here
+        assert step.command[0] == pytest.approx(steer_command(stack.beta + lead * step.u[1]))
