@@ -364,7 +364,8 @@ def versus_nominal(metrics: dict) -> list[str]:
         "Against the nominal stack, per track (corner speed: the slowest tenth of the steps' speeds; "
         "braking: the share of steps with the brake on, nominal → this controller):",
         "",
-        "| controller | track seed | Δ score | Δ lap time [s] | Δ mean speed | Δ corner speed | braking |",
+        "| controller | track seed | Δ score | Δ lap time [s] | Δ mean speed [units/s] "
+        "| Δ corner speed [units/s] | braking |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
