@@ -235,16 +235,17 @@ class StackDriver:
         self.v_noise = np.repeat(sample_ball(rng, holds, c.exploration), c.hold_steps, axis=0)
         u_noise = rng.uniform(-1.0, 1.0, (holds, 2)) * np.asarray(c.input_noise)
         self.u_noise = np.repeat(u_noise, c.hold_steps, axis=0)
+        held = np.full(holds, np.nan)  # NaN: the net's pedal
         if c.pedal_holds > 0:  # drawn after the noises, so a drive without pedal holds is unchanged
             pedal = rng.uniform(-c.brake_max, c.pedal_max, holds)
             held = np.where(rng.random(holds) < c.pedal_holds, pedal, np.nan)
-            self.pedal = np.repeat(held, c.hold_steps)
+        self.pedal = np.repeat(held, c.hold_steps)
 
     def __call__(self, k: int, x: np.ndarray, ydot: np.ndarray, lag: np.ndarray) -> DriverStep:
         c = self.config
         v_noise = self.v_noise[k] if c.exploration > 0 else None
         step = self.stack(x, ydot, v_noise, self.u_noise[k] if any(c.input_noise) else None, lag)
-        if c.pedal_holds > 0 and not np.isnan(self.pedal[k]) and not step.recovering:
+        if not (np.isnan(self.pedal[k]) or step.recovering):
             step.command[1:] = (max(self.pedal[k], 0.0), max(-self.pedal[k], 0.0))
         return step
 

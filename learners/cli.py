@@ -15,8 +15,12 @@ from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 
 
-def _add_log_and_out(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to learn from")
+def _add_log_and_out(parser: argparse.ArgumentParser, logs_help: str = "") -> None:
+    """--log (one log; with ``logs_help``, one or more), --out, --overwrite and --threads."""
+    if logs_help:
+        parser.add_argument("--log", required=True, type=Path, nargs="+", metavar="PATH", help=logs_help)
+    else:
+        parser.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to learn from")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     _add_overwrite(parser)
     _add_threads(parser)
@@ -65,18 +69,11 @@ def _parser() -> argparse.ArgumentParser:
         "best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
         config=PreprocessConfig(),
     )
-    pre.add_argument(
-        "--log",
-        required=True,
-        type=Path,
-        nargs="+",
-        metavar="PATH",
-        help="log(s) to learn from: a hold-random log, and a stack log driven with pedal_holds > 0 for "
-        "holds at the stack's speeds",
+    _add_log_and_out(
+        pre,
+        logs_help="log(s) to learn from: a hold-random log, and a stack log driven with pedal_holds > 0 "
+        "for holds at the stack's speeds",
     )
-    pre.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
-    _add_overwrite(pre)
-    _add_threads(pre)
 
     _add_sac(commands)
     _add_direct(commands)

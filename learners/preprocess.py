@@ -86,8 +86,9 @@ def check_samples(samples: pl.DataFrame) -> None:
     """
     if samples.height < MIN_HOLDS:
         raise LfblError(
-            f"the log holds {samples.height} usable holds (on the road, not braking at a stop); the "
-            f"preprocessing net needs at least {MIN_HOLDS}: collect more episodes (make e2 records 5,000+)"
+            f"the log holds {samples.height} usable holds (a command held throughout, on the road, not "
+            f"braking at a stop); the preprocessing net needs at least {MIN_HOLDS}: collect more "
+            "hold-random episodes (make e2 records 5,000+), or stack episodes with --set pedal_holds=0.3"
         )
     for name in ("accel", "speed"):
         if float(samples[name].std()) == 0.0:

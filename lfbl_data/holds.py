@@ -12,6 +12,7 @@ def hold_samples(steps: pl.DataFrame, episodes: pl.DataFrame, hold_steps: int, d
     road during the hold) and ``held`` (gas and brake the same over the whole hold: every hold of a
     hold-random log, only the random pedal holds of a stack log). V after the hold is the next hold's
     first V, or the episode's final V."""
+    held = (pl.col("command.gas").n_unique() == 1) & (pl.col("command.brake").n_unique() == 1)
     finals = episodes.select("episode", pl.col("steps").alias("step"), pl.col("final.x.V").alias("x.V"))
     speeds = pl.concat([steps.select("episode", "step", "x.V"), finals]).sort("episode", "step")
     speeds = speeds.with_columns((pl.col("step") // hold_steps).alias("hold"))
@@ -27,18 +28,14 @@ def hold_samples(steps: pl.DataFrame, episodes: pl.DataFrame, hold_steps: int, d
             pl.col("command.gas").first(),
             pl.col("command.brake").first(),
             pl.col("extra.on_road").min().alias("on_road"),
-            (pl.col("command.gas").n_unique() == 1).alias("held_gas"),
-            (pl.col("command.brake").n_unique() == 1).alias("held_brake"),
+            held.alias("held"),
         )
     )
     return (
         per_hold.join(after, on=["episode", "hold"], how="inner")
         .filter(pl.col("steps") == hold_steps)
-        .with_columns(
-            ((pl.col("speed_after") - pl.col("speed")) / (hold_steps * dt)).alias("accel"),
-            (pl.col("held_gas") & pl.col("held_brake")).alias("held"),
-        )
-        .drop("steps", "speed_after", "held_gas", "held_brake")
+        .with_columns(((pl.col("speed_after") - pl.col("speed")) / (hold_steps * dt)).alias("accel"))
+        .drop("steps", "speed_after")
         .sort("episode", "hold")
     )
 
