@@ -191,7 +191,8 @@ def speed_figure(logs: dict[str, Log], out: Path, tracks: int = 3) -> Path:
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
         if settings is not None:
             limit = TrackReference(centre, settings).speed
-            ax.plot(arc, limit, "k--", lw=1.0, label="limit (the stack's speed profile)")
+            source = next(name for name, log in logs.items() if log.run.policy == "stack")
+            ax.plot(arc, limit, "k--", lw=1.0, label=f"limit ({source}'s speed profile)")
         for i, (name, log) in enumerate(logs.items()):
             episode = log.episodes.filter(pl.col("seed") == seed)["episode"]
             if episode.is_empty():
@@ -319,7 +320,8 @@ def carracing_markdown(metrics: dict) -> list[str]:
         "Recoveries: the stack's spin recoveries (`stack.spin_slip`).",
         "",
         "Gap to the limit: the lap time minus the lap the stack's limits allow on that track (its speed "
-        "profile on its line from a standing start).",
+        "profile on its line from a standing start; the limits and line of the first stack drive in this "
+        "table, for every row).",
         "",
         "| controller | mean ± std score | min | laps | mean lap [s] | gap to the limit [s] "
         "| off: all / any / centre | stuck | recoveries | mean LFBL loss per step |",

@@ -4,6 +4,8 @@ Both drive the same track (seed 3) for the same steps in fast state mode; the en
 timed apart and subtracted, and the first step (where the stack compiles its QP) is printed apart, so
 the figures are the policy's own cost (planning, tracking, the
 linearizing controller, the pedal net for the stack; the aim point and the speed profile for pursuit).
+The stack's reference is built once per track, at reset: its cost is printed per line, the racing
+line's as the baseline.
 
     python benchmarks/bench_drivers.py [--steps 1000] [--preprocess runs/e3/learn/preprocess]
 """
@@ -52,6 +54,22 @@ def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float, f
     return policy_time / max(k, 1), env_time / (k + 1), first
 
 
+def reference_seconds(line: str, repeats: int = 3) -> float:
+    """Seconds to build the stack's reference (its line and speed profile) for track seed 3."""
+    import dataclasses
+
+    from collectors.carracing_stack import StackConfig, TrackReference
+
+    env = StateCarRacing()
+    env.reset(seed=3)
+    centre, config = track_centerline(env), dataclasses.replace(StackConfig(), line=line)
+    TrackReference(centre, config)  # the first build imports torch for the fastest line
+    began = time.perf_counter()
+    for _ in range(repeats):
+        TrackReference(centre, config)
+    return (time.perf_counter() - began) / repeats
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000)
@@ -63,6 +81,10 @@ def main() -> None:
     print(f"pursuit baseline (baseline)            {1e3 * pursuit:7.3f} ms/step   1.0×")
     print(f"linearized stack (plan, track, FL, net) {1e3 * stack:6.3f} ms/step  {stack / pursuit:5.1f}×")
     print(f"  its first step (imports cvxpy, compiles the planner's QP once) {1e3 * first:.0f} ms")
+    racing, fastest = reference_seconds("racing"), reference_seconds("fastest")
+    ratio = fastest / racing
+    print(f"the stack's reference per track, racing line (baseline) {1e3 * racing:7.1f} ms   1.0×")
+    print(f"the stack's reference per track, fastest line           {1e3 * fastest:7.1f} ms  {ratio:5.0f}×")
 
 
 if __name__ == "__main__":

@@ -2,10 +2,11 @@
 
 Per step, from the car's measured position and velocity:
 
-1. Reference: the racing line with a speed profile that keeps the lateral acceleration V²κ under
-   ``lateral_limit`` and the longitudinal one under ``accel_limit``/``brake_limit``, each a function
-   of speed (forward and backward passes around the closed track), advanced in time from the car's
-   progress along the track.
+1. Reference: the line whose speed profile laps fastest (:mod:`collectors.fastest_line`; or the
+   minimum-curvature racing line, or the centreline), driven at a speed profile that keeps the
+   lateral acceleration V²κ under ``lateral_limit`` and the longitudinal one under
+   ``accel_limit``/``brake_limit``, each a function of speed (forward and backward passes around the
+   closed track), advanced in time from the car's progress along the track.
 2. Plan: every ``replan_every`` steps the receding-horizon planner (the constrained DLQR QP of
    :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
    reference's state at the horizon, through the reference's positions (within a tolerance) with
@@ -13,7 +14,8 @@ Per step, from the car's measured position and velocity:
 3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain, scaled back within the friction circle.
 4. Linearize: the feedback-linearizing controller of the bicycle model with CarRacing's measured
    geometry (l_r, l_f; plus a learned correction) gives u = (a, β̇) for the state (p, θ − β, V, β),
-   with θ the measured direction of travel and β the slip the steering commands.
+   with θ the measured direction of travel and β the slip the steering commands; the speed-up a is
+   held to what the rear tyres can take (``traction``).
 5. Steer: β is integrated (clamped to what the steering range allows) and mapped to the front wheel
    angle δ_f = atan((l_f + l_r)/l_r · tan β), then to CarRacing's steer = −δ_f (its wheels' target
    angle in radians).
@@ -39,8 +41,9 @@ from collectors.bicycle import BicycleParams, InputLimits, steering_angle
 from collectors.carracing import CARRACING_MODEL, GEOMETRY, heading_error, steer_of_wheel_angle
 from collectors.controller import ControllerConfig, LinearizingController, clip_input
 from collectors.corrections import load_policy
+from collectors.fastest_line import FastestLineConfig, fastest_offsets
 from collectors.planner import PlanInfeasible, Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
-from collectors.racing_line import racing_line
+from collectors.racing_line import normals, racing_line
 from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError, first_line
 
@@ -103,12 +106,17 @@ class StackConfig:
     180 (the grip at 40) left 1.4 points a track on validation"""
     curvature_window: Annotated[int, Domain(ge=1, le=100)] = 3
     """curvature from the line's points this many tiles before and after"""
-    line: Literal["centre", "racing"] = "racing"
-    """the path the reference follows: the track's centreline, or the minimum-curvature racing line
-    within ``line_margin`` of the road's edges (:mod:`collectors.racing_line`)"""
+    line: Literal["centre", "racing", "fastest"] = "fastest"
+    """the path the reference follows: the track's centreline, the minimum-curvature racing line
+    within ``line_margin`` of the road's edges (:mod:`collectors.racing_line`), or the line whose
+    speed profile laps fastest within the same margin (:mod:`collectors.fastest_line`, about a
+    second per track; with ``traction`` it lapped 0.44 s faster than the racing line on the
+    validation tracks, and without it spun on some)"""
     line_margin: Annotated[float, Domain(ge=0, le=100)] = 4.0
     """racing line: the car's centre stays this far inside the road's edge [units] (the car is about
     2.4 wide; the road's half width is 6.7, and a margin of that or more leaves the centreline)"""
+    fastest: FastestLineConfig = FastestLineConfig()
+    """the search for ``line = "fastest"``"""
     horizon: Annotated[int, Domain(ge=2, le=1000)] = 40
     """plan steps (40 at 50 FPS is 0.8 s)"""
     replan_every: Annotated[int, Domain(ge=1, le=1000)] = 5
@@ -129,6 +137,12 @@ class StackConfig:
     follows its command with a lag (at most 3 rad/s), so a command at β itself turns in late; 0.035
     and 0.05 lapped faster than 0 on the tuning tracks (+0.39, +0.49), and 0.035 kept every wheel on
     the road on the validation tracks"""
+    traction: bool = True
+    """never ask for more speed-up than the rear tyres can take: the engine's at this speed
+    (``accel_at``), shrunk on the friction circle by the lateral acceleration the car measured over
+    the last step, accel_at(V)·√(1 − (a_lat/lateral_at(V))²). Asking for more spins the driven
+    wheels, and at the cornering limit a rear-driven car then spins (the fastest line spun on 2 of
+    50 validation tracks without it, on none with it)"""
     saturate: bool = True
     """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
     the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than
@@ -217,15 +231,29 @@ class TrackReference:
 
     def __init__(self, centerline: np.ndarray, config: StackConfig) -> None:
         self.points = np.asarray(centerline, dtype=float)
-        if config.line == "racing":
+        if config.line != "centre":
             self.points = racing_line(self.points, GEOMETRY.track_half_width - config.line_margin)
         self.speed = speed_profile(self.points, config)
+        if config.line == "fastest":
+            self._fastest(np.asarray(centerline, dtype=float), config)
         segment = np.roll(self.points, -1, axis=0) - self.points
         self.length = np.linalg.norm(segment, axis=1)
         self.tangent = segment / np.maximum(self.length[:, None], 1e-9)
         self.arc = np.concatenate([[0.0], np.cumsum(self.length)])  # arc length at each point; [-1]: lap
         self._lists = (self.arc.tolist(), self.length.tolist(), self.speed.tolist())
         self.index = 0
+
+    def _fastest(self, centre: np.ndarray, config: StackConfig) -> None:
+        """Replace the racing line by the line of the fastest limit lap, if the profile laps it faster."""
+        normal = normals(centre)
+        start = np.einsum("ij,ij->i", self.points - centre, normal)
+        limits = (config.accel_at, config.brake_at, config.lateral_at)
+        half_width = GEOMETRY.track_half_width - config.line_margin
+        offsets = fastest_offsets(centre, normal, start, half_width, config.top_speed, limits, config.fastest)
+        points = centre + offsets[:, None] * normal
+        speed = speed_profile(points, config)
+        if standing_lap_time(points, speed, config) < standing_lap_time(self.points, self.speed, config):
+            self.points, self.speed = points, speed
 
     def progress(self, position: np.ndarray) -> float:
         """Arc length of the point of the centreline nearest ``position``, searched near the last one
@@ -280,7 +308,13 @@ def _interp(x: float, xs: list[float], ys: list[float]) -> float:
 def limit_lap_time(reference: TrackReference, config: StackConfig) -> float:
     """The lap of the reference's speed profile from a standing start at its line's first point, as
     CarRacing starts: the fastest lap the limits the stack plans with (``config``) allow [s]."""
-    speed, step = reference.speed, reference.length
+    return standing_lap_time(reference.points, reference.speed, config)
+
+
+def standing_lap_time(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> float:
+    """The lap [s] of the closed line ``points`` at the profile ``speed``, from rest at its first point
+    (speeding up no faster than ``config`` allows)."""
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
     start = speed.copy()
     start[0] = 0.0
     for i in range(len(speed) - 1):
@@ -409,6 +443,7 @@ class CarRacingStack:
         self.failed_plans = 0
         self.recovering = False
         self.recoveries = 0
+        self.last_velocity: tuple[float, float] | None = None
 
     def _replan(self, xi: np.ndarray, position: np.ndarray, speed: float) -> None:
         c = self.config
@@ -439,6 +474,19 @@ class CarRacingStack:
             self.recovering, self.plan_xi, self.beta = False, None, 0.0  # replan from here, wheels straight
         return self.recovering
 
+    def _engine_limit(self, x: np.ndarray, ydot: np.ndarray) -> float:
+        """The speed-up the rear tyres can take now (``traction``): the engine's at this speed on the
+        friction circle left by the lateral acceleration measured over the last step."""
+        c, (vx, vy) = self.config, (float(ydot[0]), float(ydot[1]))
+        last, self.last_velocity = self.last_velocity, (vx, vy)
+        engine = _interp(float(x[3]), *_curve(c.accel_limit))  # plain floats: this runs every step
+        if last is None:
+            return engine
+        ax, ay = (vx - last[0]) / GEOMETRY.dt, (vy - last[1]) / GEOMETRY.dt
+        lateral = abs(ax * vy - ay * vx) / max(math.hypot(vx, vy), 1e-6)
+        used = min(lateral / _interp(float(x[3]), *_curve(c.lateral_limit)), 1.0)
+        return engine * math.sqrt(1.0 - used * used)
+
     def _track_error(self, x: np.ndarray) -> float:
         """The heading error [rad] to the centreline point a car length and a half ahead."""
         return heading_error(self.reference.points, x, 3)
@@ -451,6 +499,7 @@ class CarRacingStack:
         steer = 0.0 if sliding else float(np.clip(-2.0 * self._track_error(x), -1.0, 1.0))
         pedal = -0.8 if sliding else float(np.clip(0.1 * (c.recover_speed - x[3]), -0.8, 0.5))
         self.k += 1
+        self.last_velocity = None  # the traction limit measures afresh once planning resumes
         return DriverStep(
             command=np.array([steer, max(pedal, 0.0), max(-pedal, 0.0)]),
             state=self.model_state(x, np.array([xi[1], xi[3]])),
@@ -503,6 +552,8 @@ class CarRacingStack:
         beta_max = min(c.controller.beta_max, BETA_MAX)
         u, clipped = clip_input(wanted, state[None], c.limits, beta_max, GEOMETRY.dt)
         u_cmd, u = out.u_cmd[0], u[0]
+        if c.traction and u[0] > (engine := self._engine_limit(x, ydot)):
+            u[0], clipped[0] = engine, True
         if x[3] < c.heading_speed and u[0] < 0:
             # At rest facing away from the plan (after a spin): CarRacing has no reverse, so braking
             # would hold the car there; drive forward instead while β̇ turns it round.

@@ -431,3 +431,31 @@ def test_the_steer_command_leads_the_models_slip_by_steer_lead_times_its_rate(pe
             step = stack(x, ydot)
         assert abs(step.u[1]) > 0.01  # the law does turn the wheels here
         assert step.command[0] == pytest.approx(steer_command(stack.beta + lead * step.u[1]))
+
+
+def test_the_speed_up_is_held_to_the_engine_within_the_grip_the_measured_lateral_load_leaves(pedal_net):
+    """traction: a ≤ accel_at(V)·√(1 − (a_lat/lateral_at(V))²), a_lat from the velocity's turn over the
+    last step; the first step (nothing measured yet) allows the engine's whole speed-up."""
+    angle = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    circle = 60.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    config = StackConfig(line="centre")
+    stack = CarRacingStack(config, pedal_net)
+    stack.reset(circle)
+    speed, x = 50.0, np.array([60.0, 0.0, 0.5 * np.pi, 50.0, 0.0])
+    assert stack._engine_limit(x, np.array([0.0, speed])) == pytest.approx(config.accel_at(speed))
+    lateral = 0.6 * float(config.lateral_at(speed))  # turning left: the velocity gains −x
+    turned = np.array([-lateral * GEOMETRY.dt, speed])
+    expected = float(config.accel_at(speed)) * 0.8  # √(1 − 0.6²)
+    assert stack._engine_limit(x, turned) == pytest.approx(expected, rel=1e-3)
+    beyond = np.array([-2.0 * float(config.lateral_at(speed)) * GEOMETRY.dt, speed])
+    assert stack._engine_limit(x, beyond) == 0.0  # past the grip: no speed-up at all
+    # Held back behind its plan (the same state each step), the law asks ever more speed-up: with
+    # traction the car gets the engine's, without it the ask itself.
+    for traction in (True, False):
+        held = CarRacingStack(dataclasses.replace(config, traction=traction), pedal_net)
+        held.reset(circle)
+        applied = [held(x, np.array([0.0, speed])).u[0] for _ in range(5)]
+        if traction:
+            assert_allclose(applied, config.accel_at(speed))
+        else:
+            assert applied[-1] > 2 * config.accel_at(speed)
