@@ -110,7 +110,7 @@ class StackConfig:
     """the path the reference follows: the track's centreline, the minimum-curvature racing line
     within ``line_margin`` of the road's edges (:mod:`collectors.racing_line`), or the line whose
     speed profile laps fastest within the same margin (:mod:`collectors.fastest_line`, about a
-    second per track; with ``traction`` it lapped 0.44 s faster than the racing line on the
+    second per track; with ``traction`` it lapped 0.43 s faster than the racing line on the
     validation tracks, and without it spun on some)"""
     line_margin: Annotated[float, Domain(ge=0, le=100)] = 4.0
     """racing line: the car's centre stays this far inside the road's edge [units] (the car is about
@@ -141,8 +141,8 @@ class StackConfig:
     """never ask for more speed-up than the rear tyres can take: the engine's at this speed
     (``accel_at``), shrunk on the friction circle by the lateral acceleration the car measured over
     the last step, accel_at(V)·√(1 − (a_lat/lateral_at(V))²). Asking for more spins the driven
-    wheels, and at the cornering limit a rear-driven car then spins (the fastest line spun on 2 of
-    50 validation tracks without it, on none with it)"""
+    wheels, and at the cornering limit a rear-driven car then spins (on the fastest line 1 of 50
+    validation tracks spun without it and 2 with the engine's curve alone; none with it)"""
     saturate: bool = True
     """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
     the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than

@@ -40,9 +40,14 @@ class FastestLineConfig:
     smoothing: Annotated[float, Domain(ge=0, le=50)] = 1.0
     """the offsets' Gaussian smoothing, its standard deviation in points (0: none)"""
     bend_weight: Annotated[float, Domain(ge=0, le=1e3)] = 5.0
-    """the lap time is minimized plus this times Σ κ² d [s]: where the profile is at the top speed the
-    lap time does not care how the line bends, and a line at the cornering limit there (a flat-out
-    chicane) is more than the tracker can follow"""
+    """the lap time is minimized plus this times Σ κ² d [s·units]: where the profile is at the top
+    speed the lap time does not care how the line bends, and a line at the cornering limit there (a
+    flat-out chicane) is more than the tracker can follow"""
+    bend_rate_weight: Annotated[float, Domain(ge=0, le=1e6)] = 200.0
+    """and plus this times Σ (dκ/ds)² d [s·units³]: a line whose curvature flips quickly at the top
+    speed (an S from +200 to −130 units/s² of lateral acceleration in 0.2 s) put two wheels off the
+    road with make e3's own pedal net; 200 kept every wheel on on the validation tracks with both
+    nets"""
 
 
 Limit = Callable[[np.ndarray], np.ndarray]
@@ -60,7 +65,7 @@ def fastest_offsets(
     """Offsets along ``normal`` from ``centre`` (starting from ``start``, e.g. the racing line's), at
     most ``half_width``, that minimize the standing-start lap time of the speed profile under
     ``limits`` = (speed-up, slow-down, cornering), each a numpy function of speed (plus
-    ``bend_weight`` · Σ κ² d)."""
+    ``bend_weight`` · Σ κ² d and ``bend_rate_weight`` · Σ (dκ/ds)² d)."""
     import torch  # here: only this line and the nets need torch
 
     n = len(centre)
@@ -75,8 +80,8 @@ def fastest_offsets(
         optimizer.zero_grad()
         e = torch.fft.irfft(torch.fft.rfft(z) * spectrum, n=n)
         e = (e - e[0]).clamp(-half_width, half_width)  # the car starts on the centreline
-        time, bend = _lap_time(c + e[:, None] * nrm, top_speed, limits)
-        (time + config.bend_weight * bend).backward()
+        time, bend, bend_rate = _lap_time(c + e[:, None] * nrm, top_speed, limits)
+        (time + config.bend_weight * bend + config.bend_rate_weight * bend_rate).backward()
         optimizer.step()
         if time.item() < best_time:
             best_time, best = time.item(), e.detach().numpy().copy()
@@ -91,7 +96,8 @@ def _gaussian(n: int, width: float) -> np.ndarray:
 
 
 def _lap_time(points, top_speed: float, limits: tuple[Limit, Limit, Limit]):
-    """The standing-start lap time [s] of the speed profile on closed ``points`` (a torch tensor)."""
+    """The standing-start lap time [s] of the speed profile on closed ``points`` (a torch tensor), with
+    the line's Σ κ² d and Σ (dκ/ds)² d."""
     import torch
 
     accel_at, brake_at, lateral_at = limits
@@ -99,7 +105,8 @@ def _lap_time(points, top_speed: float, limits: tuple[Limit, Limit, Limit]):
     before, after = torch.roll(points, 1, 0), torch.roll(points, -1, 0)
     ab, bc, ca = points - before, after - points, before - after
     cross = ab[:, 0] * bc[:, 1] - ab[:, 1] * bc[:, 0]
-    kappa = (2 * cross / (ab.norm(dim=1) * bc.norm(dim=1) * ca.norm(dim=1))).abs().clamp_min(1e-9)
+    signed = 2 * cross / (ab.norm(dim=1) * bc.norm(dim=1) * ca.norm(dim=1))
+    kappa = signed.abs().clamp_min(1e-9)
     step = bc.norm(dim=1)
     limit = lambda f, v: torch.as_tensor(f(v.detach().numpy()), dtype=torch.float64)  # noqa: E731
     corner = torch.full_like(kappa, top_speed)
@@ -117,4 +124,6 @@ def _lap_time(points, top_speed: float, limits: tuple[Limit, Limit, Limit]):
         standing = torch.cummin(start - gained[:-1], 0).values + gained[:-1]
         speed = torch.sqrt(standing.clamp_min(1e-6))
     end = torch.cat([speed[1:], torch.sqrt(flying[:1].clamp_min(1e-6))])  # the lap closes at flying speed
-    return (step / (0.5 * (speed + end)).clamp_min(1e-3)).sum(), (kappa**2 * step).sum()
+    time = (step / (0.5 * (speed + end)).clamp_min(1e-3)).sum()
+    bend_rate = ((torch.roll(signed, -1) - signed) ** 2 / step).sum()  # Σ (Δκ/d)² d
+    return time, (kappa**2 * step).sum(), bend_rate

@@ -40,10 +40,13 @@ def test_the_differentiable_lap_is_the_stacks_standing_lap(config):
     """The cumulative-minimum passes in V² give the lap of the stack's own speed profile (window 1)."""
     points = stadium(radius=15.0, straight=150.0, spacing=3.0)
     limits = (config.accel_at, config.brake_at, config.lateral_at)
-    time, bend = _lap_time(torch.as_tensor(points), config.top_speed, limits)
+    time, bend, bend_rate = _lap_time(torch.as_tensor(points), config.top_speed, limits)
     expected = standing_lap_time(points, speed_profile(points, config), config)
     assert time.item() == pytest.approx(expected, rel=2e-3)
-    assert bend.item() > 0
+    # The stadium's bends: two half circles of radius 15, so Σ κ² d ≈ 2π/15; its curvature jumps
+    # 0 → 1/15 four times (spread over a point or two by the three-point circle).
+    assert bend.item() == pytest.approx(2 * np.pi / 15.0, rel=0.05)
+    assert bend_rate.item() > 4 * (1 / 15.0) ** 2 / 6.0
 
 
 def test_the_fastest_line_laps_faster_than_the_racing_line_inside_the_same_road():
