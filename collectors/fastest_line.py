@@ -12,7 +12,9 @@ differentiable copy of :func:`collectors.carracing_stack.speed_profile`:
   the limits a_i, b_i (functions of speed) taken at the last pass's speeds;
 - the curvature is the circle through each point's neighbours (window 1), not the profile's wider
   window, which a wiggling line can fool (a line optimized against window 3 zig-zags between its
-  points); the offsets are lightly smoothed (a Gaussian over ``smoothing`` points) for the same reason.
+  points); the offsets are lightly smoothed (a Gaussian over ``smoothing`` points) for the same reason;
+- the lap time does not care how the line bends where the profile sits at the top speed, and the
+  tracker does: the objective adds ``bend_weight`` · Σ κ² d and ``bend_rate_weight`` · Σ (dκ/ds)² d.
 
 The optimized line is kept only if the stack's own profile (its curvature window, its passes) laps it
 faster than the racing line it started from.
