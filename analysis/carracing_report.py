@@ -9,6 +9,7 @@ entirely, and the per-step LFBL loss ‖B̄v − H‖² of the stack's virtual i
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 import warnings
 from pathlib import Path
@@ -21,7 +22,13 @@ import numpy as np
 import polars as pl
 
 from analysis.figures import LEARNED, _save
-from collectors.carracing_stack import StackConfig, TrackReference, limit_lap_time
+from collectors.carracing_stack import (
+    StackConfig,
+    TrackReference,
+    friction_circle_lap_time,
+    limit_lap_time,
+    speed_profile,
+)
 from collectors.collect_carracing import CarRacingCollectConfig
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.config import ConfigError, from_dict
@@ -178,21 +185,26 @@ def stack_settings(logs: dict[str, Log]) -> StackConfig | None:
     return None
 
 
-def speed_figure(logs: dict[str, Log], out: Path, tracks: int = 3) -> Path:
-    """Speed along the first ``tracks`` evaluation tracks, one line per controller, beside the limit
-    the stack plans with: its speed profile on its line, from the measured limits (dashed)."""
+def speed_figure(
+    logs: dict[str, Log], references: dict[int, TrackReference], out: Path, tracks: int = 3
+) -> Path:
+    """Speed along the first ``tracks`` evaluation tracks, one line per controller, beside the limits
+    the stack plans with (its speed profile on its line, dashed) and the friction circle's tighter one
+    (dotted); no limit where ``references`` (per track seed) has none."""
     first = next(iter(logs.values()))
     seeds = first.episodes["seed"].to_list()[:tracks]
     settings = stack_settings(logs)
+    source = next((name for name, log in logs.items() if log.run.policy == "stack"), None)
     fig, axes = plt.subplots(len(seeds), 1, figsize=(8.0, 2.5 * len(seeds) + 0.5), squeeze=False)
     for ax, seed in zip(axes[:, 0], seeds, strict=True):
         track = first.tracks.join(first.episodes.filter(pl.col("seed") == seed), on="episode")
         centre = track["centerline"][0].struct.unnest().select("x", "y").to_numpy()
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
-        if settings is not None:
-            limit = TrackReference(centre, settings).speed
-            source = next(name for name, log in logs.items() if log.run.policy == "stack")
-            ax.plot(arc, limit, "k--", lw=1.0, label=f"limit ({source}'s speed profile)")
+        if settings is not None and seed in references:
+            reference = references[seed]
+            circle = speed_profile(reference.points, dataclasses.replace(settings, friction_circle=True))
+            ax.plot(arc, reference.speed, "k--", lw=1.0, label=f"limit ({source}'s speed profile)")
+            ax.plot(arc, circle, "k:", lw=1.0, label="limit on the friction circle")
         for i, (name, log) in enumerate(logs.items()):
             episode = log.episodes.filter(pl.col("seed") == seed)["episode"]
             if episode.is_empty():
@@ -208,7 +220,9 @@ def speed_figure(logs: dict[str, Log], out: Path, tracks: int = 3) -> Path:
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("distance along the centreline [units]")
     axes[0, 0].legend(fontsize=7, loc="lower right", ncol=2)
-    fig.suptitle("E3: speed along the track, per controller, against the planned limit")
+    fig.suptitle(
+        "E3: speed along the track, per controller, against the planned limit and the friction circle's"
+    )
     return _save(fig, out)
 
 
@@ -245,44 +259,61 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     if not logs:
         return {}, {}, problems
     losses = {name: stack_loss(log) for name, log in logs.items()}
-    limits = limit_laps(logs)
+    references = track_references(logs)
+    limits = limit_laps(references, stack_settings(logs))
     tables = {name: with_limit(episode_scores(log, losses[name]), limits) for name, log in logs.items()}
     metrics = {name: controller_metrics(t) for name, t in tables.items()}
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
         "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
-        "carracing_speed": speed_figure(logs, out / "carracing_speed.png"),
+        "carracing_speed": speed_figure(logs, references, out / "carracing_speed.png"),
     }
     return metrics, figures, problems
 
 
-def limit_laps(logs: dict[str, Log]) -> pl.DataFrame:
-    """Per track seed, the lap the stack's limits allow (its speed profile on its line from a standing
-    start, :func:`~collectors.carracing_stack.limit_lap_time`); empty without the stack's settings."""
+def track_references(logs: dict[str, Log]) -> dict[int, TrackReference]:
+    """The first stack drive's reference (line and speed profile) on each track seed the logs drove,
+    built once for the limits and the speed figure; empty without the stack's settings."""
     settings = stack_settings(logs)
-    rows: dict[int, float] = {}
+    references: dict[int, TrackReference] = {}
     for log in logs.values() if settings is not None else ():
         tracks = log.tracks.join(log.episodes.select("episode", "seed"), on="episode")
         for seed, centerline in zip(tracks["seed"].to_list(), tracks["centerline"], strict=True):
-            if seed not in rows:
-                points = centerline.struct.unnest().select("x", "y").to_numpy()
-                rows[seed] = limit_lap_time(TrackReference(points, settings), settings)
+            if seed not in references:
+                references[seed] = TrackReference(
+                    centerline.struct.unnest().select("x", "y").to_numpy(), settings
+                )
+    return references
+
+
+def limit_laps(references: dict[int, TrackReference], settings: StackConfig | None) -> pl.DataFrame:
+    """Per track seed, the lap the stack's limits allow (its speed profile on its line from a standing
+    start, :func:`~collectors.carracing_stack.limit_lap_time`) and the lap on the friction circle
+    (:func:`~collectors.carracing_stack.friction_circle_lap_time`)."""
+    seeds = list(references) if settings is not None else []
     return pl.DataFrame(
-        {"track_seed": list(rows), "limit_lap": list(rows.values())},
-        schema={"track_seed": pl.Int64, "limit_lap": pl.Float64},
+        {
+            "track_seed": seeds,
+            "limit_lap": [limit_lap_time(references[s], settings) for s in seeds],
+            "circle_lap": [friction_circle_lap_time(references[s], settings) for s in seeds],
+        },
+        schema={"track_seed": pl.Int64, "limit_lap": pl.Float64, "circle_lap": pl.Float64},
     )
 
 
 def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
-    """The per-track table with the limit's lap and the gap to it (lap time − limit lap) [s]."""
+    """The per-track table with the limits' laps and the gaps to them (lap time − limit lap) [s]."""
     joined = table.join(limits, on="track_seed", how="left", maintain_order="left")
-    return joined.with_columns((pl.col("lap_time") - pl.col("limit_lap")).alias("gap_to_limit"))
+    return joined.with_columns(
+        (pl.col("lap_time") - pl.col("limit_lap")).alias("gap_to_limit"),
+        (pl.col("lap_time") - pl.col("circle_lap")).alias("gap_to_circle"),
+    )
 
 
-def _mean_gap(t: pl.DataFrame) -> float | None:
-    """The mean gap to the limit over completed laps; None where the table has none (no stack
+def _mean_gap(t: pl.DataFrame, column: str = "gap_to_limit") -> float | None:
+    """The mean of a gap column over completed laps; None where the table has none (no stack
     settings to take the limit from, or no lap completed)."""
-    gaps = t["gap_to_limit"].drop_nulls() if "gap_to_limit" in t.columns else pl.Series([], dtype=pl.Float64)
+    gaps = t[column].drop_nulls() if column in t.columns else pl.Series([], dtype=pl.Float64)
     return float(gaps.mean()) if gaps.len() else None
 
 
@@ -297,6 +328,7 @@ def controller_metrics(t: pl.DataFrame) -> dict:
         "episodes": t.height,
         "mean_lap_time": float(t["lap_time"].mean()) if t["lap_time"].drop_nulls().len() else None,
         "mean_gap_to_limit": _mean_gap(t),
+        "mean_gap_to_circle": _mean_gap(t, "gap_to_circle"),
         "mean_step_loss": float(loss.mean()) if loss.len() else float("nan"),
         "off_track": int(t["off_track"].sum()),
         "wheel_off": int(t["wheel_off"].sum()),
@@ -321,25 +353,29 @@ def carracing_markdown(metrics: dict) -> list[str]:
         "",
         "Gap to the limit: the lap time minus the lap the stack's limits allow on that track (its speed "
         "profile on its line from a standing start; the limits and line of the first stack drive in this "
-        "table, for every row).",
+        "table, for every row). The friction circle's lap is tighter: on the same line, speeding up and "
+        "braking in a bend take from its cornering grip (√(1 − (V²κ/lateral)²) of the limit is left), "
+        "which the stack's passes do not plan with; its gap is what better tracking can still buy.",
         "",
         "| controller | mean ± std score | min | laps | mean lap [s] | gap to the limit [s] "
-        "| off: all / any / centre | stuck | recoveries | mean LFBL loss per step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| gap to the friction circle [s] | off: all / any / centre | stuck | recoveries "
+        "| mean LFBL loss per step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         loss = f"{m['mean_step_loss']:.3e}" if np.isfinite(m["mean_step_loss"]) else "— (not linearized)"
         lines.append(
             f"| {name} | {m['mean_score']:.1f} ± {m['std_score']:.1f} | {m['min_score']:.1f} "
             f"| {m['laps_completed']}/{m['episodes']} | {_seconds(m['mean_lap_time'])} "
-            f"| {_seconds(m['mean_gap_to_limit'], '+')} | {m['off_track']} / {m['wheel_off']} / "
+            f"| {_seconds(m['mean_gap_to_limit'], '+')} | {_seconds(m['mean_gap_to_circle'], '+')} "
+            f"| {m['off_track']} / {m['wheel_off']} / "
             f"{m['centre_off']} | {m['stuck']} | {m['recoveries']} | {loss} |"
         )
     lines += [
         "",
         "| controller | track seed | score | tiles | lap | lap time [s] | limit lap [s] | gap [s] "
-        "| off: all / any / centre | stuck | recoveries |",
-        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| friction-circle lap [s] | gap [s] | off: all / any / centre | stuck | recoveries |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in metrics.items():
         for r in m["per_track"]:
@@ -347,12 +383,26 @@ def carracing_markdown(metrics: dict) -> list[str]:
                 f"| {name} | {r['track_seed']} | {r['score']:.1f} | {r['tiles_visited']}/{r['track_tiles']} "
                 f"| {'yes' if r['lap_completed'] else 'no'} | {_seconds(r['lap_time'])} "
                 f"| {_seconds(r.get('limit_lap'))} | {_seconds(r.get('gap_to_limit'), '+')} "
+                f"| {_seconds(r.get('circle_lap'))} | {_seconds(r.get('gap_to_circle'), '+')} "
                 f"| {r['off_track']} / {r['wheel_off']} / {r['centre_off']} | {r['stuck']} "
                 f"| {r['recoveries']} |"
             )
     lines += versus_nominal(metrics)
     figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
     return [*lines, *(line for figure in figures for line in ("", figure)), ""]
+
+
+def _gap_closed(rows: list[tuple[dict, dict]]) -> str:
+    """The mean change of lap time over tracks both lapped, and the share of the nominal's gap to the
+    friction circle it closed there (how much of what better tracking can buy it bought)."""
+    both = [(r, b) for r, b in rows if r["lap_time"] is not None and b["lap_time"] is not None]
+    if not both:
+        return "—"
+    change = float(np.mean([r["lap_time"] - b["lap_time"] for r, b in both]))
+    gap = [b.get("gap_to_circle") for _, b in both]
+    if any(g is None for g in gap) or np.mean(gap) <= 0:
+        return f"{change:+.3f}"
+    return f"{change:+.3f} ({-change / float(np.mean(gap)):.0%} of the nominal's gap to the friction circle)"
 
 
 def versus_nominal(metrics: dict) -> list[str]:
@@ -384,5 +434,5 @@ def versus_nominal(metrics: dict) -> list[str]:
         gains = [r["score"] - b["score"] for r, b in rows]
         if gains:
             ahead = f"ahead on {sum(g > 0 for g in gains)}/{len(gains)}"
-            lines.append(f"| {name}: mean | | {np.mean(gains):+.2f} ({ahead}) | | | | |")
+            lines.append(f"| {name}: mean | | {np.mean(gains):+.2f} ({ahead}) | {_gap_closed(rows)} | | | |")
     return lines

@@ -28,6 +28,7 @@ Per step, from the car's measured position and velocity:
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -143,6 +144,11 @@ class StackConfig:
     the last step, accel_at(V)·√(1 − (a_lat/lateral_at(V))²). Asking for more spins the driven
     wheels, and at the cornering limit a rear-driven car then spins (on the fastest line 1 of 50
     validation tracks spun without it and 2 with the engine's curve alone; none with it)"""
+    friction_circle: bool = False
+    """plan the speed profile on the tyres' friction circle: in a bend, speeding up and braking get
+    only what cornering leaves, limit·√(1 − (V²κ/lateral(V))²) (:func:`grip_left`). Without it the
+    profile brakes 150 at the cornering limit, more than the planner's bound (``v_max``) lets the car
+    do at once, and the plan brakes harder than the profile to make the bend"""
     saturate: bool = True
     """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
     the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than
@@ -205,24 +211,34 @@ def curvature(points: np.ndarray, window: int) -> np.ndarray:
 
 def speed_profile(points: np.ndarray, config: StackConfig) -> np.ndarray:
     """The fastest speed at each centreline point that respects the lateral and longitudinal limits
-    (a closed track: each pass runs twice around so the lap's start and end agree)."""
+    (a closed track: each pass runs twice around so the lap's start and end agree). With
+    ``config.friction_circle`` a bend's cornering shares the tyres with speeding up and slowing down
+    there: each longitudinal limit is shrunk by :func:`grip_left`."""
     kappa = np.maximum(np.abs(curvature(points, config.curvature_window)), 1e-9)
     speed = np.full(len(points), config.top_speed)
     for _ in range(30):  # V = √(lateral(V)/κ): a fixed point, reached from above (the limit rises with V)
         speed = np.minimum(config.top_speed, np.sqrt(config.lateral_at(speed) / kappa))
     step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)  # point i → i+1
+    share = functools.partial(grip_left, config=config) if config.friction_circle else lambda v, k: 1.0
     n = len(points)
     for _ in range(2):
         for i in range(2 * n - 1, -1, -1):  # braking: reach each point slow enough
             j, k = i % n, (i + 1) % n
-            brake = float(config.brake_at(speed[k]))
+            brake = float(config.brake_at(speed[k])) * share(speed[k], kappa[k])
             speed[j] = min(speed[j], math.sqrt(speed[k] ** 2 + 2 * brake * step[j]))
     for _ in range(2):
         for i in range(2 * n):  # speeding up: no faster than the engine allows
             j, k = i % n, (i + 1) % n
-            accel = float(config.accel_at(speed[j]))
+            accel = float(config.accel_at(speed[j])) * share(speed[j], kappa[j])
             speed[k] = min(speed[k], math.sqrt(speed[j] ** 2 + 2 * accel * step[j]))
     return speed
+
+
+def grip_left(speed: float, kappa: float, config: StackConfig) -> float:
+    """The share of a longitudinal limit left at ``speed`` on a bend of curvature ``kappa`` when the
+    tyres' grip is a friction circle: √(1 − (V²κ/lateral(V))²), 0 at the cornering limit."""
+    used = min(speed * speed * kappa / float(config.lateral_at(speed)), 1.0)
+    return math.sqrt(1.0 - used * used)
 
 
 class TrackReference:
@@ -311,15 +327,25 @@ def limit_lap_time(reference: TrackReference, config: StackConfig) -> float:
     return standing_lap_time(reference.points, reference.speed, config)
 
 
+def friction_circle_lap_time(reference: TrackReference, config: StackConfig) -> float:
+    """:func:`limit_lap_time` on the same line when the tyres' grip is a friction circle (speeding
+    up and braking in a bend take from its cornering grip, :func:`grip_left`): a tighter bound on the
+    lap the car can drive, the stack's own unless it plans on the circle (``friction_circle``) [s]."""
+    circle = dataclasses.replace(config, friction_circle=True)
+    return standing_lap_time(reference.points, speed_profile(reference.points, circle), circle)
+
+
 def standing_lap_time(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> float:
     """The lap [s] of the closed line ``points`` at the profile ``speed``, from rest at its first point
-    (speeding up no faster than ``config`` allows)."""
+    (speeding up no faster than ``config`` allows, on the friction circle with its ``friction_circle``)."""
     step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    kappa = np.abs(curvature(points, config.curvature_window))
     start = speed.copy()
     start[0] = 0.0
     for i in range(len(speed) - 1):
-        reachable = math.sqrt(start[i] ** 2 + 2 * float(config.accel_at(start[i])) * step[i])
-        start[i + 1] = min(start[i + 1], reachable)
+        share = grip_left(start[i], kappa[i], config) if config.friction_circle else 1.0
+        accel = float(config.accel_at(start[i])) * share
+        start[i + 1] = min(start[i + 1], math.sqrt(start[i] ** 2 + 2 * accel * step[i]))
     end = np.append(start[1:], speed[0])  # the last segment closes the lap at the flying speed
     return float(np.sum(step / np.maximum(0.5 * (start + end), 1e-9)))
 

@@ -19,6 +19,7 @@ from analysis.carracing_report import (
     limit_laps,
     stack_loss,
     stack_settings,
+    track_references,
     versus_nominal,
     with_limit,
 )
@@ -38,6 +39,7 @@ from collectors.carracing_stack import (
     StackConfig,
     TrackReference,
     curvature,
+    friction_circle_lap_time,
     limit_lap_time,
     load_pedal_map,
     slip_of_steering,
@@ -137,9 +139,48 @@ def test_the_limit_lap_is_the_standing_start_lap_of_a_circle_in_closed_form():
     assert limit_lap_time(TrackReference(circle, config), config) == pytest.approx(exact, rel=1e-5)
 
 
+def test_the_friction_circle_lap_of_a_circle_is_its_closed_form():
+    """On a circle of radius R at a constant lateral grip L the cornering speed is V* = √(LR), and from
+    rest the car speeds up at a = A·√(1 − (V²/V*²)²): it reaches V* after s* = πV*²/(4A) (∫v dv/a
+    with w = V²/V*²) in t* = (V*/A)·∫₀¹ du/√(1 − u⁴), then laps the rest at V*."""
+    from scipy.integrate import quad
+
+    radius, lateral, accel = 50.0, 200.0, 44.0
+    angle = np.linspace(0, 2 * np.pi, 4000, endpoint=False)
+    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    config = StackConfig(
+        top_speed=1e3, lateral_limit=((0.0, lateral),), accel_limit=((0.0, accel),), line="centre"
+    )
+    top = np.sqrt(lateral * radius)
+    reach = np.pi * top**2 / (4 * accel)
+    exact = top / accel * quad(lambda u: 1 / np.sqrt(1 - u**4), 0, 1)[0] + (2 * np.pi * radius - reach) / top
+    reference = TrackReference(circle, config)
+    assert friction_circle_lap_time(reference, config) == pytest.approx(exact, rel=2e-3)
+    assert friction_circle_lap_time(reference, config) > limit_lap_time(reference, config)
+    on_circle = dataclasses.replace(config, friction_circle=True)
+    assert limit_lap_time(TrackReference(circle, on_circle), on_circle) == friction_circle_lap_time(
+        reference, config
+    )
+
+
+def test_on_the_friction_circle_a_profile_is_never_faster_and_brakes_earlier_into_a_bend():
+    """The stadium's profile on the friction circle lies at or below the plain one everywhere, equal on
+    the bends' cornering limit and on the straights' top speed, and below it where a bend is braked into."""
+    from tests.test_racing_line import stadium
+
+    points = stadium(radius=15.0, straight=400.0, spacing=2.0)
+    plain = StackConfig(top_speed=80.0, line="centre")
+    circle = dataclasses.replace(plain, friction_circle=True)
+    fast, slow = speed_profile(points, plain), speed_profile(points, circle)
+    assert np.all(slow <= fast + 1e-9)
+    assert np.isclose(slow.min(), fast.min()) and np.isclose(slow.max(), fast.max())
+    assert (fast - slow).max() > 5.0
+
+
 def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_with(tmp_path):
     """A stack lap of tuning track 3: the report's limit lap is limit_lap_time on the stack's own line
-    and settings, and the car, starting at rest like the limit, does not beat it."""
+    and settings, and the car, starting at rest like the limit, does not beat it; the friction circle's
+    lap on the same line is slower than the limit's, and both gaps are in the per-track table."""
     out = tmp_path / "run" / "eval" / "nominal.mcap"
     result = run_cli(
         "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
@@ -150,14 +191,19 @@ def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_wi
     settings = stack_settings({"nominal": log})
     centre = log.tracks["centerline"][0].struct.unnest().select("x", "y").to_numpy()
     limit = limit_lap_time(TrackReference(centre, settings), settings)
-    row = with_limit(episode_scores(log, stack_loss(log)), limit_laps({"nominal": log})).row(0, named=True)
+    limits = limit_laps(track_references({"nominal": log}), settings)
+    row = with_limit(episode_scores(log, stack_loss(log)), limits).row(0, named=True)
     assert row["limit_lap"] == pytest.approx(limit) and row["lap_completed"]
     assert row["gap_to_limit"] == pytest.approx(row["lap_time"] - limit)
     assert 0 < row["gap_to_limit"] < 0.3 * limit
     report = run_cli("analysis.cli", str(tmp_path / "run"))
     assert report.returncode == 0, report.stderr
     text = (tmp_path / "run" / "report" / "report.md").read_text()
-    assert f"| {limit:.2f} | {row['gap_to_limit']:+.2f} |" in text
+    circle = friction_circle_lap_time(TrackReference(centre, settings), settings)
+    assert row["circle_lap"] == pytest.approx(circle) and circle > limit
+    assert row["gap_to_circle"] == pytest.approx(row["lap_time"] - circle)
+    gaps = f"| {limit:.2f} | {row['gap_to_limit']:+.2f} | {circle:.2f} | {row['gap_to_circle']:+.2f} |"
+    assert gaps in text
 
 
 @pytest.mark.parametrize(
@@ -400,11 +446,13 @@ def test_pedal_holds_are_held_random_pedals_the_pedal_net_fits_on_and_the_lfbl_l
 
 
 def test_the_report_says_per_track_what_a_learned_controller_changed_against_the_nominal():
-    def track(seed, score, lap, speed, corner, braking):
-        return dict(track_seed=seed, score=score, lap_time=lap, mean_speed=speed, corner_speed=corner,
-                    braking_share=braking)  # fmt: skip
+    """Per track and on average, with the share of the nominal's gap to the friction circle closed."""
 
-    nominal = [track(1, 930.0, 14.0, 70.0, 44.0, 0.20), track(2, 925.0, 15.0, 68.0, 40.0, 0.25)]
+    def track(seed, score, lap, speed, corner, braking, gap=None):
+        return dict(track_seed=seed, score=score, lap_time=lap, mean_speed=speed, corner_speed=corner,
+                    braking_share=braking, gap_to_circle=gap)  # fmt: skip
+
+    nominal = [track(1, 930.0, 14.0, 70.0, 44.0, 0.20, 0.6), track(2, 925.0, 15.0, 68.0, 40.0, 0.25, 0.8)]
     learned = [track(1, 931.5, 13.7, 71.0, 44.5, 0.18), track(2, 880.0, None, 60.0, 30.0, 0.30)]
     metrics = {
         "nominal": {"per_track": nominal, "mean_step_loss": 0.4},
@@ -414,7 +462,8 @@ def test_the_report_says_per_track_what_a_learned_controller_changed_against_the
     lines = versus_nominal(metrics)
     assert "| direct | 1 | +1.5 | -0.30 | +1.0 | +0.5 | 20% → 18% |" in lines
     assert "| direct | 2 | -45.0 | — | -8.0 | -10.0 | 25% → 30% |" in lines  # no lap: no lap-time change
-    assert "| direct: mean | | -21.75 (ahead on 1/2) | | | | |" in lines
+    closed = "-0.300 (50% of the nominal's gap to the friction circle)"  # over track 1, the one both lapped
+    assert f"| direct: mean | | -21.75 (ahead on 1/2) | {closed} | | | |" in lines
     assert not any(line.startswith("| pursuit") for line in lines)
     assert versus_nominal({"direct": metrics["direct"]}) == []  # nothing to compare with
 
