@@ -25,12 +25,13 @@ from lfbl_data.config import as_override, load_config
 FIXTURE_NET = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "pedal_net.pt"
 
 
-def per_step(policy: str, steps: int, preprocess: Path) -> tuple[float, float, float]:
+def per_step(policy: str, steps: int, preprocess: Path, *overrides: str) -> tuple[float, float, float]:
     """(policy seconds per step after the first, env seconds per step, the first step's policy
     seconds: the stack builds and compiles its planner's QP there, once per process) over one drive
     of ``steps`` steps."""
     config = load_config(
-        CarRacingCollectConfig, overrides=[f'policy="{policy}"', as_override("preprocess", str(preprocess))]
+        CarRacingCollectConfig,
+        overrides=[f'policy="{policy}"', as_override("preprocess", str(preprocess)), *overrides],
     )
     driver = DRIVERS[policy](config)
     env = StateCarRacing()
@@ -77,10 +78,14 @@ def main() -> None:
     args = parser.parse_args()
     pursuit, env, _ = per_step("pursuit", args.steps, args.preprocess)
     stack, _, first = per_step("stack", args.steps, args.preprocess)
+    free, _, _ = per_step("stack", args.steps, args.preprocess, "stack.reference_weight = 0.0")
     print(f"env.step (fast mode), for scale        {1e3 * env:7.3f} ms/step")
     print(f"pursuit baseline (baseline)            {1e3 * pursuit:7.3f} ms/step   1.0×")
     print(f"linearized stack (plan, track, FL, net) {1e3 * stack:6.3f} ms/step  {stack / pursuit:5.1f}×")
     print(f"  its first step (imports cvxpy, compiles the planner's QP once) {1e3 * first:.0f} ms")
+    print(
+        f"  … with no reference term (reference_weight 0) {1e3 * free:6.3f} ms/step  {free / pursuit:5.1f}×"
+    )
     racing, fastest = reference_seconds("racing"), reference_seconds("fastest")
     ratio = fastest / racing
     print(f"the stack's reference per track, racing line (baseline) {1e3 * racing:7.1f} ms   1.0×")

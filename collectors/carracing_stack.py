@@ -126,6 +126,14 @@ class StackConfig:
     """plan steps between the reference positions the plan passes through"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 2.0
     """how far (per axis) the plan may pass from a reference position [units]"""
+    reference_weight: Annotated[float, Domain(ge=0, le=1e9)] = 60.0
+    """the plan's cost on ‖ξ_k − ξ_ref,k‖² against the reference at every plan step, beside the
+    minimum-energy Σ‖v_k‖² (0: none). Without it the plan, held only within ``waypoint_tolerance``
+    of the waypoints, slowed through each bend below the reference (it costs less lateral
+    acceleration), and each replan's reference starts from the car's speed, so the car met the apex
+    6 units/s below its profile; 60 and 100 lapped 0.3 s faster on the tuning and validation tracks
+    (150 and above spun the car on tuning tracks, and 100 with a learned correction fitted at 0 on
+    validation ones)"""
     v_max: Annotated[float, Domain(gt=0, le=1e4)] = 200.0
     """bound on ‖v‖ in the plan [units/s²], in the norm ``v_norm``: between the cornering grip at 40
     units/s (180) and at 60–90 (216–218); 200 lapped fastest of 180, 200 and 218 on the tuning
@@ -446,16 +454,12 @@ class CarRacingStack:
         self.config = config
         self.pedal_map = pedal_map
         self.controller = controller or LinearizingController(CARRACING_MODEL, config.controller)
-        self.planner = Planner(
-            PlannerConfig(
-                v_max=config.v_max, v_norm=config.v_norm, waypoint_tolerance=config.waypoint_tolerance
-            ),
-            GEOMETRY.dt,
-            config.horizon,
+        plans = PlannerConfig(
+            waypoint_tolerance=config.waypoint_tolerance, reference_weight=config.reference_weight
         )
-        self.unbounded = Planner(
-            PlannerConfig(waypoint_tolerance=config.waypoint_tolerance), GEOMETRY.dt, config.horizon
-        )
+        bounded = dataclasses.replace(plans, v_max=config.v_max, v_norm=config.v_norm)
+        self.planner = Planner(bounded, GEOMETRY.dt, config.horizon)
+        self.unbounded = Planner(plans, GEOMETRY.dt, config.horizon)
         self.gain = tracker_gain(config.tracker)
         self.failed_plans = 0
 
@@ -480,10 +484,10 @@ class CarRacingStack:
             for step in range(c.waypoint_every, c.horizon, c.waypoint_every)
         )
         try:
-            plan = self.planner.plan(xi, ahead[-1], waypoints, explain=False)
+            plan = self.planner.plan(xi, ahead[-1], waypoints, explain=False, reference=ahead)
         except PlanInfeasible:  # the bound cannot be met from here: plan without it (always feasible)
             self.failed_plans += 1
-            plan = self.unbounded.plan(xi, ahead[-1], waypoints)
+            plan = self.unbounded.plan(xi, ahead[-1], waypoints, reference=ahead)
         self.plan_xi, self.plan_v = plan.xi, plan.v
         self.plan_start = self.k
 

@@ -2,7 +2,7 @@
 
 Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hold model ξ⁺ = Ā ξ + B̄ v,
 
-    minimize    Σ_{k<N} q·‖ξ_k − ξ_f‖² + r·‖v_k‖²
+    minimize    Σ_{k<N} q·‖ξ_k − ξ_f‖² + r·‖v_k‖² + w·Σ_{k≤N} ‖ξ_k − ξ_ref,k‖²
     subject to  ξ_0 = ξ_start,  ξ_N = ξ_f,  ξ_{k+1} = Ā ξ_k + B̄ v_k,
                 waypoints: (p_x, p_y) at step k equal to w (or within a tolerance, ∞-norm),
                 ‖v_k‖_∞ ≤ v_max (a box), or ‖v_k‖₂ ≤ v_max (the friction circle: a second-order cone).
@@ -10,10 +10,10 @@ Planner: over ξ = (p_x, ṗ_x, p_y, ṗ_y) and v, with the exact zero-order-hol
 The QP is written once in cvxpy (:meth:`Planner._model`) and compiled once per structure (horizon,
 waypoint steps, whether v is bounded) to Clarabel's own data (P, A and the cones over z = (ξ, v)) by
 cvxpy's ``get_problem_data``; q and b are affine in the solve's data θ (start, goal, waypoint
-positions, bound), and their maps are read off the compiled program once. A new start, goal,
-waypoint position or bound then changes only q and b, which Clarabel updates in place before it
-re-solves. (Solving the parameterized cvxpy problem each time cost about 5 ms of canonicalization
-per solve, four times Clarabel's own solve.)
+positions, a reference trajectory, bound), and their maps are read off the compiled program once.
+A new start, goal, waypoint position, reference or bound then changes only q and b, which Clarabel
+updates in place before it re-solves. (Solving the parameterized cvxpy problem each time cost about
+5 ms of canonicalization per solve, four times Clarabel's own solve.)
 With q = 0 and no bound the plan is the minimum-energy control, which :func:`minimum_energy_plan`
 gives in closed form (the test and benchmark baseline).
 
@@ -56,6 +56,9 @@ class PlannerConfig:
     acceleration, so this is the tyres' limit), one second-order cone per step"""
     waypoint_tolerance: Annotated[float, Domain(ge=0)] = 0.0
     """0: pass each waypoint exactly; > 0: within this distance per axis [m]"""
+    reference_weight: Annotated[float, Domain(ge=0, le=1e9)] = 0.0
+    """w, weight on ‖ξ_k − ξ_ref,k‖², the plan against a reference trajectory at each step (0: none;
+    a plan then takes the trajectory, ``reference``)"""
 
 
 @dataclass(frozen=True)
@@ -139,6 +142,10 @@ class Planner:
             else:
                 tolerance = c.waypoint_tolerance
                 constraints += [passed <= positions + tolerance, passed >= positions - tolerance]
+        if c.reference_weight > 0:  # Σ_k ‖ξ_k − ξ_ref,k‖² less its constant, as the goal's term
+            reference = cp.Parameter((horizon + 1, 4))
+            parameters.append(reference)
+            cost += c.reference_weight * (cp.sum_squares(xi) - 2 * cp.sum(cp.multiply(xi, reference)))
         if bounded:
             v_max = cp.Parameter(nonneg=True)
             parameters.append(v_max)
@@ -172,9 +179,14 @@ class Planner:
         where = tuple(slice(offset[x.id], offset[x.id] + x.size) for x in (xi, v))
         return _Structure(solver, q_map, b_map, where, horizon)
 
-    def _vectors(self, structure: _Structure, start, goal, waypoints: np.ndarray, bounded: bool):
-        """q and b of a solve, affine in θ = (start, goal, waypoint positions, bound)."""
+    def _vectors(
+        self, structure: _Structure, start, goal, waypoints: np.ndarray, bounded: bool, reference=None
+    ):
+        """q and b of a solve, affine in θ = (start, goal, waypoint positions, reference trajectory,
+        bound), each part there only where the structure has it."""
         theta = [np.asarray(start, float), np.asarray(goal, float), waypoints.ravel(order="F")]
+        if self.config.reference_weight > 0:
+            theta.append(np.asarray(reference, float).ravel(order="F"))
         theta = np.concatenate(theta + ([np.array([self.config.v_max])] if bounded else []))
         (q0, q_map), (b0, b_map) = structure.q, structure.b
         return q0 + q_map @ theta, b0 + b_map @ theta
@@ -186,8 +198,10 @@ class Planner:
         waypoints: tuple[Waypoint, ...] = (),
         horizon: int | None = None,
         explain: bool = True,
+        reference: np.ndarray | None = None,
     ) -> Plan:
-        """Plan from ξ ``start`` to ξ ``goal`` in ``horizon`` steps (default: the config's).
+        """Plan from ξ ``start`` to ξ ``goal`` in ``horizon`` steps (default: the config's); with a
+        ``reference_weight``, near ``reference`` (ξ_ref,0 … ξ_ref,N: shape (horizon + 1, 4)).
 
         Raises:
             PlanInfeasible: the goal or a waypoint cannot be met within ‖v‖_∞ ≤ v_max in time; with
@@ -200,10 +214,15 @@ class Planner:
                 raise PlanInfeasible(
                     f"waypoint step {w.step} lies outside the plan's steps 1 … {horizon - 1}"
                 )
+        if self.config.reference_weight > 0 and np.shape(reference) != (horizon + 1, 4):
+            raise ValueError(
+                f"a planner with reference_weight > 0 needs a reference trajectory of shape "
+                f"({horizon + 1}, 4), got {np.shape(reference)}"
+            )
         bounded = bool(np.isfinite(self.config.v_max))
         structure = self._problem(horizon, tuple(w.step for w in waypoints), bounded)
         positions = np.array([w.position for w in waypoints], dtype=float).reshape(-1, 2)
-        q, b = self._vectors(structure, start, goal, positions, bounded)
+        q, b = self._vectors(structure, start, goal, positions, bounded, reference)
         began = time.perf_counter()
         structure.solver.update(q=q, b=b)
         solution = structure.solver.solve()
@@ -212,7 +231,7 @@ class Planner:
         if status not in ("Solved", "AlmostSolved"):
             if not explain:
                 raise PlanInfeasible(f"the bounded plan is infeasible ({status})")
-            raise PlanInfeasible(self._explain(start, goal, waypoints, horizon, status))
+            raise PlanInfeasible(self._explain(start, goal, waypoints, horizon, status, reference))
         x = np.asarray(solution.x)
         xi, v = (x[where] for where in structure.columns)  # cvxpy lays matrices out column by column
         return Plan(
@@ -221,7 +240,7 @@ class Planner:
             solve_seconds=seconds,
         )
 
-    def _explain(self, start, goal, waypoints, horizon, status) -> str:
+    def _explain(self, start, goal, waypoints, horizon, status, reference=None) -> str:
         """Name the constraint that cannot be met: without the bound the problem is always feasible
         (the double integrator is controllable), so the bound is what fails; say by how much."""
         if not np.isfinite(self.config.v_max):
@@ -230,7 +249,7 @@ class Planner:
                 "waypoints"
             )
         free = Planner(dataclasses.replace(self.config, v_max=float("inf")), self.dt, horizon)
-        free_v = free.plan(start, goal, waypoints, horizon).v
+        free_v = free.plan(start, goal, waypoints, horizon, reference=reference).v
         circle = self.config.v_norm == "2"
         needed = np.linalg.norm(free_v, axis=1).max() if circle else np.abs(free_v).max()
         what = "the goal" + (f" and {len(waypoints)} waypoint(s)" if waypoints else "")

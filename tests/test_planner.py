@@ -30,8 +30,9 @@ START = np.array([0.0, 0.0, 0.0, 1.0])  # E1: origin, heading +y at 1 m/s
 GOAL = np.array([5.0, 0.0, 5.0, 0.0])  # (5, 5) at rest
 
 
-def kkt_plan(q: float, r: float, start, goal, horizon=N, dt=DT) -> np.ndarray:
-    """min Σ q‖ξ_k − ξ_f‖² + r‖v_k‖² s.t. ξ_N = ξ_f, by one dense KKT solve over v (no QP solver)."""
+def kkt_plan(q: float, r: float, start, goal, horizon=N, dt=DT, w: float = 0.0, reference=None) -> np.ndarray:
+    """min Σ q‖ξ_k − ξ_f‖² + r‖v_k‖² + w Σ_{k≤N} ‖ξ_k − ξ_ref,k‖² s.t. ξ_N = ξ_f, by one dense KKT
+    solve over v (no QP solver)."""
     a, b = discrete_reference(dt)
     phi = [np.eye(4)]
     gamma = [np.zeros((4, 2 * horizon))]
@@ -42,6 +43,11 @@ def kkt_plan(q: float, r: float, start, goal, horizon=N, dt=DT) -> np.ndarray:
         gamma.append(g)
     hess = r * np.eye(2 * horizon) + q * sum(g.T @ g for g in gamma[:horizon])
     grad = q * sum(g.T @ (p @ start - goal) for p, g in zip(phi[:horizon], gamma[:horizon], strict=True))
+    if w > 0:
+        hess = hess + w * sum(g.T @ g for g in gamma)
+        grad = grad + w * sum(
+            g.T @ (p @ start - ref) for p, g, ref in zip(phi, gamma, reference, strict=True)
+        )
     kkt = np.block([[hess, gamma[horizon].T], [gamma[horizon], np.zeros((4, 4))]])
     rhs = np.concatenate([-grad, goal - phi[horizon] @ start])
     return np.linalg.solve(kkt, rhs)[: 2 * horizon].reshape(horizon, 2)
@@ -58,6 +64,27 @@ def test_unconstrained_plan_is_the_minimum_energy_plan():
 def test_state_weighted_plan_matches_the_kkt_solution():
     plan = Planner(PlannerConfig(state_weight=0.5, input_weight=2.0)).plan(START, GOAL)
     assert_allclose(plan.v, kkt_plan(0.5, 2.0, START, GOAL), atol=1e-6)
+
+
+def test_a_plan_held_to_a_reference_trajectory_matches_the_kkt_solution_and_follows_it():
+    """With reference_weight w the plan minimizes Σ‖v‖² + w Σ‖ξ_k − ξ_ref,k‖²: the KKT solution; a
+    reference that slows down midway and speeds up again holds the plan's speed to it, within a fifth
+    of the minimum-energy plan's miss (which dips to 35, not 30) at w = 1000."""
+    horizon, dt = 40, 0.02
+    t = np.arange(horizon + 1) * dt
+    speed = 50.0 - 20.0 * np.sin(np.pi * t / t[-1]) ** 2  # along x: 50, down to 30 midway, back to 50
+    reference = np.stack([np.cumsum(speed) * dt - speed[0] * dt, speed, 0 * t, 0 * t], axis=1)
+    start, goal = reference[0], reference[-1]
+    config = PlannerConfig(reference_weight=100.0)
+    plan = Planner(config, dt, horizon).plan(start, goal, reference=reference)
+    assert_allclose(
+        plan.v, kkt_plan(0.0, 1.0, start, goal, horizon, dt, w=100.0, reference=reference), atol=1e-6
+    )
+    free = Planner(PlannerConfig(), dt, horizon).plan(start, goal)
+    held = Planner(PlannerConfig(reference_weight=1000.0), dt, horizon).plan(start, goal, reference=reference)
+    assert np.abs(held.xi[:, 1] - speed).max() < 0.2 * np.abs(free.xi[:, 1] - speed).max()
+    with pytest.raises(ValueError, match=r"reference trajectory of shape \(41, 4\)"):
+        Planner(config, dt, horizon).plan(start, goal)
 
 
 def test_bounded_plan_respects_the_bound_and_the_end_and_differs_when_active():
@@ -208,6 +235,7 @@ def test_receding_horizon_reaches_the_goal_despite_the_mismatch(tmp_path, policy
     [
         PlannerConfig(v_max=3.0, v_norm="2", state_weight=0.5),
         PlannerConfig(v_max=3.0, waypoint_tolerance=0.2),
+        PlannerConfig(v_max=3.0, v_norm="2", waypoint_tolerance=0.2, reference_weight=10.0),
     ],
 )
 def test_the_compiled_maps_give_cvxpy_own_data_for_any_plan(config):
@@ -220,10 +248,12 @@ def test_the_compiled_maps_give_cvxpy_own_data_for_any_plan(config):
     problem, _, parameters = planner._model(30, (10, 20), True)
     rng = np.random.default_rng(3)
     start, goal, positions = rng.normal(size=4), rng.normal(size=4), rng.normal(size=(2, 2))
-    for p, value in zip(parameters, (start, goal, positions, 3.0), strict=True):
+    reference = rng.normal(size=(31, 4)) if config.reference_weight > 0 else None
+    values = (start, goal, positions) + ((reference,) if reference is not None else ()) + (3.0,)
+    for p, value in zip(parameters, values, strict=True):
         p.value = value
     data = problem.get_problem_data(cp.CLARABEL)[0]
-    q, b = planner._vectors(structure, start, goal, positions, True)
+    q, b = planner._vectors(structure, start, goal, positions, True, reference)
     assert_allclose(q, data["c"], atol=1e-12)
     assert_allclose(b, data["b"], atol=1e-12)
     for p in parameters:
