@@ -10,7 +10,8 @@ Per step, from the car's measured position and velocity:
 2. Plan: every ``replan_every`` steps the receding-horizon planner (the constrained DLQR QP of
    :mod:`collectors.planner`) plans ξ_ref, v_ref over ``horizon`` steps from the measured ξ to the
    reference's state at the horizon, through the reference's positions (within a tolerance) with
-   ‖v‖₂ ≤ ``v_max`` (the friction circle; a box ‖v‖∞ ≤ ``v_max`` with ``v_norm = "inf"``).
+   ‖v‖₂ ≤ ``v_max`` (the friction circle; a box ‖v‖∞ ≤ ``v_max`` with ``v_norm = "inf"``), at least
+   energy and near the reference's whole trajectory (``reference_weight``).
 3. Track: v = v_ref − K (ξ − ξ_ref), K the CARE gain, scaled back within the friction circle.
 4. Linearize: the feedback-linearizing controller of the bicycle model with CarRacing's measured
    geometry (l_r, l_f; plus a learned correction) gives u = (a, β̇) for the state (p, θ − β, V, β),
@@ -154,9 +155,9 @@ class StackConfig:
     validation tracks spun without it and 2 with the engine's curve alone; none with it)"""
     friction_circle: bool = False
     """plan the speed profile on the tyres' friction circle: in a bend, speeding up and braking get
-    only what cornering leaves, limit·√(1 − (V²κ/lateral(V))²) (:func:`grip_left`). Without it the
-    profile brakes 150 at the cornering limit, more than the planner's bound (``v_max``) lets the car
-    do at once, and the plan brakes harder than the profile to make the bend"""
+    only what cornering leaves, limit·√(1 − (V²κ/lateral(V))²) (:func:`grip_left`). Off: it lapped
+    0.09 s slower on the tuning tracks (before ``reference_weight``); the report laps the circle's
+    profile as the tighter bound (:func:`friction_circle_lap_time`)"""
     saturate: bool = True
     """scale the tracker's v back within the bound (‖v‖ ≤ v_max in ``v_norm``) before the law sees it:
     the feedback term and a fallback plan (when no plan meets the bound) may ask for more grip than

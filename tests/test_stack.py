@@ -125,15 +125,20 @@ def test_a_profile_speeds_up_and_brakes_within_limits_that_depend_on_speed():
     assert speed.max() > 90.0  # past the last accel knot: the flat 10 beyond it still speeds up
 
 
+def circle_track(radius: float, lateral: float, accel: float, points: int) -> tuple[np.ndarray, StackConfig]:
+    """A circle's points and a stack config with constant grip and speed-up and no top speed to speak
+    of, driven on the line itself."""
+    angle = np.linspace(0, 2 * np.pi, points, endpoint=False)
+    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    limits = {"lateral_limit": ((0.0, lateral),), "accel_limit": ((0.0, accel),)}
+    return circle, StackConfig(top_speed=1e3, line="centre", **limits)
+
+
 def test_the_limit_lap_is_the_standing_start_lap_of_a_circle_in_closed_form():
     """Grip a_lat on a circle of radius R: top speed v = √(a_lat R), reached after v²/(2a) at a
     constant a; the lap is v/a + (2πR − v²/(2a))/v."""
     radius, lateral, accel = 30.0, 120.0, 40.0
-    angle = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
-    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    config = StackConfig(
-        top_speed=1e3, lateral_limit=((0.0, lateral),), accel_limit=((0.0, accel),), line="centre"
-    )
+    circle, config = circle_track(radius, lateral, accel, 2000)
     v = np.sqrt(lateral * radius)
     exact = v / accel + (2 * np.pi * radius - v * v / (2 * accel)) / v
     assert limit_lap_time(TrackReference(circle, config), config) == pytest.approx(exact, rel=1e-5)
@@ -146,11 +151,7 @@ def test_the_friction_circle_lap_of_a_circle_is_its_closed_form():
     from scipy.integrate import quad
 
     radius, lateral, accel = 50.0, 200.0, 44.0
-    angle = np.linspace(0, 2 * np.pi, 4000, endpoint=False)
-    circle = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    config = StackConfig(
-        top_speed=1e3, lateral_limit=((0.0, lateral),), accel_limit=((0.0, accel),), line="centre"
-    )
+    circle, config = circle_track(radius, lateral, accel, 4000)
     top = np.sqrt(lateral * radius)
     reach = np.pi * top**2 / (4 * accel)
     exact = top / accel * quad(lambda u: 1 / np.sqrt(1 - u**4), 0, 1)[0] + (2 * np.pi * radius - reach) / top
