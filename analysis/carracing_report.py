@@ -25,9 +25,12 @@ from analysis.figures import LEARNED, _save
 from collectors.carracing_stack import (
     StackConfig,
     TrackReference,
+    curvature,
     friction_circle_lap_time,
     limit_lap_time,
+    segment_times,
     speed_profile,
+    standing_profile,
 )
 from collectors.collect_carracing import CarRacingCollectConfig
 from lfbl_data import Log, lfbl_loss, read_log
@@ -189,8 +192,9 @@ def speed_figure(
     logs: dict[str, Log], references: dict[int, TrackReference], out: Path, tracks: int = 3
 ) -> Path:
     """Speed along the first ``tracks`` evaluation tracks, one line per controller, beside the limits
-    the stack plans with (its speed profile on its line, dashed) and the friction circle's tighter one
-    (dotted); no limit where ``references`` (per track seed) has none."""
+    the stack plans with (its speed profile on its line from a standing start, as the limit lap
+    drives it, dashed) and the friction circle's tighter one (dotted); no limit where ``references``
+    (per track seed) has none."""
     first = next(iter(logs.values()))
     seeds = first.episodes["seed"].to_list()[:tracks]
     settings = stack_settings(logs)
@@ -201,9 +205,10 @@ def speed_figure(
         centre = track["centerline"][0].struct.unnest().select("x", "y").to_numpy()
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
         if settings is not None and seed in references:
-            reference = references[seed]
-            circle = speed_profile(reference.points, dataclasses.replace(settings, friction_circle=True))
-            ax.plot(arc, reference.speed, "k--", lw=1.0, label=f"limit ({source}'s speed profile)")
+            reference, on_circle = references[seed], dataclasses.replace(settings, friction_circle=True)
+            limit = standing_profile(reference.points, reference.speed, settings)  # from rest, as the lap
+            circle = standing_profile(reference.points, speed_profile(reference.points, on_circle), on_circle)
+            ax.plot(arc, limit, "k--", lw=1.0, label=f"limit ({source}'s speed profile)")
             ax.plot(arc, circle, "k:", lw=1.0, label="limit on the friction circle")
         for i, (name, log) in enumerate(logs.items()):
             episode = log.episodes.filter(pl.col("seed") == seed)["episode"]
@@ -261,7 +266,11 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     losses = {name: stack_loss(log) for name, log in logs.items()}
     references = track_references(logs)
     limits = limit_laps(references, stack_settings(logs))
-    tables = {name: with_limit(episode_scores(log, losses[name]), limits) for name, log in logs.items()}
+    settings = stack_settings(logs)
+    tables = {
+        name: with_phases(with_limit(episode_scores(log, losses[name]), limits), log, references, settings)
+        for name, log in logs.items()
+    }
     metrics = {name: controller_metrics(t) for name, t in tables.items()}
     figures = {
         "carracing_tracks": tracks_figure(logs, out / "carracing_tracks.png"),
@@ -301,6 +310,41 @@ def limit_laps(references: dict[int, TrackReference], settings: StackConfig | No
     )
 
 
+PHASES = ("speeding_up", "braking", "cornering")
+"""The limit lap's phases a gap is split into: where its profile rises (or holds the top speed), falls,
+or holds the cornering limit (V²κ at 99.9 % of the lateral grip or more)."""
+
+
+def profile_phases(reference: TrackReference, settings: StackConfig) -> np.ndarray:
+    """The phase (an index into PHASES) of each segment of the reference's line at its standing-start
+    profile, the limit lap's."""
+    profile = standing_profile(reference.points, reference.speed, settings)
+    kappa = np.abs(curvature(reference.points, settings.curvature_window))
+    cornering = profile**2 * kappa >= 0.999 * settings.lateral_at(profile)
+    falling = np.roll(profile, -1) < profile - 1e-9
+    return np.where(cornering, 2, np.where(falling, 1, 0))
+
+
+def gap_by_phase(
+    positions: np.ndarray, dt: float, reference: TrackReference, settings: StackConfig
+) -> dict[str, float]:
+    """Where a drive lost time [s] against the limit lap: its time over each segment of the reference's
+    line minus the limit lap's, summed per phase (:data:`PHASES`), over the segments it drove (a lap
+    ends at the last tile, a little before the line's first point). ``positions`` are the car's, dt
+    apart, from the start."""
+    points, arc, lap = reference.points, reference.arc, float(reference.arc[-1])
+    nearest = np.argmin(((positions[:, None, :] - points[None]) ** 2).sum(axis=2), axis=1)
+    along = arc[nearest] + np.einsum("ij,ij->i", positions - points[nearest], reference.tangent[nearest])
+    along = np.unwrap(along, period=lap)
+    along -= lap * np.round(along[0] / lap)  # the start is the line's first point: arc 0, not a lap
+    along = np.maximum.accumulate(along)
+    arrival = np.interp(arc, along, dt * np.arange(len(along)))
+    driven = arc[1:] <= along[-1]
+    lost = np.diff(arrival) - segment_times(points, reference.speed, settings)
+    phase = profile_phases(reference, settings)
+    return {name: float(lost[driven & (phase == k)].sum()) for k, name in enumerate(PHASES)}
+
+
 def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
     """The per-track table with the limits' laps and the gaps to them (lap time − limit lap) [s]."""
     joined = table.join(limits, on="track_seed", how="left", maintain_order="left")
@@ -308,6 +352,28 @@ def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
         (pl.col("lap_time") - pl.col("limit_lap")).alias("gap_to_limit"),
         (pl.col("lap_time") - pl.col("circle_lap")).alias("gap_to_circle"),
     )
+
+
+def with_phases(
+    table: pl.DataFrame, log: Log, references: dict[int, TrackReference], settings: StackConfig | None
+) -> pl.DataFrame:
+    """The per-track table with each completed lap's gap to the limit split by phase
+    (``lost_speeding_up``, ``lost_braking``, ``lost_cornering`` [s], :func:`gap_by_phase`; null
+    for a lap not completed or a track without a reference)."""
+    episodes: dict[int, list[int]] = {}
+    for episode, seed in log.episodes.select("episode", "seed").iter_rows():
+        episodes.setdefault(seed, []).append(episode)  # a seed driven twice: its episodes in order
+    columns: dict[str, list[float | None]] = {name: [] for name in PHASES}
+    for seed, lapped in zip(table["track_seed"].to_list(), table["lap_completed"].to_list(), strict=True):
+        episode = episodes[seed].pop(0)
+        gaps = dict.fromkeys(PHASES)
+        if settings is not None and seed in references and lapped:
+            steps = log.steps.filter(pl.col("episode") == episode)
+            positions = steps.select("y.p_x", "y.p_y").to_numpy()
+            gaps = gap_by_phase(positions, log.dt, references[seed], settings)
+        for name in PHASES:
+            columns[name].append(gaps[name])
+    return table.with_columns(pl.Series(f"lost_{name}", columns[name], dtype=pl.Float64) for name in PHASES)
 
 
 def _mean_gap(t: pl.DataFrame, column: str = "gap_to_limit") -> float | None:
@@ -329,6 +395,7 @@ def controller_metrics(t: pl.DataFrame) -> dict:
         "mean_lap_time": float(t["lap_time"].mean()) if t["lap_time"].drop_nulls().len() else None,
         "mean_gap_to_limit": _mean_gap(t),
         "mean_gap_to_circle": _mean_gap(t, "gap_to_circle"),
+        "mean_lost": {name: _mean_gap(t, f"lost_{name}") for name in PHASES},
         "mean_step_loss": float(loss.mean()) if loss.len() else float("nan"),
         "off_track": int(t["off_track"].sum()),
         "wheel_off": int(t["wheel_off"].sum()),
@@ -371,6 +438,7 @@ def carracing_markdown(metrics: dict) -> list[str]:
             f"| {m['off_track']} / {m['wheel_off']} / "
             f"{m['centre_off']} | {m['stuck']} | {m['recoveries']} | {loss} |"
         )
+    lines += phase_table(metrics)
     lines += [
         "",
         "| controller | track seed | score | tiles | lap | lap time [s] | limit lap [s] | gap [s] "
@@ -390,6 +458,27 @@ def carracing_markdown(metrics: dict) -> list[str]:
     lines += versus_nominal(metrics)
     figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
     return [*lines, *(line for figure in figures for line in ("", figure)), ""]
+
+
+def phase_table(metrics: dict) -> list[str]:
+    """Where each controller's gap to the limit is, by the limit lap's phase (none without limits)."""
+    rows = [(name, m["mean_lost"]) for name, m in metrics.items() if m.get("mean_lost", {}).get("cornering")]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Where the gap to the limit is: each completed lap's time over the limit lap's segments minus the "
+        "limit lap's, summed by the limit lap's phase there (its profile rising or at the top speed, "
+        "falling, or at the cornering grip), mean over completed laps [s]. They add up to a little more "
+        "than the gap: CarRacing ends a lap at its last tile, a few units before the line's first point, "
+        "and the gap credits the car with the limit lap's time over that stretch:",
+        "",
+        "| controller | speeding up | braking | cornering |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, lost in rows:
+        lines.append("| " + " | ".join([name, *(_seconds(lost[phase], "+") for phase in PHASES)]) + " |")
+    return lines
 
 
 def _gap_closed(rows: list[tuple[dict, dict]]) -> str:

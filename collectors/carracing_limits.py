@@ -6,6 +6,10 @@ at 50 FPS) in an empty world whose every wheel touches a road tile (road frictio
 never reaches grass and each limit is the tyres' and the engine's, not the track's:
 
 - **straight line**: full gas from rest; the top speed, and the acceleration dV/dt at each speed band;
+- **speed-up from a cruise**: at each speed, the speed held for a second, then full gas; the mean
+  acceleration over the next ``rolling_seconds``. Below it in the 60–80 band by a quarter: from rest
+  the rear wheels spin up ahead of the car and store energy, from a cruise the engine's power
+  (CarRacing's P·gas/(|ω| + 5) on the wheel) feeds them slowly, and a corner's exit starts there;
 - **braking**: from 60 units/s, at each brake level, the mean deceleration down to 20 units/s;
 - **cornering**: at each held speed (a proportional pedal), the steer ramped from 0 to full lock over
   ``ramp`` seconds; the largest lateral acceleration (perpendicular to the velocity, a 0.5 s moving
@@ -40,6 +44,10 @@ class LimitsConfig:
     """full gas for this long to find the top speed"""
     speed_bands: tuple[float, ...] = (10.0, 20.0, 40.0, 60.0, 80.0, 95.0)
     """edges of the speed bands the acceleration is averaged over [units/s]"""
+    rolling_speeds: tuple[float, ...] = (40.0, 60.0, 70.0, 80.0, 90.0)
+    """speeds [units/s] full gas is measured from a cruise at"""
+    rolling_seconds: float = 0.5
+    """how long full gas is held after the cruise [s]"""
     brake_levels: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     cornering_speeds: tuple[float, ...] = (30.0, 40.0, 60.0, 80.0)
     """speeds [units/s] the cornering grip is measured at"""
@@ -100,6 +108,24 @@ def straight_line(config: LimitsConfig) -> dict:
     return {"top_speed": float(speed.max()), "accel_by_speed": bands}
 
 
+def from_cruise(config: LimitsConfig) -> dict[str, float]:
+    """At each speed: full gas up to it, a second held there (a proportional pedal), then the mean
+    acceleration over ``rolling_seconds`` of full gas."""
+    out = {}
+    for target in config.rolling_speeds:
+        car = TestCar()
+        while car.speed < target:
+            car.step(0.0, 1.0, 0.0)
+        for _ in range(FPS):
+            pedal = float(np.clip(0.2 + 0.1 * (target - car.speed), -1.0, 1.0))
+            car.step(0.0, max(pedal, 0.0), max(-pedal, 0.0))
+        v0, steps = car.speed, round(config.rolling_seconds * FPS)
+        for _ in range(steps):
+            car.step(0.0, 1.0, 0.0)
+        out[f"{target:g}"] = (car.speed - v0) / (steps * DT)
+    return out
+
+
 def braking(config: LimitsConfig, start: float = 60.0, stop: float = 20.0) -> dict[str, float]:
     """Mean deceleration from ``start`` to ``stop`` units/s at each brake level."""
     out = {}
@@ -148,12 +174,13 @@ def measure(config: LimitsConfig | None = None) -> dict:
     config = config or LimitsConfig()
     return {
         "straight_line": straight_line(config),
+        "from_cruise": from_cruise(config),
         "braking": braking(config),
         "cornering": cornering(config),
     }
 
 
-def format_limits(limits: dict) -> str:
+def format_limits(limits: dict, seconds: float = LimitsConfig.rolling_seconds) -> str:
     s = limits["straight_line"]
     lines = [f"top speed                 {s['top_speed']:.1f} units/s (full gas for the whole run)"]
     lines += [
@@ -161,6 +188,10 @@ def format_limits(limits: dict) -> str:
         if a is not None
         else f"  {band}: not reached"
         for band, a in s["accel_by_speed"].items()
+    ]
+    lines += [
+        f"full gas from a cruise at {v:>4} units/s: {a:.1f} units/s² (mean of the first {seconds:g} s)"
+        for v, a in limits["from_cruise"].items()
     ]
     lines += [
         f"braking at brake {b:<4}    {d:.1f} units/s² (60 → 20 units/s)" for b, d in limits["braking"].items()

@@ -152,7 +152,10 @@ class StackConfig:
     (``accel_at``), shrunk on the friction circle by the lateral acceleration the car measured over
     the last step, accel_at(V)·√(1 − (a_lat/lateral_at(V))²). Asking for more spins the driven
     wheels, and at the cornering limit a rear-driven car then spins (on the fastest line 1 of 50
-    validation tracks spun without it and 2 with the engine's curve alone; none with it)"""
+    validation tracks spun without it and 2 with the engine's curve alone; none with it). It holds
+    u, the command, not v's along-track part: holding v let a learned correction ask the pedals for
+    more (least squares added 4–6 units/s² where the car gives less than the model) and spun 2 of
+    50 validation tracks (−2.6 points)"""
     friction_circle: bool = False
     """plan the speed profile on the tyres' friction circle: in a bend, speeding up and braking get
     only what cornering leaves, limit·√(1 − (V²κ/lateral(V))²) (:func:`grip_left`). Off: it lapped
@@ -344,9 +347,9 @@ def friction_circle_lap_time(reference: TrackReference, config: StackConfig) -> 
     return standing_lap_time(reference.points, speed_profile(reference.points, circle), circle)
 
 
-def standing_lap_time(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> float:
-    """The lap [s] of the closed line ``points`` at the profile ``speed``, from rest at its first point
-    (speeding up no faster than ``config`` allows, on the friction circle with its ``friction_circle``)."""
+def standing_profile(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> np.ndarray:
+    """The profile ``speed`` on the closed line ``points`` from rest at its first point (speeding up
+    no faster than ``config`` allows, on the friction circle with its ``friction_circle``)."""
     step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
     kappa = np.abs(curvature(points, config.curvature_window))
     start = speed.copy()
@@ -355,8 +358,22 @@ def standing_lap_time(points: np.ndarray, speed: np.ndarray, config: StackConfig
         share = grip_left(start[i], kappa[i], config) if config.friction_circle else 1.0
         accel = float(config.accel_at(start[i])) * share
         start[i + 1] = min(start[i + 1], math.sqrt(start[i] ** 2 + 2 * accel * step[i]))
-    end = np.append(start[1:], speed[0])  # the last segment closes the lap at the flying speed
-    return float(np.sum(step / np.maximum(0.5 * (start + end), 1e-9)))
+    return start
+
+
+def segment_times(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> np.ndarray:
+    """The time [s] from each point of the closed line to the next at the standing-start profile
+    (:func:`standing_profile`; the last segment closes the lap at the flying speed)."""
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    start = standing_profile(points, speed, config)
+    end = np.append(start[1:], speed[0])
+    return step / np.maximum(0.5 * (start + end), 1e-9)
+
+
+def standing_lap_time(points: np.ndarray, speed: np.ndarray, config: StackConfig) -> float:
+    """The lap [s] of the closed line ``points`` at the profile ``speed``, from rest at its first point
+    (speeding up no faster than ``config`` allows, on the friction circle with its ``friction_circle``)."""
+    return float(np.sum(segment_times(points, speed, config)))
 
 
 def within_bound(v: np.ndarray, bound: float, norm: Literal["inf", "2"]) -> np.ndarray:

@@ -13,15 +13,18 @@ import pytest
 from numpy.testing import assert_allclose
 
 from analysis.carracing_report import (
+    PHASES,
     centre_distance,
     controller_metrics,
     episode_scores,
+    gap_by_phase,
     limit_laps,
     stack_loss,
     stack_settings,
     track_references,
     versus_nominal,
     with_limit,
+    with_phases,
 )
 from analysis.report import build_report
 from collectors.bicycle import steering_angle
@@ -144,6 +147,25 @@ def test_the_limit_lap_is_the_standing_start_lap_of_a_circle_in_closed_form():
     assert limit_lap_time(TrackReference(circle, config), config) == pytest.approx(exact, rel=1e-5)
 
 
+def test_a_drive_at_constant_speed_round_a_circle_loses_its_closed_form_time_in_each_phase():
+    """The limit lap of a circle speeds up at a to v = √(a_lat R) over s₁ = v²/(2a) in v/a, then corners
+    at v. A car at w = 0.4 v from the start loses s₁/w − v/a speeding up and (2πR − s₁)(1/w − 1/v)
+    cornering, and nothing braking; it is sampled every dt and stops 3 % short of the line's end. (The
+    speed-up's last stretch within 0.05 % of v counts as cornering: 0.3 % of its loss moves.)"""
+    radius, lateral, accel, dt = 30.0, 120.0, 40.0, 0.02
+    circle, config = circle_track(radius, lateral, accel, 2000)
+    v, lap = np.sqrt(lateral * radius), 2 * np.pi * radius
+    w, s1 = 0.4 * v, v * v / (2 * accel)
+    driven = 0.97 * lap
+    angle = w * np.arange(0.0, driven / w, dt) / radius
+    positions = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    lost = gap_by_phase(positions, dt, TrackReference(circle, config), config)
+    assert list(lost) == list(PHASES)
+    assert lost["speeding_up"] == pytest.approx(s1 / w - v / accel, rel=5e-3)
+    assert lost["cornering"] == pytest.approx((driven - s1) * (1 / w - 1 / v), rel=5e-3)
+    assert lost["braking"] == 0.0
+
+
 def test_the_friction_circle_lap_of_a_circle_is_its_closed_form():
     """On a circle of radius R at a constant lateral grip L the cornering speed is V* = √(LR), and from
     rest the car speeds up at a = A·√(1 − (V²/V*²)²): it reaches V* after s* = πV*²/(4A) (∫v dv/a
@@ -205,6 +227,16 @@ def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_wi
     assert row["gap_to_circle"] == pytest.approx(row["lap_time"] - circle)
     gaps = f"| {limit:.2f} | {row['gap_to_limit']:+.2f} | {circle:.2f} | {row['gap_to_circle']:+.2f} |"
     assert gaps in text
+    # Split by phase, the gap is the car's time over the segments it drove minus the limit lap's: a
+    # little more than the gap, which credits the car with the limit's time past the last tile.
+    references = track_references({"nominal": log})
+    lost = with_phases(with_limit(episode_scores(log, stack_loss(log)), limits), log, references, settings)
+    lost = lost.row(0, named=True)
+    total = sum(lost[f"lost_{name}"] for name in PHASES)
+    assert row["gap_to_limit"] < total < row["gap_to_limit"] + 0.3
+    assert lost["lost_speeding_up"] > 0
+    split = " | ".join(f"{lost[f'lost_{name}']:+.2f}" for name in PHASES)
+    assert f"| nominal | {split} |" in text
 
 
 @pytest.mark.parametrize(
@@ -509,3 +541,24 @@ def test_the_speed_up_is_held_to_the_engine_within_the_grip_the_measured_lateral
             assert_allclose(applied, config.accel_at(speed))
         else:
             assert applied[-1] > 2 * config.accel_at(speed)
+
+
+def test_the_traction_limit_holds_the_command_so_a_correction_cannot_ask_the_rear_tyres_for_more(pedal_net):
+    """traction bounds u (what the pedals are asked for), after any learned correction: a correction
+    that adds +10 to the speed-up (the car gives less than the model) is held to the engine's too.
+    Holding v's along-track part instead let least squares spin 2 of 50 validation tracks."""
+    angle = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    circle = 60.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    config = StackConfig(line="centre")
+    speed, x = 50.0, np.array([60.0, 0.0, 0.5 * np.pi, 50.0, 0.0])
+
+    def more_speed_up(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.broadcast_to([10.0, 0.0], (*state.shape[:-1], 2)), np.zeros((*state.shape[:-1], 2, 2))
+
+    law = LinearizingController(CARRACING_MODEL, config.controller, correction=more_speed_up)
+    held = CarRacingStack(config, pedal_net, law)
+    held.reset(circle)
+    for _ in range(5):  # held back behind its plan: the tracker asks ever more speed-up
+        step = held(x, np.array([0.0, speed]))
+    assert step.clipped and step.u_cmd[0] > config.accel_at(speed) + 10.0
+    assert step.u[0] == pytest.approx(config.accel_at(speed))
