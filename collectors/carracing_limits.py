@@ -7,9 +7,10 @@ never reaches grass and each limit is the tyres' and the engine's, not the track
 
 - **straight line**: full gas from rest; the top speed, and the acceleration dV/dt at each speed band;
 - **speed-up from a cruise**: at each speed, the speed held for a second, then full gas; the mean
-  acceleration over the next ``rolling_seconds``. Below it in the 60–80 band by a quarter: from rest
-  the rear wheels spin up ahead of the car and store energy, from a cruise the engine's power
-  (CarRacing's P·gas/(|ω| + 5) on the wheel) feeds them slowly, and a corner's exit starts there;
+  acceleration over the next ``rolling_seconds`` (the gas's 0.1-a-step ramp included): 30–44 % under
+  the 60–80 band's from rest at 60, 70 and 80 units/s. From rest the rear wheels spin up ahead of
+  the car and store energy; from a cruise the engine's power (CarRacing's P·gas/(|ω| + 5) on the
+  wheel) feeds them slowly, and a corner's exit starts there;
 - **braking**: from 60 units/s, at each brake level, the mean deceleration down to 20 units/s;
 - **cornering**: at each held speed (a proportional pedal), the steer ramped from 0 to full lock over
   ``ramp`` seconds; the largest lateral acceleration (perpendicular to the velocity, a 0.5 s moving
