@@ -264,9 +264,8 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
     if not logs:
         return {}, {}, problems
     losses = {name: stack_loss(log) for name, log in logs.items()}
-    references = track_references(logs)
-    limits = limit_laps(references, stack_settings(logs))
-    settings = stack_settings(logs)
+    references, settings = track_references(logs), stack_settings(logs)
+    limits = limit_laps(references, settings)
     tables = {
         name: with_phases(with_limit(episode_scores(log, losses[name]), limits), log, references, settings)
         for name, log in logs.items()
@@ -462,7 +461,7 @@ def carracing_markdown(metrics: dict) -> list[str]:
 
 def phase_table(metrics: dict) -> list[str]:
     """Where each controller's gap to the limit is, by the limit lap's phase (none without limits)."""
-    rows = [(name, m["mean_lost"]) for name, m in metrics.items() if m.get("mean_lost", {}).get("cornering")]
+    rows = [(name, m["mean_lost"]) for name, m in metrics.items() if m["mean_lost"]["cornering"] is not None]
     if not rows:
         return []
     lines = [

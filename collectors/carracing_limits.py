@@ -93,6 +93,14 @@ class TestCar:
         return float(abs(math.atan2(nose[0] * v[1] - nose[1] * v[0], nose @ v)))
 
 
+def at_speed(speed: float) -> TestCar:
+    """A test car brought from rest to ``speed`` [units/s] at full gas, on a straight."""
+    car = TestCar()
+    while car.speed < speed:
+        car.step(0.0, 1.0, 0.0)
+    return car
+
+
 def straight_line(config: LimitsConfig) -> dict:
     """Full gas from rest: top speed and the mean acceleration in each speed band."""
     car = TestCar()
@@ -114,9 +122,7 @@ def from_cruise(config: LimitsConfig) -> dict[str, float]:
     acceleration over ``rolling_seconds`` of full gas."""
     out = {}
     for target in config.rolling_speeds:
-        car = TestCar()
-        while car.speed < target:
-            car.step(0.0, 1.0, 0.0)
+        car = at_speed(target)
         for _ in range(FPS):
             pedal = float(np.clip(0.2 + 0.1 * (target - car.speed), -1.0, 1.0))
             car.step(0.0, max(pedal, 0.0), max(-pedal, 0.0))
@@ -131,9 +137,7 @@ def braking(config: LimitsConfig, start: float = 60.0, stop: float = 20.0) -> di
     """Mean deceleration from ``start`` to ``stop`` units/s at each brake level."""
     out = {}
     for level in config.brake_levels:
-        car = TestCar()
-        while car.speed < start:
-            car.step(0.0, 1.0, 0.0)
+        car = at_speed(start)
         v0, steps = car.speed, 0
         while car.speed > stop and steps < 20 * FPS:
             car.step(0.0, 0.0, level)
@@ -152,9 +156,7 @@ def cornering(config: LimitsConfig) -> dict[str, float]:
     out = {}
     window = FPS // 2
     for target in config.cornering_speeds:
-        car = TestCar()
-        while car.speed < target:
-            car.step(0.0, 1.0, 0.0)
+        car = at_speed(target)
         lateral = []
         for k in range(round(config.ramp * FPS)):
             before = car.velocity
