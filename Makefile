@@ -35,11 +35,12 @@ demo: $(BIN)/.installed
 	$(BIN)/lfbl-learn direct --overwrite --log $(RUN)/logs/train.mcap --out $(RUN)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(RUN)
 
+# Two worker processes (pytest-xdist; CI has two cores); the Ray tests share one (their xdist_group),
+# so a single Ray runs at a time.
 test: $(BIN)/.installed-ray
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
-# The edit–run loop: everything but the tests marked slow (CarRacing drives, sweeps, corpora), on
-# two worker processes (pytest-xdist; CI's `make test` runs everything in one).
+# The edit–run loop: everything but the tests marked slow (CarRacing drives, sweeps, corpora).
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -m "not slow" -n 2
 

@@ -493,6 +493,23 @@ def _gap_closed(rows: list[tuple[dict, dict]]) -> str:
     return f"{change:+.3f} ({-change / float(np.mean(gap)):.0%} of the nominal's gap to the friction circle)"
 
 
+POINTS_PER_SECOND = 5.0
+"""What a second of lap costs in CarRacing's score: 0.1 a frame at 50 frames a second."""
+
+
+def _ceiling(nominal: dict) -> str:
+    """The most a correction can gain on the stack's line, in points: the nominal's gap to the friction
+    circle (empty without it)."""
+    gap = nominal["mean_gap_to_circle"]
+    if gap is None:
+        return ""
+    return (
+        f" The nominal laps {gap:.2f} s from the friction circle here: a correction that drove the stack's "
+        f"line at the tyres' limit would gain about {POINTS_PER_SECOND * gap:+.1f} points "
+        f"({POINTS_PER_SECOND:g} a second of lap), the most better tracking can buy on this line."
+    )
+
+
 def versus_nominal(metrics: dict) -> list[str]:
     """What each other stack controller changed against the nominal stack, track by track: score and
     lap time, mean and corner speed, the share of steps braking (none without a nominal drive)."""
@@ -502,7 +519,8 @@ def versus_nominal(metrics: dict) -> list[str]:
     lines = [
         "",
         "Against the nominal stack, per track (corner speed: the slowest tenth of the steps' speeds; "
-        "braking: the share of steps with the brake on, nominal → this controller):",
+        "braking: the share of steps with the brake on, nominal → this controller)."
+        + _ceiling(metrics["nominal"]),
         "",
         "| controller | track seed | Δ score | Δ lap time [s] | Δ mean speed [units/s] "
         "| Δ corner speed [units/s] | braking |",

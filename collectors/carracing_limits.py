@@ -8,9 +8,11 @@ never reaches grass and each limit is the tyres' and the engine's, not the track
 - **straight line**: full gas from rest; the top speed, and the acceleration dV/dt at each speed band;
 - **speed-up from a cruise**: at each speed, the speed held for a second, then full gas; the mean
   acceleration over the next ``rolling_seconds`` (the gas's 0.1-a-step ramp included): 30–44 % under
-  the 60–80 band's from rest at 60, 70 and 80 units/s. From rest the rear wheels spin up ahead of
-  the car and store energy; from a cruise the engine's power (CarRacing's P·gas/(|ω| + 5) on the
-  wheel) feeds them slowly, and a corner's exit starts there;
+  the 60–80 band's from rest at 60, 70 and 80 units/s, most of it the ramp. Then, from a cruise at
+  ``rolling_from`` (a corner's exit), full gas held: the acceleration by speed band once the ramp is
+  over, the engine's power curve for a rolling car: 40.5 at 60–65 falling to 33.4 at 75–80 units/s,
+  against 43.8 from rest (there the rear wheels spin and the speed-up is the tyres' grip; a rolling
+  wheel gets CarRacing's P·gas/(|ω| + 5), which falls with speed);
 - **braking**: from 60 units/s, at each brake level, the mean deceleration down to 20 units/s;
 - **cornering**: at each held speed (a proportional pedal), the steer ramped from 0 to full lock over
   ``ramp`` seconds; the largest lateral acceleration (perpendicular to the velocity, a 0.5 s moving
@@ -23,6 +25,7 @@ These are the numbers the E3 stack's limits (``StackConfig.accel_limit``, ``brak
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 from dataclasses import dataclass
@@ -49,6 +52,10 @@ class LimitsConfig:
     """speeds [units/s] full gas is measured from a cruise at"""
     rolling_seconds: float = 0.5
     """how long full gas is held after the cruise [s]"""
+    rolling_from: float = 50.0
+    """the cruise [units/s] the rolling car's speed-up by band is measured from"""
+    rolling_bands: tuple[float, ...] = (55.0, 60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0, 95.0)
+    """edges of the speed bands [units/s] the rolling car's acceleration is averaged over"""
     brake_levels: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     cornering_speeds: tuple[float, ...] = (30.0, 40.0, 60.0, 80.0)
     """speeds [units/s] the cornering grip is measured at"""
@@ -101,6 +108,15 @@ def at_speed(speed: float) -> TestCar:
     return car
 
 
+def _cruising(speed: float) -> TestCar:
+    """A test car at ``speed`` that has held it for a second (a proportional pedal), its wheels rolling."""
+    car = at_speed(speed)
+    for _ in range(FPS):
+        pedal = float(np.clip(0.2 + 0.1 * (speed - car.speed), -1.0, 1.0))
+        car.step(0.0, max(pedal, 0.0), max(-pedal, 0.0))
+    return car
+
+
 def straight_line(config: LimitsConfig) -> dict:
     """Full gas from rest: top speed and the mean acceleration in each speed band."""
     car = TestCar()
@@ -109,12 +125,17 @@ def straight_line(config: LimitsConfig) -> dict:
         car.step(0.0, 1.0, 0.0)
         speeds.append(car.speed)
     speed = np.asarray(speeds)
+    return {"top_speed": float(speed.max()), "accel_by_speed": _band_means(speed, config.speed_bands)}
+
+
+def _band_means(speed: np.ndarray, edges: tuple[float, ...]) -> dict[str, float | None]:
+    """The mean acceleration dV/dt of a speed trace (one sample a step) in each band between ``edges``."""
     accel = np.gradient(speed, DT)
     bands = {}
-    for low, high in zip(config.speed_bands[:-1], config.speed_bands[1:], strict=True):
+    for low, high in itertools.pairwise(edges):
         inside = (speed >= low) & (speed < high)
         bands[f"{low:g}-{high:g}"] = float(accel[inside].mean()) if inside.any() else None
-    return {"top_speed": float(speed.max()), "accel_by_speed": bands}
+    return bands
 
 
 def from_cruise(config: LimitsConfig) -> dict[str, float]:
@@ -122,15 +143,23 @@ def from_cruise(config: LimitsConfig) -> dict[str, float]:
     acceleration over ``rolling_seconds`` of full gas."""
     out = {}
     for target in config.rolling_speeds:
-        car = at_speed(target)
-        for _ in range(FPS):
-            pedal = float(np.clip(0.2 + 0.1 * (target - car.speed), -1.0, 1.0))
-            car.step(0.0, max(pedal, 0.0), max(-pedal, 0.0))
+        car = _cruising(target)
         v0, steps = car.speed, round(config.rolling_seconds * FPS)
         for _ in range(steps):
             car.step(0.0, 1.0, 0.0)
         out[f"{target:g}"] = (car.speed - v0) / (steps * DT)
     return out
+
+
+def rolling(config: LimitsConfig) -> dict[str, float | None]:
+    """From a cruise at ``rolling_from``, full gas held: the mean acceleration in each of the
+    ``rolling_bands`` (above the cruise, so the gas's ramp is over)."""
+    car = _cruising(config.rolling_from)
+    speeds = []
+    while car.speed < config.rolling_bands[-1] and len(speeds) < 30 * FPS:
+        car.step(0.0, 1.0, 0.0)
+        speeds.append(car.speed)
+    return _band_means(np.asarray(speeds), config.rolling_bands)
 
 
 def braking(config: LimitsConfig, start: float = 60.0, stop: float = 20.0) -> dict[str, float]:
@@ -178,12 +207,13 @@ def measure(config: LimitsConfig | None = None) -> dict:
     return {
         "straight_line": straight_line(config),
         "from_cruise": from_cruise(config),
+        "rolling": rolling(config),
         "braking": braking(config),
         "cornering": cornering(config),
     }
 
 
-def format_limits(limits: dict, seconds: float = LimitsConfig.rolling_seconds) -> str:
+def format_limits(limits: dict, config: LimitsConfig = LimitsConfig()) -> str:
     s = limits["straight_line"]
     lines = [f"top speed                 {s['top_speed']:.1f} units/s (full gas for the whole run)"]
     lines += [
@@ -193,8 +223,15 @@ def format_limits(limits: dict, seconds: float = LimitsConfig.rolling_seconds) -
         for band, a in s["accel_by_speed"].items()
     ]
     lines += [
-        f"full gas from a cruise at {v:>4} units/s: {a:.1f} units/s² (mean of the first {seconds:g} s)"
+        f"full gas from a cruise at {v:>4} units/s: {a:.1f} units/s² (mean of the first "
+        f"{config.rolling_seconds:g} s)"
         for v, a in limits["from_cruise"].items()
+    ]
+    lines += [
+        f"rolling full gas {band:>5} units/s: {a:.1f} units/s² (from a cruise at {config.rolling_from:g})"
+        if a is not None
+        else f"rolling full gas {band:>5} units/s: not reached"
+        for band, a in limits["rolling"].items()
     ]
     lines += [
         f"braking at brake {b:<4}    {d:.1f} units/s² (60 → 20 units/s)" for b, d in limits["braking"].items()

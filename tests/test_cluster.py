@@ -20,7 +20,8 @@ from polars.testing import assert_frame_equal
 from lfbl_data import read_log
 from tests.helpers import ROOT, run_cli
 
-pytestmark = pytest.mark.slow
+# One Ray at a time: `make test` runs on two xdist workers, and the Ray tests share one (--dist loadgroup).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
 SWEEP = """
 learner = "sac"

@@ -203,7 +203,8 @@ def test_on_the_friction_circle_a_profile_is_never_faster_and_brakes_earlier_int
 def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_with(tmp_path):
     """A stack lap of tuning track 3: the report's limit lap is limit_lap_time on the stack's own line
     and settings, and the car, starting at rest like the limit, does not beat it; the friction circle's
-    lap on the same line is slower than the limit's, and both gaps are in the per-track table."""
+    lap on the same line is slower than the limit's, both gaps are in the per-track table, and the
+    nominal's gap to the circle is given as the most a correction could gain in points."""
     out = tmp_path / "run" / "eval" / "nominal.mcap"
     result = run_cli(
         "collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET),
@@ -227,6 +228,9 @@ def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_wi
     assert row["gap_to_circle"] == pytest.approx(row["lap_time"] - circle)
     gaps = f"| {limit:.2f} | {row['gap_to_limit']:+.2f} | {circle:.2f} | {row['gap_to_circle']:+.2f} |"
     assert gaps in text
+    # The most a correction can buy on this line: the nominal's gap to the circle, 5 points a second.
+    ceiling = f"{row['gap_to_circle']:.2f} s from the friction circle here"
+    assert ceiling in text and f"about {5 * row['gap_to_circle']:+.1f} points" in text
     # Split by phase, the gap is the car's time over the segments it drove minus the limit lap's: a
     # little more than the gap, which credits the car with the limit's time past the last tile.
     references = track_references({"nominal": log})

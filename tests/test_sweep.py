@@ -64,6 +64,7 @@ def _results(trials: pl.DataFrame) -> pl.DataFrame:
     return trials.drop("wall_seconds")
 
 
+@pytest.mark.xdist_group("ray")  # one Ray at a time (see tests/test_cluster.py)
 def test_asha_stops_trials_on_ray_and_records_them(tmp_path, fixture_log):
     import ray
 
@@ -158,6 +159,7 @@ def test_random_search_draws_are_seeded_and_in_range(tmp_path):
     assert {tuple(s["hidden_units"]) for s in a} == {(64, 64), (256, 256)}
 
 
+@pytest.mark.xdist_group("ray")  # one Ray at a time (see tests/test_cluster.py)
 def test_fanned_out_collection_reads_as_the_single_file_run(tmp_path):
     common = ("bicycle", "--episodes", "9", "--seed", "4", "--quiet")
     single = run_cli("collectors.cli", *common, "--out", str(tmp_path / "one.mcap"))
