@@ -483,7 +483,8 @@ def test_pedal_holds_are_held_random_pedals_the_pedal_net_fits_on_and_the_lfbl_l
 
 
 def test_the_report_says_per_track_what_a_learned_controller_changed_against_the_nominal():
-    """Per track and on average, with the share of the nominal's gap to the friction circle closed."""
+    """Per track and on average, with the share of the nominal's gap to the friction circle closed,
+    and that gap in points, the most a correction can buy."""
 
     def track(seed, score, lap, speed, corner, braking, gap=None):
         return dict(track_seed=seed, score=score, lap_time=lap, mean_speed=speed, corner_speed=corner,
@@ -492,7 +493,7 @@ def test_the_report_says_per_track_what_a_learned_controller_changed_against_the
     nominal = [track(1, 930.0, 14.0, 70.0, 44.0, 0.20, 0.6), track(2, 925.0, 15.0, 68.0, 40.0, 0.25, 0.8)]
     learned = [track(1, 931.5, 13.7, 71.0, 44.5, 0.18), track(2, 880.0, None, 60.0, 30.0, 0.30)]
     metrics = {
-        "nominal": {"per_track": nominal, "mean_step_loss": 0.4},
+        "nominal": {"per_track": nominal, "mean_step_loss": 0.4, "mean_gap_to_circle": 0.7},
         "direct": {"per_track": learned, "mean_step_loss": 0.3},
         "pursuit": {"per_track": learned, "mean_step_loss": float("nan")},  # not linearized: left out
     }
@@ -503,6 +504,11 @@ def test_the_report_says_per_track_what_a_learned_controller_changed_against_the
     assert f"| direct: mean | | -21.75 (ahead on 1/2) | {closed} | | | |" in lines
     assert not any(line.startswith("| pursuit") for line in lines)
     assert versus_nominal({"direct": metrics["direct"]}) == []  # nothing to compare with
+    # The most a correction can buy: the nominal's 0.7 s to the friction circle at 5 points a second.
+    ceiling = [line for line in lines if "0.70 s from the friction circle here" in line]
+    assert ceiling and "about +3.5 points" in ceiling[0]
+    metrics["nominal"]["mean_gap_to_circle"] = None  # no stack settings, so no circle: no claim
+    assert not any("friction circle here" in line for line in versus_nominal(metrics))
 
 
 def test_the_steer_command_leads_the_models_slip_by_steer_lead_times_its_rate(pedal_net):
