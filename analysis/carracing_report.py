@@ -265,9 +265,9 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
         return {}, {}, problems
     losses = {name: stack_loss(log) for name, log in logs.items()}
     references, settings = track_references(logs), stack_settings(logs)
-    limits = limit_laps(references, settings)
+    limits, segments = limit_laps(references, settings), limit_segments(references, settings)
     tables = {
-        name: with_phases(with_limit(episode_scores(log, losses[name]), limits), log, references, settings)
+        name: with_phases(with_limit(episode_scores(log, losses[name]), limits), log, references, segments)
         for name, log in logs.items()
     }
     metrics = {name: controller_metrics(t) for name, t in tables.items()}
@@ -324,13 +324,30 @@ def profile_phases(reference: TrackReference, settings: StackConfig) -> np.ndarr
     return np.where(cornering, 2, np.where(falling, 1, 0))
 
 
+Segments = tuple[np.ndarray, np.ndarray]
+"""The limit lap's time [s] and phase (an index into PHASES) on each segment of a track's line."""
+
+
+def limit_segments(
+    references: dict[int, TrackReference], settings: StackConfig | None
+) -> dict[int, Segments]:
+    """Per track seed, the limit lap's :data:`Segments`, computed once for every drive on the track;
+    empty without the stack's settings."""
+    if settings is None:
+        return {}
+    return {
+        seed: (segment_times(r.points, r.speed, settings), profile_phases(r, settings))
+        for seed, r in references.items()
+    }
+
+
 def gap_by_phase(
-    positions: np.ndarray, dt: float, reference: TrackReference, settings: StackConfig
+    positions: np.ndarray, dt: float, reference: TrackReference, segments: Segments
 ) -> dict[str, float]:
     """Where a drive lost time [s] against the limit lap: its time over each segment of the reference's
-    line minus the limit lap's, summed per phase (:data:`PHASES`), over the segments it drove (a lap
-    ends at the last tile, a little before the line's first point). ``positions`` are the car's, dt
-    apart, from the start."""
+    line minus the limit lap's (``segments``, :func:`limit_segments`), summed per phase
+    (:data:`PHASES`), over the segments it drove (a lap ends at the last tile, a little before the
+    line's first point). ``positions`` are the car's, dt apart, from the start."""
     points, arc, lap = reference.points, reference.arc, float(reference.arc[-1])
     nearest = np.argmin(((positions[:, None, :] - points[None]) ** 2).sum(axis=2), axis=1)
     along = arc[nearest] + np.einsum("ij,ij->i", positions - points[nearest], reference.tangent[nearest])
@@ -339,8 +356,8 @@ def gap_by_phase(
     along = np.maximum.accumulate(along)
     arrival = np.interp(arc, along, dt * np.arange(len(along)))
     driven = arc[1:] <= along[-1]
-    lost = np.diff(arrival) - segment_times(points, reference.speed, settings)
-    phase = profile_phases(reference, settings)
+    limit, phase = segments
+    lost = np.diff(arrival) - limit
     return {name: float(lost[driven & (phase == k)].sum()) for k, name in enumerate(PHASES)}
 
 
@@ -354,11 +371,11 @@ def with_limit(table: pl.DataFrame, limits: pl.DataFrame) -> pl.DataFrame:
 
 
 def with_phases(
-    table: pl.DataFrame, log: Log, references: dict[int, TrackReference], settings: StackConfig | None
+    table: pl.DataFrame, log: Log, references: dict[int, TrackReference], segments: dict[int, Segments]
 ) -> pl.DataFrame:
     """The per-track table with each completed lap's gap to the limit split by phase
-    (``lost_speeding_up``, ``lost_braking``, ``lost_cornering`` [s], :func:`gap_by_phase`; null
-    for a lap not completed or a track without a reference)."""
+    (``lost_speeding_up``, ``lost_braking``, ``lost_cornering`` [s], :func:`gap_by_phase` against
+    ``segments``, :func:`limit_segments`; null for a lap not completed or a track without them)."""
     episodes: dict[int, list[int]] = {}
     for episode, seed in log.episodes.select("episode", "seed").iter_rows():
         episodes.setdefault(seed, []).append(episode)  # a seed driven twice: its episodes in order
@@ -366,10 +383,10 @@ def with_phases(
     for seed, lapped in zip(table["track_seed"].to_list(), table["lap_completed"].to_list(), strict=True):
         episode = episodes[seed].pop(0)
         gaps = dict.fromkeys(PHASES)
-        if settings is not None and seed in references and lapped:
+        if seed in segments and lapped:
             steps = log.steps.filter(pl.col("episode") == episode)
             positions = steps.select("y.p_x", "y.p_y").to_numpy()
-            gaps = gap_by_phase(positions, log.dt, references[seed], settings)
+            gaps = gap_by_phase(positions, log.dt, references[seed], segments[seed])
         for name in PHASES:
             columns[name].append(gaps[name])
     return table.with_columns(pl.Series(f"lost_{name}", columns[name], dtype=pl.Float64) for name in PHASES)

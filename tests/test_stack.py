@@ -19,6 +19,7 @@ from analysis.carracing_report import (
     episode_scores,
     gap_by_phase,
     limit_laps,
+    limit_segments,
     stack_loss,
     stack_settings,
     track_references,
@@ -159,7 +160,8 @@ def test_a_drive_at_constant_speed_round_a_circle_loses_its_closed_form_time_in_
     driven = 0.97 * lap
     angle = w * np.arange(0.0, driven / w, dt) / radius
     positions = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
-    lost = gap_by_phase(positions, dt, TrackReference(circle, config), config)
+    reference = TrackReference(circle, config)
+    lost = gap_by_phase(positions, dt, reference, limit_segments({0: reference}, config)[0])
     assert list(lost) == list(PHASES)
     assert lost["speeding_up"] == pytest.approx(s1 / w - v / accel, rel=5e-3)
     assert lost["cornering"] == pytest.approx((driven - s1) * (1 / w - 1 / v), rel=5e-3)
@@ -234,7 +236,8 @@ def test_the_report_gives_each_tracks_lap_against_the_limit_the_stack_planned_wi
     # Split by phase, the gap is the car's time over the segments it drove minus the limit lap's: a
     # little more than the gap, which credits the car with the limit's time past the last tile.
     references = track_references({"nominal": log})
-    lost = with_phases(with_limit(episode_scores(log, stack_loss(log)), limits), log, references, settings)
+    segments = limit_segments(references, settings)
+    lost = with_phases(with_limit(episode_scores(log, stack_loss(log)), limits), log, references, segments)
     lost = lost.row(0, named=True)
     total = sum(lost[f"lost_{name}"] for name in PHASES)
     assert row["gap_to_limit"] < total < row["gap_to_limit"] + 0.3
