@@ -71,9 +71,11 @@ e2: $(BIN)/.installed
 # up to 0.8, brake up to 0.6), then fitted again with random pedal holds the stack drives at its own
 # speeds (pedal_holds); (2) stack episodes with exploration on v and u on training tracks; (3) least
 # squares, offline SAC and direct LFBL on them; (4) one more round: collect under the SAC correction,
-# learn SAC again on those logs; (5) drive every controller (and direct at half weight) on 10 track
-# seeds used nowhere else (1000-1009), and the pursuit baseline, and report scores, paths, speeds,
-# the gap to the limit and per-step LFBL loss.
+# learn SAC again on those logs; (5) choose one offline before any drive (lfbl-learn choose: the
+# lowest 25-step open-loop error among laws that do not feed back on their actuators); (6) drive
+# every controller (and direct at half weight) on 10 track seeds used nowhere else (1000-1009), and
+# the pursuit baseline, and report scores, paths, speeds, the gap to the limit, per-step LFBL loss
+# and each controller's offline scores beside its drive.
 E3 ?= runs/e3
 E3_EVAL ?= 1000-1009
 E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --quiet --overwrite
@@ -97,6 +99,8 @@ e3: $(BIN)/.installed
 	$(BIN)/lfbl-learn direct --overwrite --log $(E3)/logs/stack-nominal --out $(E3)/learn/direct --seed 0 --quiet
 	$(BIN)/lfbl-collect carracing $(E3_EXPLORE) --seed 3 --controller $(E3)/learn/sac --out $(E3)/logs/stack-sac
 	$(BIN)/lfbl-learn sac --overwrite --log $(E3)/logs/stack-sac --out $(E3)/learn/sac-round2 --seed 0 $(E3_SAC)
+	$(BIN)/lfbl-learn choose --log $(E3)/logs/stack-nominal --candidates $(E3)/learn/lstsq $(E3)/learn/sac \
+	  $(E3)/learn/direct $(E3)/learn/sac-round2 | tee $(E3)/learn/choice.txt
 	@for c in nominal lstsq sac sac-round2 direct; do \
 	  $(BIN)/lfbl-collect carracing $(E3_STACK) --track-seeds $(E3_EVAL) --out $(E3)/eval/$$c \
 	    $$( [ $$c = nominal ] || echo --controller $(E3)/learn/$$c ) && \

@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import polars as pl
 
+from analysis.drive_scores import carracing_section, offline_markdown
 from analysis.figures import LEARNED, _save
 from collectors.carracing_stack import (
     StackConfig,
@@ -258,11 +259,14 @@ def loss_figure(losses: dict[str, np.ndarray], out: Path) -> Path:
     return _save(fig, out)
 
 
-def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, dict[str, Path], list[str]]:
-    """(metrics, figures, problems) of RUN/eval/; empty when there are no CarRacing eval logs."""
+def build_carracing_section(
+    run: Path, out: Path, cache: Path
+) -> tuple[dict, dict, dict[str, Path], list[str]]:
+    """(metrics, offline scores against the drives, figures, problems) of RUN/eval/; empty when there
+    are no CarRacing eval logs."""
     logs, problems = eval_logs(run, cache)
     if not logs:
-        return {}, {}, problems
+        return {}, {}, {}, problems
     losses = {name: stack_loss(log) for name, log in logs.items()}
     references, settings = track_references(logs), stack_settings(logs)
     limits, segments = limit_laps(references, settings), limit_segments(references, settings)
@@ -276,7 +280,7 @@ def build_carracing_section(run: Path, out: Path, cache: Path) -> tuple[dict, di
         "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
         "carracing_speed": speed_figure(logs, references, out / "carracing_speed.png"),
     }
-    return metrics, figures, problems
+    return metrics, carracing_section(run, logs, metrics, cache), figures, problems
 
 
 def track_references(logs: dict[str, Log]) -> dict[int, TrackReference]:
@@ -426,7 +430,11 @@ def _seconds(value: float | None, sign: str = "") -> str:
     return "—" if value is None else f"{value:{sign}.2f}"
 
 
-def carracing_markdown(metrics: dict) -> list[str]:
+def _drive_cell(m: dict) -> str:
+    return f"{m['mean_score']:.1f} ({m['laps_completed']}/{m['episodes']} laps, {m['recoveries']} rec.)"
+
+
+def carracing_markdown(metrics: dict, offline: dict | None = None) -> list[str]:
     lines = [
         "## E3: CarRacing evaluation tracks",
         "",
@@ -472,6 +480,7 @@ def carracing_markdown(metrics: dict) -> list[str]:
                 f"| {r['recoveries']} |"
             )
     lines += versus_nominal(metrics)
+    lines += offline_markdown(offline or {}, {name: _drive_cell(m) for name, m in metrics.items()})
     figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
     return [*lines, *(line for figure in figures for line in ("", figure)), ""]
 

@@ -19,6 +19,7 @@ import numpy as np
 import polars as pl
 
 from analysis.carracing_report import build_carracing_section, carracing_markdown
+from analysis.drive_scores import bicycle_section, offline_markdown
 from analysis.figures import (
     coverage_figure,
     covered_share,
@@ -231,10 +232,19 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
         figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
         found.warnings += coverage_warnings(chosen, replayed)
         found.warnings += worse_than_nominal(metrics["controllers"], metrics.get("tasks", {}))
+        offline = bicycle_section(
+            chosen[1],
+            found.learners,
+            metrics["controllers"],
+            metrics.get("tasks", {}),
+            common_heldout(chosen[1], found.learners),
+        )
+        if offline:
+            metrics["offline"] = offline
         spread = metrics["seed_spread"] = seed_spread(found, metrics["controllers"], metrics.get("tasks", {}))
         if spread:
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
-    carracing, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
+    carracing, offline, carracing_figures, problems = build_carracing_section(run, out, run / "cache")
     found.missing += problems
     recorded, recorded_figures = build_recorded_section(
         found.logs, found.learners, lambda log: common_heldout(log, found.learners), out
@@ -249,6 +259,8 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
         ]
     if carracing:
         metrics["carracing"] = carracing
+        if offline:
+            metrics["carracing_offline"] = offline
         figures.update(carracing_figures)
     elif chosen is None and not recorded:
         found.missing.append("no readable bicycle log, so no replay: nothing to compare controllers on")
@@ -483,6 +495,9 @@ def _markdown(m: dict) -> str:
             "",
         ]
     lines += _tasks_markdown(m.get("tasks", {}))
+    if "offline" in m:
+        outcomes = {n: f"{r:.2f}" for n, r in m["offline"]["outcomes"].items()}
+        lines += offline_markdown(m["offline"], outcomes, "## Offline scores against the closed loop")
     lines += _spread_markdown(m.get("seed_spread", {}))
     for name, p in m.get("preprocess", {}).items():
         lines += [
@@ -494,7 +509,7 @@ def _markdown(m: dict) -> str:
             "",
         ]
     if "carracing" in m:
-        lines += carracing_markdown(m["carracing"])
+        lines += carracing_markdown(m["carracing"], m.get("carracing_offline"))
     if "recorded" in m:
         lines += recorded_markdown(m["recorded"])
     for key, name in m["figures"].items():

@@ -104,6 +104,10 @@ class BicycleCollectConfig:
     task.replan_every steps from the measured state"""
     correction: str = ""
     """a correction.json from lfbl-learn to add to the controller (empty: the nominal controller)"""
+    correction_coverage: bool = False
+    """hold the correction to the states it was fitted on (the box its correction.json records as
+    ``coverage``: beyond it the correction keeps its value at the data's edge); false: it
+    extrapolates"""
     episodes: Annotated[int, Domain(ge=1, le=10_000_000)] = 20
     """number of episodes to record"""
     seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
@@ -132,6 +136,11 @@ class BicycleCollectConfig:
     def __post_init__(self) -> None:
         if self.policy != "random":
             self.task.check_waypoints(self.steps)
+        if self.correction_coverage and not self.correction:
+            raise ValueError(
+                "correction_coverage holds a learned correction to its data: add --controller FILE, or "
+                "leave correction_coverage out"
+            )
         if ignored := self.ignored_settings():
             raise ValueError(
                 f"policy {self.policy!r} does not use {', '.join(ignored)}, so the log would be the same "
@@ -272,7 +281,11 @@ def collect_bicycle(
     """
     out = Path(out)
     controller = learned_controller(
-        config.model, config.controller, config.correction or None, plant="bicycle"
+        config.model,
+        config.controller,
+        config.correction or None,
+        plant="bicycle",
+        covered=config.correction_coverage,
     )
     policy = make_policy(config)
     count = config.episodes - first if count is None else count

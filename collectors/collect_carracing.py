@@ -90,6 +90,10 @@ class CarRacingCollectConfig:
     """stack: the learned law's share w, u = (1 − w)·u_nominal + w·u_learned (w scales Δβ, Δα or Δu).
     A correction that cuts the one-step loss can still spin the car at full weight where it
     extrapolates: choose w on validation drives"""
+    correction_coverage: bool = False
+    """stack: hold the learned correction to the states it was fitted on (the box its correction.json
+    records as ``coverage``: beyond it the correction keeps its value at the data's edge); false: it
+    extrapolates"""
     exploration: Annotated[float, Domain(ge=0, le=1e4)] = 0.0
     """stack: radius of the random offset added to v, held for hold_steps steps [units/s²]"""
     input_noise: Annotated[tuple[float, float], Domain(length=2, ge=0, le=1e4)] = (0.0, 0.0)
@@ -157,6 +161,11 @@ class CarRacingCollectConfig:
                 f"pedal_holds replaces some of the stack's pedals; the {self.policy} policy has none (its "
                 "holds are all random already): add --policy stack, or leave pedal_holds out"
             )
+        if self.correction_coverage and not self.correction:
+            raise ValueError(
+                "correction_coverage holds a learned correction to its data: add --controller DIR (a "
+                "correction from lfbl-learn), or leave correction_coverage out"
+            )
         if self.correction_weight != 1.0 and not self.correction:
             raise ValueError(
                 "correction_weight weighs a learned correction against the nominal law: add --controller "
@@ -223,6 +232,7 @@ class StackDriver:
             plant="carracing",
             lag_state=True,
             weight=config.correction_weight,
+            covered=config.correction_coverage,
         )
         self.stack = CarRacingStack(config.stack, load_pedal_map(config.preprocess), controller)
         self.config = config

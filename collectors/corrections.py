@@ -23,6 +23,7 @@ import json
 import math
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,33 @@ MEASURED_FEATURES = (*MEASURED, "V_yaw_rate")
 
 LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 """CarRacing's actuator lag as features."""
+
+FEEDBACK_FEATURES = (*LAG_FEATURES, "prev_accel", "prev_slip_rate", "steering")
+"""Features of the actuators' state, which the law's own recent commands set: a correction on them
+feeds back on its own output in closed loop, a loop that a log recorded under another law never
+shows (on CarRacing a direct correction on the lag features cut the one-step loss 48 % and spun
+the car; without them 12 %, and it drove as the nominal)."""
+
+
+FEEDBACK_COLUMNS = (
+    *range(LAG_START, LAG_START + len(LAG_STATE)),
+    *(MEASURED_START + MEASURED.index(n) for n in ("prev_accel", "prev_slip_rate", "steering")),
+)
+"""The columns of a correction state that hold the actuators' state (what FEEDBACK_FEATURES read)."""
+
+
+def feedback_features(correction) -> list[str]:
+    """The :data:`FEEDBACK_FEATURES` a loaded correction (or any member of an ensemble) reads."""
+    parts = [correction]
+    while parts:
+        part = parts.pop()
+        parts += getattr(part, "members", [])
+        if inner := getattr(part, "correction", None):
+            parts.append(inner)
+        names = getattr(part, "names", ())
+        if used := [n for n in FEEDBACK_FEATURES if n in names]:
+            return used
+    return []
 
 
 COMMANDS = ("gas", "brake", "steer")
@@ -399,20 +427,149 @@ class WeightedResidual:
         return self.weight * self.correction(x, v)
 
 
-STRUCTURED = (LinearStructuredCorrection, PolicyStructured, EnsembleStructured, WeightedStructured)
+HEADING_FREE_FROM = 3
+"""The first column of a correction state that :class:`Coverage` bounds: V, β and what follows (the
+lag state, a recorded car's measured signals); position and heading are not bounded (a correction
+must hold in every direction and place)."""
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """The box of states and virtual inputs a correction was fitted on: per heading-free column of the
+    correction state (V, β, the lag state or measured signals; NaN where the log had none) and per
+    virtual input, the ``quantile`` and 1 − ``quantile`` of the training steps. A covered correction
+    is evaluated at the state clamped into that box, so beyond its data it keeps the value it has at
+    the data's edge instead of extrapolating: a trust region for flexible corrections fitted on thin
+    data. Opt-in (``correction_coverage``): a correction exact in its features (the bicycle's) extrapolates
+    correctly, and on CarRacing the stack drives inside its logs' box (97 % of the steps: the spins of
+    the direct correction were not extrapolation; docs/experiments.md)."""
+
+    low: np.ndarray
+    high: np.ndarray
+    v_low: np.ndarray
+    v_high: np.ndarray
+    quantile: float = 0.0
+
+    @classmethod
+    def of(cls, x: np.ndarray, v: np.ndarray, quantile: float) -> Coverage:
+        """The box of correction states ``x`` (rows, columns) and virtual inputs ``v`` (rows, 2)."""
+        part = x[:, HEADING_FREE_FROM:]
+        with warnings.catch_warnings():  # an all-NaN column (no lag state there) stays NaN: unbounded
+            warnings.simplefilter("ignore", RuntimeWarning)
+            low, high = np.nanquantile(part, [quantile, 1.0 - quantile], axis=0)
+        v_low, v_high = np.nanquantile(v, [quantile, 1.0 - quantile], axis=0)
+        return cls(low, high, v_low, v_high, quantile)
+
+    def state(self, x: np.ndarray) -> np.ndarray:
+        """``x`` with its heading-free columns clamped into the box (NaN entries kept NaN)."""
+        width = min(x.shape[-1] - HEADING_FREE_FROM, len(self.low))
+        part = x[..., HEADING_FREE_FROM : HEADING_FREE_FROM + width]
+        clamped = np.fmin(np.fmax(part, self.low[:width]), self.high[:width])  # NaN bound: none
+        out = np.array(x, dtype=float)
+        out[..., HEADING_FREE_FROM : HEADING_FREE_FROM + width] = np.where(np.isnan(part), part, clamped)
+        return out
+
+    def virtual(self, v: np.ndarray) -> np.ndarray:
+        return np.clip(v, self.v_low, self.v_high)
+
+    def outside(self, x: np.ndarray) -> np.ndarray:
+        """Per row, whether any heading-free column lies outside the box (NaN compares inside)."""
+        width = min(x.shape[-1] - HEADING_FREE_FROM, len(self.low))
+        part = x[..., HEADING_FREE_FROM : HEADING_FREE_FROM + width]
+        return np.any((part < self.low[:width]) | (part > self.high[:width]), axis=-1)
+
+    def to_json(self) -> dict:
+        def pairs(low, high):
+            return [
+                None if np.isnan(a) or np.isnan(b) else [float(a), float(b)]
+                for a, b in zip(low, high, strict=True)
+            ]
+
+        return {
+            "quantile": self.quantile,
+            "state": pairs(self.low, self.high),
+            "v": pairs(self.v_low, self.v_high),
+        }
+
+    @classmethod
+    def from_json(cls, spec: object, path: Path) -> Coverage:
+        """A ``coverage`` record, checked: lists of [low, high] pairs (null: that column unbounded)."""
+
+        def bounds(key: str, length: int | None) -> tuple[np.ndarray, np.ndarray]:
+            rows = spec.get(key) if isinstance(spec, dict) else None
+            ok = isinstance(rows, list) and (length is None or len(rows) == length)
+            ok = ok and all(r is None or (isinstance(r, list) and len(r) == 2) for r in rows)
+            if not ok:
+                raise CorrectionFileError(
+                    f"'{path}': 'coverage.{key}' must be a list of [low, high] pairs (or null); refit the "
+                    "correction with lfbl-learn"
+                )
+            pairs = np.array([[np.nan, np.nan] if r is None else r for r in rows], dtype=float)
+            finite = np.isfinite(pairs).all(axis=1) | np.isnan(pairs).all(axis=1)
+            if not finite.all() or (pairs[:, 0] > pairs[:, 1]).any():
+                raise CorrectionFileError(f"'{path}': 'coverage.{key}' holds a pair that is not low ≤ high")
+            return pairs[:, 0], pairs[:, 1]
+
+        low, high = bounds("state", None)
+        v_low, v_high = bounds("v", 2)
+        return cls(low, high, v_low, v_high, float(spec.get("quantile", 0.0)))
+
+
+COVERAGE_QUANTILE = 0.001
+"""The share of training steps a :class:`Coverage` leaves outside each bound (a few glitch steps do
+not widen the box)."""
+
+
+def data_coverage(steps: pl.DataFrame, quantile: float = COVERAGE_QUANTILE) -> Coverage:
+    """The :class:`Coverage` of logged ``steps`` (a learner's training steps)."""
+    return Coverage.of(correction_state(steps), steps.select(columns("v")).to_numpy(), quantile)
+
+
+class CoveredStructured:
+    """A structured correction evaluated at the state clamped into its :class:`Coverage`."""
+
+    def __init__(self, correction, coverage: Coverage) -> None:
+        self.correction, self.coverage = correction, coverage
+        self.names = getattr(correction, "names", ())
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.correction(self.coverage.state(x))
+
+
+class CoveredResidual:
+    """A residual correction evaluated at the state and virtual input clamped into its coverage."""
+
+    def __init__(self, correction, coverage: Coverage) -> None:
+        self.correction, self.coverage = correction, coverage
+        self.names = getattr(correction, "names", ())
+
+    def __call__(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return self.correction(self.coverage.state(x), self.coverage.virtual(v))
+
+
+STRUCTURED = (
+    LinearStructuredCorrection,
+    PolicyStructured,
+    EnsembleStructured,
+    WeightedStructured,
+    CoveredStructured,
+)
 """The correction types that act on the controller's (Δβ, Δα) hook; the others add Δu."""
 
 
-def _ensemble(spec: dict, path: Path) -> EnsembleStructured | EnsembleResidual:
+def _ensemble(spec: dict, path: Path, covered: bool) -> EnsembleStructured | EnsembleResidual:
     """An ``ensemble`` correction file: the mean of its members (paths relative to the file)."""
     members = spec.get("members")
     if not isinstance(members, list) or len(members) < 2 or not all(isinstance(m, str) for m in members):
         raise CorrectionFileError(f"'{path}': 'members' must list at least two correction files")
-    return ensemble_of([path.parent / m for m in members], where=f"'{path}': ")
+    return ensemble_of([path.parent / m for m in members], where=f"'{path}': ", covered=covered)
 
 
-def ensemble_of(paths: list[Path], where: str = "") -> EnsembleStructured | EnsembleResidual:
-    """The mean of the corrections at ``paths`` (files or their folders), all of one kind.
+def ensemble_of(
+    paths: list[Path], where: str = "", covered: bool = False
+) -> EnsembleStructured | EnsembleResidual:
+    """The mean of the corrections at ``paths`` (files or their folders), all of one kind, each held to
+    its own coverage (with ``covered``).
 
     Raises:
         CorrectionFileError: a member is an ensemble itself, or the members mix kinds.
@@ -420,7 +577,7 @@ def ensemble_of(paths: list[Path], where: str = "") -> EnsembleStructured | Ense
     check_same_fit(paths)
     loaded = []
     for member in paths:
-        correction = load_correction(member)
+        correction = load_correction(member, covered)
         if isinstance(correction, EnsembleStructured | EnsembleResidual):
             raise CorrectionFileError(f"{where}member '{member}' is itself an ensemble; list its members")
         loaded.append(correction)
@@ -463,9 +620,10 @@ def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -
     return POLICY_KINDS[kind](names, policy, scale)
 
 
-def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrection:
+def load_correction(path: str | Path, covered: bool = False) -> StructuredCorrection | ResidualCorrection:
     """Load a ``correction.json`` (or the folder holding it) written by ``lfbl-learn``, checking its
-    kind, feature names, array shapes, finite values and (for a policy) what the policy computes.
+    kind, feature names, array shapes, finite values and (for a policy) what the policy computes;
+    with ``covered``, a correction that records its ``coverage`` is held to it (:class:`Coverage`).
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -479,14 +637,22 @@ def load_correction(path: str | Path) -> StructuredCorrection | ResidualCorrecti
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CorrectionFileError(f"'{path}' is not a JSON correction file ({err})") from None
     kind = spec.get("kind") if isinstance(spec, dict) else None
+    if kind == "ensemble":
+        return _ensemble(spec, path, covered)
     if kind == "structured-linear":
         names = _feature_names(spec, path)
         offset = _array(spec, "offset", (2, len(names)), path)
-        return LinearStructuredCorrection(names, offset, _array(spec, "gain", (2, 2, len(names)), path))
-    if kind in POLICY_KINDS:
-        return _checked_policy(spec, kind, _feature_names(spec, path), path)
-    if kind == "ensemble":
-        return _ensemble(spec, path)
+        correction = LinearStructuredCorrection(names, offset, _array(spec, "gain", (2, 2, len(names)), path))
+    elif kind in POLICY_KINDS:
+        correction = _checked_policy(spec, kind, _feature_names(spec, path), path)
+    else:
+        correction = None
+    if correction is not None:
+        if not covered or "coverage" not in spec:
+            return correction
+        coverage = Coverage.from_json(spec["coverage"], path)
+        covered_kind = CoveredStructured if isinstance(correction, STRUCTURED) else CoveredResidual
+        return covered_kind(correction, coverage)
     known = ["structured-linear", *POLICY_KINDS, "ensemble"]
     raise CorrectionFileError(f"'{path}' has correction kind {kind!r}; lfbl-learn writes one of {known}")
 
@@ -583,17 +749,19 @@ def learned_controller(
     lag_state: bool = False,
     measured: bool = False,
     weight: float = 1.0,
+    covered: bool = False,
 ) -> LinearizingController:
     """The linearizing controller of ``model`` with the correction at ``path`` (none if None), on a
     ``plant`` kind, which gives CarRacing's lag state (``lag_state``) or not, and a recorded car's
     measured signals (``measured``: scoring on an imported log) or not; ``weight`` w < 1 drives the
-    blend u = (1 − w)·u_nominal + w·u_learned.
+    blend u = (1 − w)·u_nominal + w·u_learned; ``covered`` holds the correction to the states it was
+    fitted on (its ``coverage``, :class:`Coverage`), False lets it extrapolate.
 
     Raises:
         CorrectionFileError: the file is not a correction, it was fitted for another plant or model
             (:func:`check_fit`), or it takes features the plant lacks.
     """
-    correction = None if path is None else load_correction(path)
+    correction = None if path is None else load_correction(path, covered)
     names = getattr(correction, "names", ())
     if (needs := [n for n in names if n in MEASURED_FEATURES]) and not measured:
         raise CorrectionFileError(

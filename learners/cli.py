@@ -90,7 +90,48 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_log_and_out(ensemble)
     _add_tasks(ensemble)
+    choose = commands.add_parser(
+        "choose",
+        help="rank learned corrections offline and name the one to drive (writes nothing)",
+        description="Score the nominal law and each candidate on the log's episodes every candidate held "
+        "out (one-step loss, open-loop error after 5, 25 and 50 steps, their tails, and the law's "
+        "feedback on its actuators' own state), and name the one the rule picks: the lowest 25-step "
+        "open-loop error among the laws that do not read the actuators' own state (the nominal "
+        "included). docs/experiments.md measures how well each score predicts the drive.",
+    )
+    choose.add_argument("--log", required=True, type=Path, metavar="PATH", help="the candidates' log")
+    choose.add_argument(
+        "--candidates", required=True, nargs="+", type=Path, metavar="DIR", help="learner folders"
+    )
+    choose.add_argument("--json", action="store_true", help="print the result as JSON instead")
+    _add_threads(choose)
     return parser
+
+
+def _choose(args: argparse.Namespace) -> None:
+    import json
+
+    from learners.choice import SCORES, choose_correction
+
+    result = choose_correction(args.log, args.candidates)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return
+    print(
+        f"scored on {result['scoring_steps']:,} held-out steps (episodes "
+        f"{', '.join(map(str, result['scoring_episodes']))}); lower is better:"
+    )
+    width = max(len(n) for n in result["scores"])
+    print(f"  {'':{width}}  " + "  ".join(f"{s:>17}" for s in SCORES))
+    for name, row in result["scores"].items():
+        mark = "  <- chosen" if name == result["chosen"] else ""
+        print(f"  {name:{width}}  " + "  ".join(f"{row[s]:>17.4g}" for s in SCORES) + mark)
+    where = (
+        "the nominal law (drive without --controller)"
+        if result["chosen_path"] is None
+        else result["chosen_path"]
+    )
+    print(f"chose {where}: {result['why']}")
 
 
 def _add_sac(commands: argparse._SubParsersAction) -> None:
@@ -458,6 +499,7 @@ def main(argv: list[str] | None = None) -> int:
         "preprocess": _preprocess,
         "sweep": _sweep,
         "ensemble": _ensemble,
+        "choose": _choose,
     }
 
     def run() -> None:

@@ -46,11 +46,10 @@ from tqdm import tqdm
 from collectors.bicycle import BicycleParams
 from collectors.corrections import (
     FEATURES,
-    LAG_FEATURES,
     MEASURED,
     correction_state,
+    data_coverage,
     features,
-    has_lag_state,
     has_measured,
 )
 from collectors.plants import plant_kind
@@ -83,8 +82,10 @@ class DirectConfig:
     inputs: Annotated[tuple[str, ...] | None, Domain(min_length=1, unique=True)] = None
     """the features z the correction sees (names in collectors/corrections.py; heading-free ones keep
     it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log every
-    measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate, on a
-    CarRacing log the actuators' lag features"""
+    measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate. Not
+    CarRacing's lag features: they are the actuators' state, which the law's own commands set, so a
+    correction on them feeds back on itself in closed loop (on CarRacing they cut the one-step loss
+    48 % against 12 % without them, and spun the car: docs/experiments.md)"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=4096)] = (64, 64)
     """the MLP's hidden layers (model = mlp or linear+mlp)"""
     gains: Literal["auto", "learned", "nominal"] = "auto"
@@ -312,8 +313,6 @@ def resolved(config: DirectConfig, log: Log) -> DirectConfig:
         if has_measured(log.steps):
             x = correction_state(log.steps)
             extra = (*(n for n in MEASURED if np.isfinite(features((n,), x)).all()), "V_yaw_rate")
-        elif has_lag_state(log.steps):
-            extra = LAG_FEATURES
         config = dataclasses.replace(config, inputs=(*DEFAULT_INPUTS, *extra))
     return config
 
@@ -327,6 +326,7 @@ class DirectTrainer:
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoint.pt"
         train, self.heldout_steps = split_episodes(log, config.holdout, config.split_seed)
+        self.coverage = data_coverage(train)
         fit, validation = split_steps(train, config.validation, config.seed + 1)
         names = feature_names(config)
         self.train = tensors(fit, log.episodes, log.dt, names, config.target)
@@ -584,6 +584,7 @@ class DirectTrainer:
                 "policy": policy,
                 "action_scale": [1.0] * 6,
                 "fitted_for": fitted_for(self.log),
+                "coverage": self.coverage.to_json(),
             }
             self.run_dir.write_json(name, spec)
         with torch.no_grad():

@@ -142,3 +142,26 @@ def episode_spread(loss: np.ndarray, episode: np.ndarray, trim: float = 0.1) -> 
         "max": float(np.max(means)),
         "step_trimmed_mean": float(np.mean(finite[: len(finite) - cut])) if len(finite) else float("nan"),
     }
+
+
+HORIZONS = (5, 25, 50)
+"""The open-loop horizons [steps] the drive predictors are measured at."""
+TAIL = 0.95
+"""The quantile of the per-step loss that :func:`drive_predictors` calls the tail."""
+
+
+def drive_predictors(
+    controller: LinearizingController, steps: pl.DataFrame, episodes: pl.DataFrame, dt: float
+) -> dict[str, float]:
+    """The offline scores a correction can be ranked by before it is driven, on logged ``steps`` it
+    was not fitted on (all lower is better): the mean one-step LFBL loss, the mean open-loop position
+    error after each of :data:`HORIZONS` steps, and the tails (the :data:`TAIL` quantile) of the
+    one-step loss and of the longest horizon's error, where a law that misleads the car shows first."""
+    loss, v = offline_losses(controller, steps, episodes, dt)
+    scores = {"one_step_loss": float(np.nanmean(loss)), "tail_loss": float(np.nanquantile(loss, TAIL))}
+    for horizon in HORIZONS:
+        errors = open_loop_error(steps, v, horizon, dt)
+        scores[f"open_loop_{horizon}"] = float(np.mean(errors)) if len(errors) else float("nan")
+        if horizon == HORIZONS[-1] and len(errors):
+            scores[f"tail_open_loop_{horizon}"] = float(np.quantile(errors, TAIL))
+    return scores

@@ -69,6 +69,7 @@ def run_lstsq(
     """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it
     (on E1 and on ``tasks``, :class:`collectors.tasks.TaskFile`, where the plant is simulated);
     ``overwrite`` replaces a run already in ``out``."""
+    from collectors.corrections import data_coverage
     from learners.lstsq import fit_lstsq
     from learners.run_dir import RunDir
 
@@ -83,10 +84,15 @@ def run_lstsq(
         run.start("lstsq", overwrite)
         run.write_json("inputs.json", log_inputs(log_path, "lstsq"))
         run.write_config(config, log=str(log_path))
-        run.write_json("correction.json", {**correction.to_json(), "fitted_for": fitted_for(log)})
+        coverage = data_coverage(train).to_json()
+        run.write_json(
+            "correction.json", {**correction.to_json(), "fitted_for": fitted_for(log), "coverage": coverage}
+        )
         learned = LinearizingController(model, controller_of(log), correction=correction)
         evaluation = with_warnings(
-            {**evaluate(learned, log, heldout, tasks), "fit": stats}, *lstsq_warnings(stats)
+            {**evaluate(learned, log, heldout, tasks), "fit": stats},
+            *lstsq_warnings(stats),
+            *feedback_warnings(learned),
         )
         loss = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
         run.append_metrics(
@@ -183,6 +189,22 @@ def nominal_warnings(evaluation: dict) -> list[str]:
     return warnings
 
 
+def feedback_warnings(learned: LinearizingController) -> list[str]:
+    """A warning when the correction reads the actuators' own state (:data:`FEEDBACK_FEATURES`)."""
+    from collectors.corrections import feedback_features
+
+    used = [n for c in (learned.correction, learned.residual) if c is not None for n in feedback_features(c)]
+    if not used:
+        return []
+    return [
+        f"the correction reads {', '.join(used)}, the actuators' state, which the law's own commands set: "
+        "in closed loop it feeds back on what it commands, which a log recorded under another law never "
+        "shows, so its offline scores do not say how it drives (on CarRacing such a correction cut the "
+        "one-step loss 48 % and spun the car); drive it on validation tracks first, or learn it without "
+        "them (--set inputs=[...] or features=[...])"
+    ]
+
+
 def with_warnings(evaluation: dict, *more: str) -> dict:
     """``evaluation`` with its ``warnings`` (the learner's own, then the nominal check), as written to
     evaluation.json and printed by lfbl-learn."""
@@ -226,7 +248,8 @@ def run_ensemble(
             "# lfbl-learn ensemble: the mean of these corrections\n"
             f"members = {json.dumps(folders)}\n# inputs\n# log = {log_path}\n",
         )
-        evaluation = with_warnings({**evaluate(learned, log, heldout, tasks), "members": relative})
+        scores = {**evaluate(learned, log, heldout, tasks), "members": relative}
+        evaluation = with_warnings(scores, *feedback_warnings(learned))
         run.write_json("evaluation.json", evaluation)
     return evaluation
 
@@ -339,7 +362,7 @@ def _evaluated(trainer, log: Log, tasks: tuple, result: dict) -> dict:
         else []
     )
     scores = {**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result}
-    evaluation = with_warnings(scores, *fallback)
+    evaluation = with_warnings(scores, *fallback, *feedback_warnings(learned))
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 

@@ -34,6 +34,7 @@ from collectors.corrections import (
     PolicyResidual,
     PolicyStructured,
     correction_state,
+    data_coverage,
     features,
     with_correction,
 )
@@ -199,6 +200,7 @@ class Trainer:
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
         self.train_steps, heldout = split_episodes(log, config.holdout, config.split_seed)
+        self.coverage = data_coverage(self.train_steps)
         recorded = plant_kind(log.plant_kind).evaluation == "offline"
         problem = resolved_problem(config.problem, recorded, self.train_steps, log.episodes, log.dt)
         self.config = config = dataclasses.replace(config, problem=problem)
@@ -526,7 +528,7 @@ class Trainer:
         fallback = not self.best["loss"] < nominal  # no policy beat the nominal model on validation
         for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
-            spec = NOMINAL_CORRECTION if fallback else spec
+            spec = NOMINAL_CORRECTION if fallback else {**spec, "coverage": self.coverage.to_json()}
             self.run_dir.write_json(name, {**spec, "fitted_for": fitted_for(self.log)})
         result = {"steps": self.step, "selected_step": selected, "wall_seconds": self.wall}
         if fallback:

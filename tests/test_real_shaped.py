@@ -112,7 +112,8 @@ def test_the_steering_slip_angle_becomes_the_state_beta(tmp_path):
 def test_the_previous_input_explains_an_actuator_lag(tmp_path):
     """With the acceleration logged one step before the car gets it, the direct learner's default
     inputs on an imported log (the measured group, previous inputs included) cut far more of the
-    held-out loss than the model-state inputs alone, and neither ends worse than the nominal."""
+    held-out loss than the model-state inputs alone, and neither ends worse than the nominal; the one
+    reading the previous inputs says, before anyone drives it, that it feeds back on its own commands."""
     _import(tmp_path)
     quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
     with_measured = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "all", quiet=True)
@@ -121,7 +122,9 @@ def test_the_previous_input_explains_an_actuator_lag(tmp_path):
     assert "prev_accel" in json.dumps(json.loads((tmp_path / "all" / "correction.json").read_text()))
     assert without["loss_cut"]["learned"] > 0
     assert with_measured["loss_cut"]["learned"] > without["loss_cut"]["learned"] + 0.2
-    assert with_measured["warnings"] == []
+    (warning,) = with_measured["warnings"]
+    assert warning.startswith("the correction reads prev_accel") and "feeds back" in warning
+    assert without["warnings"] == []
 
 
 def test_pedals_are_fitted_on_training_episodes_and_scored_on_held_out_ones(tmp_path, capsys):

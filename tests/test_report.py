@@ -202,3 +202,21 @@ def test_a_learner_fitted_for_another_model_is_left_out_and_the_rest_reported(tm
     assert set(metrics["controllers"]) == {"nominal", "oracle", "own"}
     (line,) = [m for m in metrics["missing"] if m.startswith("learn/copied is left out")]
     assert "fitted for another nominal model (l_r 0.5 (here 0.8))" in line
+
+
+def test_each_learner_is_scored_offline_beside_its_closed_loop_and_the_rule_names_its_choice(full_run):
+    """The offline scores of every controller (the oracle left out) beside its mean tracked return,
+    each score's rank correlation with it, and the rule's pick: the one of lowest 25-step open-loop
+    error among laws that do not feed back on their actuators."""
+    metrics = json.loads((full_run / "report" / "metrics.json").read_text())
+    offline = metrics["offline"]
+    assert set(offline["scores"]) == {"nominal", "lstsq", "sac-0", "sac-1"}
+    tracked = {n: metrics["controllers"][n]["e1_tracked"]["tracking_return"] for n in offline["scores"]}
+    assert offline["outcomes"] == pytest.approx(tracked)
+    rows = offline["scores"]
+    assert offline["chosen"] == min(rows, key=lambda n: rows[n]["open_loop_25"])
+    assert all(r["feedback"] == 0 for r in rows.values())  # none reads the actuators' state
+    rho = offline["spearman"]["open_loop_25"]
+    assert rho is None or -1.0 <= rho <= 1.0
+    text = (full_run / "report" / "report.md").read_text()
+    assert "## Offline scores against the closed loop" in text and f"chose **{offline['chosen']}**" in text

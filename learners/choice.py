@@ -1,0 +1,192 @@
+"""Choosing a correction before it is driven (issue #38): the offline scores a correction is ranked
+by, how far each ranks corrections as the closed loop does, and the rule that picks one.
+
+Every controller is scored on logged steps none of the candidates was fitted on
+(:func:`learners.offline.drive_predictors`: the one-step LFBL loss and its tail, the open-loop
+position error after 5, 25 and 50 steps and the tail of the last) plus ``feedback``, the law's pull
+on the actuators' own state (:func:`feedback_gain`): a correction on the previous command or the
+steering joint's angle feeds back on its own output in closed loop, a loop no log recorded under
+another law shows. :func:`choose` is the rule; docs/experiments.md measures it against drives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+from scipy.stats import spearmanr
+
+from collectors.controller import LinearizingController
+from collectors.corrections import (
+    FEEDBACK_COLUMNS,
+    CorrectionFileError,
+    correction_state,
+    feedback_features,
+    has_lag_state,
+    has_measured,
+    learned_controller,
+)
+from learners.offline import drive_predictors
+from lfbl_data import Log
+from lfbl_data.schema import columns
+
+SCORES = (
+    "one_step_loss",
+    "tail_loss",
+    "open_loop_5",
+    "open_loop_25",
+    "open_loop_50",
+    "tail_open_loop_50",
+    "feedback",
+)
+"""The offline scores ranked against the drive (lower is better for each)."""
+RULE = "open_loop_25"
+"""The score :func:`choose` ranks by (see docs/experiments.md, issue #38, for the measurement)."""
+
+
+@dataclass(frozen=True)
+class Drive:
+    """What a drive's controller was: its correction file (None: the nominal), weight and coverage."""
+
+    correction: Path | None
+    weight: float = 1.0
+    covered: bool = False
+
+
+def feedback_gain(controller: LinearizingController, steps: pl.DataFrame, spread: np.ndarray) -> float:
+    """How much the law's command moves when the actuators' own state does: the mean over ``steps``
+    of |Δu| (in units of each input's spread on the steps) for a one-spread change of each
+    :data:`FEEDBACK_FEATURES` column the correction reads, summed over inputs and columns; 0 for a law
+    that reads none."""
+    used = [
+        n for c in (controller.correction, controller.residual) if c is not None for n in feedback_features(c)
+    ]
+    if not used:
+        return 0.0
+    x = correction_state(steps)
+    v = steps.select(columns("v")).to_numpy()
+    u = controller(x, v).u_cmd
+    u_spread = np.maximum(u.std(axis=0), 1e-9)
+    total = 0.0
+    for column in (c for c in FEEDBACK_COLUMNS if c < x.shape[1] and np.isfinite(spread[c])):
+        shifted = x.copy()
+        shifted[:, column] += spread[column]
+        total += float(np.nanmean(np.abs(controller(shifted, v).u_cmd - u) / u_spread, axis=0).sum())
+    return total
+
+
+def offline_rows(drives: dict[str, Drive], log: Log, steps: pl.DataFrame) -> dict[str, dict]:
+    """Per drive, the offline scores on ``steps`` (rows of ``log``) of the controller it ran: the log's
+    nominal law with the drive's correction, weight and coverage. A correction the log cannot score
+    (fitted for another plant or model) is left out."""
+    from learners.evaluate import controller_of, model_of
+
+    spread = np.nanstd(correction_state(steps), axis=0)
+    rows = {}
+    for name, drive in drives.items():
+        try:
+            controller = learned_controller(
+                model_of(log), controller_of(log), drive.correction, plant=log.plant_kind,
+                lag_state=has_lag_state(steps), measured=has_measured(steps),
+                weight=drive.weight, covered=drive.covered,
+            )  # fmt: skip
+        except CorrectionFileError:
+            continue
+        scores = drive_predictors(controller, steps, log.episodes, log.dt)
+        rows[name] = scores | {"feedback": feedback_gain(controller, steps, spread)}
+    return rows
+
+
+def rule_key(row: dict, score: str = RULE) -> float:
+    """What the rule ranks a controller by, lower first: its ``score`` where its law does not feed back
+    on the actuators' own state; after every such law, those that do, by how much they do."""
+    feedback = row.get("feedback", 0.0)
+    return FEEDBACK_RANK + feedback if feedback > 0 else float(row.get(score, np.nan))
+
+
+FEEDBACK_RANK = 1e12
+"""Where :func:`rule_key` starts ranking the laws that feed back (above any open-loop error)."""
+
+
+def rank_correlations(rows: dict[str, dict], outcome: dict[str, float]) -> dict[str, float | None]:
+    """Spearman's ρ of −score with ``outcome`` over the rows that have both, per score and for the
+    rule's ranking (``rule``: :func:`rule_key`); None where fewer than three rows or a constant column
+    leave it undefined."""
+    names = [n for n in rows if n in outcome and np.isfinite(outcome[n])]
+    results = np.array([outcome[n] for n in names], dtype=float)
+    columns = {score: [rows[n].get(score, np.nan) for n in names] for score in SCORES}
+    columns["rule"] = [rule_key(rows[n]) for n in names]
+    result: dict[str, float | None] = {}
+    for score, column in columns.items():
+        values = np.array(column, dtype=float)
+        ok = np.isfinite(values)
+        if ok.sum() < 3 or np.ptp(values[ok]) == 0 or np.ptp(results[ok]) == 0:
+            result[score] = None
+            continue
+        result[score] = float(spearmanr(-values[ok], results[ok]).statistic)
+    return result
+
+
+def choose(rows: dict[str, dict], score: str = RULE) -> tuple[str, str]:
+    """(name, why) of the row the rule picks before any drive (the first by :func:`rule_key`): among
+    the controllers whose law does not read the actuators' own state (``feedback`` 0), the lowest
+    ``score``."""
+    keys = {n: rule_key(r, score) for n, r in rows.items()}
+    safe = {n: k for n, k in keys.items() if k < FEEDBACK_RANK}
+    if not safe:
+        raise ValueError("no controller to choose from: every one feeds back on its actuators' own state")
+    best = min(safe, key=safe.get)
+    left_out = sorted(set(rows) - set(safe))
+    why = f"the lowest {score.replace('_', ' ')} ({safe[best]:.4g})"
+    if left_out:
+        why += (
+            f" of the {len(safe)} whose law does not feed back on its actuators "
+            f"(left out: {', '.join(left_out)})"
+        )
+    return best, why
+
+
+def choose_correction(log_path: Path, candidates: list[Path]) -> dict:
+    """Score the nominal and each candidate learner folder on the log's episodes every candidate held
+    out, and apply the rule: what ``lfbl-learn choose`` prints.
+
+    Raises:
+        LfblError: no candidate, a candidate given twice, or one that is not a learner's folder.
+    """
+    from collectors.corrections import correction_path
+    from learners.evaluate import common_heldout
+    from learners.runs import read_learning_log
+    from lfbl_data.errors import LfblError
+
+    if not candidates:
+        raise LfblError("give the learner folders to choose from: --candidates DIR [DIR ...]")
+    files = {Path(c).name: correction_path(c) for c in candidates}
+    if len(files) < len(candidates):
+        raise LfblError("two candidates share a folder name: give each learner a folder of its own")
+    for file in files.values():
+        if not file.is_file():
+            raise FileNotFoundError(
+                f"no correction.json in '{file.parent}': give learner folders from lfbl-learn"
+            )
+    log = read_learning_log(log_path, prog="lfbl-learn choose")
+    steps = common_heldout(log, files)
+    drives = {"nominal": Drive(None)} | {name: Drive(file) for name, file in files.items()}
+    rows = offline_rows(drives, log, steps)
+    if refused := sorted(set(drives) - set(rows)):
+        raise CorrectionFileError(
+            f"{', '.join(refused)}: fitted for another plant or nominal model than {log_path}'s; choose "
+            "among corrections of this log's car"
+        )
+    chosen, why = choose(rows)
+    return {
+        "log": str(log_path),
+        "scoring_episodes": sorted(steps["episode"].unique().to_list()),
+        "scoring_steps": steps.height,
+        "scores": rows,
+        "rule": RULE,
+        "chosen": chosen,
+        "chosen_path": None if chosen == "nominal" else str(files[chosen].parent),
+        "why": why,
+    }

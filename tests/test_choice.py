@@ -1,0 +1,97 @@
+"""Choosing a correction before it is driven: rank correlations, the rule, the law's feedback on its
+actuators, and ``lfbl-learn choose`` (issue #38)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from collectors.carracing import CARRACING_MODEL, LAG_STATE
+from collectors.controller import LinearizingController
+from collectors.corrections import LinearStructuredCorrection, correction_state
+from learners.choice import choose, feedback_gain, rank_correlations
+from tests.helpers import run_cli
+
+
+def test_rank_correlation_is_one_where_the_score_orders_the_drives_and_undefined_where_it_cannot():
+    rows = {
+        n: {"open_loop_25": s, "one_step_loss": 1.0}
+        for n, s in zip("abcd", (0.1, 0.2, 0.3, 0.4), strict=True)
+    }
+    rho = rank_correlations(rows, {"a": 940.0, "b": 935.0, "c": 930.0, "d": 900.0})
+    assert rho["open_loop_25"] == pytest.approx(1.0)
+    assert rho["one_step_loss"] is None  # a constant score orders nothing
+    reversed_ = rank_correlations(rows, {"a": 900.0, "b": 930.0, "c": 935.0, "d": 940.0})
+    assert reversed_["open_loop_25"] == pytest.approx(-1.0)
+    assert rank_correlations(dict(list(rows.items())[:2]), {"a": 1.0, "b": 2.0})["open_loop_25"] is None
+
+
+def test_the_rule_takes_the_lowest_error_among_laws_that_do_not_feed_back_on_their_actuators():
+    rows = {
+        "nominal": {"open_loop_25": 0.9, "feedback": 0.0},
+        "direct": {"open_loop_25": 0.6, "feedback": 0.5},
+        "lstsq": {"open_loop_25": 0.8, "feedback": 0.0},
+    }
+    chosen, why = choose(rows)
+    assert chosen == "lstsq" and "left out: direct" in why
+    # The rule's ranking puts the law that feeds back last: ρ 1 where that one drove worst.
+    rho = rank_correlations(rows, {"nominal": 930.0, "direct": 900.0, "lstsq": 935.0})
+    assert rho["rule"] == pytest.approx(1.0) and rho["open_loop_25"] == pytest.approx(-0.5)
+    with pytest.raises(ValueError, match="feeds back"):
+        choose({"direct": rows["direct"]})
+
+
+def lag_steps(n: int = 200) -> pl.DataFrame:
+    """Steps shaped like a CarRacing stack log's: the model state, v, u and the actuators' readings."""
+    rng = np.random.default_rng(0)
+    frame = {f"x.{k}": rng.normal(size=n) for k in ("p_x", "p_y", "psi")}
+    frame |= {"x.V": rng.uniform(20, 80, n), "x.beta": rng.normal(0, 0.05, n)}
+    frame |= {"v.a_x": rng.normal(size=n), "v.a_y": rng.normal(size=n), "episode": np.zeros(n, dtype=int)}
+    frame |= {f"command.{c}": rng.uniform(0, 1, n) for c in ("gas", "brake", "steer")}
+    frame |= {"extra.steer_angle": rng.normal(0, 0.1, n), "extra.omega_rl": rng.uniform(0, 5, n)}
+    frame["extra.omega_rr"] = frame["extra.omega_rl"]
+    return pl.DataFrame(frame)
+
+
+def test_feedback_is_the_commands_change_for_a_spreads_change_of_the_previous_command():
+    """Δβ_accel = w·prev_gas: a spread's change of prev_gas moves the command by w·spread, in units
+    of the command's own spread (closed form); a law on the model state alone has none."""
+    steps = lag_steps()
+    x = correction_state(steps)
+    assert x.shape[1] == 5 + len(LAG_STATE)
+    spread = np.nanstd(x, axis=0)
+    w = 7.0
+    offset = np.array([[w], [0.0]])
+    law = LinearizingController(
+        CARRACING_MODEL, correction=LinearStructuredCorrection(("prev_gas",), offset, np.zeros((2, 2, 1)))
+    )
+    u = law(x, steps.select("v.a_x", "v.a_y").to_numpy()).u_cmd
+    expected = w * spread[5] / u[:, 0].std()
+    assert feedback_gain(law, steps, spread) == pytest.approx(expected, rel=1e-9)
+    plain = LinearStructuredCorrection(("V",), offset, np.zeros((2, 2, 1)))
+    assert feedback_gain(LinearizingController(CARRACING_MODEL, correction=plain), steps, spread) == 0.0
+
+
+def test_lfbl_learn_choose_names_the_candidate_the_rule_picks_and_refuses_a_folder_without_one(
+    tmp_path, fixture_log
+):
+    for name, extra in (("plain", []), ("ridged", ["--set", "ridge=1000"])):
+        fit = run_cli(
+            "learners.cli", "lstsq", "--log", str(fixture_log), "--out", str(tmp_path / name), *extra
+        )
+        assert fit.returncode == 0, fit.stderr
+    args = ["learners.cli", "choose", "--log", str(fixture_log), "--candidates"]
+    result = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "ridged"), "--json")
+    assert result.returncode == 0, result.stderr
+    chosen = json.loads(result.stdout)
+    rows = chosen["scores"]
+    assert set(rows) == {"nominal", "plain", "ridged"}
+    assert chosen["chosen"] == min(rows, key=lambda n: rows[n]["open_loop_25"])
+    text = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "ridged"))
+    assert text.returncode == 0 and f"chose {chosen['chosen_path'] or 'the nominal'}" in text.stdout
+    missing = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "none"))
+    assert missing.returncode == 2 and "no correction.json" in missing.stderr
+    assert missing.stderr.count("\n") == 1
