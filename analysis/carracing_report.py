@@ -22,7 +22,7 @@ import numpy as np
 import polars as pl
 
 from analysis.drive_scores import carracing_section, offline_markdown
-from analysis.figures import LEARNED, _save
+from analysis.figures import LEARNED, _save, score_figure
 from collectors.carracing_stack import (
     StackConfig,
     TrackReference,
@@ -280,7 +280,12 @@ def build_carracing_section(
         "carracing_loss": loss_figure(losses, out / "carracing_loss.png"),
         "carracing_speed": speed_figure(logs, references, out / "carracing_speed.png"),
     }
-    return metrics, carracing_section(run, logs, metrics, cache), figures, problems
+    offline = carracing_section(run, logs, metrics, cache)
+    if offline:
+        figures["carracing_scores"] = score_figure(
+            offline["scores"], offline["outcomes"], "mean score on the tracks", out / "carracing_scores.png"
+        )
+    return metrics, offline, figures, problems
 
 
 def track_references(logs: dict[str, Log]) -> dict[int, TrackReference]:
@@ -481,7 +486,8 @@ def carracing_markdown(metrics: dict, offline: dict | None = None) -> list[str]:
             )
     lines += versus_nominal(metrics)
     lines += offline_markdown(offline or {}, {name: _drive_cell(m) for name, m in metrics.items()})
-    figures = [f"![{name}](carracing_{name}.png)" for name in ("tracks", "speed", "loss")]
+    shown = ("tracks", "speed", "loss", *(("scores",) if offline else ()))
+    figures = [f"![{name}](carracing_{name}.png)" for name in shown]
     return [*lines, *(line for figure in figures for line in ("", figure)), ""]
 
 

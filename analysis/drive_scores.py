@@ -82,6 +82,7 @@ def carracing_section(run: Path, logs: dict[str, Log], metrics: dict, cache: Pat
         "scoring_steps": steps.height,
         "scores": rows,
         "outcome": "mean score over the evaluation tracks",
+        "outcomes": outcome,
         "spearman": rank_correlations(rows, outcome),
         "rule": RULE,
         "chosen": chosen,

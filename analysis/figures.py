@@ -242,3 +242,39 @@ def covered_share(data: np.ndarray, path: np.ndarray, bins: int = 30) -> float:
     occupied = {tuple(c) for c in cell(data)}
     inside = [(0 <= c).all() and (c <= bins).all() and tuple(c) in occupied for c in cell(path)]
     return float(np.mean(inside)) if inside else 0.0
+
+
+def score_figure(scores: dict[str, dict], outcome: dict[str, float], label: str, out: Path) -> Path:
+    """Each controller's drive (or closed-loop return) against two offline scores known before it:
+    the one-step loss and the rule's 25-step open-loop error; laws that feed back on their actuators'
+    own state drawn as crosses. Log axes: the scores span decades."""
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.6), sharey=True)
+    names = [n for n in scores if n in outcome]
+    plain = [n for n in names if n != "nominal" and scores[n].get("feedback", 0.0) == 0]
+    named = {n for n in names if n not in plain or len(plain) <= 5}  # a cluster of dots stays unlabelled
+    for ax, key, title in zip(
+        axes,
+        ("one_step_loss", "open_loop_25"),
+        ("one-step LFBL loss", "25-step open-loop error"),
+        strict=True,
+    ):
+        for name in names:
+            feeds = scores[name].get("feedback", 0.0) > 0
+            color = "tab:red" if name == "nominal" else ("tab:orange" if feeds else "tab:blue")
+            front = {"zorder": 3, "s": 60} if name == "nominal" else {"zorder": 2, "s": 40}
+            ax.scatter(scores[name][key], outcome[name], marker="x" if feeds else "o", color=color, **front)
+            if name in named:
+                ax.annotate(name, (scores[name][key], outcome[name]), fontsize=7, xytext=(4, 2),
+                            textcoords="offset points")  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{title} (held-out logged steps; lower is better)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(label)
+    axes[1].scatter([], [], marker="x", color="tab:orange", label="reads the actuators' own state")
+    axes[1].scatter(
+        [], [], marker="o", color="tab:blue", label=f"does not ({len(plain)}; names in the table)"
+    )
+    axes[1].scatter([], [], marker="o", color="tab:red", label="nominal")
+    axes[1].legend(loc="best", fontsize=8)
+    fig.suptitle("Offline scores known before the drive, against the drive")
+    return _save(fig, out)

@@ -26,6 +26,7 @@ from analysis.figures import (
     learning_curves_figure,
     paths_figure,
     preprocess_figure,
+    score_figure,
     seed_spread_figure,
     step_loss_figure,
 )
@@ -232,15 +233,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
         figures["coverage"] = coverage_figure(chosen[1], replayed, out / "coverage.png")
         found.warnings += coverage_warnings(chosen, replayed)
         found.warnings += worse_than_nominal(metrics["controllers"], metrics.get("tasks", {}))
-        offline = bicycle_section(
-            chosen[1],
-            found.learners,
-            metrics["controllers"],
-            metrics.get("tasks", {}),
-            common_heldout(chosen[1], found.learners),
-        )
-        if offline:
-            metrics["offline"] = offline
+        _offline_section(chosen[1], found, metrics, out, figures)
         spread = metrics["seed_spread"] = seed_spread(found, metrics["controllers"], metrics.get("tasks", {}))
         if spread:
             figures["seed_spread"] = seed_spread_figure(spread, out / "seed_spread.png")
@@ -259,8 +252,7 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
         ]
     if carracing:
         metrics["carracing"] = carracing
-        if offline:
-            metrics["carracing_offline"] = offline
+        metrics |= {"carracing_offline": offline} if offline else {}
         figures.update(carracing_figures)
     elif chosen is None and not recorded:
         found.missing.append("no readable bicycle log, so no replay: nothing to compare controllers on")
@@ -276,6 +268,29 @@ def build_report(run: Path, tasks: tuple[TaskFile, ...] = ()) -> Path:
     report = out / "report.md"
     write_text(report, _markdown(metrics))
     return report
+
+
+def _offline_section(
+    log: Log, found: RunContents, metrics: dict, out: Path, figures: dict[str, Path]
+) -> None:
+    """Every learner's offline scores beside its closed loop on E1 and the tasks, into ``metrics``
+    (``offline``) and its figure into ``figures``; nothing with fewer than two learners."""
+    tasks = metrics.get("tasks", {})
+    heldout = common_heldout(log, found.learners)
+    offline = bicycle_section(log, found.learners, metrics["controllers"], tasks, heldout)
+    if offline:
+        metrics["offline"] = offline
+        figures["offline_scores"] = score_figure(
+            offline["scores"], offline["outcomes"], "mean tracked return", out / "offline_scores.png"
+        )
+
+
+def _offline_markdown(m: dict) -> list[str]:
+    if "offline" not in m:
+        return []
+    outcomes = {n: f"{r:.2f}" for n, r in m["offline"]["outcomes"].items()}
+    lines = offline_markdown(m["offline"], outcomes, "## Offline scores against the closed loop")
+    return [*lines, "![offline_scores](offline_scores.png)", ""]
 
 
 def _controllers(log: Log, found: RunContents) -> list[Controller]:
@@ -494,10 +509,7 @@ def _markdown(m: dict) -> str:
             + (f" Held-out gap closed {note}." if note else ""),
             "",
         ]
-    lines += _tasks_markdown(m.get("tasks", {}))
-    if "offline" in m:
-        outcomes = {n: f"{r:.2f}" for n, r in m["offline"]["outcomes"].items()}
-        lines += offline_markdown(m["offline"], outcomes, "## Offline scores against the closed loop")
+    lines += _tasks_markdown(m.get("tasks", {})) + _offline_markdown(m)
     lines += _spread_markdown(m.get("seed_spread", {}))
     for name, p in m.get("preprocess", {}).items():
         lines += [
@@ -513,7 +525,7 @@ def _markdown(m: dict) -> str:
     if "recorded" in m:
         lines += recorded_markdown(m["recorded"])
     for key, name in m["figures"].items():
-        if not key.startswith(("carracing_", "recorded_", "task_", "seed_spread")):
+        if not key.startswith(("carracing_", "recorded_", "task_", "seed_spread", "offline_scores")):
             lines += [f"![{key}]({name})", ""]
     if m["logs"]:
         lines += [

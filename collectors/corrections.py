@@ -470,6 +470,7 @@ class Coverage:
         return out
 
     def virtual(self, v: np.ndarray) -> np.ndarray:
+        """``v`` clamped into the box of the training steps' virtual inputs."""
         return np.clip(v, self.v_low, self.v_high)
 
     def outside(self, x: np.ndarray) -> np.ndarray:

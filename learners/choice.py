@@ -77,10 +77,13 @@ def feedback_gain(controller: LinearizingController, steps: pl.DataFrame, spread
     return total
 
 
-def offline_rows(drives: dict[str, Drive], log: Log, steps: pl.DataFrame) -> dict[str, dict]:
+def offline_rows(
+    drives: dict[str, Drive], log: Log, steps: pl.DataFrame, strict: bool = False
+) -> dict[str, dict]:
     """Per drive, the offline scores on ``steps`` (rows of ``log``) of the controller it ran: the log's
     nominal law with the drive's correction, weight and coverage. A correction the log cannot score
-    (fitted for another plant or model) is left out."""
+    (fitted for another plant or model, or on features the log lacks) is left out, or with ``strict``
+    refused (its CorrectionFileError raised)."""
     from learners.evaluate import controller_of, model_of
 
     spread = np.nanstd(correction_state(steps), axis=0)
@@ -93,6 +96,8 @@ def offline_rows(drives: dict[str, Drive], log: Log, steps: pl.DataFrame) -> dic
                 weight=drive.weight, covered=drive.covered,
             )  # fmt: skip
         except CorrectionFileError:
+            if strict:
+                raise
             continue
         scores = drive_predictors(controller, steps, log.episodes, log.dt)
         rows[name] = scores | {"feedback": feedback_gain(controller, steps, spread)}
@@ -173,12 +178,7 @@ def choose_correction(log_path: Path, candidates: list[Path]) -> dict:
     log = read_learning_log(log_path, prog="lfbl-learn choose")
     steps = common_heldout(log, files)
     drives = {"nominal": Drive(None)} | {name: Drive(file) for name, file in files.items()}
-    rows = offline_rows(drives, log, steps)
-    if refused := sorted(set(drives) - set(rows)):
-        raise CorrectionFileError(
-            f"{', '.join(refused)}: fitted for another plant or nominal model than {log_path}'s; choose "
-            "among corrections of this log's car"
-        )
+    rows = offline_rows(drives, log, steps, strict=True)
     chosen, why = choose(rows)
     return {
         "log": str(log_path),

@@ -90,6 +90,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_log_and_out(ensemble)
     _add_tasks(ensemble)
+    _add_choose(commands)
+    return parser
+
+
+def _add_choose(commands: argparse._SubParsersAction) -> None:
     choose = commands.add_parser(
         "choose",
         help="rank learned corrections offline and name the one to drive (writes nothing)",
@@ -97,7 +102,8 @@ def _parser() -> argparse.ArgumentParser:
         "out (one-step loss, open-loop error after 5, 25 and 50 steps, their tails, and the law's "
         "feedback on its actuators' own state), and name the one the rule picks: the lowest 25-step "
         "open-loop error among the laws that do not read the actuators' own state (the nominal "
-        "included). docs/experiments.md measures how well each score predicts the drive.",
+        "included), then the others by how much they feed back. docs/experiments.md measures how well "
+        "each score predicts the drive.",
     )
     choose.add_argument("--log", required=True, type=Path, metavar="PATH", help="the candidates' log")
     choose.add_argument(
@@ -105,7 +111,6 @@ def _parser() -> argparse.ArgumentParser:
     )
     choose.add_argument("--json", action="store_true", help="print the result as JSON instead")
     _add_threads(choose)
-    return parser
 
 
 def _choose(args: argparse.Namespace) -> None:

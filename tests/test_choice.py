@@ -95,3 +95,39 @@ def test_lfbl_learn_choose_names_the_candidate_the_rule_picks_and_refuses_a_fold
     missing = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "none"))
     assert missing.returncode == 2 and "no correction.json" in missing.stderr
     assert missing.stderr.count("\n") == 1
+    # A candidate this log cannot score is refused with its own reason, in one line.
+    lagged = tmp_path / "lagged"
+    lagged.mkdir()
+    spec = json.loads((tmp_path / "plain" / "correction.json").read_text())
+    (lagged / "correction.json").write_text(json.dumps({**spec, "features": ["V", "prev_gas"]} | {
+        "offset": [[0.0, 0.0], [0.0, 0.0]], "gain": [[[0.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]],
+    }))  # fmt: skip
+    refused = run_cli(*args, str(tmp_path / "plain"), str(lagged))
+    assert refused.returncode == 2 and "CarRacing's lag features" in refused.stderr
+    assert refused.stderr.count("\n") == 1
+
+
+def test_the_reports_table_and_figure_show_every_score_beside_the_drive_and_the_rules_choice(tmp_path):
+    from analysis.drive_scores import offline_markdown
+    from analysis.figures import score_figure
+    from learners.choice import SCORES
+
+    rows = {
+        "nominal": dict.fromkeys(SCORES, 0.9) | {"feedback": 0.0},
+        "lstsq": dict.fromkeys(SCORES, 0.8) | {"feedback": 0.0},
+        "direct-lag": dict.fromkeys(SCORES, 0.5) | {"feedback": 1.2},
+    }
+    outcome = {"nominal": 935.0, "lstsq": 936.0, "direct-lag": 910.0}
+    chosen, why = choose(rows)
+    section = {
+        "scoring_log": "stack-nominal", "scoring_episodes": [0, 3], "scoring_steps": 1200, "scores": rows,
+        "outcome": "mean score", "spearman": rank_correlations(rows, outcome), "rule": "open_loop_25",
+        "chosen": chosen, "why": why, "chosen_outcome": outcome[chosen],
+        "best": "lstsq", "best_outcome": 936.0,
+    }  # fmt: skip
+    text = "\n".join(offline_markdown(section, {n: f"{v:.1f}" for n, v in outcome.items()}))
+    assert "| direct-lag | 0.5 | 0.5 |" in text and "| 910.0 |" in text
+    assert "ρ +1.00 (the one-step loss's -0.50)" in text  # the rule orders all three as they drove
+    assert "chose **lstsq**" in text and "(the rule's choice)" in text
+    figure = score_figure(rows, outcome, "mean score", tmp_path / "scores.png")
+    assert figure.stat().st_size > 10_000

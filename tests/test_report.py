@@ -220,3 +220,5 @@ def test_each_learner_is_scored_offline_beside_its_closed_loop_and_the_rule_name
     assert rho is None or -1.0 <= rho <= 1.0
     text = (full_run / "report" / "report.md").read_text()
     assert "## Offline scores against the closed loop" in text and f"chose **{offline['chosen']}**" in text
+    figure = full_run / "report" / "offline_scores.png"
+    assert figure.stat().st_size > 10_000 and "(offline_scores.png)" in text
