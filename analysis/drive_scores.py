@@ -74,23 +74,7 @@ def carracing_section(run: Path, logs: dict[str, Log], metrics: dict, cache: Pat
     steps = scoring_steps(log)
     rows = offline_rows(drives, log, steps)
     outcome = {n: metrics[n]["mean_score"] for n in rows}
-    chosen, why = choose(rows)
-    best = max(outcome, key=outcome.get)
-    return {
-        "scoring_log": name,
-        "scoring_episodes": sorted(steps["episode"].unique().to_list()),
-        "scoring_steps": steps.height,
-        "scores": rows,
-        "outcome": "mean score over the evaluation tracks",
-        "outcomes": outcome,
-        "spearman": rank_correlations(rows, outcome),
-        "rule": RULE,
-        "chosen": chosen,
-        "why": why,
-        "chosen_outcome": outcome[chosen],
-        "best": best,
-        "best_outcome": outcome[best],
-    }
+    return {"scoring_log": name, **_section(rows, steps, outcome, "mean score over the evaluation tracks")}
 
 
 def bicycle_section(
@@ -104,25 +88,21 @@ def bicycle_section(
         return {}
     drives = {"nominal": Drive(None)} | {name: Drive(path) for name, path in learners.items()}
     rows = offline_rows(drives, log, heldout)
-    outcome = {
-        n: float(
-            np.mean(
-                [
-                    e1[n]["e1_tracked"]["tracking_return"],
-                    *(t[n]["tracked"]["tracking_return"] for t in tasks.values()),
-                ]
-            )
-        )
-        for n in rows
-    }
+    tracked = {n: [t[n]["tracked"]["tracking_return"] for t in tasks.values()] for n in rows}
+    outcome = {n: float(np.mean([e1[n]["e1_tracked"]["tracking_return"], *tracked[n]])) for n in rows}
+    label = "mean tracked return over E1" + (f" and {', '.join(tasks)}" if tasks else "")
+    return {"scoring_log": "the training log", **_section(rows, heldout, outcome, label)}
+
+
+def _section(rows: dict[str, dict], steps: pl.DataFrame, outcome: dict[str, float], label: str) -> dict:
+    """The scores, the rank correlations with ``outcome`` and the rule's choice, as the report keeps them."""
     chosen, why = choose(rows)
     best = max(outcome, key=outcome.get)
     return {
-        "scoring_log": "the training log",
-        "scoring_episodes": sorted(heldout["episode"].unique().to_list()),
-        "scoring_steps": heldout.height,
+        "scoring_episodes": sorted(steps["episode"].unique().to_list()),
+        "scoring_steps": steps.height,
         "scores": rows,
-        "outcome": "mean tracked return over E1" + (f" and {', '.join(tasks)}" if tasks else ""),
+        "outcome": label,
         "outcomes": outcome,
         "spearman": rank_correlations(rows, outcome),
         "rule": RULE,
