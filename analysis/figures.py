@@ -272,7 +272,11 @@ def score_figure(scores: dict[str, dict], outcome: dict[str, float], label: str,
     axes[0].set_ylabel(label)
     axes[1].scatter([], [], marker="x", color="tab:orange", label="reads the actuators' own state")
     axes[1].scatter(
-        [], [], marker="o", color="tab:blue", label=f"does not ({len(plain)}; names in the table)"
+        [],
+        [],
+        marker="o",
+        color="tab:blue",
+        label=f"does not ({len(plain)}" + ("; names in the table)" if len(plain) > 5 else ")"),
     )
     axes[1].scatter([], [], marker="o", color="tab:red", label="nominal")
     axes[1].legend(loc="best", fontsize=8)

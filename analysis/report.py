@@ -290,7 +290,12 @@ def _offline_markdown(m: dict) -> list[str]:
         return []
     outcomes = {n: f"{r:.2f}" for n, r in m["offline"]["outcomes"].items()}
     lines = offline_markdown(m["offline"], outcomes, "## Offline scores against the closed loop")
-    return [*lines, "![offline_scores](offline_scores.png)", ""]
+    note = (
+        "These scores use the logged next states, as on a recorded car (no simulator), so the one-step "
+        "loss differs from the E1 table's held-out loss, which replays the simulated plant from each "
+        "held-out state with the controller's own input."
+    )
+    return [*lines, note, "", "![offline_scores](offline_scores.png)", ""]
 
 
 def _controllers(log: Log, found: RunContents) -> list[Controller]:
