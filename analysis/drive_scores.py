@@ -13,8 +13,8 @@ import numpy as np
 import polars as pl
 
 from learners.choice import RULE, SCORES, Drive, choose, offline_rows, rank_correlations
+from learners.evaluate import common_heldout
 from lfbl_data import Log
-from lfbl_data.splits import heldout_episodes
 
 
 def drive_of(log: Log, name: str, run: Path) -> Drive | None:
@@ -33,12 +33,11 @@ def drive_of(log: Log, name: str, run: Path) -> Drive | None:
     return None
 
 
-def scoring_steps(log: Log, holdout: float = 0.2, split_seed: int = 0) -> pl.DataFrame:
-    """The held-out episodes of a learner's training log at the learners' default split: steps no
-    correction learned from that log was fitted on."""
-    episodes = log.steps["episode"].unique().sort().to_numpy()
-    held = heldout_episodes(episodes, holdout, split_seed)
-    return log.steps.filter(pl.col("episode").is_in(held.tolist()))
+def scoring_steps(log: Log) -> pl.DataFrame:
+    """The held-out episodes of a learner's training log at the learners' default split (what
+    :func:`learners.evaluate.common_heldout` gives without learners): steps no correction learned
+    from that log was fitted on."""
+    return common_heldout(log, {})
 
 
 def scoring_log(run: Path, cache: Path) -> tuple[str, Log] | None:
@@ -96,7 +95,10 @@ def bicycle_section(
 
 def _section(rows: dict[str, dict], steps: pl.DataFrame, outcome: dict[str, float], label: str) -> dict:
     """The scores, the rank correlations with ``outcome`` and the rule's choice, as the report keeps them."""
-    chosen, why = choose(rows)
+    try:
+        chosen, why = choose(rows)
+    except ValueError as err:  # every drive's law feeds back on its actuators: nothing to choose
+        chosen, why = None, str(err)
     best = max(outcome, key=outcome.get)
     return {
         "scoring_episodes": sorted(steps["episode"].unique().to_list()),
@@ -108,7 +110,7 @@ def _section(rows: dict[str, dict], steps: pl.DataFrame, outcome: dict[str, floa
         "rule": RULE,
         "chosen": chosen,
         "why": why,
-        "chosen_outcome": outcome[chosen],
+        "chosen_outcome": None if chosen is None else outcome[chosen],
         "best": best,
         "best_outcome": outcome[best],
     }
@@ -162,6 +164,8 @@ def offline_markdown(
         f"actuators, then those that do, the least feedback first: ρ {_rho(rho.get('rule'))} (the "
         f"one-step loss's {_rho(rho['one_step_loss'])}).",
     ]
+    if section["chosen"] is None:
+        return [*lines, "", f"The rule chose none: {section['why']}.", ""]
     gap = section["best_outcome"] - section["chosen_outcome"]
     lines += [
         "",

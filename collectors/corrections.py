@@ -136,14 +136,14 @@ FEEDBACK_COLUMNS = (
 """The columns of a correction state that hold the actuators' state (what FEEDBACK_FEATURES read)."""
 
 
-def feedback_features(correction) -> list[str]:
-    """The :data:`FEEDBACK_FEATURES` a loaded correction (or any member of an ensemble) reads."""
-    parts = [correction]
+def feedback_features(law) -> list[str]:
+    """The :data:`FEEDBACK_FEATURES` a controller's correction, a loaded correction or any member of
+    an ensemble reads (the first part found that reads any)."""
+    parts = [law]
     while parts:
         part = parts.pop()
         parts += getattr(part, "members", [])
-        if inner := getattr(part, "correction", None):
-            parts.append(inner)
+        parts += [p for a in ("correction", "residual") if (p := getattr(part, a, None)) is not None]
         names = getattr(part, "names", ())
         if used := [n for n in FEEDBACK_FEATURES if n in names]:
             return used
@@ -472,12 +472,6 @@ class Coverage:
     def virtual(self, v: np.ndarray) -> np.ndarray:
         """``v`` clamped into the box of the training steps' virtual inputs."""
         return np.clip(v, self.v_low, self.v_high)
-
-    def outside(self, x: np.ndarray) -> np.ndarray:
-        """Per row, whether any heading-free column lies outside the box (NaN compares inside)."""
-        width = min(x.shape[-1] - HEADING_FREE_FROM, len(self.low))
-        part = x[..., HEADING_FREE_FROM : HEADING_FREE_FROM + width]
-        return np.any((part < self.low[:width]) | (part > self.high[:width]), axis=-1)
 
     def to_json(self) -> dict:
         def pairs(low, high):

@@ -60,10 +60,7 @@ def feedback_gain(controller: LinearizingController, steps: pl.DataFrame, spread
     of |Δu| (in units of each input's spread on the steps) for a one-spread change of each
     :data:`FEEDBACK_FEATURES` column the correction reads, summed over inputs and columns; 0 for a law
     that reads none."""
-    used = [
-        n for c in (controller.correction, controller.residual) if c is not None for n in feedback_features(c)
-    ]
-    if not used:
+    if not feedback_features(controller):
         return 0.0
     x = correction_state(steps)
     v = steps.select(columns("v")).to_numpy()

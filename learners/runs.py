@@ -193,7 +193,7 @@ def feedback_warnings(learned: LinearizingController) -> list[str]:
     """A warning when the correction reads the actuators' own state (:data:`FEEDBACK_FEATURES`)."""
     from collectors.corrections import feedback_features
 
-    used = [n for c in (learned.correction, learned.residual) if c is not None for n in feedback_features(c)]
+    used = feedback_features(learned)
     if not used:
         return []
     return [

@@ -131,3 +131,14 @@ def test_the_reports_table_and_figure_show_every_score_beside_the_drive_and_the_
     assert "chose **lstsq**" in text and "(the rule's choice)" in text
     figure = score_figure(rows, outcome, "mean score", tmp_path / "scores.png")
     assert figure.stat().st_size > 10_000
+
+
+def test_a_report_whose_every_law_feeds_back_says_the_rule_chose_none():
+    from analysis.drive_scores import _section, offline_markdown
+    from learners.choice import SCORES
+
+    rows = {n: dict.fromkeys(SCORES, s) | {"feedback": f} for n, s, f in (("a", 0.5, 1.0), ("b", 0.6, 0.5))}
+    steps = pl.DataFrame({"episode": [0, 0, 1]})
+    section = {"scoring_log": "log", **_section(rows, steps, {"a": 900.0, "b": 930.0}, "mean score")}
+    assert section["chosen"] is None and section["best"] == "b"
+    assert "The rule chose none: no controller to choose from" in "\n".join(offline_markdown(section, {}))

@@ -38,7 +38,6 @@ def test_coverage_clamps_only_the_heading_free_columns_and_keeps_missing_signals
     clamped = BOX.state(x)
     assert_allclose(clamped[0], [10.0, -5.0, 7.0, 3.0, 0.2, 4.0])  # position and heading untouched
     assert_allclose(clamped[1, :5], x[1, :5]) and np.isnan(clamped[1, 5])
-    assert BOX.outside(x).tolist() == [True, False]
     assert_allclose(BOX.virtual(np.array([[2.0, -0.5]])), [[1.0, -0.5]])
 
 
