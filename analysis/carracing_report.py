@@ -23,8 +23,8 @@ import polars as pl
 
 from analysis.drive_scores import carracing_section, offline_markdown
 from analysis.figures import LEARNED, _save, score_figure
-from collectors.carracing_stack import (
-    StackConfig,
+from collectors.collection.carracing import CarRacingCollectConfig
+from collectors.racing.reference import (
     TrackReference,
     curvature,
     friction_circle_lap_time,
@@ -33,7 +33,7 @@ from collectors.carracing_stack import (
     speed_profile,
     standing_profile,
 )
-from collectors.collect_carracing import CarRacingCollectConfig
+from collectors.racing.stack_config import StackConfig
 from lfbl_data import Log, lfbl_loss, read_log
 from lfbl_data.config import ConfigError, from_dict
 
@@ -305,8 +305,8 @@ def track_references(logs: dict[str, Log]) -> dict[int, TrackReference]:
 
 def limit_laps(references: dict[int, TrackReference], settings: StackConfig | None) -> pl.DataFrame:
     """Per track seed, the lap the stack's limits allow (its speed profile on its line from a standing
-    start, :func:`~collectors.carracing_stack.limit_lap_time`) and the lap on the friction circle
-    (:func:`~collectors.carracing_stack.friction_circle_lap_time`)."""
+    start, :func:`~collectors.racing.reference.limit_lap_time`) and the lap on the friction circle
+    (:func:`~collectors.racing.reference.friction_circle_lap_time`)."""
     seeds = list(references) if settings is not None else []
     return pl.DataFrame(
         {

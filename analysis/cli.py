@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 from analysis.summary import format_summary, summarize
-from collectors.tasks import add_task_argument
+from collectors.collection.tasks import add_task_argument
 from lfbl_data import read_log
 from lfbl_data.cli import Parser, run_command
 from lfbl_data.errors import LfblError
@@ -128,7 +128,7 @@ def _kinds(paths: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
 
 
 def _report(args: argparse.Namespace) -> None:
-    from collectors.tasks import load_tasks
+    from collectors.collection.tasks import load_tasks
 
     sweeps, runs, logs = _kinds(args.paths)
     tasks = load_tasks(args.tasks)  # a bad task file is refused before any report is written

@@ -18,8 +18,9 @@ import numpy as np
 import polars as pl
 
 from analysis.figures import color_of
-from collectors.controller import LinearizingController, nominal_terms
-from collectors.corrections import correction_state, learned_controller
+from collectors.control.controller import LinearizingController, nominal_terms
+from collectors.control.corrections import learned_controller
+from collectors.control.features import correction_state
 from learners.evaluate import controller_of, model_of
 from learners.offline import affine_terms, offline_scores
 from lfbl_data import Log

@@ -12,9 +12,9 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from collectors.bicycle import BicycleParams
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.tasks import E1, TaskFile
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.tasks import E1, TaskFile
+from collectors.plants.bicycle import BicycleParams
 from lfbl_data import Log, read_log
 from lfbl_data.files import part_path
 from lfbl_data.writer import LogWriteError

@@ -33,9 +33,9 @@ from analysis.figures import (
 from analysis.recorded_report import build_recorded_section, recorded_markdown
 from analysis.replay import Controller, replay
 from analysis.summary import summarize
-from collectors.corrections import CorrectionFileError, check_fit, learned_controller
-from collectors.plants import plant_kind
-from collectors.tasks import E1, TaskFile
+from collectors.collection.tasks import E1, TaskFile
+from collectors.control.corrections import CorrectionFileError, check_fit, learned_controller
+from collectors.plants.registry import plant_kind
 from learners.evaluate import (
     common_heldout,
     controller_of,

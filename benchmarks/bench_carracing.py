@@ -14,8 +14,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from collectors.carracing import StateCarRacing
-from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
+from collectors.plants.carracing import StateCarRacing
 from lfbl_data.config import load_config
 
 

@@ -31,10 +31,10 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import Writer
 from timing import best_of
 
-from collectors.bicycle import BicycleEnv
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle, rollout_batches
-from collectors.controller import LinearizingController
-from collectors.fanout import plan_jobs, run_jobs
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle, rollout_batches
+from collectors.collection.fanout import plan_jobs, run_jobs
+from collectors.control.controller import LinearizingController
+from collectors.plants.bicycle import BicycleEnv
 from lfbl_data.config import load_config
 from lfbl_data.mcap_file import ChunkWriter
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.carracing import StateCarRacing, car_state, lag_state, track_centerline
-from collectors.collect_carracing import DRIVERS, CarRacingCollectConfig
+from collectors.collection.carracing import DRIVERS, CarRacingCollectConfig
+from collectors.plants.carracing import StateCarRacing, car_state, lag_state, track_centerline
 from lfbl_data.config import as_override, load_config
 
 FIXTURE_NET = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "pedal_net.pt"
@@ -59,7 +59,8 @@ def reference_seconds(line: str, repeats: int = 3) -> float:
     """Seconds to build the stack's reference (its line and speed profile) for track seed 3."""
     import dataclasses
 
-    from collectors.carracing_stack import StackConfig, TrackReference
+    from collectors.racing.reference import TrackReference
+    from collectors.racing.stack_config import StackConfig
 
     env = StateCarRacing()
     env.reset(seed=3)

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.controller import ControllerConfig, LinearizingController
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.control.controller import ControllerConfig, LinearizingController
 from learners.evaluate import model_of, one_step_loss, plant_of
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.sac import SACConfig, Trainer

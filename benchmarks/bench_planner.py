@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from collectors.planner import Planner, PlannerConfig, minimum_energy_plan
+from collectors.control.planner import Planner, PlannerConfig, minimum_energy_plan
 
 START = np.array([0.0, 0.0, 0.0, 1.0])
 GOAL = np.array([5.0, 0.0, 5.0, 0.0])

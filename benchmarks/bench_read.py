@@ -20,7 +20,7 @@ from pathlib import Path
 from mcap.reader import NonSeekingReader
 from timing import best_of
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.scan import ScanReport, checked_records

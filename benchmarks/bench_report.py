@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from analysis.report import build_report
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from learners.evaluate import model_of
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.run_dir import RunDir

@@ -30,7 +30,7 @@ from bench_collect import writer_floor
 from mcap.reader import NonSeekingReader
 
 import lfbl_data.encode as encode
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import read_log, schema
 from lfbl_data.config import load_config
 

@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from learners.sweep_run import run_sweep
 from lfbl_data.config import load_config
 

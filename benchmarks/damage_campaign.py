@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import NonSeekingReader
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
 from collectors.recorded.sources import read_source

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.controller import ControllerConfig
-from collectors.corrections import learned_controller
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.control.controller import ControllerConfig
+from collectors.control.corrections import learned_controller
 from learners.evaluate import compare, model_of, split_episodes
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.run_dir import RunDir

@@ -8,7 +8,7 @@ import sys
 import typing
 from pathlib import Path
 
-from collectors.collect_bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, PolicyName, collect_bicycle
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 from lfbl_data.recover import recover
@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _add_carracing(commands: argparse._SubParsersAction) -> None:
-    from collectors.collect_carracing import CarRacingCollectConfig
+    from collectors.collection.carracing import CarRacingCollectConfig
 
     racing = add_config_command(
         commands,
@@ -154,7 +154,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
     """Run a --workers/--vary collection; False when the command asked for one file."""
-    from collectors.fanout import parse_vary, plan_jobs, run_jobs
+    from collectors.collection.fanout import parse_vary, plan_jobs, run_jobs
 
     if args.workers == 1 and not args.vary and args.engine == "local":
         return False
@@ -163,7 +163,7 @@ def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
         kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out, args.overwrite
     )
     if args.engine == "ray":
-        from collectors.cluster import check_storage
+        from collectors.collection.cluster import check_storage
 
         check_storage(args.out)
     summary = run_jobs(jobs, args.workers, args.out, progress=not args.quiet, engine=args.engine)
@@ -224,7 +224,7 @@ def _collect(args: argparse.Namespace, kind: str, config_class: type, collect) -
 
 
 def _collect_carracing(args: argparse.Namespace) -> None:
-    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+    from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
 
     _collect(args, "carracing", CarRacingCollectConfig, collect_carracing)
 

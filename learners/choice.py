@@ -18,15 +18,14 @@ import numpy as np
 import polars as pl
 from scipy.stats import spearmanr
 
-from collectors.controller import LinearizingController
-from collectors.corrections import (
+from collectors.control.controller import LinearizingController
+from collectors.control.corrections import CorrectionFileError, learned_controller
+from collectors.control.features import (
     FEEDBACK_COLUMNS,
-    CorrectionFileError,
     correction_state,
     feedback_features,
     has_lag_state,
     has_measured,
-    learned_controller,
 )
 from learners.offline import drive_predictors
 from lfbl_data import Log
@@ -157,7 +156,7 @@ def choose_correction(log_path: Path, candidates: list[Path]) -> dict:
     Raises:
         LfblError: no candidate, a candidate given twice, or one that is not a learner's folder.
     """
-    from collectors.corrections import correction_path
+    from collectors.control.corrections import correction_path
     from learners.evaluate import common_heldout
     from learners.runs import read_learning_log
     from lfbl_data.errors import LfblError

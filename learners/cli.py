@@ -33,7 +33,7 @@ def _add_threads(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_tasks(parser: argparse.ArgumentParser) -> None:
-    from collectors.tasks import add_task_argument
+    from collectors.collection.tasks import add_task_argument
 
     add_task_argument(parser, "also score nominal, learned and oracle on this task")
 
@@ -309,7 +309,7 @@ def _print_scores(d: dict) -> None:
 
 
 def _lstsq(args: argparse.Namespace) -> None:
-    from collectors.tasks import load_tasks
+    from collectors.collection.tasks import load_tasks
     from learners.lstsq import LstsqConfig
     from learners.runs import run_lstsq
 
@@ -319,7 +319,7 @@ def _lstsq(args: argparse.Namespace) -> None:
 
 
 def _sac(args: argparse.Namespace) -> None:
-    from collectors.tasks import load_tasks
+    from collectors.collection.tasks import load_tasks
     from learners.runs import run_sac
     from learners.sac import PRESETS, SACConfig, torch_device
 
@@ -392,7 +392,7 @@ def _resumable(args: argparse.Namespace, prog: str) -> None:
 
 
 def _direct(args: argparse.Namespace) -> None:
-    from collectors.tasks import load_tasks
+    from collectors.collection.tasks import load_tasks
     from learners.direct import DirectConfig
     from learners.runs import run_direct
 
@@ -460,7 +460,7 @@ def _preprocess(args: argparse.Namespace) -> None:
 
 
 def _ensemble(args: argparse.Namespace) -> None:
-    from collectors.tasks import load_tasks
+    from collectors.collection.tasks import load_tasks
     from learners.runs import run_ensemble
 
     tasks = load_tasks(args.tasks)

@@ -43,16 +43,10 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from collectors.bicycle import BicycleParams
-from collectors.corrections import (
-    FEATURES,
-    MEASURED,
-    correction_state,
-    data_coverage,
-    features,
-    has_measured,
-)
-from collectors.plants import plant_kind
+from collectors.control.coverage import data_coverage
+from collectors.control.features import FEATURES, MEASURED, correction_state, features, has_measured
+from collectors.plants.bicycle import BicycleParams
+from collectors.plants.registry import plant_kind
 from learners.evaluate import controller_of, fitted_for, model_of, split_episodes, split_steps
 from learners.export import export_onnx, export_torchscript, torch_write
 from learners.lstsq import achieved_acceleration
@@ -80,7 +74,7 @@ class DirectConfig:
     auto: linear on the simulated bicycle (its mismatches lie in the span of the default inputs, and
     an MLP extrapolates worse to task states the log lacks), linear+mlp on CarRacing and recorded cars"""
     inputs: Annotated[tuple[str, ...] | None, Domain(min_length=1, unique=True)] = None
-    """the features z the correction sees (names in collectors/corrections.py; heading-free ones keep
+    """the features z the correction sees (names in collectors/control/corrections.py; heading-free ones keep
     it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log every
     measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate. Not
     CarRacing's lag features: they are the actuators' state, which the law's own commands set, so a
@@ -372,7 +366,7 @@ class DirectTrainer:
         """Mean one-step LFBL loss of the current correction on the held-out episodes, as SAC's
         metrics.csv has it (for the learning curve; never used to select): replayed one plant step on a
         simulated plant, offline on the logged steps elsewhere."""
-        from collectors.corrections import PolicyStructured, with_correction
+        from collectors.control.corrections import PolicyStructured, with_correction
         from learners.evaluate import limits_of, one_step_loss, plant_of
         from learners.offline import offline_losses
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from collectors.bicycle import BicycleParams, InputLimits, outputs, rk4_step
-from collectors.collect_bicycle import BicycleCollectConfig, make_policy
-from collectors.controller import ControllerConfig, LinearizingController, clip_input
-from collectors.plants import plant_kind
-from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
-from collectors.tasks import E1, TaskFile
+from collectors.collection.bicycle import BicycleCollectConfig, make_policy
+from collectors.collection.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+from collectors.collection.tasks import E1, TaskFile
+from collectors.control.controller import ControllerConfig, LinearizingController, clip_input
+from collectors.plants.bicycle import BicycleParams, InputLimits, outputs, rk4_step
+from collectors.plants.registry import plant_kind
 from lfbl_data import Log
 from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
@@ -52,7 +52,7 @@ def model_of(log: Log) -> BicycleParams:
 def fitted_for(log: Log) -> dict:
     """The ``fitted_for`` record a learner writes into its correction.json: the log's plant kind and
     nominal model, which every command that loads the correction checks."""
-    from collectors.corrections import fit_record
+    from collectors.control.corrections import fit_record
 
     return fit_record(log.plant_kind, model_of(log))
 

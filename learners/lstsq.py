@@ -28,15 +28,10 @@ from typing import Annotated, Literal
 import numpy as np
 import polars as pl
 
-from collectors.bicycle import BicycleParams
-from collectors.controller import ControllerConfig, nominal_terms
-from collectors.corrections import (
-    FEATURES,
-    STRUCTURED_FEATURES,
-    LinearStructuredCorrection,
-    correction_state,
-    features,
-)
+from collectors.control.controller import ControllerConfig, nominal_terms
+from collectors.control.corrections import LinearStructuredCorrection
+from collectors.control.features import FEATURES, STRUCTURED_FEATURES, correction_state, features
+from collectors.plants.bicycle import BicycleParams
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
 from lfbl_data.linear import discrete_reference, next_xi, scaled_lstsq, xi
@@ -48,7 +43,7 @@ class LstsqConfig:
     """``lfbl-learn lstsq``: the feature set and the held-out split."""
 
     features: Annotated[tuple[str, ...], Domain(min_length=1, unique=True)] = STRUCTURED_FEATURES
-    """names of the features φ(x) both Δβ and Δα are linear in (see collectors/corrections.py)"""
+    """names of the features φ(x) both Δβ and Δα are linear in (see collectors/control/corrections.py)"""
     ridge: Annotated[float, Domain(ge=0, le=1e12)] = 0.0
     """Tikhonov weight λ on ‖W‖² (0: plain least squares)"""
     target: Literal["auto", "discrete", "continuous"] = "auto"

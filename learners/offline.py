@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from collectors.controller import LinearizingController
-from collectors.corrections import correction_state
+from collectors.control.controller import LinearizingController
+from collectors.control.features import correction_state
 from lfbl_data.linear import discrete_reference, next_xi, step_loss, xi
 from lfbl_data.schema import columns
 

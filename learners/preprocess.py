@@ -26,7 +26,7 @@ import polars as pl
 import torch
 from torch import nn
 
-from collectors.carracing import GEOMETRY, StateCarRacing, car_state
+from collectors.plants.carracing import GEOMETRY, StateCarRacing, car_state
 from learners.export import export_onnx, torch_write
 from lfbl_data import Log
 from lfbl_data.config import Domain

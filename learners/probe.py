@@ -21,8 +21,8 @@ from typing import Annotated
 
 import numpy as np
 
-from collectors.controller import LinearizingController
-from collectors.corrections import correction_state, features
+from collectors.control.controller import LinearizingController
+from collectors.control.features import correction_state, features
 from learners.direct import FRAME, DirectConfig, feature_names, resolved
 from learners.evaluate import controller_of, model_of
 from learners.offline import offline_losses

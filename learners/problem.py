@@ -28,9 +28,9 @@ import gymnasium as gym
 import numpy as np
 import polars as pl
 
-from collectors.bicycle import BicycleEnv, BicycleParams, Bounds, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig, LinearizingController, clip_input
-from collectors.corrections import (
+from collectors.collection.policies import sample_ball, xi_of_state
+from collectors.control.controller import ControllerConfig, LinearizingController, clip_input
+from collectors.control.features import (
     FEATURES,
     RESIDUAL_FEATURES,
     STRUCTURED_FEATURES,
@@ -38,8 +38,8 @@ from collectors.corrections import (
     features,
     next_correction_state,
 )
-from collectors.planner import Planner
-from collectors.policies import sample_ball, xi_of_state
+from collectors.control.planner import Planner
+from collectors.plants.bicycle import BicycleEnv, BicycleParams, Bounds, InitialStateBox, InputLimits
 from learners.quiet_d3rlpy import d3rlpy
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
@@ -54,7 +54,7 @@ class ProblemConfig:
     framing: Literal["residual", "structured"] = "residual"
     """residual: action Δu given (x, v); structured: action (Δβ, Δα) given x (online only)"""
     features: Annotated[tuple[str, ...], Domain(unique=True)] = ()
-    """the policy's observation, feature names of collectors/corrections.py; empty: the framing's
+    """the policy's observation, feature names of collectors/control/corrections.py; empty: the framing's
     default (residual: V, sin β, cos β, cos θ, sin θ, v; structured: the bicycle's physics features).
     On CarRacing logs, the lag features (prev_gas, prev_brake, wheel_angle_lag, rear_wheel_slip) let the
     policy see the actuators' lag"""
@@ -206,7 +206,7 @@ def to_mdp_dataset(arrays: dict[str, np.ndarray]) -> d3rlpy.dataset.MDPDataset:
 
 
 class LFBLEnv(gym.Wrapper):
-    """The bicycle plant (:class:`collectors.bicycle.BicycleEnv`) under the nominal controller of
+    """The bicycle plant (:class:`collectors.plants.bicycle.BicycleEnv`) under the nominal controller of
     ``model``, corrected by the agent's action: the wrapper turns the action into the applied input u
     and scores the plant's step with the LFBL reward; the plant's env steps, bounds and truncates.
 

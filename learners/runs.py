@@ -10,9 +10,10 @@ import json
 import warnings
 from pathlib import Path
 
-from collectors.controller import LinearizingController
-from collectors.corrections import has_lag_state, has_measured, learned_controller
-from collectors.plants import plant_kind
+from collectors.control.controller import LinearizingController
+from collectors.control.corrections import learned_controller
+from collectors.control.features import has_lag_state, has_measured
+from collectors.plants.registry import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
 from learners.offline import offline_scores
 from lfbl_data import Log, read_log
@@ -67,9 +68,9 @@ def run_lstsq(
     config, log_path: Path, out: Path, quiet: bool = False, tasks: tuple = (), overwrite: bool = False
 ) -> dict:
     """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it
-    (on E1 and on ``tasks``, :class:`collectors.tasks.TaskFile`, where the plant is simulated);
+    (on E1 and on ``tasks``, :class:`collectors.collection.tasks.TaskFile`, where the plant is simulated);
     ``overwrite`` replaces a run already in ``out``."""
-    from collectors.corrections import data_coverage
+    from collectors.control.coverage import data_coverage
     from learners.lstsq import fit_lstsq
     from learners.run_dir import RunDir
 
@@ -191,7 +192,7 @@ def nominal_warnings(evaluation: dict) -> list[str]:
 
 def feedback_warnings(learned: LinearizingController) -> list[str]:
     """A warning when the correction reads the actuators' own state (:data:`FEEDBACK_FEATURES`)."""
-    from collectors.corrections import feedback_features
+    from collectors.control.features import feedback_features
 
     used = feedback_features(learned)
     if not used:
@@ -218,7 +219,7 @@ def run_ensemble(
     ``ensemble`` correction in ``out`` and score it on the steps every member held out."""
     import os
 
-    from collectors.corrections import check_fit, correction_path, ensemble_of, with_correction
+    from collectors.control.corrections import check_fit, correction_path, ensemble_of, with_correction
     from learners.evaluate import common_heldout
     from learners.run_dir import RunDir
     from lfbl_data.errors import LfblError

@@ -30,15 +30,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from collectors.corrections import (
-    PolicyResidual,
-    PolicyStructured,
-    correction_state,
-    data_coverage,
-    features,
-    with_correction,
-)
-from collectors.plants import plant_kind
+from collectors.control.corrections import PolicyResidual, PolicyStructured, with_correction
+from collectors.control.coverage import data_coverage
+from collectors.control.features import correction_state, features
+from collectors.plants.registry import plant_kind
 from learners.buffer import TransitionBuffer
 from learners.evaluate import (
     controller_of,
@@ -258,7 +253,7 @@ class Trainer:
         problem = self.config.problem
         plan = start = None
         if problem.reward == "tracking":
-            from collectors.tasks import E1
+            from collectors.collection.tasks import E1
 
             task = E1.task
             start = np.asarray(task.start)

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from collectors.cluster import import_ray, ray_session
+from collectors.collection.cluster import import_ray, ray_session
 from learners.sweep import METRICS, failed_record, read_record, run_trial
 
 

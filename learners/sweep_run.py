@@ -62,7 +62,7 @@ def run_sweep(
     check_device(sweep_file, sweep, trials, engine)
     schedule = asha_schedule(trials) if sweep.scheduler == "asha" else None
     if engine == "ray":
-        from collectors.cluster import check_storage
+        from collectors.collection.cluster import check_storage
 
         check_storage(out)
     text = Path(sweep_file).read_text()

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.policies import RandomBallPolicy
-from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+from collectors.collection.policies import RandomBallPolicy
+from collectors.collection.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+from collectors.control.controller import ControllerConfig, LinearizingController
+from collectors.plants.bicycle import BicycleParams, InitialStateBox, InputLimits
 
 FIXTURES = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]

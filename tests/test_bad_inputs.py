@@ -24,7 +24,7 @@ from polars.testing import assert_frame_equal
 
 from analysis.cli import main as report_main
 from collectors.cli import main as collect_main
-from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
 from learners.cli import main as learn_main
 from lfbl_data.cli import run_command
 from lfbl_data.config import load_config

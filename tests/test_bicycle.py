@@ -7,7 +7,8 @@ import numpy as np
 from gymnasium.utils.env_checker import check_env
 from numpy.testing import assert_allclose, assert_array_equal
 
-from collectors.bicycle import (
+from collectors.control.controller import LinearizingController, clip_input
+from collectors.plants.bicycle import (
     ENV_ID,
     BicycleEnv,
     BicycleParams,
@@ -16,7 +17,6 @@ from collectors.bicycle import (
     register,
     steering_angle,
 )
-from collectors.controller import LinearizingController, clip_input
 from tests.helpers import WIDE, run_batch
 
 
@@ -80,7 +80,7 @@ def test_controller_works_on_a_single_state():
 def test_the_speed_pull_drives_the_speed_to_its_target_geometrically():
     # model = plant, so the linearized car answers v exactly; v is held over each step, so
     # V_k+1 = V_k + Δt·gain·(s* − V_k): V_k = s* + (V0 − s*)(1 − gain·Δt)^k
-    from collectors.collect_bicycle import BicycleCollectConfig, rollout_batches
+    from collectors.collection.bicycle import BicycleCollectConfig, rollout_batches
     from lfbl_data.config import load_config
 
     overrides = [
@@ -101,7 +101,7 @@ def test_the_speed_pull_drives_the_speed_to_its_target_geometrically():
 
 
 def test_the_speed_pull_off_leaves_the_random_draws_unchanged():
-    from collectors.policies import RandomBallPolicy
+    from collectors.collection.policies import RandomBallPolicy
 
     plain, pulled_off = RandomBallPolicy(1.0, 2), RandomBallPolicy(1.0, 2, speed_gain=0.0, speed_range=(1, 2))
     a, b = plain.draw(np.random.default_rng(3), 9), pulled_off.draw(np.random.default_rng(3), 9)

@@ -13,8 +13,8 @@ import pytest
 import torch
 from numpy.testing import assert_allclose, assert_array_equal
 
-from collectors.carracing import GEOMETRY, StateCarRacing, car_state, steer_of_wheel_angle
-from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
+from collectors.plants.carracing import GEOMETRY, StateCarRacing, car_state, steer_of_wheel_angle
 from learners.preprocess import PedalNet, PreprocessConfig, fit_preprocess, training_samples
 from lfbl_data import read_log
 from lfbl_data.config import load_config

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from collectors.carracing_limits import LimitsConfig, format_limits, measure
+from collectors.racing.limits import LimitsConfig, format_limits, measure
 
 
 @pytest.fixture(scope="module")

@@ -120,7 +120,7 @@ def test_rosbags_parses_every_definition_and_serializes_the_same_bytes():
 
 
 def test_bicycle_steps_and_references_decode_equal_by_two_other_readers(tmp_path, fixture_log):
-    from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+    from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
     from lfbl_data.config import load_config
 
     assert assert_rows_match_read_log(fixture_log) == {schema.STEP_TOPIC}
@@ -131,7 +131,7 @@ def test_bicycle_steps_and_references_decode_equal_by_two_other_readers(tmp_path
 
 
 def test_carracing_steps_decode_equal_by_two_other_readers(tmp_path):
-    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+    from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
     from lfbl_data.config import load_config
 
     config = load_config(CarRacingCollectConfig, overrides=["episodes=1", "steps=40"])

@@ -9,9 +9,10 @@ import numpy as np
 import polars as pl
 import pytest
 
-from collectors.carracing import CARRACING_MODEL, LAG_STATE
-from collectors.controller import LinearizingController
-from collectors.corrections import LinearStructuredCorrection, correction_state
+from collectors.control.controller import LinearizingController
+from collectors.control.corrections import LinearStructuredCorrection
+from collectors.control.features import correction_state
+from collectors.plants.carracing import CARRACING_MODEL, LAG_STATE
 from learners.choice import choose, feedback_gain, rank_correlations
 from tests.helpers import run_cli
 

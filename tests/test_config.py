@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from collectors.collect_bicycle import BicycleCollectConfig
+from collectors.collection.bicycle import BicycleCollectConfig
 from lfbl_data.config import ConfigError, describe, load_config, to_toml
 from tests.helpers import run_cli
 

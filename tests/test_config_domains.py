@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from collectors.collect_bicycle import BicycleCollectConfig
+from collectors.collection.bicycle import BicycleCollectConfig
 from learners.lstsq import LstsqConfig
 from learners.sac import SACConfig
 from lfbl_data import read_log

@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from collectors.bicycle import BicycleParams, dynamics, outputs
-from collectors.controller import (
+from collectors.control.controller import (
     ControllerConfig,
     LinearizingController,
     decoupling_matrix,
     drift,
     nominal_terms,
 )
+from collectors.plants.bicycle import BicycleParams, dynamics, outputs
 from lfbl_data import LogWriter, lfbl_loss, read_log
 from lfbl_data.schema import columns
 from tests.helpers import jerk, run_batch
@@ -140,7 +140,7 @@ def test_a_weighted_correction_drives_the_blend_of_the_nominal_and_learned_laws(
     """correction_weight w: u = (1 − w)·u_nominal + w·u_learned, through either hook."""
     import json
 
-    from collectors.corrections import (
+    from collectors.control.corrections import (
         PolicyResidual,
         WeightedResidual,
         learned_controller,

@@ -9,19 +9,17 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from collectors.carracing import CARRACING_MODEL
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.corrections import (
-    FEEDBACK_FEATURES,
+from collectors.control.controller import ControllerConfig, LinearizingController
+from collectors.control.corrections import (
     CorrectionFileError,
-    Coverage,
-    CoveredStructured,
     LinearStructuredCorrection,
     WeightedStructured,
-    feedback_features,
     learned_controller,
     load_correction,
 )
+from collectors.control.coverage import Coverage, CoveredStructured
+from collectors.control.features import FEEDBACK_FEATURES, feedback_features
+from collectors.plants.carracing import CARRACING_MODEL
 from learners.offline import HORIZONS, drive_predictors
 from learners.runs import feedback_warnings
 from lfbl_data import read_log

@@ -12,9 +12,9 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.controller import decoupling_matrix, drift, nominal_terms
-from collectors.corrections import CorrectionFileError, learned_controller, load_correction
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.control.controller import decoupling_matrix, drift, nominal_terms
+from collectors.control.corrections import CorrectionFileError, learned_controller, load_correction
 from learners.direct import (
     DEFAULT_INPUTS,
     DirectConfig,
@@ -56,7 +56,7 @@ def test_zero_output_is_the_nominal_model(fixture_log, tmp_path):
         terms = trainer.module(data.phi).numpy()
     assert np.abs(terms).max() <= 1e-12  # rounding only: α_p − α_m is computed, not assumed
     rows = np.flatnonzero(~log.steps["speed_guard"].to_numpy())[:50]
-    from collectors.corrections import features
+    from collectors.control.features import features
 
     phi = torch.as_tensor(features(feature_names(trainer.config), x[rows]), dtype=torch.float64)
     with torch.no_grad():
@@ -169,7 +169,7 @@ def test_nominal_terms_of_the_export_match_the_controllers(fixture_log, tmp_path
     log = read_log(fixture_log)
     trainer = DirectTrainer(QUICK, log, tmp_path / "run")
     x = np.array([[0.0, 0.0, 0.3, 0.05, 0.1], [1.0, 2.0, -2.0, -0.02, -0.3], [0.0, 0.0, 1.0, 3.0, 0.2]])
-    from collectors.corrections import features
+    from collectors.control.features import features
 
     phi = torch.as_tensor(features(feature_names(trainer.config), x), dtype=torch.float64)
     with torch.no_grad():

@@ -8,8 +8,8 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from collectors.carracing_stack import load_pedal_map
-from collectors.corrections import load_correction
+from collectors.control.corrections import load_correction
+from collectors.racing.pedals import load_pedal_map
 from learners.export import SACActor, export_onnx
 from learners.preprocess import PedalNet
 from tests.helpers import FIXTURES
@@ -85,7 +85,7 @@ class _NaNAbove(torch.nn.Module):
 
 
 def test_a_pedal_net_that_gives_nan_anywhere_in_its_range_is_refused_on_load(tmp_path):
-    from collectors.carracing_stack import PedalMapError
+    from collectors.racing.pedals import PedalMapError
 
     torch.jit.script(_NaNAbove()).save(str(tmp_path / "model.pt"))
     assert np.isfinite(torch.jit.load(str(tmp_path / "model.pt"))(torch.zeros(1, 2)).numpy()).all()

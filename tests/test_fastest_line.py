@@ -10,16 +10,11 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from collectors.carracing import GEOMETRY
-from collectors.carracing_stack import (
-    StackConfig,
-    TrackReference,
-    limit_lap_time,
-    speed_profile,
-    standing_lap_time,
-)
-from collectors.fastest_line import FastestLineConfig, _lap_time
-from collectors.racing_line import normals
+from collectors.plants.carracing import GEOMETRY
+from collectors.racing.fastest_line import FastestLineConfig, _lap_time
+from collectors.racing.racing_line import normals
+from collectors.racing.reference import TrackReference, limit_lap_time, speed_profile, standing_lap_time
+from collectors.racing.stack_config import StackConfig
 from tests.test_racing_line import stadium
 
 

@@ -89,8 +89,8 @@ ALWAYS = {"/lfbl/step", "/lfbl/episode", "/lfbl/pose", "/lfbl/path", "/lfbl/tf",
 def test_a_log_declares_exactly_the_topics_it_writes(tmp_path, fixture_log):
     """The topic table, as data: which topics each kind of log fills; none is declared and left empty
     (format 2 declared all nine in every log; the CarRacing track scene was once never written)."""
-    from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-    from collectors.collect_carracing import CarRacingCollectConfig, collect_carracing
+    from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+    from collectors.collection.carracing import CarRacingCollectConfig, collect_carracing
     from lfbl_data.config import load_config
 
     planned = load_config(BicycleCollectConfig, overrides=['policy="planner"', "episodes=1"])

@@ -18,7 +18,7 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from lfbl_data import LogFormatError, LogSalvageWarning, read_log, recover
 from lfbl_data.config import load_config
 from lfbl_data.scan import MAGIC

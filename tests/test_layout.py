@@ -26,6 +26,32 @@ def _imported_packages(tree: ast.AST) -> set[str]:
     return names & set(LAYERS)
 
 
+COLLECTORS = ("plants", "control", "racing", "collection", "recorded")
+"""collectors/ by concept, in its own order: each subpackage may import the ones before it."""
+
+
+def _collectors_subpackages(tree: ast.AST) -> set[str]:
+    names = set()
+    for node in ast.walk(tree):
+        found = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found = [node.module]
+        names |= {n.split(".")[1] for n in found if n.startswith("collectors.") and n.count(".") >= 1}
+    return names
+
+
+def test_collectors_subpackages_point_one_way():
+    top = {p.stem for p in (ROOT / "collectors").glob("*.py")} - {"__init__", "cli"}
+    assert not top, f"collectors/ keeps only cli.py at its top; move {sorted(top)} into a subpackage"
+    wrong = {}
+    for sub in COLLECTORS:
+        allowed = set(COLLECTORS[: COLLECTORS.index(sub) + 1])
+        for path in sorted((ROOT / "collectors" / sub).rglob("*.py")):
+            if found := _collectors_subpackages(ast.parse(path.read_text())) - allowed:
+                wrong[str(path.relative_to(ROOT))] = sorted(found)
+    assert not wrong, f"a collectors subpackage imports one after it in {COLLECTORS}: {wrong}"
+
+
 @pytest.mark.parametrize("package", LAYERS)
 def test_imports_point_one_way(package):
     allowed = set(LAYERS[: LAYERS.index(package) + 1])

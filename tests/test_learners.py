@@ -12,9 +12,10 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.corrections import STRUCTURED_FEATURES, learned_controller, load_correction
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.control.controller import ControllerConfig, LinearizingController
+from collectors.control.corrections import learned_controller, load_correction
+from collectors.control.features import STRUCTURED_FEATURES
 from learners.evaluate import compare, model_of, one_step_loss, plant_of, split_episodes
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.problem import LFBLEnv, ProblemConfig, residual_transitions, to_mdp_dataset
@@ -131,7 +132,7 @@ def test_tiny_online_sac_lowers_the_heldout_loss(tmp_path, explored_log):
 def test_online_env_passes_check_env():
     from gymnasium.utils.env_checker import check_env
 
-    from collectors.bicycle import BicycleParams
+    from collectors.plants.bicycle import BicycleParams
 
     for framing in ("residual", "structured"):
         env = LFBLEnv(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), ProblemConfig(framing=framing))
@@ -277,7 +278,7 @@ def test_sac_exports_the_nominal_model_where_no_policy_beats_it_on_validation(tm
 
 
 def test_an_ensemble_is_the_mean_of_its_members_and_refuses_mixed_kinds(tmp_path, fixture_log):
-    from collectors.corrections import CorrectionFileError, EnsembleStructured
+    from collectors.control.corrections import CorrectionFileError, EnsembleStructured
     from learners.runs import run_ensemble, run_lstsq
 
     for name, ridge in (("a", 0.0), ("b", 1e-3)):

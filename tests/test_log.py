@@ -19,8 +19,8 @@ from mcap.writer import Writer
 from numpy.testing import assert_array_equal
 from polars.testing import assert_frame_equal
 
-from collectors.bicycle import BicycleParams
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.plants.bicycle import BicycleParams
 from lfbl_data import LogFormatError, LogSalvageWarning, LogWriter, read_log, recover
 from lfbl_data.config import load_config
 from lfbl_data.schema import STEP_TOPIC, columns
@@ -50,10 +50,10 @@ def test_round_trip_keeps_every_value(tmp_path):
 
 
 def test_terminated_episodes_are_flagged_and_shorter(tmp_path):
-    from collectors.bicycle import Bounds, InitialStateBox, InputLimits
-    from collectors.controller import LinearizingController
-    from collectors.policies import RandomBallPolicy
-    from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+    from collectors.collection.policies import RandomBallPolicy
+    from collectors.collection.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+    from collectors.control.controller import LinearizingController
+    from collectors.plants.bicycle import Bounds, InitialStateBox, InputLimits
 
     p = BicycleParams()
     batch = rollout(

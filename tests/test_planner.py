@@ -7,9 +7,8 @@ import pytest
 import scipy.linalg
 from numpy.testing import assert_allclose
 
-from collectors.bicycle import BicycleParams
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
-from collectors.planner import (
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.control.planner import (
     PlanInfeasible,
     Planner,
     PlannerConfig,
@@ -18,6 +17,7 @@ from collectors.planner import (
     minimum_energy_plan,
     tracker_gain,
 )
+from collectors.plants.bicycle import BicycleParams
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.linear import continuous_reference, discrete_reference, residual

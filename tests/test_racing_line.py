@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from collectors.carracing_stack import StackConfig, speed_profile
-from collectors.racing_line import normals, racing_line
+from collectors.racing.racing_line import normals, racing_line
+from collectors.racing.reference import speed_profile
+from collectors.racing.stack_config import StackConfig
 
 
 def stadium(radius: float = 20.0, straight: float = 100.0, spacing: float = 3.5) -> np.ndarray:

@@ -180,7 +180,7 @@ def test_import_log_can_map_a_column_the_first_import_did_not(tmp_path):
 def test_an_implied_v_that_does_not_solve_the_law_is_warned_about(tmp_path):
     """A residual correction whose law the Newton steps cannot invert (Δu jumps with v): the count of
     unsolved held-out steps is in the scores and in a warning, not a silent number."""
-    from collectors.controller import LinearizingController
+    from collectors.control.controller import LinearizingController
     from learners.evaluate import controller_of, model_of, split_episodes
     from learners.offline import offline_scores
 

@@ -16,8 +16,9 @@ import pytest
 from mcap.reader import SeekingReader
 from numpy.testing import assert_allclose
 
-from collectors.corrections import STRUCTURED_FEATURES, load_correction
-from collectors.plants import PLANTS, plant_kind
+from collectors.control.corrections import load_correction
+from collectors.control.features import STRUCTURED_FEATURES
+from collectors.plants.registry import PLANTS, plant_kind
 from collectors.recorded.cli import main as import_main
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from analysis.report import build_report
-from collectors.collect_bicycle import BicycleCollectConfig, collect_bicycle
+from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from learners.evaluate import model_of, split_episodes
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.run_dir import RunDir

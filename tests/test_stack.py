@@ -1,4 +1,4 @@
-"""The E3 stack on CarRacing (collectors/carracing_stack.py): the steering map, the reference, a short
+"""The E3 stack on CarRacing (collectors/racing/stack.py): the steering map, the reference, a short
 fixed-seed drive that must stay on the road, and the stack's log against the format's schemas."""
 
 from __future__ import annotations
@@ -28,8 +28,12 @@ from analysis.carracing_report import (
     with_phases,
 )
 from analysis.report import build_report
-from collectors.bicycle import steering_angle
-from collectors.carracing import (
+from collectors.collection.carracing import CarRacingCollectConfig, StackDriver, run_episode
+from collectors.control.controller import LinearizingController
+from collectors.control.corrections import CorrectionFileError, PolicyResidual
+from collectors.control.features import correction_state, features
+from collectors.plants.bicycle import steering_angle
+from collectors.plants.carracing import (
     CARRACING_MODEL,
     GEOMETRY,
     LAG_STATE,
@@ -37,22 +41,16 @@ from collectors.carracing import (
     car_state,
     track_centerline,
 )
-from collectors.carracing_stack import (
-    BETA_MAX,
-    CarRacingStack,
-    StackConfig,
+from collectors.racing.pedals import load_pedal_map
+from collectors.racing.reference import (
     TrackReference,
     curvature,
     friction_circle_lap_time,
     limit_lap_time,
-    load_pedal_map,
-    slip_of_steering,
     speed_profile,
-    steer_command,
 )
-from collectors.collect_carracing import CarRacingCollectConfig, StackDriver, run_episode
-from collectors.controller import LinearizingController
-from collectors.corrections import CorrectionFileError, PolicyResidual, correction_state, features
+from collectors.racing.stack import BETA_MAX, CarRacingStack, slip_of_steering, steer_command
+from collectors.racing.stack_config import StackConfig
 from learners.preprocess import training_samples
 from lfbl_data import lfbl_loss, read_log
 from lfbl_data.holds import hold_samples

@@ -1,5 +1,5 @@
 """Sweeps (learners/sweep.py): local and Ray engines agree, failures are recorded, resume skips work;
-and collection fan-out (collectors/fanout.py) with a folder of logs read as one."""
+and collection fan-out (collectors/collection/fanout.py) with a folder of logs read as one."""
 
 from __future__ import annotations
 
@@ -219,7 +219,7 @@ tmpfs /mnt/shared/scratch tmpfs rw 0 0
 
 
 def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
-    from collectors.cluster import filesystem_of, storage_problem
+    from collectors.collection.cluster import filesystem_of, storage_problem
 
     assert filesystem_of(Path("/home/me/runs"), MOUNTS) == "ext4"
     assert filesystem_of(Path("/mnt/shared/runs"), MOUNTS) == "nfs4"
@@ -236,7 +236,7 @@ def test_a_sweep_folder_the_cluster_cannot_see_is_refused():
 def test_a_ray_address_nothing_answers_at_is_named_at_once():
     import socket
 
-    from collectors.cluster import unreachable
+    from collectors.collection.cluster import unreachable
 
     with socket.socket() as free:  # a port nothing listens on: bind it, then let it go
         free.bind(("127.0.0.1", 0))

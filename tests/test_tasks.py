@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 
-from collectors.tasks import E1, load_task, load_tasks
+from collectors.collection.tasks import E1, load_task, load_tasks
 from learners.lstsq import LstsqConfig
 from learners.runs import run_lstsq
 from lfbl_data.config import ConfigError

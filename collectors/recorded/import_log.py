@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams
-from collectors.plants import PLANTS
+from collectors.plants.bicycle import BicycleParams
+from collectors.plants.registry import PLANTS
 from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
 from collectors.recorded.checks import check_steering, clock_warnings, consistency_warnings, value_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams
-from collectors.controller import decoupling_matrix, drift, guarded_speed
+from collectors.control.controller import decoupling_matrix, drift, guarded_speed
+from collectors.plants.bicycle import BicycleParams
 from collectors.recorded.align import derivative, smooth
 from collectors.recorded.mapping import EXTRAS, STATES, ImportMap
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams, rk4_step, steering_angle
+from collectors.plants.bicycle import BicycleParams, rk4_step, steering_angle
 
 EPOCH_NS = 1_700_000_000 * 1_000_000_000
 
@@ -110,7 +110,7 @@ def measurements(config: SyntheticDrive, states: dict[str, np.ndarray]) -> dict[
 
 def exact_correction(config: SyntheticDrive, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(Δβ, Δα) = the plant's linearizing terms minus the geometry's, at states ``x``."""
-    from collectors.controller import nominal_terms
+    from collectors.control.controller import nominal_terms
 
     offset_p, gain_p, _ = nominal_terms(x, config.plant, 0.1)
     offset_m, gain_m, _ = nominal_terms(x, config.geometry, 0.1)

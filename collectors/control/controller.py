@@ -27,7 +27,7 @@ from typing import Annotated, Protocol
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams, InputLimits
+from collectors.plants.bicycle import BicycleParams, InputLimits
 from lfbl_data.config import Domain
 
 

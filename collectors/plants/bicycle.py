@@ -207,4 +207,4 @@ class BicycleEnv(gym.Env):
 def register() -> None:
     """Register ``lfbl/Bicycle-v0`` with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="collectors.bicycle:BicycleEnv")
+        gym.register(id=ENV_ID, entry_point="collectors.plants.bicycle:BicycleEnv")

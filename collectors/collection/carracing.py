@@ -9,7 +9,7 @@ steer toward the centreline ``follow_lookahead`` tiles ahead, which keeps the ca
 data measure the road's friction, not the grass's. u, u_cmd and v are logged as zeros (no linearizing
 controller drives this policy).
 
-``stack`` drives with :class:`collectors.carracing_stack.CarRacingStack` (plan → track → linearize →
+``stack`` drives with :class:`collectors.racing.stack.CarRacingStack` (plan → track → linearize →
 steer and pedal) and logs the model's state, u, u_cmd, v and the plan's references, with optional
 held random offsets on v (``exploration``) and u (``input_noise``) for learning.
 
@@ -32,7 +32,10 @@ from typing import Annotated, Literal
 import numpy as np
 from tqdm import tqdm
 
-from collectors.carracing import (
+from collectors.collection.policies import sample_ball
+from collectors.collection.rollout import episode_seeds
+from collectors.control.corrections import correction_path, learned_controller
+from collectors.plants.carracing import (
     CARRACING_MODEL,
     GEOMETRY,
     StateCarRacing,
@@ -43,17 +46,11 @@ from collectors.carracing import (
     track_centerline,
     wrap,
 )
-from collectors.carracing_stack import (
-    CarRacingStack,
-    DriverStep,
-    StackConfig,
-    TrackReference,
-    load_pedal_map,
-)
-from collectors.corrections import correction_path, learned_controller
-from collectors.plants import PLANTS
-from collectors.policies import sample_ball
-from collectors.rollout import episode_seeds
+from collectors.plants.registry import PLANTS
+from collectors.racing.pedals import load_pedal_map
+from collectors.racing.reference import TrackReference
+from collectors.racing.stack import CarRacingStack, DriverStep
+from collectors.racing.stack_config import StackConfig
 from lfbl_data.config import Domain, to_toml
 from lfbl_data.encode import EpisodeBatch
 from lfbl_data.files import write_text

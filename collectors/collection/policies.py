@@ -12,8 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
-from collectors.bicycle import outputs
-from collectors.planner import PlanInfeasible, Planner, Waypoint
+from collectors.control.planner import PlanInfeasible, Planner, Waypoint
+from collectors.plants.bicycle import outputs
 from lfbl_data.linear import xi_from_outputs
 
 

@@ -2,7 +2,7 @@
 and reports score controllers on, beside the paper's E1.
 
 A task file holds a ``name``, the episode's ``steps`` and a ``[task]`` table of
-:class:`collectors.collect_bicycle.TaskConfig` keys::
+:class:`collectors.collection.bicycle.TaskConfig` keys::
 
     name = "stop-left"
     steps = 300                        # 6 s at dt = 0.02
@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
-from collectors.collect_bicycle import TaskConfig
+from collectors.collection.bicycle import TaskConfig
 from lfbl_data.config import ConfigError, Domain, load_config, read_toml
 
 

@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
-from collectors.controller import LinearizingController, clip_input
-from collectors.policies import VirtualInputPolicy
+from collectors.collection.policies import VirtualInputPolicy
+from collectors.control.controller import LinearizingController, clip_input
+from collectors.plants.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits, outputs, rk4_step
 from lfbl_data.encode import EpisodeBatch
 
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from collectors.cluster import ray_session
-from collectors.plants import plant_kind
+from collectors.collection.cluster import ray_session
+from collectors.plants.registry import plant_kind
 from lfbl_data.config import ConfigError, as_override, load_config
 from lfbl_data.errors import LfblError, first_line
 from lfbl_data.files import check_output

@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium.envs.box2d.car_dynamics import SIZE, WHEEL_R, WHEELPOS
 from gymnasium.envs.box2d.car_racing import FPS, TRACK_WIDTH, CarRacing
 
-from collectors.bicycle import BicycleParams
+from collectors.plants.bicycle import BicycleParams
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ LAG_STATE = ("prev_gas", "prev_brake", "prev_steer", "wheel_angle", "rear_wheel_
 """What CarRacing's actuators carry from one step to the next and the model's state does not show:
 the previous command (the gas rises at most 0.1 per step), the front wheels' joint angle (it turns
 toward the steer at up to 3 rad/s) and the rear wheels' rim speed [units/s] (wheel spin under gas,
-lock under brake). Learned corrections may take features of it (``collectors.corrections``)."""
+lock under brake). Learned corrections may take features of it (``collectors.control.corrections``)."""
 
 
 def rear_rim_speed(omega_rl, omega_rr):

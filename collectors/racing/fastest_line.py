@@ -1,11 +1,11 @@
 """The line that laps fastest under the stack's limits: the racing line's offsets, optimized for lap time.
 
-The racing line (:mod:`collectors.racing_line`) bends least in the sum Σ κ² d⁴, which is not the lap
+The racing line (:mod:`collectors.racing.racing_line`) bends least in the sum Σ κ² d⁴, which is not the lap
 time: on CarRacing's weak engine (44 units/s² against 218 of grip) the slowest corners cost most, and
 a line that opens them up laps faster though it bends more elsewhere. Here the offsets e along the
 centreline's normals (|e| ≤ half width, e_0 = 0 where the car starts) minimize the standing-start
 lap time of the speed profile itself, by gradient descent (Adam, torch's autograd) on a
-differentiable copy of :func:`collectors.carracing_stack.speed_profile`:
+differentiable copy of :func:`collectors.racing.reference.speed_profile`:
 
 - the passes are written in V²: braking to each point, V_j² = min_k (V_k² + 2 Σ_{i=j}^{k−1} b_i d_i),
   and speeding up, V_k² = min_j (V_j² + 2 Σ_{i=j}^{k−1} a_i d_i), each a cumulative minimum, with

@@ -1,6 +1,6 @@
 """Measure the CarRacing car's limits on road grip: top speed, acceleration, braking, cornering.
 
-``python -m collectors.carracing_limits [--json]`` drives gymnasium's own Box2D car (its
+``python -m collectors.racing.limits [--json]`` drives gymnasium's own Box2D car (its
 ``car_dynamics.Car``, stepped as ``CarRacing.step`` steps it: commands, ``car.step``, ``world.Step``
 at 50 FPS) in an empty world whose every wheel touches a road tile (road friction 1.0), so the car
 never reaches grass and each limit is the tyres' and the engine's, not the track's:
@@ -245,7 +245,7 @@ def format_limits(limits: dict, config: LimitsConfig = LimitsConfig()) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m collectors.carracing_limits", description=__doc__.splitlines()[0]
+        prog="python -m collectors.racing.limits", description=__doc__.splitlines()[0]
     )
     parser.add_argument("--json", action="store_true", help="print the numbers as JSON")
     args = parser.parse_args(argv)

@@ -12,19 +12,19 @@ from typing import Annotated, Literal
 import numpy as np
 from tqdm import tqdm
 
-from collectors.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
-from collectors.controller import ControllerConfig, LinearizingController
-from collectors.corrections import correction_path, learned_controller
-from collectors.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
-from collectors.plants import PLANTS
-from collectors.policies import (
+from collectors.collection.policies import (
     PlanPolicy,
     RandomBallPolicy,
     RecedingPolicy,
     VirtualInputPolicy,
     xi_of_state,
 )
-from collectors.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+from collectors.collection.rollout import Episodes, SimulatedPlant, episode_seeds, rollout
+from collectors.control.controller import ControllerConfig, LinearizingController
+from collectors.control.corrections import correction_path, learned_controller
+from collectors.control.planner import Planner, PlannerConfig, TrackerConfig, Waypoint, tracker_gain
+from collectors.plants.bicycle import BicycleParams, Bounds, InitialStateBox, InputLimits
+from collectors.plants.registry import PLANTS
 from lfbl_data.config import Domain, to_toml
 from lfbl_data.encode import EpisodeBatch
 from lfbl_data.files import write_text
