@@ -183,7 +183,7 @@ def _add_overwrite(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_direct(commands: argparse._SubParsersAction) -> None:
-    from learners.direct import DirectConfig
+    from learners.direct_model import DirectConfig
 
     direct = add_config_command(
         commands,
@@ -393,7 +393,7 @@ def _resumable(args: argparse.Namespace, prog: str) -> None:
 
 def _direct(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
-    from learners.direct import DirectConfig
+    from learners.direct_model import DirectConfig
     from learners.runs import run_direct
 
     tasks = load_tasks(args.tasks)

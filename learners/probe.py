@@ -23,7 +23,7 @@ import numpy as np
 
 from collectors.control.controller import LinearizingController
 from collectors.control.features import correction_state, features
-from learners.direct import FRAME, DirectConfig, feature_names, resolved
+from learners.direct_model import FRAME, DirectConfig, feature_names, resolved
 from learners.evaluate import controller_of, model_of
 from learners.offline import offline_losses
 from lfbl_data import Log

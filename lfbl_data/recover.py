@@ -19,10 +19,10 @@ from mcap.records import Channel, McapRecord, Metadata, Schema
 from lfbl_data import schema
 from lfbl_data.files import check_parents, exclusive_part, publish
 from lfbl_data.mcap_file import ChunkWriter
-from lfbl_data.reader import (
+from lfbl_data.reader import check_source_file
+from lfbl_data.records import (
     LogFormatError,
     SalvageReport,
-    check_source_file,
     checked_file_records,
     rebuild_format,
     without_crc_less,

@@ -13,7 +13,7 @@ from polars.testing import assert_frame_equal
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from lfbl_data import cdr, lfbl_loss, read_log, schema
-from lfbl_data.reader import LogFormatError
+from lfbl_data.records import LogFormatError
 from tests.helpers import FIXTURES, check_against_schemas
 
 CDR_MESSAGES = [m for m in schema.MESSAGES if m.cdr]

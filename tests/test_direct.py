@@ -15,15 +15,8 @@ from numpy.testing import assert_allclose
 from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from collectors.control.controller import decoupling_matrix, drift, nominal_terms
 from collectors.control.corrections import CorrectionFileError, learned_controller, load_correction
-from learners.direct import (
-    DEFAULT_INPUTS,
-    DirectConfig,
-    DirectTrainer,
-    feature_names,
-    resolved,
-    step_losses,
-    tensors,
-)
+from learners.direct import DirectTrainer
+from learners.direct_model import DEFAULT_INPUTS, DirectConfig, feature_names, resolved, step_losses, tensors
 from learners.evaluate import controller_of, model_of
 from learners.offline import offline_losses
 from learners.runs import run_direct

@@ -361,7 +361,7 @@ def test_a_format_2_record_turned_into_a_summary_kind_is_reported(tmp_path, whic
 CUT_WHILE_READ = """
 import os, sys
 from pathlib import Path
-from lfbl_data.reader import checked_file_records
+from lfbl_data.records import checked_file_records
 from lfbl_data.scan import ScanReport
 path = Path(sys.argv[1])
 report = ScanReport(file_size=path.stat().st_size)

@@ -111,21 +111,21 @@ def test_file_cut_at_any_offset_keeps_every_complete_chunk(tmp_path):
 def test_a_part_that_grows_while_read_never_reports_negative_bytes(tmp_path, monkeypatch):
     """A collector still writing appends to the .part while it is read (after the reader took its
     size): the warning counts the bytes not read from the size after the read, never a negative."""
-    import lfbl_data.reader as reader
+    import lfbl_data.records as records
 
     batch = run_batch(BicycleParams(l_r=1.0), BicycleParams(l_r=0.5), n=4, steps=60)
     data = write(tmp_path / "full.mcap", batch).read_bytes()
     (first, _), (second, _) = chunk_ends(tmp_path / "full.mcap")[:2]
     part = tmp_path / "log.mcap.part"
     part.write_bytes(data[:first])
-    scan = reader._scan_records
+    scan = records._scan_records
 
     def growing(path, report, steps):
         with open(path, "ab") as f:  # the next episode's chunk lands once the size was taken
             f.write(data[first:second])
         return scan(path, report, steps)
 
-    monkeypatch.setattr(reader, "_scan_records", growing)
+    monkeypatch.setattr(records, "_scan_records", growing)
     with pytest.warns(LogSalvageWarning) as caught:
         log = read_log(part)
     assert log.steps["episode"].n_unique() == 2 and log.salvage.bytes_read > first

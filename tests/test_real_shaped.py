@@ -19,7 +19,7 @@ from collectors.recorded.mapping import ImportMap
 from collectors.recorded.outliers import repair_outliers
 from collectors.recorded.sources import Series
 from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
-from learners.direct import DEFAULT_INPUTS, DirectConfig
+from learners.direct_model import DEFAULT_INPUTS, DirectConfig
 from learners.lstsq import LstsqConfig
 from learners.runs import nominal_warnings, run_direct, run_lstsq
 from lfbl_data import read_log
