@@ -16,6 +16,12 @@ from lfbl_data.errors import LfblError
 from lfbl_data.files import json_safe
 
 
+def loss_change(cut: float) -> str:
+    """A loss cut as a reader says it: "cut 41.2 % of the nominal's", or, for a loss above the
+    nominal's, how many times it is ("3.57e+03× the nominal's (worse)", not "cut -356710.4 %")."""
+    return f"cut {100 * cut:.1f} % of the nominal's" if cut >= 0 else f"{1 - cut:.3g}× the nominal's (worse)"
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="lfbl-report",
@@ -69,7 +75,7 @@ def _run_report(run: Path, tasks: tuple = ()) -> None:
         cut = recorded["loss_cut"].get(name)
         print(
             f"  {name:<16} recorded car, held-out loss {loss:.3e}"
-            + ("" if cut is None else f"   cut {100 * cut:.1f} % of the nominal's")
+            + ("" if cut is None else f"   {loss_change(cut)}")
         )
     for name, r in metrics.get("carracing", {}).items():
         print(

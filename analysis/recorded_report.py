@@ -206,10 +206,10 @@ def recorded_markdown(m: dict) -> list[str]:
         if name != "nominal" and m["loss_cut"][name] < 0:
             cut = f"{1 - m['loss_cut'][name]:.3g}× the nominal's: **worse than nominal**"
         spread = m.get("episode_loss", {}).get(name)
+        one = len(m.get("heldout_episodes", ())) == 1  # one episode: no spread to measure
+        std = "one episode" if one else f"{spread['std']:.1e}" if spread else ""
         episodes = (
-            f"{spread['median']:.3e} ({spread['std']:.1e}) | {spread['step_trimmed_mean']:.3e}"
-            if spread
-            else "— | —"
+            f"{spread['median']:.3e} ({std}) | {spread['step_trimmed_mean']:.3e}" if spread else "— | —"
         )
         lines.append(f"| {name} | {loss:.3e} | {cut} | {episodes} | {m['open_loop_error'][name]:.4f} |")
     if "heldout_episodes" in m:

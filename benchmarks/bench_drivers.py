@@ -22,7 +22,7 @@ from collectors.collection.carracing import DRIVERS, CarRacingCollectConfig
 from collectors.plants.carracing import StateCarRacing, car_state, lag_state, track_centerline
 from lfbl_data.config import as_override, load_config
 
-FIXTURE_NET = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "pedal_net.pt"
+FIXTURE_NET = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "pedal_net.pt2"
 
 
 def per_step(policy: str, steps: int, preprocess: Path, *overrides: str) -> tuple[float, float, float]:

@@ -21,7 +21,8 @@ from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from collectors.control.controller import ControllerConfig, LinearizingController
 from learners.evaluate import model_of, one_step_loss, plant_of
 from learners.lstsq import LstsqConfig, fit_lstsq
-from learners.sac import SACConfig, Trainer
+from learners.sac import Trainer
+from learners.sac_config import SACConfig
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 

@@ -17,8 +17,8 @@ from pathlib import Path
 from analysis.report import build_report
 from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from learners.evaluate import model_of
+from learners.learner_folder import RunDir
 from learners.lstsq import LstsqConfig, fit_lstsq
-from learners.run_dir import RunDir
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
-from learners.sweep_run import run_sweep
+from learners.sweep_engines import run_sweep
 from lfbl_data.config import load_config
 
 SWEEP = """

@@ -19,7 +19,7 @@ import torch
 from timing import best_of
 
 from learners.buffer import TransitionBuffer
-from learners.sac import SACConfig, make_algo
+from learners.sac_config import SACConfig, make_algo
 
 FEATURES, ACTIONS, ROWS = 8, 2, 20_000
 

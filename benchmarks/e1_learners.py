@@ -22,9 +22,10 @@ from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from collectors.control.controller import ControllerConfig
 from collectors.control.corrections import learned_controller
 from learners.evaluate import compare, model_of, split_episodes
+from learners.learner_folder import RunDir
 from learners.lstsq import LstsqConfig, fit_lstsq
-from learners.run_dir import RunDir
-from learners.sac import SACConfig, Trainer
+from learners.sac import Trainer
+from learners.sac_config import SACConfig
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 

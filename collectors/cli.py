@@ -79,7 +79,7 @@ def _add_carracing(commands: argparse._SubParsersAction) -> None:
         help="stack: add the learned correction in PATH (a correction.json or its folder, from lfbl-learn)",
     )
     racing.add_argument(
-        "--preprocess", metavar="PATH", help="stack: the preprocessing net (model.pt or its folder)"
+        "--preprocess", metavar="PATH", help="stack: the preprocessing net (model.pt2 or its folder)"
     )
     racing.add_argument(
         "--track-seeds",

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
-import numpy as np
 import polars as pl
 
-from learners.run_dir import RESUMABLE
+from learners.learner_folder import RESUMABLE
+from learners.printout import print_comparison
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 
@@ -65,8 +64,8 @@ def _parser() -> argparse.ArgumentParser:
         "preprocess",
         help="the CarRacing preprocessing net: (desired acceleration, speed) → (gas, brake)",
         description="Fit the preprocessing net on the holds of one or more 'lfbl-collect carracing' logs; "
-        "write metrics.csv (learning curve), model.pt (TorchScript), evaluation.json (held-out error, the "
-        "best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
+        "write metrics.csv (learning curve), model.pt2 (torch.export), model.onnx, evaluation.json (held-out "
+        "error, the best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
         config=PreprocessConfig(),
     )
     _add_log_and_out(
@@ -140,7 +139,7 @@ def _choose(args: argparse.Namespace) -> None:
 
 
 def _add_sac(commands: argparse._SubParsersAction) -> None:
-    from learners.sac import SACConfig
+    from learners.sac_config import SACConfig
 
     sac = add_config_command(
         commands,
@@ -148,7 +147,7 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
         help="soft actor-critic (d3rlpy), offline from the log or online on the simulated plant",
         description="Learn the LFBL correction with SAC: offline from the log's transitions (residual "
         "framing) or online on the plant the log was recorded on. Writes metrics.csv, checkpoints, "
-        "policy.pt and correction.json; --resume continues a run from its last checkpoint.",
+        "policy.pt2, policy.onnx and correction.json; --resume continues a run from its last checkpoint.",
         config=SACConfig(),
     )
     _add_resumable(sac)
@@ -191,7 +190,7 @@ def _add_direct(commands: argparse._SubParsersAction) -> None:
         help="gradient descent on the discrete LFBL loss itself (torch; an MLP or linear correction)",
         description="Fit the correction that minimizes the held-out criterion itself: the discrete LFBL "
         "loss of the virtual input the corrected law implies for each logged input. Early stopping on "
-        "validation episodes; writes metrics.csv, checkpoint.pt, policy.pt, policy.onnx and "
+        "validation episodes; writes metrics.csv, checkpoint.pt, policy.pt2, policy.onnx and "
         "correction.json; --resume continues a run from its checkpoint.",
         config=DirectConfig(),
     )
@@ -238,80 +237,10 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def print_comparison(d: dict) -> None:
-    _print_scores(d)
-    training = d.get("training", {})
-    if training.get("exported") == "nominal":  # SAC that never beat the nominal on validation
-        print(
-            f"exported the nominal model (a zero correction): no SAC policy beat it on validation (the "
-            f"best, step {training['selected_step']:,}, scored {training['best_validation_vs_nominal']:.3g}× "
-            "the nominal's)"
-        )
-    elif "selected_step" in training:  # SAC: which policy was exported (--quiet prints nothing else)
-        chosen = f"step {training['selected_step']:,} of {training['steps']:,}"
-        print(f"exported the policy of {chosen} (best on validation)")
-    if "selected_epoch" in training:
-        polished = ", then polished by L-BFGS" if training["polished"] else ""
-        chosen = f"epoch {training['selected_epoch']} of {training['epochs']}{polished}"
-        print(f"exported {chosen} (best on validation)")
-    for warning in d.get("warnings", []):
-        print(f"lfbl-learn: warning: {warning}", file=sys.stderr)
-
-
-def _print_scores(d: dict) -> None:
-    if "open_loop_error" in d:  # scored offline, on the held-out logged steps
-        loss, error, steps = d["heldout_loss"], d["open_loop_error"], d["open_loop_steps"]
-        print(f"offline, on {d['heldout_steps']:,} held-out steps       nominal      learned")
-        ratio = loss["learned"] / loss["nominal"]
-        change = f"{100 * (1 - ratio):.1f} % cut" if ratio <= 1 else f"{ratio:.3g}× the nominal's: worse"
-        print(
-            f"held-out one-step LFBL loss          {loss['nominal']:.3e}   {loss['learned']:.3e}   ({change})"
-        )
-        if np.isfinite(error["nominal"]):
-            print(f"{steps}-step open-loop position error    {error['nominal']:.3e}   {error['learned']:.3e}")
-        else:
-            print(f"{steps}-step open-loop position error    n/a (no held-out episode has {steps} steps)")
-        if "episode_loss" in d:
-            n, m = d["episode_loss"]["nominal"], d["episode_loss"]["learned"]
-            print(f"per episode: median loss               {n['median']:.3e}   {m['median']:.3e}")
-            print(f"             std over episodes         {n['std']:.3e}   {m['std']:.3e}")
-            trimmed = f"{n['step_trimmed_mean']:.3e}   {m['step_trimmed_mean']:.3e}"
-            print(f"steps' 10 %-trimmed mean loss        {trimmed}")
-            print(f"held-out episodes: {', '.join(map(str, d['heldout_episodes']))}")
-        if "floor_loss" in d:
-            print(
-                f"no controller goes below {d['floor_loss']:.3e} on these steps (the part of each step no "
-                "virtual input produces: the positions' and velocities' disagreement)"
-            )
-    if "evaluate_by" in d:  # a CarRacing learner: drive the stack with it
-        print(
-            f"this log's plant is not simulated here; evaluate the correction by driving: {d['evaluate_by']}"
-        )
-    if "open_loop_error" in d or "evaluate_by" in d:
-        return
-    episodes = d["heldout_episodes"]
-    print(f"held-out: {d['heldout_steps']:,} steps of episode(s) {', '.join(map(str, episodes[:12]))}"
-          + (f" and {len(episodes) - 12} more" if len(episodes) > 12 else ""))  # fmt: skip
-    print("                  nominal      learned      oracle")
-    loss = d["heldout_loss"]
-    print(f"held-out loss   {loss['nominal']:.3e}   {loss['learned']:.3e}   {loss['oracle']:.3e}")
-    ret = d["e1_return"]
-    print(f"E1 return       {ret['nominal']:9.2f}    {ret['learned']:9.2f}    {ret['oracle']:9.2f}")
-    for name, t in d.get("tasks", {}).items():
-        r = {k: t[k]["return"] for k in ("nominal", "learned", "oracle")}
-        print(f"{name + ' return':<15} {r['nominal']:9.2f}    {r['learned']:9.2f}    {r['oracle']:9.2f}")
-    gap = d["gap_closed_heldout_loss"]
-    heldout = f"{100 * gap:.2f} %" if gap is not None else d.get("heldout_gap_note", "n/a")
-    print(
-        f"gap closed: E1 return {100 * d['gap_closed_e1_return']:.2f} %, held-out loss {heldout}"
-        + "".join(f", {n} return {100 * t['gap_closed_return']:.2f} %" for n, t in d.get("tasks", {}).items())
-    )
-
-
 def _lstsq(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
     from learners.lstsq import LstsqConfig
-    from learners.runs import run_lstsq
+    from learners.run_learner import run_lstsq
 
     config = load_config(LstsqConfig, args.config, args.overrides)
     tasks = load_tasks(args.tasks)  # refused before anything is fitted
@@ -320,8 +249,8 @@ def _lstsq(args: argparse.Namespace) -> None:
 
 def _sac(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
-    from learners.runs import run_sac
-    from learners.sac import PRESETS, SACConfig, torch_device
+    from learners.run_learner import run_sac
+    from learners.sac_config import PRESETS, SACConfig, torch_device
 
     tasks = load_tasks(args.tasks)
     overrides = list(args.overrides)
@@ -375,7 +304,7 @@ def _resumable(args: argparse.Namespace, prog: str) -> None:
             )
         if not (args.resume / "inputs.json").is_file():
             raise FileNotFoundError(f"cannot resume: {args.resume} is not an {prog} folder (no inputs.json)")
-        from learners.run_dir import learner_of
+        from learners.learner_folder import learner_of
 
         learner, other = prog.split()[-1], learner_of(args.resume)
         if other not in (learner, "unknown"):
@@ -394,7 +323,7 @@ def _resumable(args: argparse.Namespace, prog: str) -> None:
 def _direct(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
     from learners.direct_model import DirectConfig
-    from learners.runs import run_direct
+    from learners.run_learner import run_direct
 
     tasks = load_tasks(args.tasks)
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
@@ -414,7 +343,7 @@ def _probe(args: argparse.Namespace) -> None:
     import json
 
     from learners.probe import ProbeConfig, probe, probe_lines
-    from learners.runs import read_learning_log
+    from learners.run_learner import read_learning_log
 
     config = load_config(ProbeConfig, args.config, list(args.overrides))
     result = probe(read_learning_log(args.log), config)
@@ -422,6 +351,7 @@ def _probe(args: argparse.Namespace) -> None:
 
 
 def _preprocess(args: argparse.Namespace) -> None:
+    from learners.learner_folder import RunDir
     from learners.preprocess import (
         TEST_PROFILE,
         PreprocessConfig,
@@ -431,8 +361,7 @@ def _preprocess(args: argparse.Namespace) -> None:
         training_samples,
         write_results,
     )
-    from learners.run_dir import RunDir
-    from learners.runs import read_learning_log
+    from learners.run_learner import read_learning_log
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
@@ -455,13 +384,13 @@ def _preprocess(args: argparse.Namespace) -> None:
     print(
         f"held-out pedal RMSE {results['heldout_rmse']:.4f} (best constant predictor "
         f"{results['constant_mse'] ** 0.5:.4f}); closed-loop acceleration tracking RMSE "
-        f"{results['tracking_rmse']:.2f} units/s²; wrote {run.path / 'model.pt'}"
+        f"{results['tracking_rmse']:.2f} units/s²; wrote {run.path / 'model.pt2'}"
     )
 
 
 def _ensemble(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
-    from learners.runs import run_ensemble
+    from learners.run_learner import run_ensemble
 
     tasks = load_tasks(args.tasks)
     print_comparison(run_ensemble(args.members, args.log, args.out, tasks, overwrite=args.overwrite))
@@ -469,7 +398,7 @@ def _ensemble(args: argparse.Namespace) -> None:
 
 def _sweep(args: argparse.Namespace) -> None:
     from learners.sweep import format_summary, summary_table
-    from learners.sweep_run import run_sweep
+    from learners.sweep_engines import run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")

@@ -55,8 +55,8 @@ from learners.direct_model import (
     tensors,
 )
 from learners.evaluate import controller_of, fitted_for, model_of, split_episodes, split_steps
-from learners.export import export_onnx, export_torchscript, torch_write
-from learners.run_dir import RunDir
+from learners.export import export_onnx, export_program, torch_write
+from learners.learner_folder import RunDir
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
 
@@ -313,15 +313,15 @@ class DirectTrainer:
         return self.best["state"], self.best["loss"]
 
     def export(self) -> dict:
-        """Write the best epoch's correction (TorchScript policy.pt and ONNX policy.onnx, with
+        """Write the best epoch's correction (torch.export policy.pt2 and ONNX policy.onnx, with
         correction.json and correction-onnx.json naming them); return what the run did."""
         state, loss = self.exported_state()
         self.module.load_state_dict(state)
         module = ExportedCorrection(self.module).eval()
         names = list(feature_names(self.config))
-        export_torchscript(module, len(names), self.run_dir.path / "policy.pt")
+        export_program(module, len(names), self.run_dir.path / "policy.pt2")
         export_onnx(module, len(names), self.run_dir.path / "policy.onnx")
-        for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
+        for name, policy in (("correction.json", "policy.pt2"), ("correction-onnx.json", "policy.onnx")):
             spec = {
                 "kind": "structured-policy",
                 "features": names,

@@ -1,8 +1,10 @@
-"""Learned models as files the collectors load without learner code: TorchScript and ONNX.
+"""Learned models as files the collectors load without learner code: torch.export and ONNX.
 
-TorchScript (``torch.jit``) is what the project wrote first; torch marks it deprecated, so every
-model is also written as ONNX (torch's ``torch.export``-based exporter, run by ``onnxruntime`` in
-the collectors). Both files compute the same function (tested).
+Every model is written twice: as a ``torch.export`` program (``.pt2``, loaded with
+``torch.export.load``; the collectors' default, bit for bit the module that was trained) and as ONNX
+(the same exporter's graph, run by ``onnxruntime``: no torch needed where it runs). Both compute the
+same function (tested). TorchScript (``torch.jit``), which the project wrote before torch deprecated
+it, is no longer written; an old ``.pt`` file still loads.
 """
 
 from __future__ import annotations
@@ -50,13 +52,14 @@ def torch_write(path: Path | str) -> Iterator[None]:
         raise OSError(errno.EIO, f"torch could not finish writing the file ({first})", str(path)) from None
 
 
-def export_torchscript(module: nn.Module, inputs: int, path: Path) -> Path:
-    """Write ``module`` (rows × ``inputs`` float32 → rows × outputs) as traced TorchScript."""
-    with warnings.catch_warnings(), torch.no_grad():  # torch.jit's deprecation and tracer notes
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(module.eval(), torch.zeros(1, inputs))
+def export_program(module: nn.Module, inputs: int, path: Path) -> Path:
+    """Write ``module`` (rows × ``inputs`` float32 → rows × outputs) as a ``torch.export`` program
+    with a dynamic row count (``.pt2``)."""
+    program = torch.export.export(
+        module.eval(), (torch.zeros(2, inputs),), dynamic_shapes=({0: torch.export.Dim("rows")},)
+    )
     with torch_write(path):
-        traced.save(str(path))
+        torch.export.save(program, str(path))
     return path
 
 

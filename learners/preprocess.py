@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from collectors.plants.carracing import GEOMETRY, StateCarRacing, car_state
-from learners.export import export_onnx, torch_write
+from learners.export import export_onnx, export_program
 from lfbl_data import Log
 from lfbl_data.config import Domain
 from lfbl_data.errors import LfblError
@@ -96,7 +96,8 @@ def check_samples(samples: pl.DataFrame) -> None:
 
 
 def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -> tuple[PedalNet, dict]:
-    """Train on a seeded split of ``samples``; write metrics.csv (the learning curve) and model.pt."""
+    """Train on a seeded split of ``samples``; write metrics.csv (the learning curve), model.pt2 and
+    model.onnx."""
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     inputs = samples.select("accel", "speed").to_numpy().astype(np.float32)
@@ -128,8 +129,7 @@ def fit_preprocess(samples: pl.DataFrame, config: PreprocessConfig, out: Path) -
                 train_mse = float(((net.pedal(x[train]) - p[train]) ** 2).mean())
                 held_mse = float(((net.pedal(x[held]) - p[held]) ** 2).mean())
             writer.writerow([epoch, round(time.perf_counter() - began, 3), train_mse, held_mse, constant])
-    with torch_write(out / "model.pt"):
-        torch.jit.script(net).save(str(out / "model.pt"))
+    export_program(net, 2, out / "model.pt2")
     export_onnx(net, 2, out / "model.onnx")
     stats = {
         "train_holds": len(train),

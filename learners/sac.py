@@ -9,8 +9,9 @@ state, online also the replay buffer and the env), and sample minibatches in one
 (:mod:`learners.buffer`).
 
 Output folder: ``config.toml``, ``metrics.csv`` (step, wall time, losses, held-out LFBL loss),
-``checkpoints/latest/`` (replaced atomically, so a crash keeps the last good one), ``policy.pt`` (the
-actor's mean action as TorchScript) and ``correction.json`` for ``lfbl-collect --controller``.
+``checkpoints/latest/`` (replaced atomically, so a crash keeps the last good one), ``policy.pt2`` (the
+actor's mean action as a torch.export program; ``policy.onnx`` the same as ONNX) and
+``correction.json`` for ``lfbl-collect --controller``.
 """
 
 from __future__ import annotations
@@ -22,9 +23,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -46,11 +45,11 @@ from learners.evaluate import (
     split_episodes,
     split_steps,
 )
-from learners.export import SACActor, export_onnx, export_torchscript, torch_write
+from learners.export import SACActor, export_onnx, export_program, torch_write
+from learners.learner_folder import RunDir
 from learners.offline import offline_losses
 from learners.problem import (
     LFBLEnv,
-    ProblemConfig,
     check_finite_arrays,
     e1_plan,
     observation_features,
@@ -58,9 +57,8 @@ from learners.problem import (
     resolved_problem,
 )
 from learners.quiet_d3rlpy import d3rlpy
-from learners.run_dir import RunDir
+from learners.sac_config import SACConfig, make_algo
 from lfbl_data import Log
-from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError
 from lfbl_data.files import naming, write_text
 from lfbl_data.schema import columns
@@ -71,96 +69,6 @@ LOSSES = ("critic_loss", "actor_loss", "temp", "temp_loss")
 
 class TrainingDiverged(LfblError):
     """A loss or weight became NaN or inf; the last good checkpoint is kept."""
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """``lfbl-learn sac``: the algorithm's settings and the problem it learns (``--preset paper``
-    loads learners/presets/paper.toml, the paper's own settings, under --config and --set)."""
-
-    mode: Literal["offline", "online"] = "offline"
-    """offline: learn from the log's transitions; online: learn on the simulated plant"""
-    steps: Annotated[int, Domain(ge=1, le=100_000_000)] = 5000
-    """gradient steps (online: also environment steps)"""
-    batch_size: Annotated[int, Domain(ge=1, le=1_000_000)] = 256
-    actor_learning_rate: Annotated[float, Domain(gt=0, le=1)] = 3e-4
-    critic_learning_rate: Annotated[float, Domain(gt=0, le=1)] = 3e-4
-    temp_learning_rate: Annotated[float, Domain(ge=0, le=1)] = 3e-4
-    """0 keeps the entropy weight fixed at initial_temperature"""
-    initial_temperature: Annotated[float, Domain(gt=0, le=1e6)] = 0.1
-    gamma: Annotated[float, Domain(ge=0, lt=1)] = 0.0
-    """discount; 0 is natural for the one-step LFBL reward"""
-    hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (256, 256)
-    """actor and critic MLP sizes (d3rlpy's default; 64×64 updates twice as fast but places the
-    correction less precisely: docs/experiments.md)"""
-    random_steps: Annotated[int, Domain(ge=0)] = 1000
-    """online: uniform random actions before the first update"""
-    buffer_size: Annotated[int, Domain(ge=1, le=100_000_000)] = 1_000_000
-    """online: replay buffer capacity"""
-    eval_every: Annotated[int, Domain(ge=1)] = 500
-    """steps between held-out evaluations (a metrics.csv row)"""
-    checkpoint_every: Annotated[int, Domain(ge=1)] = 1000
-    holdout: Annotated[float, Domain(gt=0, lt=1)] = 0.2
-    """fraction of the log's episodes held out for evaluation"""
-    split_seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
-    """seed of the held-out split of the log's episodes, apart from ``seed`` so that every learner of a
-    run (any seed) is scored on the same held-out episodes; change it to see another split"""
-    eval_states: Annotated[int, Domain(ge=1)] = 4000
-    """held-out states scored per evaluation while training (the learning curve; the final scores in
-    evaluation.json use every held-out state)"""
-    select: Literal["best", "best-step", "last"] = "best"
-    """what is exported: best — the policy of the lowest validation loss among the evaluations
-    (validation episodes are split off the training ones, never the held-out ones), or the nominal
-    model (a zero correction, with a warning) where no policy beat it there; best-step — that policy
-    even if the nominal validates better; last — the final policy"""
-    validation: Annotated[float, Domain(gt=0, lt=1)] = 0.1
-    """fraction of the training episodes set aside to select the best policy on (select = best; a log
-    of one training episode selects on its training states)"""
-    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
-    device: Literal["cpu", "cuda"] = "cpu"
-    """where SAC trains: cpu, or cuda (the first GPU torch sees); the exported policy is a CPU file
-    either way"""
-    problem: ProblemConfig = ProblemConfig()
-
-
-def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.algos.SAC:
-    """d3rlpy's SAC with observations standardized by the given (fixed) mean and std."""
-    encoder = d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(config.hidden_units))
-    return d3rlpy.algos.SACConfig(
-        batch_size=config.batch_size,
-        gamma=config.gamma,
-        actor_learning_rate=config.actor_learning_rate,
-        critic_learning_rate=config.critic_learning_rate,
-        temp_learning_rate=config.temp_learning_rate,
-        initial_temperature=config.initial_temperature,
-        actor_encoder_factory=encoder,
-        critic_encoder_factory=encoder,
-        observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=mean, std=std),
-    ).create(device=torch_device(config.device))
-
-
-def torch_device(device: str) -> str:
-    """d3rlpy's name of ``device``.
-
-    Raises:
-        ConfigError: cuda on a machine where torch sees no CUDA device.
-    """
-    if device == "cuda":
-        if missing := cuda_missing():
-            raise ConfigError(
-                f"device = cuda, but {missing}: use --device cpu, or install a CUDA build of torch on a "
-                "machine with a GPU"
-            )
-        return "cuda:0"
-    return "cpu"
-
-
-def cuda_missing() -> str:
-    """Why torch cannot train on a GPU here ('' when it can)."""
-    if torch.cuda.is_available():
-        return ""
-    build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
-    return f"torch {torch.__version__} ({build}) sees no CUDA device here"
 
 
 def _finite(metrics: dict[str, float]) -> str | None:
@@ -499,7 +407,7 @@ class Trainer:
         return float(np.mean(loss))
 
     def export(self) -> dict:
-        """Write the policy (the best one, with select = best) as policy.pt (TorchScript) and
+        """Write the policy (the best one, with select = best) as policy.pt2 (torch.export) and
         policy.onnx, with correction.json and correction-onnx.json naming them; return the final
         numbers."""
         problem = self.config.problem
@@ -514,14 +422,14 @@ class Trainer:
             selected = self.best["step"]
         names = list(observation_features(problem))
         actor = SACActor(self.algo)  # a CPU copy: the collectors load it on any machine
-        export_torchscript(actor, len(names), self.run_dir.path / "policy.pt")
+        export_program(actor, len(names), self.run_dir.path / "policy.pt2")
         export_onnx(actor, len(names), self.run_dir.path / "policy.onnx")
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
         kind = "structured-policy" if structured else "residual-policy"
         nominal = self.nominal_validation_loss() if self.config.select == "best" else float("inf")
         fallback = not self.best["loss"] < nominal  # no policy beat the nominal model on validation
-        for name, policy in (("correction.json", "policy.pt"), ("correction-onnx.json", "policy.onnx")):
+        for name, policy in (("correction.json", "policy.pt2"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
             spec = NOMINAL_CORRECTION if fallback else {**spec, "coverage": self.coverage.to_json()}
             self.run_dir.write_json(name, {**spec, "fitted_for": fitted_for(self.log)})
@@ -539,6 +447,3 @@ NOMINAL_CORRECTION = {
     "gain": [[[0.0], [0.0]], [[0.0], [0.0]]],
 }
 """The zero correction: the nominal model itself, exported where no SAC policy beat it."""
-
-
-PRESETS = {"paper": Path(__file__).parent / "presets" / "paper.toml"}

@@ -29,7 +29,7 @@ A trial never raises: a learner that fails or diverges is recorded as failed wit
 sweep goes on. Running the same sweep into the same folder again skips finished trials (ok or failed;
 ``--retry-failed`` re-runs the failed ones) and starts interrupted ones over. Engines: a local process
 pool (default, :func:`run_local`) and Ray Tune (:mod:`learners.sweep_ray`); both run :func:`run_trial`,
-and :mod:`learners.sweep_run` runs a sweep on either (engines depend on this core, never back).
+and :mod:`learners.sweep_engines` runs a sweep on either (engines depend on this core, never back).
 """
 
 from __future__ import annotations
@@ -225,7 +225,7 @@ def _learner_config_class(learner: str) -> type:
         from learners.lstsq import LstsqConfig
 
         return LstsqConfig
-    from learners.sac import SACConfig
+    from learners.sac_config import SACConfig
 
     return SACConfig
 
@@ -261,7 +261,7 @@ def check_device(sweep_file: Path, sweep: Sweep, trials: list[dict[str, Any]], e
     and no GPU, and the local engine needs CUDA on this machine."""
     if sweep.learner != "sac":
         return
-    from learners.sac import SACConfig, cuda_missing
+    from learners.sac_config import SACConfig, cuda_missing
 
     if all(load_config(SACConfig, overrides=t["overrides"]).device == "cpu" for t in trials):
         return
@@ -291,11 +291,11 @@ def run_trial(trial: dict[str, Any], on_evaluation: Callable[[dict], object] | N
         config = load_config(_learner_config_class(trial["learner"]), overrides=trial["overrides"])
         with contextlib.redirect_stdout(io.StringIO()):
             if trial["learner"] == "lstsq":
-                from learners.runs import run_lstsq
+                from learners.run_learner import run_lstsq
 
                 evaluation = run_lstsq(config, Path(trial["log"]), out, quiet=True)
             else:
-                from learners.runs import run_sac
+                from learners.run_learner import run_sac
 
                 evaluation = run_sac(config, Path(trial["log"]), out, quiet=True, on_evaluation=on_evaluation)
         if "evaluate_by" in evaluation:  # nothing to score on without a simulated plant

@@ -14,7 +14,7 @@ import functools
 import numpy as np
 import polars as pl
 
-from lfbl_data.schema import Field, Group, Message
+from lfbl_data.declare import Field, Group, Message
 
 HEADER = b"\x00\x01\x00\x00"
 """CDR_LE: representation 0x0001 (plain CDR, little endian), options 0."""

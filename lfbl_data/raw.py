@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lfbl_data.cdr import HEADER, HEADER_WORD, CdrError, payloads_of, records_of
-from lfbl_data.schema import RAW_PREFIX, ROS2_PACKAGE
+from lfbl_data.declare import ROS2_PACKAGE
+from lfbl_data.schema import RAW_PREFIX
 
 FIELDS_KEY = "lfbl.fields"
 """The channel metadata key holding ``[[source name, width], ...]`` in the message's order."""

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import polars as pl
 
 from lfbl_data import foxglove
+from lfbl_data.declare import ROS2_PACKAGE, Field, Group, Message, Points, fields_of
 
 FORMAT_VERSION = "3"
 """Bumped when the layout or a field's meaning changes. 2: one chunk per episode, CRC'd metadata,
@@ -42,160 +43,21 @@ START_TOPIC = "/lfbl/start"
 LOSS_TOPIC = "/lfbl/loss"
 RAW_PREFIX = "/lfbl/raw"
 RAW_TITLE = "lfbl.Raw"
-ROS2_PACKAGE = "lfbl"
-"""The package of lfbl's ROS 2 message types: ``lfbl/msg/Step``."""
 
-
-@dataclass(frozen=True)
-class Field:
-    """One value of a message."""
-
-    name: str
-    kind: str = "number"
-    """its JSON type: number, integer or boolean (in CDR: float64, int64, bool)"""
-    unit: str = ""
-    doc: str = ""
-    required: bool = True
-    """every message holds it (optional: only where the source measured it)"""
-
-
-@dataclass(frozen=True)
-class Group:
-    """A named sub-object of fields (or of groups): ``x`` with ``p_x, p_y, psi, V, beta``."""
-
-    name: str
-    members: tuple[Field | Group, ...]
-    doc: str = ""
-    required: bool = True
-    type: str = ""
-    """its ROS 2 message type (``State``: ``lfbl/State``), for groups of CDR messages"""
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(m.name for m in self.members)
-
-
-@dataclass(frozen=True)
-class Points:
-    """A list of (x, y) points, e.g. a track's centreline."""
-
-    name: str
-    unit: str = ""
-    doc: str = ""
-
-
-@dataclass(frozen=True)
-class Message:
-    """A topic's message, declared once."""
-
-    topic: str
-    title: str
-    description: str
-    rate: str
-    """when the message is written (for the README's table)"""
-    members: tuple[Field | Group | Points, ...]
-    cdr: bool = False
-    """written as a ROS 2 CDR message with a ros2msg schema (format 3's per-step topics); else JSON"""
-
-    @property
-    def ros2_name(self) -> str:
-        """The ROS 2 type name, the schema name in a log: ``lfbl/msg/Step``."""
-        return f"{ROS2_PACKAGE}/msg/{self.title.removeprefix('lfbl.')}"
-
-    @property
-    def ros2msg(self) -> str:
-        """The ``ros2msg`` schema: this message's fields, then each group's type after a line of '='
-        (the layout ROS 2 bags and Foxglove use); units and meanings as comments."""
-        text, types = _ros2_fields(self.members), {}
-        for member in self.members:
-            if isinstance(member, Group):
-                types.setdefault(member.type, _ros2_fields(member.members))
-        for name, fields in types.items():
-            text += f"{'=' * 80}\nMSG: {ROS2_PACKAGE}/{name}\n{fields}"
-        return text
-
-    @property
-    def json_schema(self) -> dict:
-        return {
-            "title": self.title,
-            "description": self.description,
-            **_object(self.members),
-        }
-
-    @property
-    def polars_schema(self) -> pl.Schema:
-        return pl.Schema({m.name: _polars(m) for m in self.members})
-
-    def group(self, name: str) -> Group:
-        return next(m for m in self.members if isinstance(m, Group) and m.name == name)
-
-
-_ROS2 = {"number": "float64", "integer": "int64", "boolean": "bool"}
-
-
-def ros2_field(name: str) -> str:
-    """A field's ROS 2 name: lower case, as ROS 2 requires (``x.V`` is ``/lfbl/step.x.v`` in Foxglove)."""
-    return name.lower()
-
-
-def _ros2_fields(members: tuple) -> str:
-    assert len({ros2_field(m.name) for m in members}) == len(members), "ROS 2 names must stay distinct"
-    lines = []
-    for m in members:
-        kind = f"{ROS2_PACKAGE}/{m.type}" if isinstance(m, Group) else _ROS2[m.kind]
-        unit = f" [{m.unit}]" if getattr(m, "unit", "") else ""
-        comment = f"{m.doc}{unit}".strip()
-        lines.append(f"{kind} {ros2_field(m.name)}" + (f"  # {comment}" if comment else ""))
-    return "\n".join(lines) + "\n"
-
-
-def _json(member: Field | Group | Points) -> dict:
-    if isinstance(member, Group):
-        return {**_object(member.members), **({"description": member.doc} if member.doc else {})}
-    if isinstance(member, Points):
-        point = _object((Field("x", unit=member.unit), Field("y", unit=member.unit)))
-        return {"type": "array", "items": point, "description": member.doc}
-    described = f"{member.doc} [{member.unit}]" if member.unit else member.doc
-    return {"type": member.kind, **({"description": described} if described else {})}
-
-
-def _object(members: tuple) -> dict:
-    return {
-        "type": "object",
-        "properties": {m.name: _json(m) for m in members},
-        "required": [m.name for m in members if getattr(m, "required", True)],
-    }
-
-
-_POLARS = {"number": pl.Float64(), "integer": pl.Int64(), "boolean": pl.Boolean()}
-
-
-def _polars(member: Field | Group | Points) -> pl.DataType:
-    if isinstance(member, Group):
-        return pl.Struct({m.name: _polars(m) for m in member.members})
-    if isinstance(member, Points):
-        return pl.List(pl.Struct({"x": pl.Float64(), "y": pl.Float64()}))
-    return _POLARS[member.kind]
-
-
-def _fields(*specs: tuple[str, str, str]) -> tuple[Field, ...]:
-    return tuple(Field(name, unit=unit, doc=doc) for name, unit, doc in specs)
-
-
-STATE = _fields(
+STATE = fields_of(
     ("p_x", "m", "position x"),
     ("p_y", "m", "position y"),
     ("psi", "rad", "heading ψ"),
     ("V", "m/s", "speed"),
     ("beta", "rad", "slip angle β"),
 )
-INPUT = _fields(
+INPUT = fields_of(
     ("accel", "m/s²", "acceleration a (V̇ = a on the model)"), ("slip_rate", "rad/s", "slip rate β̇")
 )
-VIRTUAL = _fields(("a_x", "m/s²", "output acceleration x"), ("a_y", "m/s²", "output acceleration y"))
-OUTPUT = _fields(("p_x", "m", "position x"), ("p_y", "m", "position y"))
-OUTPUT_RATE = _fields(("v_x", "m/s", "velocity x"), ("v_y", "m/s", "velocity y"))
-XI = _fields(
+VIRTUAL = fields_of(("a_x", "m/s²", "output acceleration x"), ("a_y", "m/s²", "output acceleration y"))
+OUTPUT = fields_of(("p_x", "m", "position x"), ("p_y", "m", "position y"))
+OUTPUT_RATE = fields_of(("v_x", "m/s", "velocity x"), ("v_y", "m/s", "velocity y"))
+XI = fields_of(
     ("p_x", "m", "position x"),
     ("v_x", "m/s", "velocity x"),
     ("p_y", "m", "position y"),
@@ -314,13 +176,13 @@ CARRACING_MESSAGE = Message(
         STEP,
         Group(
             "command",
-            _fields(("steer", "", "−1 (left) … 1"), ("gas", "", "0 … 1"), ("brake", "", "0 … 1")),
+            fields_of(("steer", "", "−1 (left) … 1"), ("gas", "", "0 … 1"), ("brake", "", "0 … 1")),
             "the command sent to the env",
             type="Command",
         ),
         Group(
             "extra",
-            _fields(
+            fields_of(
                 ("yaw_rate", "rad/s", "the hull's yaw rate"),
                 ("omega_fl", "rad/s", "wheel speed, front left"),
                 ("omega_fr", "rad/s", "wheel speed, front right"),

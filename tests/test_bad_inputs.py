@@ -78,18 +78,18 @@ def inputs(tmp_path_factory) -> Path:
     (d / "policy").mkdir()
     _write_json(
         d / "policy" / "correction.json",
-        {"kind": "residual-torchscript", "features": ["V"], "policy": "policy.pt", "action_scale": [1, 1]},
+        {"kind": "residual-policy", "features": ["V"], "policy": "policy.pt2", "action_scale": [1, 1]},
     )
-    shutil.copy(d / "garbage.pt", d / "policy" / "policy.pt")
+    shutil.copy(d / "garbage.pt", d / "policy" / "policy.pt2")
     (d / "nopolicy").mkdir()
     shutil.copy(d / "policy" / "correction.json", d / "nopolicy" / "correction.json")
     (d / "other_model").mkdir()
     _write_json(
         d / "other_model" / "correction.json",
-        {"kind": "residual-torchscript", "features": ["V", "sin_beta", "cos_beta"], "policy": "policy.pt"}
+        {"kind": "residual-policy", "features": ["V", "sin_beta", "cos_beta"], "policy": "policy.pt2"}
         | {"action_scale": [1, 1]},
     )
-    shutil.copy(FIXTURES / "pedal_net.pt", d / "other_model" / "policy.pt")  # takes 2 inputs, not 3
+    shutil.copy(FIXTURES / "pedal_net.pt2", d / "other_model" / "policy.pt2")  # takes 2 inputs, not 3
     sweep = 'learner = "lstsq"\nlog = "log.mcap"\nseeds = [0, 1]\n[grid]\nholdout = [0.2, 0.3]\n'
     (d / "sweep_key.toml").write_text(sweep.replace("holdout = [", "hold_out = ["))
     (d / "sweep_seeds.toml").write_text(sweep.replace("seeds = [0, 1]", "seeds = [0, 0]"))
@@ -233,8 +233,8 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("lag correction on the bicycle", "lfbl-collect", [*COLLECT, "--controller", "{in}/lag.json"]),
     ("correction for the pursuit", "lfbl-collect", [*RACING, "--policy", "pursuit", "--controller", "{in}/lag.json"]),
     ("correction not JSON", "lfbl-collect", [*COLLECT, "--controller", "{in}/image.png"]),
-    ("garbage policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/policy"]),
-    ("missing policy.pt", "lfbl-collect", [*COLLECT, "--controller", "{in}/nopolicy"]),
+    ("garbage policy.pt2", "lfbl-collect", [*COLLECT, "--controller", "{in}/policy"]),
+    ("missing policy.pt2", "lfbl-collect", [*COLLECT, "--controller", "{in}/nopolicy"]),
     ("policy of another model", "lfbl-collect", [*COLLECT, "--controller", "{in}/other_model"]),
     # lfbl-collect carracing
     ("stack without net", "lfbl-collect", [*RACING, "--policy", "stack"]),
@@ -568,7 +568,7 @@ def test_a_second_learner_on_the_same_folder_is_refused_until_the_first_ends(inp
 
     out = tmp_path / "lstsq"
     holder = subprocess.Popen(
-        [sys.executable, "-c", f"from learners.run_dir import RunDir; run = RunDir({str(out)!r}); run.claim(); "
+        [sys.executable, "-c", f"from learners.learner_folder import RunDir; run = RunDir({str(out)!r}); run.claim(); "
          "print('held', flush=True); import time; time.sleep(60)"],
         stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
     )  # fmt: skip

@@ -144,4 +144,4 @@ def test_a_tiny_net_beats_the_best_constant_predictor(tmp_path, e2_log):
     assert samples.height > 150
     _, stats = fit_preprocess(samples, PreprocessConfig(hidden=32, epochs=60), tmp_path / "pre")
     assert stats["heldout_mse"] < 0.25 * stats["constant_mse"]
-    assert (tmp_path / "pre" / "metrics.csv").is_file() and (tmp_path / "pre" / "model.pt").is_file()
+    assert (tmp_path / "pre" / "metrics.csv").is_file() and (tmp_path / "pre" / "model.pt2").is_file()

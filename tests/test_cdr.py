@@ -12,7 +12,7 @@ from mcap.writer import Writer
 from polars.testing import assert_frame_equal
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from lfbl_data import cdr, lfbl_loss, read_log, schema
+from lfbl_data import cdr, declare, lfbl_loss, read_log, schema
 from lfbl_data.records import LogFormatError
 from tests.helpers import FIXTURES, check_against_schemas
 
@@ -26,13 +26,13 @@ def typestore():
     return store
 
 
-def _flat(value, message: schema.Message) -> dict[str, object]:
+def _flat(value, message: declare.Message) -> dict[str, object]:
     """A decoded message object as frame columns (``x.V`` from ``x.v``)."""
     row = {}
     for name, _ in cdr.fields(message):
         node = value
         for part in name.split("."):
-            node = getattr(node, schema.ros2_field(part))
+            node = getattr(node, declare.ros2_field(part))
         row[name] = node
     return row
 
@@ -104,7 +104,7 @@ def test_rosbags_parses_every_definition_and_serializes_the_same_bytes():
     for message in CDR_MESSAGES:
         values = {}
         for member in message.members:
-            width = len(member.members) if isinstance(member, schema.Group) else None
+            width = len(member.members) if isinstance(member, declare.Group) else None
             kind = member.members[0].kind if width else member.kind
             draw = {
                 "number": lambda shape: rng.normal(size=shape),

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from collectors.collection.bicycle import BicycleCollectConfig
 from learners.lstsq import LstsqConfig
-from learners.sac import SACConfig
+from learners.sac_config import SACConfig
 from lfbl_data import read_log
 from lfbl_data.config import ConfigError, Domain, as_override, domain_of, load_config
 from tests.helpers import FIXTURES

@@ -21,7 +21,7 @@ from collectors.control.coverage import Coverage, CoveredStructured
 from collectors.control.features import FEEDBACK_FEATURES, feedback_features
 from collectors.plants.carracing import CARRACING_MODEL
 from learners.offline import HORIZONS, drive_predictors
-from learners.runs import feedback_warnings
+from learners.run_learner import feedback_warnings
 from lfbl_data import read_log
 from tests.helpers import run_cli
 

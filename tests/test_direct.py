@@ -19,7 +19,7 @@ from learners.direct import DirectTrainer
 from learners.direct_model import DEFAULT_INPUTS, DirectConfig, feature_names, resolved, step_losses, tensors
 from learners.evaluate import controller_of, model_of
 from learners.offline import offline_losses
-from learners.runs import run_direct
+from learners.run_learner import run_direct
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.schema import columns
@@ -59,7 +59,7 @@ def test_zero_output_is_the_nominal_model(fixture_log, tmp_path):
 
 
 def test_the_exported_correction_is_the_inverse_the_scorer_sees(fixture_log, tmp_path):
-    """TorchScript and ONNX files hold the trained law: the offline scorer's implied v and loss for the
+    """The torch.export and ONNX files hold the trained law: the offline scorer's implied v and loss for the
     loaded correction equal the learner's own, on every held-out step."""
     run_direct(dataclasses.replace(QUICK, target="discrete"), fixture_log, tmp_path / "run", quiet=True)
     log = read_log(fixture_log)

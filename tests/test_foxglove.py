@@ -131,7 +131,7 @@ def test_json_and_polars_schemas_come_from_the_same_declaration():
 def _ros2_paths(message) -> set[str]:
     """Every plottable message path of a CDR message, as Foxglove names it (lower-case fields)."""
     from lfbl_data import cdr
-    from lfbl_data.schema import ros2_field
+    from lfbl_data.declare import ros2_field
 
     return {
         f"{message.topic}." + ".".join(ros2_field(part) for part in name.split("."))

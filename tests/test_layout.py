@@ -74,6 +74,20 @@ def test_no_function_in_the_packages_is_over_sixty_lines():
     assert not long, long
 
 
+MAX_MODULE_LINES = 500
+
+
+def test_no_module_in_the_packages_is_over_five_hundred_lines():
+    """A file that long holds two ideas: split it where they part."""
+    long = {
+        str(path.relative_to(ROOT)): n
+        for package in LAYERS
+        for path in _modules(package)
+        if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"
+
+
 def _imported_modules(tree: ast.AST, known: set[str]) -> set[str]:
     """The project modules a module imports (function-level imports too), by dotted name."""
     names = set()

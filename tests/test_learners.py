@@ -19,7 +19,8 @@ from collectors.control.features import STRUCTURED_FEATURES
 from learners.evaluate import compare, model_of, one_step_loss, plant_of, split_episodes
 from learners.lstsq import LstsqConfig, fit_lstsq
 from learners.problem import LFBLEnv, ProblemConfig, residual_transitions, to_mdp_dataset
-from learners.sac import SACConfig, Trainer, TrainingDiverged
+from learners.sac import Trainer, TrainingDiverged
+from learners.sac_config import SACConfig
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.errors import LfblError
@@ -114,7 +115,7 @@ def test_tiny_offline_sac_lowers_the_heldout_loss(tmp_path, explored_log):
     rows = metrics(tmp_path / "sac")
     assert float(rows[-1]["heldout_loss"]) < 0.5 * float(rows[0]["heldout_loss"])
     assert np.isfinite(result["heldout_loss"])
-    assert (tmp_path / "sac" / "policy.pt").is_file() and (tmp_path / "sac" / "correction.json").is_file()
+    assert (tmp_path / "sac" / "policy.pt2").is_file() and (tmp_path / "sac" / "correction.json").is_file()
 
 
 @pytest.mark.slow
@@ -189,7 +190,7 @@ def test_resumed_run_takes_the_same_updates(tmp_path, explored_log, mode):
 
 
 def test_paper_preset_runs_online_with_its_tracking_reward(tmp_path, explored_log):
-    from learners.sac import PRESETS
+    from learners.sac_config import PRESETS
 
     config = load_config(SACConfig, [PRESETS["paper"]], ["steps=40", "random_steps=20", "eval_every=20"])
     assert (config.gamma, config.batch_size, config.temp_learning_rate) == (0.99, 100, 0.0)
@@ -209,11 +210,11 @@ def test_a_used_folder_is_replaced_only_with_overwrite_and_then_entirely(tmp_pat
     log, out = str(FIXTURES / "bicycle_small.mcap"), tmp_path / "run"
     code, _, err = invoke("lfbl-learn", ["sac", "--log", log, "--out", str(out), "--steps", "20", "--quiet"])
     assert code == 0, err
-    assert (out / "policy.pt").is_file() and (out / "checkpoints").is_dir()
+    assert (out / "policy.pt2").is_file() and (out / "checkpoints").is_dir()
     argv = ["lstsq", "--log", log, "--out", str(out)]
     code, _, err = invoke("lfbl-learn", argv)
     assert code == 2 and "already holds a finished lfbl-learn sac run" in err and "--overwrite" in err, err
-    assert (out / "policy.pt").is_file()  # nothing touched
+    assert (out / "policy.pt2").is_file()  # nothing touched
     code, _, err = invoke("lfbl-learn", [*argv, "--overwrite"])
     assert code == 0, err
     names = {p.name for p in out.iterdir()} - {".lfbl-learn.lock"}
@@ -263,7 +264,7 @@ def test_the_exported_policy_is_the_best_on_validation_or_the_last(tmp_path, fix
 def test_sac_exports_the_nominal_model_where_no_policy_beats_it_on_validation(tmp_path, fixture_log):
     """20 steps are not enough to beat the nominal model on the fixture log: the export is the zero
     correction, said in a warning; "best-step" exports the best policy anyway."""
-    from learners.runs import run_sac
+    from learners.run_learner import run_sac
 
     evaluation = run_sac(tiny("offline", steps=20, eval_every=10), fixture_log, tmp_path / "s", quiet=True)
     assert evaluation["training"]["exported"] == "nominal"
@@ -279,7 +280,7 @@ def test_sac_exports_the_nominal_model_where_no_policy_beats_it_on_validation(tm
 
 def test_an_ensemble_is_the_mean_of_its_members_and_refuses_mixed_kinds(tmp_path, fixture_log):
     from collectors.control.corrections import CorrectionFileError, EnsembleStructured
-    from learners.runs import run_ensemble, run_lstsq
+    from learners.run_learner import run_ensemble, run_lstsq
 
     for name, ridge in (("a", 0.0), ("b", 1e-3)):
         run_lstsq(LstsqConfig(ridge=ridge), fixture_log, tmp_path / name, quiet=True)

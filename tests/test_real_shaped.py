@@ -21,7 +21,7 @@ from collectors.recorded.sources import Series
 from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
 from learners.direct_model import DEFAULT_INPUTS, DirectConfig
 from learners.lstsq import LstsqConfig
-from learners.runs import nominal_warnings, run_direct, run_lstsq
+from learners.run_learner import nominal_warnings, run_direct, run_lstsq
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.files import json_safe

@@ -33,7 +33,7 @@ from collectors.recorded.synthetic import (
     write_csv,
 )
 from learners.lstsq import LstsqConfig
-from learners.runs import run_lstsq
+from learners.run_learner import run_lstsq
 from lfbl_data import read_log
 from lfbl_data.config import ConfigError, load_config
 from lfbl_data.schema import columns
@@ -187,7 +187,7 @@ def test_the_registry_names_each_plant_and_how_it_is_scored():
 
 
 def test_a_sweep_runs_on_a_recorded_log(tmp_path, imported):
-    from learners.sweep_run import run_sweep
+    from learners.sweep_engines import run_sweep
 
     shutil.copy(imported["csv"], tmp_path / "rec.mcap")
     (tmp_path / "s.toml").write_text(

@@ -12,9 +12,10 @@ import pytest
 from analysis.report import build_report
 from collectors.collection.bicycle import BicycleCollectConfig, collect_bicycle
 from learners.evaluate import model_of, split_episodes
+from learners.learner_folder import RunDir
 from learners.lstsq import LstsqConfig, fit_lstsq
-from learners.run_dir import RunDir
-from learners.sac import SACConfig, Trainer
+from learners.sac import Trainer
+from learners.sac_config import SACConfig
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.tracking import episode_tracking
@@ -126,7 +127,7 @@ def test_the_seed_spread_is_reported_per_task_from_each_seeds_gap(full_run):
 def test_a_learner_fitted_on_another_log_is_named(tmp_path, full_run):
     """A learner folder copied from another run is scored on this run's log, with a warning that
     its numbers are on another log's episodes; one fitted on this log gets none."""
-    from learners.runs import log_inputs
+    from learners.run_learner import log_inputs
 
     run = tmp_path / "other"
     collect(run / "logs" / "train.mcap", episodes=10)
@@ -159,7 +160,7 @@ def test_the_report_and_every_evaluation_json_agree_on_episodes_and_numbers(tmp_
     """Three learners of one run (two SAC seeds among them) hold out the same episodes (one split
     per log), all of them scored: the report's nominal, oracle and learned numbers equal each
     learner's evaluation.json to the printed digit."""
-    from learners.runs import run_lstsq, run_sac
+    from learners.run_learner import run_lstsq, run_sac
 
     run = tmp_path / "run"
     log = collect(run / "logs" / "train.mcap", episodes=20)
@@ -185,7 +186,7 @@ def test_the_report_and_every_evaluation_json_agree_on_episodes_and_numbers(tmp_
 
 
 def test_a_learner_fitted_for_another_model_is_left_out_and_the_rest_reported(tmp_path, full_run):
-    from learners.runs import run_lstsq
+    from learners.run_learner import run_lstsq
 
     run = tmp_path / "other-model"
     config = load_config(BicycleCollectConfig, overrides=["episodes=10", "model.l_r=0.8"])

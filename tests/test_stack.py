@@ -12,6 +12,7 @@ import polars as pl
 import pytest
 from numpy.testing import assert_allclose
 
+from analysis.carracing_markdown import versus_nominal
 from analysis.carracing_report import (
     PHASES,
     centre_distance,
@@ -23,7 +24,6 @@ from analysis.carracing_report import (
     stack_loss,
     stack_settings,
     track_references,
-    versus_nominal,
     with_limit,
     with_phases,
 )
@@ -59,7 +59,7 @@ from tests.helpers import FIXTURES, check_against_schemas, run_cli
 
 pytestmark = pytest.mark.slow  # make test-fast skips this module
 
-PEDAL_NET = FIXTURES / "pedal_net.pt"
+PEDAL_NET = FIXTURES / "pedal_net.pt2"
 
 
 def test_steering_map_round_trips_beta_and_front_wheel_angle():

@@ -12,7 +12,7 @@ from polars.testing import assert_frame_equal
 
 from analysis.sweep_report import build_sweep_report
 from learners.sweep import load_sweep, settings_of
-from learners.sweep_run import run_sweep
+from learners.sweep_engines import run_sweep
 from lfbl_data import LogFormatError, read_log
 from lfbl_data.config import ConfigError
 from tests.helpers import run_cli

@@ -10,7 +10,7 @@ import pytest
 
 from collectors.collection.tasks import E1, load_task, load_tasks
 from learners.lstsq import LstsqConfig
-from learners.runs import run_lstsq
+from learners.run_learner import run_lstsq
 from lfbl_data.config import ConfigError
 from tests.helpers import FIXTURES, ROOT
 

@@ -79,7 +79,7 @@ class CarRacingCollectConfig:
     hold_steps: Annotated[int, Domain(ge=1, le=100_000)] = 10
     """steps each random command (hold-random) or random v offset (stack) is held for"""
     preprocess: str = ""
-    """stack: the preprocessing net, model.pt or its folder from lfbl-learn preprocess"""
+    """stack: the preprocessing net, model.pt2 or its folder from lfbl-learn preprocess"""
     correction: str = ""
     """stack: a learned correction (correction.json or its folder from lfbl-learn) added to the
     nominal controller"""
@@ -170,7 +170,7 @@ class CarRacingCollectConfig:
             )
         if self.policy == "stack" and not self.preprocess:
             raise ValueError(
-                "the stack needs the preprocessing net: --preprocess PATH (model.pt from lfbl-learn "
+                "the stack needs the preprocessing net: --preprocess PATH (model.pt2 from lfbl-learn "
                 "preprocess)"
             )
 

@@ -5,8 +5,8 @@ any learner code:
 
 - ``{"kind": "structured-linear", "features": [...], "offset": [[...], [...]], "gain": [[[...]]]}``:
   Δβ(x) = W_β φ(x) (W_β: 2 × F) and Δα(x) = W_α φ(x) (W_α: 2 × 2 × F), the least-squares form;
-- ``{"kind": "residual-policy", "features": [...], "policy": "policy.pt", "action_scale": [...]}``:
-  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a SAC actor's mean action, a TorchScript file or
+- ``{"kind": "residual-policy", "features": [...], "policy": "policy.pt2", "action_scale": [...]}``:
+  Δu(x, v) = action_scale ⊙ π(φ(x, v)) with π a SAC actor's mean action, a torch.export program or
   (``"policy": "policy.onnx"``, as ``correction-onnx.json`` names it) an ONNX file run on onnxruntime;
 - ``{"kind": "structured-policy", ...}``: (Δβ, Δα) = action_scale ⊙ π(φ(x)), six numbers.
 
@@ -68,8 +68,8 @@ class LinearStructuredCorrection:
 
 class PolicyCorrection:
     """A policy π on named features, its action scaled by ``action_scale``: π maps a float32 array
-    of features (rows, F) to actions (rows, A) — a TorchScript module from a file, or a learner's
-    own ``predict`` while it trains."""
+    of features (rows, F) to actions (rows, A) — a torch.export program or an ONNX model from a file,
+    or a learner's own ``predict`` while it trains."""
 
     def __init__(
         self, names: tuple[str, ...], policy: Callable[[np.ndarray], np.ndarray], action_scale: np.ndarray
@@ -99,14 +99,16 @@ class PolicyStructured(PolicyCorrection):
 
 
 def load_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    """A policy file as a numpy function: ``.onnx`` runs on onnxruntime, anything else is TorchScript.
+    """A policy file as a numpy function: ``.onnx`` runs on onnxruntime, ``.pt2`` is a torch.export
+    program, anything else TorchScript (what lfbl wrote before torch deprecated it).
 
     Raises:
         CorrectionFileError: the file is missing or is not such a model.
     """
     if not path.is_file():
         raise CorrectionFileError(f"the correction's policy file '{path}' does not exist")
-    return load_onnx(path) if path.suffix == ".onnx" else load_torchscript(path)
+    loaders = {".onnx": load_onnx, ".pt2": load_program}
+    return loaders.get(path.suffix, load_torchscript)(path)
 
 
 def load_onnx(path: Path) -> Callable[[np.ndarray], np.ndarray]:
@@ -125,8 +127,28 @@ def load_onnx(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
+def load_program(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """A ``torch.export`` program from ``path`` as a numpy function (only these files need torch).
+
+    Raises:
+        CorrectionFileError: the file is not a saved program.
+    """
+    import torch
+
+    try:
+        module = torch.export.load(str(path)).module()
+    except Exception as err:  # torch raises many kinds (zip, pickle, version) for a file that is not one
+        raise CorrectionFileError(f"'{path}' is not a torch.export program ({first_line(err)})") from None
+
+    def policy(phi: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return module(torch.as_tensor(phi)).numpy()
+
+    return policy
+
+
 def load_torchscript(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    """A TorchScript module from ``path`` as a numpy function (only these corrections need torch).
+    """A TorchScript module from ``path`` (lfbl's files before torch.export) as a numpy function.
 
     Raises:
         CorrectionFileError: the file is not a TorchScript module.
@@ -292,13 +314,15 @@ def policy_probe(width: int) -> np.ndarray:
 
 def _checked_policy(spec: dict, kind: str, names: tuple[str, ...], path: Path) -> PolicyCorrection:
     if not isinstance(spec.get("policy"), str):
-        raise CorrectionFileError(f"'{path}': 'policy' must name the TorchScript file beside it")
+        raise CorrectionFileError(
+            f"'{path}': 'policy' must name the policy file beside it (policy.pt2 or policy.onnx)"
+        )
     actions = ACTIONS[kind]
     scale = _array(spec, "action_scale", (actions,), path)
     policy = load_policy(path.parent / spec["policy"])
     try:  # a module of another model fails here, not in the middle of a rollout
         probe = np.asarray(policy(policy_probe(len(names))), dtype=float)
-    except Exception as err:  # TorchScript raises its own error types for wrong inputs
+    except Exception as err:  # torch and onnxruntime raise their own error types for wrong inputs
         raise CorrectionFileError(
             f"'{path.parent / spec['policy']}' does not take {len(names)} features ({type(err).__name__}): "
             "it is not this correction's policy"

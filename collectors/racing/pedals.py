@@ -12,19 +12,21 @@ from lfbl_data.errors import LfblError, first_line
 
 
 class PedalMapError(LfblError):
-    """The preprocessing net's file is missing or is not a (a, V) → (gas, brake) TorchScript model."""
+    """The preprocessing net's file is missing or is not a (a, V) → (gas, brake) model."""
 
 
 def load_pedal_map(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
-    """The preprocessing net at ``path`` (``model.pt``, ``model.onnx`` or their folder, which means
-    ``model.pt``) as a numpy function: rows of (desired acceleration, speed) → rows of (gas, brake)."""
+    """The preprocessing net at ``path`` (``model.pt2``, ``model.onnx`` or their folder, which means
+    ``model.pt2``, or an older lfbl's TorchScript ``model.pt``) as a numpy function: rows of (desired
+    acceleration, speed) → rows of (gas, brake)."""
     path = Path(path)
     if path.is_dir():
-        path = path / "model.pt"
+        legacy = path / "model.pt"
+        path = legacy if legacy.is_file() and not (path / "model.pt2").is_file() else path / "model.pt2"
     if not path.is_file():
         raise PedalMapError(
             f"preprocessing net '{path}' does not exist: train one with 'lfbl-learn preprocess' (make e2) "
-            "and pass its model.pt or model.onnx (or folder)"
+            "and pass its model.pt2 or model.onnx (or folder)"
         )
     probe = PEDAL_PROBE.astype(np.float32)
     try:

@@ -20,7 +20,7 @@ Per step, from the car's measured position and velocity:
 5. Steer: β is integrated (clamped to what the steering range allows) and mapped to the front wheel
    angle δ_f = atan((l_f + l_r)/l_r · tan β), then to CarRacing's steer = −δ_f (its wheels' target
    angle in radians).
-6. Pedal: the preprocessing net (a TorchScript file from ``lfbl-learn preprocess``) maps (a, V) to
+6. Pedal: the preprocessing net (a torch.export file from ``lfbl-learn preprocess``) maps (a, V) to
    (gas, brake).
 7. Recover: when the car spins (|β| over ``spin_slip``) or faces away from the track ahead, planning
    stops: brake with the wheels straight, steer back toward the track, replan once aligned.

@@ -13,7 +13,7 @@ from typing import Any
 
 import polars as pl
 
-from learners.run_dir import RunDir
+from learners.learner_folder import RunDir
 from learners.sweep import (
     Engine,
     asha_schedule,

@@ -71,8 +71,8 @@ def run_lstsq(
     (on E1 and on ``tasks``, :class:`collectors.collection.tasks.TaskFile`, where the plant is simulated);
     ``overwrite`` replaces a run already in ``out``."""
     from collectors.control.coverage import data_coverage
+    from learners.learner_folder import RunDir
     from learners.lstsq import fit_lstsq
-    from learners.run_dir import RunDir
 
     run = RunDir(out)
     run.check_new("lstsq", overwrite)  # before the work, not after it
@@ -153,9 +153,10 @@ def evaluate(learned: LinearizingController, log: Log, heldout, tasks: tuple = (
     return {**scores, "evaluate_by": DRIVE_IT} if kind.evaluation == "drive" else scores
 
 
-def nominal_warnings(evaluation: dict) -> list[str]:
+def nominal_warnings(evaluation: dict, learner: str = "") -> list[str]:
     """Warnings when the learned correction scores worse than the nominal model on held-out steps, and
-    where its implied virtual input did not solve its law."""
+    where its implied virtual input did not solve its law (``learner``: who fitted it, so the advice
+    does not point a learner at itself)."""
     warnings = []
     unsolved = evaluation.get("implied_v_unsolved", {}).get("learned", {"steps": 0})
     if unsolved["steps"]:
@@ -181,11 +182,15 @@ def nominal_warnings(evaluation: dict) -> list[str]:
     learned, nominal = loss.get("learned", float("nan")), loss.get("nominal", float("nan"))
     if not learned > nominal:  # NaN compares False: a missing score warns elsewhere
         return warnings
+    advice = (
+        ""
+        if learner == "direct"
+        else ", or try lfbl-learn direct, which starts from the nominal and keeps it unless the data beats it"
+    )
     warnings.append(
         f"the learned correction is worse than the nominal model on the held-out steps (loss "
         f"{learned:.3e}, {learned / nominal:.3g}× the nominal's {nominal:.3e}): drive with the nominal "
-        "model (no --controller), or try lfbl-learn direct, which starts from the nominal and keeps it "
-        "unless the data beats it"
+        f"model (no --controller){advice}"
     )
     return warnings
 
@@ -206,10 +211,10 @@ def feedback_warnings(learned: LinearizingController) -> list[str]:
     ]
 
 
-def with_warnings(evaluation: dict, *more: str) -> dict:
+def with_warnings(evaluation: dict, *more: str, learner: str = "") -> dict:
     """``evaluation`` with its ``warnings`` (the learner's own, then the nominal check), as written to
     evaluation.json and printed by lfbl-learn."""
-    return {**evaluation, "warnings": [*more, *nominal_warnings(evaluation)]}
+    return {**evaluation, "warnings": [*more, *nominal_warnings(evaluation, learner)]}
 
 
 def run_ensemble(
@@ -221,7 +226,7 @@ def run_ensemble(
 
     from collectors.control.corrections import check_fit, correction_path, ensemble_of, with_correction
     from learners.evaluate import common_heldout
-    from learners.run_dir import RunDir
+    from learners.learner_folder import RunDir
     from lfbl_data.errors import LfblError
 
     files = [correction_path(m).resolve() for m in members]
@@ -314,7 +319,7 @@ def run_direct(
     tasks: tuple = (),
     overwrite: bool = False,
 ) -> dict:
-    """Fit the direct-LFBL correction (a :class:`~learners.direct.DirectConfig`) in ``out``, or continue
+    """Fit the direct-LFBL correction (a :class:`~learners.direct_model.DirectConfig`) in ``out``, or continue
     it (``resume``), then evaluate it like every learner; ``overwrite`` replaces a run in ``out``."""
     from learners.direct import DirectTrainer
 
@@ -329,7 +334,7 @@ def run_direct(
                 f"{result['selected_epoch']}: validation loss {result['validation_loss_vs_nominal']:.3g}× "
                 f"the nominal's); wrote {trainer.run_dir.correction}"
             )
-        return _evaluated(trainer, log, tasks, result)
+        return _evaluated(trainer, log, tasks, result, "direct")
 
 
 def _checkpointed_log(
@@ -337,7 +342,7 @@ def _checkpointed_log(
 ) -> tuple[Path, Log]:
     """The log of a learner that checkpoints: the one a resumed run began on, or a new run's (its
     folder checked before the log is read)."""
-    from learners.run_dir import RunDir
+    from learners.learner_folder import RunDir
 
     if resume:
         log_path = resumed_log(out)
@@ -348,7 +353,7 @@ def _checkpointed_log(
     return log_path, read_learning_log(log_path)
 
 
-def _evaluated(trainer, log: Log, tasks: tuple, result: dict) -> dict:
+def _evaluated(trainer, log: Log, tasks: tuple, result: dict, learner: str) -> dict:
     """The exported correction scored like every learner's, on every held-out step; written to
     evaluation.json last (a folder with it holds a finished run)."""
     learned = exported_controller(log, trainer.run_dir.correction)
@@ -363,7 +368,7 @@ def _evaluated(trainer, log: Log, tasks: tuple, result: dict) -> dict:
         else []
     )
     scores = {**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result}
-    evaluation = with_warnings(scores, *fallback, *feedback_warnings(learned))
+    evaluation = with_warnings(scores, *fallback, *feedback_warnings(learned), learner=learner)
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 
@@ -378,7 +383,7 @@ def run_sac(
     on_evaluation=None,
     overwrite: bool = False,
 ) -> dict:
-    """Train SAC (a :class:`~learners.sac.SACConfig`) in ``out``, or continue it (``resume``: the log
+    """Train SAC (a :class:`~learners.sac_config.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction;
     ``on_evaluation`` gets each evaluation's metrics row as training goes."""
     from learners.sac import Trainer
@@ -402,4 +407,4 @@ def run_sac(
             )
             wrote = trainer.run_dir.correction
             print(f"trained {result['steps']} steps in {seconds}{chosen}; {loss}wrote {wrote}")
-        return _evaluated(trainer, log, tasks, result)
+        return _evaluated(trainer, log, tasks, result, "sac")
