@@ -82,7 +82,7 @@ E3_STACK := --policy stack --preprocess $(E3)/learn/preprocess --workers 2 --qui
 E3_EXPLORE := $(E3_STACK) --episodes 40 --set exploration=5.0 --set "input_noise=[10.0,0.3]"
 # Least squares on CarRacing: the bicycle's V·sin β feature (of the commanded slip) hurts the fit there.
 E3_LSTSQ := --set 'features=["one","V","cos_theta","sin_theta"]'
-# E3's SAC keeps the 64×64 networks its documented results were measured with (docs/experiments.md).
+# E3's SAC keeps the 64×64 networks its documented results were measured with (docs/experiments/e3-stack.md).
 E3_SAC := --steps 5000 --set "problem.residual_scale=[10.0,0.5]" --set problem.reward_scale=10.0 \
   --set "hidden_units=[64,64]" --quiet
 e3: $(BIN)/.installed

@@ -6,7 +6,8 @@ Every controller is scored on logged steps none of the candidates was fitted on
 position error after 5, 25 and 50 steps and the tail of the last) plus ``feedback``, the law's pull
 on the actuators' own state (:func:`feedback_gain`): a correction on the previous command or the
 steering joint's angle feeds back on its own output in closed loop, a loop no log recorded under
-another law shows. :func:`choose` is the rule; docs/experiments.md measures it against drives.
+another law shows. :func:`choose` is the rule; docs/experiments/know-before-you-drive.md measures it
+against drives.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ SCORES = (
 )
 """The offline scores ranked against the drive (lower is better for each)."""
 RULE = "open_loop_25"
-"""The score :func:`choose` ranks by (see docs/experiments.md, issue #38, for the measurement)."""
+"""The score :func:`choose` ranks by (see docs/experiments/know-before-you-drive.md, issue #38, for the measurement)."""
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ class DirectConfig:
     measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate. Not
     CarRacing's lag features: they are the actuators' state, which the law's own commands set, so a
     correction on them feeds back on itself in closed loop (on CarRacing they cut the one-step loss
-    48 % against 12 % without them, and spun the car: docs/experiments.md)"""
+    48 % against 12 % without them, and spun the car: docs/experiments/know-before-you-drive.md)"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=4096)] = (64, 64)
     """the MLP's hidden layers (model = mlp or linear+mlp)"""
     gains: Literal["auto", "learned", "nominal"] = "auto"

@@ -129,7 +129,7 @@ def resolved_target(config, log: Log):
     noise-free states, so it recovers the exact correction), the discrete target otherwise. A
     recorded car's states carry measurement noise and CarRacing's Box2D positions jitter from step to
     step; the continuous target's 6 h_p/Δt² turns 1 mm of either into 15 m/s² of acceleration noise at
-    Δt = 0.02 s (on CarRacing it made least squares leave the road: docs/experiments.md)."""
+    Δt = 0.02 s (on CarRacing it made least squares leave the road: docs/experiments/e3-stack.md)."""
     import dataclasses
 
     if config.target != "auto":

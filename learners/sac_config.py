@@ -35,7 +35,7 @@ class SACConfig:
     """discount; 0 is natural for the one-step LFBL reward"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=100_000)] = (256, 256)
     """actor and critic MLP sizes (d3rlpy's default; 64×64 updates twice as fast but places the
-    correction less precisely: docs/experiments.md)"""
+    correction less precisely: docs/experiments/e1-learners.md)"""
     random_steps: Annotated[int, Domain(ge=0)] = 1000
     """online: uniform random actions before the first update"""
     buffer_size: Annotated[int, Domain(ge=1, le=100_000_000)] = 1_000_000

@@ -139,7 +139,8 @@ class CarRacingCollectConfig:
     pursuit_steer_gain: Annotated[float, Domain(gt=0, le=100)] = 2.5
     """pursuit: the steer is this times the geometric wheel angle (1 is geometric pure pursuit; 2.5 is
     what the baseline was tuned with, when the project mistook the steer for a fraction of the
-    0.4 rad lock, and it drives better than 1 on the tuning tracks: docs/experiments.md)"""
+    0.4 rad lock, and it drives better than 1 on the tuning tracks:
+    docs/experiments/racing-at-the-limit.md)"""
     pixels: bool = False
     """render the 96×96 pixel observation every step (slow; physics is the same either way)"""
     pose_every: Annotated[int, Domain(ge=1)] = 10

@@ -27,7 +27,7 @@ class Coverage:
     the data's edge instead of extrapolating: a trust region for flexible corrections fitted on thin
     data. Opt-in (``correction_coverage``): a correction exact in its features (the bicycle's) extrapolates
     correctly, and on CarRacing the stack drives inside its logs' box (97 % of the steps: the spins of
-    the direct correction were not extrapolation; docs/experiments.md)."""
+    the direct correction were not extrapolation; docs/experiments/know-before-you-drive.md)."""
 
     low: np.ndarray
     high: np.ndarray

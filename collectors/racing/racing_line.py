@@ -4,8 +4,8 @@ Each centreline point c_i moves along its normal n_i by an offset e_i, |e_i| ≤
 the line p_i = c_i + e_i·n_i minimizes Σ‖p_{i−1} − 2p_i + p_{i+1}‖². With points about d apart that is
 Σ κ_i² d_i⁴: small where the line bends less and where its points lie closer together (the inside of a
 bend), so it trades curvature against length: it cuts each bend's apex, and the speed profile on it
-laps faster than on the centreline (measured in docs/experiments.md). A convex QP in e, solved once
-per track with Clarabel (as the planner is, without a modelling layer).
+laps faster than on the centreline (measured in docs/experiments/racing-at-the-limit.md). A convex
+QP in e, solved once per track with Clarabel (as the planner is, without a modelling layer).
 """
 
 from __future__ import annotations
