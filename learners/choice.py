@@ -43,7 +43,7 @@ SCORES = (
 )
 """The offline scores ranked against the drive (lower is better for each)."""
 RULE = "open_loop_25"
-"""The score :func:`choose` ranks by (see docs/experiments/know-before-you-drive.md, issue #38, for the measurement)."""
+"""The score :func:`choose` ranks by (docs/experiments/know-before-you-drive.md measures it, issue #38)."""
 
 
 @dataclass(frozen=True)

@@ -101,8 +101,8 @@ def _add_choose(commands: argparse._SubParsersAction) -> None:
         "out (one-step loss, open-loop error after 5, 25 and 50 steps, their tails, and the law's "
         "feedback on its actuators' own state), and name the one the rule picks: the lowest 25-step "
         "open-loop error among the laws that do not read the actuators' own state (the nominal "
-        "included), then the others by how much they feed back. docs/experiments/know-before-you-drive.md measures how well "
-        "each score predicts the drive.",
+        "included), then the others by how much they feed back. docs/experiments/know-before-you-drive.md "
+        "measures how well each score predicts the drive.",
     )
     choose.add_argument("--log", required=True, type=Path, metavar="PATH", help="the candidates' log")
     choose.add_argument(

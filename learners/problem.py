@@ -13,8 +13,8 @@ is r_k = −log(1 + s·ℓ_k) with ℓ_k = ‖B̄ v_k − H_k‖² and s = ``rew
 from ~1e-8 (the zero-order-hold floor, r ≈ −0.1) to ~1e-5 (the nominal E1 controller with ‖v‖ ≤ 1,
 r ≈ −4.6), a range SAC's critic fits and its entropy term (temperature ≤ 1, two action dimensions)
 neither swamps nor ignores. The log keeps the maximizer, since ℓ is a deterministic function of the
-action given (x, v); the linear reward's measured failure is in docs/experiments/e1-learners.md. The problem is
-one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the planned E1
+action given (x, v); the linear reward's measured failure is in docs/experiments/e1-learners.md. The
+problem is one-step: γ = 0 by default. The paper's own setting, reward −‖ξ_k − ξ_ref,k‖ along the planned E1
 path (``reward = "tracking"``), is there to compare against.
 """
 
