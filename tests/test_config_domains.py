@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import typing
 
 import pytest
@@ -45,10 +46,14 @@ def inside(domain: Domain | None, value) -> bool:
     for item in items:
         if isinstance(item, float) and domain.finite and not math.isfinite(item):
             return False
-        bounds = [(domain.gt, item.__gt__), (domain.ge, item.__ge__), (domain.lt, item.__lt__)]
-        if any(
-            bound is not None and not holds(bound) for bound, holds in [*bounds, (domain.le, item.__le__)]
-        ):
+        # operator's comparisons, not item.__gt__: an int against a float bound gives NotImplemented there
+        bounds = [
+            (domain.gt, operator.gt),
+            (domain.ge, operator.ge),
+            (domain.lt, operator.lt),
+            (domain.le, operator.le),
+        ]
+        if any(bound is not None and not holds(item, bound) for bound, holds in bounds):
             return False
         if domain.nonzero and item == 0:
             return False
