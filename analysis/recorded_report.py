@@ -15,7 +15,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-import polars as pl
 
 from analysis.figures import color_of
 from collectors.control.controller import LinearizingController, nominal_terms
@@ -94,20 +93,23 @@ def still_wrong(loss: np.ndarray, x: np.ndarray, top: int = 3) -> list[dict]:
     speed_edges, slip_edges = _bins(x[:, 3], 4), _bins(x[:, 4], 4)
     i, j = _bin_of(x[:, 3], speed_edges), _bin_of(x[:, 4], slip_edges)
     finite = np.isfinite(loss)
-    frame = pl.DataFrame({"i": i[finite], "j": j[finite], "loss": loss[finite]})
-    cells = frame.group_by("i", "j").agg(
-        pl.col("loss").mean().alias("mean"), pl.col("loss").sum().alias("sum"), pl.len()
-    )
-    total = float(frame["loss"].sum()) or 1.0
+    # numpy's bincount sums in the steps' order: the same digits on any machine (a multithreaded
+    # group-by's sums depend on how its threads split the rows)
+    cell = (i * 4 + j)[finite]
+    sums = np.bincount(cell, weights=loss[finite], minlength=16)
+    counts = np.bincount(cell, minlength=16)
+    means = np.where(counts > 0, sums / np.maximum(counts, 1), -np.inf)
+    total = float(loss[finite].sum()) or 1.0
     rows = []
-    for r in cells.sort("mean", descending=True).head(top).iter_rows(named=True):
+    for c in np.argsort(-means, kind="stable")[: min(top, int((counts > 0).sum()))]:
+        ci, cj = divmod(int(c), 4)
         rows.append(
             {
-                "speed": [float(speed_edges[r["i"]]), float(speed_edges[r["i"] + 1])],
-                "slip": [float(slip_edges[r["j"]]), float(slip_edges[r["j"] + 1])],
-                "mean_loss": r["mean"],
-                "share": r["sum"] / total,
-                "steps": r["len"],
+                "speed": [float(speed_edges[ci]), float(speed_edges[ci + 1])],
+                "slip": [float(slip_edges[cj]), float(slip_edges[cj + 1])],
+                "mean_loss": float(means[c]),
+                "share": float(sums[c] / total),
+                "steps": int(counts[c]),
             }
         )
     return rows
