@@ -569,7 +569,7 @@ def test_a_second_learner_on_the_same_folder_is_refused_until_the_first_ends(inp
     out = tmp_path / "lstsq"
     holder = subprocess.Popen(
         [sys.executable, "-c", f"from learners.learner_folder import RunDir; run = RunDir({str(out)!r}); run.claim(); "
-         "print('held', flush=True); import time; time.sleep(60)"],
+         "print('held', flush=True); import time; time.sleep(3600)"],  # killed below
         stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1],
     )  # fmt: skip
     try:

@@ -55,7 +55,8 @@ def cluster():
         cluster.shutdown()
 
 
-def _sweep(args: list[str], timeout: float = 240) -> subprocess.CompletedProcess:
+def _sweep(args: list[str], timeout: float = 1200) -> subprocess.CompletedProcess:
+    """A sweep run to its end (the timeout only stops a hung one: a busy machine is slow, not wrong)."""
     return run_cli("learners.cli", "sweep", "--quiet", *args, timeout=timeout)
 
 
@@ -70,6 +71,10 @@ def _ran_on(out: Path) -> set[str]:
         lines = [json.loads(line) for line in result.read_text().splitlines()]
         nodes |= {line["node_id"] for line in lines if "node_id" in line}
     return nodes
+
+
+HANG_GUARD = 1200.0
+"""[s] the longest the kill test waits for two trials to run at once before it calls the sweep hung"""
 
 
 def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed(
@@ -89,8 +94,10 @@ def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed
                "--out", str(out), "--engine", "ray", "--workers", "2"]  # fmt: skip
     driver = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     trials = out / "trials"
+    # Wait for the event (a trial finished and two run), not for the clock: a busy machine starts Ray
+    # and its trials late. HANG_GUARD only stops a sweep that never gets there from hanging CI.
     began = time.monotonic()
-    while time.monotonic() - began < 180:
+    while driver.poll() is None and time.monotonic() - began < HANG_GUARD:
         folders = [p for p in trials.glob("*")] if trials.is_dir() else []
         done = [p for p in folders if (p / "trial.json").is_file()]
         if done and len(folders) - len(done) >= 2:
@@ -98,10 +105,13 @@ def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed
         time.sleep(0.2)
     else:
         driver.kill()
-        pytest.fail("the sweep never ran two trials at once on the two nodes")
+        _, err = driver.communicate()
+        pytest.fail(
+            f"the sweep ended (or hung) before two trials ran at once on the two nodes: {err[-2000:]}"
+        )
     finished = {p.name: json.loads((p / "trial.json").read_text()) for p in done}
     head_and_worker.remove_node(worker)
-    _, err = driver.communicate(timeout=240)
+    _, err = driver.communicate(timeout=HANG_GUARD)
     first = pl.read_csv(out / "trials.csv").sort("id")
     assert driver.returncode == 0, err
     assert first.filter(pl.col("status") == "failed").height >= 1, first  # the killed node's trial

@@ -155,8 +155,9 @@ def test_killed_collector_leaves_every_finished_episode(tmp_path):
         ],
         cwd=ROOT,
     )
-    deadline = time.monotonic() + 60
-    while (not part.exists() or part.stat().st_size < 600_000) and time.monotonic() < deadline:
+    deadline = time.monotonic() + 900  # only a hang guard: the kill waits for the file, not the clock
+    while (not part.exists() or part.stat().st_size < 600_000) and proc.poll() is None:
+        assert time.monotonic() < deadline, "the collector wrote under 600 kB in 15 minutes"
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
