@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test test-fast lint bench e1 e2 e3 recorded real-car sweep-e1 fixtures clean
+.PHONY: demo test test-fast lint bench e1 e2 e3 recorded tyres real-car sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_learners.py
 	$(BIN)/python benchmarks/bench_threads.py
 	$(BIN)/python benchmarks/bench_import.py
+	$(BIN)/python benchmarks/bench_tyre_plant.py
 
 # E2: CarRacing random-hold data (70 tracks, over 5,000 usable holds) and the preprocessing net.
 E2 ?= runs/e2
@@ -124,6 +125,26 @@ recorded: $(BIN)/.installed
 	  --steps $(SAC_STEPS) --quiet
 	$(BIN)/lfbl-learn direct --overwrite --log $(REC)/logs/drive.mcap --out $(REC)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-report $(REC)
+
+# A car with real tyres (CommonRoad's single-track model of a BMW 320i: Pacejka tyres, load transfer,
+# wheel dynamics), recorded as a real car records it: 16 drives written as ROS 2 bags (odometry, a
+# biased IMU, Ackermann commands, jittered stamps, a dropout), each imported through the car's own
+# geometry, learned from as one folder by every learner at its defaults, scored offline and compared
+# before any drive (lfbl-learn choose).
+TYRES ?= runs/tyres
+tyres: $(BIN)/.installed
+	rm -rf $(TYRES)/source
+	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED)
+	@for bag in $(TYRES)/source/car_*; do \
+	  $(BIN)/lfbl-import ros2 $$bag --map examples/import/ros2_tyre_car.toml \
+	    --out $(TYRES)/logs/drives/$$(basename $$bag).mcap --overwrite || exit 1; done
+	$(BIN)/lfbl-learn lstsq --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/lstsq --set seed=$(SEED)
+	$(BIN)/lfbl-learn sac --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/sac-offline --seed $(SEED) \
+	  --steps $(SAC_STEPS) --quiet
+	$(BIN)/lfbl-learn direct --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/direct --seed $(SEED) --quiet
+	$(BIN)/lfbl-learn choose --log $(TYRES)/logs/drives --candidates $(TYRES)/learn/lstsq \
+	  $(TYRES)/learn/sac-offline $(TYRES)/learn/direct | tee $(TYRES)/learn/choice.txt
+	$(BIN)/lfbl-report $(TYRES)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository
 # linklab-uva/deep-dynamics (GPL-3.0, not in this project). REAL_DATA names its deep_dynamics/data

@@ -12,6 +12,7 @@ against drives.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,7 +84,9 @@ def offline_rows(
     refused (its CorrectionFileError raised)."""
     from learners.evaluate import controller_of, model_of
 
-    spread = np.nanstd(correction_state(steps), axis=0)
+    with warnings.catch_warnings():  # a column the log does not have (all NaN) has no spread: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spread = np.nanstd(correction_state(steps), axis=0)
     rows = {}
     for name, drive in drives.items():
         try:

@@ -12,7 +12,14 @@ import polars as pl
 import torch
 from torch import nn
 
-from collectors.control.features import FEATURES, MEASURED, correction_state, features, has_measured
+from collectors.control.features import (
+    FEATURES,
+    FEEDBACK_FEATURES,
+    MEASURED,
+    correction_state,
+    features,
+    has_measured,
+)
 from collectors.plants.bicycle import BicycleParams
 from collectors.plants.registry import plant_kind
 from learners.lstsq import achieved_acceleration
@@ -39,12 +46,14 @@ class DirectConfig:
     auto: linear on the simulated bicycle (its mismatches lie in the span of the default inputs, and
     an MLP extrapolates worse to task states the log lacks), linear+mlp on CarRacing and recorded cars"""
     inputs: Annotated[tuple[str, ...] | None, Domain(min_length=1, unique=True)] = None
-    """the features z the correction sees (names in collectors/control/corrections.py; heading-free ones keep
-    it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log every
-    measured signal it holds (yaw rate, previous inputs, wheel speeds, …) and V × yaw rate. Not
-    CarRacing's lag features: they are the actuators' state, which the law's own commands set, so a
-    correction on them feeds back on itself in closed loop (on CarRacing they cut the one-step loss
-    48 % against 12 % without them, and spun the car: docs/experiments/know-before-you-drive.md)"""
+    """the features z the correction sees (names in collectors/control/features.py; heading-free ones
+    keep it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log
+    every measured signal it holds but the car's own commands (yaw rate, lateral velocity, IMU
+    accelerations, wheel speeds, …) and V × yaw rate. Never by default the actuators' state
+    (FEEDBACK_FEATURES: CarRacing's lag, a recorded car's previous inputs and steering command),
+    which the law's own commands set, so a correction on it feeds back on itself in closed loop (on
+    CarRacing it cut the one-step loss 48 % against 12 % without, and spun the car:
+    docs/experiments/know-before-you-drive.md); name them here to use them anyway (with a warning)"""
     hidden_units: Annotated[tuple[int, ...], Domain(min_length=1, ge=1, le=4096)] = (64, 64)
     """the MLP's hidden layers (model = mlp or linear+mlp)"""
     gains: Literal["auto", "learned", "nominal"] = "auto"
@@ -269,9 +278,10 @@ def resolved(config: DirectConfig, log: Log) -> DirectConfig:
         config = dataclasses.replace(config, gains="nominal" if log.plant_kind == "carracing" else "learned")
     if config.inputs is None:
         extra: tuple[str, ...] = ()
-        if has_measured(log.steps):
+        if has_measured(log.steps):  # every measured signal but the car's own commands (feedback)
             x = correction_state(log.steps)
-            extra = (*(n for n in MEASURED if np.isfinite(features((n,), x)).all()), "V_yaw_rate")
+            measured = [n for n in MEASURED if n not in FEEDBACK_FEATURES]
+            extra = (*(n for n in measured if np.isfinite(features((n,), x)).all()), "V_yaw_rate")
         config = dataclasses.replace(config, inputs=(*DEFAULT_INPUTS, *extra))
     return config
 

@@ -13,6 +13,7 @@ import polars as pl
 import pytest
 from numpy.testing import assert_allclose
 
+from collectors.control.features import FEEDBACK_FEATURES
 from collectors.recorded.cli import main as import_main
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
@@ -109,22 +110,22 @@ def test_the_steering_slip_angle_becomes_the_state_beta(tmp_path):
     assert not np.allclose(steps["x.beta"], steps["measured.beta_velocity"])
 
 
-def test_the_previous_input_explains_an_actuator_lag(tmp_path):
-    """With the acceleration logged one step before the car gets it, the direct learner's default
-    inputs on an imported log (the measured group, previous inputs included) cut far more of the
-    held-out loss than the model-state inputs alone, and neither ends worse than the nominal; the one
-    reading the previous inputs says, before anyone drives it, that it feeds back on its own commands."""
+def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(tmp_path):
+    """With the acceleration logged one step before the car gets it, a direct correction that reads
+    the previous inputs cuts far more of the held-out loss than the default inputs, and says, before
+    anyone drives it, that it feeds back on its own commands; the default (every measured signal
+    but the car's own commands) reads none of them, warns of nothing, and still beats the nominal."""
     _import(tmp_path)
     quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
-    with_measured = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "all", quiet=True)
-    state_only = dataclasses.replace(quick, inputs=DEFAULT_INPUTS)
-    without = run_direct(state_only, tmp_path / "drive.mcap", tmp_path / "state", quiet=True)
-    assert "prev_accel" in json.dumps(json.loads((tmp_path / "all" / "correction.json").read_text()))
-    assert without["loss_cut"]["learned"] > 0
-    assert with_measured["loss_cut"]["learned"] > without["loss_cut"]["learned"] + 0.2
-    (warning,) = with_measured["warnings"]
+    default = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "default", quiet=True)
+    previous = dataclasses.replace(quick, inputs=(*DEFAULT_INPUTS, "prev_accel", "prev_slip_rate"))
+    with_previous = run_direct(previous, tmp_path / "drive.mcap", tmp_path / "previous", quiet=True)
+    read_by_default = json.loads((tmp_path / "default" / "correction.json").read_text())["features"]
+    assert not set(read_by_default) & set(FEEDBACK_FEATURES) and "yaw_rate" in read_by_default
+    assert default["loss_cut"]["learned"] > 0 and default["warnings"] == []
+    assert with_previous["loss_cut"]["learned"] > default["loss_cut"]["learned"] + 0.2
+    (warning,) = with_previous["warnings"]
     assert warning.startswith("the correction reads prev_accel") and "feeds back" in warning
-    assert without["warnings"] == []
 
 
 def test_pedals_are_fitted_on_training_episodes_and_scored_on_held_out_ones(tmp_path, capsys):

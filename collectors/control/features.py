@@ -104,7 +104,10 @@ MEASURED_FEATURES = (*MEASURED, "V_yaw_rate")
 LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 """CarRacing's actuator lag as features."""
 
-FEEDBACK_FEATURES = (*LAG_FEATURES, "prev_accel", "prev_slip_rate", "steering")
+FEEDBACK_MEASURED = ("prev_accel", "prev_slip_rate", "steering", "beta_steering")
+"""A recorded car's measured signals that are its own commands: the previous step's inputs, the
+commanded steering angle and its kinematic slip."""
+FEEDBACK_FEATURES = (*LAG_FEATURES, *FEEDBACK_MEASURED)
 """Features of the actuators' state, which the law's own recent commands set: a correction on them
 feeds back on its own output in closed loop, a loop that a log recorded under another law never
 shows (on CarRacing a direct correction on the lag features cut the one-step loss 48 % and spun
@@ -113,7 +116,7 @@ the car; without them 12 %, and it drove as the nominal)."""
 
 FEEDBACK_COLUMNS = (
     *range(LAG_START, LAG_START + len(LAG_STATE)),
-    *(MEASURED_START + MEASURED.index(n) for n in ("prev_accel", "prev_slip_rate", "steering")),
+    *(MEASURED_START + MEASURED.index(n) for n in FEEDBACK_MEASURED),
 )
 """The columns of a correction state that hold the actuators' state (what FEEDBACK_FEATURES read)."""
 

@@ -1,0 +1,266 @@
+"""A drive of a car with real tyres, recorded as a real car records it: a ROS 2 bag.
+
+The car is CommonRoad's single-track drift model (:mod:`collectors.plants.single_track`, Pacejka
+tyres, load transfer, wheel dynamics) with one of the library's parameter sets (vehicle 2, a BMW
+320i, by default). A driver follows a target speed and a target steering angle that swing the car
+through bends up to ``peak_lateral`` of lateral acceleration (near what the tyres allow at speed):
+its steering command is an angle the steering turns to at the car's own rate limit, its speed
+command an acceleration the car holds to its limits. ``cars`` drives are simulated at once (the
+plant is batched), each written as its own bag, as a team's drives are; each holds what a car logs:
+
+- ``/odom`` (nav_msgs/Odometry, ``odom_rate`` Hz): the rear axle's pose in the world and its twist
+  in the body frame, with noise; it drops out once for ``gap`` seconds;
+- ``/imu`` (sensor_msgs/Imu, ``imu_rate`` Hz): body accelerations and yaw rate at the centre of
+  gravity, with a constant bias and noise;
+- ``/drive`` (ackermann_msgs/AckermannDriveStamped, ``command_rate`` Hz): the commanded steering
+  angle and acceleration;
+
+each message stamped in its header with a jitter of ``jitter`` seconds. ``examples/import/
+ros2_tyre_car.toml`` maps it for ``lfbl-import ros2``: the nominal model is the extended kinematic
+bicycle with the car's geometry, so what a learner must find is the tyres' physics (slip angles, load
+transfer, wheel slip) and the steering's lag and rate limit, not an edited parameter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collectors.plants.single_track import car_params, derivative, step
+from collectors.recorded.synthetic import EPOCH_NS, _odometry, _quaternion
+
+SIM_DT = 0.005
+"""The drive's step [s]: every stream is sampled from it (the plant itself steps at 1 ms inside)."""
+MAX_CURVATURE = 0.05
+"""the tightest bend the driver steers for [1/m] (a 20 m radius)"""
+PEDAL = (-3.0, 2.0)
+"""the accelerations [m/s²] the driver's speed control asks for at most (braking at the tyres' limit
+while steering spins this car, as it would a real one)"""
+CRAWL = 3.0
+"""the target speed of the slow-down [m/s]"""
+
+
+@dataclass(frozen=True)
+class TyreDrive:
+    """The drive and how it is recorded."""
+
+    vehicle: int = 2
+    """the ``vehiclemodels`` parameter set (1: Ford Escort, 2: BMW 320i, 3: VW Vanagon)"""
+    cars: int = 16
+    """drives, simulated together, each its own bag"""
+    seconds: float = 40.0
+    peak_lateral: float = 6.0
+    """the lateral acceleration [m/s²] the target steering reaches at its peaks (the tyres' peak
+    friction p_dy1 = 1.05 gives about 10; at 7 with braking at 5 m/s² the car spins)"""
+    speed_range: tuple[float, float] = (8.0, 24.0)
+    """the target speed's range [m/s]"""
+    stop: tuple[float, float] = (0.5, 0.6)
+    """[start, end) of a slow-down to :data:`CRAWL`, as fractions of the drive"""
+    gap: tuple[float, float] = (0.8, 0.825)
+    """[start, end) of an odometry dropout, as fractions of the drive"""
+    odom_rate: float = 50.0
+    imu_rate: float = 200.0
+    command_rate: float = 100.0
+    jitter: float = 1e-3
+    """standard deviation of the header stamps' error [s]"""
+    odom_noise: tuple[float, float, float, float] = (5e-3, 2e-2, 5e-4, 5e-3)
+    """standard deviation of the position [m], velocity [m/s], heading [rad] and yaw rate [rad/s]"""
+    imu_noise: tuple[float, float] = (0.05, 2e-3)
+    """standard deviation of the accelerations [m/s²] and the yaw rate [rad/s]"""
+    imu_bias: tuple[float, float, float] = (0.08, -0.05, 1e-3)
+    """the IMU's constant bias on a_x, a_y [m/s²] and the yaw rate [rad/s]"""
+    seed: int = 0
+
+
+def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Each car's target speed [m/s] and target lateral acceleration [m/s²] over time (cars, steps):
+    sums of slow sines with the seed's phases, the speed brought to a crawl during ``stop``."""
+    low, high = config.speed_range
+    phase = rng.uniform(0, 2 * np.pi, (4, config.cars, 1))
+    swing = 0.5 * (np.sin(2 * np.pi * t / 37.0 + phase[0]) + 0.4 * np.sin(2 * np.pi * t / 11.0 + phase[1]))
+    speed = low + (high - low) * (0.5 + swing / 1.4)
+    stop = (t >= config.stop[0] * config.seconds) & (t < config.stop[1] * config.seconds)
+    speed[:, stop] = CRAWL
+    lateral = np.sin(2 * np.pi * t / 9.0 + phase[2]) * (0.6 + 0.4 * np.sin(2 * np.pi * t / 29.0 + phase[3]))
+    return speed, config.peak_lateral * lateral
+
+
+def drive(config: TyreDrive) -> dict:
+    """The cars' states (cars, n+1, 9) every :data:`SIM_DT`, the commands held over each step
+    (cars, n, 2) as (steering angle, acceleration), and the inputs the cars got as (steering rate,
+    acceleration)."""
+    p = car_params(config.vehicle)
+    rng = np.random.default_rng(config.seed)
+    n, cars = round(config.seconds / SIM_DT), config.cars
+    t = np.arange(n + 1) * SIM_DT
+    target_speed, target_lateral = _targets(config, t, rng)
+    x = np.zeros((cars, n + 1, 9))
+    v0 = target_speed[:, 0]
+    x[:, 0, 3], x[:, 0, 7], x[:, 0, 8] = v0, v0 / p.R_w, v0 / p.R_w
+    x[:, 0, 4] = rng.uniform(-np.pi, np.pi, cars)
+    commands, inputs = np.zeros((cars, n, 2)), np.zeros((cars, n, 2))
+    steer_noise, accel_noise = rng.normal(0, 0.004, (cars, n)), rng.normal(0, 0.4, (cars, n))
+    for k in range(n):
+        now = x[:, k]
+        v = np.maximum(now[:, 3], 1.0)
+        # the kinematic steering angle of the target lateral acceleration, on bends no tighter than
+        # a road's, as a driver steers; speed held by a gentle pedal
+        curvature = np.clip(target_lateral[:, k] / v**2, -MAX_CURVATURE, MAX_CURVATURE)
+        steer = np.arctan(p.wheelbase * curvature) + steer_noise[:, k]
+        accel = np.clip(1.5 * (target_speed[:, k] - now[:, 3]), *PEDAL) + accel_noise[:, k]
+        commands[:, k] = np.column_stack([steer, accel])
+        rate = np.clip(8.0 * (steer - now[:, 2]), p.steer_rate_min, p.steer_rate_max)
+        inputs[:, k] = np.column_stack([rate, accel])
+        x[:, k + 1] = step(now, inputs[:, k], p, SIM_DT)
+    return {"t": t, "x": x, "commands": commands, "inputs": inputs, "params": p}
+
+
+def _every(t: np.ndarray, rate: float) -> np.ndarray:
+    """Indices of the drive's steps at ``rate`` Hz."""
+    return np.arange(0, len(t) - 1, max(1, round(1.0 / (rate * SIM_DT))))
+
+
+def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[str, np.ndarray]]:
+    """What car ``car``'s streams record, each at its own rate, with its noise, bias, jitter and the
+    dropout."""
+    rng = np.random.default_rng([config.seed, car])
+    t, x, p = states["t"], states["x"][car], states["params"]
+    psi, v, r, beta = x[:, 4], x[:, 3], x[:, 5], x[:, 6]
+
+    def stamps(index: np.ndarray) -> np.ndarray:
+        return t[index] + rng.normal(0, config.jitter, len(index))
+
+    o = _every(t, config.odom_rate)
+    o = o[~((t[o] >= config.gap[0] * config.seconds) & (t[o] < config.gap[1] * config.seconds))]
+    s_pos, s_vel, s_psi, s_rate = config.odom_noise
+    odom = {
+        "t": stamps(o),
+        "x": x[o, 0] - p.b * np.cos(psi[o]) + rng.normal(0, s_pos, len(o)),  # the rear axle
+        "y": x[o, 1] - p.b * np.sin(psi[o]) + rng.normal(0, s_pos, len(o)),
+        "yaw": psi[o] + rng.normal(0, s_psi, len(o)),
+        "vx": v[o] * np.cos(beta[o]) + rng.normal(0, s_vel, len(o)),
+        "vy": v[o] * np.sin(beta[o]) - r[o] * p.b + rng.normal(0, s_vel, len(o)),
+        "yaw_rate": r[o] + rng.normal(0, s_rate, len(o)),
+    }
+    i = _every(t, config.imu_rate)
+    rates = derivative(x[i], states["inputs"][car][i], p)
+    turning = rates[:, 6] + rates[:, 4]  # the velocity's direction turns at β̇ + ψ̇
+    a_x = rates[:, 3] * np.cos(beta[i]) - v[i] * turning * np.sin(beta[i])
+    a_y = rates[:, 3] * np.sin(beta[i]) + v[i] * turning * np.cos(beta[i])
+    s_acc, s_gyro = config.imu_noise
+    b_x, b_y, b_r = config.imu_bias
+    imu = {
+        "t": stamps(i),
+        "ax": a_x + b_x + rng.normal(0, s_acc, len(i)),
+        "ay": a_y + b_y + rng.normal(0, s_acc, len(i)),
+        "yaw_rate": r[i] + b_r + rng.normal(0, s_gyro, len(i)),
+        "yaw": psi[i],
+    }
+    c = _every(t, config.command_rate)
+    commands = {
+        "t": stamps(c),
+        "steer": states["commands"][car, c, 0],
+        "accel": states["commands"][car, c, 1],
+    }
+    return {"odom": odom, "imu": imu, "commands": commands}
+
+
+def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
+    """The streams as a ROS 2 MCAP bag (rosbags' writer), each message stamped in its header and
+    received 1 ms (odometry, IMU) or 0.5 ms (commands) later."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from collectors.recorded.sources import typestore
+
+    store = typestore()
+    types = store.types
+    header, stamp = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
+    vector, quaternion = types["geometry_msgs/msg/Vector3"], types["geometry_msgs/msg/Quaternion"]
+    imu_type, drive_stamped = types["sensor_msgs/msg/Imu"], types["ackermann_msgs/msg/AckermannDriveStamped"]
+    drive_type = types["ackermann_msgs/msg/AckermannDrive"]
+
+    def head(t: float, frame: str):
+        ns = EPOCH_NS + round(t * 1e9)
+        return header(stamp=stamp(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id=frame)
+
+    def imu_message(s: dict[str, float]):
+        zero = np.zeros(9)
+        return imu_type(
+            header=head(s["t"], "imu"),
+            orientation=quaternion(*_quaternion(s["yaw"])),
+            orientation_covariance=zero,
+            angular_velocity=vector(x=0.0, y=0.0, z=s["yaw_rate"]),
+            angular_velocity_covariance=zero,
+            linear_acceleration=vector(x=s["ax"], y=s["ay"], z=9.81),
+            linear_acceleration_covariance=zero,
+        )
+
+    def drive_message(s: dict[str, float]):
+        command = drive_type(
+            steering_angle=s["steer"],
+            steering_angle_velocity=0.0,
+            speed=0.0,
+            acceleration=s["accel"],
+            jerk=0.0,
+        )
+        return drive_stamped(header=head(s["t"], "base_link"), drive=command)
+
+    streams = {
+        "/odom": (recorded["odom"], lambda s: _odometry(types, s, head(s["t"], "map")), 1_000_000),
+        "/imu": (recorded["imu"], imu_message, 1_000_000),
+        "/drive": (recorded["commands"], drive_message, 500_000),
+    }
+    with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        for topic, (samples, message_of, delay) in streams.items():
+            msgtype = message_of({k: float(v[0]) for k, v in samples.items()}).__msgtype__
+            connection = writer.add_connection(topic, msgtype, typestore=store)
+            for j in range(len(samples["t"])):
+                sample = {k: float(v[j]) for k, v in samples.items()}
+                ns = EPOCH_NS + round(sample["t"] * 1e9) + delay
+                writer.write(connection, ns, store.serialize_cdr(message_of(sample), msgtype))
+
+
+def write_drives(config: TyreDrive, out: Path) -> list[Path]:
+    """Simulate the drives and write each as ``out/car_NN`` (a ROS 2 bag folder); returns them."""
+    bags = [out / f"car_{car:02d}" for car in range(config.cars)]
+    if existing := [b for b in bags if b.exists()]:
+        raise FileExistsError(f"{existing[0]} exists: give another folder or remove it")
+    states = drive(config)
+    out.mkdir(parents=True, exist_ok=True)
+    for car, bag in enumerate(bags):
+        write_bag(bag, measurements(config, states, car))
+    return bags
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m collectors.recorded.tyre_drive DIR``: write the ROS 2 bags DIR/car_NN/."""
+    from lfbl_data.cli import Parser, run_command
+    from lfbl_data.config import ConfigError
+
+    parser = Parser(
+        prog="python -m collectors.recorded.tyre_drive",
+        description="Drive CommonRoad's single-track car with Pacejka tyres and record each drive as a "
+        "real car records it: the ROS 2 bags DIR/car_NN (odometry, IMU, Ackermann commands), mapped by "
+        "examples/import/ros2_tyre_car.toml.",
+    )
+    parser.add_argument("out", type=Path, metavar="DIR")
+    parser.add_argument("--seed", type=int, default=0, help="the drives' seed")
+    parser.add_argument("--cars", type=int, default=16, help="drives, one bag each (default 16)")
+    parser.add_argument("--seconds", type=float, default=40.0, help="each drive's length [s] (≥ 20)")
+    parser.add_argument("--vehicle", type=int, default=2, choices=(1, 2, 3), help="the car (2: BMW 320i)")
+    args = parser.parse_args(argv)
+
+    def run() -> None:
+        if args.seconds < 20 or not 1 <= args.cars <= 256:
+            raise ConfigError("--seconds must be at least 20 and --cars between 1 and 256")
+        config = TyreDrive(vehicle=args.vehicle, cars=args.cars, seconds=args.seconds, seed=args.seed)
+        bags = write_drives(config, args.out)
+        print(f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} in {args.out}")
+
+    return run_command(parser.prog, run)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

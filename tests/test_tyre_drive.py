@@ -1,0 +1,90 @@
+"""A car with real tyres recorded as a real car records it: the bag holds each stream at its own rate
+with its noise, bias, jitter and dropout, and ``lfbl-import ros2`` turns it into the car's true states
+through the mapping's geometry (the car's own), as it would a real car's bag."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from collectors.plants.single_track import car_params
+from collectors.recorded.import_log import import_recording
+from collectors.recorded.mapping import ImportMap
+from collectors.recorded.tyre_drive import SIM_DT, TyreDrive, drive, measurements, write_bag
+from lfbl_data import read_log
+from lfbl_data.config import load_config
+from tests.helpers import ROOT
+
+MAP = ROOT / "examples" / "import" / "ros2_tyre_car.toml"
+CONFIG = TyreDrive(cars=1, seconds=12.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tyres")
+    states = drive(CONFIG)
+    streams = measurements(CONFIG, states, 0)
+    write_bag(d / "bag", streams)
+    mapping = load_config(ImportMap, MAP, [])
+    summary = import_recording("ros2", d / "bag", mapping, d / "drive.mcap")
+    return {"dir": d, "states": states, "streams": streams, "summary": summary}
+
+
+def test_the_mapping_holds_the_cars_own_geometry():
+    mapping, p = load_config(ImportMap, MAP, []), car_params(2)
+    assert mapping.vehicle.l_r == pytest.approx(p.b, abs=1e-4) and mapping.vehicle.l_f == pytest.approx(
+        p.a, abs=1e-4
+    )
+    assert mapping.vehicle.sensor_x == pytest.approx(-p.b, abs=1e-4)  # odometry on the rear axle
+
+
+def test_the_bag_holds_each_stream_at_its_rate_with_jitter_and_a_dropout(recorded):
+    by_topic: dict[str, list[float]] = {}
+    with open(next((recorded["dir"] / "bag").glob("*.mcap")), "rb") as f:  # read by mcap-ros2-support
+        for _, channel, _, message in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
+            stamp = message.header.stamp
+            by_topic.setdefault(channel.topic, []).append(stamp.sec + 1e-9 * stamp.nanosec)
+    rates = {topic: 1 / np.median(np.diff(sorted(t))) for topic, t in by_topic.items()}
+    assert rates == pytest.approx({"/odom": 50.0, "/imu": 200.0, "/drive": 100.0}, rel=0.05)
+    odom = np.diff(sorted(by_topic["/odom"]))
+    assert odom.max() == pytest.approx((CONFIG.gap[1] - CONFIG.gap[0]) * CONFIG.seconds + 0.02, abs=0.025)
+    assert 0.5e-3 < np.std(odom[odom < 0.1]) < 3e-3  # the stamps' jitter (1 ms on each stamp)
+
+
+def test_the_drive_stays_on_its_tyres(recorded):
+    """Bends up to 6 m/s² of lateral acceleration and gentle pedals: no spin (the same driver with
+    braking at 5 m/s² spins this car), yet the tyres slip."""
+    x = recorded["states"]["x"][0]
+    assert np.abs(x[:, 6]).max() < 0.2  # the slip angle at the centre of gravity
+    p = car_params(2)
+    rear_slip = 1 - p.R_w * x[:, 8] / np.maximum(x[:, 3] * np.cos(x[:, 6]), 0.1)
+    assert np.abs(rear_slip).max() > 0.005  # the driven wheels do slip
+
+
+def test_the_imu_measures_the_cars_acceleration_with_its_bias(recorded):
+    imu, bias = recorded["streams"]["imu"], CONFIG.imu_bias
+    assert np.mean(imu["ax"]) != pytest.approx(0.0, abs=0.01)
+    x, t = recorded["states"]["x"][0], recorded["states"]["t"]
+    speed_rate = np.gradient(x[:, 3], SIM_DT)  # along the path, a_x ≈ V̇ where the slip is small
+    at = np.searchsorted(t, imu["t"]).clip(0, len(t) - 1)
+    small_slip = np.abs(x[at, 6]) < 0.01
+    assert np.median((imu["ax"] - speed_rate[at])[small_slip]) == pytest.approx(bias[0], abs=0.05)
+
+
+def test_the_import_recovers_the_cars_states_through_its_geometry(recorded):
+    log = read_log(recorded["dir"] / "drive.mcap")
+    assert log.plant_kind == "recorded" and recorded["summary"]["episodes"] >= 1
+    x = recorded["states"]["x"][0]
+    moving = x[:, 3] > 2.0  # what the mapping's episodes keep
+    imported = log.steps["x.V"].to_numpy()
+    # the speed at the centre of gravity, from the rear axle's odometry through the car's geometry
+    quantiles = [0.1, 0.5, 0.9]
+    assert np.quantile(imported, quantiles) == pytest.approx(np.quantile(x[moving, 3], quantiles), rel=0.1)
+    assert (
+        log.steps["measured.accel_x"].is_not_null().all()
+        and log.steps["measured.accel_y"].is_not_null().all()
+    )
