@@ -142,7 +142,7 @@ def write_csv(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
     frame.select("time_ms", pl.exclude("time_ms")).write_csv(path)
 
 
-def _quaternion(yaw: float):
+def yaw_quaternion(yaw: float):
     return 0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
 
 
@@ -172,7 +172,7 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
         drive_conn = writer.add_connection("/drive", drive_stamped.__msgtype__, typestore=store)
         o = recorded["odom"]
         for i in range(len(o["t"])):
-            message = _odometry(types, {k: float(v[i]) for k, v in o.items()}, head(o["t"][i], "map"))
+            message = odometry_message(types, {k: float(v[i]) for k, v in o.items()}, head(o["t"][i], "map"))
             ns = EPOCH_NS + round(o["t"][i] * 1e9)
             writer.write(odom_conn, ns + 1_000_000, store.serialize_cdr(message, odometry.__msgtype__))
         c = recorded["commands"]
@@ -191,7 +191,7 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
             writer.write(drive_conn, ns + 500_000, store.serialize_cdr(message, drive_stamped.__msgtype__))
 
 
-def _odometry(types: dict, o: dict[str, float], header):
+def odometry_message(types: dict, o: dict[str, float], header):
     """A nav_msgs/Odometry message of one odometry sample (pose in the world, twist in the body)."""
     geometry = {
         name: types[f"geometry_msgs/msg/{name}"]
@@ -212,7 +212,7 @@ def _odometry(types: dict, o: dict[str, float], header):
         pose=geometry["PoseWithCovariance"](
             pose=geometry["Pose"](
                 position=geometry["Point"](x=o["x"], y=o["y"], z=0.0),
-                orientation=geometry["Quaternion"](*_quaternion(o["yaw"])),
+                orientation=geometry["Quaternion"](*yaw_quaternion(o["yaw"])),
             ),
             covariance=covariance,
         ),

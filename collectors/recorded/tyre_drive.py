@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from collectors.plants.single_track import car_params, derivative, step
-from collectors.recorded.synthetic import EPOCH_NS, _odometry, _quaternion
+from collectors.recorded.synthetic import EPOCH_NS, odometry_message, yaw_quaternion
 
 SIM_DT = 0.005
 """The drive's step [s]: every stream is sampled from it (the plant itself steps at 1 ms inside)."""
@@ -189,7 +189,7 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
         zero = np.zeros(9)
         return imu_type(
             header=head(s["t"], "imu"),
-            orientation=quaternion(*_quaternion(s["yaw"])),
+            orientation=quaternion(*yaw_quaternion(s["yaw"])),
             orientation_covariance=zero,
             angular_velocity=vector(x=0.0, y=0.0, z=s["yaw_rate"]),
             angular_velocity_covariance=zero,
@@ -208,7 +208,7 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
         return drive_stamped(header=head(s["t"], "base_link"), drive=command)
 
     streams = {
-        "/odom": (recorded["odom"], lambda s: _odometry(types, s, head(s["t"], "map")), 1_000_000),
+        "/odom": (recorded["odom"], lambda s: odometry_message(types, s, head(s["t"], "map")), 1_000_000),
         "/imu": (recorded["imu"], imu_message, 1_000_000),
         "/drive": (recorded["commands"], drive_message, 500_000),
     }
