@@ -60,6 +60,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_threads.py
 	$(BIN)/python benchmarks/bench_import.py
 	$(BIN)/python benchmarks/bench_tyre_plant.py
+	$(BIN)/python benchmarks/bench_law.py
 
 # E2: CarRacing random-hold data (70 tracks, over 5,000 usable holds) and the preprocessing net.
 E2 ?= runs/e2
@@ -130,7 +131,7 @@ recorded: $(BIN)/.installed
 # wheel dynamics), recorded as a real car records it: 16 drives written as ROS 2 bags (odometry, a
 # biased IMU, Ackermann commands, jittered stamps, a dropout), each imported through the car's own
 # geometry, learned from as one folder by every learner at its defaults, scored offline and compared
-# before any drive (lfbl-learn choose).
+# before any drive (lfbl-learn choose); the nominal and the direct law exported as ONNX graphs.
 TYRES ?= runs/tyres
 tyres: $(BIN)/.installed
 	rm -rf $(TYRES)/source
@@ -144,6 +145,9 @@ tyres: $(BIN)/.installed
 	$(BIN)/lfbl-learn direct --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/direct --seed $(SEED) --quiet
 	$(BIN)/lfbl-learn choose --log $(TYRES)/logs/drives --candidates $(TYRES)/learn/lstsq \
 	  $(TYRES)/learn/sac-offline $(TYRES)/learn/direct | tee $(TYRES)/learn/choice.txt
+	$(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --out $(TYRES)/laws/nominal.onnx --overwrite
+	$(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --controller $(TYRES)/learn/direct \
+	  --out $(TYRES)/laws/direct.onnx --overwrite
 	$(BIN)/lfbl-report $(TYRES)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository

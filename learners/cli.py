@@ -90,7 +90,34 @@ def _parser() -> argparse.ArgumentParser:
     _add_log_and_out(ensemble)
     _add_tasks(ensemble)
     _add_choose(commands)
+    _add_law(commands)
     return parser
+
+
+def _add_law(commands: argparse._SubParsersAction) -> None:
+    law = commands.add_parser(
+        "law",
+        help="export the whole linearizing law u(x, v) as one ONNX graph a car can run",
+        description="Write the law u = [β_m + Δβ(x)] + [α_m + Δα(x)] v + Δu(x, v) of the log's nominal "
+        "model with a learned correction (or none: the nominal law) as one ONNX graph (inputs x, the "
+        "correction state, and v; output u), checked against the Python controller on every logged step "
+        "(to 1e-6 relative to max(1, |u|), else refused).",
+    )
+    law.add_argument("--controller", type=Path, metavar="CORRECTION", help="a correction (default: nominal)")
+    law.add_argument("--log", required=True, type=Path, metavar="PATH", help="the log it was learned on")
+    law.add_argument("--out", required=True, type=Path, metavar="FILE.onnx", help="where to write the law")
+    _add_overwrite(law)
+
+
+def _law(args: argparse.Namespace) -> None:
+    from learners.law_export import write_law
+
+    r = write_law(args.controller, args.log, args.out, args.overwrite)
+    difference, steps = r["largest_difference"], r["steps"]
+    print(
+        f"wrote {r['path']}: u(x, v), x of {r['columns']} columns (metadata lfbl.columns), equal to the "
+        f"Python controller to {difference:.1e} (relative) on the log's {steps:,} steps"
+    )
 
 
 def _add_choose(commands: argparse._SubParsersAction) -> None:
@@ -434,6 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         "sweep": _sweep,
         "ensemble": _ensemble,
         "choose": _choose,
+        "law": _law,
     }
 
     def run() -> None:

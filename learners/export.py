@@ -65,8 +65,15 @@ def export_program(module: nn.Module, inputs: int, path: Path) -> Path:
 
 def export_onnx(module: nn.Module, inputs: int, path: Path) -> Path:
     """Write ``module`` (rows × ``inputs`` float32 → rows × outputs) as ONNX with a dynamic row count."""
+    return export_onnx_inputs(module, (torch.zeros(2, inputs),), ["features"], path)
+
+
+def export_onnx_inputs(
+    module: nn.Module, examples: tuple, names: list[str], path: Path, output: str = "output"
+) -> Path:
+    """Write ``module`` of the example inputs (each rows × columns, one row count) as ONNX whose inputs
+    are ``names`` and whose row count is dynamic."""
     module = module.eval()
-    example = torch.zeros(2, inputs)
     rows = torch.export.Dim("rows")
     quiet = logging.getLogger("torch.onnx")
     level = quiet.level
@@ -76,11 +83,11 @@ def export_onnx(module: nn.Module, inputs: int, path: Path) -> Path:
             warnings.simplefilter("ignore")
             program = torch.onnx.export(
                 module,
-                (example,),
+                examples,
                 dynamo=True,
-                dynamic_shapes=({0: rows},),
-                input_names=["features"],
-                output_names=["output"],
+                dynamic_shapes=tuple({0: rows} for _ in examples),
+                input_names=names,
+                output_names=[output],
                 verbose=False,
             )
         with torch_write(path):

@@ -1,0 +1,82 @@
+"""The whole law as one ONNX graph: u(x, v) on onnxruntime equals the Python controller (nominal,
+least squares, direct, SAC) to 1e-6, on the log's steps and on states it never saw, one row at a
+time too; what it cannot export yet is refused in one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+
+from collectors.control.corrections import CorrectionFileError, learned_controller
+from collectors.control.features import correction_state
+from learners.direct_model import DirectConfig
+from learners.evaluate import controller_of, model_of
+from learners.law_export import TOLERANCE, write_law
+from learners.lstsq import LstsqConfig
+from learners.run_learner import run_direct, run_lstsq
+from lfbl_data import read_log
+from tests.helpers import FIXTURES
+from tests.test_bad_inputs import invoke
+
+LOG = FIXTURES / "bicycle_small.mcap"
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("law")
+    run_lstsq(LstsqConfig(), LOG, d / "lstsq", quiet=True)
+    run_direct(DirectConfig(max_epochs=5, model="mlp", hidden_units=(16, 16)), LOG, d / "direct", quiet=True)
+    quick = ["--steps", "30", "--quiet", "--set", "batch_size=16", "--set", "eval_every=10"]
+    code, _, err = invoke("lfbl-learn", ["sac", "--log", str(LOG), "--out", str(d / "sac"), *quick])
+    assert code == 0, err
+    return {"dir": d, "lstsq": d / "lstsq", "direct": d / "direct", "sac": d / "sac"}
+
+
+def _unseen_states(n: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(4)
+    x = rng.uniform([-20, -20, -np.pi, -0.2, -0.6], [20, 20, np.pi, 4.0, 0.6], size=(n, 5))
+    x[:20, 3] = rng.uniform(-0.09, 0.09, 20)  # inside the V → 0 guard
+    return x, rng.normal(0, 2, size=(n, 2))
+
+
+@pytest.mark.parametrize("name", [None, "lstsq", "direct", "sac"])
+def test_the_onnx_law_is_the_python_controller(learned, tmp_path, name):
+    correction = None if name is None else learned[name]
+    result = write_law(correction, LOG, tmp_path / "law.onnx")
+    assert result["largest_difference"] <= TOLERANCE
+    log = read_log(LOG)
+    controller = learned_controller(model_of(log), controller_of(log), correction, plant="bicycle")
+    session = onnxruntime.InferenceSession(str(tmp_path / "law.onnx"), providers=["CPUExecutionProvider"])
+    x, v = _unseen_states(300)
+    u = session.run(None, {"x": x, "v": v})[0]
+    expected = controller(x, v).u_cmd
+    scale = np.maximum(1.0, np.abs(expected))
+    assert np.abs(expected).max() > 0.1 and (np.abs(u - expected) / scale).max() <= TOLERANCE
+    one = session.run(None, {"x": x[:1], "v": v[:1]})[0]  # one row at a time, as a car calls it
+    assert (np.abs(one - expected[:1]) / scale[:1]).max() <= TOLERANCE
+    columns = json.loads(
+        {p.key: p.value for p in onnx.load(str(tmp_path / "law.onnx")).metadata_props}["lfbl.columns"]
+    )
+    assert (
+        columns[:5] == ["p_x", "p_y", "psi", "V", "beta"]
+        and len(columns) == correction_state(log.steps).shape[1]
+    )
+
+
+def test_what_the_law_export_does_not_take_is_refused_in_one_line(learned, tmp_path):
+    direct = learned["direct"] / "correction.json"
+    spec = json.loads(direct.read_text())
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "correction.json").write_text(json.dumps(spec | {"policy": "policy.pt"}))
+    with pytest.raises(CorrectionFileError, match=r"not a torch\.export program"):
+        write_law(tmp_path / "old", LOG, tmp_path / "a.onnx")
+    (tmp_path / "ens").mkdir()
+    (tmp_path / "ens" / "correction.json").write_text(json.dumps({"kind": "ensemble", "members": ["a", "b"]}))
+    code, _, err = invoke("lfbl-learn", ["law", "--controller", str(tmp_path / "ens"), "--log", str(LOG),
+                                         "--out", str(tmp_path / "b.onnx")])  # fmt: skip
+    assert code == 2 and "export each member" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "a.onnx").exists() and not (tmp_path / "b.onnx").exists()
