@@ -24,8 +24,8 @@ small MLP, so the correction extrapolates linearly beyond the logged states; ``"
 Training: Adam on minibatches of the training episodes, the learning rate cut on a validation plateau,
 the best validation epoch kept (early stopping), then a full-batch L-BFGS polish of it, kept where it
 validates better; every epoch is checkpointed with the optimizer and RNG states, so ``--resume``
-continues exactly. The export is the inverse law as a TorchScript and an
-ONNX module (a ``structured-policy`` correction: features → (Δβ, Δα)).
+continues exactly. The export is the inverse law as a torch.export program
+and an ONNX model (a ``structured-policy`` correction: features → (Δβ, Δα)).
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ class SACActor(nn.Module):
 
 @contextlib.contextmanager
 def torch_write(path: Path | str) -> Iterator[None]:
-    """Writes by torch (checkpoints, TorchScript, ONNX): torch's C++ file writer reports a write the
+    """Writes by torch (checkpoints, torch.export programs, ONNX): torch's C++ file writer reports a write the
     disk refused (full, a file-size limit) as a RuntimeError; here it is the OSError it is, naming the
     file, which every command reports as one line."""
     try:
