@@ -12,6 +12,7 @@ from learners.learner_folder import RESUMABLE
 from learners.printout import print_comparison
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
+from lfbl_data.errors import LfblError
 
 
 def _add_log_and_out(parser: argparse.ArgumentParser, logs_help: str = "") -> None:
@@ -435,6 +436,11 @@ def _sweep(args: argparse.Namespace) -> None:
     print(format_summary(summary_table(trials)))
     out = args.out
     print(f"wrote {out / 'summary.csv'} and {out / 'trials.csv'}; draw them with lfbl-report {out}")
+    if failed := trials.filter(pl.col("status") == "failed").height:
+        raise LfblError(
+            f"{failed} of {trials.height} trials failed (their reasons above and in {out / 'trials.csv'}): "
+            f"fix the cause, then lfbl-learn sweep --config {args.config} --out {out} --retry-failed"
+        )
 
 
 def _threads(args: argparse.Namespace) -> None:

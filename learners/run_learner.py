@@ -235,6 +235,11 @@ def run_ensemble(
     if repeated := next((f for f in files if files.count(f) > 1), None):
         raise LfblError(f"{repeated} is given twice in --members: an ensemble averages different members")
     correction = ensemble_of(files)  # every member checked before anything is written
+    if inside := next((f for f in files if f.parent == Path(out).resolve()), None):
+        raise LfblError(
+            f"--out {out} is the folder of member {inside}: the ensemble would replace what it averages; "
+            "give the ensemble a folder of its own"
+        )
     run = RunDir(out)
     run.check_new("ensemble", overwrite)
     log = read_learning_log(log_path)

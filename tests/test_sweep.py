@@ -121,7 +121,8 @@ def test_resume_skips_finished_trials_and_refuses_another_sweep(tmp_path, fixtur
     stamps = {name: p.stat().st_mtime_ns for name, p in records.items()}
     records["s000-seed1"].unlink()  # as if the sweep was killed during this trial
     result = run_cli("learners.cli", "sweep", "--config", str(sweep), "--out", str(out), "--quiet")
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 2 and "2 of 4 trials failed" in result.stderr, result.stderr  # not success
+    assert "--retry-failed" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert "3 finished, running 1" in result.stdout
     for name, stamp in stamps.items():
         if name != "s000-seed1":

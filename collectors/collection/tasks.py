@@ -15,6 +15,7 @@ A task file holds a ``name``, the episode's ``steps`` and a ``[task]`` table of
 from __future__ import annotations
 
 import argparse
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
@@ -34,6 +35,11 @@ class TaskFile:
     task: TaskConfig = TaskConfig()
 
     def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
+            raise ValueError(
+                f"task name {self.name!r} is not a plain name (it names the task's files under report/ and "
+                "its key in evaluation.json): use letters, digits, '.', '_' and '-', a letter or digit first"
+            )
         self.task.check_waypoints(self.steps)
 
 

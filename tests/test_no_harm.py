@@ -1,0 +1,38 @@
+"""No command destroys its input or writes outside its folder: an ensemble is refused the folder of a
+member it averages, and a task's name cannot lead its files out of report/."""
+
+from __future__ import annotations
+
+import pytest
+
+from collectors.collection.tasks import load_task
+from lfbl_data.config import ConfigError
+from tests.helpers import FIXTURES
+from tests.test_bad_inputs import invoke
+
+LOG = str(FIXTURES / "bicycle_small.mcap")
+
+
+def test_an_ensemble_is_refused_the_folder_of_one_of_its_members(tmp_path):
+    for name, seed in (("a", "0"), ("b", "1")):
+        code, _, err = invoke(
+            "lfbl-learn", ["lstsq", "--log", LOG, "--out", str(tmp_path / name), "--set", f"seed={seed}"]
+        )
+        assert code == 0, err
+    member = (tmp_path / "a" / "correction.json").read_bytes()
+    argv = ["ensemble", "--members", str(tmp_path / "a"), str(tmp_path / "b"), "--log", LOG]
+    code, _, err = invoke("lfbl-learn", [*argv, "--out", str(tmp_path / "a"), "--overwrite"])
+    assert code == 2 and "would replace what it averages" in err and len(err.strip().splitlines()) == 1, err
+    assert (tmp_path / "a" / "correction.json").read_bytes() == member  # nothing of the member touched
+    code, _, err = invoke("lfbl-learn", [*argv, "--out", str(tmp_path / "ensemble")])
+    assert code == 0, err
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "", "a/b", ".hidden", "with space"])
+def test_a_task_name_that_is_not_a_plain_name_is_refused(tmp_path, name):
+    path = tmp_path / "task.toml"
+    path.write_text(f'name = "{name}"\nsteps = 100\n[task]\ngoal = [3.0, 3.0]\n')
+    with pytest.raises(ConfigError, match="not a plain name"):
+        load_task(path)
+    path.write_text('name = "ok-name_2.1"\nsteps = 100\n[task]\ngoal = [3.0, 3.0]\n')
+    assert load_task(path).name == "ok-name_2.1"
