@@ -113,8 +113,9 @@ def test_a_sweep_across_nodes_equals_the_local_engine_and_survives_a_node_killed
     head_and_worker.remove_node(worker)
     _, err = driver.communicate(timeout=HANG_GUARD)
     first = pl.read_csv(out / "trials.csv").sort("id")
-    assert driver.returncode == 0, err
-    assert first.filter(pl.col("status") == "failed").height >= 1, first  # the killed node's trial
+    failed = first.filter(pl.col("status") == "failed").height
+    assert failed >= 1, first  # the killed node's trial
+    assert driver.returncode == 2 and f"{failed} of 4 trials failed" in err, err  # said, not success
     for name, record in finished.items():  # nothing finished before the kill is lost or changed
         assert json.loads((trials / name / "trial.json").read_text()) == record
 
