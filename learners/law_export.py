@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from collectors.control.controller import LinearizingController
-from collectors.control.corrections import CorrectionFileError, correction_path
+from collectors.control.corrections import CorrectionFileError, correction_path, load_correction
 from collectors.control.features import LAG_FEATURES, MEASURED, MEASURED_START
 from collectors.plants.bicycle import BicycleParams
 from learners.export import export_onnx_inputs
@@ -117,6 +117,7 @@ def law_correction(path: str | Path | None) -> dict | None:
     """
     if path is None:
         return None
+    load_correction(path)  # the loader's own checks first: a damaged or foreign file is refused there
     path = correction_path(path)
     spec = json.loads(path.read_text())
     kind = spec.get("kind")

@@ -5,11 +5,13 @@ time too; what it cannot export yet is refused in one line."""
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import onnx
 import onnxruntime
 import pytest
+import torch
 
 from collectors.control.corrections import CorrectionFileError, learned_controller
 from collectors.control.features import correction_state
@@ -67,16 +69,24 @@ def test_the_onnx_law_is_the_python_controller(learned, tmp_path, name):
     )
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit, to write an older lfbl's policy
 def test_what_the_law_export_does_not_take_is_refused_in_one_line(learned, tmp_path):
     direct = learned["direct"] / "correction.json"
     spec = json.loads(direct.read_text())
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "correction.json").write_text(json.dumps(spec | {"policy": "policy.pt"}))
+    torch.jit.script(torch.nn.Linear(len(spec["features"]), 6)).save(str(tmp_path / "old" / "policy.pt"))
     with pytest.raises(CorrectionFileError, match=r"not a torch\.export program"):
         write_law(tmp_path / "old", LOG, tmp_path / "a.onnx")
     (tmp_path / "ens").mkdir()
-    (tmp_path / "ens" / "correction.json").write_text(json.dumps({"kind": "ensemble", "members": ["a", "b"]}))
+    members = [os.path.relpath(learned[n] / "correction.json", tmp_path / "ens") for n in ("lstsq", "direct")]
+    (tmp_path / "ens" / "correction.json").write_text(json.dumps({"kind": "ensemble", "members": members}))
     code, _, err = invoke("lfbl-learn", ["law", "--controller", str(tmp_path / "ens"), "--log", str(LOG),
                                          "--out", str(tmp_path / "b.onnx")])  # fmt: skip
     assert code == 2 and "export each member" in err and len(err.strip().splitlines()) == 1, err
-    assert not (tmp_path / "a.onnx").exists() and not (tmp_path / "b.onnx").exists()
+    (tmp_path / "garbage").mkdir()
+    (tmp_path / "garbage" / "correction.json").write_text("{not json")
+    code, _, err = invoke("lfbl-learn", ["law", "--controller", str(tmp_path / "garbage"), "--log", str(LOG),
+                                         "--out", str(tmp_path / "c.onnx")])  # fmt: skip
+    assert code == 2 and "not a JSON correction file" in err and len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.glob("*.onnx*"))
