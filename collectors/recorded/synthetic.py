@@ -142,6 +142,13 @@ def write_csv(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
     frame.select("time_ms", pl.exclude("time_ms")).write_csv(path)
 
 
+def stamped_header(types: dict, t: float, frame: str):
+    """A std_msgs/Header stamped ``t`` seconds after :data:`EPOCH_NS`, in ``frame``."""
+    ns = EPOCH_NS + round(t * 1e9)
+    stamp = types["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+
 def yaw_quaternion(yaw: float):
     return 0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
 
@@ -159,26 +166,23 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]], storage: s
         store.types["nav_msgs/msg/Odometry"],
         store.types["ackermann_msgs/msg/AckermannDriveStamped"],
     )
-    header, stamp = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
     drive_type = types["ackermann_msgs/msg/AckermannDrive"]
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-
-    def head(t: float, frame: str):
-        ns = EPOCH_NS + round(t * 1e9)
-        return header(stamp=stamp(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id=frame)
 
     with Writer(path, version=8, storage_plugin=plugin) as writer:
         odom_conn = writer.add_connection("/odom", odometry.__msgtype__, typestore=store)
         drive_conn = writer.add_connection("/drive", drive_stamped.__msgtype__, typestore=store)
         o = recorded["odom"]
         for i in range(len(o["t"])):
-            message = odometry_message(types, {k: float(v[i]) for k, v in o.items()}, head(o["t"][i], "map"))
+            message = odometry_message(
+                types, {k: float(v[i]) for k, v in o.items()}, stamped_header(types, o["t"][i], "map")
+            )
             ns = EPOCH_NS + round(o["t"][i] * 1e9)
             writer.write(odom_conn, ns + 1_000_000, store.serialize_cdr(message, odometry.__msgtype__))
         c = recorded["commands"]
         for i in range(len(c["t"])):
             message = drive_stamped(
-                header=head(c["t"][i], "base_link"),
+                header=stamped_header(types, c["t"][i], "base_link"),
                 drive=drive_type(
                     steering_angle=c["steer"][i],
                     steering_angle_velocity=0.0,

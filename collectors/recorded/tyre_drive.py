@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from collectors.plants.single_track import car_params, derivative, step
-from collectors.recorded.synthetic import EPOCH_NS, odometry_message, yaw_quaternion
+from collectors.recorded.synthetic import EPOCH_NS, odometry_message, stamped_header, yaw_quaternion
 
 SIM_DT = 0.005
 """The drive's step [s]: every stream is sampled from it (the plant itself steps at 1 ms inside)."""
@@ -176,19 +176,14 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
 
     store = typestore()
     types = store.types
-    header, stamp = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
     vector, quaternion = types["geometry_msgs/msg/Vector3"], types["geometry_msgs/msg/Quaternion"]
     imu_type, drive_stamped = types["sensor_msgs/msg/Imu"], types["ackermann_msgs/msg/AckermannDriveStamped"]
     drive_type = types["ackermann_msgs/msg/AckermannDrive"]
 
-    def head(t: float, frame: str):
-        ns = EPOCH_NS + round(t * 1e9)
-        return header(stamp=stamp(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id=frame)
-
     def imu_message(s: dict[str, float]):
         zero = np.zeros(9)
         return imu_type(
-            header=head(s["t"], "imu"),
+            header=stamped_header(types, s["t"], "imu"),
             orientation=quaternion(*yaw_quaternion(s["yaw"])),
             orientation_covariance=zero,
             angular_velocity=vector(x=0.0, y=0.0, z=s["yaw_rate"]),
@@ -205,10 +200,14 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
             acceleration=s["accel"],
             jerk=0.0,
         )
-        return drive_stamped(header=head(s["t"], "base_link"), drive=command)
+        return drive_stamped(header=stamped_header(types, s["t"], "base_link"), drive=command)
 
     streams = {
-        "/odom": (recorded["odom"], lambda s: odometry_message(types, s, head(s["t"], "map")), 1_000_000),
+        "/odom": (
+            recorded["odom"],
+            lambda s: odometry_message(types, s, stamped_header(types, s["t"], "map")),
+            1_000_000,
+        ),
         "/imu": (recorded["imu"], imu_message, 1_000_000),
         "/drive": (recorded["commands"], drive_message, 500_000),
     }
