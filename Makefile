@@ -130,11 +130,15 @@ recorded: $(BIN)/.installed
 # A car with real tyres (CommonRoad's single-track model of a BMW 320i: Pacejka tyres, load transfer,
 # wheel dynamics), recorded as a real car records it: 16 drives written as ROS 2 bags (odometry, a
 # biased IMU, Ackermann commands, jittered stamps, a dropout), each imported through the car's own
-# geometry, learned from as one folder by every learner at its defaults, scored offline and compared
-# before any drive (lfbl-learn choose); the nominal and the direct law exported as ONNX graphs.
+# geometry, learned from as one folder by every learner at its defaults, scored offline and one chosen
+# before any drive (lfbl-learn choose); every law exported as an ONNX graph and driven through
+# onnxruntime around LAPS unseen roads (seeds from LAPS_SEED) at 50–100 % of the tyres' grip.
 TYRES ?= runs/tyres
+LAPS ?= 20
+LAPS_SEED ?= 33000
+TYRE_LEARNERS = lstsq sac-offline direct
 tyres: $(BIN)/.installed
-	rm -rf $(TYRES)/source
+	rm -rf $(TYRES)/source $(TYRES)/laws
 	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED)
 	@for bag in $(TYRES)/source/car_*; do \
 	  $(BIN)/lfbl-import ros2 $$bag --map examples/import/ros2_tyre_car.toml \
@@ -143,11 +147,13 @@ tyres: $(BIN)/.installed
 	$(BIN)/lfbl-learn sac --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS) --quiet
 	$(BIN)/lfbl-learn direct --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/direct --seed $(SEED) --quiet
-	$(BIN)/lfbl-learn choose --log $(TYRES)/logs/drives --candidates $(TYRES)/learn/lstsq \
-	  $(TYRES)/learn/sac-offline $(TYRES)/learn/direct | tee $(TYRES)/learn/choice.txt
-	$(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --out $(TYRES)/laws/nominal.onnx --overwrite
-	$(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --controller $(TYRES)/learn/direct \
-	  --out $(TYRES)/laws/direct.onnx --overwrite
+	$(BIN)/lfbl-learn choose --log $(TYRES)/logs/drives --out $(TYRES)/learn/choice.json \
+	  --candidates $(addprefix $(TYRES)/learn/,$(TYRE_LEARNERS))
+	$(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --out $(TYRES)/laws/nominal.onnx
+	@for name in $(TYRE_LEARNERS); do \
+	  $(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --controller $(TYRES)/learn/$$name \
+	    --out $(TYRES)/laws/$$name.onnx || exit 1; done
+	$(BIN)/python -m analysis.tyre_laps_report $(TYRES) --tracks $(LAPS) --seed $(LAPS_SEED)
 	$(BIN)/lfbl-report $(TYRES)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository

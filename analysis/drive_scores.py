@@ -124,6 +124,7 @@ LABELS = {
     "open_loop_50": "open loop 50",
     "tail_open_loop_50": "tail open loop 50 (95 %)",
     "feedback": "feedback",
+    "gain": "input gain (× nominal)",
 }
 
 

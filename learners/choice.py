@@ -29,7 +29,7 @@ from collectors.control.features import (
     has_lag_state,
     has_measured,
 )
-from learners.offline import drive_predictors
+from learners.offline import GAIN_LIMIT, drive_predictors, input_gain
 from lfbl_data import Log
 from lfbl_data.schema import columns
 
@@ -41,6 +41,7 @@ SCORES = (
     "open_loop_50",
     "tail_open_loop_50",
     "feedback",
+    "gain",
 )
 """The offline scores ranked against the drive (lower is better for each)."""
 RULE = "open_loop_25"
@@ -88,31 +89,43 @@ def offline_rows(
         warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanstd(correction_state(steps), axis=0)
     rows = {}
+    nominal = None
     for name, drive in drives.items():
         try:
-            controller = learned_controller(
-                model_of(log), controller_of(log), drive.correction, plant=log.plant_kind,
-                lag_state=has_lag_state(steps), measured=has_measured(steps),
-                weight=drive.weight, covered=drive.covered,
+            controller, nominal = (
+                learned_controller(
+                    model_of(log), controller_of(log), correction, plant=log.plant_kind,
+                    lag_state=has_lag_state(steps), measured=has_measured(steps),
+                    weight=drive.weight, covered=drive.covered,
+                )
+                for correction in (drive.correction, None)
             )  # fmt: skip
         except CorrectionFileError:
             if strict:
                 raise
             continue
         scores = drive_predictors(controller, steps, log.episodes, log.dt)
-        rows[name] = scores | {"feedback": feedback_gain(controller, steps, spread)}
+        rows[name] = scores | {
+            "feedback": feedback_gain(controller, steps, spread),
+            "gain": input_gain(controller, nominal, steps),
+        }
     return rows
 
 
 def rule_key(row: dict, score: str = RULE) -> float:
-    """What the rule ranks a controller by, lower first: its ``score`` where its law does not feed back
-    on the actuators' own state; after every such law, those that do, by how much they do."""
-    feedback = row.get("feedback", 0.0)
-    return FEEDBACK_RANK + feedback if feedback > 0 else float(row.get(score, np.nan))
+    """What the rule ranks a controller by, lower first: its ``score`` where its law neither feeds back
+    on the actuators' own state nor drives an input :data:`GAIN_LIMIT` times as hard as the nominal;
+    after every such law, those that overdrive, by how much; last those that feed back."""
+    feedback, gain = row.get("feedback", 0.0), row.get("gain", 1.0)
+    if feedback > 0:
+        return FEEDBACK_RANK + feedback
+    return GAIN_RANK + gain if gain >= GAIN_LIMIT else float(row.get(score, np.nan))
 
 
+GAIN_RANK = 1e11
+"""Where :func:`rule_key` starts ranking the laws that overdrive an input (above any open-loop error)."""
 FEEDBACK_RANK = 1e12
-"""Where :func:`rule_key` starts ranking the laws that feed back (above any open-loop error)."""
+"""Where :func:`rule_key` starts ranking the laws that feed back (above every other)."""
 
 
 def rank_correlations(rows: dict[str, dict], outcome: dict[str, float]) -> dict[str, float | None]:
@@ -136,20 +149,29 @@ def rank_correlations(rows: dict[str, dict], outcome: dict[str, float]) -> dict[
 
 def choose(rows: dict[str, dict], score: str = RULE) -> tuple[str, str]:
     """(name, why) of the row the rule picks before any drive (the first by :func:`rule_key`): among
-    the controllers whose law does not read the actuators' own state (``feedback`` 0), the lowest
-    ``score``."""
+    the controllers whose law neither reads the actuators' own state (``feedback`` 0) nor drives an
+    input :data:`GAIN_LIMIT` times as hard as the nominal's, the lowest ``score``."""
     keys = {n: rule_key(r, score) for n, r in rows.items()}
-    safe = {n: k for n, k in keys.items() if k < FEEDBACK_RANK}
+    safe = {n: k for n, k in keys.items() if k < GAIN_RANK}
     if not safe:
-        raise ValueError("no controller to choose from: every one feeds back on its actuators' own state")
-    best = min(safe, key=safe.get)
-    left_out = sorted(set(rows) - set(safe))
-    why = f"the lowest {score.replace('_', ' ')} ({safe[best]:.4g})"
-    if left_out:
-        why += (
-            f" of the {len(safe)} whose law does not feed back on its actuators "
-            f"(left out: {', '.join(left_out)})"
+        raise ValueError(
+            "no controller to choose from: every one feeds back on its actuators' own state or overdrives "
+            "an input"
         )
+    best = min(safe, key=safe.get)
+    why = f"the lowest {score.replace('_', ' ')} ({safe[best]:.4g})"
+    overdrive = sorted(n for n, k in keys.items() if GAIN_RANK <= k < FEEDBACK_RANK)
+    feedback = sorted(n for n, k in keys.items() if k >= FEEDBACK_RANK)
+    reasons = [
+        *(
+            [f"{', '.join(overdrive)} (drives an input ≥ {GAIN_LIMIT:g}× as hard as the nominal)"]
+            if overdrive
+            else []
+        ),
+        *([f"{', '.join(feedback)} (feeds back on its actuators)"] if feedback else []),
+    ]
+    if reasons:
+        why += f" of the {len(safe)} whose law is safe to rank by it (left out: {'; '.join(reasons)})"
     return best, why
 
 

@@ -102,7 +102,7 @@ def _add_law(commands: argparse._SubParsersAction) -> None:
         description="Write the law u = [β_m + Δβ(x)] + [α_m + Δα(x)] v + Δu(x, v) of the log's nominal "
         "model with a learned correction (or none: the nominal law) as one ONNX graph (inputs x, the "
         "correction state, and v; output u), checked against the Python controller on every logged step "
-        "(to 1e-6 relative to max(1, |u|), else refused).",
+        "(to 1e-6 relative to the size of the terms the law sums, else refused).",
     )
     law.add_argument("--controller", type=Path, metavar="CORRECTION", help="a correction (default: nominal)")
     law.add_argument("--log", required=True, type=Path, metavar="PATH", help="the log it was learned on")
@@ -137,6 +137,10 @@ def _add_choose(commands: argparse._SubParsersAction) -> None:
         "--candidates", required=True, nargs="+", type=Path, metavar="DIR", help="learner folders"
     )
     choose.add_argument("--json", action="store_true", help="print the result as JSON instead")
+    choose.add_argument(
+        "--out", type=Path, metavar="FILE.json", help="also write the result as JSON here (what was chosen, "
+        "before any drive: python -m analysis.tyre_laps_report reads RUN/learn/choice.json)",
+    )  # fmt: skip
     _add_threads(choose)
 
 
@@ -146,6 +150,11 @@ def _choose(args: argparse.Namespace) -> None:
     from learners.choice import SCORES, choose_correction
 
     result = choose_correction(args.log, args.candidates)
+    if args.out is not None:
+        from lfbl_data.files import write_text
+
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_text(args.out, json.dumps(result, indent=2))
     if args.json:
         print(json.dumps(result, indent=2))
         return

@@ -6,8 +6,8 @@ policy, in float64 (the policy itself in float32, as the Python controller runs 
 rows of the correction state (the model state (p_x, p_y, ψ, V, β), then CarRacing's lag slots, then a
 recorded car's measured signals: ``lfbl.columns`` in the graph's metadata names every column), and
 ``v``, rows of virtual inputs; output ``u``. The nominal law (no correction) is exported the same way.
-It is checked against the Python controller before it is written (equal to 1e-6 relative to
-max(1, |u|), else refused).
+It is checked against the Python controller before it is written (equal to 1e-6 relative to the
+size of the terms it sums, :data:`TOLERANCE`, else refused).
 
 Supported: ``structured-linear`` (least squares), ``structured-policy`` (direct, SAC structured) and
 ``residual-policy`` (SAC) corrections whose policy is a ``torch.export`` program (``policy.pt2``).
@@ -30,9 +30,11 @@ from collectors.plants.bicycle import BicycleParams
 from learners.export import export_onnx_inputs
 
 TOLERANCE = 1e-6
-"""the largest difference allowed between the graph's u and the Python controller's, relative to
-max(1, |u|) per input (a float32 policy's output may round one unit in its last place apart on the
-two runtimes: up to 1.1e-6 absolute on a direct correction's u of 9)"""
+"""the largest difference allowed between the graph's u and the Python controller's, relative to the
+size of the terms the law sums, max(1, |u(x, 0)| + |u(x, v) − u(x, 0)|) per input: a float32 policy's
+output may round one unit in its last place apart on the two runtimes (about 1e-7 of a gain), which
+the gain's product with a v of 10 m/s² makes 1e-6 of a u that the sum's cancellation leaves near 0.6
+(measured on a direct correction of the tyre car)"""
 
 
 def _feature(name: str, x: torch.Tensor, v: torch.Tensor, speed_floor: float) -> torch.Tensor:
@@ -150,13 +152,15 @@ def export_law(law: Law, columns: int, path: Path) -> Path:
 
 def law_difference(path: Path, controller: LinearizingController, x: np.ndarray, v: np.ndarray) -> float:
     """The largest difference between the ONNX law at ``path`` (onnxruntime) and ``controller``,
-    relative to max(1, |u|) (see :data:`TOLERANCE`)."""
+    relative to the size of the law's terms (see :data:`TOLERANCE`)."""
     import onnxruntime
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     ours = session.run(None, {"x": np.ascontiguousarray(x, dtype=np.float64), "v": v.astype(np.float64)})[0]
     expected = controller(x, v).u_cmd
-    return float(np.nanmax(np.abs(ours - expected) / np.maximum(1.0, np.abs(expected))))
+    offset = controller(x, np.zeros_like(v)).u_cmd
+    scale = np.maximum(1.0, np.abs(offset) + np.abs(expected - offset))
+    return float(np.nanmax(np.abs(ours - expected) / scale))
 
 
 def state_columns(width: int) -> list[str]:

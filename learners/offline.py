@@ -165,3 +165,31 @@ def drive_predictors(
         if horizon == HORIZONS[-1] and len(errors):
             scores[f"tail_open_loop_{horizon}"] = float(np.quantile(errors, TAIL))
     return scores
+
+
+GAIN_LIMIT = 3.0
+"""How many times as hard as the nominal law a law may drive an input for the same v before the rule
+ranks it after the others (:func:`input_gain`). A one-step fit on an input that acts through a lag
+(a steering servo, tyres that build their force over a few steps) finds the input's effect within
+one step small, and its inverse drives that input several times as hard: on the tyre car direct's
+law drove the steering 4.3× as hard and spun or left the road where the nominal lapped
+(docs/experiments/tyres.md); on the two IAC logs direct's reach 2.6× and 1.2×."""
+
+
+def input_gain(
+    controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame
+) -> float:
+    """How hard the law drives its inputs against the nominal law: per input, the median over
+    ``steps`` of ‖∂u_i/∂v‖ over the nominal's, and of the two the larger (1 for the nominal; the
+    difference quotient of a unit v, exact for the affine structured laws)."""
+    x = correction_state(steps)
+    zero = np.zeros((len(x), 2))
+
+    def jacobian(law: LinearizingController) -> np.ndarray:
+        at_zero = law(x, zero).u_cmd
+        return np.stack([law(x, zero + np.eye(2)[j]).u_cmd - at_zero for j in range(2)], axis=-1)
+
+    ratio = np.linalg.norm(jacobian(controller), axis=2) / np.maximum(
+        np.linalg.norm(jacobian(nominal), axis=2), 1e-12
+    )
+    return float(np.max(np.nanmedian(ratio, axis=0)))

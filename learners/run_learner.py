@@ -15,7 +15,7 @@ from collectors.control.corrections import learned_controller
 from collectors.control.features import has_lag_state, has_measured
 from collectors.plants.registry import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
-from learners.offline import offline_scores
+from learners.offline import GAIN_LIMIT, input_gain, offline_scores
 from lfbl_data import Log, read_log
 from lfbl_data.errors import LfblError
 from lfbl_data.files import sha256_of, write_text
@@ -94,6 +94,7 @@ def run_lstsq(
             {**evaluate(learned, log, heldout, tasks), "fit": stats},
             *lstsq_warnings(stats),
             *feedback_warnings(learned),
+            *gain_warnings(learned, log),
         )
         loss = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
         run.append_metrics(
@@ -208,6 +209,28 @@ def feedback_warnings(learned: LinearizingController) -> list[str]:
         "shows, so its offline scores do not say how it drives (on CarRacing such a correction cut the "
         "one-step loss 48 % and spun the car); drive it on validation tracks first, or learn it without "
         "them (--set inputs=[...] or features=[...])"
+    ]
+
+
+def gain_warnings(learned: LinearizingController, log: Log) -> list[str]:
+    """A warning when the law drives an input :data:`learners.offline.GAIN_LIMIT` times as hard as the
+    nominal law for the same v, on the log's steps (every tenth)."""
+
+    steps = log.steps.gather_every(10)
+    nominal = learned_controller(
+        model_of(log), controller_of(log), None, plant=log.plant_kind,
+        lag_state=has_lag_state(steps), measured=has_measured(steps),
+    )  # fmt: skip
+    gain = input_gain(learned, nominal, steps)
+    if not gain >= GAIN_LIMIT:
+        return []
+    return [
+        f"the law drives an input {gain:.3g}× as hard as the nominal law for the same v (on the log's "
+        "steps): a one-step fit finds an input that acts through a lag (a steering servo, tyres that "
+        "build their force) weak within one step, and its inverse overdrives it in closed loop (on the "
+        "tyre car such a law spun or left the road where the nominal lapped: docs/experiments/tyres.md); "
+        "lfbl-learn choose ranks it last. Refit with --set gains=nominal (direct), or drive it on "
+        "validation tracks first"
     ]
 
 
@@ -373,7 +396,9 @@ def _evaluated(trainer, log: Log, tasks: tuple, result: dict, learner: str) -> d
         else []
     )
     scores = {**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result}
-    evaluation = with_warnings(scores, *fallback, *feedback_warnings(learned), learner=learner)
+    evaluation = with_warnings(
+        scores, *fallback, *feedback_warnings(learned), *gain_warnings(learned, log), learner=learner
+    )
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation
 

@@ -427,14 +427,15 @@ class Trainer:
         structured = problem.framing == "structured"
         scale = [problem.structured_scale] * 6 if structured else list(problem.residual_scale)
         kind = "structured-policy" if structured else "residual-policy"
-        nominal = self.nominal_validation_loss() if self.config.select == "best" else float("inf")
-        fallback = not self.best["loss"] < nominal  # no policy beat the nominal model on validation
+        # select = best: no policy beat the nominal model on validation (best-step and last export theirs)
+        fallback = self.config.select == "best" and not self.best["loss"] < self.nominal_validation_loss()
         for name, policy in (("correction.json", "policy.pt2"), ("correction-onnx.json", "policy.onnx")):
             spec = {"kind": kind, "features": names, "policy": policy, "action_scale": scale}
             spec = NOMINAL_CORRECTION if fallback else {**spec, "coverage": self.coverage.to_json()}
             self.run_dir.write_json(name, {**spec, "fitted_for": fitted_for(self.log)})
         result = {"steps": self.step, "selected_step": selected, "wall_seconds": self.wall}
         if fallback:
+            nominal = self.nominal_validation_loss()
             ratio = self.best["loss"] / nominal if nominal > 0 else float("inf")
             result |= {"exported": "nominal", "best_validation_vs_nominal": ratio}
         return {**result, "heldout_loss": self.heldout_loss()}

@@ -14,6 +14,7 @@ from collectors.control.corrections import LinearStructuredCorrection
 from collectors.control.features import correction_state
 from collectors.plants.carracing import CARRACING_MODEL, LAG_STATE
 from learners.choice import choose, feedback_gain, rank_correlations
+from learners.offline import GAIN_LIMIT, input_gain
 from tests.helpers import run_cli
 
 
@@ -42,6 +43,22 @@ def test_the_rule_takes_the_lowest_error_among_laws_that_do_not_feed_back_on_the
     rho = rank_correlations(rows, {"nominal": 930.0, "direct": 900.0, "lstsq": 935.0})
     assert rho["rule"] == pytest.approx(1.0) and rho["open_loop_25"] == pytest.approx(-0.5)
     with pytest.raises(ValueError, match="feeds back"):
+        choose({"direct": rows["direct"]})
+
+
+def test_the_rule_ranks_a_law_that_overdrives_an_input_after_the_others():
+    rows = {
+        "nominal": {"open_loop_25": 0.9, "feedback": 0.0, "gain": 1.0},
+        "direct": {"open_loop_25": 0.4, "feedback": 0.0, "gain": 4.3},
+        "gentle": {"open_loop_25": 0.7, "feedback": 0.0, "gain": 1.5},
+        "lagged": {"open_loop_25": 0.3, "feedback": 0.2, "gain": 1.0},
+    }
+    chosen, why = choose(rows)
+    assert chosen == "gentle"
+    assert "direct (drives an input ≥ 3× as hard" in why and "lagged (feeds back" in why
+    chosen, _ = choose({"direct": rows["direct"], "nominal": rows["nominal"]})
+    assert chosen == "nominal"
+    with pytest.raises(ValueError, match="overdrives"):
         choose({"direct": rows["direct"]})
 
 
@@ -143,3 +160,21 @@ def test_a_report_whose_every_law_feeds_back_says_the_rule_chose_none():
     section = {"scoring_log": "log", **_section(rows, steps, {"a": 900.0, "b": 930.0}, "mean score")}
     assert section["chosen"] is None and section["best"] == "b"
     assert "The rule chose none: no controller to choose from" in "\n".join(offline_markdown(section, {}))
+
+
+@pytest.mark.parametrize("k", [0.5, 2.0, 4.0])
+def test_the_input_gain_is_how_many_times_as_hard_the_law_drives_an_input(k):
+    """Δα's second row (k − 1) times the nominal's: the slip rate is driven k times as hard for the
+    same v (closed form: α_m's second row is (−sin θ, cos θ) / (k_b V)), the acceleration as hard."""
+    steps = lag_steps()
+    kb = CARRACING_MODEL.slip_rate_gain
+    gain = np.zeros((2, 2, 2))
+    gain[1, 0, 0], gain[1, 1, 1] = -(k - 1) / kb, (k - 1) / kb
+    names = ("sin_theta_over_V", "cos_theta_over_V")
+    law = LinearizingController(
+        CARRACING_MODEL, correction=LinearStructuredCorrection(names, np.zeros((2, 2)), gain)
+    )
+    nominal = LinearizingController(CARRACING_MODEL)
+    assert input_gain(law, nominal, steps) == pytest.approx(max(k, 1.0), rel=1e-9)
+    assert input_gain(nominal, nominal, steps) == pytest.approx(1.0)
+    assert (input_gain(law, nominal, steps) >= GAIN_LIMIT) == (k >= GAIN_LIMIT)

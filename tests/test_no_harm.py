@@ -36,3 +36,34 @@ def test_a_task_name_that_is_not_a_plain_name_is_refused(tmp_path, name):
         load_task(path)
     path.write_text('name = "ok-name_2.1"\nsteps = 100\n[task]\ngoal = [3.0, 3.0]\n')
     assert load_task(path).name == "ok-name_2.1"
+
+
+def test_sac_with_select_last_exports_its_last_policy_not_the_nominal(tmp_path):
+    """With select = last no validation loss is kept; the export used to compare it (inf) with the
+    nominal's and always fell back to the zero correction (issue #40, item 4)."""
+    import json
+
+    quick = ["--steps", "20", "--quiet", "--set", "batch_size=16", "--set", "eval_every=10"]
+    out = tmp_path / "sac"
+    code, _, err = invoke(
+        "lfbl-learn", ["sac", "--log", LOG, "--out", str(out), *quick, "--set", "select=last"]
+    )
+    assert code == 0, err
+    spec = json.loads((out / "correction.json").read_text())
+    assert spec["kind"] in ("structured-policy", "residual-policy") and spec["policy"] == "policy.pt2"
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["training"]["selected_step"] == 20 and "exported" not in evaluation["training"]
+
+
+def test_the_laps_command_refuses_bad_grips_and_a_run_without_laws_in_one_line(tmp_path, capsys):
+    from analysis.tyre_laps_report import main
+
+    (tmp_path / "laws").mkdir()
+    for argv, expected in (
+        ([str(tmp_path), "--grips", "0.5,abc"], "give fractions separated by commas"),
+        ([str(tmp_path), "--grips", "0,0.5"], "--grips must lie in (0, 1.2]"),
+        ([str(tmp_path)], "no laws in"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert expected in err and len(err.strip().splitlines()) == 1, err

@@ -56,8 +56,8 @@ def test_the_bag_holds_each_stream_at_its_rate_with_jitter_and_a_dropout(recorde
 
 
 def test_the_drive_stays_on_its_tyres(recorded):
-    """Bends up to 6 m/s² of lateral acceleration and gentle pedals: no spin (the same driver with
-    braking at 5 m/s² spins this car), yet the tyres slip."""
+    """Bends up to 7.5 m/s² of lateral acceleration and brakes eased in them: no spin (the same driver
+    braking at 5 m/s² there spins this car), yet the tyres slip."""
     x = recorded["states"]["x"][0]
     assert np.abs(x[:, 6]).max() < 0.2  # the slip angle at the centre of gravity
     p = car_params(2)

@@ -30,6 +30,9 @@ V_MIN = V_S / 2
 """below this speed [m/s] the tyres' slips are not computed (the library's guard)"""
 WHEEL_LAG = 0.02
 """the time constant [s] with which the kinematic blend pulls each wheel to its rolling speed"""
+SERVO_GAIN = 8.0
+"""the steering servo's gain [1/s]: it turns the wheels toward a commanded angle at this many times
+the angle left to go, within the car's rate limit (:func:`servo_rate`)"""
 SUBSTEP = 0.001
 """the longest RK4 step [s] :func:`step` takes: a tyre's slip stiffness against its wheel's inertia
 makes the wheels' speeds settle in about 1.6 ms, so RK4 with 10 ms steps oscillates there (the rear
@@ -211,3 +214,20 @@ def step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
     for _ in range(n):
         x = rk4_step(x, u, p, dt / n)
     return x
+
+
+def servo_rate(command: np.ndarray, x: np.ndarray, p: CarParams) -> np.ndarray:
+    """The steering rate [rad/s] the servo turns at toward the commanded angles ``command`` [rad]."""
+    return np.clip(SERVO_GAIN * (command - x[:, 2]), p.steer_rate_min, p.steer_rate_max)
+
+
+def body_acceleration(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
+    """The centre of gravity's acceleration in the body frame (forward, left) [m/s²] under inputs
+    ``u``: what an IMU there reads, before its bias and noise."""
+    rates = derivative(x, u, p)
+    v, beta = x[:, 3], x[:, 6]
+    turning = rates[:, 6] + rates[:, 4]  # the velocity's direction turns at β̇ + ψ̇
+    along = rates[:, 3]
+    return np.column_stack(
+        [along * np.cos(beta) - v * turning * np.sin(beta), along * np.sin(beta) + v * turning * np.cos(beta)]
+    )

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.plants.single_track import car_params, derivative, step
+from collectors.plants.single_track import body_acceleration, car_params, servo_rate, step
 from collectors.recorded.synthetic import EPOCH_NS, odometry_message, stamped_header, yaw_quaternion
 
 SIM_DT = 0.005
@@ -38,6 +38,9 @@ MAX_CURVATURE = 0.05
 PEDAL = (-3.0, 2.0)
 """the accelerations [m/s²] the driver's speed control asks for at most (braking at the tyres' limit
 while steering spins this car, as it would a real one)"""
+GRIP_EASE = 9.0
+"""the lateral acceleration [m/s²] at which the driver would brake no more (near the tyres' grip):
+below it the brakes are eased by 1 − (lateral / GRIP_EASE)², to a fifth at least"""
 CRAWL = 3.0
 """the target speed of the slow-down [m/s]"""
 
@@ -51,9 +54,10 @@ class TyreDrive:
     cars: int = 16
     """drives, simulated together, each its own bag"""
     seconds: float = 40.0
-    peak_lateral: float = 6.0
+    peak_lateral: float = 7.5
     """the lateral acceleration [m/s²] the target steering reaches at its peaks (the tyres' peak
-    friction p_dy1 = 1.05 gives about 10; at 7 with braking at 5 m/s² the car spins)"""
+    friction p_dy1 = 1.05 gives about 10, the car holds 9.7 in a steady bend at 20 m/s; at 8 one
+    car in 16 spins under braking, at 7 with braking at 5 m/s² the car spins)"""
     speed_range: tuple[float, float] = (8.0, 24.0)
     """the target speed's range [m/s]"""
     stop: tuple[float, float] = (0.5, 0.6)
@@ -109,9 +113,11 @@ def drive(config: TyreDrive) -> dict:
         # a road's, as a driver steers; speed held by a gentle pedal
         curvature = np.clip(target_lateral[:, k] / v**2, -MAX_CURVATURE, MAX_CURVATURE)
         steer = np.arctan(p.wheelbase * curvature) + steer_noise[:, k]
-        accel = np.clip(1.5 * (target_speed[:, k] - now[:, 3]), *PEDAL) + accel_noise[:, k]
+        # the brakes eased in a bend (braking hard there unloads the rear tyres and spins the car)
+        ease = np.clip(1.0 - (v**2 * np.abs(curvature) / GRIP_EASE) ** 2, 0.2, 1.0)
+        accel = np.clip(1.5 * (target_speed[:, k] - now[:, 3]), PEDAL[0] * ease, PEDAL[1]) + accel_noise[:, k]
         commands[:, k] = np.column_stack([steer, accel])
-        rate = np.clip(8.0 * (steer - now[:, 2]), p.steer_rate_min, p.steer_rate_max)
+        rate = servo_rate(steer, now, p)
         inputs[:, k] = np.column_stack([rate, accel])
         x[:, k + 1] = step(now, inputs[:, k], p, SIM_DT)
     return {"t": t, "x": x, "commands": commands, "inputs": inputs, "params": p}
@@ -145,10 +151,7 @@ def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[st
         "yaw_rate": r[o] + rng.normal(0, s_rate, len(o)),
     }
     i = _every(t, config.imu_rate)
-    rates = derivative(x[i], states["inputs"][car][i], p)
-    turning = rates[:, 6] + rates[:, 4]  # the velocity's direction turns at β̇ + ψ̇
-    a_x = rates[:, 3] * np.cos(beta[i]) - v[i] * turning * np.sin(beta[i])
-    a_y = rates[:, 3] * np.sin(beta[i]) + v[i] * turning * np.cos(beta[i])
+    a_x, a_y = body_acceleration(x[i], states["inputs"][car][i], p).T
     s_acc, s_gyro = config.imu_noise
     b_x, b_y, b_r = config.imu_bias
     imu = {
