@@ -173,7 +173,7 @@ ranks it after the others (:func:`input_gain`). A one-step fit on an input that 
 (a steering servo, tyres that build their force over a few steps) finds the input's effect within
 one step small, and its inverse drives that input several times as hard: on the tyre car direct's
 law drove the steering 4.3× as hard and spun or left the road where the nominal lapped
-(docs/experiments/tyres.md); on the two IAC logs direct's reach 2.6× and 1.2×."""
+(docs/experiments/tyres.md); on the two IAC logs direct's reach 2.76× and 1.68× (held-out steps)."""
 
 
 def input_gain(

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 import typing
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 from lfbl_data.config import describe
-from lfbl_data.errors import LfblError, os_error_line
+from lfbl_data.errors import LfblError, LfblWarning, os_error_line
 
 USER_ERRORS = (
     LfblError,
@@ -31,6 +32,15 @@ class Parser(argparse.ArgumentParser):
 
 def run_command(prog: str, main: Callable[[], int | None]) -> int:
     """Run a command's body; a user error becomes ``prog: error: message`` and exit status 2."""
+    default_format = warnings.formatwarning
+
+    def one_line(message, category, filename, lineno, line=None) -> str:
+        """lfbl's own warnings as the commands' other lines; any other library's as Python writes it."""
+        if issubclass(category, LfblWarning):
+            return f"{prog}: warning: {' '.join(str(message).split())}\n"
+        return default_format(message, category, filename, lineno, line)
+
+    warnings.formatwarning = one_line
     try:
         return main() or 0
     except USER_ERRORS as err:
@@ -48,6 +58,8 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = default_format
 
 
 def add_config_command(

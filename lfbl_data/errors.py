@@ -7,6 +7,11 @@ class LfblError(Exception):
     """Bad input the user can fix: the message names the problem and the fix."""
 
 
+class LfblWarning(UserWarning):
+    """Something the user should know that does not stop the command (printed by the commands as
+    ``prog: warning: message``, one line)."""
+
+
 def first_line(err: BaseException, limit: int = 120) -> str:
     """The first line of a library's error message (its name when the message is empty), for quoting
     in a one-line error: torch, onnxruntime and polars write messages of many lines."""

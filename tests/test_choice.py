@@ -108,8 +108,10 @@ def test_lfbl_learn_choose_names_the_candidate_the_rule_picks_and_refuses_a_fold
     rows = chosen["scores"]
     assert set(rows) == {"nominal", "plain", "ridged"}
     assert chosen["chosen"] == min(rows, key=lambda n: rows[n]["open_loop_25"])
-    text = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "ridged"))
+    saved = tmp_path / "choice" / "choice.json"
+    text = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "ridged"), "--out", str(saved))
     assert text.returncode == 0 and f"chose {chosen['chosen_path'] or 'the nominal'}" in text.stdout
+    assert json.loads(saved.read_text())["chosen"] == chosen["chosen"]  # --out: the same choice, kept
     missing = run_cli(*args, str(tmp_path / "plain"), str(tmp_path / "none"))
     assert missing.returncode == 2 and "no correction.json" in missing.stderr
     assert missing.stderr.count("\n") == 1

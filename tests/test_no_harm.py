@@ -7,7 +7,7 @@ import pytest
 
 from collectors.collection.tasks import load_task
 from lfbl_data.config import ConfigError
-from tests.helpers import FIXTURES
+from tests.helpers import FIXTURES, run_cli
 from tests.test_bad_inputs import invoke
 
 LOG = str(FIXTURES / "bicycle_small.mcap")
@@ -67,3 +67,39 @@ def test_the_laps_command_refuses_bad_grips_and_a_run_without_laws_in_one_line(t
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert expected in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--set", "bounds.speed=1e-300"], "bounds.speed = 1e-300 is below the episodes' starts (initial.V"),
+        (["--set", "bounds.position=0.5"], "bounds.position = 0.5 is below the episodes' starts"),
+        (["--policy", "planner", "--set", "bounds.speed=0.5"], "(task.start reaches 1)"),
+    ],
+)
+def test_bounds_every_start_leaves_are_refused_before_anything_is_written(tmp_path, args, expected):
+    """bounds.speed = 1e-300 ended every episode at its first step, exit 0 (issue #40, item 4)."""
+    out = tmp_path / "log.mcap"
+    code, _, err = invoke("lfbl-collect", ["bicycle", "--out", str(out), "--episodes", "2", *args])
+    assert code == 2 and expected in err and "every episode would end at its first step" in err, err
+    assert not out.exists()
+
+
+def test_a_correction_without_its_fit_record_is_used_with_a_warning_that_it_cannot_be_checked(tmp_path):
+    """A correction.json without fitted_for (an older file) was used without the plant and model
+    check, silently (issue #40, item 5): it now says so, in one line, and still works."""
+    import json
+
+    code, _, err = invoke("lfbl-learn", ["lstsq", "--log", LOG, "--out", str(tmp_path / "fit")])
+    assert code == 0, err
+    spec = json.loads((tmp_path / "fit" / "correction.json").read_text())
+    del spec["fitted_for"]
+    old = tmp_path / "old" / "correction.json"
+    old.parent.mkdir()
+    old.write_text(json.dumps(spec))
+    out = tmp_path / "law.onnx"
+    done = run_cli("learners.cli", "law", "--log", LOG, "--controller", str(old), "--out", str(out))
+    assert done.returncode == 0 and out.is_file(), done.stderr
+    (line,) = [w for w in done.stderr.splitlines() if "warning" in w]
+    assert line.startswith("lfbl-learn: warning: the correction") and "records no fitted_for" in line
+    assert "refit it" in line

@@ -146,12 +146,36 @@ class BicycleCollectConfig:
                 f"policy {self.policy!r} does not use {', '.join(ignored)}, so the log would be the same "
                 f"without them: drop them, or choose the policy that uses them ({USED_BY[ignored[0]]})"
             )
+        self._check_starts_within_bounds()
         in_memory = min(self.batch, self.episodes) * self.steps
         if in_memory > MAX_STEPS_IN_MEMORY:
             raise ValueError(
                 f"batch × steps = {in_memory:,} steps would be simulated at once (over "
                 f"{MAX_STEPS_IN_MEMORY:,}, several GB): lower batch"
             )
+
+    def _check_starts_within_bounds(self) -> None:
+        """Refuse bounds that every episode's start already leaves (each would end at its first step)."""
+        if self.policy == "random":
+            low, high = self.initial.bounds()
+            starts = {
+                "position": (float(np.abs([*low[:2], *high[:2]]).max()), "initial.p_x or initial.p_y"),
+                "speed": (float(max(abs(low[3]), abs(high[3]))), "initial.V"),
+            }
+        else:
+            start = np.asarray(self.task.start, dtype=float)
+            starts = {
+                "position": (float(np.abs(start[:2]).max()), "task.start"),
+                "speed": (abs(start[3]), "task.start"),
+            }
+        for name, (value, where) in starts.items():
+            bound = getattr(self.bounds, name)
+            if value > bound:
+                raise ValueError(
+                    f"bounds.{name} = {bound:g} is below the episodes' starts ({where} reaches {value:g}): "
+                    f"every episode would end at its first step; raise bounds.{name} above {value:g}, or "
+                    f"lower {where}"
+                )
 
     def ignored_settings(self) -> list[str]:
         """The settings changed from their defaults that this config's policy never reads."""

@@ -42,7 +42,7 @@ from collectors.control.features import (
     features,
 )
 from collectors.plants.bicycle import BicycleParams
-from lfbl_data.errors import first_line
+from lfbl_data.errors import LfblWarning, first_line
 
 
 class LinearStructuredCorrection:
@@ -408,6 +408,24 @@ def _records(path: Path) -> list[tuple[Path, dict]]:
     return [(path, record)] if isinstance(record, dict) else []
 
 
+class UncheckedCorrectionWarning(LfblWarning):
+    """A correction file without the record of what it was fitted for."""
+
+
+def _unrecorded(path: Path) -> list[Path]:
+    """The correction files (an ensemble's members) that hold no fitted_for record."""
+    path = correction_path(path)
+    try:
+        spec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(spec, dict):
+        return []
+    if spec.get("kind") == "ensemble" and isinstance(spec.get("members"), list):
+        return [f for m in spec["members"] if isinstance(m, str) for f in _unrecorded(path.parent / m)]
+    return [] if isinstance(spec.get("fitted_for"), dict) else [path]
+
+
 def _model_changes(record: dict, model: BicycleParams) -> list[str]:
     fitted = record.get("model") if isinstance(record.get("model"), dict) else {}
     here = dataclasses.asdict(model)
@@ -424,6 +442,14 @@ def check_fit(path: str | Path, plant: str, model: BicycleParams) -> None:
     Raises:
         CorrectionFileError: naming what differs and what to do.
     """
+    for file in _unrecorded(Path(path)):
+        warnings.warn(
+            f"the correction '{file}' records no fitted_for (an older lfbl wrote it, or it was edited): the "
+            "plant and nominal model it was fitted for cannot be checked against this one's; refit it to "
+            "have them checked",
+            UncheckedCorrectionWarning,
+            stacklevel=2,
+        )
     for file, record in _records(Path(path)):
         if record.get("plant") != plant:
             raise CorrectionFileError(
