@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 import polars as pl
@@ -402,6 +403,12 @@ def _preprocess(args: argparse.Namespace) -> None:
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
+    resolved = [Path(p).resolve() for p in args.log]
+    if twice := next((p for p in args.log if resolved.count(Path(p).resolve()) > 1), None):
+        raise LfblError(
+            f"{twice} is given twice in --log: its holds would be both trained on and held out, so the "
+            "held-out error would flatter the net; give each log once"
+        )
     run = RunDir(args.out)
     run.check_new("preprocess", args.overwrite)
     samples = []
@@ -423,6 +430,8 @@ def _preprocess(args: argparse.Namespace) -> None:
         f"{results['constant_mse'] ** 0.5:.4f}); closed-loop acceleration tracking RMSE "
         f"{results['tracking_rmse']:.2f} units/s²; wrote {run.path / 'model.pt2'}"
     )
+    for line in results["warnings"]:
+        print(f"lfbl-learn: warning: {line}", file=sys.stderr)
 
 
 def _ensemble(args: argparse.Namespace) -> None:

@@ -187,6 +187,13 @@ def write_results(out: Path, stats: dict, tracking: pl.DataFrame) -> dict:
         **stats,
         "tracking_rmse": float(np.sqrt(np.mean(error**2))),
         "tracking_mean_abs_error": float(np.mean(np.abs(error))),
+        "warnings": [],
     }
+    if not stats["heldout_mse"] < stats["constant_mse"]:
+        results["warnings"].append(
+            f"the pedal net predicts the held-out holds no better than a constant (RMSE "
+            f"{stats['heldout_mse'] ** 0.5:.4g} against {stats['constant_mse'] ** 0.5:.4g}): it learned "
+            "nothing the stack can use; lower learning_rate or train longer (epochs), and check the holds"
+        )
     write_text(out / "evaluation.json", json.dumps(results, indent=2))
     return results

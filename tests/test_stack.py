@@ -481,6 +481,24 @@ def test_pedal_holds_are_held_random_pedals_the_pedal_net_fits_on_and_the_lfbl_l
     both = training_samples(read_log(holds_log)).height + held.height
     assert f"on {both:,} holds" in fit.stdout
     assert str(pedal_log) in (tmp_path / "pre" / "config.toml").read_text()
+    # the same log twice would put copies of training holds in the held-out set: refused, one line
+    twice = run_cli("learners.cli", "preprocess", "--log", str(holds_log), str(holds_log), "--out",
+                    str(tmp_path / "twice"))  # fmt: skip
+    assert twice.returncode == 2 and "is given twice in --log" in twice.stderr
+    assert twice.stderr.count("\n") == 1 and not (tmp_path / "twice").exists()
+    assert json.loads((tmp_path / "pre" / "evaluation.json").read_text())["warnings"] == []
+
+
+def test_a_pedal_net_no_better_than_a_constant_says_so(tmp_path):
+    """learning_rate = 1 wrote a pedal net 5× worse than a constant, silently (issue #40, item 4)."""
+    from learners.preprocess import write_results
+
+    tracking = pl.DataFrame({"desired": [1.0, 2.0], "achieved": [1.0, 2.5]})
+    stats = {"heldout_mse": 0.5, "constant_mse": 0.1, "heldout_rmse": 0.5**0.5}
+    (warning,) = write_results(tmp_path, stats, tracking)["warnings"]
+    assert "no better than a constant" in warning and "lower learning_rate" in warning
+    assert json.loads((tmp_path / "evaluation.json").read_text())["warnings"] == [warning]
+    assert write_results(tmp_path, stats | {"heldout_mse": 0.05}, tracking)["warnings"] == []
 
 
 def test_the_report_says_per_track_what_a_learned_controller_changed_against_the_nominal():
