@@ -371,6 +371,7 @@ def _direct(args: argparse.Namespace) -> None:
         evaluation = run_direct(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:
         config = load_config(DirectConfig, args.config, overrides)
+        config.refuse_unread([o.split("=", 1)[0].strip() for o in overrides])  # given, even at the default
         evaluation = run_direct(
             config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite
         )

@@ -100,6 +100,26 @@ class DirectConfig:
         if unknown := [name for name in self.inputs or () if name not in FEATURES]:
             raise ConfigError(f"unknown input feature(s) {unknown}; the features are {sorted(FEATURES)}")
 
+    def unread(self) -> dict[str, str]:
+        """The settings this config never reads, each with why."""
+        out = {"hidden_units": "model = 'linear' has no MLP"} if self.model == "linear" else {}
+        if self.gains == "nominal":
+            out |= dict.fromkeys(("gain_range", "coupling_max"), "gains = 'nominal' holds G = I")
+        return out
+
+    def refuse_unread(self, given: list[str]) -> None:
+        """Refuse the settings this config never reads that a user gave (``given``: keys set, even
+        to their default) or changed from their defaults, naming why (a user's config only: an
+        ``auto`` resolved for a log is not refused)."""
+        unread = self.unread()
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        changed = [k for k in unread if getattr(self, k) != defaults[k]]
+        if ignored := list(dict.fromkeys(k for k in [*given, *changed] if k in unread)):
+            raise ConfigError(
+                f"{', '.join(ignored)} would change nothing ({unread[ignored[0]]}), so the correction would "
+                "be the same without it: drop it, or choose the model or gains that use it"
+            )
+
 
 class TrainingDiverged(LfblError):
     """A loss became NaN or inf; the last good checkpoint is kept."""

@@ -103,3 +103,40 @@ def test_a_correction_without_its_fit_record_is_used_with_a_warning_that_it_cann
     (line,) = [w for w in done.stderr.splitlines() if "warning" in w]
     assert line.startswith("lfbl-learn: warning: the correction") and "records no fitted_for" in line
     assert "refit it" in line
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--preprocess", "net"], "the hold-random policy does not read preprocess"),
+        (
+            ["--set", "steer=random", "--set", "follow_gain=3"],
+            "with steer = 'random' does not read follow_gain",
+        ),
+        (["--policy", "pursuit", "--set", "exploration=5"], "the pursuit policy does not read exploration"),
+        (["--set", "pursuit_gain=0.3"], "(--policy pursuit)"),
+        (["--episodes", "5", "--track-seeds", "1-3"], "give --episodes 3 or leave it out"),
+    ],
+)
+def test_carracing_settings_its_policy_never_reads_are_refused(tmp_path, args, expected):
+    """They were dropped without a word (issue #40, item 2); nothing is written."""
+    out = tmp_path / "log.mcap"
+    code, _, err = invoke("lfbl-collect", ["carracing", "--out", str(out), *args])
+    assert code == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "sets, expected",
+    [
+        (["model=linear", "hidden_units=[64,64]"], "hidden_units would change nothing (model = 'linear'"),
+        (["model=linear", "hidden_units=[8]"], "hidden_units would change nothing"),
+        (["gains=nominal", "gain_range=0.5"], "gain_range would change nothing (gains = 'nominal'"),
+    ],
+)
+def test_direct_settings_its_model_never_reads_are_refused_even_at_their_default(tmp_path, sets, expected):
+    out = tmp_path / "direct"
+    argv = ["direct", "--log", LOG, "--out", str(out), *[a for s in sets for a in ("--set", s)]]
+    code, _, err = invoke("lfbl-learn", argv)
+    assert code == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()

@@ -453,11 +453,14 @@ def test_pedal_holds_are_held_random_pedals_the_pedal_net_fits_on_and_the_lfbl_l
     net sees the speeds the stack drives at; such a log is for ``lfbl-learn preprocess`` only."""
     stack = ["collectors.cli", "carracing", "--policy", "stack", "--preprocess", str(PEDAL_NET), "--quiet"]
     pedal_log, plain_log, holds_log = (tmp_path / f"{name}.mcap" for name in ("pedal", "plain", "holds"))
-    settings = ["--track-seeds", "3", "--set", "steps=300", "--set", "pedal_max=0.8"]
-    settings += ["--set", "brake_max=0.6"]
-    for out, share in ((pedal_log, "0.5"), (plain_log, "0.0")):
-        result = run_cli(*stack, *settings, "--out", str(out), "--set", f"pedal_holds={share}")
+    settings = ["--track-seeds", "3", "--set", "steps=300"]
+    held_pedals = ["--set", "pedal_holds=0.5", "--set", "pedal_max=0.8", "--set", "brake_max=0.6"]
+    for out, extra in ((pedal_log, held_pedals), (plain_log, [])):
+        result = run_cli(*stack, *settings, "--out", str(out), *extra)
         assert result.returncode == 0, result.stderr
+    # the held pedals' range without pedal_holds is read by nothing: refused, not dropped
+    unread = run_cli(*stack, *settings, "--out", str(tmp_path / "unread.mcap"), "--set", "pedal_max=0.8")
+    assert unread.returncode == 2 and "does not read pedal_max" in unread.stderr
     pedal, plain = read_log(pedal_log), read_log(plain_log)
     held = training_samples(pedal)
     holds = len(hold_samples(pedal.steps, pedal.episodes, 10, pedal.dt))

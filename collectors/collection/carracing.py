@@ -148,6 +148,13 @@ class CarRacingCollectConfig:
 
     def __post_init__(self) -> None:
         if self.track_seeds:
+            default = next(f.default for f in dataclasses.fields(self) if f.name == "episodes")
+            if self.episodes not in (default, len(self.track_seeds)):
+                raise ValueError(
+                    f"--episodes {self.episodes} with --track-seeds naming {len(self.track_seeds)} tracks: "
+                    f"one episode is driven per track seed; give --episodes {len(self.track_seeds)} or leave "
+                    "it out"
+                )
             object.__setattr__(self, "episodes", len(self.track_seeds))
         if self.correction and self.policy != "stack":
             raise ValueError(
@@ -169,11 +176,62 @@ class CarRacingCollectConfig:
                 "correction_weight weighs a learned correction against the nominal law: add --controller "
                 "DIR (a correction from lfbl-learn), or leave correction_weight out"
             )
+        if ignored := self.ignored_settings():
+            steered = {"steer_max", "follow_lookahead", "follow_gain"} & set(ignored)
+            where = f" with steer = {self.steer!r}" if steered and self.policy == "hold-random" else ""
+            reader = READ_BY.get(ignored[0], "--policy pursuit")
+            raise ValueError(
+                f"the {self.policy} policy{where} does not read {', '.join(ignored)}, so the log would be "
+                f"the same without them: drop them, or choose the policy that reads them ({reader})"
+            )
         if self.policy == "stack" and not self.preprocess:
             raise ValueError(
                 "the stack needs the preprocessing net: --preprocess PATH (model.pt2 from lfbl-learn "
                 "preprocess)"
             )
+
+    def ignored_settings(self) -> list[str]:
+        """The settings changed from their defaults that this config's policy never reads."""
+        holds = self.policy == "hold-random" or (self.policy == "stack" and self.pedal_holds > 0)
+        read = {
+            "preprocess": self.policy == "stack",
+            "exploration": self.policy == "stack",
+            "input_noise": self.policy == "stack",
+            "steer": self.policy == "hold-random",
+            "steer_max": self.policy == "hold-random" and self.steer == "random",
+            "follow_lookahead": self.policy == "hold-random" and self.steer == "follow",
+            "follow_gain": self.policy == "hold-random" and self.steer == "follow",
+            "hold_steps": holds,
+            "pedal_max": holds,
+            "brake_max": holds,
+            "stack": self.policy in ("stack", "pursuit"),
+            **{
+                f.name: self.policy == "pursuit"
+                for f in dataclasses.fields(self)
+                if f.name.startswith("pursuit_")
+            },
+        }
+        defaults = {
+            f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            for f in dataclasses.fields(self)
+        }
+        return [name for name, used in read.items() if not used and getattr(self, name) != defaults[name]]
+
+
+READ_BY = {
+    "preprocess": "--policy stack",
+    "exploration": "--policy stack",
+    "input_noise": "--policy stack",
+    "steer": "--policy hold-random",
+    "steer_max": "--policy hold-random with steer = 'random'",
+    "follow_lookahead": "--policy hold-random with steer = 'follow'",
+    "follow_gain": "--policy hold-random with steer = 'follow'",
+    "hold_steps": "--policy hold-random, or stack with pedal_holds",
+    "pedal_max": "--policy hold-random, or stack with pedal_holds",
+    "brake_max": "--policy hold-random, or stack with pedal_holds",
+    "stack": "--policy stack or pursuit",
+}
+"""Which policy reads each setting only some policies read (the pursuit_* settings: pursuit)."""
 
 
 def hold_commands(rng: np.random.Generator, steps: int, config: CarRacingCollectConfig) -> np.ndarray:
