@@ -173,17 +173,59 @@ class DirectTrainer:
             "polished": self.polished,
             "polish_done": self.polish_done,
             "metrics_rows": self.epoch_rows,  # this epoch's rows, written again if a kill cut them
+            "provenance": self._provenance(),
         }
         tmp = self.checkpoint.with_name("checkpoint.pt.tmp")
         with torch_write(tmp):
             torch.save(state, tmp)
         tmp.replace(self.checkpoint)
 
+    def _provenance(self) -> dict:
+        """What the checkpoint was trained on: the log's SHA-256 (inputs.json) and every setting but
+        the epochs a resumed run may extend."""
+        import json
+
+        from lfbl_data.config import to_dict
+
+        inputs = self.run_dir.path / "inputs.json"
+        log = json.loads(inputs.read_text()).get("log_sha256") if inputs.is_file() else None
+        settings = {k: v for k, v in to_dict(self.config).items() if k != "max_epochs"}
+        return {"log_sha256": log, "config": settings}
+
+    def _check_provenance(self, state: dict) -> None:
+        """Refuse a checkpoint another run wrote (another log or other settings); an older one, which
+        does not record its provenance, is taken as it is."""
+        from learners.sac import CheckpointError
+
+        recorded, here = state.get("provenance"), self._provenance()
+        if recorded is None or recorded == here:
+            return
+        if recorded.get("log_sha256") != here["log_sha256"]:
+            what = "another log than this run's inputs.json names"
+        else:
+            keys = sorted(
+                k
+                for k in {*recorded["config"], *here["config"]}
+                if recorded["config"].get(k) != here["config"].get(k)
+            )
+            what = f"other settings ({', '.join(keys)})"
+        raise CheckpointError(
+            f"cannot resume: the checkpoint {self.checkpoint} was trained on {what}: it is another run's; "
+            "resume the run it came from, or start a new one with --log and --out"
+        )
+
     def _restore(self) -> None:
         from learners.sac import CheckpointError
 
         try:
             state = torch.load(self.checkpoint, weights_only=False)
+        except Exception as err:  # torch and pickle raise their own kinds for a damaged file
+            raise CheckpointError(
+                f"cannot resume: the checkpoint {self.checkpoint} is damaged or missing "
+                f"({type(err).__name__}); start a new run with --log and --out"
+            ) from None
+        self._check_provenance(state if isinstance(state, dict) else {})
+        try:
             self.module.load_state_dict(state["module"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.scheduler.load_state_dict(state["scheduler"])

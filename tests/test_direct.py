@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -115,6 +116,31 @@ def test_a_resumed_run_takes_the_same_steps(fixture_log, tmp_path):
     straight = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)["module"]
     resumed = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["module"]
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+
+
+def test_a_checkpoint_from_another_run_is_refused_on_resume(fixture_log, tmp_path):
+    """A checkpoint copied in from a run on another log, or with other settings, was resumed, exit 0
+    (issue #40, item 5): each checkpoint records its log's SHA-256 and its settings."""
+    import shutil
+
+    from learners.run_learner import run_direct
+    from learners.sac import CheckpointError
+    from tests.helpers import FIXTURES
+
+    quick = dataclasses.replace(QUICK, max_epochs=2)
+    other_log = FIXTURES / "bicycle_small_format2.mcap"  # other bytes: another SHA-256
+    runs = {
+        "a": (fixture_log, quick),
+        "b": (other_log, quick),
+        "c": (fixture_log, dataclasses.replace(quick, lr=5e-3)),
+    }
+    for name, (path, config) in runs.items():
+        run_direct(config, path, tmp_path / name, quiet=True)
+    log = read_log(fixture_log)
+    for other, says in (("b", "another log"), ("c", "other settings (lr)")):
+        shutil.copy(tmp_path / other / "checkpoint.pt", tmp_path / "a" / "checkpoint.pt")
+        with pytest.raises(CheckpointError, match=rf"was trained on {re.escape(says)}"):
+            DirectTrainer(QUICK, log, tmp_path / "a").run(resume=True, progress=False)
 
 
 def test_default_inputs_add_the_measured_signals_only_where_a_log_has_them(fixture_log):
