@@ -35,7 +35,8 @@ from analysis.replay import Controller, replay
 from analysis.report_markdown import POLICIES, gaps_closed, report_markdown
 from analysis.summary import summarize
 from collectors.collection.tasks import E1, TaskFile
-from collectors.control.corrections import CorrectionFileError, check_fit, learned_controller
+from collectors.control.corrections import CorrectionFileError, learned_controller
+from collectors.control.fit_records import check_fit
 from collectors.plants.registry import plant_kind
 from learners.evaluate import (
     common_heldout,

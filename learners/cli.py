@@ -394,6 +394,7 @@ def _preprocess(args: argparse.Namespace) -> None:
     from learners.preprocess import (
         TEST_PROFILE,
         PreprocessConfig,
+        check_distinct_logs,
         check_samples,
         fit_preprocess,
         track_acceleration,
@@ -404,12 +405,7 @@ def _preprocess(args: argparse.Namespace) -> None:
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)
-    resolved = [Path(p).resolve() for p in args.log]
-    if twice := next((p for p in args.log if resolved.count(Path(p).resolve()) > 1), None):
-        raise LfblError(
-            f"{twice} is given twice in --log: its holds would be both trained on and held out, so the "
-            "held-out error would flatter the net; give each log once"
-        )
+    check_distinct_logs(args.log)
     run = RunDir(args.out)
     run.check_new("preprocess", args.overwrite)
     samples = []

@@ -52,7 +52,7 @@ def model_of(log: Log) -> BicycleParams:
 def fitted_for(log: Log) -> dict:
     """The ``fitted_for`` record a learner writes into its correction.json: the log's plant kind and
     nominal model, which every command that loads the correction checks."""
-    from collectors.control.corrections import fit_record
+    from collectors.control.fit_records import fit_record
 
     return fit_record(log.plant_kind, model_of(log))
 

@@ -78,6 +78,20 @@ MIN_HOLDS = 50
 """Holds the net is fitted on at the least (``make e2`` records over 5,000)."""
 
 
+def check_distinct_logs(paths: list[Path]) -> None:
+    """Refuse a log given twice: its holds would be both trained on and held out.
+
+    Raises:
+        LfblError: naming the log.
+    """
+    resolved = [Path(p).resolve() for p in paths]
+    if twice := next((p for p in paths if resolved.count(Path(p).resolve()) > 1), None):
+        raise LfblError(
+            f"{twice} is given twice in --log: its holds would be both trained on and held out, so the "
+            "held-out error would flatter the net; give each log once"
+        )
+
+
 def check_samples(samples: pl.DataFrame) -> None:
     """Refuse holds too few, or too alike, to fit and hold out from (their standardization would be NaN).
 

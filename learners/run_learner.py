@@ -247,7 +247,8 @@ def run_ensemble(
     ``ensemble`` correction in ``out`` and score it on the steps every member held out."""
     import os
 
-    from collectors.control.corrections import check_fit, correction_path, ensemble_of, with_correction
+    from collectors.control.corrections import correction_path, ensemble_of, with_correction
+    from collectors.control.fit_records import check_fit
     from learners.evaluate import common_heldout
     from learners.learner_folder import RunDir
     from lfbl_data.errors import LfblError

@@ -410,20 +410,46 @@ def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_p
 
 
 WRONG_UNITS = [
-    ('signals.heading.unit="rad"', "signals.heading's unit"),  # degrees read as radians
     ('signals.position_x.unit="mm"', "units of signals.position_*"),
-    ('signals.velocity_x.unit="km/h"', "units of signals.position_* and signals.velocity_*"),
     ('signals.velocity_frame="world"', "signals.velocity_frame"),
     ("signals.yaw_rate.scale=-1.0", "sign is flipped"),
-    ('signals.yaw_rate.unit="rad/s"', "signals.yaw_rate is 57.3×"),
     ("signals.accel.scale=100.0", "signals.accel reaches"),  # e.g. cm/s² read as m/s²
 ]
+"""Mistakes no unit's factor explains: warned about, with the keys to look at."""
 
 
 @pytest.mark.parametrize(("override", "expected"), WRONG_UNITS, ids=[w[0] for w in WRONG_UNITS])
 def test_a_plausible_but_wrong_mapping_is_warned_about(tmp_path, sources, override, expected):
     summary = _import("csv", sources["dir"] / "drive.csv", CSV_MAP, tmp_path / "o.mcap", override)
     assert any(expected in w for w in summary["warnings"]), summary["warnings"]
+
+
+WRONG_UNIT_NAMED = [
+    ('signals.heading.unit="rad"', 'is heading in deg? set signals.heading.unit = "deg"'),  # degrees as rad
+    ('signals.velocity_x.unit="km/h"', 'in m/s? set signals.velocity_x.unit = "m/s"'),  # m/s as km/h
+    ('signals.yaw_rate.unit="rad/s"', 'is yaw_rate in deg/s? set signals.yaw_rate.unit = "deg/s"'),
+]
+"""Mistakes a unit's factor explains (issue #40, item 1): refused in one line naming the unit and the
+key, nothing written."""
+
+
+@pytest.mark.parametrize(("override", "expected"), WRONG_UNIT_NAMED, ids=[w[0] for w in WRONG_UNIT_NAMED])
+def test_a_unit_read_as_another_is_refused_naming_the_unit(tmp_path, sources, override, expected):
+    out = tmp_path / "o.mcap"
+    code, err = invoke(
+        [
+            "csv",
+            str(sources["dir"] / "drive.csv"),
+            "--map",
+            str(CSV_MAP),
+            "--out",
+            str(out),
+            "--set",
+            override,
+        ]
+    )
+    assert code == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
 
 
 def test_the_right_mapping_gets_no_warning(imported):

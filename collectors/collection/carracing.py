@@ -193,23 +193,15 @@ class CarRacingCollectConfig:
     def ignored_settings(self) -> list[str]:
         """The settings changed from their defaults that this config's policy never reads."""
         holds = self.policy == "hold-random" or (self.policy == "stack" and self.pedal_holds > 0)
+        stack, steer = self.policy == "stack", self.steer if self.policy == "hold-random" else None
         read = {
-            "preprocess": self.policy == "stack",
-            "exploration": self.policy == "stack",
-            "input_noise": self.policy == "stack",
-            "steer": self.policy == "hold-random",
-            "steer_max": self.policy == "hold-random" and self.steer == "random",
-            "follow_lookahead": self.policy == "hold-random" and self.steer == "follow",
-            "follow_gain": self.policy == "hold-random" and self.steer == "follow",
-            "hold_steps": holds,
-            "pedal_max": holds,
-            "brake_max": holds,
+            **dict.fromkeys(("preprocess", "exploration", "input_noise"), stack),
+            "steer": steer is not None,
+            "steer_max": steer == "random",
+            **dict.fromkeys(("follow_lookahead", "follow_gain"), steer == "follow"),
+            **dict.fromkeys(("hold_steps", "pedal_max", "brake_max"), holds),
             "stack": self.policy in ("stack", "pursuit"),
-            **{
-                f.name: self.policy == "pursuit"
-                for f in dataclasses.fields(self)
-                if f.name.startswith("pursuit_")
-            },
+            **{f.name: self.policy == "pursuit" for f in dataclasses.fields(self) if "pursuit_" in f.name},
         }
         defaults = {
             f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()
@@ -219,16 +211,13 @@ class CarRacingCollectConfig:
 
 
 READ_BY = {
-    "preprocess": "--policy stack",
-    "exploration": "--policy stack",
-    "input_noise": "--policy stack",
+    **dict.fromkeys(("preprocess", "exploration", "input_noise"), "--policy stack"),
     "steer": "--policy hold-random",
     "steer_max": "--policy hold-random with steer = 'random'",
-    "follow_lookahead": "--policy hold-random with steer = 'follow'",
-    "follow_gain": "--policy hold-random with steer = 'follow'",
-    "hold_steps": "--policy hold-random, or stack with pedal_holds",
-    "pedal_max": "--policy hold-random, or stack with pedal_holds",
-    "brake_max": "--policy hold-random, or stack with pedal_holds",
+    **dict.fromkeys(("follow_lookahead", "follow_gain"), "--policy hold-random with steer = 'follow'"),
+    **dict.fromkeys(
+        ("hold_steps", "pedal_max", "brake_max"), "--policy hold-random, or stack with pedal_holds"
+    ),
     "stack": "--policy stack or pursuit",
 }
 """Which policy reads each setting only some policies read (the pursuit_* settings: pursuit)."""

@@ -8,10 +8,12 @@ the grid times the episodes keep, and returns a warning naming the keys to look 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from collectors.recorded.align import Cut, Grid
-from collectors.recorded.mapping import ImportMap
+from collectors.recorded.mapping import UNITS, ImportMap
 from collectors.recorded.sources import Series, SourceError
 from collectors.recorded.state import body_velocity
 
@@ -91,48 +93,132 @@ def check_steering(signals: dict[str, Series]) -> None:
         )
 
 
+UNIT_TOLERANCE = 1.05
+"""A disagreement within this factor of a unit conversion is taken as that unit read wrongly (the
+IAC logs' signals, each read in the wrong unit, land within 4 % of the conversion's factor)."""
+
+
+def unit_explaining(ratio: float, kind: str, declared: str, inverse: bool) -> tuple[str, float] | None:
+    """The unit of ``kind`` that, read as the ``declared`` one, makes one measure ``ratio`` times
+    another (``ratio`` is the conversion factor, or with ``inverse`` its reciprocal), with how far
+    off (|log|) the ratio is; None where none is within :data:`UNIT_TOLERANCE`."""
+    units = UNITS[kind]
+    if declared not in units or not (ratio > 0 and math.isfinite(ratio)):
+        return None
+    best = None
+    for name, factor in units.items():
+        if name in (declared, "quaternion") or factor == units[declared]:  # a unit read as itself
+            continue
+        expected = units[declared] / factor if inverse else factor / units[declared]
+        off = abs(math.log(ratio / expected))
+        if off < math.log(UNIT_TOLERANCE) and (best is None or off < best[1]):
+            best = (name, off)
+    return best
+
+
+def _unit(signals, name: str) -> str | None:
+    """The unit the mapping declares for signal ``name``; None where it maps no such signal (derived)."""
+    signal = getattr(signals, name, None)
+    return None if signal is None else signal.unit
+
+
+def refuse_a_unit(ratio: float, what: str, candidates: list[tuple[str, str, str, bool]]) -> None:
+    """Refuse an import whose two measures disagree by the factor of a unit read wrongly.
+
+    ``candidates``: (signals named, unit kind, declared unit, inverse) in the order to suspect them.
+
+    Raises:
+        SourceError: naming the unit and the key to set.
+    """
+    found = []
+    for names, kind, declared, inverse in candidates:
+        if declared is not None and (hit := unit_explaining(ratio, kind, declared, inverse)):
+            found.append((hit, names, declared))
+    if not found:
+        return
+    (unit, _), names, declared = min(found, key=lambda f: f[0][1])
+    keys = " and ".join(f'signals.{n}.unit = "{unit}"' for n in names.split(","))
+    verb = "are" if "," in names else "is"
+    raise SourceError(
+        f"{what} ({ratio:.4g}×, the factor between {unit} and {declared}): {verb} "
+        f"{names.replace(',', ' and ')} in {unit}? set {keys}"
+    )
+
+
 def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:
-    """Warnings where the signals disagree (see the module docstring); empty when they agree."""
+    """Warnings where the signals disagree (see the module docstring); empty when they agree.
+
+    Raises:
+        SourceError: where two signals disagree by the factor of a unit read wrongly, naming it.
+    """
     dt = 1.0 / mapping.align.rate
     a = _episode_arrays(grid, cut, dt)
     if not a:
         return []
-    warnings = []
-    moving = np.hypot(a["dx"], a["dy"])
     forward, left = body_velocity(a, mapping.signals.velocity_frame)
-    measured = np.hypot(forward, left)
+    warnings = _speed_warnings(a, np.hypot(forward, left), mapping)
+    heading = _heading_warnings(a, forward, left, mapping)
+    return warnings + heading + _yaw_rate_warnings(a, mapping, heading_agrees=not heading)
+
+
+def _speed_warnings(a: dict, measured: np.ndarray, mapping: ImportMap) -> list[str]:
+    """The positions' speed against the velocities'."""
+    moving = np.hypot(a["dx"], a["dy"])
     ratio = float(np.median(moving) / max(np.median(measured), 1e-9))
-    if not RATIO[0] <= ratio <= RATIO[1]:
-        warnings.append(
-            f"the positions move at {np.median(moving):.3g} m/s (median) but the velocities say "
-            f"{np.median(measured):.3g} m/s ({ratio:.3g}×): check the units of signals.position_* and "
-            "signals.velocity_*"
-        )
-    psi = a["heading"]
+    sig = mapping.signals
+    what = (
+        f"the positions move at {np.median(moving):.3g} m/s (median) but the velocities say "
+        f"{np.median(measured):.3g} m/s"
+    )
+    refuse_a_unit(
+        ratio,
+        what,
+        [
+            ("position_x,position_y", "length", _unit(sig, "position_x"), True),
+            ("velocity_x,velocity_y", "speed", _unit(sig, "velocity_x"), False),
+        ],
+    )
+    if RATIO[0] <= ratio <= RATIO[1]:
+        return []
+    return [f"{what} ({ratio:.3g}×): check the units of signals.position_* and signals.velocity_*"]
+
+
+def _heading_warnings(a: dict, forward: np.ndarray, left: np.ndarray, mapping: ImportMap) -> list[str]:
+    """The heading (turning the velocities into the world) against where the positions go."""
+    moving = np.hypot(a["dx"], a["dy"])
     direction = np.arctan2(a["dy"], a["dx"])
-    c, s = np.cos(psi), np.sin(psi)
+    c, s = np.cos(a["heading"]), np.sin(a["heading"])
     travel = np.arctan2(s * forward + c * left, c * forward - s * left)  # R(ψ)·v at the measured point
     fast = moving > max(mapping.episodes.min_speed, 0.2 * float(np.median(moving)))
-    if fast.sum() > 10:
-        error = np.abs(np.angle(np.exp(1j * (direction[fast] - travel[fast]))))
-        if np.median(error) > ANGLE:
-            warnings.append(
-                f"the heading (with the velocities) points {np.degrees(np.median(error)):.0f}° (median) away "
-                "from where the positions go: check signals.heading's unit and offset, and "
-                "signals.velocity_frame"
-            )
-    if "yaw_rate" in a:
-        turning = np.abs(a["dpsi"]) > np.percentile(np.abs(a["dpsi"]), 50)
-        if turning.sum() > 10:
-            rate, derived = a["yaw_rate"][turning], a["dpsi"][turning]
-            sign = float(np.median(np.sign(rate) * np.sign(derived)))
-            scale = float(np.median(np.abs(rate)) / max(np.median(np.abs(derived)), 1e-9))
-            if sign < 0:
-                warnings.append(
-                    "signals.yaw_rate turns the other way than the heading does: its sign is flipped"
-                )
-            elif not RATIO[0] <= scale <= RATIO[1]:
-                warnings.append(
-                    f"signals.yaw_rate is {scale:.3g}× the heading's rate of change (median): check its unit"
-                )
-    return warnings
+    if fast.sum() <= 10:
+        return []
+    error = float(np.median(np.abs(np.angle(np.exp(1j * (direction[fast] - travel[fast]))))))
+    if error <= ANGLE:
+        return []
+    return [
+        f"the heading (with the velocities) points {np.degrees(error):.0f}° (median) away from where the "
+        "positions go: check signals.heading's unit and offset, and signals.velocity_frame"
+    ]
+
+
+def _yaw_rate_warnings(a: dict, mapping: ImportMap, heading_agrees: bool) -> list[str]:
+    """The yaw rate against the heading's rate of change; where they differ by a unit's factor, the
+    heading is suspected first unless it agrees with where the positions go."""
+    if "yaw_rate" not in a:
+        return []
+    turning = np.abs(a["dpsi"]) > np.percentile(np.abs(a["dpsi"]), 50)
+    if turning.sum() <= 10:
+        return []
+    rate, derived = a["yaw_rate"][turning], a["dpsi"][turning]
+    sign = float(np.median(np.sign(rate) * np.sign(derived)))
+    scale = float(np.median(np.abs(rate)) / max(np.median(np.abs(derived)), 1e-9))
+    sig = mapping.signals
+    suspects = [("yaw_rate", "angular rate", _unit(sig, "yaw_rate"), True)]
+    if not heading_agrees:
+        suspects.insert(0, ("heading", "heading", _unit(sig, "heading"), False))
+    refuse_a_unit(scale, "signals.yaw_rate is a fixed multiple of the heading's rate of change", suspects)
+    if sign < 0:
+        return ["signals.yaw_rate turns the other way than the heading does: its sign is flipped"]
+    if not RATIO[0] <= scale <= RATIO[1]:
+        return [f"signals.yaw_rate is {scale:.3g}× the heading's rate of change (median): check its unit"]
+    return []
