@@ -97,11 +97,12 @@ def test_a_correction_without_its_fit_record_is_used_with_a_warning_that_it_cann
     old = tmp_path / "old" / "correction.json"
     old.parent.mkdir()
     old.write_text(json.dumps(spec))
-    out = tmp_path / "law.onnx"
-    done = run_cli("learners.cli", "law", "--log", LOG, "--controller", str(old), "--out", str(out))
+    out = tmp_path / "drive.mcap"
+    drive = ["bicycle", "--controller", str(old), "--episodes", "1", "--set", "steps=5", "--out", str(out)]
+    done = run_cli("collectors.cli", *drive)
     assert done.returncode == 0 and out.is_file(), done.stderr
     (line,) = [w for w in done.stderr.splitlines() if "warning" in w]
-    assert line.startswith("lfbl-learn: warning: the correction") and "records no fitted_for" in line
+    assert line.startswith("lfbl-collect: warning: the correction") and "records no fitted_for" in line
     assert "refit it" in line
 
 

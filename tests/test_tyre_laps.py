@@ -128,7 +128,7 @@ def nominal_law(tmp_path_factory):
     from tests.helpers import ROOT
 
     d = tmp_path_factory.mktemp("laps")
-    config = TyreDrive(cars=1, seconds=12.0, seed=5)
+    config = TyreDrive(cars=1, seconds=8.0, seed=5)
     write_bag(d / "bag", measurements(config, drive(config), 0))
     mapping = load_config(ImportMap, ROOT / "examples" / "import" / "ros2_tyre_car.toml", [])
     import_recording("ros2", d / "bag", mapping, d / "drive.mcap")
@@ -140,7 +140,7 @@ def nominal_law(tmp_path_factory):
 def test_the_nominal_law_laps_a_gentle_road_and_a_mirrored_one_is_lost(nominal_law, monkeypatch):
     import analysis.tyre_laps as laps
 
-    small = RoadConfig(radius=30.0, swing=0.15, min_radius=18.0)
+    small = RoadConfig(radius=20.0, swing=0.1, min_radius=15.0)
     monkeypatch.setattr(laps, "road", lambda seed: road(seed, small))
     config = dataclasses.replace(LapsConfig(), tracks=1, seed=7, grips=(0.4,))
     rows = drive_laps({"nominal": nominal_law, "mirrored": _Mirrored(nominal_law)}, config)
