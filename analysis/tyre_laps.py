@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from collectors.control.planner import TrackerConfig, tracker_gain
+from collectors.plants.bicycle import BicycleParams
 from collectors.plants.single_track import (
     CarParams,
     body_acceleration,
@@ -32,6 +33,7 @@ from collectors.plants.single_track import (
     step,
 )
 from collectors.racing.road import LapReference, Road, lap_reference, road, speed_profile
+from collectors.recorded.state import slip_angle_of_steering
 from collectors.recorded.tyre_drive import SIM_DT, TyreDrive
 from lfbl_data.errors import LfblError
 
@@ -200,11 +202,12 @@ class Cars:
 
 
 def slip_of_steering(delta: np.ndarray, model: dict) -> np.ndarray:
-    """β = atan(l_r / (l_f + l_r) · tan δ), the import's slip angle of a steering angle."""
-    return np.arctan(model["l_r"] / (model["l_f"] + model["l_r"]) * np.tan(delta))
+    """β of a steering angle, as the import reads it (the law's model from its metadata)."""
+    return slip_angle_of_steering(delta, BicycleParams(**model))
 
 
 def steering_of_slip(beta: np.ndarray, model: dict) -> np.ndarray:
+    """The steering angle whose kinematic slip angle is β (:func:`slip_of_steering`'s inverse)."""
     return np.arctan((model["l_f"] + model["l_r"]) / model["l_r"] * np.tan(beta))
 
 
