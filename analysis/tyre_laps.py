@@ -29,6 +29,7 @@ from collectors.plants.single_track import (
     CarParams,
     body_acceleration,
     car_params,
+    engine_accel,
     servo_rate,
     step,
 )
@@ -139,13 +140,12 @@ def grip_of(p: CarParams) -> float:
 def references(roads: list[Road], config: LapsConfig, p: CarParams) -> dict[tuple[int, float], LapReference]:
     """The lap reference of each road at each grip fraction."""
 
-    def engine(v: np.ndarray) -> np.ndarray:
-        return np.where(v > p.v_switch, p.a_max * p.v_switch / np.maximum(v, 1e-9), p.a_max)
-
     out = {}
     for i, r in enumerate(roads):
         for grip in config.grips:
-            profile = speed_profile(r, grip * grip_of(p), config.top_speed, engine, config.longitudinal)
+            profile = speed_profile(
+                r, grip * grip_of(p), config.top_speed, lambda v: engine_accel(v, p), config.longitudinal
+            )
             out[i, grip] = lap_reference(r, profile, config.dt)
     return out
 
@@ -280,9 +280,7 @@ def _score(cars: Cars, roads: Roads, track: np.ndarray, s_ref: np.ndarray, t: fl
     lateral, along = where_on_road(cars, roads, track)
     run = cars.running
     error = along - s_ref
-    cars.sums[run] += np.column_stack(
-        [np.ones(run.sum()), lateral[run] ** 2, error[run] ** 2, np.zeros((run.sum(), 2))]
-    )
+    cars.sums[run, :3] += np.column_stack([np.ones(run.sum()), lateral[run] ** 2, error[run] ** 2])
     cars.sums[run, 3] = np.maximum(cars.sums[run, 3], np.abs(lateral[run]))
     cars.sums[run, 4] = np.maximum(cars.sums[run, 4], np.abs(error[run]))
     cars.off_road[run & (np.abs(lateral) > roads.half_width - config.car_half_width)] += config.dt

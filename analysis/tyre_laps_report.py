@@ -301,10 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         if not all(0 < g <= 1.2 for g in grips) or not 1 <= args.tracks <= 500:
             raise ConfigError("--grips must lie in (0, 1.2] and --tracks between 1 and 500")
         config = LapsConfig(tracks=args.tracks, seed=args.seed, grips=grips)
-        result = write_laps(args.run, config, args.laws)
+        write_laps(args.run, config, args.laws)
         print(Path(args.run / "laps" / "laps.md").read_text())
         print(f"wrote {args.run / 'laps'}: laps.csv, laps.json, laps.md, tracking_vs_grip.png")
-        del result
 
     return run_command(parser.prog, run)
 

@@ -89,17 +89,18 @@ def offline_rows(
         warnings.simplefilter("ignore", RuntimeWarning)
         spread = np.nanstd(correction_state(steps), axis=0)
     rows = {}
-    nominal = None
+
+    def law(drive: Drive) -> LinearizingController:
+        return learned_controller(
+            model_of(log), controller_of(log), drive.correction, plant=log.plant_kind,
+            lag_state=has_lag_state(steps), measured=has_measured(steps),
+            weight=drive.weight, covered=drive.covered,
+        )  # fmt: skip
+
+    nominal = law(Drive(None))
     for name, drive in drives.items():
         try:
-            controller, nominal = (
-                learned_controller(
-                    model_of(log), controller_of(log), correction, plant=log.plant_kind,
-                    lag_state=has_lag_state(steps), measured=has_measured(steps),
-                    weight=drive.weight, covered=drive.covered,
-                )
-                for correction in (drive.correction, None)
-            )  # fmt: skip
+            controller = law(drive)
         except CorrectionFileError:
             if strict:
                 raise

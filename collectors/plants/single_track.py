@@ -92,6 +92,12 @@ def car_params(vehicle_id: int = 2) -> CarParams:
     )
 
 
+def engine_accel(v: np.ndarray, p: CarParams) -> np.ndarray:
+    """The most the engine speeds the car up at speed ``v`` [m/s²]: a_max up to v_switch, then
+    a_max · v_switch / v (the library's constraint)."""
+    return np.where(v > p.v_switch, p.a_max * p.v_switch / np.where(v > p.v_switch, v, 1.0), p.a_max)
+
+
 def held_inputs(x: np.ndarray, u: np.ndarray, p: CarParams) -> tuple[np.ndarray, np.ndarray]:
     """(steering rate, acceleration) as the car takes them: the steering stops at its lock and its
     rate is bounded; the acceleration is bounded, the engine's part falls as a_max·v_switch/v above
@@ -101,7 +107,7 @@ def held_inputs(x: np.ndarray, u: np.ndarray, p: CarParams) -> tuple[np.ndarray,
     at_lock = ((delta <= p.steer_min) & (rate <= 0)) | ((delta >= p.steer_max) & (rate >= 0))
     rate = np.where(at_lock, 0.0, np.clip(rate, p.steer_rate_min, p.steer_rate_max))
     accel = u[:, 1]
-    engine = np.where(v > p.v_switch, p.a_max * p.v_switch / np.where(v > p.v_switch, v, 1.0), p.a_max)
+    engine = engine_accel(v, p)
     at_limit = ((v <= p.v_min) & (accel <= 0)) | ((v >= p.v_max) & (accel >= 0))
     accel = np.where(at_limit, 0.0, np.where(accel <= -p.a_max, -p.a_max, np.minimum(accel, engine)))
     return rate, accel
