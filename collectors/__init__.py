@@ -6,3 +6,7 @@ E3 stack (tracks, lines, limits, drivers); ``collection`` rolls episodes out and
 (``lfbl-collect``); ``recorded`` imports a real car's logs (``lfbl-import``). Imports point that way:
 a subpackage imports only those before it.
 """
+
+from lfbl_data.errors import exit_without_working_folder
+
+exit_without_working_folder()  # before torch loads: its libraries abort in a deleted folder

@@ -101,6 +101,10 @@ def _read_sweep_file(path: Path) -> dict:
     return data
 
 
+MAX_TRIALS = 100_000
+"""Trials one sweep plans (each writes a folder): a grid beyond it is a typo, not a plan."""
+
+
 def _checked_trials(path: Path, data: dict) -> tuple[list[int], str, str]:
     """The learner, log, seeds, search and scheduler checked; returns (seeds, search, scheduler)."""
     if data.get("learner") not in LEARNERS:
@@ -149,6 +153,13 @@ def load_sweep(path: Path) -> Sweep:
             )
     if not isinstance(data["log"], str):
         raise ConfigError(f"sweep file '{path}': log must be a path string, got {data['log']!r}")
+    settings = math.prod(len(v) for v in grid.values()) if search == "grid" else data.get("samples", 4)
+    if settings * len(seeds) > MAX_TRIALS:
+        raise ConfigError(
+            f"sweep file '{path}' asks for {settings * len(seeds):,} trials ({settings:,} settings × "
+            f"{len(seeds)} seeds), more than the {MAX_TRIALS:,} a sweep plans: narrow the grid, or use "
+            "search = 'random' with fewer samples"
+        )
     log = Path(data["log"])
     return Sweep(
         learner=data["learner"],

@@ -7,6 +7,7 @@ import sys
 import typing
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from lfbl_data.config import describe
@@ -28,6 +29,18 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> typing.NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:
+        if kwargs.get("type") is Path:  # Path("") is the current folder: an empty argument is a slip
+            kwargs["type"] = given_path
+        return super().add_argument(*args, **kwargs)
+
+
+def given_path(text: str) -> Path:
+    """A path argument; an empty one (an unset shell variable) is refused, not read as '.'."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("is empty: give a file or folder name (an unset shell variable?)")
+    return Path(text)
 
 
 def run_command(prog: str, main: Callable[[], int | None]) -> int:

@@ -117,6 +117,11 @@ class Domain:
             raise ConfigError(f"config key '{key}' must not repeat a value, got {list(value)}")
 
 
+MAX_WHOLE = 2**53
+"""The largest whole number a setting takes: every count, step and seed fits a float exactly and numpy's
+int64 with room to spare."""
+
+
 def _number(value: float) -> str:
     return f"{value:g}" if isinstance(value, float) else f"{value:,}"
 
@@ -189,6 +194,8 @@ def _coerce(value: Any, kind: Any, key: str, base: Any = None) -> Any:
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"config key '{key}' needs a whole number, got {value!r}")
+        if abs(value) > MAX_WHOLE:
+            raise ConfigError(f"config key '{key}' is out of range: {value} (at most {MAX_WHOLE:,} in size)")
         return value
     if kind is bool:
         if not isinstance(value, bool):
@@ -273,7 +280,7 @@ def read_toml(path: str | Path, what: str) -> dict:
                 f"{what} '{path}' is {Path(path).stat().st_size:,} bytes, over the {MAX_TOML_BYTES:,} a "
                 "settings file may have: is it the file you meant?"
             )
-        return tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))  # a Windows editor's BOM is fine
     except FileNotFoundError:
         raise ConfigError(f"{what} '{path}' does not exist") from None
     except IsADirectoryError:

@@ -1,6 +1,8 @@
 """The base of every error lfbl reports to a user as one line (see :mod:`lfbl_data.cli`)."""
 
 import errno
+import os
+import sys
 
 
 class LfblError(Exception):
@@ -39,3 +41,17 @@ def os_error_line(err: OSError) -> str:
 def os_advice(err: OSError) -> str:
     """What to do about an OSError of the machine."""
     return ADVICE.get(err.errno, "check the path and its permissions, then run the command again")
+
+
+def exit_without_working_folder() -> None:
+    """Exit with one line when the shell's current folder was deleted: torch's libraries abort with
+    "Intel oneMKL FATAL ERROR" there, and every relative path would fail. Called before torch loads."""
+    try:
+        os.getcwd()
+    except FileNotFoundError:
+        prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "lfbl"
+        print(
+            f"{prog}: error: the current folder no longer exists (deleted or moved): cd to one that does",
+            file=sys.stderr,
+        )
+        sys.exit(2)

@@ -55,7 +55,14 @@ def file_in_the_way(folder: Path) -> Path | None:
 
 
 def check_parents(path: Path) -> None:
-    """Refuse an output under a file: the folder it goes in cannot be made where a file stands."""
+    """Refuse an output under a file (the folder it goes in cannot be made where a file stands) or at
+    or under a symbolic link to nothing (a loop of links, or one whose target is gone)."""
+    for link in (Path(path), *Path(path).parents):
+        if link.is_symlink() and not link.exists():
+            raise FileNotFoundError(
+                f"{link} is a symbolic link to {os.readlink(link)!r}, which does not exist (or loops back): "
+                f"remove the link or make its target, or give another output path"
+            )
     if (blocker := file_in_the_way(Path(path).parent)) is not None:
         raise NotADirectoryError(
             f"{blocker} is a file, so {path} cannot be made inside it: give an output path in a folder"

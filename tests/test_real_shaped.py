@@ -18,7 +18,7 @@ from collectors.recorded.cli import main as import_main
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
 from collectors.recorded.outliers import repair_outliers
-from collectors.recorded.sources import Series
+from collectors.recorded.series import Series
 from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
 from learners.direct_model import DEFAULT_INPUTS, DirectConfig
 from learners.lstsq import LstsqConfig

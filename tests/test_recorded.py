@@ -281,7 +281,11 @@ BAD_CSVS = [
         _column("time_ms", lambda c: "0"),
         "share 1 time stamp(s); check that time.field",
     ),
-    ("seconds mapped as ms", _column("time_ms", lambda c: str(float(c) / 1000)), "is time.unit the unit"),
+    (
+        "seconds mapped as ms",
+        _column("time_ms", lambda c: str(float(c) / 1000)),
+        "is the time column in s? set time.unit = 's'",
+    ),
     (
         "a column of nan",
         _column("vx", lambda c: "nan"),

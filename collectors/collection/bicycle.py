@@ -203,6 +203,8 @@ class BicycleCollectConfig:
             and self.task.replan_every != TaskConfig().replan_every
         ):
             ignored.append("task.replan_every")
+        if planned and self.planner.reference_weight != PlannerConfig().reference_weight:
+            ignored.append("planner.reference_weight")  # a bicycle task has a goal, not a line to follow
         return ignored
 
 
@@ -214,6 +216,8 @@ USED_BY = {
     **{f"task.{f}": "planner, tracked, receding" for f in ("start", "goal", "goal_velocity", "waypoints")},
     "task.replan_every": "receding, receding-tracked",
     **{f"planner.{f.name}": "planner, tracked, receding" for f in fields(PlannerConfig)},
+    "planner.reference_weight": "none here: CarRacing's stack plans near its racing line, set it there as "
+    "stack.reference_weight",
     **{f"tracker.{f.name}": "tracked, receding-tracked" for f in fields(TrackerConfig)},
     **{f"initial.{f.name}": "random" for f in fields(InitialStateBox)},
     **{f"exploration.{f.name}": "random" for f in fields(ExplorationConfig)},

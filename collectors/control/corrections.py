@@ -187,7 +187,10 @@ def _array(spec: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarr
     except (TypeError, ValueError):
         raise CorrectionFileError(f"'{path}': '{key}' is not an array of numbers") from None
     if value.shape != shape:
-        raise CorrectionFileError(f"'{path}': '{key}' has shape {value.shape}, expected {shape}")
+        raise CorrectionFileError(
+            f"'{path}': '{key}' has shape {value.shape}, but its features make it {shape}: the file was"
+            " edited or damaged; refit the correction with lfbl-learn (or restore the file)"
+        )
     if not np.isfinite(value).all():
         raise CorrectionFileError(f"'{path}': '{key}' holds NaN or inf; refit the correction with lfbl-learn")
     if np.abs(value).max(initial=0.0) > MAX_WEIGHT:

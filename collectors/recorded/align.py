@@ -9,13 +9,14 @@ runs shorter than ``min_duration`` are dropped. Every grid time lost is counted 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.signal import savgol_filter
 
 from collectors.recorded.mapping import COMMANDS, ImportMap
-from collectors.recorded.sources import Series, SourceError
+from collectors.recorded.series import Series, SourceError
 
 NS = 1_000_000_000
 
@@ -29,6 +30,8 @@ class Grid:
     fresh: np.ndarray
     stale: dict[str, int] = field(default_factory=dict)
     """grid times each signal had no fresh sample for"""
+    gaps: list[tuple[int, int]] = field(default_factory=list)
+    """[start, end) [ns] of each gap between recordings the grid leaves out"""
 
 
 def resample(
@@ -51,8 +54,31 @@ def resample(
     return values[prev] + weight * (values[nxt] - values[prev]), exact | bracketed
 
 
+GAP_S = 60.0
+"""A stretch longer than this [s] (and than 10 × align.max_staleness) where some signal has no sample
+is a gap between recordings: the grid leaves it out instead of spanning it (two drives months apart
+in one file would otherwise fill the memory with stale grid times)."""
+
+
+def _covered(signals: dict[str, Series], start: int, end: int, gap_ns: int) -> list[tuple[int, int]]:
+    """[start, end] less every stretch over ``gap_ns`` between two samples of some signal."""
+    holes = []
+    for series in signals.values():
+        wide = np.flatnonzero(np.diff(series.time_ns) > gap_ns)
+        holes += [(int(series.time_ns[i]), int(series.time_ns[i + 1])) for i in wide]
+    pieces, at = [], start
+    for a, b in sorted(holes):
+        if a > at:
+            pieces.append((at, min(a, end)))
+        at = max(at, b)
+    if at < end:
+        pieces.append((at, end))
+    return [(a, b) for a, b in pieces if b > a]
+
+
 def to_grid(signals: dict[str, Series], mapping: ImportMap) -> Grid:
-    """Every signal resampled onto one grid spanning the time all of them cover.
+    """Every signal resampled onto one grid spanning the time all of them cover, less the gaps
+    between recordings (``GAP_S``); the first grid time after a gap is stale, so no episode spans it.
 
     Raises:
         SourceError: the signals do not overlap in time.
@@ -66,17 +92,22 @@ def to_grid(signals: dict[str, Series], mapping: ImportMap) -> Grid:
         raise SourceError(
             f"the mapped signals never overlap in time ({spans}): check time.stamp and the topics"
         )
-    count = int((end - start) * mapping.align.rate // NS) + 1
-    time_ns = start + np.round(np.arange(count) * (NS / mapping.align.rate)).astype(np.int64)
+    gap_ns = round(max(GAP_S, 10 * mapping.align.max_staleness) * NS)
+    pieces = _covered(signals, start, end, gap_ns)
+    step = NS / mapping.align.rate
+    times = [a + np.round(np.arange(int((b - a) // step) + 1) * step).astype(np.int64) for a, b in pieces]
+    time_ns = np.concatenate(times)
     staleness_ns = round(mapping.align.max_staleness * NS)
-    values, fresh, stale = {}, np.ones(count, bool), {}
+    values, fresh, stale = {}, np.ones(len(time_ns), bool), {}
+    fresh[np.cumsum([len(t) for t in times[:-1]], dtype=np.int64)] = False  # no episode across a gap
     for name, series in signals.items():
         how = mapping.align.commands if name in COMMANDS else mapping.align.states
         s = Series(series.time_ns, np.unwrap(series.values)) if name == "heading" else series
         values[name], ok = resample(s, time_ns, how, staleness_ns)
         stale[name] = int((~ok).sum())
         fresh &= ok
-    return Grid(time_ns, values, fresh, stale)
+    gaps = [(b, a) for (_, b), (a, _) in itertools.pairwise(pieces)]
+    return Grid(time_ns, values, fresh, stale, gaps)
 
 
 def derive_velocities(grid: Grid, frame: str, rate: float) -> None:

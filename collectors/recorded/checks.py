@@ -13,8 +13,8 @@ import math
 import numpy as np
 
 from collectors.recorded.align import Cut, Grid
-from collectors.recorded.mapping import UNITS, ImportMap
-from collectors.recorded.sources import Series, SourceError
+from collectors.recorded.mapping import KIND, UNITS, ImportMap
+from collectors.recorded.series import Series, SourceError
 from collectors.recorded.state import body_velocity
 
 RATIO = (0.8, 1.25)
@@ -55,8 +55,6 @@ def clock_warnings(signals: dict[str, Series]) -> list[str]:
     ]
 
 
-STEERING_LIMIT = 0.5 * np.pi
-"""No front wheel steers a quarter turn or more: beyond it, the unit or scale is wrong."""
 ACCEL_LIMIT = 30.0
 """A commanded acceleration beyond 3 g [m/s²] in more than 1 % of the samples is flagged."""
 
@@ -77,20 +75,48 @@ def value_warnings(signals: dict[str, Series]) -> list[str]:
     return warnings
 
 
-def check_steering(signals: dict[str, Series]) -> None:
-    """Refuse a steering angle no front wheel reaches (a unit read wrongly, e.g. degrees as radians).
+LIMITS = {
+    "angle": (
+        0.5 * np.pi,
+        "rad",
+        "the ±90° no front wheel steers and no car rolls to",
+        "degrees read as radians?",
+    ),
+    "speed": (150.0, "m/s", "540 km/h, beyond any car's", "km/h read as m/s?"),
+    "angular rate": (20.0, "rad/s", "three turns a second, beyond a spinning car's", "deg/s read as rad/s?"),
+    "length": (5e7, "m", "beyond the Earth's circumference", "mm read as m?"),
+}
+"""Per kind of signal: the size no sample of a car's log reaches, its unit, why, and a likely slip."""
+GLITCHES = 0.01
+"""Up to this share of a signal's samples beyond its limit are dropped as glitches (with a warning);
+more means the unit or scale is wrong, and the import is refused."""
 
-    Raises:
-        SourceError: some steering sample is at or beyond ±90°.
-    """
-    if "steering" not in signals or not len(signals["steering"].values):
-        return
-    top = float(np.abs(signals["steering"].values).max())
-    if top >= STEERING_LIMIT:
-        raise SourceError(
-            f"signals.steering reaches {top:.4g} rad ({np.degrees(top):.4g}°), at or beyond the ±90° no "
-            "front wheel steers: check its unit (degrees read as radians?) and scale"
+
+def check_ranges(signals: dict[str, Series]) -> tuple[list[str], str | None]:
+    """Drop the few samples beyond any car's (``LIMITS``) with a warning; for a signal with more (a
+    unit read wrongly, e.g. degrees as radians, or a column that is not the signal), the refusal to
+    raise once the unit checks had their say. Returns (warnings, refusal or None)."""
+    warnings = []
+    for name, series in signals.items():
+        if KIND.get(name) not in LIMITS or not len(series.values):
+            continue
+        limit, unit, why, slip = LIMITS[KIND[name]]
+        beyond = np.abs(series.values) >= limit
+        if not beyond.any():
+            continue
+        top = float(np.abs(series.values).max())
+        if beyond.mean() > GLITCHES:
+            return warnings, (
+                f"signals.{name} reaches {top:.4g} {unit} in {beyond.sum():,} of {len(beyond):,} samples, at "
+                f"or beyond {limit:g} {unit} ({why}): check its unit ({slip}) and scale, and that its "
+                f"field is the {name.replace('_', ' ')}"
+            )
+        series.time_ns, series.values = series.time_ns[~beyond], series.values[~beyond]
+        warnings.append(
+            f"signals.{name}: dropped {beyond.sum():,} sample(s) at or beyond {limit:g} {unit} (up to "
+            f"{top:.3g}; {why}) as glitches"
         )
+    return warnings, None
 
 
 UNIT_TOLERANCE = 1.05

@@ -17,12 +17,13 @@ import numpy as np
 
 from collectors.plants.bicycle import BicycleParams
 from collectors.plants.registry import PLANTS
-from collectors.recorded.align import cut_episodes, derive_velocities, to_grid
-from collectors.recorded.checks import check_steering, clock_warnings, consistency_warnings, value_warnings
+from collectors.recorded.align import GAP_S, Cut, Grid, cut_episodes, derive_velocities, to_grid
+from collectors.recorded.checks import check_ranges, clock_warnings, consistency_warnings, value_warnings
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.outliers import repair_outliers
 from collectors.recorded.pedals import PedalMap, fit_pedal_map, pedal_warnings
-from collectors.recorded.sources import SourceError, clock_from_zero, read_source
+from collectors.recorded.series import Recording, SourceError, clock_from_zero
+from collectors.recorded.sources import read_source
 from collectors.recorded.state import EpisodeSignals, episode_signals, measured_speed
 from lfbl_data.config import to_toml
 from lfbl_data.encode import EpisodeBatch
@@ -159,6 +160,20 @@ def _repair_warnings(shift: int, outliers: dict[str, int]) -> list[str]:
     return warnings
 
 
+def _gap_warnings(grid: Grid) -> list[str]:
+    """A warning naming the gaps between recordings the grid left out (none: no warning)."""
+    if not grid.gaps:
+        return []
+    longest = max(b - a for a, b in grid.gaps) / 1e9
+    where = ", ".join(f"{a / 1e9:.6g}–{b / 1e9:.6g} s" for a, b in grid.gaps[:3])
+    return [
+        f"{len(grid.gaps)} gap(s) where a signal has no sample for over {GAP_S:g} s were left out "
+        f"(the longest {longest:.3g} s = {longest / 86400:.3g} days; {where}"
+        f"{' …' if len(grid.gaps) > 3 else ''}): the file holds more than one recording, each cut "
+        "into its own episodes; import them one at a time if they are different cars or set-ups"
+    ]
+
+
 def _why_no_episode(source: Path, grid, cut, mapping: ImportMap) -> str:
     span = (grid.time_ns[-1] - grid.time_ns[0]) / 1e9 if len(grid.time_ns) else 0.0
     if span < mapping.episodes.min_duration:
@@ -172,6 +187,30 @@ def _why_no_episode(source: Path, grid, cut, mapping: ImportMap) -> str:
         f"no episode of at least {mapping.episodes.min_duration} s survives in {source} (grid times "
         f"lost: {lost}); lower episodes.min_speed or episodes.min_duration, or raise align.max_staleness"
     )
+
+
+def _checked_grid(
+    source: Path, recording: Recording, mapping: ImportMap
+) -> tuple[Grid, Cut, list[str], dict[str, int], int]:
+    """The recording on its grid, cut into episodes, after every check that may refuse it; returns
+    (grid, cut, warnings so far, glitches repaired per signal, the clock's shift [ns])."""
+    range_warnings, out_of_range = check_ranges(recording.signals)
+    shift = clock_from_zero(recording)
+    signals, outliers = recording.signals, {}
+    if mapping.outliers.repair:
+        signals, outliers = repair_outliers(signals, mapping.outliers.threshold)
+    grid = to_grid(signals, mapping)
+    derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
+    cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
+    if not cut.episodes:
+        raise SourceError(out_of_range or _why_no_episode(source, grid, cut, mapping))
+    with np.errstate(all="ignore"):  # a unit that explains an out-of-range signal names the fix first
+        consistency = consistency_warnings(grid, cut, mapping)
+    if out_of_range:
+        raise SourceError(out_of_range)
+    warnings = recording.warnings + range_warnings + clock_warnings(recording.signals)
+    warnings += value_warnings(recording.signals) + _repair_warnings(shift, outliers) + _gap_warnings(grid)
+    return grid, cut, warnings + consistency, outliers, shift
 
 
 def import_recording(
@@ -189,24 +228,12 @@ def import_recording(
     if Path(out).resolve() == Path(source).resolve():
         raise FileExistsError(f"--out {out} is the source itself: give another file name")
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
-    check_steering(recording.signals)
-    shift = clock_from_zero(recording)
-    signals, outliers = recording.signals, {}
-    if mapping.outliers.repair:
-        signals, outliers = repair_outliers(signals, mapping.outliers.threshold)
-    grid = to_grid(signals, mapping)
-    derive_velocities(grid, mapping.signals.velocity_frame, mapping.align.rate)
-    cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
-    if not cut.episodes:
-        raise SourceError(_why_no_episode(source, grid, cut, mapping))
+    grid, cut, warnings, outliers, shift = _checked_grid(source, recording, mapping)
     dt = 1.0 / mapping.align.rate
     slices = [{n: v[a : b + 1] for n, v in grid.values.items()} for a, b in cut.episodes]
     accels, pedal_map = _accelerations(slices, mapping, model, dt)
     episodes = [episode_signals(s, a, mapping, model) for s, a in zip(slices, accels, strict=True)]
     batch = _batch(episodes, np.array([grid.time_ns[a] for a, _ in cut.episodes]), dt)
-    warnings = recording.warnings + clock_warnings(recording.signals) + value_warnings(recording.signals)
-    warnings += _repair_warnings(shift, outliers)
-    warnings += consistency_warnings(grid, cut, mapping)
     warnings += pedal_warnings(pedal_map) if pedal_map is not None else []
     info = _run_info(kind, source, mapping, model, batch, pedal_map, command, warnings, shift)
     info.extra["outliers_repaired"] = json.dumps(outliers)

@@ -153,8 +153,9 @@ class CsvFormat:
 class Align:
     """How the signals are put on one time grid."""
 
-    rate: Annotated[float, Domain(gt=0, le=10_000)] = 50.0
-    """the grid's rate [Hz]: the imported log's step is 1/rate"""
+    rate: Annotated[float, Domain(ge=1, le=10_000)] = 50.0
+    """the grid's rate [Hz]: the imported log's step is 1/rate (a car's dynamics need a step of 1 s or
+    less; 25–100 Hz is usual)"""
     states: Literal["linear", "previous"] = "linear"
     """position, heading, velocities, yaw rate: linear interpolation or the last sample"""
     commands: Literal["linear", "previous"] = "previous"

@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from collectors.recorded.sources import Series
+from collectors.recorded.series import Series
 
 FLOORS = {"position_x": 0.2, "position_y": 0.2, "heading": 0.05}
 """The smallest second difference a glitch has, per signal, in SI units (m, rad): at 25 Hz a car

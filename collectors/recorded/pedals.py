@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from collectors.recorded.sources import SourceError
+from collectors.recorded.series import SourceError
 from lfbl_data.linear import scaled_lstsq
 
 TERMS = ("throttle", "throttle*V", "brake", "brake*V", "1", "V", "V^2")
@@ -66,7 +66,11 @@ def fit_pedal_map(throttle: np.ndarray, brake: np.ndarray, speed: np.ndarray, ac
     """
     design = _terms(throttle, brake, speed)
     if np.ptp(throttle) == 0 and np.ptp(brake) == 0:
-        raise SourceError("the throttle and brake never change in the log: no pedal map can be fitted")
+        raise SourceError(
+            "the throttle and brake never change in the log's episodes, so no pedal map can be told from "
+            "the drag: check that signals.throttle and signals.brake name the pedal columns, or map a "
+            "commanded or measured acceleration as signals.accel instead"
+        )
     weights = scaled_lstsq(design, accel)
     residual = accel - design @ weights
     variance = float(np.var(accel)) or 1.0

@@ -1,4 +1,4 @@
-"""Read the raw signals a mapping names from a CSV file or a ROS 2 bag.
+"""Read the raw signals a mapping names from a CSV file (``csv_source``), a ROS 2 bag or an imported log.
 
 Each signal comes back as its own time series in SI units (samples where it is empty are left out, so
 topics at different rates and CSV columns with gaps both work), with the untouched values alongside
@@ -10,179 +10,15 @@ a bag embeds are taken from the bag).
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import polars as pl
 
-from collectors.recorded.mapping import GEODETIC, KIND, UNITS, ImportMap, ImportMapError, Signal, mapped
-from lfbl_data.errors import LfblError, first_line
+from collectors.recorded.csv_source import read_csv
+from collectors.recorded.mapping import GEODETIC, ImportMap, ImportMapError, mapped
+from collectors.recorded.series import RawTopic, Recording, Series, SourceError, sorted_series, to_si
+from lfbl_data.errors import first_line
 from lfbl_data.reader import check_source_file
-
-
-class SourceError(LfblError, ValueError):
-    """A source file that cannot be read as the mapping says."""
-
-
-@dataclass
-class Series:
-    """One signal: times [ns since the source's epoch] and values in SI units (heading: radians)."""
-
-    time_ns: np.ndarray
-    values: np.ndarray
-    out_of_order: int = 0
-    """samples the source held after a later time stamp (sorted into place)"""
-    repeated: int = 0
-    """samples whose time stamp an earlier one had (the last of each was kept)"""
-    infinite: int = 0
-    """samples whose value was ±inf (dropped, as an empty cell is)"""
-
-
-@dataclass
-class RawTopic:
-    """Source values as recorded, for the imported log's ``/lfbl/raw/...`` topics."""
-
-    name: str
-    """the source's topic (a bag's ``/odom``) or ``csv``"""
-    time_ns: np.ndarray
-    values: dict[str, np.ndarray]
-    """field path (or CSV column) → values; a quaternion field has four columns"""
-
-
-@dataclass
-class Recording:
-    signals: dict[str, Series]
-    raw: list[RawTopic]
-    warnings: list[str] = field(default_factory=list)
-    """what reading the source found (an imported log cut short)"""
-
-
-def to_si(name: str, signal: Signal, values: np.ndarray) -> np.ndarray:
-    """Values of quantity ``name`` in SI units (through the unit, then ``scale`` and ``offset``)."""
-    if signal.unit == "quaternion":
-        x, y, z, w = values.T
-        return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    if signal.unit in GEODETIC.values():  # degrees, projected to metres once both are read
-        return values
-    return values * UNITS[KIND[name]][signal.unit] * signal.scale + signal.offset
-
-
-def _sorted(time_ns: np.ndarray, values: np.ndarray) -> Series:
-    """Samples in time order, repeated time stamps merged to the last one, non-finite values dropped."""
-    finite = np.isfinite(values).reshape(len(values), -1).all(axis=1)
-    infinite = int(np.isinf(values).reshape(len(values), -1).any(axis=1).sum())
-    time_ns, values = time_ns[finite], values[finite]
-    out_of_order = int(np.sum(time_ns[1:] < np.maximum.accumulate(time_ns)[:-1]))
-    order = np.argsort(time_ns, kind="stable")
-    time_ns, values = time_ns[order], values[order]
-    last = np.append(time_ns[1:] != time_ns[:-1], True)[: len(time_ns)]  # none: no sample left
-    return Series(time_ns[last], values[last], out_of_order, int(len(last) - last.sum()), infinite)
-
-
-def clock_from_zero(recording: Recording) -> int:
-    """Shift every time of ``recording`` (in place) so that none is negative, as MCAP's unsigned log
-    times need (a CSV's time may count from an event); returns the shift [ns] (0: none needed)."""
-    times = [s.time_ns for s in recording.signals.values()] + [r.time_ns for r in recording.raw]
-    earliest = min((int(t.min()) for t in times if len(t)), default=0)
-    if earliest >= 0:
-        return 0
-    for series in recording.signals.values():
-        series.time_ns = series.time_ns - earliest
-    for raw in recording.raw:
-        raw.time_ns = raw.time_ns - earliest
-    return -earliest
-
-
-def read_csv(path: Path, mapping: ImportMap) -> Recording:
-    """The mapping's signals from a CSV file with a header row.
-
-    Raises:
-        SourceError: the file is not a CSV, a named column is missing or not numeric.
-    """
-    signals = mapped(mapping.signals)
-    wanted = list(dict.fromkeys([mapping.time.field, *(s.field for s in signals.values())]))
-    separator = mapping.csv.separator
-    with open(path, "rb") as f:
-        first = f.read(4096)
-    if b"\x00" in first or first.decode("utf-8", errors="replace").count("\ufffd") > 8:  # not text
-        raise SourceError(f"{path} is not a text file (its first line holds binary bytes): give a CSV file")
-    try:
-        header = pl.read_csv(path, n_rows=0, separator=separator).columns
-    except (pl.exceptions.PolarsError, UnicodeDecodeError) as err:
-        raise SourceError(f"{path} is not a CSV file with a header row ({first_line(err)})") from None
-    if missing := [c for c in wanted if c not in header]:
-        if len(header) == 1 and (
-            other := next((c for c in ";\t|," if c in header[0] and c != separator), None)
-        ):
-            raise ImportMapError(
-                f"{path} has one column {header[0][:60]!r}: its columns are separated by {other!r}, "
-                f"not {separator!r}; set csv.separator = {other!r}"
-            )
-        shown = ", ".join(header[:40]) + (" …" if len(header) > 40 else "")
-        raise ImportMapError(
-            f"column {missing[0]!r} named by the mapping is not in {path}; its columns: {shown}"
-        )
-    try:
-        frame = pl.read_csv(path, infer_schema_length=None, separator=separator)
-    except pl.exceptions.PolarsError as err:
-        raise SourceError(f"{path}: cannot read the mapped columns ({first_line(err)})") from None
-    columns = {}
-    if mapping.time.unit == "datetime":  # ISO 8601 text (or a column polars typed as dates)
-        columns[mapping.time.field] = _datetime_seconds(frame[mapping.time.field], path)
-    for column in wanted:
-        if column in columns:
-            continue
-        try:
-            columns[column] = frame[column].cast(pl.Float64, strict=True).to_numpy()
-        except pl.exceptions.PolarsError:
-            text = frame[column].cast(pl.String).drop_nulls()
-            bad = text.filter(text.cast(pl.Float64, strict=False).is_null())
-            count, first = bad.len(), bad.head(1).to_list()[0]
-            raise SourceError(
-                f"{path}: column {column!r} holds {count:,} cell(s) that are not numbers (e.g. {first!r}); "
-                "map a numeric column, or leave cells without a value empty"
-            ) from None
-    seconds = columns[mapping.time.field] * UNITS["time"].get(mapping.time.unit, 1.0)
-    if not np.isfinite(seconds).any():
-        raise SourceError(f"{path}: the time column {mapping.time.field!r} holds no numbers")
-    good = np.isfinite(seconds)
-    time_ns = np.round(seconds[good] * 1e9).astype(np.int64)
-    series = {name: _sorted(time_ns, to_si(name, s, columns[s.field][good])) for name, s in signals.items()}
-    raw = RawTopic("csv", time_ns, {c: v[good] for c, v in _every_number(frame, columns).items()})
-    del raw.values[mapping.time.field]  # each raw message's log time
-    return Recording(series, [raw])
-
-
-def _every_number(frame: pl.DataFrame, mapped: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The mapped columns and every other column that holds numbers (text cells become NaN, left out
-    of their messages), so ``lfbl-import log`` can later map a column this import did not."""
-    columns = dict(mapped)
-    for name in frame.columns:
-        if name not in columns:
-            values = frame[name].cast(pl.Float64, strict=False).to_numpy()
-            if np.isfinite(values).any():
-                columns[name] = values
-    return columns
-
-
-def _datetime_seconds(column: pl.Series, path: Path) -> np.ndarray:
-    """Seconds since the epoch of a column of ISO 8601 date-times ("2024-05-01 12:00:00.125",
-    "2024-05-01T12:00:00.125Z"); a value that does not parse is refused."""
-    try:
-        if column.dtype == pl.String:
-            column = column.str.to_datetime(time_unit="ns", strict=True)
-        if not column.dtype.is_temporal():
-            raise pl.exceptions.InvalidOperationError("not a date-time")
-        nanoseconds = column.cast(pl.Datetime("ns")).dt.epoch("ns")
-    except pl.exceptions.PolarsError:
-        bad = column.drop_nulls().head(1).to_list()
-        raise SourceError(
-            f"{path}: time column {column.name!r} is not ISO 8601 date-times (e.g. {bad[0]!r}); "
-            "set time.unit to s, ms, us or ns for numbers"
-        ) from None
-    return nanoseconds.cast(pl.Float64).to_numpy() / 1e9
-
 
 ACKERMANN_MSGS = {
     "ackermann_msgs/msg/AckermannDrive": (
@@ -285,7 +121,7 @@ def read_ros2(path: Path, mapping: ImportMap) -> Recording:
                 f"signals.{name}: field {s.field!r} of {s.topic} is {kind}; set its unit accordingly "
                 f"({'quaternion' if column.ndim == 2 else 'not quaternion'})"
             )
-        series[name] = _sorted(time_ns, to_si(name, s, column))
+        series[name] = sorted_series(time_ns, to_si(name, s, column))
     return Recording(series, raw)
 
 
@@ -417,7 +253,7 @@ def read_imported(path: Path, mapping: ImportMap) -> Recording:
                 f"signals.{name}: field {s.field!r} of {raw_topic(topic.name)} is {kind}; set its unit "
                 f"accordingly ({'quaternion' if column.ndim == 2 else 'not quaternion'})"
             )
-        series[name] = _sorted(topic.time_ns, to_si(name, s, column))
+        series[name] = sorted_series(topic.time_ns, to_si(name, s, column))
     return Recording(series, list(raw.values()), damage)
 
 
