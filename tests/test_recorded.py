@@ -416,7 +416,6 @@ def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_p
 WRONG_UNITS = [
     ('signals.position_x.unit="mm"', "units of signals.position_*"),
     ('signals.velocity_frame="world"', "signals.velocity_frame"),
-    ("signals.yaw_rate.scale=-1.0", "sign is flipped"),
     ("signals.accel.scale=100.0", "signals.accel reaches"),  # e.g. cm/s² read as m/s²
 ]
 """Mistakes no unit's factor explains: warned about, with the keys to look at."""
@@ -432,6 +431,12 @@ WRONG_UNIT_NAMED = [
     ('signals.heading.unit="rad"', 'is heading in deg? set signals.heading.unit = "deg"'),  # degrees as rad
     ('signals.velocity_x.unit="km/h"', 'in m/s? set signals.velocity_x.unit = "m/s"'),  # m/s as km/h
     ('signals.yaw_rate.unit="rad/s"', 'is yaw_rate in deg/s? set signals.yaw_rate.unit = "deg/s"'),
+    ("signals.yaw_rate.scale=-1.0", "its sign is flipped? set signals.yaw_rate.scale = -1"),
+    (
+        "signals.steering.scale=-1.0",
+        "its sign is flipped (left is positive)? set signals.steering.scale = -1",
+    ),
+    ("vehicle.sensor_x=20.0", "vehicle.sensor_x = 20 m puts the measured point outside a car"),
 ]
 """Mistakes a unit's factor explains (issue #40, item 1): refused in one line naming the unit and the
 key, nothing written."""

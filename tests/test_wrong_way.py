@@ -188,3 +188,16 @@ def test_a_deleted_working_folder_is_one_line_not_a_library_abort(tmp_path):
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
     assert run.returncode == 2 and "the current folder no longer exists" in run.stderr, run.stderr
     assert "FATAL" not in run.stderr
+
+
+def test_a_feature_mapped_to_the_time_column_is_refused_and_a_merely_odd_one_kept(drive_csv, tmp_path):
+    """roll mapped to the time column was learned from at 1.67e9 rad; a public log's roll spans ±2.3 rad."""
+    accel = 'accel = { field = "accel", unit = "m/s^2" }'
+    mapping = _map(tmp_path, accel, f'{accel}\nroll = {{ field = "time_ms", unit = "rad" }}')
+    _import_refused(drive_csv / "drive.csv", mapping, tmp_path / "o.mcap", "signals.roll reaches 9e+04 rad")
+    odd = _edit_csv(
+        drive_csv, tmp_path / "odd.csv", lambda f: f.with_columns((pl.col("yaw_deg") * 0 + 2.0).alias("r"))
+    )
+    mapping = _map(tmp_path, accel, f'{accel}\nroll = {{ field = "r", unit = "rad" }}')
+    code, err = invoke_import(["csv", str(odd), "--map", str(mapping), "--out", str(tmp_path / "k.mcap")])
+    assert code == 0 and "kept (the learners read it as a feature only)" in err, err

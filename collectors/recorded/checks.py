@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from collectors.recorded.align import Cut, Grid
-from collectors.recorded.mapping import KIND, UNITS, ImportMap
+from collectors.recorded.mapping import EXTRAS, KIND, UNITS, ImportMap
 from collectors.recorded.series import Series, SourceError
 from collectors.recorded.state import body_velocity
 
@@ -92,6 +92,12 @@ GLITCHES = 0.01
 more means the unit or scale is wrong, and the import is refused."""
 
 
+FEATURE_SLACK = 10.0
+"""A measured feature (``EXTRAS``: IMU, roll, wheel speeds) beyond its limit by less than this factor
+is kept with a warning (a public racecar log's "roll" spans ±2.3 rad); beyond it, the column is not
+that signal at all."""
+
+
 def check_ranges(signals: dict[str, Series]) -> tuple[list[str], str | None]:
     """Drop the few samples beyond any car's (``LIMITS``) with a warning; for a signal with more (a
     unit read wrongly, e.g. degrees as radians, or a column that is not the signal), the refusal to
@@ -105,12 +111,16 @@ def check_ranges(signals: dict[str, Series]) -> tuple[list[str], str | None]:
         if not beyond.any():
             continue
         top = float(np.abs(series.values).max())
+        problem = (
+            f"signals.{name} reaches {top:.4g} {unit} in {beyond.sum():,} of {len(beyond):,} samples, at "
+            f"or beyond {limit:g} {unit} ({why}): check its unit ({slip}) and scale, and that its field "
+            f"is the {name.replace('_', ' ')}"
+        )
+        if name in EXTRAS and top < FEATURE_SLACK * limit:  # a feature the learners may weigh down
+            warnings.append(f"{problem}; kept (the learners read it as a feature only)")
+            continue
         if beyond.mean() > GLITCHES:
-            return warnings, (
-                f"signals.{name} reaches {top:.4g} {unit} in {beyond.sum():,} of {len(beyond):,} samples, at "
-                f"or beyond {limit:g} {unit} ({why}): check its unit ({slip}) and scale, and that its "
-                f"field is the {name.replace('_', ' ')}"
-            )
+            return warnings, problem
         series.time_ns, series.values = series.time_ns[~beyond], series.values[~beyond]
         warnings.append(
             f"signals.{name}: dropped {beyond.sum():,} sample(s) at or beyond {limit:g} {unit} (up to "
@@ -183,8 +193,10 @@ def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:
         return []
     forward, left = body_velocity(a, mapping.signals.velocity_frame)
     warnings = _speed_warnings(a, np.hypot(forward, left), mapping)
+    warnings += _wheel_warnings(a, np.hypot(forward, left), mapping)
     heading = _heading_warnings(a, forward, left, mapping)
-    return warnings + heading + _yaw_rate_warnings(a, mapping, heading_agrees=not heading)
+    warnings += heading + _yaw_rate_warnings(a, mapping, heading_agrees=not heading)
+    return warnings + _steering_warnings(a, forward)
 
 
 def _speed_warnings(a: dict, measured: np.ndarray, mapping: ImportMap) -> list[str]:
@@ -236,15 +248,67 @@ def _yaw_rate_warnings(a: dict, mapping: ImportMap, heading_agrees: bool) -> lis
     if turning.sum() <= 10:
         return []
     rate, derived = a["yaw_rate"][turning], a["dpsi"][turning]
-    sign = float(np.median(np.sign(rate) * np.sign(derived)))
+    sign = float(np.mean(np.sign(rate) * np.sign(derived)))
     scale = float(np.median(np.abs(rate)) / max(np.median(np.abs(derived)), 1e-9))
     sig = mapping.signals
     suspects = [("yaw_rate", "angular rate", _unit(sig, "yaw_rate"), True)]
     if not heading_agrees:
         suspects.insert(0, ("heading", "heading", _unit(sig, "heading"), False))
     refuse_a_unit(scale, "signals.yaw_rate is a fixed multiple of the heading's rate of change", suspects)
+    if sign < -FLIPPED:
+        raise SourceError(
+            f"signals.yaw_rate turns the other way than the heading on {(1 - sign) / 2:.0%} of the turning "
+            "steps: its sign is flipped? set signals.yaw_rate.scale = -1"
+        )
     if sign < 0:
-        return ["signals.yaw_rate turns the other way than the heading does: its sign is flipped"]
+        return ["signals.yaw_rate turns the other way than the heading does on most steps: check its sign"]
     if not RATIO[0] <= scale <= RATIO[1]:
         return [f"signals.yaw_rate is {scale:.3g}× the heading's rate of change (median): check its unit"]
+    return []
+
+
+FLIPPED = 0.5
+"""Two signals whose signs disagree on 75 % of the steps or more (a mean sign product under −0.5) are
+taken as one of them flipped."""
+
+
+def _wheel_warnings(a: dict, speed: np.ndarray, mapping: ImportMap) -> list[str]:
+    """Each mapped wheel speed against the car's speed: a wheel in km/h declared m/s reads 3.6× V."""
+    names = [n for n in ("wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr") if n in a]
+    moving = speed > max(mapping.episodes.min_speed, 1.0)
+    if not names or moving.sum() <= 10:
+        return []
+    wheels = np.median([np.abs(a[n][moving]) for n in names], axis=0)
+    ratio = float(np.median(wheels) / np.median(speed[moving]))
+    what = f"the wheel speeds ({', '.join(names)}) are a fixed multiple of the car's speed (median)"
+    declared = _unit(mapping.signals, names[0])
+    refuse_a_unit(ratio, what, [(",".join(names), "speed", declared, True)])
+    if RATIO[0] <= ratio <= RATIO[1]:
+        return []
+    return [
+        f"the wheel speeds read {ratio:.3g}× the car's speed (median of {', '.join(names)}): check their "
+        "unit and scale (a wheel speed in rad/s needs scale = the wheel's radius)"
+    ]
+
+
+def _steering_warnings(a: dict, forward: np.ndarray) -> list[str]:
+    """The steering angle against the yaw rate: it must move, and turn the car its own way."""
+    if "steering" not in a:
+        return []
+    steering = a["steering"]
+    if np.ptp(steering) == 0:
+        raise SourceError(
+            f"signals.steering is {steering[0]:g} rad on every step the import keeps: no learner can tell "
+            "what it does; check that its field is the steering command (not an empty or constant column)"
+        )
+    rate = a.get("yaw_rate", a["dpsi"])
+    turning = (np.abs(steering) > np.percentile(np.abs(steering), 50)) & (np.abs(forward) > 1.0)
+    if turning.sum() <= 10:
+        return []
+    sign = float(np.mean(np.sign(steering[turning]) * np.sign(rate[turning] * np.sign(forward[turning]))))
+    if sign < -FLIPPED:
+        raise SourceError(
+            f"signals.steering turns the car the other way than it goes on {(1 - sign) / 2:.0%} of the "
+            "steps it steers most: its sign is flipped (left is positive)? set signals.steering.scale = -1"
+        )
     return []

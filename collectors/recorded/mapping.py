@@ -245,6 +245,14 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
             "the mapping gives no vehicle geometry: set vehicle.l_r and vehicle.l_f [m] (reference "
             "point to the rear and to the front axle; for a wheelbase L and no better idea, L/2 each)"
         )
+    car = mapping.vehicle.l_r + mapping.vehicle.l_f
+    if abs(mapping.vehicle.sensor_x) > max(car, 1.0):
+        raise ImportMapError(
+            f"vehicle.sensor_x = {mapping.vehicle.sensor_x:g} m puts the measured point outside a car whose "
+            f"axles are {car:g} m apart (l_r + l_f): it is the odometry frame's distance from the reference "
+            f"point along the car, between -{mapping.vehicle.l_r:g} (the rear axle) and "
+            f"{mapping.vehicle.l_f:g} (the front); check its sign and unit"
+        )
     signals = mapped(mapping.signals)
     needed = ("position_x", "position_y", "heading", "steering")
     if missing := [name for name in needed if name not in signals]:
