@@ -142,6 +142,22 @@ def mcap_core(folder: Path, paths: list[Path]) -> dict[str, dict]:
     return {row["path"]: row for row in rows}
 
 
+def _count(read: int | str) -> int:
+    """Messages @mcap/core read: a number, "incomplete: N" (N read before it stopped), or an error."""
+    if isinstance(read, int):
+        return read
+    return int(read.split(": ")[1]) if read.startswith("incomplete: ") else 0
+
+
+def _bare_messages(data: bytes) -> int:
+    """Message records outside any chunk (lfbl writes none: a changed opcode makes one), which a
+    streaming reader counts and lfbl drops."""
+    try:
+        return sum(op == 0x05 for op, _, _ in records(data))
+    except struct.error:  # a cut inside a record's framing
+        return 0
+
+
 def python_count(path: Path) -> int:
     with open(path, "rb") as f:
         return sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
@@ -212,7 +228,7 @@ def main() -> None:
         )
         core = mcap_core(args.mcap_core, paths)
         whole = {n: core[str(folder / f"reference-{n.replace(' ', '')}.mcap")] for n in sources}
-        silent, silent_names, bad_recoveries, core_lost = 0, [], 0, 0
+        silent, silent_names, bad_recoveries, core_lost, core_more, more_names = 0, [], 0, 0, 0, []
         for path, name, quiet, fixed in cases:
             row = core[str(path)]
             lost = row["indexed"] != whole[name]["indexed"] or row["streamed"] != whole[name]["streamed"]
@@ -220,11 +236,19 @@ def main() -> None:
             if quiet and lost:
                 silent += 1
                 silent_names.append(f"{path.name}: {row}")
+            kept = python_count(fixed) if fixed is not None else 0
+            bare = _bare_messages(path.read_bytes())  # garbage a changed opcode made, which lfbl drops
+            if max(_count(row["indexed"]), _count(row["streamed"]) - bare) > kept:
+                core_more += 1
+                more_names.append(f"{path.name}: @mcap/core {row}, recovered {kept}")
             if fixed is not None:
                 got = core[str(fixed)]
-                if not (got["indexed"] == got["streamed"] == python_count(fixed)):
+                if not (got["indexed"] == got["streamed"] == kept):
                     bad_recoveries += 1
-                    print(f"{fixed.name}: @mcap/core {got}, mcap (Python) {python_count(fixed)}")
+                    print(f"{fixed.name}: @mcap/core {got}, mcap (Python) {kept}")
+        print(f"files where @mcap/core reads more messages than recover keeps: {core_more}")
+        for line in more_names[:10]:
+            print("  " + line)
         recovered = sum(f is not None for *_, f in cases)
         print(f"files @mcap/core loses or refuses messages of (indexed or streamed): {core_lost}")
         print(f"files lfbl reads without a warning while @mcap/core loses or refuses messages: {silent}")

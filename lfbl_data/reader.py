@@ -106,13 +106,29 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
     report.partial_episodes, report.lost_episodes = episodes_lost(steps, episodes, metadata)
     if report.partial_episodes:
         steps = steps.with_columns(pl.col("complete") & ~pl.col("episode").is_in(report.partial_episodes))
+    recovered = metadata.get("lfbl.recovered", {})
     if not report.complete or report.damage or report.lost_episodes or report.bad_indexes:
-        source = metadata.get("lfbl.recovered", {}).get("source")
-        warnings.warn(report.describe(path, source), LogSalvageWarning, stacklevel=2)
+        warnings.warn(report.describe(path, recovered.get("source")), LogSalvageWarning, stacklevel=2)
+    elif (lost := recovered_losses(recovered)) is not None:
+        warnings.warn(f"{path} {lost}", LogSalvageWarning, stacklevel=2)
     log = Log(steps=steps, episodes=episodes, metadata=metadata, salvage=report, tracks=tracks)
     if cached is not None and report.complete and not report.damage and not report.bad_indexes:
         _store_cache(path, cached, log)
     return log
+
+
+def recovered_losses(recovered: dict[str, str]) -> str | None:
+    """What a log rewritten by ``recover`` lost beyond whole episodes (which the reader checks
+    itself), from its ``lfbl.recovered`` record: chunks dropped (e.g. an imported source's raw
+    messages). None: nothing, or not recovered."""
+    dropped = int(recovered.get("dropped", "0") or 0)
+    if not dropped:
+        return None
+    return (
+        f"was recovered from {recovered.get('source', 'a damaged log')} without {dropped} damaged chunk(s) "
+        "or stretch(es): every episode it holds is whole, but what those held besides (an imported "
+        "source's raw messages) is not in this file"
+    )
 
 
 SAME_RUN_KEYS = ("plant_kind", "dt", "plant", "model")

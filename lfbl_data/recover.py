@@ -65,6 +65,8 @@ def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> 
             "source": str(source),
             "bytes_kept": str(report.bytes_read),
             "skipped": str(len(report.damage)),
+            "damage": "; ".join(report.damage[:3]) + ("; ..." if len(report.damage) > 3 else ""),
+            "dropped": str(report.dropped),
         }
         writer.add_metadata(
             "lfbl.recovered", {**recovered, "crc32": metadata_crc("lfbl.recovered", recovered)}

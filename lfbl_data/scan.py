@@ -34,7 +34,18 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    Metadata,
+    Schema,
+)
 from mcap.stream_reader import breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -101,6 +112,9 @@ class ScanReport:
     """Byte offsets of the chunks whose message indexes do not match their messages."""
     unindexed: int = 0
     """Messages those indexes miss or misplace: what a reader that trusts them would lose or refuse."""
+    dropped: int = 0
+    """Stretches that may have held messages: chunks that fail their checks, damage skipped without
+    the summary's index to say that no chunk lay in it."""
 
 
 def metadata_crc(name: str, values: dict[str, str]) -> str:
@@ -314,6 +328,7 @@ def checked_records(
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
     vouched = _opening(data, report, live_size)  # then the indexes are as written: no check of their own
+    landmarks = _landmarks(data)
     indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
     released = 0
     while pos < len(data):
@@ -321,6 +336,11 @@ def checked_records(
         if _shrank(data, live_size, pos, report):
             return
         frame = _frame(data, pos)
+        if frame is not None and (passed := _passes_a_landmark(landmarks, pos, frame)) is not None:
+            report.damage.append(
+                f"bytes {pos}–{passed}: a record whose length runs over an indexed chunk, skipped"
+            )
+            frame = None
         if frame is not None and frame[0] == Opcode.MESSAGE_INDEX and indexes is not None:
             indexes[1].add(data[pos + _FRAME : frame[1]])
             pos = report.bytes_read = frame[1]
@@ -330,8 +350,11 @@ def checked_records(
             _out_of_place(frame[0], pos, in_summary, report)
             pos = report.bytes_read = frame[1]  # a dropped chunk's indexes, or a summary record
             continue
+        if frame is not None and frame[0] == Opcode.FOOTER and frame[1] + len(MAGIC) < len(data):
+            report.damage.append(f"byte {pos}: a footer record in the middle of the file (a changed byte)")
+            frame = None
         if frame is None or frame[0] not in _PARSERS:
-            if (resumed := _skip_damage(data, pos, frame, report)) is None:
+            if (resumed := _skip_damage(data, pos, frame, report, landmarks)) is None:
                 return  # a cut (or damaged) tail: everything before it has been yielded
             pos = resumed
             continue
@@ -343,6 +366,7 @@ def checked_records(
         except _PARSE_ERRORS as err:
             what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
             report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")
+            report.dropped += opcode == Opcode.CHUNK
             pos = end
             continue
         if check is not None:
@@ -356,6 +380,42 @@ def checked_records(
         yield from _kept(inner, pos, summary if in_summary else None, report)
         pos = report.bytes_read = end
     _close_indexes(indexes, report)
+
+
+def _landmarks(data: bytes | mmap.mmap) -> np.ndarray:
+    """Where records are known to start, from an intact summary: every chunk (its chunk index) and
+    the data end. Damage to a record's framing in the data section is skipped to the next one, so a
+    changed opcode or length cannot hide the chunks after it (Foxglove's reader reaches them through
+    the same index). Empty without a footer and a summary that passes its CRC."""
+    footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
+    if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or data[-len(MAGIC) :] != MAGIC:
+        return np.zeros(0, np.int64)
+    try:
+        footer = _parse(data, footer_at, Opcode.FOOTER, footer_at + _FRAME + _FOOTER_BODY)
+    except _PARSE_ERRORS:
+        return np.zeros(0, np.int64)
+    if not footer.summary_start or footer.summary_crc == 0 or not _summary_intact(data, footer, footer_at):
+        return np.zeros(0, np.int64)
+    starts, pos = [footer.summary_start - _FRAME - 4], footer.summary_start  # the data end: frame, CRC
+    while pos < footer_at and (frame := _frame(data, pos)) is not None:
+        if frame[0] == Opcode.CHUNK_INDEX:
+            try:
+                starts.append(_chunk_index(data, pos, frame[1]).chunk_start_offset)
+            except _PARSE_ERRORS:
+                pass
+        pos = frame[1]
+    return np.unique(np.array([s for s in starts if len(MAGIC) < s < footer_at], np.int64))
+
+
+def _chunk_index(data: bytes | mmap.mmap, pos: int, end: int) -> ChunkIndex:
+    return ChunkIndex.read(ReadDataStream(BytesIO(data[pos + _FRAME : end])))
+
+
+def _passes_a_landmark(landmarks: np.ndarray, pos: int, frame: tuple[int, int]) -> int | None:
+    """The first known record start strictly inside the record framed at ``pos`` (its length is
+    damaged), or None."""
+    at = int(np.searchsorted(landmarks, pos, side="right"))
+    return int(landmarks[at]) if at < len(landmarks) and landmarks[at] < frame[1] else None
 
 
 def _kept(
@@ -451,14 +511,20 @@ def _out_of_place(opcode: int, pos: int, in_summary: bool, report: ScanReport) -
         )
 
 
-def _skip_damage(data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport) -> int | None:
-    """Where to go on after an unreadable record at ``pos``: the next chunk that checks, or None."""
-    resumed = _resync(data, pos + 1)
+def _skip_damage(
+    data: bytes, pos: int, frame: tuple[int, int] | None, report: ScanReport, landmarks: np.ndarray
+) -> int | None:
+    """Where to go on after an unreadable record at ``pos``: the next record the summary's index
+    knows of, else the next chunk that checks, or None."""
+    at = int(np.searchsorted(landmarks, pos, side="right"))
+    resumed = int(landmarks[at]) if at < len(landmarks) else _resync(data, pos + 1)
+    report.dropped += at >= len(landmarks) or pos in landmarks  # a chunk may be in what is skipped
     if resumed is None:
         if frame is not None:
             report.damage.append(f"byte {pos}: a record of unknown kind {frame[0]:#04x}")
         return None
-    report.damage.append(f"bytes {pos}–{resumed}: unreadable records, skipped to the next chunk")
+    how = "the next chunk the summary's index names" if at < len(landmarks) else "the next chunk"
+    report.damage.append(f"bytes {pos}–{resumed}: unreadable records, skipped to {how}")
     return resumed
 
 

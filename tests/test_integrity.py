@@ -358,6 +358,45 @@ def test_a_format_2_record_turned_into_a_summary_kind_is_reported(tmp_path, whic
     assert_values_unchanged(log, reference)
 
 
+@pytest.mark.parametrize("damage", ["footer opcode", "length over a chunk", "length past the end"])
+def test_one_byte_in_the_middle_hides_no_later_episode(small_log, tmp_path, damage):
+    """A message index turned into a footer (0x02), or its length broken, ended lfbl's scan there
+    while Foxglove's reader reached every later chunk through the summary's chunk index (issue #40,
+    item 7): lfbl now resumes at the next chunk that index names, and warns of damage, not a cut."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    start, end = _message_indexes(data)[0]  # after the first chunk: two episodes follow it
+    later_chunk = next(s for op, s, _ in top_level_records(data) if op == 0x06 and s > end)
+    bad = bytearray(data)
+    if damage == "footer opcode":
+        bad[start] = 0x02
+    else:
+        length = later_chunk + 40 - start - 9 if damage == "length over a chunk" else 1 << 40
+        struct.pack_into("<Q", bad, start + 1, length)
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    text, again = _read_and_recover(tmp_path / "bad.mcap", tmp_path, reference)
+    log, _ = read_quietly(tmp_path / "bad.mcap")
+    assert log.steps.height == reference.steps.height == again.steps.height
+    assert "cut short" not in text and "the summary's index" in text, text
+    assert log.salvage.complete
+
+
+def test_a_recovered_log_that_lost_a_chunk_of_raw_messages_says_so_when_read(tmp_path):
+    """A recovered file that lost a raw topic's chunk read later without a warning (item 7)."""
+    from tests.test_recorded import CSV_MAP, DRIVE, _import, drive, measurements, write_csv
+
+    write_csv(tmp_path / "drive.csv", measurements(DRIVE, drive(DRIVE)))
+    _import("csv", tmp_path / "drive.csv", CSV_MAP, tmp_path / "imported.mcap")
+    data = bytearray((tmp_path / "imported.mcap").read_bytes())
+    chunks = [(s, e) for op, s, e in top_level_records(bytes(data)) if op == 0x06]
+    start, end = chunks[-1]  # the raw topic's messages come after the episodes
+    data[(start + end) // 2] ^= 0xFF
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    recover(tmp_path / "bad.mcap", tmp_path / "fixed.mcap")
+    log, text = read_quietly(tmp_path / "fixed.mcap")
+    assert log.steps.height == read_log(tmp_path / "imported.mcap").steps.height
+    assert "without 1 damaged chunk(s)" in text and "raw messages" in text, text
+
+
 CUT_WHILE_READ = """
 import os, sys
 from pathlib import Path
