@@ -261,6 +261,7 @@ class DirectTrainer:
             self.run_dir.claim()
             self._restore()
             self.run_dir.resume_metrics("epoch", self.epoch, self.epoch_rows)
+            self.run_dir.write_config(self.config)  # the settings it goes on with
         else:
             self.run_dir.start("direct", overwrite)
             if inputs is not None:

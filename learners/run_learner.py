@@ -61,6 +61,18 @@ def read_learning_log(path: Path, prog: str = "lfbl-learn", pedal_holds: bool = 
     return log
 
 
+def check_tasks(log: Log, tasks: tuple) -> None:
+    """Refuse ``--task`` on a log whose plant cannot replay it (it would be left out of
+    evaluation.json without a word): tasks are closed loops on the simulated bicycle."""
+    kind = plant_kind(log.plant_kind)
+    if tasks and not kind.simulated:
+        raise LfblError(
+            f"--task replays a task in closed loop on the simulated bicycle; this log's plant is "
+            f"{log.plant_kind}, which no learner can replay: drop --task"
+            + (f" (drive the correction instead: {DRIVE_IT})" if kind.evaluation == "drive" else "")
+        )
+
+
 DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does it on unseen tracks)"
 
 
@@ -77,6 +89,7 @@ def run_lstsq(
     run = RunDir(out)
     run.check_new("lstsq", overwrite)  # before the work, not after it
     log = read_learning_log(log_path)
+    check_tasks(log, tasks)
     train, heldout = split_episodes(log, config.holdout, config.split_seed)
     model = model_of(log)
     config = resolved_target(config, log)
@@ -267,6 +280,7 @@ def run_ensemble(
     run = RunDir(out)
     run.check_new("ensemble", overwrite)
     log = read_learning_log(log_path)
+    check_tasks(log, tasks)
     for file in files:
         check_fit(file, log.plant_kind, model_of(log))
     learned = with_correction(model_of(log), controller_of(log), correction)
@@ -353,6 +367,7 @@ def run_direct(
     from learners.direct import DirectTrainer
 
     log_path, log = _checkpointed_log("direct", log_path, out, resume, overwrite)
+    check_tasks(log, tasks)
     trainer = DirectTrainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "direct")
     with trainer.run_dir.cleaned_on_failure():
@@ -418,8 +433,12 @@ def run_sac(
     is the one the run recorded in inputs.json), then evaluate the exported correction;
     ``on_evaluation`` gets each evaluation's metrics row as training goes."""
     from learners.sac import Trainer
+    from learners.sac_config import refuse_unread
 
+    if not resume:
+        refuse_unread(config)
     log_path, log = _checkpointed_log("sac", log_path, out, resume, overwrite)
+    check_tasks(log, tasks)
     trainer = Trainer(config, log, out)
     inputs = None if resume else log_inputs(log_path, "sac")
     with trainer.run_dir.cleaned_on_failure():

@@ -276,6 +276,7 @@ class Trainer:
         if resume:
             self._restore()
             self.run_dir.resume_metrics("step", self.step, self.step_rows)
+            self.run_dir.write_config(c)  # the settings it goes on with (--steps may be new)
         else:
             self.run_dir.start("sac", overwrite)
             if inputs is not None:

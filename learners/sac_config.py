@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -64,6 +64,50 @@ class SACConfig:
     """where SAC trains: cpu, or cuda (the first GPU torch sees); the exported policy is a CPU file
     either way"""
     problem: ProblemConfig = ProblemConfig()
+
+    def unread(self) -> list[str]:
+        """The settings changed from their defaults that this mode and framing never read."""
+        defaults = {f.name: f.default for f in fields(SACConfig)} | {
+            f"problem.{f.name}": f.default for f in fields(ProblemConfig)
+        }
+        return [
+            key
+            for key, (switch, value) in READ_ONLY_UNDER.items()
+            if _setting(self, switch) != value and _setting(self, key) != defaults[key]
+        ]
+
+
+READ_ONLY_UNDER = {
+    "random_steps": ("mode", "online"),
+    "buffer_size": ("mode", "online"),
+    "problem.v_max": ("mode", "online"),
+    "problem.episode_steps": ("mode", "online"),
+    "problem.relabel": ("mode", "offline"),
+    "problem.residual_scale": ("problem.framing", "residual"),
+    "problem.structured_scale": ("problem.framing", "structured"),
+}
+"""Settings one mode or framing alone reads: (the setting that decides, the value that reads it)."""
+
+
+def refuse_unread(config: SACConfig) -> None:
+    """Refuse a new run given settings its mode or framing never reads (checked where a run begins:
+    the automatic settings a run resolves, and a resumed run's saved ones, are not the user's).
+
+    Raises:
+        ConfigError: naming the settings and the switch that reads them.
+    """
+    if unread := config.unread():
+        switch, value = READ_ONLY_UNDER[unread[0]]
+        them = "it" if len(unread) == 1 else "them"
+        raise ConfigError(
+            f"{', '.join(unread)}: read only with {switch} = {value!r}, so this run would be the same "
+            f"without {them}: drop {them}, or set {switch} = {value!r}"
+        )
+
+
+def _setting(config: SACConfig, key: str):
+    section, _, name = key.rpartition(".")
+    return getattr(config.problem if section else config, name)
 
 
 def make_algo(config: SACConfig, mean: np.ndarray, std: np.ndarray) -> d3rlpy.algos.SAC:

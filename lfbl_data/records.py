@@ -22,7 +22,8 @@ from mcap.records import Channel, McapRecord, Message, Metadata, Schema
 
 from lfbl_data import cdr, schema
 from lfbl_data.errors import LfblError, first_line
-from lfbl_data.scan import ChunkPayloads, NotMcapError, RawMessage, ScanReport, checked_records, metadata_crc
+from lfbl_data.framing import ChunkPayloads, RawMessage
+from lfbl_data.scan import NotMcapError, ScanReport, checked_records, metadata_crc
 
 
 class LogFormatError(LfblError, ValueError):

@@ -18,6 +18,7 @@ from mcap.records import Channel, McapRecord, Metadata, Schema
 
 from lfbl_data import schema
 from lfbl_data.files import check_parents, exclusive_part, publish
+from lfbl_data.framing import RawMessage
 from lfbl_data.mcap_file import ChunkWriter
 from lfbl_data.reader import check_source_file
 from lfbl_data.records import (
@@ -28,7 +29,7 @@ from lfbl_data.records import (
     without_crc_less,
 )
 from lfbl_data.run_info import RUN_RECORD
-from lfbl_data.scan import RawMessage, metadata_crc
+from lfbl_data.scan import metadata_crc
 
 
 def recover(source: str | Path, target: str | Path, overwrite: bool = False) -> SalvageReport:

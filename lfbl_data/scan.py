@@ -3,8 +3,10 @@
 mcap's own readers stop at the first bad record (``StreamReader``) or need an intact summary
 (``SeekingReader``). A log reader must instead keep every chunk that passes its CRC, drop the ones that
 do not, and go on after them, so a flipped byte costs one episode (one chunk) and a cut file keeps
-everything before the cut. The record framing (opcode, length, body) is simple enough to walk here;
-parsing each body and unpacking chunks stays with mcap's record classes.
+everything before the cut. The record framing is walked in :mod:`lfbl_data.framing` (each body
+parsed by mcap's record classes). Where a record's framing is damaged (a changed opcode or length),
+the walk resumes at the next record an intact summary's chunk index names, as an indexed reader
+would reach it, or else at the next chunk that passes its CRC.
 
 Where the bytes are checked:
 - chunks: their ``uncompressed_crc`` (zlib CRC-32 of the records inside);
@@ -23,48 +25,38 @@ from __future__ import annotations
 import mmap
 import struct
 import zlib
-from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
-from typing import NamedTuple
 
 import numpy as np
-import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import (
-    Channel,
     Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
-    Header,
     McapRecord,
-    Message,
     Metadata,
-    Schema,
 )
-from mcap.stream_reader import breakup_chunk
+
+from lfbl_data.framing import (
+    FRAME,
+    PARSE_ERRORS,
+    PARSERS,
+    ChunkPayloads,
+    IndexCheck,
+    RawMessage,
+    checked_chunk_data,
+    chunk_records,
+    parse,
+    record_frame,
+)
 
 MAGIC = b"\x89MCAP0\r\n"
-_MESSAGE_HEAD = struct.Struct("<BQH")
-"""A record's opcode and length, and (for a message) its channel id; the payload starts 31 bytes in."""
-_FRAME = 9  # opcode (1 byte) + record length (8 bytes)
 _FOOTER_BODY = 20  # summary_start, summary_offset_start (8 bytes each), summary_crc (4)
 
-_PARSERS: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
-    Opcode.HEADER: lambda s, n: Header.read(s),
-    Opcode.FOOTER: lambda s, n: Footer.read(s),
-    Opcode.SCHEMA: lambda s, n: Schema.read(s),
-    Opcode.CHANNEL: lambda s, n: Channel.read(s),
-    Opcode.MESSAGE: lambda s, n: Message.read(s, n),
-    Opcode.CHUNK: lambda s, n: Chunk.read(s),
-    Opcode.METADATA: lambda s, n: Metadata.read(s),
-    Opcode.DATA_END: lambda s, n: DataEnd.read(s),
-}
-"""The record kinds a reader of lfbl logs needs, parsed by mcap's classes."""
 _SKIPPED = {
     Opcode.CHUNK_INDEX,
     Opcode.METADATA_INDEX,
@@ -74,22 +66,7 @@ _SKIPPED = {
     Opcode.ATTACHMENT_INDEX,
 }
 """Records that only serve seeking readers: stepped over by their length, never parsed (the summary's
-are covered by its CRC). Message indexes are checked, with numpy, by :class:`_IndexCheck`."""
-_INDEX_ENTRY = np.dtype([("log", "<u8"), ("offset", "<u8")])
-
-# A damaged body can raise almost anything from mcap's parsers; each is the same fact: unreadable.
-_PARSE_ERRORS = (
-    McapError,
-    struct.error,
-    zstandard.ZstdError,
-    UnicodeDecodeError,
-    ValueError,
-    EOFError,
-    KeyError,
-    IndexError,
-    MemoryError,
-    OverflowError,
-)
+are covered by its CRC). Message indexes are checked, with numpy, by :class:`IndexCheck`."""
 
 
 class NotMcapError(ValueError):
@@ -130,174 +107,19 @@ def metadata_intact(record: Metadata) -> bool:
     return expected is None or expected == metadata_crc(record.name, record.metadata)
 
 
-def _frame(data: bytes, pos: int) -> tuple[int, int] | None:
-    """(opcode, end offset) of the record starting at ``pos``, or None when it runs past the end."""
-    if pos + _FRAME > len(data):
-        return None
-    opcode = data[pos]
-    (length,) = struct.unpack_from("<Q", data, pos + 1)
-    end = pos + _FRAME + length
-    return (opcode, end) if end <= len(data) else None
-
-
-def _parse(data: bytes, pos: int, opcode: int, end: int) -> McapRecord:
-    body = ReadDataStream(BytesIO(data[pos + _FRAME : end]))
-    return _PARSERS[opcode](body, end - pos - _FRAME)
-
-
-class RawMessage(NamedTuple):
-    """A message record as it sits in a chunk (the payload is not decoded)."""
-
-    channel_id: int
-    sequence: int
-    log_time: int
-    publish_time: int
-    data: bytes
-
-
-class ChunkPayloads(NamedTuple):
-    """A chunk's message payloads by channel id, in file order (what a reader that decodes whole
-    topics at once needs; :class:`RawMessage` keeps each message's times too)."""
-
-    by_channel: dict[int, list[bytes]]
-
-
-def _chunk_records(
-    chunk: Chunk, grouped: bool = False, check_indexes: bool = True
-) -> tuple[list[McapRecord | RawMessage | ChunkPayloads], _IndexCheck | None]:
-    """The records of a chunk whose CRC checks: schemas and channels parsed by mcap; messages as
-    :class:`RawMessage` (one ``unpack_from`` each, several times faster than mcap's ``Message``) or,
-    ``grouped``, as one :class:`ChunkPayloads` (faster still: no object per message); and the check
-    its message indexes must pass."""
-    data = _checked_chunk_data(chunk)
-    if data is None:  # lz4 and the like: not written by lfbl; mcap's own path handles them
-        return breakup_chunk(chunk, validate_crc=chunk.uncompressed_crc != 0), None
-    records: list[McapRecord | RawMessage | ChunkPayloads] = []
-    by_channel: defaultdict[int, list[bytes]] = defaultdict(list)
-    starts: list[int] = []  # each message's offset, for the index check
-    channels: list[int] = []
-    pos, end_of_data, unpack = 0, len(data), struct.unpack_from
-    head = _MESSAGE_HEAD.unpack_from
-    message = Opcode.MESSAGE
-    while pos < end_of_data:
-        if end_of_data - pos >= _MESSAGE_HEAD.size:  # the hot loop: one unpack a message
-            opcode, length, channel = head(data, pos)
-        else:
-            opcode, length = unpack("<BQ", data, pos)
-        end = pos + _FRAME + length
-        if end > end_of_data:
-            raise ValueError("a record runs past the end of its chunk")
-        if opcode == message:
-            if check_indexes:
-                starts.append(pos)
-                channels.append(channel)
-            if grouped:
-                by_channel[channel].append(data[pos + 31 : end])
-            else:
-                records.append(RawMessage(*unpack("<HIQQ", data, pos + _FRAME), data[pos + 31 : end]))
-        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-            records.append(_parse(data, pos, opcode, end))
-        pos = end
-    if by_channel:
-        records.append(ChunkPayloads(dict(by_channel)))
-    if not check_indexes:
-        return records, None
-    return records, _IndexCheck(data, np.array(starts, dtype=np.uint64), np.array(channels))
-
-
-class _IndexCheck:
-    """A chunk's message index records against its messages. An index is right when it lists its
-    channel's messages, each once, by the offset of its record and its log time; every channel with
-    messages needs one. Checked with numpy when the chunk's index records have all been read: one
-    comparison of them all in the order lfbl writes them (by channel, then offset), channel by channel
-    only where that fails."""
-
-    def __init__(self, data: bytes, starts: np.ndarray, channels: np.ndarray) -> None:
-        self._data, self._starts, self._channels = data, starts, channels
-        self._records: list[tuple[int, bytes]] = []
-        self._malformed = False
-
-    def add(self, body: bytes) -> None:
-        """One message index record's body (after opcode and length)."""
-        if len(body) < 6:
-            self._malformed = True
-            return
-        channel, length = struct.unpack_from("<HI", body)
-        if 6 + length != len(body) or length % _INDEX_ENTRY.itemsize:
-            self._malformed = True
-            return
-        self._records.append((channel, body[6:]))
-
-    def _logged(self) -> np.ndarray:
-        """Every message's log time, read from its record (bytes 15–22)."""
-        at = self._starts.astype(np.int64)[:, None] + np.arange(15, 23)
-        return np.frombuffer(self._data, np.uint8)[at].copy().view("<u8")[:, 0]
-
-    def missed(self) -> int:
-        """Messages of this chunk that its indexes miss or misplace (0: they are right)."""
-        if not len(self._starts):
-            return int(bool(self._records) or self._malformed)
-        entries = np.frombuffer(b"".join(body for _, body in self._records), _INDEX_ENTRY)
-        sizes = [len(body) // _INDEX_ENTRY.itemsize for _, body in self._records]
-        labels = np.repeat(np.array([c for c, _ in self._records], dtype=self._channels.dtype), sizes)
-        order = np.argsort(self._channels, kind="stable")
-        logged = self._logged()
-        if (
-            not self._malformed
-            and np.array_equal(labels, self._channels[order])
-            and np.array_equal(entries["offset"], self._starts[order])
-            and np.array_equal(entries["log"], logged[order])
-        ):
-            return 0
-        return self._missed_by_channel(entries, labels, logged)
-
-    def _missed_by_channel(self, entries: np.ndarray, labels: np.ndarray, logged: np.ndarray) -> int:
-        """The slow path: each channel's messages against its own index record (in any order)."""
-        found = [c for c, _ in self._records]
-        missed = int(
-            self._malformed or len(found) != len(set(found)) or not set(found) <= set(self._channels)
-        )
-        for channel in np.unique(self._channels).tolist():
-            mine = self._channels == channel
-            got = np.sort(entries[labels == channel], order="offset")
-            if not (
-                found.count(channel) == 1
-                and np.array_equal(got["offset"], self._starts[mine])
-                and np.array_equal(got["log"], logged[mine])
-            ):
-                missed += int(mine.sum())
-        return missed
-
-
-def _checked_chunk_data(chunk: Chunk) -> bytes | None:
-    """The chunk's records, decompressed and checked against its CRC (None: a compression that
-    lfbl does not write)."""
-    if chunk.compression == "zstd":
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        return None
-    if len(data) != chunk.uncompressed_size:
-        raise ValueError(f"chunk holds {len(data)} bytes, not the {chunk.uncompressed_size} it declares")
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValueError("chunk CRC mismatch")
-    return data
-
-
 def _resync(data: bytes, start: int) -> int | None:
     """The offset of the next chunk whose CRC checks, searching from ``start`` (after damage to a
     record's framing, the next record boundary is unknown)."""
     pos = start
     while (pos := data.find(bytes([Opcode.CHUNK]), pos)) != -1:
-        frame = _frame(data, pos)
+        frame = record_frame(data, pos)
         if frame is not None:
             try:
-                chunk = _parse(data, pos, Opcode.CHUNK, frame[1])
+                chunk = parse(data, pos, Opcode.CHUNK, frame[1])
                 if isinstance(chunk, Chunk) and chunk.uncompressed_crc != 0:
-                    _checked_chunk_data(chunk)
+                    checked_chunk_data(chunk)
                     return pos
-            except _PARSE_ERRORS:
+            except PARSE_ERRORS:
                 pass
         pos += 1
     return None
@@ -307,7 +129,7 @@ def _summary_intact(data: bytes, footer: Footer, footer_pos: int) -> bool:
     if footer.summary_crc == 0 or footer.summary_start == 0:
         return footer.summary_crc == 0
     # The CRC runs from the summary's first byte through the footer's fields before summary_crc.
-    covered = data[footer.summary_start : footer_pos + _FRAME + _FOOTER_BODY - 4]
+    covered = data[footer.summary_start : footer_pos + FRAME + _FOOTER_BODY - 4]
     return zlib.crc32(covered) == footer.summary_crc
 
 
@@ -319,30 +141,24 @@ def checked_records(
 ) -> Iterator[tuple[bool, McapRecord | RawMessage | ChunkPayloads]]:
     """Every record of an MCAP file that passes its checks, chunks unpacked (messages as
     :class:`RawMessage`, or ``grouped`` one :class:`ChunkPayloads` a chunk), in file order, as
-    ``(in_summary, record)``; what is skipped is described in ``report``. ``live_size``: the mapped
-    file's size now; where it falls under the map's, the scan stops before touching what is gone (a
-    mapped page past a file's end kills the process). Raises NotMcapError: the data do not start
-    with the MCAP magic."""
+    ``(in_summary, record)``; what is skipped is described in ``report``. ``live_size``: the file's
+    size now; where it falls under the map's, the scan stops before touching what is gone (a mapped
+    page past a file's end kills the process). Raises NotMcapError: no MCAP magic."""
     if data[: len(MAGIC)] != MAGIC:
         raise NotMcapError("does not start with the MCAP magic bytes")
     pos, in_summary, summary = len(MAGIC), False, []
     report.bytes_read = pos
     vouched = _opening(data, report, live_size)  # then the indexes are as written: no check of their own
     landmarks = _landmarks(data)
-    indexes: tuple[int, _IndexCheck] | None = None  # the last chunk's, until its index records end
+    indexes: tuple[int, IndexCheck] | None = None  # the last chunk's, until its index records end
     released = 0
     while pos < len(data):
         released = _release(data, released, pos)
         if _shrank(data, live_size, pos, report):
             return
-        frame = _frame(data, pos)
-        if frame is not None and (passed := _passes_a_landmark(landmarks, pos, frame)) is not None:
-            report.damage.append(
-                f"bytes {pos}–{passed}: a record whose length runs over an indexed chunk, skipped"
-            )
-            frame = None
+        frame = _framed(data, pos, landmarks, report)
         if frame is not None and frame[0] == Opcode.MESSAGE_INDEX and indexes is not None:
-            indexes[1].add(data[pos + _FRAME : frame[1]])
+            indexes[1].add(data[pos + FRAME : frame[1]])
             pos = report.bytes_read = frame[1]
             continue
         indexes = _close_indexes(indexes, report)
@@ -350,20 +166,17 @@ def checked_records(
             _out_of_place(frame[0], pos, in_summary, report)
             pos = report.bytes_read = frame[1]  # a dropped chunk's indexes, or a summary record
             continue
-        if frame is not None and frame[0] == Opcode.FOOTER and frame[1] + len(MAGIC) < len(data):
-            report.damage.append(f"byte {pos}: a footer record in the middle of the file (a changed byte)")
-            frame = None
-        if frame is None or frame[0] not in _PARSERS:
+        if frame is None or frame[0] not in PARSERS:
             if (resumed := _skip_damage(data, pos, frame, report, landmarks)) is None:
                 return  # a cut (or damaged) tail: everything before it has been yielded
             pos = resumed
             continue
         opcode, end = frame
         try:
-            record = _parse(data, pos, opcode, end)
+            record = parse(data, pos, opcode, end)
             chunked = isinstance(record, Chunk)
-            inner, check = _chunk_records(record, grouped, not vouched) if chunked else ([record], None)
-        except _PARSE_ERRORS as err:
+            inner, check = chunk_records(record, grouped, not vouched) if chunked else ([record], None)
+        except PARSE_ERRORS as err:
             what = "a chunk that fails its CRC check" if opcode == Opcode.CHUNK else f"record {opcode:#04x}"
             report.damage.append(f"byte {pos}: {what} ({type(err).__name__}), dropped")
             report.dropped += opcode == Opcode.CHUNK
@@ -382,33 +195,49 @@ def checked_records(
     _close_indexes(indexes, report)
 
 
+def _framed(data: bytes, pos: int, landmarks: np.ndarray, report: ScanReport) -> tuple[int, int] | None:
+    """The (opcode, end) of the record at ``pos``, or None where its framing is damaged: it runs past
+    the file's end, over a chunk the summary's index names (a broken length), or it is a footer
+    before the file's end (a changed opcode)."""
+    frame = record_frame(data, pos)
+    if frame is not None and (passed := _passes_a_landmark(landmarks, pos, frame)) is not None:
+        report.damage.append(
+            f"bytes {pos}–{passed}: a record whose length runs over an indexed chunk, skipped"
+        )
+        return None
+    if frame is not None and frame[0] == Opcode.FOOTER and frame[1] + len(MAGIC) < len(data):
+        report.damage.append(f"byte {pos}: a footer record in the middle of the file (a changed byte)")
+        return None
+    return frame
+
+
 def _landmarks(data: bytes | mmap.mmap) -> np.ndarray:
     """Where records are known to start, from an intact summary: every chunk (its chunk index) and
     the data end. Damage to a record's framing in the data section is skipped to the next one, so a
     changed opcode or length cannot hide the chunks after it (Foxglove's reader reaches them through
     the same index). Empty without a footer and a summary that passes its CRC."""
-    footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
+    footer_at = len(data) - len(MAGIC) - FRAME - _FOOTER_BODY
     if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or data[-len(MAGIC) :] != MAGIC:
         return np.zeros(0, np.int64)
     try:
-        footer = _parse(data, footer_at, Opcode.FOOTER, footer_at + _FRAME + _FOOTER_BODY)
-    except _PARSE_ERRORS:
+        footer = parse(data, footer_at, Opcode.FOOTER, footer_at + FRAME + _FOOTER_BODY)
+    except PARSE_ERRORS:
         return np.zeros(0, np.int64)
     if not footer.summary_start or footer.summary_crc == 0 or not _summary_intact(data, footer, footer_at):
         return np.zeros(0, np.int64)
-    starts, pos = [footer.summary_start - _FRAME - 4], footer.summary_start  # the data end: frame, CRC
-    while pos < footer_at and (frame := _frame(data, pos)) is not None:
+    starts, pos = [footer.summary_start - FRAME - 4], footer.summary_start  # the data end: frame, CRC
+    while pos < footer_at and (frame := record_frame(data, pos)) is not None:
         if frame[0] == Opcode.CHUNK_INDEX:
             try:
                 starts.append(_chunk_index(data, pos, frame[1]).chunk_start_offset)
-            except _PARSE_ERRORS:
+            except PARSE_ERRORS:
                 pass
         pos = frame[1]
     return np.unique(np.array([s for s in starts if len(MAGIC) < s < footer_at], np.int64))
 
 
 def _chunk_index(data: bytes | mmap.mmap, pos: int, end: int) -> ChunkIndex:
-    return ChunkIndex.read(ReadDataStream(BytesIO(data[pos + _FRAME : end])))
+    return ChunkIndex.read(ReadDataStream(BytesIO(data[pos + FRAME : end])))
 
 
 def _passes_a_landmark(landmarks: np.ndarray, pos: int, frame: tuple[int, int]) -> int | None:
@@ -456,14 +285,14 @@ def _opening(data: bytes | mmap.mmap, report: ScanReport, live_size: Callable[[]
 def _data_crc_holds(data: bytes, live_size: Callable[[], int] | None) -> bool:
     """Whether the file ends in a footer after a data end whose CRC vouches for every byte before it
     (the data section as its writer wrote it, message indexes included)."""
-    footer_at = len(data) - len(MAGIC) - _FRAME - _FOOTER_BODY
+    footer_at = len(data) - len(MAGIC) - FRAME - _FOOTER_BODY
     if footer_at <= len(MAGIC) or data[footer_at] != Opcode.FOOTER or data[-len(MAGIC) :] != MAGIC:
         return False
-    (summary_start,) = struct.unpack_from("<Q", data, footer_at + _FRAME)
-    end_at = (summary_start or footer_at) - _FRAME - 4  # the data end record: frame and a CRC
+    (summary_start,) = struct.unpack_from("<Q", data, footer_at + FRAME)
+    end_at = (summary_start or footer_at) - FRAME - 4  # the data end record: frame and a CRC
     if not len(MAGIC) <= end_at < footer_at or data[end_at] != Opcode.DATA_END:
         return False
-    (crc,) = struct.unpack_from("<I", data, end_at + _FRAME)
+    (crc,) = struct.unpack_from("<I", data, end_at + FRAME)
     if crc == 0:
         return False
     found = 0
@@ -545,7 +374,7 @@ def _summary(
     report.bytes_read = end + len(MAGIC) if report.complete else end
 
 
-def _close_indexes(indexes: tuple[int, _IndexCheck] | None, report: ScanReport) -> None:
+def _close_indexes(indexes: tuple[int, IndexCheck] | None, report: ScanReport) -> None:
     """Count what a chunk's message indexes (now all read) miss."""
     if indexes is not None and (missed := indexes[1].missed()):
         report.bad_indexes.append(indexes[0])

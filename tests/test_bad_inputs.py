@@ -427,6 +427,7 @@ def test_resume_of_an_intact_run_still_works(sac_run, tmp_path):
     assert code == 0, err
     assert np.isfinite(json.loads((run / "evaluation.json").read_text())["heldout_loss"]["learned"])
     assert pl.read_csv(run / "metrics.csv")["step"].to_list() == [0, 10, 20, 30]
+    assert "steps = 30\n" in (run / "config.toml").read_text()  # it kept the old 20 (#40 item 2)
 
 
 @pytest.mark.parametrize("cut", ["mid-row", "after the checkpoint"])

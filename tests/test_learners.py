@@ -171,7 +171,7 @@ def test_nan_weight_is_caught_before_it_is_checkpointed(tmp_path, explored_log):
 @pytest.mark.parametrize("mode", ["offline", "online"])
 def test_resumed_run_takes_the_same_updates(tmp_path, explored_log, mode):
     log = read_log(explored_log)
-    extra = {"checkpoint_every": 15, "eval_every": 15, "random_steps": 10}
+    extra = {"checkpoint_every": 15, "eval_every": 15} | ({"random_steps": 10} if mode == "online" else {})
     whole = Trainer(tiny(mode, steps=45, **extra), log, tmp_path / "whole")
     whole.run(progress=False)
     Trainer(tiny(mode, steps=30, **extra), log, tmp_path / "cut").run(progress=False)

@@ -30,6 +30,10 @@ def drive_csv(tmp_path_factory) -> Path:
     (d / "dangling.mcap").symlink_to(d / "nowhere" / "x.mcap")
     (d / "loop_a").symlink_to(d / "loop_b")
     (d / "loop_b").symlink_to(d / "loop_a")
+    code, err = invoke_import(
+        ["csv", str(d / "drive.csv"), "--map", str(CSV_MAP), "--out", str(d / "imported.mcap")]
+    )
+    assert code == 0, err
     return d
 
 
@@ -155,6 +159,18 @@ CASES = [
     ("an empty run folder", "lfbl-report", [""], "is empty: give a file or folder name"),
     ("--out a dangling link", "lfbl-collect", ["bicycle", "--out", "{in}/dangling.mcap", "--episodes", "2"],
      "is a symbolic link to"),
+    ("sac offline with an online setting", "lfbl-learn",
+     ["sac", "--log", "{log}", "--out", "s", "--set", "buffer_size=5"],
+     "buffer_size: read only with mode = 'online'"),
+    ("sac online with relabel", "lfbl-learn",
+     ["sac", "--log", "{log}", "--out", "s", "--mode", "online", "--set", "problem.relabel=0.5"],
+     "problem.relabel: read only with mode = 'offline'"),
+    ("sac residual with structured_scale", "lfbl-learn",
+     ["sac", "--log", "{log}", "--out", "s", "--set", "problem.structured_scale=2"],
+     "read only with problem.framing = 'structured'"),
+    ("a task on a recorded car", "lfbl-learn",
+     ["lstsq", "--log", "{in}/imported.mcap", "--out", "l", "--task", str(ROOT / "tasks" / "slalom.toml")],
+     "this log's plant is recorded, which no learner can replay: drop --task"),
     ("--out a loop of links", "lfbl-learn",
      ["lstsq", "--log", str(FIXTURES / "bicycle_small.mcap"), "--out", "{in}/loop_a"],
      "which does not exist (or loops back)"),
@@ -164,7 +180,8 @@ CASES = [
 @pytest.mark.parametrize(("name", "prog", "argv", "says"), CASES, ids=[c[0] for c in CASES])
 def test_a_message_names_the_real_problem(name, prog, argv, says, drive_csv, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    code, _, err = invoke_lfbl(prog, [a.replace("{in}", str(drive_csv)) for a in argv])
+    log = str(FIXTURES / "bicycle_small.mcap")
+    code, _, err = invoke_lfbl(prog, [a.replace("{in}", str(drive_csv)).replace("{log}", log) for a in argv])
     assert code == 2 and len(err.strip().splitlines()) == 1 and says in err, f"{name}: {err}"
     assert list(tmp_path.iterdir()) == [], name
     assert not (drive_csv / "dangling.mcap.part").exists()
@@ -201,3 +218,16 @@ def test_a_feature_mapped_to_the_time_column_is_refused_and_a_merely_odd_one_kep
     mapping = _map(tmp_path, accel, f'{accel}\nroll = {{ field = "r", unit = "rad" }}')
     code, err = invoke_import(["csv", str(odd), "--map", str(mapping), "--out", str(tmp_path / "k.mcap")])
     assert code == 0 and "kept (the learners read it as a feature only)" in err, err
+
+
+@pytest.mark.parametrize(
+    ("kind", "mapping", "says"),
+    [("ros2", CSV_MAP, "time.field, time.unit: read from a CSV only"),
+     ("csv", CSV_MAP.with_name("ros2_odometry_ackermann.toml"), "signals.position_x.topic")],
+    ids=["a bag with a CSV's keys", "a CSV with a bag's topics"],
+)  # fmt: skip
+def test_keys_of_the_other_kind_of_source_are_refused(kind, mapping, says, drive_csv, tmp_path):
+    code, err = invoke_import(
+        [kind, str(drive_csv / "drive.csv"), "--map", str(mapping), "--out", str(tmp_path / "o.mcap")]
+    )
+    assert code == 2 and says in err and "drop them" in err, err

@@ -275,6 +275,7 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
             "signals.position_x.unit = 'deg_lon' and signals.position_y.unit = 'deg_lat' go together "
             "(GPS longitude and latitude); give both or neither"
         )
+    _refuse_other_sources_keys(mapping, signals, source)
     for name, signal in signals.items():
         _check_signal(name, signal, source)
     if source == "csv":
@@ -282,6 +283,34 @@ def check_mapping(mapping: ImportMap, source: Literal["csv", "ros2", "log"]) -> 
     if mapping.align.smooth not in (0,) and (mapping.align.smooth < 5 or mapping.align.smooth % 2 == 0):
         raise ImportMapError(
             f"align.smooth is {mapping.align.smooth}: 0 (none) or an odd window of at least 5"
+        )
+
+
+def _refuse_other_sources_keys(mapping: ImportMap, signals: dict[str, Signal], source: str) -> None:
+    """Keys only the other kind of source reads would be dropped without a word (``log`` takes a
+    mapping of either kind)."""
+    if source == "ros2":
+        given = {
+            "time.field": mapping.time.field != Time().field,
+            "time.unit": mapping.time.unit != Time().unit,
+            "csv.separator": mapping.csv.separator != CsvFormat().separator,
+        }
+        why = (
+            "read from a CSV only (lfbl-import csv); a bag's times are its messages' stamps (time.stamp); "
+            "is --map a CSV's mapping?"
+        )
+    elif source == "csv":
+        given = {"time.stamp": mapping.time.stamp != Time().stamp}
+        given |= {f"signals.{name}.topic": bool(signal.topic) for name, signal in signals.items()}
+        why = (
+            "read from a ROS 2 bag only (lfbl-import ros2); a CSV has columns (field), not topics; "
+            "is --map a bag's mapping?"
+        )
+    else:
+        return
+    if keys := [key for key, changed in given.items() if changed]:
+        raise ImportMapError(
+            f"{', '.join(keys)}: {why}, so the import would be the same without them: drop them"
         )
 
 

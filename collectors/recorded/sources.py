@@ -169,8 +169,9 @@ def _raw_topics(path: Path, topics: set[str]) -> tuple[dict[str, RawTopic], list
     from mcap.records import Channel, Message
 
     from lfbl_data.cdr import CdrError
+    from lfbl_data.framing import RawMessage
     from lfbl_data.records import checked_file_records
-    from lfbl_data.scan import RawMessage, ScanReport
+    from lfbl_data.scan import ScanReport
 
     report = ScanReport(file_size=Path(path).stat().st_size)
     channels: dict[int, Channel] = {}
