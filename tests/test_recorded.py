@@ -415,7 +415,6 @@ def test_an_existing_output_is_refused_before_the_source_is_read(imported, tmp_p
 
 WRONG_UNITS = [
     ('signals.position_x.unit="mm"', "units of signals.position_*"),
-    ('signals.velocity_frame="world"', "signals.velocity_frame"),
     ("signals.accel.scale=100.0", "signals.accel reaches"),  # e.g. cm/s² read as m/s²
 ]
 """Mistakes no unit's factor explains: warned about, with the keys to look at."""
@@ -437,6 +436,10 @@ WRONG_UNIT_NAMED = [
         "its sign is flipped (left is positive)? set signals.steering.scale = -1",
     ),
     ("vehicle.sensor_x=20.0", "vehicle.sensor_x = 20 m puts the measured point outside a car"),
+    (
+        'signals.velocity_frame="world"',
+        '0° with velocities in the body frame: set signals.velocity_frame = "body"',
+    ),
 ]
 """Mistakes a unit's factor explains (issue #40, item 1): refused in one line naming the unit and the
 key, nothing written."""

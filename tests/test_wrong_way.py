@@ -231,3 +231,19 @@ def test_keys_of_the_other_kind_of_source_are_refused(kind, mapping, says, drive
         [kind, str(drive_csv / "drive.csv"), "--map", str(mapping), "--out", str(tmp_path / "o.mcap")]
     )
     assert code == 2 and says in err and "drop them" in err, err
+
+
+def test_x_and_y_swapped_are_named_and_a_lagged_steering_column_is_warned_about(drive_csv, tmp_path):
+    """Two of the issue's ten mistakes no unit explains (the others: tests/test_recorded.py)."""
+    swapped = _map(tmp_path, 'position_x = { field = "x"', 'position_x = { field = "y"')
+    swapped.write_text(
+        swapped.read_text().replace('position_y = { field = "y"', 'position_y = { field = "x"')
+    )
+    _import_refused(
+        drive_csv / "drive.csv", swapped, tmp_path / "o.mcap", "swap the fields of signals.position_x"
+    )
+    late = _edit_csv(
+        drive_csv, tmp_path / "late.csv", lambda f: f.with_columns(pl.col("steer_deg").shift(100))
+    )
+    code, err = invoke_import(["csv", str(late), "--map", str(CSV_MAP), "--out", str(tmp_path / "late.mcap")])
+    assert code == 0 and "signals.steering matches the yaw rate best 1.00 s after it" in err, err

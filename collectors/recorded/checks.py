@@ -196,7 +196,8 @@ def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:
     warnings += _wheel_warnings(a, np.hypot(forward, left), mapping)
     heading = _heading_warnings(a, forward, left, mapping)
     warnings += heading + _yaw_rate_warnings(a, mapping, heading_agrees=not heading)
-    return warnings + _steering_warnings(a, forward)
+    warnings += _lag_warnings(a, forward, dt)
+    return warnings + (_steering_warnings(a, forward) if not heading else [])
 
 
 def _speed_warnings(a: dict, measured: np.ndarray, mapping: ImportMap) -> list[str]:
@@ -221,18 +222,42 @@ def _speed_warnings(a: dict, measured: np.ndarray, mapping: ImportMap) -> list[s
     return [f"{what} ({ratio:.3g}×): check the units of signals.position_* and signals.velocity_*"]
 
 
-def _heading_warnings(a: dict, forward: np.ndarray, left: np.ndarray, mapping: ImportMap) -> list[str]:
-    """The heading (turning the velocities into the world) against where the positions go."""
-    moving = np.hypot(a["dx"], a["dy"])
-    direction = np.arctan2(a["dy"], a["dx"])
+def _travel_error(
+    a: dict, forward: np.ndarray, left: np.ndarray, dx: np.ndarray, dy: np.ndarray, fast
+) -> float:
+    """The median angle between where the positions go and where heading and velocities say."""
     c, s = np.cos(a["heading"]), np.sin(a["heading"])
     travel = np.arctan2(s * forward + c * left, c * forward - s * left)  # R(ψ)·v at the measured point
+    direction = np.arctan2(dy, dx)
+    return float(np.median(np.abs(np.angle(np.exp(1j * (direction[fast] - travel[fast]))))))
+
+
+def _heading_warnings(a: dict, forward: np.ndarray, left: np.ndarray, mapping: ImportMap) -> list[str]:
+    """The heading (turning the velocities into the world) against where the positions go; where x
+    and y swapped, or the other velocity frame, makes them agree, the import is refused naming it."""
+    moving = np.hypot(a["dx"], a["dy"])
     fast = moving > max(mapping.episodes.min_speed, 0.2 * float(np.median(moving)))
     if fast.sum() <= 10:
         return []
-    error = float(np.median(np.abs(np.angle(np.exp(1j * (direction[fast] - travel[fast]))))))
+    error = _travel_error(a, forward, left, a["dx"], a["dy"], fast)
     if error <= ANGLE:
         return []
+    other = "world" if mapping.signals.velocity_frame == "body" else "body"
+    fixes = {  # what each would make of the angle; the frame only matters where velocities are mapped
+        "x and y swapped": (_travel_error(a, forward, left, a["dy"], a["dx"], fast), "swap the fields of "
+                            "signals.position_x and signals.position_y"),
+        f"velocities in the {other} frame": (
+            _travel_error(a, *body_velocity(a, other), a["dx"], a["dy"], fast)
+            if mapping.signals.velocity_x is not None else math.inf,
+            f'set signals.velocity_frame = "{other}"',
+        ),
+    }  # fmt: skip
+    what, (fixed, advice) = min(fixes.items(), key=lambda f: f[1][0])
+    if fixed <= ANGLE / 2:
+        raise SourceError(
+            f"the heading (with the velocities) points {np.degrees(error):.0f}° (median) away from where "
+            f"the positions go, {np.degrees(fixed):.0f}° with {what}: {advice}"
+        )
     return [
         f"the heading (with the velocities) points {np.degrees(error):.0f}° (median) away from where the "
         "positions go: check signals.heading's unit and offset, and signals.velocity_frame"
@@ -312,3 +337,53 @@ def _steering_warnings(a: dict, forward: np.ndarray) -> list[str]:
             "steps it steers most: its sign is flipped (left is positive)? set signals.steering.scale = -1"
         )
     return []
+
+
+LAG = 0.25
+"""[s] A yaw rate that matches the heading's rate of change best this much later or earlier, or a
+steering angle that matches the yaw rate best this much after the car turned (a car turns after it
+steers), is taken as stamped by another clock: a lagged column."""
+
+
+def _best_lag(x: np.ndarray, y: np.ndarray, most: int) -> tuple[int, float, float]:
+    """The shift k (|k| ≤ ``most``) at which the changes of x[t] best match those of y[t + k]
+    (correlation of the differences, which a slowly varying signal does not blur), with the
+    correlation there and at no shift."""
+    dx, dy = np.diff(x), np.diff(y)
+
+    def corr(k: int) -> float:
+        a, b = (dx[: len(dx) - k], dy[k:]) if k >= 0 else (dx[-k:], dy[: len(dy) + k])
+        return float(np.corrcoef(a, b)[0, 1]) if len(a) > 10 and a.std() > 0 and b.std() > 0 else -1.0
+
+    scores = {k: corr(k) for k in range(-most, most + 1)}
+    best = max(scores, key=scores.get)
+    return best, scores[best], scores[0]
+
+
+def _lag_warnings(a: dict, forward: np.ndarray, dt: float) -> list[str]:
+    """The yaw rate against the heading's rate of change, the steering against the yaw rate: a
+    column shifted in time by a fraction of a second or more matches best at that shift."""
+    most, warnings, rate = round(2.0 / dt), [], a["dpsi"]
+    clear = max(0.05, 6 / np.sqrt(len(rate)))  # well above what the best of 2·most noisy shifts gains
+    if "yaw_rate" in a:
+        lag, matched, unshifted = _best_lag(a["dpsi"], a["yaw_rate"], most)
+        if abs(lag) * dt >= LAG and matched - unshifted > clear:
+            warnings.append(
+                _lag_line("signals.yaw_rate", "the heading's rate of change", lag * dt, matched, unshifted)
+            )
+        else:
+            rate = a["yaw_rate"]
+    if "steering" in a:
+        lag, matched, unshifted = _best_lag(rate, a["steering"] * forward, most)
+        if lag * dt >= LAG and matched - unshifted > clear:
+            warnings.append(_lag_line("signals.steering", "the yaw rate", lag * dt, matched, unshifted))
+    return warnings
+
+
+def _lag_line(name: str, other: str, seconds: float, matched: float, unshifted: float) -> str:
+    when = "after" if seconds > 0 else "before"
+    return (
+        f"{name} matches {other} best {abs(seconds):.2f} s {when} it (correlation of their changes "
+        f"{matched:.2f} there, {unshifted:.2f} at no shift): its time stamps are off by that much; shift "
+        "its column, or take both from one clock"
+    )

@@ -133,8 +133,8 @@ def _row_problem(source: Path | bytes, fields: int, separator: str) -> str | Non
     return None
 
 
-SAMPLE_SPACING = (1e-5, 2.0)
-"""The spacing [s] of a car log's samples (median): faster than 100 kHz or slower than one sample in
+SAMPLE_SPACING = (1e-4, 2.0)
+"""The spacing [s] of a car log's samples (median): faster than 10 kHz or slower than one sample in
 2 s means the time column's unit is not the declared one."""
 
 
