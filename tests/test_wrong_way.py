@@ -247,3 +247,28 @@ def test_x_and_y_swapped_are_named_and_a_lagged_steering_column_is_warned_about(
     )
     code, err = invoke_import(["csv", str(late), "--map", str(CSV_MAP), "--out", str(tmp_path / "late.mcap")])
     assert code == 0 and "signals.steering matches the yaw rate best 1.00 s after it" in err, err
+
+
+def test_an_acceleration_of_the_wrong_sign_is_refused_and_a_steering_100_times_small_warned(
+    drive_csv, tmp_path
+):
+    """Found by benchmarks/bad_input_campaign.py: both imported without a word."""
+    flipped = _map(
+        tmp_path,
+        'accel = { field = "accel", unit = "m/s^2" }',
+        'accel = { field = "accel", unit = "m/s^2", scale = -1.0 }',
+    )
+    _import_refused(drive_csv / "drive.csv", flipped, tmp_path / "o.mcap", "set signals.accel.scale = -1")
+    small = _map(tmp_path, 'unit = "deg" }\naccel', 'unit = "deg", scale = 0.01 }\naccel')
+    code, err = invoke_import(
+        ["csv", str(drive_csv / "drive.csv"), "--map", str(small), "--out", str(tmp_path / "s.mcap")]
+    )
+    assert code == 0 and "as fast as signals.steering says through the geometry" in err, err
+
+
+def test_a_header_row_repeated_inside_a_csv_is_named(drive_csv, tmp_path):
+    lines = (drive_csv / "drive.csv").read_text().splitlines()
+    (tmp_path / "joined.csv").write_text("\n".join([*lines[:300], lines[0], *lines[300:]]) + "\n")
+    _import_refused(
+        tmp_path / "joined.csv", CSV_MAP, tmp_path / "o.mcap", "the header row comes again inside the file"
+    )

@@ -114,7 +114,7 @@ class BicycleCollectConfig:
     """run seed; episode e's seed is derived from it and logged, so any episode can be replayed"""
     steps: Annotated[int, Domain(ge=1, le=1_000_000)] = 250
     """steps per episode (250 × 0.02 s = the paper's 5 s)"""
-    dt: Annotated[float, Domain(gt=0, le=1)] = 0.02
+    dt: Annotated[float, Domain(ge=1e-4, le=1)] = 0.02
     """plant step [s]; the controller's input is held over it"""
     batch: Annotated[int, Domain(ge=1, le=65_536)] = 256
     """episodes simulated together (speed only: the log is the same for any batch)"""

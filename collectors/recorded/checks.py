@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from collectors.recorded.align import Cut, Grid
-from collectors.recorded.mapping import EXTRAS, KIND, UNITS, ImportMap
+from collectors.recorded.mapping import EXTRAS, KIND, STATES, UNITS, ImportMap
 from collectors.recorded.series import Series, SourceError
 from collectors.recorded.state import body_velocity
 
@@ -38,6 +38,30 @@ def _episode_arrays(grid: Grid, cut: Cut, dt: float) -> dict[str, np.ndarray]:
         for name, value in values.items():
             parts.setdefault(name, []).append(value)
     return {name: np.concatenate(v) for name, v in parts.items()}
+
+
+def rate_warnings(signals: dict[str, Series], rate: float) -> list[str]:
+    """A warning where the grid is much finer than the fastest state signal is sampled: its steps
+    only interpolate between samples (and every learner's step is 1/rate)."""
+    spacing = {
+        n: float(np.median(np.diff(s.time_ns))) / 1e9
+        for n, s in signals.items()
+        if n in STATES and len(s.time_ns) > 2
+    }
+    if not spacing:
+        return []
+    name = min(spacing, key=spacing.get)
+    if rate * spacing[name] <= FINE_GRID:
+        return []
+    return [
+        f"align.rate = {rate:g} Hz puts {rate * spacing[name]:.0f} grid steps between two samples of the "
+        f"fastest state signal ({name}, {1 / spacing[name]:.3g} Hz): the steps between only interpolate; "
+        f"a rate near {1 / spacing[name]:.3g} Hz is usual"
+    ]
+
+
+FINE_GRID = 4.0
+"""Grid steps per sample of the fastest state signal beyond which the import warns."""
 
 
 def clock_warnings(signals: dict[str, Series]) -> list[str]:
@@ -73,6 +97,10 @@ def value_warnings(signals: dict[str, Series]) -> list[str]:
                 "check its unit and scale"
             )
     return warnings
+
+
+class UnitError(SourceError):
+    """Two measures disagree by the factor of a unit read as another (the fix names the unit)."""
 
 
 LIMITS = {
@@ -175,7 +203,7 @@ def refuse_a_unit(ratio: float, what: str, candidates: list[tuple[str, str, str,
     (unit, _), names, declared = min(found, key=lambda f: f[0][1])
     keys = " and ".join(f'signals.{n}.unit = "{unit}"' for n in names.split(","))
     verb = "are" if "," in names else "is"
-    raise SourceError(
+    raise UnitError(
         f"{what} ({ratio:.4g}×, the factor between {unit} and {declared}): {verb} "
         f"{names.replace(',', ' and ')} in {unit}? set {keys}"
     )
@@ -197,7 +225,9 @@ def consistency_warnings(grid: Grid, cut: Cut, mapping: ImportMap) -> list[str]:
     heading = _heading_warnings(a, forward, left, mapping)
     warnings += heading + _yaw_rate_warnings(a, mapping, heading_agrees=not heading)
     warnings += _lag_warnings(a, forward, dt)
-    return warnings + (_steering_warnings(a, forward) if not heading else [])
+    if heading:  # the steering and the acceleration are read against a motion the mapping garbled
+        return warnings
+    return warnings + _steering_warnings(a, forward, mapping) + _accel_warnings(a, forward, dt)
 
 
 def _speed_warnings(a: dict, measured: np.ndarray, mapping: ImportMap) -> list[str]:
@@ -316,8 +346,9 @@ def _wheel_warnings(a: dict, speed: np.ndarray, mapping: ImportMap) -> list[str]
     ]
 
 
-def _steering_warnings(a: dict, forward: np.ndarray) -> list[str]:
-    """The steering angle against the yaw rate: it must move, and turn the car its own way."""
+def _steering_warnings(a: dict, forward: np.ndarray, mapping: ImportMap) -> list[str]:
+    """The steering angle against the yaw rate: it must move, turn the car its own way, and turn it
+    about as much as the geometry says (ψ̇ ≈ V·tan δ / (l_r + l_f), less where the tyres slip)."""
     if "steering" not in a:
         return []
     steering = a["steering"]
@@ -336,7 +367,54 @@ def _steering_warnings(a: dict, forward: np.ndarray) -> list[str]:
             f"signals.steering turns the car the other way than it goes on {(1 - sign) / 2:.0%} of the "
             "steps it steers most: its sign is flipped (left is positive)? set signals.steering.scale = -1"
         )
+    kinematic = forward * np.tan(steering) / (mapping.vehicle.l_r + mapping.vehicle.l_f)
+    follows = float(np.corrcoef(kinematic, rate)[0, 1]) if kinematic.std() > 0 and rate.std() > 0 else 0.0
+    size = float(np.median(np.abs(rate[turning])) / max(np.median(np.abs(kinematic[turning])), 1e-12))
+    if follows < FOLLOWS:
+        return [
+            f"signals.steering hardly follows the yaw rate (correlation {follows:.2f} of V·tan δ / L with "
+            "it): is its field the front wheels' steering angle?"
+        ]
+    if not STEERING_SIZE[0] <= size <= STEERING_SIZE[1]:
+        return [
+            f"the car turns {size:.3g}× as fast as signals.steering says through the geometry (yaw rate "
+            "against V·tan δ / (l_r + l_f), median): check its unit and scale (a steering-wheel angle "
+            "needs scale = 1 / the steering ratio) and vehicle.l_r, vehicle.l_f"
+        ]
     return []
+
+
+FOLLOWS = 0.3
+"""A steering angle whose kinematic yaw rate correlates less than this with the measured one is
+taken as another signal."""
+STEERING_SIZE = (0.3, 3.0)
+"""The yaw rate over the steering's kinematic one (median, where it steers): outside, a unit, scale
+or geometry is wrong (understeer keeps a real car within)."""
+ACCEL_GAIN = (0.25, 4.0)
+"""The speed's rate over the acceleration signal (a least-squares slope): outside, its unit or scale
+is wrong; a negative slope is a flipped sign."""
+
+
+def _accel_warnings(a: dict, forward: np.ndarray, dt: float) -> list[str]:
+    """Each acceleration signal (the command, a measured one) against the speed's rate of change."""
+    speed_rate = np.gradient(forward, dt)
+    warnings = []
+    for name in ("accel", "accel_x"):
+        if name not in a or a[name].std() == 0:
+            continue
+        design = np.c_[a[name], np.ones_like(forward), forward]  # drag as an offset and a linear term
+        slope = float(np.linalg.lstsq(design, speed_rate, rcond=None)[0][0])
+        if slope < 0:
+            raise SourceError(
+                f"the car slows down where signals.{name} says it speeds up (the speed's rate is "
+                f"{slope:.3g}× it): its sign is flipped? set signals.{name}.scale = -1"
+            )
+        if not ACCEL_GAIN[0] <= slope <= ACCEL_GAIN[1]:
+            warnings.append(
+                f"the car's speed changes at {slope:.3g}× signals.{name} (least squares): check its unit and "
+                "scale (an acceleration in g needs scale = 9.81) and that its field is the acceleration"
+            )
+    return warnings
 
 
 LAG = 0.25

@@ -46,6 +46,12 @@ def read_csv(path: Path, mapping: ImportMap) -> Recording:
             text = frame[column].cast(pl.String).drop_nulls()
             bad = text.filter(text.cast(pl.Float64, strict=False).is_null())
             count, first = bad.len(), bad.head(1).to_list()[0]
+            if first in frame.columns:  # the header row again: files joined with their headers
+                line = frame[column].cast(pl.String).to_list().index(first) + 2  # the header is line 1
+                raise SourceError(
+                    f"{path}: the header row comes again inside the file ({count:,} time(s), first on line "
+                    f"{line}): files joined with their headers? delete the repeated header rows"
+                ) from None
             raise SourceError(
                 f"{path}: column {column!r} holds {count:,} cell(s) that are not numbers (e.g. {first!r}); "
                 "map a numeric column, or leave cells without a value empty"

@@ -18,7 +18,14 @@ import numpy as np
 from collectors.plants.bicycle import BicycleParams
 from collectors.plants.registry import PLANTS
 from collectors.recorded.align import GAP_S, Cut, Grid, cut_episodes, derive_velocities, to_grid
-from collectors.recorded.checks import check_ranges, clock_warnings, consistency_warnings, value_warnings
+from collectors.recorded.checks import (
+    UnitError,
+    check_ranges,
+    clock_warnings,
+    consistency_warnings,
+    rate_warnings,
+    value_warnings,
+)
 from collectors.recorded.mapping import ImportMap, check_mapping, mapped
 from collectors.recorded.outliers import repair_outliers
 from collectors.recorded.pedals import PedalMap, fit_pedal_map, pedal_warnings
@@ -204,11 +211,19 @@ def _checked_grid(
     cut = cut_episodes(grid, measured_speed(grid.values, mapping.signals.velocity_frame), mapping)
     if not cut.episodes:
         raise SourceError(out_of_range or _why_no_episode(source, grid, cut, mapping))
-    with np.errstate(all="ignore"):  # a unit that explains an out-of-range signal names the fix first
-        consistency = consistency_warnings(grid, cut, mapping)
+    try:
+        with np.errstate(all="ignore"):  # a unit that explains an out-of-range signal names the fix first
+            consistency = consistency_warnings(grid, cut, mapping)
+    except UnitError:
+        raise
+    except SourceError:
+        if out_of_range:  # the other checks read a signal out of any car's range: that is the news
+            raise SourceError(out_of_range) from None
+        raise
     if out_of_range:
         raise SourceError(out_of_range)
     warnings = recording.warnings + range_warnings + clock_warnings(recording.signals)
+    warnings += rate_warnings(recording.signals, mapping.align.rate)
     warnings += value_warnings(recording.signals) + _repair_warnings(shift, outliers) + _gap_warnings(grid)
     return grid, cut, warnings + consistency, outliers, shift
 

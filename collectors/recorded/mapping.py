@@ -326,6 +326,11 @@ def _check_signal(name: str, signal: Signal, source: str) -> None:
         raise ImportMapError(f"signals.{name} names no field: set signals.{name}.field to {where}")
     if source == "ros2" and not signal.topic:
         raise ImportMapError(f"signals.{name} names no topic: set signals.{name}.topic (a bag's topic)")
+    if signal.unit == "quaternion" and (signal.scale != 1.0 or signal.offset != 0.0):
+        raise ImportMapError(
+            f"signals.{name}.scale and .offset apply to a number; a quaternion is turned into the yaw as it "
+            "is: drop them (a heading offset needs a heading in rad or deg)"
+        )
     if source == "csv" and signal.unit == "quaternion":
         raise ImportMapError(
             "signals.heading.unit = 'quaternion' needs a ROS 2 message; a CSV heading is in rad or deg"
