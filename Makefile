@@ -139,7 +139,8 @@ LAPS_SEED ?= 33000
 TYRE_LEARNERS = lstsq sac-offline direct
 tyres: $(BIN)/.installed
 	rm -rf $(TYRES)/source $(TYRES)/laws
-	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED)
+	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED) \
+	  --direct examples/import/ros2_tyre_car.toml
 	@for bag in $(TYRES)/source/car_*; do \
 	  $(BIN)/lfbl-import ros2 $$bag --map examples/import/ros2_tyre_car.toml \
 	    --out $(TYRES)/logs/drives/$$(basename $$bag).mcap --overwrite || exit 1; done
@@ -153,6 +154,11 @@ tyres: $(BIN)/.installed
 	@for name in $(TYRE_LEARNERS); do \
 	  $(BIN)/lfbl-learn law --log $(TYRES)/logs/drives --controller $(TYRES)/learn/$$name \
 	    --out $(TYRES)/laws/$$name.onnx || exit 1; done
+	@# what the recording and the import lose: direct learned from the simulator's own states, driven beside
+	$(BIN)/lfbl-learn direct --overwrite --log $(TYRES)/source/direct --out $(TYRES)/learn/direct-simulator \
+	  --seed $(SEED) --quiet
+	$(BIN)/lfbl-learn law --log $(TYRES)/source/direct --controller $(TYRES)/learn/direct-simulator \
+	  --out $(TYRES)/laws/direct-simulator.onnx
 	$(BIN)/python -m analysis.tyre_laps_report $(TYRES) --tracks $(LAPS) --seed $(LAPS_SEED)
 	$(BIN)/lfbl-report $(TYRES)
 

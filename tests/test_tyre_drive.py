@@ -88,3 +88,24 @@ def test_the_import_recovers_the_cars_states_through_its_geometry(recorded):
         log.steps["measured.accel_x"].is_not_null().all()
         and log.steps["measured.accel_y"].is_not_null().all()
     )
+
+
+def test_the_simulators_own_log_of_the_drive_holds_its_true_states(recorded, tmp_path):
+    """The lfbl log written beside the bag from the simulator's states (``--direct``): through the
+    same mapping, its speed at the centre of gravity is the plant's to rounding at every step it
+    keeps, and its IMU features are the car's unbiased accelerations."""
+    from collectors.recorded.import_log import write_recording
+    from collectors.recorded.tyre_drive import true_recording
+
+    states = recorded["states"]
+    mapping = load_config(ImportMap, MAP, [])
+    write_recording(
+        true_recording(states, 0), "ros2", recorded["dir"] / "bag", mapping, tmp_path / "sim.mcap"
+    )
+    steps = read_log(tmp_path / "sim.mcap").steps
+    on_grid = states["x"][0][::4, 3]  # the plant's speed at the 50 Hz grid times (every 4th step)
+    nearest = np.abs(steps["x.V"].to_numpy()[:, None] - on_grid[None, :]).min(axis=1)
+    # the mapping's geometry is the car's to 4 decimals, so V at the centre of gravity is the plant's
+    # to about 1e-4 of the yaw rate (no noise, no bias, no jitter: the odometry's noise alone is 0.02)
+    assert np.quantile(nearest, 0.99) < 1e-3
+    assert steps.height > recorded["summary"]["steps"]  # nothing dropped out, nothing stale

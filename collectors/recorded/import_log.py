@@ -242,6 +242,23 @@ def import_recording(
     recording = read_source(kind, Path(source), mapping)  # a source that is no file is refused first
     if Path(out).resolve() == Path(source).resolve():
         raise FileExistsError(f"--out {out} is the source itself: give another file name")
+    return write_recording(recording, kind, source, mapping, out, overwrite, command, began)
+
+
+def write_recording(
+    recording: Recording,
+    kind: str,
+    source: Path,
+    mapping: ImportMap,
+    out: Path,
+    overwrite: bool = False,
+    command: str = "",
+    began: float | None = None,
+) -> dict:
+    """Write ``recording`` (read from ``source``, a ``kind`` of source) as the lfbl log ``out``
+    through ``mapping``: the import after its reader, for a recording made in code (a simulator's
+    own states, beside the bag it recorded). Returns the import's summary."""
+    began = time.perf_counter() if began is None else began
     model = BicycleParams(l_r=mapping.vehicle.l_r, l_f=mapping.vehicle.l_f)
     grid, cut, warnings, outliers, shift = _checked_grid(source, recording, mapping)
     dt = 1.0 / mapping.align.rate

@@ -224,8 +224,41 @@ def write_bag(path: Path, recorded: dict[str, dict[str, np.ndarray]]) -> None:
                 writer.write(connection, ns, store.serialize_cdr(message_of(sample), msgtype))
 
 
-def write_drives(config: TyreDrive, out: Path) -> list[Path]:
-    """Simulate the drives and write each as ``out/car_NN`` (a ROS 2 bag folder); returns them."""
+def true_recording(states: dict, car: int):
+    """What car ``car`` did, as the bag's mapping names it but from the simulator's own states: every
+    step of the drive, exact (no noise, bias, jitter or dropout); the odometry at the rear axle, the
+    commands held over each step. Imported through the bags' mapping, it is the lfbl log of the same
+    drive that a perfect recording would give: beside the bag's import, what the recording and the
+    import lose (:func:`write_drives` with ``direct``)."""
+    from collectors.recorded.series import Recording, Series
+
+    t, x, p = states["t"], states["x"][car], states["params"]
+    psi, v, r, beta = x[:, 4], x[:, 3], x[:, 5], x[:, 6]
+    stamp = EPOCH_NS + np.round(t * 1e9).astype(np.int64)
+    a_x, a_y = body_acceleration(x[:-1], states["inputs"][car], p).T
+    held = stamp[:-1]  # a command is held from its step's start, as accelerations are measured there
+    signals = {
+        "position_x": Series(stamp, x[:, 0] - p.b * np.cos(psi)),
+        "position_y": Series(stamp, x[:, 1] - p.b * np.sin(psi)),
+        "heading": Series(stamp, psi),
+        "velocity_x": Series(stamp, v * np.cos(beta)),
+        "velocity_y": Series(stamp, v * np.sin(beta) - r * p.b),
+        "yaw_rate": Series(stamp, r),
+        "steering": Series(held, states["commands"][car, :, 0]),
+        "accel": Series(held, states["commands"][car, :, 1]),
+        "accel_x": Series(held, a_x),
+        "accel_y": Series(held, a_y),
+    }
+    return Recording(signals, [])
+
+
+def write_drives(config: TyreDrive, out: Path, direct=None) -> list[Path]:
+    """Simulate the drives and write each as ``out/car_NN`` (a ROS 2 bag folder); with ``direct``
+    (the bags' :class:`~collectors.recorded.mapping.ImportMap`) also each as the lfbl log
+    ``out/direct/car_NN.mcap`` from the simulator's own states (:func:`true_recording`). Returns the
+    bags."""
+    from collectors.recorded.import_log import write_recording
+
     bags = [out / f"car_{car:02d}" for car in range(config.cars)]
     if existing := [b for b in bags if b.exists()]:
         raise FileExistsError(f"{existing[0]} exists: give another folder or remove it")
@@ -233,13 +266,18 @@ def write_drives(config: TyreDrive, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     for car, bag in enumerate(bags):
         write_bag(bag, measurements(config, states, car))
+        if direct is not None:
+            log = out / "direct" / f"{bag.name}.mcap"
+            command = f"python -m collectors.recorded.tyre_drive (car {car}, the simulator's own states)"
+            write_recording(true_recording(states, car), "ros2", bag, direct, log, command=command)
     return bags
 
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m collectors.recorded.tyre_drive DIR``: write the ROS 2 bags DIR/car_NN/."""
+    from collectors.recorded.mapping import ImportMap, check_mapping
     from lfbl_data.cli import Parser, run_command
-    from lfbl_data.config import ConfigError
+    from lfbl_data.config import ConfigError, load_config
 
     parser = Parser(
         prog="python -m collectors.recorded.tyre_drive",
@@ -252,14 +290,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cars", type=int, default=16, help="drives, one bag each (default 16)")
     parser.add_argument("--seconds", type=float, default=40.0, help="each drive's length [s] (≥ 20)")
     parser.add_argument("--vehicle", type=int, default=2, choices=(1, 2, 3), help="the car (2: BMW 320i)")
+    parser.add_argument(
+        "--direct",
+        type=Path,
+        metavar="MAP.toml",
+        help="also write each drive as the lfbl log DIR/direct/car_NN.mcap from the simulator's own "
+        "states, through this mapping (the bags': examples/import/ros2_tyre_car.toml)",
+    )
     args = parser.parse_args(argv)
 
     def run() -> None:
         if args.seconds < 20 or not 1 <= args.cars <= 256:
             raise ConfigError("--seconds must be at least 20 and --cars between 1 and 256")
         config = TyreDrive(vehicle=args.vehicle, cars=args.cars, seconds=args.seconds, seed=args.seed)
-        bags = write_drives(config, args.out)
-        print(f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} in {args.out}")
+        direct = load_config(ImportMap, args.direct) if args.direct is not None else None
+        if direct is not None:
+            check_mapping(direct, "ros2")
+        bags = write_drives(config, args.out, direct)
+        also = f" and their lfbl logs from the simulator in {args.out / 'direct'}" if direct else ""
+        print(
+            f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} in {args.out}{also}"
+        )
 
     return run_command(parser.prog, run)
 
