@@ -288,7 +288,7 @@ def _lstsq(args: argparse.Namespace) -> None:
 def _sac(args: argparse.Namespace) -> None:
     from collectors.collection.tasks import load_tasks
     from learners.run_learner import run_sac
-    from learners.sac_config import PRESETS, SACConfig, torch_device
+    from learners.sac_config import PRESETS, RESUMABLE_SETTINGS, SACConfig, torch_device
 
     tasks = load_tasks(args.tasks)
     overrides = list(args.overrides)
@@ -298,7 +298,7 @@ def _sac(args: argparse.Namespace) -> None:
             overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
     _resumable(args, "lfbl-learn sac")
     if args.resume is not None:
-        config = _resumed_config(SACConfig, args.resume, overrides, may_change=("steps", "device"))
+        config = _resumed_config(SACConfig, args.resume, overrides, may_change=RESUMABLE_SETTINGS)
         torch_device(config.device)  # refused before anything is written
         evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
     else:

@@ -181,38 +181,16 @@ class DirectTrainer:
         tmp.replace(self.checkpoint)
 
     def _provenance(self) -> dict:
-        """What the checkpoint was trained on: the log's SHA-256 (inputs.json) and every setting but
-        the epochs a resumed run may extend."""
-        import json
+        from learners.learner_folder import provenance
 
-        from lfbl_data.config import to_dict
-
-        inputs = self.run_dir.path / "inputs.json"
-        log = json.loads(inputs.read_text()).get("log_sha256") if inputs.is_file() else None
-        settings = {k: v for k, v in to_dict(self.config).items() if k != "max_epochs"}
-        return {"log_sha256": log, "config": settings}
+        return provenance(self.run_dir.path, self.config, may_change=("max_epochs",))
 
     def _check_provenance(self, state: dict) -> None:
-        """Refuse a checkpoint another run wrote (another log or other settings); an older one, which
-        does not record its provenance, is taken as it is."""
+        from learners.learner_folder import foreign_checkpoint
         from learners.sac import CheckpointError
 
-        recorded, here = state.get("provenance"), self._provenance()
-        if recorded is None or recorded == here:
-            return
-        if recorded.get("log_sha256") != here["log_sha256"]:
-            what = "another log than this run's inputs.json names"
-        else:
-            keys = sorted(
-                k
-                for k in {*recorded["config"], *here["config"]}
-                if recorded["config"].get(k) != here["config"].get(k)
-            )
-            what = f"other settings ({', '.join(keys)})"
-        raise CheckpointError(
-            f"cannot resume: the checkpoint {self.checkpoint} was trained on {what}: it is another run's; "
-            "resume the run it came from, or start a new one with --log and --out"
-        )
+        if why := foreign_checkpoint(state.get("provenance"), self._provenance(), self.checkpoint):
+            raise CheckpointError(why)
 
     def _restore(self) -> None:
         from learners.sac import CheckpointError

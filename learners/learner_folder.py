@@ -240,3 +240,30 @@ class RunDir:
     @property
     def correction(self) -> Path:
         return self.path / "correction.json"
+
+
+def provenance(folder: Path, config: Any, may_change: tuple[str, ...]) -> dict:
+    """What a checkpoint is trained on: the log's SHA-256 (the run's inputs.json) and every setting
+    but those a resumed run may change."""
+    from lfbl_data.config import to_dict
+
+    inputs = folder / "inputs.json"
+    log = json.loads(inputs.read_text()).get("log_sha256") if inputs.is_file() else None
+    return {"log_sha256": log, "config": {k: v for k, v in to_dict(config).items() if k not in may_change}}
+
+
+def foreign_checkpoint(recorded: dict | None, here: dict, checkpoint: Path) -> str | None:
+    """Why a checkpoint is another run's (another log or other settings), or None where it is this
+    run's; an older checkpoint, which does not record its provenance, is taken as it is."""
+    if recorded is None or json_safe(recorded) == json_safe(here):
+        return None
+    if recorded.get("log_sha256") != here["log_sha256"]:
+        what = "another log than this run's inputs.json names"
+    else:
+        mine, theirs = json_safe(here["config"]), json_safe(recorded["config"])
+        keys = sorted(k for k in {*mine, *theirs} if mine.get(k) != theirs.get(k))
+        what = f"other settings ({', '.join(keys)})"
+    return (
+        f"cannot resume: the checkpoint {checkpoint} was trained on {what}: it is another run's; "
+        "resume the run it came from, or start a new one with --log and --out"
+    )

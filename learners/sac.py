@@ -46,7 +46,7 @@ from learners.evaluate import (
     split_steps,
 )
 from learners.export import SACActor, export_onnx, export_program, torch_write
-from learners.learner_folder import RunDir
+from learners.learner_folder import RunDir, foreign_checkpoint, provenance
 from learners.offline import offline_losses
 from learners.problem import (
     LFBLEnv,
@@ -57,7 +57,7 @@ from learners.problem import (
     resolved_problem,
 )
 from learners.quiet_d3rlpy import d3rlpy
-from learners.sac_config import SACConfig, make_algo
+from learners.sac_config import RESUMABLE_SETTINGS, SACConfig, make_algo
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
 from lfbl_data.files import naming, write_text
@@ -201,6 +201,7 @@ class Trainer:
             "best": self.best,
             # this step's metrics.csv row, which a resumed run writes again if a kill cut it
             "metrics_rows": [r for r in self.step_rows if r["step"] == self.step],
+            "provenance": provenance(self.run_dir.path, self.config, RESUMABLE_SETTINGS),
         }
         if self.env is not None:
             with naming(tmp / "env.pkl"), open(tmp / "env.pkl", "wb") as f:
@@ -214,7 +215,15 @@ class Trainer:
         shutil.rmtree(old, ignore_errors=True)
 
     def _restore(self) -> None:
-        """Load the checkpoint; a damaged file is a :class:`CheckpointError` naming it."""
+        """Load the checkpoint; a damaged file, or another run's, is a :class:`CheckpointError`
+        naming it."""
+        try:
+            recorded = json.loads((self.checkpoint / "state.json").read_text()).get("provenance")
+        except (OSError, ValueError, AttributeError):
+            recorded = None  # a damaged state.json: named below
+        here = provenance(self.run_dir.path, self.config, RESUMABLE_SETTINGS)
+        if why := foreign_checkpoint(recorded, here, self.checkpoint):
+            raise CheckpointError(why)
         steps = {
             "state.json": lambda p: self._restore_state(json.loads(p.read_text())),
             "model.pt": lambda p: self.algo.load_model(str(p)),

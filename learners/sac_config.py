@@ -77,6 +77,9 @@ class SACConfig:
         ]
 
 
+RESUMABLE_SETTINGS = ("steps", "device")
+"""What a resumed run may change (the rest is the run's, recorded in each checkpoint)."""
+
 READ_ONLY_UNDER = {
     "random_steps": ("mode", "online"),
     "buffer_size": ("mode", "online"),

@@ -420,6 +420,23 @@ def test_resume_refuses_a_damaged_checkpoint_or_a_changed_log(damaged, sac_run, 
     assert "cannot resume" in err
 
 
+def test_resume_refuses_a_checkpoint_copied_from_another_run(sac_run, inputs, tmp_path):
+    """A SAC checkpoint of other layer sizes copied into a run resumed, or failed as "damaged"
+    (issue #40, item 5): each checkpoint now records its log and settings."""
+    other = tmp_path / "other"
+    argv = ["sac", "--log", str(inputs / "log.mcap"), "--out", str(other), "--steps", "20", "--quiet"]
+    argv += ["--set", "eval_every=10", "--set", "checkpoint_every=10", "--set", "batch_size=16"]
+    code, _, err = invoke("lfbl-learn", [*argv, "--set", "hidden_units=[32, 32]"])
+    assert code == 0, err
+    run = tmp_path / "run"
+    shutil.copytree(sac_run, run)
+    (run / "evaluation.json").unlink()
+    shutil.rmtree(run / "checkpoints")
+    shutil.copytree(other / "checkpoints", run / "checkpoints")
+    code, _, err = invoke("lfbl-learn", ["sac", "--resume", str(run), "--steps", "30", "--quiet"])
+    assert code == 2 and "was trained on other settings (hidden_units)" in err, err
+
+
 def test_resume_of_an_intact_run_still_works(sac_run, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(sac_run, run)
