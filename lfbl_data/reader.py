@@ -149,7 +149,7 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
     files = sorted(folder.glob("*.mcap")) + sorted(folder.glob("*.mcap.part"))
     if not files:
         raise FileNotFoundError(f"log folder '{folder}' holds no .mcap files")
-    logs = [read_log(f, cache_dir) for f in files]
+    files, logs = _readable_logs(files, cache_dir)
     first = logs[0].metadata.get("lfbl.run", {})
     for f, log in zip(files[1:], logs[1:], strict=True):
         run = log.metadata.get("lfbl.run", {})
@@ -194,6 +194,30 @@ def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
         salvage=salvage,
         tracks=pl.concat(tracks).sort("episode", maintain_order=True),
     )
+
+
+def _readable_logs(files: list[Path], cache_dir) -> tuple[list[Path], list[Log]]:
+    """The folder's files that read as lfbl logs, and their logs; one that does not (another
+    program's file, or one damaged past reading) is skipped with a warning naming it, so one bad file
+    of many does not lose the rest.
+
+    Raises:
+        LogFormatError: no file of the folder reads (the first one's reason).
+    """
+    kept, logs, refused = [], [], []
+    for f in files:
+        try:
+            logs.append(read_log(f, cache_dir))
+            kept.append(f)
+        except (LogFormatError, FileNotFoundError, IsADirectoryError) as err:  # a dangling link, a folder
+            refused.append((f, err))
+    if not logs:
+        raise refused[0][1]
+    for f, err in refused:
+        warnings.warn(
+            f"skipped {f.name}, which does not read as an lfbl log: {err}", LogSalvageWarning, stacklevel=3
+        )
+    return kept, logs
 
 
 def _in_order(steps: pl.DataFrame) -> pl.DataFrame:

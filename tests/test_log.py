@@ -24,7 +24,7 @@ from collectors.plants.bicycle import BicycleParams
 from lfbl_data import LogFormatError, LogSalvageWarning, LogWriter, read_log, recover
 from lfbl_data.config import load_config
 from lfbl_data.schema import STEP_TOPIC, columns
-from tests.helpers import ROOT, run_batch, run_cli
+from tests.helpers import FIXTURES, ROOT, run_batch, run_cli
 
 
 def write(path: Path, batch, **kw) -> Path:
@@ -261,3 +261,23 @@ def test_a_non_finite_batch_is_refused_and_the_episodes_before_it_are_kept(tmp_p
     kept = read_log(path.with_name("nan.mcap.part"))  # a whole MCAP file, marked incomplete
     assert kept.metadata["lfbl.end"]["complete"] == "false"
     assert kept.episodes["episode"].to_list() == [0, 1] and kept.steps.height == 40
+
+
+def test_a_file_of_a_log_folder_that_does_not_read_is_skipped_by_name_not_the_folder_lost(tmp_path):
+    """One bad file among a fleet's logs lost the whole run (issue #42, item 3)."""
+    import shutil
+    import warnings
+
+    from lfbl_data import LogSalvageWarning, read_log
+
+    one = read_log(FIXTURES / "bicycle_small.mcap")
+    for name in ("a.mcap", "b.mcap"):
+        shutil.copy(FIXTURES / "bicycle_small.mcap", tmp_path / name)
+    (tmp_path / "c.mcap").write_bytes(b"not an mcap file at all")
+    (tmp_path / "d.mcap").symlink_to(tmp_path / "gone.mcap")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        both = read_log(tmp_path)
+    text = " ".join(str(w.message) for w in caught if issubclass(w.category, LogSalvageWarning))
+    assert both.steps.height == 2 * one.steps.height
+    assert "skipped c.mcap" in text and "skipped d.mcap" in text
