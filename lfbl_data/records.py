@@ -280,6 +280,16 @@ def rebuild_format(metadata: dict, channels: dict, schemas: dict, report: ScanRe
     report.damage.append(f"its 'lfbl.format' record is lost: read as format {version}, as its channels show")
 
 
+def _keep_first_intact(metadata: dict[str, dict[str, str]], record: Metadata) -> None:
+    """Every metadata record is written twice: keep the first copy with its CRC key (the scan has
+    checked it), as ``recover`` does, so a damaged second copy whose key was garbled (which the scan
+    cannot check) never replaces an intact first one."""
+    values = dict(record.metadata)
+    held = metadata.get(record.name)
+    if held is None or ("crc32" not in held and "crc32" in values):
+        metadata[record.name] = values
+
+
 def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dict[str, dict[str, str]]:
     """The scan's loop: hands each chunk's messages to ``payloads`` by topic (those of a channel not
     yet known wait for the end); returns the metadata records as read (their CRC keys still in).
@@ -306,7 +316,7 @@ def _scan_records(path: Path, report: SalvageReport, payloads: _Payloads) -> dic
             _check_channel(path, record, schemas)
             channels[record.id] = record
         elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
+            _keep_first_intact(metadata, record)
     if report.records == 0:
         raise LogFormatError(f"{path} holds no readable MCAP records; give a log written by lfbl-collect")
     if outside:

@@ -397,6 +397,24 @@ def test_a_recovered_log_that_lost_a_chunk_of_raw_messages_says_so_when_read(tmp
     assert "without 1 damaged chunk(s)" in text and "raw messages" in text, text
 
 
+def test_a_garbled_key_in_the_second_copy_of_lfbl_format_does_not_hide_the_first(small_log, tmp_path):
+    """A byte of the second lfbl.format record's crc32 key changed: the reader kept that copy (the
+    last), which has no CRC key to check, then dropped it and refused the log, while recover trusted
+    the first (issue #40, item 7). Both now keep the first intact copy."""
+    data, reference = small_log.read_bytes(), read_log(small_log)
+    copies = [
+        (s, e) for op, s, e in top_level_records(data) if op == 0x0C and b"lfbl.format" in data[s : s + 40]
+    ]
+    assert len(copies) == 2
+    start, end = copies[1]
+    key = data.index(b"crc32", start, end)
+    (tmp_path / "bad.mcap").write_bytes(_damage(data, key + 4, ord("3")))  # crc32 → crc33
+    text, again = _read_and_recover(tmp_path / "bad.mcap", tmp_path, reference)
+    assert (
+        "lfbl-collect recover" in text and again.metadata["lfbl.format"] == reference.metadata["lfbl.format"]
+    )
+
+
 CUT_WHILE_READ = """
 import os, sys
 from pathlib import Path
