@@ -125,6 +125,7 @@ LABELS = {
     "tail_open_loop_50": "tail open loop 50 (95 %)",
     "feedback": "feedback",
     "gain": "input gain (× nominal)",
+    "gain_distance": "|log input gain|",
 }
 
 

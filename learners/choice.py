@@ -29,7 +29,7 @@ from collectors.control.features import (
     has_lag_state,
     has_measured,
 )
-from learners.offline import GAIN_LIMIT, drive_predictors, input_gain
+from learners.offline import GAIN_LIMIT, drive_predictors, gain_distance, input_gain
 from lfbl_data import Log
 from lfbl_data.schema import columns
 
@@ -42,6 +42,7 @@ SCORES = (
     "tail_open_loop_50",
     "feedback",
     "gain",
+    "gain_distance",
 )
 """The offline scores ranked against the drive (lower is better for each)."""
 RULE = "open_loop_25"
@@ -106,9 +107,11 @@ def offline_rows(
                 raise
             continue
         scores = drive_predictors(controller, steps, log.episodes, log.dt)
+        gain = input_gain(controller, nominal, steps)
         rows[name] = scores | {
             "feedback": feedback_gain(controller, steps, spread),
-            "gain": input_gain(controller, nominal, steps),
+            "gain": gain,
+            "gain_distance": gain_distance(gain),
         }
     return rows
 

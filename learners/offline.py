@@ -193,3 +193,11 @@ def input_gain(
         np.linalg.norm(jacobian(nominal), axis=2), 1e-12
     )
     return float(np.max(np.nanmedian(ratio, axis=0)))
+
+
+def gain_distance(gain: float) -> float:
+    """How far an input gain is from the nominal's 1, either way: |log gain| (a law that drives its
+    input half as hard is as far off as one that drives it twice as hard). It ranked the tyre car's
+    laws as their laps did with ρ = 0.795 on two road sets (docs/experiments/tyres.md); every report
+    measures it beside the rule, which it is not part of."""
+    return abs(float(np.log(gain))) if gain > 0 else float("inf")

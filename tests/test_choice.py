@@ -180,3 +180,11 @@ def test_the_input_gain_is_how_many_times_as_hard_the_law_drives_an_input(k):
     assert input_gain(law, nominal, steps) == pytest.approx(max(k, 1.0), rel=1e-9)
     assert input_gain(nominal, nominal, steps) == pytest.approx(1.0)
     assert (input_gain(law, nominal, steps) >= GAIN_LIMIT) == (k >= GAIN_LIMIT)
+
+
+def test_the_gain_distance_counts_half_as_far_off_as_twice():
+    from learners.offline import gain_distance
+
+    assert gain_distance(1.0) == 0.0
+    assert gain_distance(2.0) == pytest.approx(gain_distance(0.5)) == pytest.approx(np.log(2.0))
+    assert gain_distance(4.32) > gain_distance(1.46) > gain_distance(1.0)

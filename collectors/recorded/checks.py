@@ -3,7 +3,9 @@
 A mapping written from a column list alone gets units and frames wrong in ways no single signal
 shows: positions in mm, a heading in degrees declared as radians, world velocities declared as body
 ones, a yaw rate of the wrong sign. Each check compares two signals that measure the same motion, on
-the grid times the episodes keep, and returns a warning naming the keys to look at.
+the grid times the episodes keep: where a unit's factor or one fix (x and y swapped, the other frame,
+a flipped sign) explains the disagreement it refuses, naming the key to set; where they disagree less
+it returns a warning with the figure. docs/recorded.md tables every pair.
 """
 
 from __future__ import annotations
