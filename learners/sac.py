@@ -217,13 +217,6 @@ class Trainer:
     def _restore(self) -> None:
         """Load the checkpoint; a damaged file, or another run's, is a :class:`CheckpointError`
         naming it."""
-        try:
-            recorded = json.loads((self.checkpoint / "state.json").read_text()).get("provenance")
-        except (OSError, ValueError, AttributeError):
-            recorded = None  # a damaged state.json: named below
-        here = provenance(self.run_dir.path, self.config, RESUMABLE_SETTINGS)
-        if why := foreign_checkpoint(recorded, here, self.checkpoint):
-            raise CheckpointError(why)
         steps = {
             "state.json": lambda p: self._restore_state(json.loads(p.read_text())),
             "model.pt": lambda p: self.algo.load_model(str(p)),
@@ -236,6 +229,8 @@ class Trainer:
             path = self.checkpoint / name
             try:
                 restore(path)
+            except CheckpointError:  # another run's checkpoint (state.json, read first, says so)
+                raise
             except Exception as err:  # torch, numpy, zipfile and pickle each raise their own kinds
                 raise CheckpointError(
                     f"cannot resume: the checkpoint file {path} is damaged or missing "
@@ -243,6 +238,9 @@ class Trainer:
                 ) from None
 
     def _restore_state(self, state: dict) -> None:
+        here = provenance(self.run_dir.path, self.config, RESUMABLE_SETTINGS)
+        if why := foreign_checkpoint(state.get("provenance"), here, self.checkpoint):
+            raise CheckpointError(why)
         self.step, self.wall = int(state["step"]), float(state["wall_seconds"])
         best = state.get("best", {"step": -1, "loss": float("inf")})  # runs from before selection
         self.best = {"step": int(best["step"]), "loss": float(best["loss"])}
