@@ -1,16 +1,17 @@
-"""How reading and learning grow with a log's size: 10⁵, 10⁶, 10⁷ steps.
+"""How reading and learning grow with a log's size: a fleet's folder of logs, 10⁵ → 10⁸ steps.
 
-Each size is collected with ``--workers 2`` (a folder of two logs, the random bicycle policy, 250
-steps an episode), then, each in a fresh process so its peak memory is its own: ``read_log`` of the
-folder (time, peak resident memory, the steps frame's size in memory), and ``lfbl-learn lstsq`` and
-``lfbl-learn direct`` on it (time, peak memory). The goal the log contract sets: reading's peak
-memory at most 2× the steps frame, time linear in steps.
+Each size is collected as a folder of files of 400 episodes (10⁵ steps) each (``--workers 2
+--file-episodes 400``, the random bicycle policy), then, each in a fresh process so its peak memory is
+its own: the read (``read_log`` of the folder where its frame fits in memory, else the first pass
+over its files, ``LogFiles.open``), and ``lfbl-learn lstsq``, ``direct`` and ``sac`` at their
+defaults (``--memory 4``). Per command: wall time, peak resident memory, and the peak over the steps
+frame's size (measured on the read, or extrapolated from one file's frame where the log is not read
+whole). Time per 10⁶ steps shows whether the cost is linear in the steps.
 
-    python benchmarks/bench_scale.py [--steps 100000 1000000 10000000] [--direct-steps 1000000]
-        [--direct-set max_epochs=2 polish_iterations=0]
+    python benchmarks/bench_scale.py [--steps 100000 1000000 10000000 100000000] [--keep DIR]
+        [--learners lstsq direct sac]
 
-``--direct-set`` passes settings to ``lfbl-learn direct`` (its epochs pass over every step, so a
-10⁷-step log at the default 300 epochs takes hours: fewer epochs bound it).
+``--keep DIR`` keeps the collected folders in DIR and reuses one already there.
 """
 
 from __future__ import annotations
@@ -24,19 +25,23 @@ import time
 from pathlib import Path
 
 READ = """
-import json, resource, sys, time
+import json, resource, sys, tempfile, time
+from pathlib import Path
 from lfbl_data import read_log
+from lfbl_data.folder import LogFiles
 start = time.perf_counter()
-log = read_log(sys.argv[1])
+if sys.argv[2] == "whole":
+    log = read_log(sys.argv[1])
+    rows, frame = log.steps.height, log.steps.estimated_size()
+else:  # the first pass of a learner that streams, its Parquet spool deleted after
+    with tempfile.TemporaryDirectory() as spool:
+        files = LogFiles.open(Path(sys.argv[1]), Path(spool))
+    rows = files.rows
+    first = read_log(files.files[0]).steps
+    frame = first.estimated_size() / first.height * rows
 seconds = time.perf_counter() - start
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-frame = log.steps.estimated_size()
-print(json.dumps({"seconds": seconds, "peak": peak, "frame": frame, "rows": log.steps.height}))
-"""
-BASELINE = """
-import json, resource
-import lfbl_data, polars, numpy, learners.cli
-print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+print(json.dumps({"seconds": seconds, "peak": peak, "frame": frame, "rows": rows}))
 """
 LEARN = """
 import json, resource, runpy, sys, time
@@ -49,6 +54,8 @@ except SystemExit as end:
 seconds = time.perf_counter() - start
 print(json.dumps({"seconds": seconds, "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 """
+WHOLE_READ_UP_TO = 10_000_000
+"""Larger logs are not read whole here (a 10⁸-step frame is 14.5 GB): the first pass is timed instead."""
 
 
 def child(code: str, *args: str) -> dict:
@@ -58,27 +65,18 @@ def child(code: str, *args: str) -> dict:
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-def collect(folder: Path, steps: int) -> float:
-    episodes = steps // 250
+def collect(logs: Path, steps: int) -> float:
+    if logs.is_dir() and any(logs.glob("*.mcap")):
+        return float("nan")  # kept from an earlier run
     start = time.perf_counter()
     subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "collectors.cli",
-            "bicycle",
-            "--out",
-            str(folder / "log"),
-            "--workers",
-            "2",
-            "--episodes",
-            str(episodes),
-            "--seed",
-            "0",
-            "--quiet",
+            sys.executable, "-m", "collectors.cli", "bicycle", "--out", str(logs), "--workers", "2",
+            "--file-episodes", "400", "--episodes", str(steps // 250), "--seed", "0", "--quiet",
         ],
         check=True,
-    )
+        stdout=subprocess.DEVNULL,
+    )  # fmt: skip
     return time.perf_counter() - start
 
 
@@ -89,36 +87,38 @@ def gb(n: float) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[100_000, 1_000_000, 10_000_000])
-    parser.add_argument("--direct-steps", type=int, default=1_000_000, help="largest log direct learns from")
-    parser.add_argument("--direct-set", nargs="*", default=[], help="lfbl-learn direct settings: KEY=VALUE")
+    parser.add_argument("--learners", nargs="+", default=["lstsq", "direct", "sac"])
+    parser.add_argument("--keep", type=Path, help="keep (and reuse) the collected folders here")
     args = parser.parse_args()
-    base = child(BASELINE)["peak"]
-    print(f"a process with lfbl imported: {gb(base)} resident")
+    print(f"{'steps':>11}  {'command':<18} {'wall s':>8} {'s/10⁶':>7} {'peak':>9} {'peak/frame':>10}")
     for steps in args.steps:
         with tempfile.TemporaryDirectory() as tmp:
-            folder = Path(tmp)
-            collected = collect(folder, steps)
-            logs = folder / "log"
+            root = args.keep or Path(tmp)
+            logs = root / f"log{steps}"
+            collected = collect(logs, steps)
+            read = child(READ, str(logs), "whole" if steps <= WHOLE_READ_UP_TO else "pass")
             size = sum(f.stat().st_size for f in logs.glob("*.mcap"))
-            read = child(READ, str(logs))
-            per = read["seconds"] / steps * 1e6
-            beyond = (read["peak"] - base) / read["frame"]
-            line = (
-                f"{steps:>11,} steps: collect {collected:7.1f} s, files {gb(size)}; "
-                f"read_log {read['seconds']:6.2f} s ({per:.2f} s per 10⁶), peak {gb(read['peak'])}, "
-                f"frame {gb(read['frame'])} ({beyond:.2f}× the frame beyond the imports)"
+            print(
+                f"{steps:>11,}  files {gb(size)} in {len(list(logs.glob('*.mcap')))} files, steps frame "
+                f"{gb(read['frame'])}; collected in {collected:.1f} s",
+                flush=True,
             )
-            print(line, flush=True)
-            learners = ["lstsq"] + (["direct"] if steps <= args.direct_steps else [])
-            for learner in learners:
-                argv = [learner, "--log", str(logs), "--out", str(folder / learner), "--set", "seed=0"]
-                if learner == "direct":
-                    argv += [*(x for setting in args.direct_set for x in ("--set", setting)), "--quiet"]
-                learned = child(LEARN, *argv)
-                print(
-                    f"{'':>19}lfbl-learn {learner}: {learned['seconds']:7.1f} s, peak {gb(learned['peak'])}",
-                    flush=True,
+            rows = [("read_log" if steps <= WHOLE_READ_UP_TO else "first pass", read)]
+            print(_line(steps, *rows[0], read["frame"]), flush=True)
+            for learner in args.learners:
+                out = Path(tmp) / learner
+                learned = child(
+                    LEARN, learner, "--log", str(logs), "--out", str(out), "--set", "seed=0", "--quiet"
                 )
+                print(_line(steps, f"lfbl-learn {learner}", learned, read["frame"]), flush=True)
+
+
+def _line(steps: int, name: str, measured: dict, frame: float) -> str:
+    per = measured["seconds"] / steps * 1e6
+    return (
+        f"{steps:>11,}  {name:<18} {measured['seconds']:8.1f} {per:7.1f} {gb(measured['peak']):>9} "
+        f"{measured['peak'] / frame:9.2f}×"
+    )
 
 
 if __name__ == "__main__":

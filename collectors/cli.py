@@ -103,6 +103,13 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=1, help="worker processes, each writing its own DIR/part-NNN.mcap"
     )
     parser.add_argument(
+        "--file-episodes",
+        type=int,
+        metavar="N",
+        help="write a folder of files of at most N episodes each (a fleet's logs; a learner reads a "
+        "folder larger than its --memory a file at a time)",
+    )
+    parser.add_argument(
         "--engine",
         choices=("local", "ray"),
         default="local",
@@ -138,12 +145,15 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         overrides.append(f"episodes={args.episodes}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    fanned = args.workers > 1 or args.vary or args.engine == "ray"
+    fanned = _fanned(args)
     if args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    if args.file_episodes is not None and not 1 <= args.file_episodes <= 10**9:
+        raise ConfigError(f"--file-episodes must be at least 1, got {args.file_episodes}")
     if fanned and args.out.suffix == ".mcap":
         raise FileExistsError(
-            f"with --workers, --vary or --engine ray, --out names a folder (got the file '{args.out}')"
+            "with --workers, --file-episodes, --vary or --engine ray, --out names a folder (got the file "
+            f"'{args.out}')"
         )
     if not fanned and args.out.suffix != ".mcap":
         raise FileNotFoundError(
@@ -152,16 +162,22 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return overrides
 
 
+def _fanned(args: argparse.Namespace) -> bool:
+    """Whether the command writes a folder of files rather than one file."""
+    return bool(args.workers > 1 or args.vary or args.engine == "ray" or args.file_episodes is not None)
+
+
 def _fan_out(args: argparse.Namespace, kind: str, config_cls: type) -> bool:
     """Run a --workers/--vary collection; False when the command asked for one file."""
     from collectors.collection.fanout import parse_vary, plan_jobs, run_jobs
 
-    if args.workers == 1 and not args.vary and args.engine == "local":
+    if not _fanned(args):
         return False
     vary = parse_vary(args.vary)
     jobs = plan_jobs(
-        kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out, args.overwrite
-    )
+        kind, config_cls, args.config, _overrides(args), vary, args.workers, args.out, args.overwrite,
+        args.file_episodes,
+    )  # fmt: skip
     if args.engine == "ray":
         from collectors.collection.cluster import check_storage
 

@@ -188,7 +188,7 @@ def choose_correction(log_path: Path, candidates: list[Path]) -> dict:
     """
     from collectors.control.corrections import correction_path
     from learners.evaluate import common_heldout
-    from learners.run_learner import read_learning_log
+    from learners.learning_log import read_learning_log
     from lfbl_data.errors import LfblError
 
     if not candidates:

@@ -9,34 +9,21 @@ from pathlib import Path
 
 import polars as pl
 
-from learners.learner_folder import RESUMABLE
+from learners.cli_arguments import (
+    add_log_and_out,
+    add_memory,
+    add_overwrite,
+    add_resumable,
+    add_tasks,
+    add_threads,
+    check_memory,
+    resumable,
+    resumed_config,
+)
 from learners.printout import print_comparison
 from lfbl_data.cli import Parser, add_config_command, run_command
 from lfbl_data.config import ConfigError, load_config
 from lfbl_data.errors import LfblError
-
-
-def _add_log_and_out(parser: argparse.ArgumentParser, logs_help: str = "") -> None:
-    """--log (one log; with ``logs_help``, one or more), --out, --overwrite and --threads."""
-    if logs_help:
-        parser.add_argument("--log", required=True, type=Path, nargs="+", metavar="PATH", help=logs_help)
-    else:
-        parser.add_argument("--log", required=True, type=Path, metavar="PATH.mcap", help="log to learn from")
-    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
-    _add_overwrite(parser)
-    _add_threads(parser)
-
-
-def _add_threads(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--threads", type=int, metavar="N", help="torch threads (default 1: fastest while other work runs)"
-    )
-
-
-def _add_tasks(parser: argparse.ArgumentParser) -> None:
-    from collectors.collection.tasks import add_task_argument
-
-    add_task_argument(parser, "also score nominal, learned and oracle on this task")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -56,8 +43,10 @@ def _parser() -> argparse.ArgumentParser:
         "nominal, learned and oracle controllers on held-out states and on E1.",
         config=LstsqConfig(),
     )
-    _add_log_and_out(lstsq)
-    _add_tasks(lstsq)
+    add_log_and_out(lstsq)
+    add_tasks(lstsq)
+    add_memory(lstsq)
+    lstsq.add_argument("--quiet", action="store_true", help="no progress bar")
 
     from learners.preprocess import PreprocessConfig
 
@@ -70,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
         "error, the best constant predictor's, and a closed-loop acceleration-tracking check on a straight).",
         config=PreprocessConfig(),
     )
-    _add_log_and_out(
+    add_log_and_out(
         pre,
         logs_help="log(s) to learn from: a hold-random log, and a stack log driven with pedal_holds > 0 "
         "for holds at the stack's speeds",
@@ -89,8 +78,8 @@ def _parser() -> argparse.ArgumentParser:
     ensemble.add_argument(
         "--members", required=True, nargs="+", type=Path, metavar="DIR", help="learner folders"
     )
-    _add_log_and_out(ensemble)
-    _add_tasks(ensemble)
+    add_log_and_out(ensemble)
+    add_tasks(ensemble)
     _add_choose(commands)
     _add_law(commands)
     return parser
@@ -108,7 +97,7 @@ def _add_law(commands: argparse._SubParsersAction) -> None:
     law.add_argument("--controller", type=Path, metavar="CORRECTION", help="a correction (default: nominal)")
     law.add_argument("--log", required=True, type=Path, metavar="PATH", help="the log it was learned on")
     law.add_argument("--out", required=True, type=Path, metavar="FILE.onnx", help="where to write the law")
-    _add_overwrite(law)
+    add_overwrite(law)
 
 
 def _law(args: argparse.Namespace) -> None:
@@ -142,7 +131,7 @@ def _add_choose(commands: argparse._SubParsersAction) -> None:
         "--out", type=Path, metavar="FILE.json", help="also write the result as JSON here (what was chosen, "
         "before any drive: python -m analysis.tyre_laps_report reads RUN/learn/choice.json)",
     )  # fmt: skip
-    _add_threads(choose)
+    add_threads(choose)
 
 
 def _choose(args: argparse.Namespace) -> None:
@@ -188,34 +177,13 @@ def _add_sac(commands: argparse._SubParsersAction) -> None:
         "policy.pt2, policy.onnx and correction.json; --resume continues a run from its last checkpoint.",
         config=SACConfig(),
     )
-    _add_resumable(sac)
+    add_resumable(sac)
+    add_memory(sac)
     sac.add_argument("--mode", choices=("offline", "online"), help="overrides the config's mode")
     sac.add_argument("--steps", type=int, help="gradient steps in all (with --resume: the new total)")
     sac.add_argument("--device", choices=("cpu", "cuda"), help="where SAC trains (overrides the config)")
     sac.add_argument(
         "--preset", choices=("paper",), help="start from the paper's SAC settings (then --config, --set)"
-    )
-
-
-def _add_resumable(parser: argparse.ArgumentParser) -> None:
-    """The arguments of a learner that checkpoints: a new run's log and folder, or --resume DIR."""
-    parser.add_argument("--log", type=Path, metavar="PATH.mcap", help="log to learn from (not with --resume)")
-    parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (not with --resume)")
-    parser.add_argument("--seed", type=int, help="overrides the config's seed")
-    parser.add_argument(
-        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_overwrite(parser)
-    _add_threads(parser)
-    _add_tasks(parser)
-
-
-def _add_overwrite(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace a run already in --out (every file it wrote is deleted first)",
     )
 
 
@@ -232,7 +200,8 @@ def _add_direct(commands: argparse._SubParsersAction) -> None:
         "correction.json; --resume continues a run from its checkpoint.",
         config=DirectConfig(),
     )
-    _add_resumable(direct)
+    add_resumable(direct)
+    add_memory(direct)
 
 
 def _add_probe(commands: argparse._SubParsersAction) -> None:
@@ -282,7 +251,12 @@ def _lstsq(args: argparse.Namespace) -> None:
 
     config = load_config(LstsqConfig, args.config, args.overrides)
     tasks = load_tasks(args.tasks)  # refused before anything is fitted
-    print_comparison(run_lstsq(config, args.log, args.out, tasks=tasks, overwrite=args.overwrite))
+    memory = check_memory(args.memory)
+    print_comparison(
+        run_lstsq(
+            config, args.log, args.out, args.quiet, tasks=tasks, overwrite=args.overwrite, memory_gb=memory
+        )
+    )
 
 
 def _sac(args: argparse.Namespace) -> None:
@@ -296,66 +270,23 @@ def _sac(args: argparse.Namespace) -> None:
         if getattr(args, name) is not None:
             value = getattr(args, name)
             overrides.append(f'{name}="{value}"' if isinstance(value, str) else f"{name}={value}")
-    _resumable(args, "lfbl-learn sac")
+    resumable(args, "lfbl-learn sac")
+    memory = check_memory(args.memory)
     if args.resume is not None:
-        config = _resumed_config(SACConfig, args.resume, overrides, may_change=RESUMABLE_SETTINGS)
+        config = resumed_config(SACConfig, args.resume, overrides, may_change=RESUMABLE_SETTINGS)
         torch_device(config.device)  # refused before anything is written
-        evaluation = run_sac(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
+        evaluation = run_sac(
+            config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks, memory_gb=memory
+        )
     else:
         files = ([PRESETS[args.preset]] if args.preset else []) + ([args.config] if args.config else [])
         config = load_config(SACConfig, files, overrides)
         torch_device(config.device)
         evaluation = run_sac(
-            config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite
-        )
+            config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite,
+            memory_gb=memory,
+        )  # fmt: skip
     print_comparison(evaluation)
-
-
-def _resumed_config(cls: type, folder: Path, overrides: list[str], may_change: tuple[str, ...]):
-    """The config a run in ``folder`` began with, with ``overrides`` of the settings a resumed run may
-    change (how long it trains, where); any other change is refused, since the checkpoint holds a run
-    of the settings it began with (a resumed offline run has no online environment to restore)."""
-    import dataclasses
-
-    began = load_config(cls, folder / "config.toml")
-    config = load_config(cls, folder / "config.toml", overrides)
-    changed = [
-        f"{f.name} {getattr(began, f.name)!r} → {getattr(config, f.name)!r}"
-        for f in dataclasses.fields(cls)
-        if f.name not in may_change and getattr(began, f.name) != getattr(config, f.name)
-    ]
-    if changed:
-        raise ConfigError(
-            f"--resume continues {folder} with the settings it began with; it may change only "
-            f"{', '.join(may_change)}, not {'; '.join(changed)}: drop those settings, or start a new run "
-            "with --log and --out"
-        )
-    return config
-
-
-def _resumable(args: argparse.Namespace, prog: str) -> None:
-    """Refuse --resume mixed with a new run's arguments, or a new run without its log and folder."""
-    if args.resume is not None:
-        if args.log or args.out or args.config or args.overwrite:
-            raise FileExistsError(
-                "--resume DIR takes its log and config from DIR: drop --log, --out, --config, --overwrite"
-            )
-        if not (args.resume / "inputs.json").is_file():
-            raise FileNotFoundError(f"cannot resume: {args.resume} is not an {prog} folder (no inputs.json)")
-        from learners.learner_folder import learner_of
-
-        learner, other = prog.split()[-1], learner_of(args.resume)
-        if other not in (learner, "unknown"):
-            raise FileExistsError(
-                f"cannot resume: {args.resume} holds an lfbl-learn {other} run, not a {learner} run"
-                + (
-                    f": resume it with lfbl-learn {other} --resume {args.resume}"
-                    if other in RESUMABLE
-                    else ""
-                )
-            )
-    elif args.log is None or args.out is None:
-        raise FileNotFoundError(f"{prog} needs --log PATH.mcap and --out DIR (or --resume DIR)")
 
 
 def _direct(args: argparse.Namespace) -> None:
@@ -365,15 +296,24 @@ def _direct(args: argparse.Namespace) -> None:
 
     tasks = load_tasks(args.tasks)
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
-    _resumable(args, "lfbl-learn direct")
+    resumable(args, "lfbl-learn direct")
+    memory = check_memory(args.memory)
     if args.resume is not None:
-        config = _resumed_config(DirectConfig, args.resume, overrides, may_change=("max_epochs",))
-        evaluation = run_direct(config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks)
+        config = resumed_config(DirectConfig, args.resume, overrides, may_change=("max_epochs",))
+        evaluation = run_direct(
+            config, None, args.resume, resume=True, quiet=args.quiet, tasks=tasks, memory_gb=memory
+        )
     else:
         config = load_config(DirectConfig, args.config, overrides)
         config.refuse_unread([o.split("=", 1)[0].strip() for o in overrides])  # given, even at the default
         evaluation = run_direct(
-            config, args.log, args.out, quiet=args.quiet, tasks=tasks, overwrite=args.overwrite
+            config,
+            args.log,
+            args.out,
+            quiet=args.quiet,
+            tasks=tasks,
+            overwrite=args.overwrite,
+            memory_gb=memory,
         )
     print_comparison(evaluation)
 
@@ -381,8 +321,8 @@ def _direct(args: argparse.Namespace) -> None:
 def _probe(args: argparse.Namespace) -> None:
     import json
 
+    from learners.learning_log import read_learning_log
     from learners.probe import ProbeConfig, probe, probe_lines
-    from learners.run_learner import read_learning_log
 
     config = load_config(ProbeConfig, args.config, list(args.overrides))
     result = probe(read_learning_log(args.log), config)
@@ -391,6 +331,7 @@ def _probe(args: argparse.Namespace) -> None:
 
 def _preprocess(args: argparse.Namespace) -> None:
     from learners.learner_folder import RunDir
+    from learners.learning_log import read_learning_log
     from learners.preprocess import (
         TEST_PROFILE,
         PreprocessConfig,
@@ -401,7 +342,6 @@ def _preprocess(args: argparse.Namespace) -> None:
         training_samples,
         write_results,
     )
-    from learners.run_learner import read_learning_log
     from lfbl_data import LogFormatError
 
     config = load_config(PreprocessConfig, args.config, args.overrides)

@@ -32,17 +32,20 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import torch
 from tqdm import tqdm
 
-from collectors.control.coverage import data_coverage
+from collectors.control.coverage import Coverage, data_coverage
 from collectors.plants.registry import plant_kind
 from learners.direct_model import (
     FRAME,
     DirectConfig,
+    DiskSteps,
     ExportedCorrection,
     ForwardCorrection,
     Steps,
@@ -60,28 +63,69 @@ from learners.learner_folder import RunDir
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
 
+CURVE_ROWS = 100_000
+"""The learning curve's held-out loss (metrics.csv, every epoch) replays at most this many held-out
+steps (whole episodes, seeded); the evaluation scores every one."""
+
+
+def curve_steps(heldout: pl.DataFrame, seed: int) -> pl.DataFrame:
+    """The held-out steps the learning curve replays: all, or whole episodes up to :data:`CURVE_ROWS`."""
+    if heldout.height <= CURVE_ROWS:
+        return heldout
+    episodes = heldout["episode"].unique().sort().to_numpy()
+    order = np.random.default_rng(seed).permutation(episodes)
+    counts = heldout.group_by("episode").len().to_dict(as_series=False)
+    size = dict(zip(counts["episode"], counts["len"], strict=True))
+    kept = order[: max(1, int(np.searchsorted(np.cumsum([size[e] for e in order]), CURVE_ROWS)))]
+    return heldout.filter(pl.col("episode").is_in(kept.tolist()))
+
+
+@dataclass
+class DirectData:
+    """The steps a direct run trains, validates and is scored on."""
+
+    train: Steps | DiskSteps
+    validation: Steps
+    heldout_steps: pl.DataFrame
+    coverage: Coverage
+
+
+def in_memory_data(config: DirectConfig, log: Log) -> DirectData:
+    """The held-out episodes split from ``log``, the validation episodes from the rest, as tensors."""
+    train, heldout = split_episodes(log, config.holdout, config.split_seed)
+    fit, validation = split_steps(train, config.validation, config.seed + 1)
+    names = feature_names(config)
+    return DirectData(
+        tensors(fit, log.episodes, log.dt, names, config.target),
+        tensors(validation, log.episodes, log.dt, names, config.target),
+        heldout,
+        data_coverage(train),
+    )
+
 
 class DirectTrainer:
     """One direct-LFBL run in one folder; :meth:`run` trains from epoch 0 or from the checkpoint."""
 
-    def __init__(self, config: DirectConfig, log: Log, out: Path) -> None:
+    def __init__(self, config: DirectConfig, log: Log, out: Path, data: DirectData | None = None) -> None:
+        """``data``: the steps prepared elsewhere (a log read a file at a time: ``log`` then holds the
+        held-out steps only); by default split from ``log``."""
         self.config = config = resolved(config, log)
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoint.pt"
-        train, self.heldout_steps = split_episodes(log, config.holdout, config.split_seed)
-        self.coverage = data_coverage(train)
-        fit, validation = split_steps(train, config.validation, config.seed + 1)
-        names = feature_names(config)
-        self.train = tensors(fit, log.episodes, log.dt, names, config.target)
-        self.validation = tensors(validation, log.episodes, log.dt, names, config.target)
+        data = data or in_memory_data(config, log)
+        self.train, self.validation, self.heldout_steps = data.train, data.validation, data.heldout_steps
+        self.coverage = data.coverage
+        self.curve_steps = curve_steps(self.heldout_steps, config.split_seed)
+        self.sample = self.train.sample(config.polish_rows, config.seed + 2)
+        """the training steps the polish fits and the scales are set on (all of them on a small log)"""
         if self.train.rows < 10 or self.validation.rows < 1:
             raise LfblError(
                 f"the log has {self.train.rows} usable training and {self.validation.rows} validation steps "
                 "(steps above the speed guard with a successor): collect more or longer episodes"
             )
         self.target_map = target_map(config.target, log.dt)
-        z = self.train.phi[:, len(FRAME) :].numpy()
+        z = self.sample.phi[:, len(FRAME) :].numpy()
         z_std = z.std(axis=0)
         torch.manual_seed(config.seed)
         self.module = ForwardCorrection(
@@ -92,10 +136,11 @@ class DirectTrainer:
             np.where(z_std > 1e-9, z_std, 1.0),
             np.ones(2),
         ).double()
-        self.module.b_scale.copy_(torch.as_tensor(residual_scale(self.module, self.train, self.target_map)))
+        self.module.b_scale.copy_(torch.as_tensor(residual_scale(self.module, self.sample, self.target_map)))
         with torch.no_grad():  # the nominal controller's loss: the v it implies for the applied u
-            for data in (self.train, self.validation):
-                data.nominal = float(step_losses(self.module, data, self.target_map).mean())
+            for rows in (self.sample, self.validation):
+                rows.nominal = float(step_losses(self.module, rows, self.target_map).mean())
+        self.train.nominal = self.sample.nominal
         self.optimizer = torch.optim.Adam(self.module.parameters(), lr=config.lr)
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, factor=0.3, patience=config.patience
@@ -128,7 +173,7 @@ class DirectTrainer:
 
         correction = PolicyStructured(feature_names(self.config), policy, np.ones(6))
         controller = with_correction(model_of(self.log), controller_of(self.log), correction)
-        steps, log = self.heldout_steps, self.log
+        steps, log = self.curve_steps, self.log
         if plant_kind(log.plant_kind).simulated:
             return float(np.mean(one_step_loss(controller, plant_of(log), steps, log.dt, limits_of(log))))
         return float(np.nanmean(offline_losses(controller, steps, log.episodes, log.dt)[0]))
@@ -142,11 +187,11 @@ class DirectTrainer:
             )
 
     def _epoch(self) -> float:
-        c, data = self.config, self.train
-        order = torch.randperm(data.rows, generator=self.generator)
+        c = self.config
+        data = self.train.epoch(self.epoch, c.epoch_rows, self.generator, c.seed)
         total = 0.0
         for start in range(0, data.rows, c.batch_size):
-            rows = order[start : start + c.batch_size]
+            rows = slice(start, start + c.batch_size)
             batch = Steps(data.phi[rows], data.u[rows], data.target[rows], data.nominal)
             objective = self._objective(batch)
             if not torch.isfinite(objective):
@@ -157,7 +202,7 @@ class DirectTrainer:
             self.optimizer.zero_grad()
             objective.backward()
             self.optimizer.step()
-            total += float(objective.detach()) * len(rows)
+            total += float(objective.detach()) * len(batch.u)
         return total / data.rows
 
     def _save(self) -> None:
@@ -223,7 +268,7 @@ class DirectTrainer:
     @property
     def steps(self) -> int:
         """Adam's gradient steps so far (the learning curve's axis, as SAC's)."""
-        return self.epoch * -(-self.train.rows // self.config.batch_size)
+        return self.epoch * -(-min(self.train.rows, self.config.epoch_rows) // self.config.batch_size)
 
     def _done(self) -> bool:
         return self.epoch >= self.config.max_epochs or self.cuts_since_best >= 3
@@ -274,7 +319,7 @@ class DirectTrainer:
                 self._metrics(train_loss, loss, lr_before)
                 self._save()
                 bar.update()
-                bar.set_postfix(validation=f"{loss:.4f}× nominal")
+                bar.set_postfix(validation=f"{loss:.4g}× nominal")
 
     def _metrics(self, objective: float, validation: float, lr: float, first: bool = False) -> None:
         """One metrics.csv row: an epoch's (lr: the rate it ran at), or the polish's (lr: nan)."""
@@ -308,9 +353,11 @@ class DirectTrainer:
             line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-15,
         )  # fmt: skip
 
+        rows = self.sample
+
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
-            objective = self._objective(self.train)
+            objective = self._objective(rows)
             objective.backward()
             return objective
 
@@ -318,7 +365,7 @@ class DirectTrainer:
         loss = self.validation_loss()
         self.wall += time.perf_counter() - began
         with torch.no_grad():
-            objective = float(self._objective(self.train))
+            objective = float(self._objective(rows))
         self._metrics(objective, loss, float("nan"))
         if np.isfinite(loss) and loss < self.best["loss"]:
             self.polished = {"loss": loss, "state": self._state_dict()}
@@ -353,7 +400,7 @@ class DirectTrainer:
             }
             self.run_dir.write_json(name, spec)
         with torch.no_grad():
-            min_det = self.module.min_det(self.train.phi)
+            min_det = self.module.min_det(self.sample.phi)
         return {
             "epochs": self.epoch,
             "selected_epoch": int(self.best["epoch"]),

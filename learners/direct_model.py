@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
@@ -79,10 +80,17 @@ class DirectConfig:
     batch_size: Annotated[int, Domain(ge=1, le=1_000_000)] = 512
     """rows per gradient step"""
     max_epochs: Annotated[int, Domain(ge=1, le=100_000)] = 300
-    """passes over the training steps at most"""
+    """epochs at most"""
+    epoch_rows: Annotated[int, Domain(ge=1, le=10**9)] = 65_536
+    """training steps an epoch draws: a pass over them all, or on a larger log this many (the next
+    slice of a shuffled pass), so the defaults cost at most 300 × 128 gradient steps on a log of any
+    size (a log of 10⁵ steps trains 64,000 of them: a pass an epoch, as before)"""
     polish_iterations: Annotated[int, Domain(ge=0, le=100_000)] = 300
-    """L-BFGS iterations on the whole training set after the last epoch (0: none); kept only where
-    the validation loss improves"""
+    """L-BFGS iterations on the training steps after the last epoch (0: none); kept only where the
+    validation loss improves"""
+    polish_rows: Annotated[int, Domain(ge=1, le=10**9)] = 262_144
+    """training steps the L-BFGS polish fits: all of them, or a seeded sample this large on a
+    larger log (each iteration is a pass over them)"""
     patience: Annotated[int, Domain(ge=1, le=10_000)] = 8
     """epochs without a better validation loss before the learning rate is cut (×0.3); training stops
     after three cuts without improvement"""
@@ -240,6 +248,73 @@ class Steps:
     @property
     def rows(self) -> int:
         return len(self.u)
+
+    def gathered(self, rows: torch.Tensor) -> Steps:
+        return Steps(self.phi[rows], self.u[rows], self.target[rows], self.nominal)
+
+    def epoch(self, index: int, size: int, generator: torch.Generator, seed: int) -> Steps:
+        """The rows of epoch ``index`` in the order it takes them: all rows shuffled by ``generator``
+        where there are at most ``size`` of them, else the epoch's slice of a shuffled pass (each
+        pass shuffled by ``seed`` and its number, so a resumed run takes the same rows)."""
+        if self.rows <= size:
+            return self.gathered(torch.randperm(self.rows, generator=generator))
+        per_pass = -(-self.rows // size)
+        shuffle = torch.Generator().manual_seed(seed * 1_000_003 + index // per_pass)
+        order = torch.randperm(self.rows, generator=shuffle)
+        slot = index % per_pass
+        return self.gathered(order[slot * size : (slot + 1) * size])
+
+    def sample(self, size: int, seed: int) -> Steps:
+        """All rows, or a seeded random ``size`` of them where there are more."""
+        if self.rows <= size:
+            return self
+        return self.gathered(torch.randperm(self.rows, generator=torch.Generator().manual_seed(seed))[:size])
+
+
+class DiskSteps:
+    """Training steps in a file of float64 rows (φ, u, target), for a log larger than memory: written
+    a frame at a time, read back an epoch at a time as random blocks of :attr:`BLOCK` consecutive
+    rows, shuffled together (the batches of an epoch mix 64 places of the log at the defaults)."""
+
+    BLOCK = 1024
+
+    def __init__(self, path: Path, features: int) -> None:
+        self.path, self.features = path, features
+        self.width = features + 4
+        self.rows = 0
+        self.nominal = float("nan")
+        self._file = path.open("wb")
+
+    def append(self, data: Steps) -> None:
+        np.hstack([data.phi.numpy(), data.u.numpy(), data.target.numpy()]).tofile(self._file)
+        self.rows += data.rows
+
+    def done(self) -> DiskSteps:
+        """Close the file for writing; the store is ready to read."""
+        self._file.close()
+        return self
+
+    def _blocks(self, size: int, rng: np.random.Generator) -> Steps:
+        count = -(-self.rows // self.BLOCK)
+        chosen = np.sort(rng.choice(count, size=min(count, -(-size // self.BLOCK)), replace=False))
+        with self.path.open("rb") as f:
+            parts = []
+            for block in chosen:
+                f.seek(int(block) * self.BLOCK * self.width * 8)
+                parts.append(np.fromfile(f, dtype=np.float64, count=self.BLOCK * self.width))
+        rows = np.concatenate(parts).reshape(-1, self.width)
+        rows = torch.as_tensor(rows[rng.permutation(len(rows))[:size]])
+        f = self.features
+        return Steps(rows[:, :f], rows[:, f : f + 2], rows[:, f + 2 :], self.nominal)
+
+    def epoch(self, index: int, size: int, generator: torch.Generator, seed: int) -> Steps:
+        """``size`` rows of random blocks, seeded by ``seed`` and the epoch (``generator`` unused:
+        a resumed run takes the same rows)."""
+        return self._blocks(size, np.random.default_rng([seed, index]))
+
+    def sample(self, size: int, seed: int) -> Steps:
+        """All rows (where they fit ``size``), or ``size`` rows of random blocks."""
+        return self._blocks(min(size, self.rows), np.random.default_rng([seed, 2**31]))
 
 
 def tensors(

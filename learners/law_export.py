@@ -185,7 +185,7 @@ def write_law(correction: Path | None, log_path: Path, out: Path, overwrite: boo
     from collectors.control.corrections import learned_controller
     from collectors.control.features import correction_state, has_lag_state, has_measured
     from learners.evaluate import controller_of, model_of
-    from learners.run_learner import read_learning_log
+    from learners.learning_log import read_learning_log
     from lfbl_data.files import check_output
 
     check_output(out, overwrite)

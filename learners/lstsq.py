@@ -76,6 +76,95 @@ def achieved_acceleration(
     return (position * axis_b[0] + velocity * axis_b[1]) / (axis_b @ axis_b)
 
 
+class LstsqProblem:
+    """The least-squares problem of a log, added to a frame of steps at a time, so a log larger than
+    memory is fitted a file at a time with the same weights as in one piece.
+
+    Each :meth:`add` folds its rows into the triangular factor R of [design | target] (a streaming QR:
+    R of [R; D_k | T_k]), which holds everything the solve needs: DᵀD = RᵀR, Dᵀt and the residual.
+    Solving from R on unit-norm columns is the same problem :func:`~lfbl_data.linear.scaled_lstsq`
+    solves on the whole design, with the accuracy of a QR, not the squared condition of the normal
+    equations.
+    """
+
+    def __init__(
+        self, model: BicycleParams, dt: float, config: LstsqConfig, controller: ControllerConfig | None = None
+    ) -> None:
+        self.model, self.dt, self.config = model, dt, config
+        self.controller = controller or ControllerConfig()
+        self.rows = 0
+        self.weights: np.ndarray | None = None
+        self.factor = np.zeros((0, 3 * len(config.features) + 2))
+
+    def rows_of(
+        self, steps: pl.DataFrame, episodes: pl.DataFrame
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(correction states, design, target) of the usable rows of ``steps`` (speed guard off, a
+        successor in the log)."""
+        accel = achieved_acceleration(steps, episodes, self.dt, self.config.target)
+        usable = np.isfinite(accel).all(axis=1) & ~steps["speed_guard"].to_numpy()
+        x = correction_state(steps)[usable]
+        u = steps.select(columns("u")).to_numpy()[usable]
+        accel = accel[usable]
+        offset, gain, _ = nominal_terms(x, self.model, self.controller.speed_floor)
+        target = u - offset - np.einsum("nij,nj->ni", gain, accel)
+        phi = features(self.config.features, x)
+        return x, np.hstack([phi, phi * accel[:, :1], phi * accel[:, 1:]]), target
+
+    def add(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> None:
+        """Fold the usable rows of ``steps`` (whole episodes) into the factor."""
+        _, design, target = self.rows_of(steps, episodes)
+        self.rows += len(design)
+        stacked = np.vstack([self.factor, np.hstack([design, target])])
+        self.factor = np.linalg.qr(stacked, mode="r") if len(stacked) else self.factor
+
+    def solve(self) -> LinearStructuredCorrection:
+        """The fitted correction.
+
+        Raises:
+            LfblError: fewer usable rows than unknowns.
+        """
+        f = len(self.config.features)
+        if self.rows < 3 * f:
+            raise LfblError(
+                f"the log has only {self.rows} usable steps for {3 * f} unknowns per channel: "
+                "collect more (or longer) episodes, or fit fewer features"
+            )
+        r_design, r_target = self.factor[: 3 * f, : 3 * f], self.factor[: 3 * f, 3 * f :]
+        self.weights = weights = scaled_lstsq(r_design, r_target, self.config.ridge)  # (3F, 2): channels
+        w_offset = weights[:f].T  # (2, F)
+        w_gain = np.stack([weights[f : 2 * f].T, weights[2 * f :].T], axis=1)  # (2 rows i, 2 cols j, F)
+        return LinearStructuredCorrection(tuple(self.config.features), w_offset, w_gain)
+
+
+class FitStatistics:
+    """The residual and the determinant ratio of a solved problem's correction over its training
+    steps, added a frame at a time (the median ratio of every ``stride``-th row: exact at stride 1)."""
+
+    def __init__(
+        self, problem: LstsqProblem, correction: LinearStructuredCorrection, stride: int = 1
+    ) -> None:
+        self.problem, self.correction, self.stride = problem, correction, stride
+        self.squares, self.count, self.ratios = 0.0, 0, []
+
+    def add(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> None:
+        x, design, target = self.problem.rows_of(steps, episodes)
+        residual = target - design @ self.problem.weights
+        self.squares += float(np.sum(residual**2))
+        self.count += residual.size
+        _, gain, _ = nominal_terms(x, self.problem.model, self.problem.controller.speed_floor)
+        ratio = np.abs(np.linalg.det(gain + self.correction(x)[1]) / np.linalg.det(gain))
+        self.ratios.append(ratio[:: self.stride])
+
+    def as_dict(self) -> dict:
+        ratio = np.concatenate(self.ratios) if self.ratios else np.array([np.nan])
+        return {
+            "residual_rms": float(np.sqrt(self.squares / max(self.count, 1))),
+            "min_det_ratio": float(ratio.min()),
+            "median_det_ratio": float(np.median(ratio)),
+        }
+
+
 def fit_lstsq(
     steps: pl.DataFrame,
     episodes: pl.DataFrame,
@@ -86,33 +175,9 @@ def fit_lstsq(
 ) -> tuple[LinearStructuredCorrection, dict]:
     """Fit the correction on ``steps``; returns it and fit statistics (rows used, seconds, residual)."""
     began = time.perf_counter()
-    controller = controller or ControllerConfig()
-    accel = achieved_acceleration(steps, episodes, dt, config.target)
-    usable = np.isfinite(accel).all(axis=1) & ~steps["speed_guard"].to_numpy()
-    x = correction_state(steps)[usable]
-    u = steps.select(columns("u")).to_numpy()[usable]
-    accel = accel[usable]
-    if len(x) < 3 * len(config.features):
-        raise LfblError(
-            f"the log has only {len(x)} usable steps for {3 * len(config.features)} unknowns per channel: "
-            "collect more (or longer) episodes, or fit fewer features"
-        )
-    offset, gain, _ = nominal_terms(x, model, controller.speed_floor)
-    target = u - offset - np.einsum("nij,nj->ni", gain, accel)
-    phi = features(config.features, x)
-    design = np.hstack([phi, phi * accel[:, :1], phi * accel[:, 1:]])
-    weights = scaled_lstsq(design, target, config.ridge)  # (3F, 2): columns are input channels
-    f = len(config.features)
-    w_offset = weights[:f].T  # (2, F)
-    w_gain = np.stack([weights[f : 2 * f].T, weights[2 * f :].T], axis=1)  # (2 rows i, 2 cols j, F)
-    residual = target - design @ weights
-    correction = LinearStructuredCorrection(tuple(config.features), w_offset, w_gain)
-    ratio = np.abs(np.linalg.det(gain + correction(x)[1]) / np.linalg.det(gain))
-    stats = {
-        "rows": len(x),
-        "fit_seconds": time.perf_counter() - began,
-        "residual_rms": float(np.sqrt(np.mean(residual**2))),
-        "min_det_ratio": float(ratio.min()),
-        "median_det_ratio": float(np.median(ratio)),
-    }
-    return correction, stats
+    problem = LstsqProblem(model, dt, config, controller)
+    problem.add(steps, episodes)
+    correction = problem.solve()
+    stats = FitStatistics(problem, correction)
+    stats.add(steps, episodes)
+    return correction, {"rows": problem.rows, "fit_seconds": time.perf_counter() - began, **stats.as_dict()}

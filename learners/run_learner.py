@@ -7,58 +7,22 @@ evaluation.json) and returns the evaluation (nominal, learned and oracle on held
 from __future__ import annotations
 
 import json
-import warnings
+import sys
 from pathlib import Path
+
+import polars as pl
 
 from collectors.control.controller import LinearizingController
 from collectors.control.corrections import learned_controller
 from collectors.control.features import has_lag_state, has_measured
 from collectors.plants.registry import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
+from learners.learning_log import read_learning_log, streamed_log
 from learners.offline import GAIN_LIMIT, input_gain, offline_scores
-from lfbl_data import Log, read_log
+from learners.streamed import MEMORY_GB
+from lfbl_data import Log
 from lfbl_data.errors import LfblError
 from lfbl_data.files import sha256_of, write_text
-
-
-def read_learning_log(path: Path, prog: str = "lfbl-learn", pedal_holds: bool = False) -> Log:
-    """Read a log (a file or a folder of them), printing any salvage warning, and a ``.part`` file's
-    (a collector killed or still writing), as one line on stderr.
-
-    Raises:
-        LfblError: the log was driven with random pedal holds (``pedal_holds``) and ``pedal_holds`` is
-            False: on those holds the car answered the random pedal, not the law's u.
-    """
-    import sys
-    import tomllib
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        log = read_log(path)
-    share = 0.0
-    if log.plant_kind == "carracing" and log.run.config:
-        try:
-            share = tomllib.loads(log.run.config).get("pedal_holds", 0.0)
-        except tomllib.TOMLDecodeError:
-            pass  # another version's settings: nothing to refuse on
-    if share and not pedal_holds:
-        raise LfblError(
-            f"{path} was driven with pedal_holds = {share}: on those holds a random pedal, not the "
-            "linearizing law's u, drove the car, so its steps do not measure the law; fit the pedal net "
-            "on it (lfbl-learn preprocess), and learn corrections from a log collected without pedal_holds"
-        )
-    path = Path(path)
-    parts = sorted(path.glob("*.mcap.part")) if path.is_dir() else [path] * path.name.endswith(".part")
-    lines = [str(w.message) for w in caught]
-    if parts:
-        lines.append(
-            f"{parts[0]}{f' and {len(parts) - 1} more' if len(parts) > 1 else ''}: a .part file is a log "
-            "whose collector was killed or is still writing it; learning from the episodes it holds now "
-            "(rescue it with lfbl-collect recover PART OUT.mcap, or wait for the collector to finish)"
-        )
-    for line in lines:
-        print(f"{prog}: warning: {line}", file=sys.stderr)
-    return log
 
 
 def check_tasks(log: Log, tasks: tuple) -> None:
@@ -77,32 +41,38 @@ DRIVE_IT = "lfbl-collect carracing --policy stack --controller DIR (make e3 does
 
 
 def run_lstsq(
-    config, log_path: Path, out: Path, quiet: bool = False, tasks: tuple = (), overwrite: bool = False
+    config,
+    log_path: Path,
+    out: Path,
+    quiet: bool = False,
+    tasks: tuple = (),
+    overwrite: bool = False,
+    memory_gb: float = MEMORY_GB,
 ) -> dict:
     """Fit the least-squares correction (a :class:`~learners.lstsq.LstsqConfig`) and evaluate it
     (on E1 and on ``tasks``, :class:`collectors.collection.tasks.TaskFile`, where the plant is simulated);
-    ``overwrite`` replaces a run already in ``out``."""
-    from collectors.control.coverage import data_coverage
+    ``overwrite`` replaces a run already in ``out``. A folder larger than ``memory_gb`` allows is
+    fitted a file at a time (:mod:`learners.streamed`), to the same weights."""
+    from learners import streamed
     from learners.learner_folder import RunDir
-    from learners.lstsq import fit_lstsq
 
     run = RunDir(out)
     run.check_new("lstsq", overwrite)  # before the work, not after it
-    log = read_learning_log(log_path)
-    check_tasks(log, tasks)
-    train, heldout = split_episodes(log, config.holdout, config.split_seed)
-    model = model_of(log)
-    config = resolved_target(config, log)
-    correction, stats = fit_lstsq(train, log.episodes, model, log.dt, config, controller_of(log))
+    if streamed.streams(log_path, memory_gb):
+        with streamed_log(log_path, not quiet) as files:
+            check_tasks(files.log(pl.DataFrame()), tasks)
+            fit = streamed.fitted_lstsq(resolved_target(config, files), files, memory_gb, not quiet)
+    else:
+        fit = _lstsq_in_memory(config, read_learning_log(log_path, progress=not quiet), tasks)
+    log, heldout, config, correction, stats, coverage = fit
     with run.cleaned_on_failure():
         run.start("lstsq", overwrite)
         run.write_json("inputs.json", log_inputs(log_path, "lstsq"))
         run.write_config(config, log=str(log_path))
-        coverage = data_coverage(train).to_json()
         run.write_json(
             "correction.json", {**correction.to_json(), "fitted_for": fitted_for(log), "coverage": coverage}
         )
-        learned = LinearizingController(model, controller_of(log), correction=correction)
+        learned = LinearizingController(model_of(log), controller_of(log), correction=correction)
         evaluation = with_warnings(
             {**evaluate(learned, log, heldout, tasks), "fit": stats},
             *lstsq_warnings(stats),
@@ -120,6 +90,17 @@ def run_lstsq(
             f"in {stats['fit_seconds']:.2f} s; wrote {run.correction}"
         )
     return evaluation
+
+
+def _lstsq_in_memory(config, log: Log, tasks: tuple):
+    from collectors.control.coverage import data_coverage
+    from learners.lstsq import fit_lstsq
+
+    check_tasks(log, tasks)
+    train, heldout = split_episodes(log, config.holdout, config.split_seed)
+    config = resolved_target(config, log)
+    correction, stats = fit_lstsq(train, log.episodes, model_of(log), log.dt, config, controller_of(log))
+    return log, heldout, config, correction, stats, data_coverage(train).to_json()
 
 
 def lstsq_warnings(stats: dict) -> list[str]:
@@ -361,15 +342,39 @@ def run_direct(
     quiet: bool = False,
     tasks: tuple = (),
     overwrite: bool = False,
+    memory_gb: float = MEMORY_GB,
 ) -> dict:
     """Fit the direct-LFBL correction (a :class:`~learners.direct_model.DirectConfig`) in ``out``, or continue
-    it (``resume``), then evaluate it like every learner; ``overwrite`` replaces a run in ``out``."""
+    it (``resume``), then evaluate it like every learner; ``overwrite`` replaces a run in ``out``. A
+    folder larger than ``memory_gb`` allows is trained on a file at a time (:mod:`learners.streamed`)."""
+    import tempfile
+
+    from learners import streamed
+    from learners.direct_model import resolved
+
+    log_path = _checkpointed_path("direct", log_path, out, resume, overwrite)
+    if not streamed.streams(log_path, memory_gb):
+        log = read_learning_log(log_path, progress=not quiet)
+        return _run_direct(config, log, log_path, out, None, resume, quiet, tasks, overwrite)
+    with (
+        streamed_log(log_path, not quiet) as files,
+        tempfile.TemporaryDirectory(prefix="lfbl-rows-") as spool,
+    ):
+        check_tasks(files.log(pl.DataFrame()), tasks)
+        config = resolved(config, files.log(next(files.frames())))
+        data = streamed.direct_data(config, files, memory_gb, not quiet, Path(spool))
+        log = files.log(data.heldout_steps)
+        return _run_direct(config, log, log_path, out, data, resume, quiet, tasks, overwrite)
+
+
+def _run_direct(config, log: Log, log_path: Path, out: Path, data, resume, quiet, tasks, overwrite) -> dict:
     from learners.direct import DirectTrainer
 
-    log_path, log = _checkpointed_log("direct", log_path, out, resume, overwrite)
     check_tasks(log, tasks)
-    trainer = DirectTrainer(config, log, out)
+    trainer = DirectTrainer(config, log, out, data)
     inputs = None if resume else log_inputs(log_path, "direct")
+    if not quiet:
+        print(budget_line(trainer), file=sys.stderr)
     with trainer.run_dir.cleaned_on_failure():
         result = trainer.run(resume=resume, progress=not quiet, inputs=inputs, overwrite=overwrite)
         if not quiet:
@@ -381,9 +386,20 @@ def run_direct(
         return _evaluated(trainer, log, tasks, result, "direct")
 
 
-def _checkpointed_log(
-    learner: str, log_path: Path | None, out: Path, resume: bool, overwrite: bool
-) -> tuple[Path, Log]:
+def budget_line(trainer) -> str:
+    """What a direct run's defaults chose for this log's size: epochs, rows each, gradient steps."""
+    c, rows = trainer.config, trainer.train.rows
+    per_epoch = min(rows, c.epoch_rows)
+    steps = -(-per_epoch // c.batch_size)
+    drawn = "every one" if per_epoch == rows else f"{per_epoch:,} of them (epoch_rows)"
+    return (
+        f"lfbl-learn direct: {rows:,} training steps; an epoch draws {drawn}: at most {c.max_epochs} "
+        f"epochs of {steps:,} gradient steps ({c.max_epochs * steps:,}), stopping early on "
+        f"{trainer.validation.rows:,} validation steps"
+    )
+
+
+def _checkpointed_path(learner: str, log_path: Path | None, out: Path, resume: bool, overwrite: bool) -> Path:
     """The log of a learner that checkpoints: the one a resumed run began on, or a new run's (its
     folder checked before the log is read)."""
     from learners.learner_folder import RunDir
@@ -394,7 +410,14 @@ def _checkpointed_log(
         RunDir(out).check_new(learner, overwrite)
     if log_path is None:
         raise FileNotFoundError(f"lfbl-learn {learner} needs a log to learn from")
-    return log_path, read_learning_log(log_path)
+    return log_path
+
+
+def _checkpointed_log(
+    learner: str, log_path: Path | None, out: Path, resume: bool, overwrite: bool, progress: bool = False
+) -> tuple[Path, Log]:
+    log_path = _checkpointed_path(learner, log_path, out, resume, overwrite)
+    return log_path, read_learning_log(log_path, progress=progress)
 
 
 def _evaluated(trainer, log: Log, tasks: tuple, result: dict, learner: str) -> dict:
@@ -428,18 +451,27 @@ def run_sac(
     tasks: tuple = (),
     on_evaluation=None,
     overwrite: bool = False,
+    memory_gb: float = MEMORY_GB,
 ) -> dict:
     """Train SAC (a :class:`~learners.sac_config.SACConfig`) in ``out``, or continue it (``resume``: the log
     is the one the run recorded in inputs.json), then evaluate the exported correction;
-    ``on_evaluation`` gets each evaluation's metrics row as training goes."""
+    ``on_evaluation`` gets each evaluation's metrics row as training goes. From a folder larger than
+    ``memory_gb`` allows, SAC learns from a seeded sample of its training episodes
+    (:func:`learners.streamed.sac_split`)."""
+    from learners import streamed
     from learners.sac import Trainer
     from learners.sac_config import refuse_unread
 
     if not resume:
         refuse_unread(config)
-    log_path, log = _checkpointed_log("sac", log_path, out, resume, overwrite)
+    log_path = _checkpointed_path("sac", log_path, out, resume, overwrite)
+    if streamed.streams(log_path, memory_gb):
+        with streamed_log(log_path, not quiet) as files:
+            log, split = streamed.sac_split(config, files, memory_gb, not quiet)
+    else:
+        log, split = read_learning_log(log_path, progress=not quiet), None
     check_tasks(log, tasks)
-    trainer = Trainer(config, log, out)
+    trainer = Trainer(config, log, out, split)
     inputs = None if resume else log_inputs(log_path, "sac")
     with trainer.run_dir.cleaned_on_failure():
         result = trainer.run(

@@ -97,12 +97,14 @@ class CheckpointError(LfblError):
 class Trainer:
     """One SAC run in one folder; :meth:`run` trains from step 0 or from the folder's checkpoint."""
 
-    def __init__(self, config: SACConfig, log: Log, out: Path) -> None:
+    def __init__(self, config: SACConfig, log: Log, out: Path, split: tuple | None = None) -> None:
+        """``split``: (training steps, held-out steps) drawn elsewhere (from a log read a file at a
+        time); by default split from ``log``."""
         self.config = config
         self.log = log
         self.run_dir = RunDir(out)
         self.checkpoint = self.run_dir.path / "checkpoints" / "latest"
-        self.train_steps, heldout = split_episodes(log, config.holdout, config.split_seed)
+        self.train_steps, heldout = split or split_episodes(log, config.holdout, config.split_seed)
         self.coverage = data_coverage(self.train_steps)
         recorded = plant_kind(log.plant_kind).evaluation == "offline"
         problem = resolved_problem(config.problem, recorded, self.train_steps, log.episodes, log.dt)

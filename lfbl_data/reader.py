@@ -1,7 +1,7 @@
 """Read lfbl MCAP logs into polars frames, salvaging files that a crash cut short.
 
-:func:`read_log` reads one file (its records checked and decoded by :mod:`lfbl_data.records`), a
-folder of logs of one run as one log, and keeps a Parquet copy of what it read in a cache folder.
+:func:`read_log_file` reads one file (its records checked and decoded by :mod:`lfbl_data.records`)
+and keeps a Parquet copy of what it read in a cache folder; :mod:`lfbl_data.folder` reads a folder.
 """
 
 from __future__ import annotations
@@ -75,13 +75,12 @@ class Log:
         return self.run.dt
 
 
-def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
-    """Read one lfbl log, or a folder of logs of one plant as one log.
+def read_log_file(path: str | Path, cache_dir: str | Path | None = None) -> Log:
+    """Read one lfbl log file (:func:`lfbl_data.folder.read_log` reads a file or a folder).
 
     Args:
         path: an ``.mcap`` file written by :class:`~lfbl_data.writer.LogWriter` (a ``.part`` file left
-            by a killed collector is read too, with a :class:`LogSalvageWarning`), or a folder whose
-            ``*.mcap`` (and ``*.mcap.part``) files are read as one log (see :func:`read_log_folder`).
+            by a killed collector is read too, with a :class:`LogSalvageWarning`).
         cache_dir: where to keep a Parquet copy of the decoded frames; it is used while the log's size
             and modification time are unchanged and rebuilt otherwise. Cut files are never cached.
 
@@ -89,8 +88,6 @@ def read_log(path: str | Path, cache_dir: str | Path | None = None) -> Log:
         LogFormatError: the file is not an lfbl log, or holds a topic the format does not know.
     """
     path = Path(path)
-    if path.is_dir():
-        return read_log_folder(path, cache_dir)
     check_source_file(path)
     if cache_dir is not None and (blocker := file_in_the_way(Path(cache_dir))) is not None:
         raise NotADirectoryError(f"the cache folder {cache_dir} cannot be made: {blocker} is a file")
@@ -129,104 +126,6 @@ def recovered_losses(recovered: dict[str, str]) -> str | None:
         "or stretch(es): every episode it holds is whole, but what those held besides (an imported "
         "source's raw messages) is not in this file"
     )
-
-
-SAME_RUN_KEYS = ("plant_kind", "dt", "plant", "model")
-"""``lfbl.run`` metadata that every file of a folder read as one log must share."""
-
-
-def read_log_folder(folder: Path, cache_dir: str | Path | None = None) -> Log:
-    """Read every log in ``folder`` (not its subfolders) as one log, e.g. the per-worker files of a
-    fanned-out collection.
-
-    Episode numbers are kept when the files' numbers do not overlap (a fan-out numbers its episodes
-    across files) and renumbered file after file otherwise. ``episodes`` gains a ``source`` column (the
-    file name); ``metadata`` is the first file's, plus ``lfbl.sources`` listing the files.
-
-    Raises:
-        LogFormatError: the files were recorded with different plants, models or steps.
-    """
-    files = sorted(folder.glob("*.mcap")) + sorted(folder.glob("*.mcap.part"))
-    if not files:
-        raise FileNotFoundError(f"log folder '{folder}' holds no .mcap files")
-    files, logs = _readable_logs(files, cache_dir)
-    first = logs[0].metadata.get("lfbl.run", {})
-    for f, log in zip(files[1:], logs[1:], strict=True):
-        run = log.metadata.get("lfbl.run", {})
-        for key in SAME_RUN_KEYS:
-            if run.get(key) != first.get(key):
-                raise LogFormatError(
-                    f"{f.name} was recorded with {key} = {run.get(key)} but {files[0].name} with "
-                    f"{first.get(key)}: a folder is read as one log of one plant, so keep each plant "
-                    "setting in a folder of its own"
-                )
-    ids = [
-        set(log.steps["episode"].unique().to_list()) | set(log.episodes["episode"].to_list()) for log in logs
-    ]
-    overlap = sum(len(i) for i in ids) != len(set().union(*ids))
-    steps, episodes, tracks, partial, lost = [], [], [], [], []
-    offset = 0
-    for f, log, numbers in zip(files, logs, ids, strict=True):
-        shift = pl.col("episode") + offset if overlap else pl.col("episode")
-        steps.append(log.steps.with_columns(shift))
-        episodes.append(log.episodes.with_columns(shift, pl.lit(f.name).alias("source")))
-        tracks.append(log.tracks.with_columns(shift))
-        partial += [e + (offset if overlap else 0) for e in log.salvage.partial_episodes]
-        lost += [e + (offset if overlap else 0) for e in log.salvage.lost_episodes]
-        offset += max(numbers, default=-1) + 1
-    reports = [log.salvage for log in logs]
-    salvage = SalvageReport(
-        file_size=sum(r.file_size for r in reports),
-        bytes_read=sum(r.bytes_read for r in reports),
-        complete=all(r.complete for r in reports),
-        records=sum(r.records for r in reports),
-        partial_episodes=sorted(partial),
-        lost_episodes=sorted(lost),
-        damage=[f"{f.name}: {d}" for f, r in zip(files, reports, strict=True) for d in r.damage],
-        bad_indexes=[at for r in reports for at in r.bad_indexes],
-        unindexed=sum(r.unindexed for r in reports),
-    )
-    metadata = {**logs[0].metadata, "lfbl.sources": {"files": json.dumps([f.name for f in files])}}
-    return Log(
-        steps=_in_order(pl.concat(steps, rechunk=False)),
-        episodes=pl.concat(episodes).sort("episode", maintain_order=True),
-        metadata=metadata,
-        salvage=salvage,
-        tracks=pl.concat(tracks).sort("episode", maintain_order=True),
-    )
-
-
-def _readable_logs(files: list[Path], cache_dir) -> tuple[list[Path], list[Log]]:
-    """The folder's files that read as lfbl logs, and their logs; one that does not (another
-    program's file, or one damaged past reading) is skipped with a warning naming it, so one bad file
-    of many does not lose the rest.
-
-    Raises:
-        LogFormatError: no file of the folder reads (the first one's reason).
-    """
-    kept, logs, refused = [], [], []
-    for f in files:
-        try:
-            logs.append(read_log(f, cache_dir))
-            kept.append(f)
-        except (LogFormatError, FileNotFoundError, IsADirectoryError) as err:  # a dangling link, a folder
-            refused.append((f, err))
-    if not logs:
-        raise refused[0][1]
-    for f, err in refused:
-        warnings.warn(
-            f"skipped {f.name}, which does not read as an lfbl log: {err}", LogSalvageWarning, stacklevel=3
-        )
-    return kept, logs
-
-
-def _in_order(steps: pl.DataFrame) -> pl.DataFrame:
-    """The steps by episode, then step; sorted (a copy of every column) only where the files' episodes
-    interleave: a fan-out's files hold consecutive episode ranges, so their concatenation is in order."""
-    episode, step = steps["episode"], steps["step"]
-    new_episode = episode.diff().fill_null(1)
-    ordered = ((new_episode > 0) | ((new_episode == 0) & (step.diff().fill_null(1) > 0))).all()
-    return steps if ordered else steps.sort("episode", "step", maintain_order=True)
 
 
 def _fingerprint(path: Path) -> str:

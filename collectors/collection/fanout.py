@@ -79,8 +79,10 @@ def plan_jobs(
     workers: int,
     out: Path,
     overwrite: bool = False,
+    file_episodes: int | None = None,
 ) -> list[CollectJob]:
-    """Split the run into ``workers`` shares per setting (one setting unless ``vary`` names some).
+    """Split the run into ``workers`` shares per setting (one setting unless ``vary`` names some), or
+    more where a share would hold more than ``file_episodes`` episodes (each share is one file).
     Every share's output is checked here, before any worker starts (no half-made folder of files)."""
     settings = [dict(zip(vary, values, strict=True)) for values in itertools.product(*vary.values())]
     jobs = []
@@ -89,9 +91,11 @@ def plan_jobs(
         config = load_config(config_cls, config_file, [*overrides, *extra])  # refuse bad settings up front
         folder = out / ",".join(f"{k}={v}" for k, v in setting.items()) if setting else out
         shares = max(1, min(config.episodes, workers // len(settings) or 1))
+        if file_episodes is not None:
+            shares = max(shares, -(-config.episodes // file_episodes))
         bounds = [round(i * config.episodes / shares) for i in range(shares + 1)]
         for i, (first, last) in enumerate(itertools.pairwise(bounds)):
-            path = folder / f"part-{i:03d}.mcap"
+            path = folder / f"part-{i:0{max(3, len(str(shares - 1)))}d}.mcap"
             check_output(path, overwrite)
             jobs.append(
                 CollectJob(kind, config_file, (*overrides, *extra), path, first, last - first, overwrite)
