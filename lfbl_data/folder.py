@@ -212,8 +212,13 @@ def _read_files(path: Path, cache_dir, progress: bool, keep_steps: bool) -> list
     return reads
 
 
+BAR_FROM_FILES = 10
+"""A pass shows its progress bar over a folder of at least this many files (fewer read in moments)."""
+
+
 def _bar(total: int, progress: bool, what: str) -> tqdm:
-    return tqdm(total=total, unit="file", desc=what, disable=not progress or total < 2, file=sys.stderr)
+    shown = progress and total >= BAR_FROM_FILES
+    return tqdm(total=total, unit="file", desc=what, disable=not shown, file=sys.stderr)
 
 
 def _check_same_run(files: list[Path], logs: list[Log]) -> None:
