@@ -96,11 +96,9 @@ class LstsqProblem:
         self.weights: np.ndarray | None = None
         self.factor = np.zeros((0, 3 * len(config.features) + 2))
 
-    def rows_of(
-        self, steps: pl.DataFrame, episodes: pl.DataFrame
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(correction states, design, target) of the usable rows of ``steps`` (speed guard off, a
-        successor in the log)."""
+    def rows_of(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> tuple[np.ndarray, ...]:
+        """(correction states, the model's gains α_m, design, target) of the usable rows of ``steps``
+        (speed guard off, a successor in the log)."""
         accel = achieved_acceleration(steps, episodes, self.dt, self.config.target)
         usable = np.isfinite(accel).all(axis=1) & ~steps["speed_guard"].to_numpy()
         x = correction_state(steps)[usable]
@@ -109,14 +107,16 @@ class LstsqProblem:
         offset, gain, _ = nominal_terms(x, self.model, self.controller.speed_floor)
         target = u - offset - np.einsum("nij,nj->ni", gain, accel)
         phi = features(self.config.features, x)
-        return x, np.hstack([phi, phi * accel[:, :1], phi * accel[:, 1:]]), target
+        return x, gain, np.hstack([phi, phi * accel[:, :1], phi * accel[:, 1:]]), target
 
-    def add(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> None:
-        """Fold the usable rows of ``steps`` (whole episodes) into the factor."""
-        _, design, target = self.rows_of(steps, episodes)
+    def add(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> tuple[np.ndarray, ...]:
+        """Fold the usable rows of ``steps`` (whole episodes) into the factor; returns those rows
+        (:meth:`rows_of`), which :meth:`FitStatistics.add_rows` takes once the problem is solved."""
+        rows = _, _, design, target = self.rows_of(steps, episodes)
         self.rows += len(design)
         stacked = np.vstack([self.factor, np.hstack([design, target])])
         self.factor = np.linalg.qr(stacked, mode="r") if len(stacked) else self.factor
+        return rows
 
     def solve(self) -> LinearStructuredCorrection:
         """The fitted correction.
@@ -148,11 +148,14 @@ class FitStatistics:
         self.squares, self.count, self.ratios = 0.0, 0, []
 
     def add(self, steps: pl.DataFrame, episodes: pl.DataFrame) -> None:
-        x, design, target = self.problem.rows_of(steps, episodes)
+        self.add_rows(self.problem.rows_of(steps, episodes))
+
+    def add_rows(self, rows: tuple[np.ndarray, ...]) -> None:
+        """Add the rows :meth:`LstsqProblem.rows_of` gave."""
+        x, gain, design, target = rows
         residual = target - design @ self.problem.weights
         self.squares += float(np.sum(residual**2))
         self.count += residual.size
-        _, gain, _ = nominal_terms(x, self.problem.model, self.problem.controller.speed_floor)
         ratio = np.abs(np.linalg.det(gain + self.correction(x)[1]) / np.linalg.det(gain))
         self.ratios.append(ratio[:: self.stride])
 
@@ -176,8 +179,8 @@ def fit_lstsq(
     """Fit the correction on ``steps``; returns it and fit statistics (rows used, seconds, residual)."""
     began = time.perf_counter()
     problem = LstsqProblem(model, dt, config, controller)
-    problem.add(steps, episodes)
+    rows = problem.add(steps, episodes)
     correction = problem.solve()
     stats = FitStatistics(problem, correction)
-    stats.add(steps, episodes)
+    stats.add_rows(rows)
     return correction, {"rows": problem.rows, "fit_seconds": time.perf_counter() - began, **stats.as_dict()}

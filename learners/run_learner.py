@@ -413,13 +413,6 @@ def _checkpointed_path(learner: str, log_path: Path | None, out: Path, resume: b
     return log_path
 
 
-def _checkpointed_log(
-    learner: str, log_path: Path | None, out: Path, resume: bool, overwrite: bool, progress: bool = False
-) -> tuple[Path, Log]:
-    log_path = _checkpointed_path(learner, log_path, out, resume, overwrite)
-    return log_path, read_learning_log(log_path, progress=progress)
-
-
 def _evaluated(trainer, log: Log, tasks: tuple, result: dict, learner: str) -> dict:
     """The exported correction scored like every learner's, on every held-out step; written to
     evaluation.json last (a folder with it holds a finished run)."""
