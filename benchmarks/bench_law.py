@@ -3,6 +3,11 @@ against one call of the Python controller (numpy), same run, for the nominal law
 
     python benchmarks/bench_law.py --log LOG [--controller CORRECTION ...] [--calls 5000]
 
+A shared machine's speed drifts by 2× within minutes, so every callable is timed in turn, in 10 blocks
+of ``calls / 10`` calls, and the best block's median is printed; beside it, the runtime's own floor
+(a graph of one Identity node, the same inputs) and each graph's node count: at batch 1 a node costs
+about the same whatever it computes.
+
 Defaults: the fixture bicycle log and its nominal law (no learner needed); ``make tyres`` gives a
 recorded-car log and its corrections (``--log runs/tyres/logs/drives --controller
 runs/tyres/learn/direct``).
@@ -18,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime
 
 from collectors.control.corrections import learned_controller
@@ -40,15 +46,36 @@ def onnx_call(session, x: np.ndarray, v: np.ndarray) -> np.ndarray:
     return session.run(None, {"x": x, "v": v})[0]
 
 
-def per_call_us(fn, rows: list, calls: int) -> float:
-    """The median time [µs] of one call, over ``calls`` calls on the logged rows in turn."""
-    times = []
-    for i in range(calls):
-        x, v = rows[i % len(rows)]
-        began = time.perf_counter()
-        fn(x, v)
-        times.append(time.perf_counter() - began)
-    return statistics.median(times) * 1e6
+BLOCKS = 10
+
+
+def per_call_us(calls: dict, rows: list, count: int) -> dict[str, float]:
+    """Each callable's time [µs] of one call: the best over BLOCKS of the median of ``count / BLOCKS``
+    calls on the logged rows in turn, the callables timed block by block in turn."""
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(BLOCKS):
+        for name, fn in calls.items():
+            times = []
+            for i in range(max(1, count // BLOCKS)):
+                x, v = rows[i % len(rows)]
+                began = time.perf_counter()
+                fn(x, v)
+                times.append(time.perf_counter() - began)
+            best[name] = min(best[name], statistics.median(times) * 1e6)
+    return best
+
+
+def floor_session(columns: int, options) -> onnxruntime.InferenceSession:
+    """A graph of one Identity node with the law's inputs: what any call costs the runtime."""
+    from onnx import TensorProto, helper
+
+    shapes = (("x", columns), ("v", 2))
+    inputs = [helper.make_tensor_value_info(n, TensorProto.DOUBLE, ["rows", k]) for n, k in shapes]
+    output = helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["rows", 2])
+    graph = helper.make_graph([helper.make_node("Identity", ["v"], ["u"])], "floor", inputs, [output])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 10
+    return onnxruntime.InferenceSession(model.SerializeToString(), options, providers=PROVIDERS)
 
 
 def main() -> None:
@@ -62,19 +89,30 @@ def main() -> None:
     rows = [(x[i : i + 1].copy(), v[i : i + 1].copy()) for i in range(0, len(x), max(1, len(x) // 500))]
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = options.inter_op_num_threads = 1
-    print(f"one call at batch 1, median of {args.calls:,} ({args.log}):")
+    floor_call = functools.partial(onnx_call, floor_session(x.shape[1], options))
+    calls, nodes = {"runtime floor (one Identity node)": floor_call}, {}
     for correction in [None, *args.controller]:
+        name = "nominal" if correction is None else str(correction)
         with tempfile.TemporaryDirectory() as tmp:
             write_law(correction, args.log, Path(tmp) / "law.onnx")
             session = onnxruntime.InferenceSession(str(Path(tmp) / "law.onnx"), options, PROVIDERS)
+            nodes[name] = len(onnx.load(str(Path(tmp) / "law.onnx")).graph.node)
         controller = learned_controller(
             model_of(log), controller_of(log), correction, plant=log.plant_kind,
             lag_state=has_lag_state(log.steps), measured=has_measured(log.steps),
         )  # fmt: skip
-        python = per_call_us(functools.partial(python_call, controller), rows, args.calls)
-        graph = per_call_us(functools.partial(onnx_call, session), rows, args.calls)
-        name = "nominal" if correction is None else str(correction)
+        calls[f"{name} (Python)"] = functools.partial(python_call, controller)
+        calls[name] = functools.partial(onnx_call, session)
+    times = per_call_us(calls, rows, args.calls)
+    floor = times.pop("runtime floor (one Identity node)")
+    print(
+        f"one call at batch 1, best of {BLOCKS} medians of {args.calls // BLOCKS:,} ({args.log}); "
+        f"runtime floor {floor:.1f} µs:"
+    )
+    for name, count in nodes.items():
+        python, graph = times[f"{name} (Python)"], times[name]
         print(f"  {name:<32} Python controller {python:8.1f} µs (baseline)   ONNX law {graph:6.1f} µs"
+              f" ({count} nodes, {(graph - floor) / count:.2f} µs a node above the floor)"
               f"  ({python / graph:.1f}× faster)")  # fmt: skip
 
 

@@ -42,11 +42,11 @@ from tqdm import tqdm
 
 from collectors.control.coverage import Coverage, data_coverage
 from collectors.plants.registry import plant_kind
+from learners.direct_export import ExportedCorrection
 from learners.direct_model import (
     FRAME,
     DirectConfig,
     DiskSteps,
-    ExportedCorrection,
     ForwardCorrection,
     Steps,
     TrainingDiverged,
@@ -292,7 +292,7 @@ class DirectTrainer:
             self.run_dir.write_config(self.config)
             self._metrics(1.0, self.best["loss"], self.config.lr, first=True)
         self._train(progress)
-        self._polish()
+        self._polish(progress)
         return self.export()
 
     def _train(self, progress: bool) -> None:
@@ -338,7 +338,7 @@ class DirectTrainer:
         loss = step_losses(self.module, data, self.target_map).mean() / data.nominal
         return loss + self.config.regularization * self.module.penalty(data.phi)
 
-    def _polish(self) -> None:
+    def _polish(self, progress: bool) -> None:
         """Full-batch L-BFGS from the best epoch. Adam's minibatches stall along directions of low
         curvature (correlated inputs such as sin β, V sin β, V² sin β: on a 40-episode E1 log the
         linear model stopped at 90 % of the held-out gap); the polished weights are kept only where
@@ -354,14 +354,20 @@ class DirectTrainer:
         )  # fmt: skip
 
         rows = self.sample
+        bar = tqdm(
+            total=optimizer.param_groups[0]["max_eval"], unit="pass", disable=not progress, file=sys.stderr,
+            desc=f"L-BFGS polish on {rows.rows:,} steps", mininterval=1,
+        )  # fmt: skip
 
         def closure() -> torch.Tensor:
             optimizer.zero_grad()
             objective = self._objective(rows)
             objective.backward()
+            bar.update()
             return objective
 
-        optimizer.step(closure)
+        with bar:
+            optimizer.step(closure)
         loss = self.validation_loss()
         self.wall += time.perf_counter() - began
         with torch.no_grad():

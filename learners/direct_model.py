@@ -24,6 +24,7 @@ from collectors.control.features import (
 from collectors.plants.bicycle import BicycleParams
 from collectors.plants.registry import plant_kind
 from learners.lstsq import achieved_acceleration
+from learners.matrix_ops import guarded as guarded_speed
 from lfbl_data import Log
 from lfbl_data.config import ConfigError, Domain
 from lfbl_data.errors import LfblError
@@ -172,8 +173,7 @@ class ForwardCorrection(nn.Module):
         """(speed V_g guarded, path-frame b_p, G's entries g11 g12 g21 g22, cos θ, sin θ, raw)."""
         speed, sin_beta = phi[:, 0], phi[:, 1]
         cos_t, sin_t = phi[:, 3], phi[:, 4]
-        floor = torch.where(speed < 0, -self.speed_floor, self.speed_floor)
-        guarded = torch.where(speed.abs() < self.speed_floor, floor, speed)
+        guarded = guarded_speed(speed, self.speed_floor)  # in float64: ±floor exactly where |V| < floor
         raw = self.raw(phi)
         b = torch.stack([-self.drag * speed, speed * speed * sin_beta / self.l_r], dim=-1)
         b = b + self.b_scale * raw[:, :2]
@@ -379,14 +379,3 @@ def resolved(config: DirectConfig, log: Log) -> DirectConfig:
             extra = (*(n for n in measured if np.isfinite(features((n,), x)).all()), "V_yaw_rate")
         config = dataclasses.replace(config, inputs=(*DEFAULT_INPUTS, *extra))
     return config
-
-
-class ExportedCorrection(nn.Module):
-    """float32 features → float32 (Δβ, Δα): the trained module in float64 inside, for precision."""
-
-    def __init__(self, module: ForwardCorrection) -> None:
-        super().__init__()
-        self.module = module
-
-    def forward(self, phi: torch.Tensor) -> torch.Tensor:
-        return self.module(phi.double()).float()

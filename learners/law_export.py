@@ -28,6 +28,7 @@ from collectors.control.corrections import CorrectionFileError, correction_path,
 from collectors.control.features import LAG_FEATURES, MEASURED, MEASURED_START
 from collectors.plants.bicycle import BicycleParams
 from learners.export import export_onnx_inputs
+from learners.matrix_ops import Monomials, guarded, matrix
 
 TOLERANCE = 1e-6
 """the largest difference allowed between the graph's u and the Python controller's, relative to the
@@ -37,78 +38,106 @@ the gain's product with a v of 10 m/s² makes 1e-6 of a u that the sum's cancell
 (measured on a direct correction of the tyre car)"""
 
 
-def _feature(name: str, x: torch.Tensor, v: torch.Tensor, speed_floor: float) -> torch.Tensor:
-    """One named feature (collectors.control.features.FEATURES) of torch rows."""
-    speed, beta, theta = x[:, 3], x[:, 4], x[:, 2] + x[:, 4]
-    if name in MEASURED:
-        return x[:, MEASURED_START + MEASURED.index(name)]
-    simple = {
-        "one": lambda: torch.ones_like(speed),
-        "V": lambda: speed,
-        "V_sin_beta": lambda: speed * torch.sin(beta),
-        "V2_sin_beta": lambda: speed**2 * torch.sin(beta),
-        "sin_beta": lambda: torch.sin(beta),
-        "cos_beta": lambda: torch.cos(beta),
-        "cos_theta": lambda: torch.cos(theta),
-        "sin_theta": lambda: torch.sin(theta),
-        "cos_theta_over_V": lambda: torch.cos(theta) / _guarded(speed, speed_floor),
-        "sin_theta_over_V": lambda: torch.sin(theta) / _guarded(speed, speed_floor),
-        "v_1": lambda: v[:, 0],
-        "v_2": lambda: v[:, 1],
-        "V_yaw_rate": lambda: speed * x[:, MEASURED_START + MEASURED.index("yaw_rate")],
-    }
-    return simple[name]()
+BASIS = ("sin_beta", "sin_theta", "cos_beta", "cos_theta", "inv_V", "v_1", "v_2")
+"""the law's basis after the state columns it reads (V, ψ, β, then the measured signals it uses)"""
+
+FEATURE_TERMS: dict[str, tuple[str, ...]] = {
+    "one": (),
+    "V": ("V",),
+    "V_sin_beta": ("V", "sin_beta"),
+    "V2_sin_beta": ("V", "V", "sin_beta"),
+    **{name: (name,) for name in ("sin_beta", "cos_beta", "cos_theta", "sin_theta", "v_1", "v_2")},
+    "cos_theta_over_V": ("cos_theta", "inv_V"),
+    "sin_theta_over_V": ("sin_theta", "inv_V"),
+    "V_yaw_rate": ("V", "yaw_rate"),
+    **{name: (name,) for name in MEASURED},
+}
+"""each exportable feature (collectors.control.features.FEATURES) as a product of basis columns"""
 
 
-def _guarded(speed: torch.Tensor, floor: float) -> torch.Tensor:
-    """V, or ±floor where |V| < floor (collectors.control.controller.guarded_speed)."""
-    return torch.where(speed.abs() < floor, torch.where(speed < 0, -floor, floor).to(speed.dtype), speed)
+def _nominal_terms(p: BicycleParams) -> list[tuple[int, float, tuple[str, ...]]]:
+    """u = β_m(x) + α_m(x) v of the model as (output, coefficient, product of basis columns)."""
+    ka, kb = p.accel_gain, p.slip_rate_gain
+    return [
+        (0, p.drag / ka, ("V",)),
+        (0, 1 / ka, ("cos_theta", "v_1")),
+        (0, 1 / ka, ("sin_theta", "v_2")),
+        (1, -1 / (p.l_r * kb), ("V", "sin_beta")),
+        (1, -1 / kb, ("sin_theta", "inv_V", "v_1")),
+        (1, 1 / kb, ("cos_theta", "inv_V", "v_2")),
+    ]
 
 
 class Law(nn.Module):
-    """u(x, v) of a model, a speed floor and an optional correction (see the module's docstring)."""
+    """u(x, v) of a model, a speed floor and an optional correction (see the module's docstring), for
+    rows of ``columns`` state columns: the state columns it reads are taken at once, the nominal law
+    and a linear correction are one sum of products of the basis (:class:`Monomials`), a policy's
+    features a selection of those products."""
 
-    def __init__(self, model: BicycleParams, speed_floor: float, correction: dict | None) -> None:
+    def __init__(
+        self, model: BicycleParams, speed_floor: float, correction: dict | None, columns: int
+    ) -> None:
         super().__init__()
-        self.model, self.floor = model, speed_floor
+        self.floor = speed_floor
         self.kind = None if correction is None else correction["kind"]
-        self.names = () if correction is None else tuple(correction["features"])
+        names = () if correction is None else tuple(correction["features"])
+        measured = [m for m in MEASURED if any(m in FEATURE_TERMS[n] for n in names)]
+        state = [3, 2, 4, *(MEASURED_START + MEASURED.index(m) for m in measured)]
+        if max(state) >= columns:
+            raise CorrectionFileError(
+                f"the correction reads measured signals ({', '.join(measured)}) this log's states lack"
+            )
+        index = {name: i for i, name in enumerate(["V", "psi", "beta", *measured, *BASIS])}
+        self.register_buffer("state", torch.tensor(state))
+        self.register_buffer("angles", matrix(len(state), {(2, 0): 1, (1, 1): 1, (2, 1): 1}, 2))  # β, ψ + β
+        u_terms = _nominal_terms(model)
         if self.kind == "structured-linear":
-            self.register_buffer("offset", torch.as_tensor(correction["offset"], dtype=torch.float64))
-            self.register_buffer("gain", torch.as_tensor(correction["gain"], dtype=torch.float64))
-        elif self.kind is not None:
+            offset, gain = np.asarray(correction["offset"]), np.asarray(correction["gain"])
+            for f, name in enumerate(names):
+                for i in range(2):
+                    u_terms.append((i, offset[i, f], FEATURE_TERMS[name]))
+                    u_terms += [(i, gain[i, j, f], (*FEATURE_TERMS[name], f"v_{j + 1}")) for j in range(2)]
+        products = {}
+        for *_, factors in u_terms:
+            products.setdefault(tuple(sorted(index[f] for f in factors)), len(products))
+        for name in names:
+            products.setdefault(tuple(sorted(index[f] for f in FEATURE_TERMS[name])), len(products))
+
+        def column(factors: tuple[str, ...]) -> int:
+            return products[tuple(sorted(index[f] for f in factors))]
+
+        self.monomials = Monomials(len(index), list(products))
+        u_entries: dict[tuple[int, int], float] = {}
+        for i, coefficient, factors in u_terms:
+            u_entries[column(factors), i] = u_entries.get((column(factors), i), 0.0) + float(coefficient)
+        self.register_buffer("u_weights", matrix(len(products), u_entries, 2))
+        if self.kind in ("structured-policy", "residual-policy"):
+            take = {(column(FEATURE_TERMS[n]), f): 1.0 for f, n in enumerate(names)}
+            self.register_buffer("features", matrix(len(products), take, len(names)))
             self.policy = correction["module"]
             self.register_buffer("scale", torch.as_tensor(correction["action_scale"], dtype=torch.float64))
+        if self.kind == "structured-policy":  # Δβ + Δα v: six products a_k · (1, 1, v_1, v_2, v_1, v_2)
+            self.register_buffer("spread", matrix(2, {(0, 2): 1, (0, 4): 1, (1, 3): 1, (1, 5): 1}, 6))
+            self.register_buffer("ones", torch.tensor([1.0, 1, 0, 0, 0, 0], dtype=torch.float64))
+            sums = {(0, 0): 1, (2, 0): 1, (3, 0): 1, (1, 1): 1, (4, 1): 1, (5, 1): 1}
+            self.register_buffer("sums", matrix(6, sums, 2))
 
     def train(self, mode: bool = True) -> Law:
         """The law has no training mode (its policy is an exported program, which refuses one)."""
         return self
 
-    def _phi(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return torch.stack([_feature(n, x, v, self.floor) for n in self.names], dim=-1)
-
     def forward(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        p = self.model
-        speed, beta, theta = x[:, 3], x[:, 4], x[:, 2] + x[:, 4]
-        c, s, safe = torch.cos(theta), torch.sin(theta), _guarded(speed, self.floor)
-        ka, kb = p.accel_gain, p.slip_rate_gain
-        offset = torch.stack([p.drag * speed / ka, -speed / p.l_r * torch.sin(beta) / kb], dim=-1)
-        gain = torch.stack(
-            [torch.stack([c / ka, s / ka], dim=-1), torch.stack([-s / (kb * safe), c / (kb * safe)], dim=-1)],
-            dim=-2,
-        )
-        residual = torch.zeros_like(v)
-        if self.kind == "structured-linear":
-            phi = self._phi(x, v)
-            offset = offset + phi @ self.offset.T
-            gain = gain + torch.einsum("ijf,nf->nij", self.gain, phi)
-        elif self.kind == "structured-policy":
-            action = self.policy(self._phi(x, v).float()).double() * self.scale
-            offset = offset + action[:, :2]
-            gain = gain + action[:, 2:].reshape(-1, 2, 2)
-        elif self.kind == "residual-policy":
-            residual = self.policy(self._phi(x, v).float()).double() * self.scale
-        return offset + (gain @ v.unsqueeze(-1)).squeeze(-1) + residual
+        state = x.index_select(1, self.state)  # only the columns read: a NaN lag slot stays out
+        angles = state @ self.angles
+        inverse = 1.0 / guarded(state[:, :1], self.floor)
+        products = self.monomials(torch.cat([state, torch.sin(angles), torch.cos(angles), inverse, v], dim=1))
+        u = products @ self.u_weights
+        if self.kind is None or self.kind == "structured-linear":
+            return u
+        action = self.policy((products @ self.features).float()).double() * self.scale
+        if self.kind == "residual-policy":
+            return u + action
+        return u + ((action * (v @ self.spread + self.ones)) @ self.sums)
 
 
 def law_correction(path: str | Path | None) -> dict | None:
@@ -201,7 +230,7 @@ def write_law(correction: Path | None, log_path: Path, out: Path, overwrite: boo
     v = log.steps.select("v.a_x", "v.a_y").to_numpy()
     tmp = out.with_name(out.name + ".tmp")
     try:
-        export_law(Law(model, config.speed_floor, spec), x.shape[1], tmp)
+        export_law(Law(model, config.speed_floor, spec, x.shape[1]), x.shape[1], tmp)
         difference = law_difference(tmp, controller, x, v)
         if not difference <= TOLERANCE:
             raise CorrectionFileError(

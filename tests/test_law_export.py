@@ -90,3 +90,44 @@ def test_what_the_law_export_does_not_take_is_refused_in_one_line(learned, tmp_p
                                          "--out", str(tmp_path / "c.onnx")])  # fmt: skip
     assert code == 2 and "not a JSON correction file" in err and len(err.strip().splitlines()) == 1, err
     assert not any(tmp_path.glob("*.onnx*"))
+
+
+@pytest.mark.parametrize("model", ["linear+mlp", "mlp", "linear"])
+@pytest.mark.parametrize("gains", ["learned", "nominal"])
+def test_the_exported_direct_correction_is_the_trained_module(model, gains):
+    """The whole-matrix program direct writes computes ForwardCorrection.forward (1e-12), at any
+    speed (inside the V → 0 guard and backwards too) and with every weight nonzero."""
+    from collectors.plants.bicycle import BicycleParams
+    from learners.direct_export import ExportedCorrection
+    from learners.direct_model import ForwardCorrection
+
+    rng = np.random.default_rng(5)
+    params = BicycleParams(l_r=1.3, drag=0.2, accel_gain=2.0, slip_rate_gain=0.7)
+    config = DirectConfig(model=model, gains=gains, hidden_units=(8, 8))
+    module = ForwardCorrection(config, params, 0.1, rng.random(4), rng.random(4) + 0.5, [0.3, 2.0]).double()
+    torch.manual_seed(5)
+    with torch.no_grad():
+        for weight in module.parameters():
+            weight.copy_(torch.randn_like(weight))
+    speed = np.concatenate([rng.uniform(-0.1, 0.1, 50), [0.0, -0.0], rng.uniform(-5, 40, 500)])
+    beta, theta = rng.uniform(-0.6, 0.6, speed.size), rng.uniform(-np.pi, np.pi, speed.size)
+    frame = [speed, np.sin(beta), np.cos(beta), np.cos(theta), np.sin(theta)]
+    phi = torch.as_tensor(np.column_stack([*frame, rng.normal(size=(speed.size, 4))]))
+    with torch.no_grad():
+        expected, ours = module(phi), ExportedCorrection(module).in_float64(phi)
+    assert expected.abs().max() > 1.0
+    np.testing.assert_allclose(
+        ours.numpy(), expected.numpy(), rtol=1e-12, atol=1e-12 * float(expected.abs().max())
+    )
+
+
+def test_the_law_graph_stays_small(learned, tmp_path):
+    """At batch 1 a graph's latency is its node count (about 0.4 µs a node): the nominal law is a
+    handful of whole-matrix ops, and direct's correction adds its layers and a closed-form inverse,
+    not a node per column (its first graph had 169 nodes, 77 of them Gather/Unsqueeze/Concat)."""
+    sizes = {}
+    for name in (None, "lstsq", "direct"):
+        path = write_law(None if name is None else learned[name], LOG, tmp_path / f"{name}.onnx")["path"]
+        sizes[name] = [node.op_type for node in onnx.load(path).graph.node]
+    assert len(sizes[None]) <= 25 and len(sizes["lstsq"]) <= 25, sizes
+    assert len(sizes["direct"]) <= 80 and sizes["direct"].count("Unsqueeze") == 0, sizes["direct"]
