@@ -134,12 +134,14 @@ recorded: $(BIN)/.installed
 # before any drive (lfbl-learn choose); every law exported as an ONNX graph and driven through
 # onnxruntime around LAPS unseen roads (seeds from LAPS_SEED) at 50–100 % of the tyres' grip.
 TYRES ?= runs/tyres
+# the tyre model that drives the car, recorded and on its laps: std (single-track) or mb (multi-body)
+TYRE_MODEL ?= std
 LAPS ?= 20
 LAPS_SEED ?= 33000
 TYRE_LEARNERS = lstsq sac-offline direct
 tyres: $(BIN)/.installed
 	rm -rf $(TYRES)/source $(TYRES)/laws
-	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED) \
+	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED) --model $(TYRE_MODEL) \
 	  --direct examples/import/ros2_tyre_car.toml
 	@for bag in $(TYRES)/source/car_*; do \
 	  $(BIN)/lfbl-import ros2 $$bag --map examples/import/ros2_tyre_car.toml \
@@ -159,7 +161,7 @@ tyres: $(BIN)/.installed
 	  --seed $(SEED) --quiet
 	$(BIN)/lfbl-learn law --log $(TYRES)/source/direct --controller $(TYRES)/learn/direct-simulator \
 	  --out $(TYRES)/laws/direct-simulator.onnx
-	$(BIN)/python -m analysis.tyre_laps_report $(TYRES) --tracks $(LAPS) --seed $(LAPS_SEED)
+	$(BIN)/python -m analysis.tyre_laps_report $(TYRES) --tracks $(LAPS) --seed $(LAPS_SEED) --model $(TYRE_MODEL)
 	$(BIN)/lfbl-report $(TYRES)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository

@@ -25,14 +25,8 @@ import numpy as np
 
 from collectors.control.planner import TrackerConfig, tracker_gain
 from collectors.plants.bicycle import BicycleParams
-from collectors.plants.single_track import (
-    CarParams,
-    body_acceleration,
-    car_params,
-    engine_accel,
-    servo_rate,
-    step,
-)
+from collectors.plants.single_track import CarParams, engine_accel, servo_rate
+from collectors.plants.tyre_car import TyreCar
 from collectors.racing.road import LapReference, Road, lap_reference, road, speed_profile
 from collectors.recorded.state import slip_angle_of_steering
 from collectors.recorded.tyre_drive import SIM_DT, TyreDrive
@@ -54,6 +48,9 @@ class LapsConfig:
     at"""
     vehicle: int = 2
     """the ``vehiclemodels`` parameter set (2: the BMW 320i of the recorded drives)"""
+    model: str = "std"
+    """the tyre model the laps are driven on: std, the single-track drift model; mb, the multi-body
+    model (:mod:`collectors.plants.tyre_car`)"""
     dt: float = 0.02
     """the law's step [s] (the import's grid: examples/import/ros2_tyre_car.toml's 50 Hz)"""
     top_speed: float = 30.0
@@ -165,11 +162,11 @@ def within_grip(v: np.ndarray, heading: np.ndarray, grip: float, longitudinal: f
 
 def start_state(r: Road, speed: float, p: CarParams) -> np.ndarray:
     """The car on the road's first point, along it at ``speed``, steered and turning as the bend there
-    asks of a kinematic car, its wheels rolling."""
+    asks of a kinematic car, as (x, y, δ, V, ψ, ψ̇, β) (:meth:`TyreCar.from_planar` rolls its wheels)."""
     kappa = r.curvature[0]
     delta = np.arctan(p.wheelbase * kappa)
     psi = np.arctan2(r.tangent[0, 1], r.tangent[0, 0])
-    return np.array([*r.points[0], delta, speed, psi, speed * kappa, 0.0, speed / p.R_w, speed / p.R_w])
+    return np.array([*r.points[0], delta, speed, psi, speed * kappa, 0.0])
 
 
 @dataclass
@@ -177,6 +174,7 @@ class Cars:
     """A batch of cars on their laps: the plant's state, the commands held, and what is scored."""
 
     x: np.ndarray
+    car: TyreCar
     beta_cmd: np.ndarray
     delta_cmd: np.ndarray
     inputs: np.ndarray
@@ -211,13 +209,14 @@ def steering_of_slip(beta: np.ndarray, model: dict) -> np.ndarray:
     return np.arctan((model["l_f"] + model["l_r"]) / model["l_r"] * np.tan(beta))
 
 
-def signals(cars: Cars, p: CarParams, config: LapsConfig, model: dict) -> dict[str, np.ndarray]:
+def signals(cars: Cars, config: LapsConfig) -> dict[str, np.ndarray]:
     """What the law reads, by its columns' names (lfbl.columns), for the running cars."""
     x = cars.x[cars.running]
-    speed, beta, yaw_rate = x[:, 3], x[:, 6], x[:, 5]
-    imu = body_acceleration(x, cars.inputs[cars.running], p) + np.asarray(config.imu_bias)
+    planar = cars.car.planar(x)
+    speed, beta, yaw_rate = planar["v"], planar["beta"], planar["r"]
+    imu = cars.car.body_acceleration(x, cars.inputs[cars.running]) + np.asarray(config.imu_bias)
     return {
-        "p_x": x[:, 0], "p_y": x[:, 1], "psi": np.mod(x[:, 4] + np.pi, 2 * np.pi) - np.pi,
+        "p_x": planar["x"], "p_y": planar["y"], "psi": np.mod(planar["psi"] + np.pi, 2 * np.pi) - np.pi,
         "V": speed, "beta": cars.beta_cmd[cars.running],
         "measured.yaw_rate": yaw_rate,
         "measured.lateral_velocity": speed * np.sin(beta),
@@ -287,7 +286,7 @@ def _score(cars: Cars, roads: Roads, track: np.ndarray, s_ref: np.ndarray, t: fl
     done = run & (along >= roads.length[track])
     cars.finished |= done
     cars.lap_time[done] = t
-    cars.spun |= run & ~done & ~(np.abs(cars.x[:, 6]) <= config.spin_slip)
+    cars.spun |= run & ~done & ~(np.abs(cars.car.planar(cars.x)["beta"]) <= config.spin_slip)
     cars.lost |= run & ~done & ~(np.abs(lateral) <= config.abort_distance)
     cars.running &= ~(cars.finished | cars.spun | cars.lost)
 
@@ -295,7 +294,8 @@ def _score(cars: Cars, roads: Roads, track: np.ndarray, s_ref: np.ndarray, t: fl
 def drive_laps(laws: dict[str, OnnxLaw], config: LapsConfig, progress=None) -> list[dict]:
     """Every law around every road at every grip fraction, one car each, all in one batch; per car
     what :func:`lap_row` reports. ``progress(done, total)`` is called as the batch steps."""
-    p = car_params(config.vehicle)
+    car = TyreCar.of(config.model, config.vehicle)
+    p = car.params
     model = next(iter(laws.values())).model
     if any(law.model != model for law in laws.values()):
         raise LfblError("the laws were exported for different models: export them from the same log")
@@ -304,11 +304,12 @@ def drive_laps(laws: dict[str, OnnxLaw], config: LapsConfig, progress=None) -> l
     cases = [(name, i, grip) for name in laws for i in range(config.tracks) for grip in config.grips]
     track = np.array([i for _, i, _ in cases])
     xi_ref, a_ref, s_ref = _stacked([refs[i, grip] for _, i, grip in cases])
-    x0 = np.stack([start_state(roads[i], float(np.hypot(*refs[i, g].xi[0, [1, 3]])), p) for _, i, g in cases])
+    starts = [start_state(roads[i], float(np.hypot(*refs[i, g].xi[0, [1, 3]])), p) for _, i, g in cases]
+    x0 = car.from_planar(np.stack(starts))
     n = len(cases)
     cars = Cars(
-        x=x0, beta_cmd=slip_of_steering(x0[:, 2], model), delta_cmd=x0[:, 2].copy(), inputs=np.zeros((n, 2)),
-        prev_u=np.zeros((n, 2)), index=np.zeros(n, dtype=int), base=np.zeros(n),
+        x=x0, car=car, beta_cmd=slip_of_steering(x0[:, 2], model), delta_cmd=x0[:, 2].copy(),
+        inputs=np.zeros((n, 2)), prev_u=np.zeros((n, 2)), index=np.zeros(n, dtype=int), base=np.zeros(n),
         running=np.ones(n, dtype=bool),
     )  # fmt: skip
     gain, owner = tracker_gain(config.tracker), np.array([name for name, _, _ in cases])
@@ -317,14 +318,14 @@ def drive_laps(laws: dict[str, OnnxLaw], config: LapsConfig, progress=None) -> l
         if not cars.running.any():
             break
         run = cars.running
-        x = cars.x[run]
+        planar = car.planar(cars.x[run])
+        heading = planar["psi"] + planar["beta"]
         xi = np.column_stack(
-            [x[:, 0], x[:, 3] * np.cos(x[:, 4] + x[:, 6]), x[:, 1], x[:, 3] * np.sin(x[:, 4] + x[:, 6])]
+            [planar["x"], planar["v"] * np.cos(heading), planar["y"], planar["v"] * np.sin(heading)]
         )
-        heading = x[:, 4] + x[:, 6]
         v = a_ref[run, k] - (xi - xi_ref[run, k]) @ gain.T
         v = within_grip(v, heading, grip_of(p), config.longitudinal)
-        seen = signals(cars, p, config, model)
+        seen = signals(cars, config)
         u = np.empty((run.sum(), 2))
         for name, law in laws.items():
             mine = owner[run] == name
@@ -336,7 +337,7 @@ def drive_laps(laws: dict[str, OnnxLaw], config: LapsConfig, progress=None) -> l
         for j in range(substeps):
             command = before + (j / substeps) * (cars.delta_cmd[run] - before)
             cars.inputs[run] = np.column_stack([servo_rate(command, cars.x[run], p), u[:, 0]])
-            cars.x[run] = step(cars.x[run], cars.inputs[run], p, config.dt / substeps)
+            cars.x[run] = car.step(cars.x[run], cars.inputs[run], config.dt / substeps)
         cars.running &= ~cars.lost
         _score(cars, stacked, track, s_ref[:, k + 1], (k + 1) * config.dt, config)
         if progress is not None:

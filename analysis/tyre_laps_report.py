@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.tyre_laps import LapsConfig, OnnxLaw, drive_laps
+from collectors.plants.tyre_car import MODELS
 from lfbl_data.errors import LfblError
 
 HEADLINE_GRIP = 0.8
@@ -287,6 +288,10 @@ def main(argv: list[str] | None = None) -> int:
         help="fractions of the tyres' grip, each in (0, 1.2] (default %(default)s)",
     )  # fmt: skip
     parser.add_argument("--laws", nargs="+", metavar="NAME", help="only these laws (RUN/laws/NAME.onnx)")
+    parser.add_argument(
+        "--model", choices=MODELS, default=defaults.model,
+        help="the tyre model the laps are driven on: std, single-track (default); mb, multi-body",
+    )  # fmt: skip
     args = parser.parse_args(argv)
 
     def run() -> None:
@@ -300,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             ) from None
         if not all(0 < g <= 1.2 for g in grips) or not 1 <= args.tracks <= 500:
             raise ConfigError("--grips must lie in (0, 1.2] and --tracks between 1 and 500")
-        config = LapsConfig(tracks=args.tracks, seed=args.seed, grips=grips)
+        config = LapsConfig(tracks=args.tracks, seed=args.seed, grips=grips, model=args.model)
         write_laps(args.run, config, args.laws)
         print(Path(args.run / "laps" / "laps.md").read_text())
         print(f"wrote {args.run / 'laps'}: laps.csv, laps.json, laps.md, tracking_vs_grip.png")

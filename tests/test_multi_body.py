@@ -86,3 +86,25 @@ def test_a_drive_stepped_here_is_the_librarys_function_stepped_the_same_way():
     assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9)
     assert 20.4 < ours[3] < 20.6 and abs(ours[6]) < np.radians(1) and abs(ours[8]) < np.radians(1)
     assert_allclose(ours[23:27] * p.R_w, ours[3], rtol=0.03)
+
+
+def test_either_tyre_model_starts_and_reads_the_same_planar_motion():
+    """TyreCar: both models start from the same (x, y, δ, V, ψ, ψ̇, β) and read it back, and a car
+    speeding up at 1 m/s² on a straight feels about 1 m/s² forward in either (the IMU's reading)."""
+    from collectors.plants.tyre_car import TyreCar
+
+    start = np.array([[3.0, -2.0, 0.02, 15.0, 0.4, 0.1, 0.03], [0.0, 0.0, 0.0, 20.0, 0.0, 0.0, 0.0]])
+    for model in ("std", "mb"):
+        car = TyreCar.of(model)
+        x = car.from_planar(start)
+        planar = car.planar(x)
+        got = np.column_stack([planar[k] for k in ("x", "y", "v", "psi", "r", "beta")])
+        assert x.shape == (2, car.width)
+        assert_allclose(got, start[:, [0, 1, 3, 4, 5, 6]], atol=1e-12)
+        straight = x[1:]
+        for _ in range(4):
+            straight = car.step(straight, np.array([[0.0, 1.0]]), 0.05)
+        along, across = car.body_acceleration(straight, np.array([[0.0, 1.0]]))[0]
+        assert along == pytest.approx(1.0, abs=0.1) and abs(across) < 0.05, (model, along, across)
+    with pytest.raises(ValueError, match="std, mb"):
+        TyreCar.of("bicycle")

@@ -109,3 +109,26 @@ def test_the_simulators_own_log_of_the_drive_holds_its_true_states(recorded, tmp
     # to about 1e-4 of the yaw rate (no noise, no bias, no jitter: the odometry's noise alone is 0.02)
     assert np.quantile(nearest, 0.99) < 1e-3
     assert steps.height > recorded["summary"]["steps"]  # nothing dropped out, nothing stale
+
+
+def test_the_multi_body_car_is_recorded_and_imported_the_same_way(tmp_path):
+    """The same driver and recording on the multi-body model: the bag imports through the same
+    mapping (its speeds the car's), the body rolls in the bends, a few degrees at most, and the
+    simulator's own log holds the car's speed at the centre of gravity."""
+    from collectors.recorded.import_log import write_recording
+    from collectors.recorded.tyre_drive import true_recording
+
+    config = TyreDrive(cars=1, seconds=6.0, seed=3, model="mb")
+    states = drive(config)
+    x, car = states["x"][0], states["car"]
+    assert x.shape[1] == 29 and np.isfinite(x).all()
+    assert 0.003 < np.abs(x[:, 6]).max() < np.radians(5)  # the body's roll
+    write_bag(tmp_path / "bag", measurements(config, states, 0))
+    mapping = load_config(ImportMap, MAP, [])
+    import_recording("ros2", tmp_path / "bag", mapping, tmp_path / "drive.mcap")
+    speed = car.planar(x)["v"]
+    imported = read_log(tmp_path / "drive.mcap").steps["x.V"].to_numpy()
+    assert np.median(imported) == pytest.approx(np.median(speed[speed > 2.0]), rel=0.1)
+    write_recording(true_recording(states, 0), "ros2", tmp_path / "bag", mapping, tmp_path / "sim.mcap")
+    exact = read_log(tmp_path / "sim.mcap").steps["x.V"].to_numpy()
+    assert np.quantile(np.abs(exact[:, None] - speed[None, ::4]).min(axis=1), 0.99) < 1e-3

@@ -1,12 +1,14 @@
 """A drive of a car with real tyres, recorded as a real car records it: a ROS 2 bag.
 
 The car is CommonRoad's single-track drift model (:mod:`collectors.plants.single_track`, Pacejka
-tyres, load transfer, wheel dynamics) with one of the library's parameter sets (vehicle 2, a BMW
-320i, by default). A driver follows a target speed and a target steering angle that swing the car
-through bends up to ``peak_lateral`` of lateral acceleration (near what the tyres allow at speed):
-its steering command is an angle the steering turns to at the car's own rate limit, its speed
-command an acceleration the car holds to its limits. ``cars`` drives are simulated at once (the
-plant is batched), each written as its own bag, as a team's drives are; each holds what a car logs:
+tyres, load transfer, wheel dynamics) or its multi-body model (``model="mb"``,
+:mod:`collectors.plants.multi_body`: body roll, pitch and heave on the suspension, four wheels,
+camber) with one of the library's parameter sets (vehicle 2, a BMW 320i, by default). A driver
+follows a target speed and a target steering angle that swing the car through bends up to
+``peak_lateral`` of lateral acceleration (near what the tyres allow at speed): its steering command
+is an angle the steering turns to at the car's own rate limit, its speed command an acceleration the
+car holds to its limits. ``cars`` drives are simulated at once (the plant is batched), each written
+as its own bag, as a team's drives are; each holds what a car logs:
 
 - ``/odom`` (nav_msgs/Odometry, ``odom_rate`` Hz): the rear axle's pose in the world and its twist
   in the body frame, with noise; it drops out once for ``gap`` seconds;
@@ -28,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from collectors.plants.single_track import body_acceleration, car_params, servo_rate, step
+from collectors.plants.single_track import servo_rate
+from collectors.plants.tyre_car import MODELS, TyreCar
 from collectors.recorded.synthetic import EPOCH_NS, odometry_message, stamped_header, yaw_quaternion
 
 SIM_DT = 0.005
@@ -51,6 +54,8 @@ class TyreDrive:
 
     vehicle: int = 2
     """the ``vehiclemodels`` parameter set (1: Ford Escort, 2: BMW 320i, 3: VW Vanagon)"""
+    model: str = "std"
+    """the tyre model that moves the car: std, the single-track drift model; mb, the multi-body model"""
     cars: int = 16
     """drives, simulated together, each its own bag"""
     seconds: float = 40.0
@@ -92,35 +97,35 @@ def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tupl
 
 
 def drive(config: TyreDrive) -> dict:
-    """The cars' states (cars, n+1, 9) every :data:`SIM_DT`, the commands held over each step
-    (cars, n, 2) as (steering angle, acceleration), and the inputs the cars got as (steering rate,
-    acceleration)."""
-    p = car_params(config.vehicle)
+    """The cars' states (cars, n+1, the model's width) every :data:`SIM_DT`, the commands held over
+    each step (cars, n, 2) as (steering angle, acceleration), and the inputs the cars got as
+    (steering rate, acceleration)."""
+    car = TyreCar.of(config.model, config.vehicle)
+    p = car.params
     rng = np.random.default_rng(config.seed)
     n, cars = round(config.seconds / SIM_DT), config.cars
     t = np.arange(n + 1) * SIM_DT
     target_speed, target_lateral = _targets(config, t, rng)
-    x = np.zeros((cars, n + 1, 9))
-    v0 = target_speed[:, 0]
-    x[:, 0, 3], x[:, 0, 7], x[:, 0, 8] = v0, v0 / p.R_w, v0 / p.R_w
-    x[:, 0, 4] = rng.uniform(-np.pi, np.pi, cars)
+    x = np.zeros((cars, n + 1, car.width))
+    x[:, 0] = car.start(target_speed[:, 0], rng.uniform(-np.pi, np.pi, cars))
     commands, inputs = np.zeros((cars, n, 2)), np.zeros((cars, n, 2))
     steer_noise, accel_noise = rng.normal(0, 0.004, (cars, n)), rng.normal(0, 0.4, (cars, n))
     for k in range(n):
         now = x[:, k]
-        v = np.maximum(now[:, 3], 1.0)
+        speed = car.planar(now)["v"]
+        v = np.maximum(speed, 1.0)
         # the kinematic steering angle of the target lateral acceleration, on bends no tighter than
         # a road's, as a driver steers; speed held by a gentle pedal
         curvature = np.clip(target_lateral[:, k] / v**2, -MAX_CURVATURE, MAX_CURVATURE)
         steer = np.arctan(p.wheelbase * curvature) + steer_noise[:, k]
         # the brakes eased in a bend (braking hard there unloads the rear tyres and spins the car)
         ease = np.clip(1.0 - (v**2 * np.abs(curvature) / GRIP_EASE) ** 2, 0.2, 1.0)
-        accel = np.clip(1.5 * (target_speed[:, k] - now[:, 3]), PEDAL[0] * ease, PEDAL[1]) + accel_noise[:, k]
+        accel = np.clip(1.5 * (target_speed[:, k] - speed), PEDAL[0] * ease, PEDAL[1]) + accel_noise[:, k]
         commands[:, k] = np.column_stack([steer, accel])
-        rate = servo_rate(steer, now, p)
+        rate = servo_rate(steer, now, p)  # the steering angle is column 2 of either model's state
         inputs[:, k] = np.column_stack([rate, accel])
-        x[:, k + 1] = step(now, inputs[:, k], p, SIM_DT)
-    return {"t": t, "x": x, "commands": commands, "inputs": inputs, "params": p}
+        x[:, k + 1] = car.step(now, inputs[:, k], SIM_DT)
+    return {"t": t, "x": x, "commands": commands, "inputs": inputs, "params": p, "car": car}
 
 
 def _every(t: np.ndarray, rate: float) -> np.ndarray:
@@ -132,8 +137,9 @@ def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[st
     """What car ``car``'s streams record, each at its own rate, with its noise, bias, jitter and the
     dropout."""
     rng = np.random.default_rng([config.seed, car])
-    t, x, p = states["t"], states["x"][car], states["params"]
-    psi, v, r, beta = x[:, 4], x[:, 3], x[:, 5], x[:, 6]
+    t, x, p, model = states["t"], states["x"][car], states["params"], states["car"]
+    planar = model.planar(x)
+    psi, v, r, beta = planar["psi"], planar["v"], planar["r"], planar["beta"]
 
     def stamps(index: np.ndarray) -> np.ndarray:
         return t[index] + rng.normal(0, config.jitter, len(index))
@@ -143,15 +149,15 @@ def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[st
     s_pos, s_vel, s_psi, s_rate = config.odom_noise
     odom = {
         "t": stamps(o),
-        "x": x[o, 0] - p.b * np.cos(psi[o]) + rng.normal(0, s_pos, len(o)),  # the rear axle
-        "y": x[o, 1] - p.b * np.sin(psi[o]) + rng.normal(0, s_pos, len(o)),
+        "x": planar["x"][o] - p.b * np.cos(psi[o]) + rng.normal(0, s_pos, len(o)),  # the rear axle
+        "y": planar["y"][o] - p.b * np.sin(psi[o]) + rng.normal(0, s_pos, len(o)),
         "yaw": psi[o] + rng.normal(0, s_psi, len(o)),
         "vx": v[o] * np.cos(beta[o]) + rng.normal(0, s_vel, len(o)),
         "vy": v[o] * np.sin(beta[o]) - r[o] * p.b + rng.normal(0, s_vel, len(o)),
         "yaw_rate": r[o] + rng.normal(0, s_rate, len(o)),
     }
     i = _every(t, config.imu_rate)
-    a_x, a_y = body_acceleration(x[i], states["inputs"][car][i], p).T
+    a_x, a_y = model.body_acceleration(x[i], states["inputs"][car][i]).T
     s_acc, s_gyro = config.imu_noise
     b_x, b_y, b_r = config.imu_bias
     imu = {
@@ -232,14 +238,15 @@ def true_recording(states: dict, car: int):
     import lose (:func:`write_drives` with ``direct``)."""
     from collectors.recorded.series import Recording, Series
 
-    t, x, p = states["t"], states["x"][car], states["params"]
-    psi, v, r, beta = x[:, 4], x[:, 3], x[:, 5], x[:, 6]
+    t, x, p, model = states["t"], states["x"][car], states["params"], states["car"]
+    planar = model.planar(x)
+    psi, v, r, beta = planar["psi"], planar["v"], planar["r"], planar["beta"]
     stamp = EPOCH_NS + np.round(t * 1e9).astype(np.int64)
-    a_x, a_y = body_acceleration(x[:-1], states["inputs"][car], p).T
+    a_x, a_y = model.body_acceleration(x[:-1], states["inputs"][car]).T
     held = stamp[:-1]  # a command is held from its step's start, as accelerations are measured there
     signals = {
-        "position_x": Series(stamp, x[:, 0] - p.b * np.cos(psi)),
-        "position_y": Series(stamp, x[:, 1] - p.b * np.sin(psi)),
+        "position_x": Series(stamp, planar["x"] - p.b * np.cos(psi)),
+        "position_y": Series(stamp, planar["y"] - p.b * np.sin(psi)),
         "heading": Series(stamp, psi),
         "velocity_x": Series(stamp, v * np.cos(beta)),
         "velocity_y": Series(stamp, v * np.sin(beta) - r * p.b),
@@ -281,15 +288,21 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = Parser(
         prog="python -m collectors.recorded.tyre_drive",
-        description="Drive CommonRoad's single-track car with Pacejka tyres and record each drive as a "
-        "real car records it: the ROS 2 bags DIR/car_NN (odometry, IMU, Ackermann commands), mapped by "
-        "examples/import/ros2_tyre_car.toml.",
+        description="Drive CommonRoad's car with Pacejka tyres (its single-track or multi-body model) and "
+        "record each drive as a real car records it: the ROS 2 bags DIR/car_NN (odometry, IMU, Ackermann "
+        "commands), mapped by examples/import/ros2_tyre_car.toml.",
     )
     parser.add_argument("out", type=Path, metavar="DIR")
     parser.add_argument("--seed", type=int, default=0, help="the drives' seed")
     parser.add_argument("--cars", type=int, default=16, help="drives, one bag each (default 16)")
     parser.add_argument("--seconds", type=float, default=40.0, help="each drive's length [s] (≥ 20)")
     parser.add_argument("--vehicle", type=int, default=2, choices=(1, 2, 3), help="the car (2: BMW 320i)")
+    parser.add_argument(
+        "--model",
+        default="std",
+        choices=MODELS,
+        help="std: the single-track drift model; mb: the multi-body model",
+    )
     parser.add_argument(
         "--direct",
         type=Path,
@@ -302,14 +315,17 @@ def main(argv: list[str] | None = None) -> int:
     def run() -> None:
         if args.seconds < 20 or not 1 <= args.cars <= 256:
             raise ConfigError("--seconds must be at least 20 and --cars between 1 and 256")
-        config = TyreDrive(vehicle=args.vehicle, cars=args.cars, seconds=args.seconds, seed=args.seed)
+        config = TyreDrive(
+            vehicle=args.vehicle, model=args.model, cars=args.cars, seconds=args.seconds, seed=args.seed
+        )
         direct = load_config(ImportMap, args.direct) if args.direct is not None else None
         if direct is not None:
             check_mapping(direct, "ros2")
         bags = write_drives(config, args.out, direct)
         also = f" and their lfbl logs from the simulator in {args.out / 'direct'}" if direct else ""
         print(
-            f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} in {args.out}{also}"
+            f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} ({config.model}) in "
+            f"{args.out}{also}"
         )
 
     return run_command(parser.prog, run)
