@@ -129,7 +129,8 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
         axis.grid(alpha=0.3)
     last = config.seed + config.tracks - 1
     fig.suptitle(
-        f"The tyre car on {config.tracks} unseen roads (seeds {config.seed}–{last}), each law an ONNX graph"
+        f"The tyre car ({MODELS[config.model]}) on {config.tracks} unseen roads "
+        f"(seeds {config.seed}–{last}), each law an ONNX graph"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -145,7 +146,7 @@ def markdown(summary: dict, choice: dict | None, top: dict, rho: dict, config: L
     """laps.md: the headline, each law's offline scores beside its drive, and the table per grip."""
     g = HEADLINE_GRIP
     lines = [
-        f"# The tyre car's laps ({config.tracks} roads, seeds {config.seed}–"
+        f"# The tyre car's laps ({MODELS[config.model]}; {config.tracks} roads, seeds {config.seed}–"
         f"{config.seed + config.tracks - 1})",
         "",
     ]
@@ -160,10 +161,13 @@ def markdown(summary: dict, choice: dict | None, top: dict, rho: dict, config: L
             f"{100 * top['rms_lateral_cut']:.1f} % against the nominal law."
         )
     if top.get("nominal_first_fails_at") is not None:
-        lines.append(
-            f"The nominal law first fails a lap at {100 * top['nominal_first_fails_at']:.0f} % of the grip; "
-            f"the chosen law completes {top.get('chosen_completed_there', '—')} of {config.tracks} there."
+        there = (
+            f"the chosen law completes {top['chosen_completed_there']} of {config.tracks} there."
+            if "chosen_completed_there" in top
+            else "no law chosen before the drive was driven (RUN/learn/choice.json)."
         )
+        limit = 100 * top["nominal_first_fails_at"]
+        lines.append(f"The nominal law first fails a lap at {limit:.0f} % of the grip; {there}")
     lines += [
         "",
         "| law | one-step loss | open loop 25 | input gain | laps, every grip | mean lap error [m] | "

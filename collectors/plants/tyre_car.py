@@ -14,8 +14,8 @@ import numpy as np
 from collectors.plants import multi_body, single_track
 from collectors.plants.single_track import CarParams, car_params
 
-MODELS = ("std", "mb")
-"""std: the single-track drift model; mb: the multi-body model"""
+MODELS = {"std": "single-track model", "mb": "multi-body model"}
+"""the models a tyre car can be moved by, by name"""
 
 
 @dataclass(frozen=True)
