@@ -20,7 +20,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from collectors.plants.single_track import SUBSTEP, CarParams, car_params, held_inputs
+from collectors.plants.single_track import (
+    SUBSTEP,
+    CarParams,
+    car_params,
+    held_inputs,
+    longitudinal_combined,
+    magic_cos,
+)
 
 STATE = (
     "x", "y", "delta", "v_x", "psi", "r",
@@ -106,22 +113,12 @@ def _lateral(alpha, gamma, f_z, t: dict):
     return d * np.sin(c * np.arctan(b * alpha_y - e * (b * alpha_y - np.arctan(b * alpha_y)))) + s_v, mu
 
 
-def _magic_cos(b, c: float, e: float, z):
-    return np.cos(c * np.arctan(b * z - e * (b * z - np.arctan(b * z))))
-
-
-def _longitudinal_combined(slip, alpha, f0_x, t: dict):
-    b = t["r_bx1"] * np.cos(np.arctan(t["r_bx2"] * slip))
-    c, e, shift = t["r_cx1"], t["r_ex1"], t["r_hx1"]
-    return f0_x / _magic_cos(b, c, e, shift) * _magic_cos(b, c, e, alpha + shift)
-
-
 def _lateral_combined(slip, alpha, gamma, mu, f_z, f0_y, t: dict):
     b = t["r_by1"] * np.cos(np.arctan(t["r_by2"] * (alpha - t["r_by3"])))
     c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
     d_v = mu * f_z * (t["r_vy1"] + t["r_vy3"] * gamma) * np.cos(np.arctan(t["r_vy4"] * alpha))
     s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
-    return f0_y / _magic_cos(b, c, e, shift) * _magic_cos(b, c, e, slip + shift) + s_v
+    return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 
 
 def _tyre_forces(x: np.ndarray, p: CarParams, q: BodyParams, kinematic: np.ndarray):
@@ -161,7 +158,7 @@ def _tyre_forces(x: np.ndarray, p: CarParams, q: BodyParams, kinematic: np.ndarr
     t = p.tire
     f0_x = _longitudinal(slip, gamma, f_z, t)
     f0_y, mu = _lateral(alpha, gamma, f_z, t)
-    f_x = _longitudinal_combined(slip, alpha, f0_x, t)
+    f_x = longitudinal_combined(slip, alpha, f0_x, t)
     f_y = _lateral_combined(slip, alpha, gamma, mu, f_z, f0_y, t)
     return f_x, f_y, f_z, z_s, dz_s
 

@@ -130,15 +130,16 @@ def _lateral(alpha: np.ndarray, f_z: np.ndarray, t: dict) -> np.ndarray:
     return d * np.sin(c * np.arctan(b * alpha - e * (b * alpha - np.arctan(b * alpha))))
 
 
-def _magic_cos(b, c: float, e: float, z):
+def magic_cos(b, c: float, e: float, z):
+    """cos(C atan(B z − E (B z − atan(B z)))): the combined-slip weighting of the magic formula."""
     return np.cos(c * np.arctan(b * z - e * (b * z - np.arctan(b * z))))
 
 
-def _longitudinal_combined(slip, alpha, f0_x, t: dict) -> np.ndarray:
+def longitudinal_combined(slip, alpha, f0_x, t: dict) -> np.ndarray:
     """The longitudinal force left when the tyre also slips sideways."""
     b = t["r_bx1"] * np.cos(np.arctan(t["r_bx2"] * slip))
     c, e, shift = t["r_cx1"], t["r_ex1"], t["r_hx1"]
-    return f0_x / _magic_cos(b, c, e, shift) * _magic_cos(b, c, e, alpha + shift)
+    return f0_x / magic_cos(b, c, e, shift) * magic_cos(b, c, e, alpha + shift)
 
 
 def _lateral_combined(slip, alpha, f_z, f0_y, t: dict) -> np.ndarray:
@@ -147,7 +148,7 @@ def _lateral_combined(slip, alpha, f_z, f0_y, t: dict) -> np.ndarray:
     c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
     d_v = t["p_dy1"] * f_z * t["r_vy1"] * np.cos(np.arctan(t["r_vy4"] * alpha))
     s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
-    return f0_y / _magic_cos(b, c, e, shift) * _magic_cos(b, c, e, slip + shift) + s_v
+    return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 
 
 def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
@@ -168,7 +169,7 @@ def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     rolling = np.maximum(0.0, np.stack([along * cos_d + (across + p.a * r) * sin_d, along]))
     omega = np.stack([omega_f, omega_r])
     slip = 1 - p.R_w * omega / np.maximum(rolling, V_MIN)
-    (f_xf, f_xr) = _longitudinal_combined(slip, alpha, _longitudinal(slip, f_z, t), t)
+    (f_xf, f_xr) = longitudinal_combined(slip, alpha, _longitudinal(slip, f_z, t), t)
     (f_yf, f_yr) = _lateral_combined(slip, alpha, f_z, _lateral(alpha, f_z, t), t)
     cos_db, sin_db = np.cos(delta - beta), np.sin(delta - beta)
     d_v = (-f_yf * sin_db + f_yr * sin_b + f_xr * cos_b + f_xf * cos_db) / p.m
