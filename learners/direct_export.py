@@ -56,7 +56,9 @@ class ExportedCorrection(nn.Module):
         self.register_buffer("q_gain", matrix(1, {(0, 1): 1 / kb}, 2))
         self.register_buffer("q_one", torch.tensor([1 / ka, 0.0], dtype=torch.float64))
         # G⁻¹D⁻¹ row-major = [a₀, −c₀a₁, −c₁a₀, a₁] / (1 − c₀c₁), a = [1/(s₀d₁), 1/(s₁d₂)]
-        self.register_buffer("w_a", matrix(2, {(0, 0): 1, (1, 1): 1, (0, 2): 1, (1, 3): 1}, 4))
+        self.register_buffer(
+            "pairs", matrix(2, {(0, 0): 1, (1, 1): 1, (0, 2): 1, (1, 3): 1}, 4)
+        )  # [y₀, y₁, y₀, y₁]
         self.register_buffer("w_c", matrix(2, {(0, 1): -1, (1, 2): -1}, 4))
         self.register_buffer("w_one", torch.tensor([1.0, 0, 0, 1], dtype=torch.float64))
         self.register_buffer("diagonal", matrix(2, {(0, 0): 1, (1, 3): 1}, 4))
@@ -73,8 +75,7 @@ class ExportedCorrection(nn.Module):
         # b_m = V (V [0, sin β / l_r] + [−drag, 0]) = [−drag V, V² sin β / l_r]
         self.register_buffer("sin_beta", matrix(width, {(SIN_BETA, 1): 1 / module.l_r}, 2))
         self.register_buffer("drag", torch.tensor([-module.drag, 0.0], dtype=torch.float64))
-        # −W b: [b₀, b₁, b₀, b₁] times W's entries, summed per row
-        self.register_buffer("pick_b", matrix(2, {(0, 0): 1, (1, 1): 1, (0, 2): 1, (1, 3): 1}, 4))
+        # −W b: [b₀, b₁, b₀, b₁] (pairs) times W's entries, summed per row
         self.register_buffer("sum_beta", matrix(4, {(0, 0): -1, (1, 0): -1, (2, 1): -1, (3, 1): -1}, 2))
 
     def forward(self, phi: torch.Tensor) -> torch.Tensor:
@@ -89,8 +90,8 @@ class ExportedCorrection(nn.Module):
         det = 1.0 / (1.0 - coupling.prod(dim=1, keepdim=True))
         speed = p[:, :1]
         q = (1.0 / guarded(speed, self.floor)) @ self.q_gain + self.q_one
-        w = ((inverse_scale * q) @ self.w_a) * (coupling @ self.w_c + self.w_one) * det
+        w = ((inverse_scale * q) @ self.pairs) * (coupling @ self.w_c + self.w_one) * det
         alpha = (((w - q @ self.diagonal) @ self.pick_w) * (p @ self.pick_cs)) @ self.sum_alpha
         b_m = speed * (speed * (p @ self.sin_beta) + self.drag)
-        beta = (w * ((b_m + raw @ self.b_scale) @ self.pick_b)) @ self.sum_beta + q * b_m
+        beta = (w * ((b_m + raw @ self.b_scale) @ self.pairs)) @ self.sum_beta + q * b_m
         return torch.cat([beta, alpha], dim=1)

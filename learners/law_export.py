@@ -97,14 +97,16 @@ class Law(nn.Module):
                 for i in range(2):
                     u_terms.append((i, offset[i, f], FEATURE_TERMS[name]))
                     u_terms += [(i, gain[i, j, f], (*FEATURE_TERMS[name], f"v_{j + 1}")) for j in range(2)]
-        products = {}
-        for *_, factors in u_terms:
-            products.setdefault(tuple(sorted(index[f] for f in factors)), len(products))
-        for name in names:
-            products.setdefault(tuple(sorted(index[f] for f in FEATURE_TERMS[name])), len(products))
+
+        def key(factors: tuple[str, ...]) -> tuple[int, ...]:  # a product's basis columns, in order
+            return tuple(sorted(index[f] for f in factors))
+
+        products: dict[tuple[int, ...], int] = {}
+        for factors in [f for *_, f in u_terms] + [FEATURE_TERMS[n] for n in names]:
+            products.setdefault(key(factors), len(products))
 
         def column(factors: tuple[str, ...]) -> int:
-            return products[tuple(sorted(index[f] for f in factors))]
+            return products[key(factors)]
 
         self.monomials = Monomials(len(index), list(products))
         u_entries: dict[tuple[int, int], float] = {}

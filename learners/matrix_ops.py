@@ -1,10 +1,10 @@
 """Small graphs for batch-1 calls: row-wise arithmetic as a few whole-matrix ops.
 
-An exported graph runs at batch 1 in about 0.4 µs a node whatever the node computes (onnxruntime on one
-core), and torch's exporter turns every column taken (``x[:, 3]``) and every ``torch.stack`` into nodes
-of their own (Gather, Unsqueeze, Concat): the direct law's first graph had 169 nodes, 77 of them that
-plumbing. Here a column taken, a sign and a sum of columns are one matrix product by a constant
-(:func:`matrix`), and products of columns are :class:`Monomials`.
+An exported graph runs at batch 1 in about 0.4–0.9 µs a node whatever the node computes (onnxruntime
+on one core; docs/benchmarks.md), and torch's exporter turns every column taken (``x[:, 3]``) and every
+``torch.stack`` into nodes of their own (Gather, Unsqueeze, Concat): the direct law's first graph had
+169 nodes, 77 of them that plumbing. Here a column taken, a sign and a sum of columns are one matrix
+product by a constant (:func:`matrix`), and products of columns are :class:`Monomials`.
 """
 
 from __future__ import annotations

@@ -162,9 +162,8 @@ def _store_cache(path: Path, cached: dict[str, Path], log: Log) -> None:
     meta = {"fingerprint": _fingerprint(path), "metadata": log.metadata, "salvage": log.salvage.__dict__}
     try:
         cached["meta"].parent.mkdir(parents=True, exist_ok=True)
-        # lz4: a quarter of zstd's (polars' default) time to write and a third to read back, 10 % larger
-        # (a file of 10⁵ bicycle steps: 0.02 s against 0.07 s, 12 MB against 11): a fleet's first pass
-        # writes one copy a file (docs/benchmarks.md)
+        # lz4: about half of zstd's (polars' default) time to write, 10 % larger (0.17 against 0.31 s per
+        # 10⁶ bicycle steps, benchmarks/bench_folder_read.py): a fleet's first pass writes one copy a file
         for name, frame in (("steps", log.steps), ("episodes", log.episodes), ("tracks", log.tracks)):
             frame.write_parquet(cached[name], compression="lz4")
         # Written last: a cache interrupted before this point is simply not found next time.

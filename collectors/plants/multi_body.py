@@ -21,12 +21,13 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from collectors.plants.single_track import (
-    SUBSTEP,
     CarParams,
     car_params,
     held_inputs,
     longitudinal_combined,
     magic_cos,
+    rk4,
+    substeps,
 )
 
 STATE = (
@@ -304,19 +305,13 @@ def initial_state(start: np.ndarray, vehicle_id: int = 2) -> np.ndarray:
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, p: CarParams, q: BodyParams, dt: float) -> np.ndarray:
-    """One classical Runge–Kutta step; the wheels' speeds kept at or above 0 (the library's rule)."""
-    k1 = derivative(x, u, p, q)
-    k2 = derivative(x + 0.5 * dt * k1, u, p, q)
-    k3 = derivative(x + 0.5 * dt * k2, u, p, q)
-    k4 = derivative(x + dt * k3, u, p, q)
-    out = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    out[:, 23:27] = np.maximum(out[:, 23:27], 0.0)
-    return out
+    """One RK4 step of ``dt`` seconds with ``u`` held (the single-track's :func:`rk4`)."""
+    return rk4(lambda s: derivative(s, u, p, q), x, dt, slice(23, 27))
 
 
 def step(x: np.ndarray, u: np.ndarray, p: CarParams, q: BodyParams, dt: float) -> np.ndarray:
     """The state ``dt`` seconds on with ``u`` held, in RK4 steps of at most the single-track's SUBSTEP."""
-    n = max(1, int(np.ceil(dt / SUBSTEP - 1e-9)))
+    n = substeps(dt)
     for _ in range(n):
         x = rk4_step(x, u, p, q, dt / n)
     return x

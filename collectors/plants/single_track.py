@@ -16,6 +16,7 @@ acceleration [m/s²], each held to the parameter set's limits as the library hol
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,21 +204,32 @@ def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     )
 
 
-def rk4_step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
-    """One classical Runge–Kutta step of ``dt`` seconds with ``u`` held; the wheels' speeds are kept
-    at or above 0 (the library's rule, applied to the state and not only inside its right-hand side)."""
-    k1 = derivative(x, u, p)
-    k2 = derivative(x + 0.5 * dt * k1, u, p)
-    k3 = derivative(x + 0.5 * dt * k2, u, p)
-    k4 = derivative(x + dt * k3, u, p)
+def rk4(rate: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, wheels: slice) -> np.ndarray:
+    """One classical Runge–Kutta step of ``dt`` seconds of ẋ = ``rate(x)``; the wheels' speeds (the
+    columns ``wheels``) are kept at or above 0 (the library's rule, applied to the state and not only
+    inside its right-hand side). Both tyre models step this way."""
+    k1 = rate(x)
+    k2 = rate(x + 0.5 * dt * k1)
+    k3 = rate(x + 0.5 * dt * k2)
+    k4 = rate(x + dt * k3)
     out = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    out[:, 7:] = np.maximum(out[:, 7:], 0.0)
+    out[:, wheels] = np.maximum(out[:, wheels], 0.0)
     return out
+
+
+def substeps(dt: float) -> int:
+    """The RK4 steps of at most :data:`SUBSTEP` that make up ``dt`` seconds."""
+    return max(1, int(np.ceil(dt / SUBSTEP - 1e-9)))
+
+
+def rk4_step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
+    """One RK4 step of ``dt`` seconds with ``u`` held (:func:`rk4`)."""
+    return rk4(lambda s: derivative(s, u, p), x, dt, slice(7, 9))
 
 
 def step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
     """The state ``dt`` seconds on with ``u`` held, in RK4 steps of at most :data:`SUBSTEP`."""
-    n = max(1, int(np.ceil(dt / SUBSTEP - 1e-9)))
+    n = substeps(dt)
     for _ in range(n):
         x = rk4_step(x, u, p, dt / n)
     return x

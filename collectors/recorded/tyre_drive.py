@@ -98,8 +98,8 @@ def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tupl
 
 def drive(config: TyreDrive) -> dict:
     """The cars' states (cars, n+1, the model's width) every :data:`SIM_DT`, the commands held over
-    each step (cars, n, 2) as (steering angle, acceleration), and the inputs the cars got as
-    (steering rate, acceleration)."""
+    each step (cars, n, 2) as (steering angle, acceleration), the inputs the cars got as (steering
+    rate, acceleration), and the car (:class:`TyreCar`, its parameters ``car.params``)."""
     car = TyreCar.of(config.model, config.vehicle)
     p = car.params
     rng = np.random.default_rng(config.seed)
@@ -125,7 +125,7 @@ def drive(config: TyreDrive) -> dict:
         rate = servo_rate(steer, now, p)  # the steering angle is column 2 of either model's state
         inputs[:, k] = np.column_stack([rate, accel])
         x[:, k + 1] = car.step(now, inputs[:, k], SIM_DT)
-    return {"t": t, "x": x, "commands": commands, "inputs": inputs, "params": p, "car": car}
+    return {"t": t, "x": x, "commands": commands, "inputs": inputs, "car": car}
 
 
 def _every(t: np.ndarray, rate: float) -> np.ndarray:
@@ -137,7 +137,8 @@ def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[st
     """What car ``car``'s streams record, each at its own rate, with its noise, bias, jitter and the
     dropout."""
     rng = np.random.default_rng([config.seed, car])
-    t, x, p, model = states["t"], states["x"][car], states["params"], states["car"]
+    t, x, model = states["t"], states["x"][car], states["car"]
+    p = model.params
     planar = model.planar(x)
     psi, v, r, beta = planar["psi"], planar["v"], planar["r"], planar["beta"]
 
@@ -238,7 +239,8 @@ def true_recording(states: dict, car: int):
     import lose (:func:`write_drives` with ``direct``)."""
     from collectors.recorded.series import Recording, Series
 
-    t, x, p, model = states["t"], states["x"][car], states["params"], states["car"]
+    t, x, model = states["t"], states["x"][car], states["car"]
+    p = model.params
     planar = model.planar(x)
     psi, v, r, beta = planar["psi"], planar["v"], planar["r"], planar["beta"]
     stamp = EPOCH_NS + np.round(t * 1e9).astype(np.int64)
