@@ -52,6 +52,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     files = sorted(args.folder.glob("*.mcap"))[: args.files]
+    if args.files < 1 or args.rounds < 1 or not files:
+        parser.error(f"--folder {args.folder} holds no .mcap files, or --files/--rounds is below 1")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         for f in files:

@@ -84,6 +84,8 @@ def main() -> None:
     parser.add_argument("--controller", type=Path, nargs="*", default=[])
     parser.add_argument("--calls", type=int, default=5000)
     args = parser.parse_args()
+    if missing := [str(p) for p in [args.log, *args.controller] if not p.exists()]:
+        parser.error(f"no such log or correction: {', '.join(missing)}")
     log = read_log(args.log)
     x, v = correction_state(log.steps), log.steps.select("v.a_x", "v.a_y").to_numpy()
     rows = [(x[i : i + 1].copy(), v[i : i + 1].copy()) for i in range(0, len(x), max(1, len(x) // 500))]
