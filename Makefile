@@ -141,10 +141,9 @@ LAPS_SEED ?= 33000
 TYRE_LEARNERS = lstsq sac-offline direct
 tyres: $(BIN)/.installed
 	rm -rf $(TYRES)/source $(TYRES)/laws
-	$(BIN)/python -m collectors.recorded.tyre_drive $(TYRES)/source --seed $(SEED) --model $(TYRE_MODEL) \
-	  --direct examples/import/ros2_tyre_car.toml
+	$(BIN)/lfbl-collect tyre --out $(TYRES)/source --seed $(SEED) --set model=$(TYRE_MODEL)
 	@for bag in $(TYRES)/source/car_*; do \
-	  $(BIN)/lfbl-import ros2 $$bag --map examples/import/ros2_tyre_car.toml \
+	  $(BIN)/lfbl-import ros2 $$bag --map $(TYRES)/source/import.toml \
 	    --out $(TYRES)/logs/drives/$$(basename $$bag).mcap --overwrite || exit 1; done
 	$(BIN)/lfbl-learn lstsq --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/sac-offline --seed $(SEED) \

@@ -1,4 +1,5 @@
-"""``lfbl-collect``: record bicycle and CarRacing episodes to MCAP logs, and repair cut logs."""
+"""``lfbl-collect``: record bicycle and CarRacing episodes to MCAP logs, the tyre car's drives as ROS 2
+bags, and repair cut logs."""
 
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_run_arguments(bicycle)
 
     _add_carracing(commands)
+    _add_tyre(commands)
 
     fix = commands.add_parser(
         "recover",
@@ -87,6 +89,28 @@ def _add_carracing(commands: argparse._SubParsersAction) -> None:
         help="drive exactly these tracks, one episode each (e.g. 1000-1009 or 3,7,11)",
     )
     _add_run_arguments(racing)
+
+
+def _add_tyre(commands: argparse._SubParsersAction) -> None:
+    from collectors.recorded.tyre_drive import TyreDrive
+
+    tyre = add_config_command(
+        commands,
+        "tyre",
+        help="drive CommonRoad's car with Pacejka tyres, each drive recorded as a real car does (ROS 2 bags)",
+        description="Drive CommonRoad's car with real tyres (its single-track drift or multi-body model, one "
+        "of its parameter sets) through bends near its grip and record each drive as a real car records "
+        "it: the ROS 2 bag DIR/car_NN (odometry, a biased IMU, Ackermann commands, jittered stamps, a "
+        "dropout), their mapping DIR/import.toml for lfbl-import ros2, and each drive as an lfbl log "
+        "from the simulator's own states (DIR/direct/).",
+        config=TyreDrive(),
+        example="model=mb",
+    )
+    tyre.add_argument("--out", required=True, type=Path, metavar="DIR", help="the folder to write")
+    tyre.add_argument("--seed", type=int, help="the drives' seed (overrides the config)")
+    tyre.add_argument("--cars", type=int, help="drives, one bag each (overrides the config)")
+    tyre.add_argument("--quiet", action="store_true", help="no progress bar")
+    tyre.add_argument("--overwrite", action="store_true", help="replace existing bags and logs in DIR")
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -249,6 +273,25 @@ def _collect_bicycle(args: argparse.Namespace) -> None:
     _collect(args, "bicycle", BicycleCollectConfig, collect_bicycle)
 
 
+def _collect_tyre(args: argparse.Namespace) -> None:
+    from collectors.recorded.tyre_drive import MAPPING, TyreDrive, collect_tyre
+
+    if args.out.suffix == ".mcap":
+        raise FileExistsError(f"--out names the folder the bags go into, got the file '{args.out}'")
+    overrides = list(args.overrides)
+    overrides += [f"seed={args.seed}"] if args.seed is not None else []
+    overrides += [f"cars={args.cars}"] if args.cars is not None else []
+    config = load_config(TyreDrive, args.config, overrides)
+    summary = collect_tyre(config, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    logs = f", their lfbl logs from the simulator in {args.out / 'direct'}" if config.simulator_logs else ""
+    print(
+        f"wrote {summary['bags']} bag{'s' if summary['bags'] > 1 else ''} of {config.seconds:g} s of vehicle "
+        f"{config.vehicle} ({config.model}) "
+        f"in {args.out}{logs} in {summary['seconds']:.1f} s; import each with lfbl-import ros2 BAG "
+        f"--map {args.out / MAPPING} --out LOG.mcap; config in {args.out / 'config.toml'}"
+    )
+
+
 def _recover(args: argparse.Namespace) -> None:
     report = recover(args.source, args.target, overwrite=args.overwrite)
     state = (
@@ -265,7 +308,12 @@ def _recover(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"bicycle": _collect_bicycle, "carracing": _collect_carracing, "recover": _recover}
+    handlers = {
+        "bicycle": _collect_bicycle,
+        "carracing": _collect_carracing,
+        "tyre": _collect_tyre,
+        "recover": _recover,
+    }
     return run_command("lfbl-collect", lambda: handlers[args.command](args))
 
 

@@ -76,10 +76,15 @@ def run_command(prog: str, main: Callable[[], int | None]) -> int:
 
 
 def add_config_command(
-    commands: argparse._SubParsersAction, name: str, help: str, description: str, config: Any
+    commands: argparse._SubParsersAction,
+    name: str,
+    help: str,
+    description: str,
+    config: Any,
+    example: str = "plant.l_r=1.0",
 ) -> argparse.ArgumentParser:
     """A subcommand whose --help lists every setting of ``config`` (from its field docstrings), with
-    --config and --set."""
+    --config and --set (``example``: a setting of this config, for --set's help)."""
     parser = commands.add_parser(
         name,
         help=help,
@@ -88,13 +93,13 @@ def add_config_command(
         + "\n".join(describe(config)),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    add_config_arguments(parser)
+    add_config_arguments(parser, example)
     return parser
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+def add_config_arguments(parser: argparse.ArgumentParser, example: str = "plant.l_r=1.0") -> None:
     parser.add_argument("--config", metavar="FILE.toml", help="load settings from a TOML file")
-    add_set_argument(parser, "setting, e.g. --set plant.l_r=1.0 (repeatable; applied after --config)")
+    add_set_argument(parser, f"setting, e.g. --set {example} (repeatable; applied after --config)")
 
 
 def add_set_argument(parser: argparse.ArgumentParser, what: str) -> None:

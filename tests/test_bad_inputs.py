@@ -104,6 +104,7 @@ def inputs(tmp_path_factory) -> Path:
     (d / "sweep_cuda.toml").write_text('learner = "sac"\nlog = "log.mcap"\n[base]\ndevice = "cuda"\n')
     _fitted_elsewhere(d)
     _foreign_files(d)
+    (d / "drives" / "car_00").mkdir(parents=True)  # a tyre drive's bag, there before
     mixed = d / "mixed"
     mixed.mkdir()
     shutil.copy(FIXTURES / "bicycle_small.mcap", mixed / "a.mcap")
@@ -174,7 +175,19 @@ RACING = ["carracing", "--out", "o.mcap", "--quiet"]
 SAC = ["sac", "--log", "{in}/log.mcap", "--out", "sac", "--quiet"]
 LSTSQ = ["lstsq", "--log", "{in}/log.mcap", "--out", "lstsq"]
 
+TYRE = ["tyre", "--out", "drives", "--cars", "1", "--quiet"]
 CASES: list[tuple[str, str, list[str]]] = [
+    # lfbl-collect tyre: settings outside their domains, an .mcap for the folder, a drive existing
+    ("tyre model unknown", "lfbl-collect", [*TYRE, "--set", "model=bicycle"]),
+    ("tyre vehicle 4", "lfbl-collect", [*TYRE, "--set", "vehicle=4"]),
+    ("tyre cars zero", "lfbl-collect", [*TYRE, "--cars", "0"]),
+    ("tyre drive too short", "lfbl-collect", [*TYRE, "--set", "seconds=2"]),
+    ("tyre imu past the drive's rate", "lfbl-collect", [*TYRE, "--set", "imu_rate=1000"]),
+    ("tyre stop reversed", "lfbl-collect", [*TYRE, "--set", "stop=[0.6,0.5]"]),
+    ("tyre noise negative", "lfbl-collect", [*TYRE, "--set", "imu_noise=[-1,0]"]),
+    ("tyre seed negative", "lfbl-collect", [*TYRE, "--seed", "-1"]),
+    ("tyre out a file", "lfbl-collect", ["tyre", "--out", "drives.mcap", "--quiet"]),
+    ("tyre bags exist", "lfbl-collect", ["tyre", "--out", "{in}/drives", "--cars", "1", "--quiet"]),
     # lfbl-collect bicycle: settings outside their domains
     ("dt zero", "lfbl-collect", [*COLLECT, "--set", "dt=0"]),
     ("dt negative", "lfbl-collect", [*COLLECT, "--set", "dt=-0.02"]),

@@ -179,9 +179,12 @@ def test_the_registry_names_each_plant_and_how_it_is_scored():
     assert {k: p.evaluation for k, p in PLANTS.items()} == {
         "bicycle": "replay",
         "carracing": "drive",
+        "tyre": "offline",
         "recorded": "offline",
     }
     assert plant_kind("bicycle").simulated and not plant_kind("recorded").simulated
+    tyre = plant_kind("tyre")  # its bags are imported as a recorded car's
+    assert tyre.config_class().__name__ == "TyreDrive" and tyre.collect_function().__name__ == "collect_tyre"
     with pytest.raises(ValueError, match="plant kind is 'hovercraft'"):
         plant_kind("hovercraft")
 

@@ -4,15 +4,18 @@ through the mapping's geometry (the car's own), as it would a real car's bag."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from collectors.cli import main as collect_main
 from collectors.plants.single_track import car_params
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
-from collectors.recorded.tyre_drive import SIM_DT, TyreDrive, drive, measurements, write_bag
+from collectors.recorded.tyre_drive import SIM_DT, TyreDrive, bag_mapping, drive, measurements, write_bag
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from tests.helpers import ROOT
@@ -32,12 +35,39 @@ def recorded(tmp_path_factory):
     return {"dir": d, "states": states, "streams": streams, "summary": summary}
 
 
-def test_the_mapping_holds_the_cars_own_geometry():
-    mapping, p = load_config(ImportMap, MAP, []), car_params(2)
-    assert mapping.vehicle.l_r == pytest.approx(p.b, abs=1e-4) and mapping.vehicle.l_f == pytest.approx(
-        p.a, abs=1e-4
-    )
-    assert mapping.vehicle.sensor_x == pytest.approx(-p.b, abs=1e-4)  # odometry on the rear axle
+@pytest.mark.parametrize("vehicle", [1, 2, 3])
+def test_the_mapping_holds_the_cars_own_geometry(vehicle):
+    """The collector's mapping of each car: its own axles, the odometry on the rear one; vehicle 2's
+    is the example's (which rounds the geometry to 0.1 mm)."""
+    mapping, p = bag_mapping(car_params(vehicle)), car_params(vehicle)
+    assert (mapping.vehicle.l_r, mapping.vehicle.l_f, mapping.vehicle.sensor_x) == (p.b, p.a, -p.b)
+    example = load_config(ImportMap, MAP, [])
+    if vehicle == 2:
+        assert dataclasses.replace(mapping, vehicle=example.vehicle) == example
+        assert example.vehicle.l_r == pytest.approx(p.b, abs=1e-4)
+        assert example.vehicle.l_f == pytest.approx(p.a, abs=1e-4)
+    else:
+        assert abs(mapping.vehicle.l_r - example.vehicle.l_r) > 0.01  # another car's axles
+
+
+def test_lfbl_collect_tyre_writes_bags_their_mapping_config_and_the_simulators_logs(tmp_path):
+    """The command end to end: the bag imports through the mapping written beside it, the config
+    written there loads back to the drive's, the simulator's log is a readable lfbl log of the same
+    drive, and a second run into the folder is refused unless told to overwrite."""
+    out = tmp_path / "drives"
+    argv = ["tyre", "--out", str(out), "--cars", "1", "--seed", "3", "--set", "seconds=6", "--quiet"]
+    assert collect_main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["car_00", "config.toml", "direct", "import.toml"]
+    config = load_config(TyreDrive, out / "config.toml")
+    assert config == TyreDrive(cars=1, seconds=6.0, seed=3)
+    mapping = load_config(ImportMap, out / "import.toml")
+    assert mapping == bag_mapping(car_params(2))
+    imported = import_recording("ros2", out / "car_00", mapping, tmp_path / "bag.mcap")
+    simulated = read_log(out / "direct" / "car_00.mcap")
+    assert imported["steps"] > 100 and simulated.steps.height > imported["steps"]
+    assert simulated.plant_kind == read_log(tmp_path / "bag.mcap").plant_kind == "recorded"
+    assert collect_main(argv) == 2  # the bag is there: refused, nothing simulated
+    assert collect_main([*argv, "--overwrite"]) == 0
 
 
 def test_the_bag_holds_each_stream_at_its_rate_with_jitter_and_a_dropout(recorded):

@@ -71,6 +71,14 @@ PLANTS: dict[str, PlantKind] = {
             "units/s, time in s, angles in rad",
         ),
         PlantKind(
+            "tyre",
+            "CommonRoad's car with Pacejka tyres (single-track or multi-body model), simulated here and "
+            "recorded as a real car's ROS 2 bags: lfbl-import makes them recorded logs",
+            "offline",
+            "collectors.recorded.tyre_drive:collect_tyre",
+            "collectors.recorded.tyre_drive:TyreDrive",
+        ),
+        PlantKind(
             "recorded",
             "a real car's drive, imported by lfbl-import from a ROS 2 bag or a CSV",
             "offline",

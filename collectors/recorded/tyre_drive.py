@@ -25,14 +25,20 @@ transfer, wheel slip) and the steering's lag and rate limit, not an edited param
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+from tqdm import tqdm
 
-from collectors.plants.single_track import servo_rate
-from collectors.plants.tyre_car import MODELS, TyreCar
+from collectors.plants.single_track import CarParams, car_params, servo_rate
+from collectors.plants.tyre_car import TyreCar
+from collectors.recorded import mapping as m
+from collectors.recorded.mapping import ImportMap
 from collectors.recorded.synthetic import EPOCH_NS, odometry_message, stamped_header, yaw_quaternion
+from lfbl_data.config import Domain
 
 SIM_DT = 0.005
 """The drive's step [s]: every stream is sampled from it (the plant itself steps at 1 ms inside)."""
@@ -46,41 +52,53 @@ GRIP_EASE = 9.0
 below it the brakes are eased by 1 − (lateral / GRIP_EASE)², to a fifth at least"""
 CRAWL = 3.0
 """the target speed of the slow-down [m/s]"""
+RATE_MAX = 1.0 / SIM_DT
+"""the fastest a stream can be recorded [Hz]: every sample is taken from a step of the drive"""
 
 
 @dataclass(frozen=True)
 class TyreDrive:
-    """The drive and how it is recorded."""
+    """``lfbl-collect tyre``: the drives and how they are recorded."""
 
-    vehicle: int = 2
+    vehicle: Annotated[int, Domain(ge=1, le=3)] = 2
     """the ``vehiclemodels`` parameter set (1: Ford Escort, 2: BMW 320i, 3: VW Vanagon)"""
-    model: str = "std"
+    model: Literal["std", "mb"] = "std"
     """the tyre model that moves the car: std, the single-track drift model; mb, the multi-body model"""
-    cars: int = 16
+    cars: Annotated[int, Domain(ge=1, le=256)] = 16
     """drives, simulated together, each its own bag"""
-    seconds: float = 40.0
-    peak_lateral: float = 7.5
+    seconds: Annotated[float, Domain(ge=5, le=3600)] = 40.0
+    """each drive's length [s] (the import keeps episodes of 4 s and longer)"""
+    peak_lateral: Annotated[float, Domain(gt=0, le=12)] = 7.5
     """the lateral acceleration [m/s²] the target steering reaches at its peaks (the tyres' peak
     friction p_dy1 = 1.05 gives about 10, the car holds 9.7 in a steady bend at 20 m/s; at 8 one
     car in 16 spins under braking, at 7 with braking at 5 m/s² the car spins)"""
-    speed_range: tuple[float, float] = (8.0, 24.0)
+    speed_range: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=1, le=60)] = (8.0, 24.0)
     """the target speed's range [m/s]"""
-    stop: tuple[float, float] = (0.5, 0.6)
-    """[start, end) of a slow-down to :data:`CRAWL`, as fractions of the drive"""
-    gap: tuple[float, float] = (0.8, 0.825)
+    stop: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=0, le=1)] = (0.5, 0.6)
+    """[start, end) of a slow-down to 3 m/s (:data:`CRAWL`), as fractions of the drive"""
+    gap: Annotated[tuple[float, float], Domain(length=2, ordered=True, ge=0, le=1)] = (0.8, 0.825)
     """[start, end) of an odometry dropout, as fractions of the drive"""
-    odom_rate: float = 50.0
-    imu_rate: float = 200.0
-    command_rate: float = 100.0
-    jitter: float = 1e-3
+    odom_rate: Annotated[float, Domain(ge=1, le=RATE_MAX)] = 50.0
+    """the odometry's rate [Hz]"""
+    imu_rate: Annotated[float, Domain(ge=1, le=RATE_MAX)] = 200.0
+    """the IMU's rate [Hz]"""
+    command_rate: Annotated[float, Domain(ge=1, le=RATE_MAX)] = 100.0
+    """the commands' rate [Hz]"""
+    jitter: Annotated[float, Domain(ge=0, le=0.1)] = 1e-3
     """standard deviation of the header stamps' error [s]"""
-    odom_noise: tuple[float, float, float, float] = (5e-3, 2e-2, 5e-4, 5e-3)
+    odom_noise: Annotated[tuple[float, float, float, float], Domain(length=4, ge=0, le=10)] = (
+        5e-3, 2e-2, 5e-4, 5e-3,
+    )  # fmt: skip
     """standard deviation of the position [m], velocity [m/s], heading [rad] and yaw rate [rad/s]"""
-    imu_noise: tuple[float, float] = (0.05, 2e-3)
+    imu_noise: Annotated[tuple[float, float], Domain(length=2, ge=0, le=10)] = (0.05, 2e-3)
     """standard deviation of the accelerations [m/s²] and the yaw rate [rad/s]"""
-    imu_bias: tuple[float, float, float] = (0.08, -0.05, 1e-3)
+    imu_bias: Annotated[tuple[float, float, float], Domain(length=3, ge=-10, le=10)] = (0.08, -0.05, 1e-3)
     """the IMU's constant bias on a_x, a_y [m/s²] and the yaw rate [rad/s]"""
-    seed: int = 0
+    simulator_logs: bool = True
+    """also write each drive as an lfbl log from the simulator's own states (DIR/direct/car_NN.mcap,
+    through the bags' mapping): what a perfect recording would give, beside the bags"""
+    seed: Annotated[int, Domain(ge=0, le=2**32 - 1)] = 0
+    """the drives' seed"""
 
 
 def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -96,10 +114,11 @@ def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tupl
     return speed, config.peak_lateral * lateral
 
 
-def drive(config: TyreDrive) -> dict:
+def drive(config: TyreDrive, progress: bool = False) -> dict:
     """The cars' states (cars, n+1, the model's width) every :data:`SIM_DT`, the commands held over
     each step (cars, n, 2) as (steering angle, acceleration), the inputs the cars got as (steering
-    rate, acceleration), and the car (:class:`TyreCar`, its parameters ``car.params``)."""
+    rate, acceleration), and the car (:class:`TyreCar`, its parameters ``car.params``); ``progress``
+    shows a bar of the drive's simulated seconds."""
     car = TyreCar.of(config.model, config.vehicle)
     p = car.params
     rng = np.random.default_rng(config.seed)
@@ -110,7 +129,11 @@ def drive(config: TyreDrive) -> dict:
     x[:, 0] = car.start(target_speed[:, 0], rng.uniform(-np.pi, np.pi, cars))
     commands, inputs = np.zeros((cars, n, 2)), np.zeros((cars, n, 2))
     steer_noise, accel_noise = rng.normal(0, 0.004, (cars, n)), rng.normal(0, 0.4, (cars, n))
+    seconds = round(config.seconds)
+    bar = tqdm(total=seconds, unit="s", desc="driving (simulated s)", disable=not progress, file=sys.stderr)
     for k in range(n):
+        if k % round(1 / SIM_DT) == 0 and k:
+            bar.update()
         now = x[:, k]
         speed = car.planar(now)["v"]
         v = np.maximum(speed, 1.0)
@@ -125,6 +148,8 @@ def drive(config: TyreDrive) -> dict:
         rate = servo_rate(steer, now, p)  # the steering angle is column 2 of either model's state
         inputs[:, k] = np.column_stack([rate, accel])
         x[:, k + 1] = car.step(now, inputs[:, k], SIM_DT)
+    bar.update(bar.total - bar.n)
+    bar.close()
     return {"t": t, "x": x, "commands": commands, "inputs": inputs, "car": car}
 
 
@@ -236,7 +261,7 @@ def true_recording(states: dict, car: int):
     step of the drive, exact (no noise, bias, jitter or dropout); the odometry at the rear axle, the
     commands held over each step. Imported through the bags' mapping, it is the lfbl log of the same
     drive that a perfect recording would give: beside the bag's import, what the recording and the
-    import lose (:func:`write_drives` with ``direct``)."""
+    import lose (:func:`collect_tyre` writes it with ``simulator_logs``)."""
     from collectors.recorded.series import Recording, Series
 
     t, x, model = states["t"], states["x"][car], states["car"]
@@ -261,77 +286,79 @@ def true_recording(states: dict, car: int):
     return Recording(signals, [])
 
 
-def write_drives(config: TyreDrive, out: Path, direct=None) -> list[Path]:
-    """Simulate the drives and write each as ``out/car_NN`` (a ROS 2 bag folder); with ``direct``
-    (the bags' :class:`~collectors.recorded.mapping.ImportMap`) also each as the lfbl log
-    ``out/direct/car_NN.mcap`` from the simulator's own states (:func:`true_recording`). Returns the
-    bags."""
+def bag_mapping(p: CarParams) -> ImportMap:
+    """``lfbl-import ros2``'s mapping of these bags for a car of geometry ``p`` (what
+    ``examples/import/ros2_tyre_car.toml`` holds for vehicle 2): the odometry on the rear axle, the
+    commands, the IMU's accelerations, and β the kinematic model's own, from the steering (with the
+    measured slip angle as β the nominal law's steering winds up in a bend and spins the car at half
+    its grip: docs/experiments/tyres.md)."""
+
+    def on(topic: str, field: str, unit: str) -> m.Signal:
+        return m.Signal(topic=topic, field=field, unit=unit)
+
+    signals = m.Signals(
+        velocity_frame="body",
+        position_x=on("/odom", "pose.pose.position.x", "m"),
+        position_y=on("/odom", "pose.pose.position.y", "m"),
+        heading=on("/odom", "pose.pose.orientation", "quaternion"),
+        velocity_x=on("/odom", "twist.twist.linear.x", "m/s"),
+        velocity_y=on("/odom", "twist.twist.linear.y", "m/s"),
+        yaw_rate=on("/odom", "twist.twist.angular.z", "rad/s"),
+        steering=on("/drive", "drive.steering_angle", "rad"),
+        accel=on("/drive", "drive.acceleration", "m/s^2"),
+        accel_x=on("/imu", "linear_acceleration.x", "m/s^2"),
+        accel_y=on("/imu", "linear_acceleration.y", "m/s^2"),
+    )
+    return m.ImportMap(
+        signals=signals,
+        vehicle=m.Vehicle(l_r=p.b, l_f=p.a, sensor_x=-p.b),
+        time=m.Time(stamp="header"),
+        align=m.Align(rate=50.0, max_staleness=0.1),
+        episodes=m.Episodes(min_speed=2.0, min_duration=4.0, max_duration=10.0),
+        beta="steering",
+    )
+
+
+MAPPING = "import.toml"
+"""the bags' mapping for ``lfbl-import ros2``, written beside them"""
+
+
+def collect_tyre(config: TyreDrive, out: Path, progress: bool = True, overwrite: bool = False) -> dict:
+    """``lfbl-collect tyre``: simulate the drives and write each as the ROS 2 bag ``out/car_NN``, their
+    mapping ``out/import.toml`` (the car's geometry, :func:`bag_mapping`), the resolved config
+    ``out/config.toml`` and, with ``config.simulator_logs``, each drive as the lfbl log
+    ``out/direct/car_NN.mcap`` from the simulator's own states (:func:`true_recording`, through that
+    mapping). Nothing is written before the drive is simulated; returns a summary."""
+    import shutil
+    import time
+
     from collectors.recorded.import_log import write_recording
+    from lfbl_data.config import to_toml
+    from lfbl_data.files import write_text
 
+    start = time.perf_counter()
     bags = [out / f"car_{car:02d}" for car in range(config.cars)]
-    if existing := [b for b in bags if b.exists()]:
-        raise FileExistsError(f"{existing[0]} exists: give another folder or remove it")
-    states = drive(config)
+    logs = [out / "direct" / f"{bag.name}.mcap" for bag in bags] if config.simulator_logs else []
+    outputs = [*bags, *logs, out / MAPPING, out / "config.toml"]
+    if (existing := [o for o in outputs if o.exists()]) and not overwrite:
+        raise FileExistsError(f"{existing[0]} exists: give another folder, or --overwrite to replace it")
+    mapping = bag_mapping(car_params(config.vehicle))
+    states = drive(config, progress)
     out.mkdir(parents=True, exist_ok=True)
-    for car, bag in enumerate(bags):
+    write_text(out / MAPPING, MAPPING_HEADER.format(vehicle=config.vehicle) + to_toml(mapping))
+    write_text(out / "config.toml", to_toml(config))
+    for car, bag in enumerate(tqdm(bags, unit="bag", desc="writing", disable=not progress, file=sys.stderr)):
+        shutil.rmtree(bag, ignore_errors=True)  # rosbags' writer refuses an existing bag
         write_bag(bag, measurements(config, states, car))
-        if direct is not None:
-            log = out / "direct" / f"{bag.name}.mcap"
-            command = f"python -m collectors.recorded.tyre_drive (car {car}, the simulator's own states)"
-            write_recording(true_recording(states, car), "ros2", bag, direct, log, command=command)
-    return bags
+        if logs:
+            command = f"lfbl-collect tyre (car {car}, the simulator's own states)"
+            recording = true_recording(states, car)
+            write_recording(recording, "ros2", bag, mapping, logs[car], command=command, overwrite=overwrite)
+    seconds = time.perf_counter() - start
+    return {"bags": len(bags), "path": str(out), "seconds": seconds}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m collectors.recorded.tyre_drive DIR``: write the ROS 2 bags DIR/car_NN/."""
-    from collectors.recorded.mapping import ImportMap, check_mapping
-    from lfbl_data.cli import Parser, run_command
-    from lfbl_data.config import ConfigError, load_config
+MAPPING_HEADER = """# lfbl-import ros2 BAG --map THIS_FILE --out LOG.mcap: the mapping of lfbl-collect tyre's
+# bags of vehicle {vehicle} (its own geometry; the nominal model is the kinematic bicycle with it)
 
-    parser = Parser(
-        prog="python -m collectors.recorded.tyre_drive",
-        description="Drive CommonRoad's car with Pacejka tyres (its single-track or multi-body model) and "
-        "record each drive as a real car records it: the ROS 2 bags DIR/car_NN (odometry, IMU, Ackermann "
-        "commands), mapped by examples/import/ros2_tyre_car.toml.",
-    )
-    parser.add_argument("out", type=Path, metavar="DIR")
-    parser.add_argument("--seed", type=int, default=0, help="the drives' seed")
-    parser.add_argument("--cars", type=int, default=16, help="drives, one bag each (default 16)")
-    parser.add_argument("--seconds", type=float, default=40.0, help="each drive's length [s] (≥ 20)")
-    parser.add_argument("--vehicle", type=int, default=2, choices=(1, 2, 3), help="the car (2: BMW 320i)")
-    parser.add_argument(
-        "--model",
-        default="std",
-        choices=MODELS,
-        help="std: the single-track drift model; mb: the multi-body model",
-    )
-    parser.add_argument(
-        "--direct",
-        type=Path,
-        metavar="MAP.toml",
-        help="also write each drive as the lfbl log DIR/direct/car_NN.mcap from the simulator's own "
-        "states, through this mapping (the bags': examples/import/ros2_tyre_car.toml)",
-    )
-    args = parser.parse_args(argv)
-
-    def run() -> None:
-        if args.seconds < 20 or not 1 <= args.cars <= 256:
-            raise ConfigError("--seconds must be at least 20 and --cars between 1 and 256")
-        config = TyreDrive(
-            vehicle=args.vehicle, model=args.model, cars=args.cars, seconds=args.seconds, seed=args.seed
-        )
-        direct = load_config(ImportMap, args.direct) if args.direct is not None else None
-        if direct is not None:
-            check_mapping(direct, "ros2")
-        bags = write_drives(config, args.out, direct)
-        also = f" and their lfbl logs from the simulator in {args.out / 'direct'}" if direct else ""
-        print(
-            f"wrote {len(bags)} bags of {config.seconds:g} s of vehicle {config.vehicle} ({config.model}) in "
-            f"{args.out}{also}"
-        )
-
-    return run_command(parser.prog, run)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+"""
