@@ -125,8 +125,11 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
     laps_axis.set_ylabel(f"laps completed on the road (of {config.tracks})")
     laps_axis.set_ylim(-0.5, config.tracks + 0.5)
     laps_axis.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    every = sorted({100 * g for by_grip in summary.values() for g in by_grip})
     for axis in (error_axis, laps_axis):
         axis.grid(alpha=0.3)
+        axis.set_xticks(every)  # both panels on the grips driven, whichever laps completed
+        axis.set_xlim(every[0] - 3, every[-1] + 3)
     last = config.seed + config.tracks - 1
     fig.suptitle(
         f"The tyre car ({MODELS[config.model]}) on {config.tracks} unseen roads "

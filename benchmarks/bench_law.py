@@ -29,7 +29,7 @@ import onnxruntime
 from collectors.control.corrections import learned_controller
 from collectors.control.features import correction_state, has_lag_state, has_measured
 from learners.evaluate import controller_of, model_of
-from learners.law_export import write_law
+from learners.law_export import Law, export_law, law_correction, write_law
 from lfbl_data import read_log
 
 FIXTURE = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "bicycle_small.mcap"
@@ -95,16 +95,26 @@ def main() -> None:
     calls, nodes = {"runtime floor (one Identity node)": floor_call}, {}
     for correction in [None, *args.controller]:
         name = "nominal" if correction is None else str(correction)
-        with tempfile.TemporaryDirectory() as tmp:
-            write_law(correction, args.log, Path(tmp) / "law.onnx")
-            session = onnxruntime.InferenceSession(str(Path(tmp) / "law.onnx"), options, PROVIDERS)
-            nodes[name] = len(onnx.load(str(Path(tmp) / "law.onnx")).graph.node)
         controller = learned_controller(
             model_of(log), controller_of(log), correction, plant=log.plant_kind,
             lag_state=has_lag_state(log.steps), measured=has_measured(log.steps),
         )  # fmt: skip
-        calls[f"{name} (Python)"] = functools.partial(python_call, controller)
-        calls[name] = functools.partial(onnx_call, session)
+        with tempfile.TemporaryDirectory() as tmp:
+            graphs = {name: write_law(correction, args.log, Path(tmp) / "law.onnx")["path"]}
+            if correction is not None and law_correction(correction)["kind"] == "structured-policy":
+                # the generic law of the same program (what direct's few-node law replaces)
+                law = Law(
+                    model_of(log), controller_of(log).speed_floor, law_correction(correction), x.shape[1]
+                )
+                graphs[f"{name} (generic graph)"] = str(
+                    export_law(law, x.shape[1], Path(tmp) / "generic.onnx")
+                )
+            for label, path in graphs.items():
+                calls[label] = functools.partial(
+                    onnx_call, onnxruntime.InferenceSession(path, options, PROVIDERS)
+                )
+                calls[f"{label} (Python)"] = functools.partial(python_call, controller)
+                nodes[label] = len(onnx.load(path).graph.node)
     times = per_call_us(calls, rows, args.calls)
     floor = times.pop("runtime floor (one Identity node)")
     print(

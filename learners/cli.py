@@ -106,8 +106,9 @@ def _law(args: argparse.Namespace) -> None:
     r = write_law(args.controller, args.log, args.out, args.overwrite)
     difference, steps = r["largest_difference"], r["steps"]
     print(
-        f"wrote {r['path']}: u(x, v), x of {r['columns']} columns (metadata lfbl.columns), equal to the "
-        f"Python controller to {difference:.1e} (relative) on the log's {steps:,} steps"
+        f"wrote {r['path']}: u(x, v) in {r['nodes']} nodes, x of {r['columns']} columns (metadata "
+        f"lfbl.columns), equal to the Python controller to {difference:.1e} (relative) on the log's "
+        f"{steps:,} steps"
     )
 
 

@@ -10,8 +10,10 @@ It is checked against the Python controller before it is written (equal to 1e-6 
 size of the terms it sums, :data:`TOLERANCE`, else refused).
 
 Supported: ``structured-linear`` (least squares), ``structured-policy`` (direct, SAC structured) and
-``residual-policy`` (SAC) corrections whose policy is a ``torch.export`` program (``policy.pt2``).
-Not yet: ensembles, a correction held to its coverage or weighted, CarRacing's lag features.
+``residual-policy`` (SAC) corrections whose policy is a ``torch.export`` program (``policy.pt2``); a
+direct program's law is computed from its weights in about half the nodes
+(:mod:`learners.direct_law`), where it passes the same check (else the generic law is written). Not
+yet: ensembles, a correction held to its coverage or weighted, CarRacing's lag features.
 """
 
 from __future__ import annotations
@@ -25,34 +27,31 @@ from torch import nn
 
 from collectors.control.controller import LinearizingController
 from collectors.control.corrections import CorrectionFileError, correction_path, load_correction
-from collectors.control.features import LAG_FEATURES, MEASURED, MEASURED_START
+from collectors.control.features import LAG_FEATURES, MEASURED
 from collectors.plants.bicycle import BicycleParams
 from learners.export import export_onnx_inputs
-from learners.matrix_ops import Monomials, guarded, matrix
+from learners.law_basis import FEATURE_TERMS, LawBasis
+from learners.matrix_ops import matrix
 
 TOLERANCE = 1e-6
 """the largest difference allowed between the graph's u and the Python controller's, relative to the
-size of the terms the law sums, max(1, |u(x, 0)| + |u(x, v) − u(x, 0)|) per input: a float32 policy's
-output may round one unit in its last place apart on the two runtimes (about 1e-7 of a gain), which
-the gain's product with a v of 10 m/s² makes 1e-6 of a u that the sum's cancellation leaves near 0.6
-(measured on a direct correction of the tyre car)"""
+size of the terms the law sums (:func:`term_scale`): the Python controller rounds a policy's
+features and outputs to float32 (about 6e-8 of each), and a gain's product with a v of 10 m/s² makes
+that 1e-6 of a u that the sum's cancellation leaves near 0.6 (measured on direct corrections of the
+tyre car, whose exported law is computed in float64 throughout: :mod:`learners.direct_law`)"""
 
 
-BASIS = ("sin_beta", "sin_theta", "cos_beta", "cos_theta", "inv_V", "v_1", "v_2")
-"""the law's basis after the state columns it reads (V, ψ, β, then the measured signals it uses)"""
-
-FEATURE_TERMS: dict[str, tuple[str, ...]] = {
-    "one": (),
-    "V": ("V",),
-    "V_sin_beta": ("V", "sin_beta"),
-    "V2_sin_beta": ("V", "V", "sin_beta"),
-    **{name: (name,) for name in ("sin_beta", "cos_beta", "cos_theta", "sin_theta", "v_1", "v_2")},
-    "cos_theta_over_V": ("cos_theta", "inv_V"),
-    "sin_theta_over_V": ("sin_theta", "inv_V"),
-    "V_yaw_rate": ("V", "yaw_rate"),
-    **{name: (name,) for name in MEASURED},
-}
-"""each exportable feature (collectors.control.features.FEATURES) as a product of basis columns"""
+def term_scale(controller: LinearizingController, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Per row and input, the size of the terms the law sums, max(1, |u(x, 0)| + Σ_j |u(x, v_j e_j) −
+    u(x, 0)|): the drift and each virtual input's share, each after its own corrections, before
+    they cancel in the sum."""
+    offset = controller(x, np.zeros_like(v)).u_cmd
+    scale = np.abs(offset)
+    for j in range(v.shape[1]):
+        one = np.zeros_like(v)
+        one[:, j] = v[:, j]
+        scale = scale + np.abs(controller(x, one).u_cmd - offset)
+    return np.maximum(1.0, scale)
 
 
 def _nominal_terms(p: BicycleParams) -> list[tuple[int, float, tuple[str, ...]]]:
@@ -70,26 +69,16 @@ def _nominal_terms(p: BicycleParams) -> list[tuple[int, float, tuple[str, ...]]]
 
 class Law(nn.Module):
     """u(x, v) of a model, a speed floor and an optional correction (see the module's docstring), for
-    rows of ``columns`` state columns: the state columns it reads are taken at once, the nominal law
-    and a linear correction are one sum of products of the basis (:class:`Monomials`), a policy's
-    features a selection of those products."""
+    rows of ``columns`` state columns: the nominal law and a linear correction are one sum of products
+    of the basis (:class:`LawBasis`), a policy's features a selection of those products; a direct
+    program's law is :class:`learners.direct_law.DirectLaw`'s."""
 
     def __init__(
         self, model: BicycleParams, speed_floor: float, correction: dict | None, columns: int
     ) -> None:
         super().__init__()
-        self.floor = speed_floor
         self.kind = None if correction is None else correction["kind"]
         names = () if correction is None else tuple(correction["features"])
-        measured = [m for m in MEASURED if any(m in FEATURE_TERMS[n] for n in names)]
-        state = [3, 2, 4, *(MEASURED_START + MEASURED.index(m) for m in measured)]
-        if max(state) >= columns:
-            raise CorrectionFileError(
-                f"the correction reads measured signals ({', '.join(measured)}) this log's states lack"
-            )
-        index = {name: i for i, name in enumerate(["V", "psi", "beta", *measured, *BASIS])}
-        self.register_buffer("state", torch.tensor(state))
-        self.register_buffer("angles", matrix(len(state), {(2, 0): 1, (1, 1): 1, (2, 1): 1}, 2))  # β, ψ + β
         u_terms = _nominal_terms(model)
         if self.kind == "structured-linear":
             offset, gain = np.asarray(correction["offset"]), np.asarray(correction["gain"])
@@ -97,25 +86,12 @@ class Law(nn.Module):
                 for i in range(2):
                     u_terms.append((i, offset[i, f], FEATURE_TERMS[name]))
                     u_terms += [(i, gain[i, j, f], (*FEATURE_TERMS[name], f"v_{j + 1}")) for j in range(2)]
-
-        def key(factors: tuple[str, ...]) -> tuple[int, ...]:  # a product's basis columns, in order
-            return tuple(sorted(index[f] for f in factors))
-
-        products: dict[tuple[int, ...], int] = {}
-        for factors in [f for *_, f in u_terms] + [FEATURE_TERMS[n] for n in names]:
-            products.setdefault(key(factors), len(products))
-
-        def column(factors: tuple[str, ...]) -> int:
-            return products[key(factors)]
-
-        self.monomials = Monomials(len(index), list(products))
-        u_entries: dict[tuple[int, int], float] = {}
-        for i, coefficient, factors in u_terms:
-            u_entries[column(factors), i] = u_entries.get((column(factors), i), 0.0) + float(coefficient)
-        self.register_buffer("u_weights", matrix(len(products), u_entries, 2))
+        terms = [f for *_, f in u_terms] + [FEATURE_TERMS[n] for n in names]
+        self.basis = LawBasis(speed_floor, names, terms, columns)
+        self.register_buffer("u_weights", self.basis.weights(u_terms, 2))
         if self.kind in ("structured-policy", "residual-policy"):
-            take = {(column(FEATURE_TERMS[n]), f): 1.0 for f, n in enumerate(names)}
-            self.register_buffer("features", matrix(len(products), take, len(names)))
+            take = [(f, 1.0, FEATURE_TERMS[n]) for f, n in enumerate(names)]
+            self.register_buffer("features", self.basis.weights(take, len(names)))
             self.policy = correction["module"]
             self.register_buffer("scale", torch.as_tensor(correction["action_scale"], dtype=torch.float64))
         if self.kind == "structured-policy":  # Δβ + Δα v: six products a_k · (1, 1, v_1, v_2, v_1, v_2)
@@ -129,10 +105,7 @@ class Law(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        state = x.index_select(1, self.state)  # only the columns read: a NaN lag slot stays out
-        angles = state @ self.angles
-        inverse = 1.0 / guarded(state[:, :1], self.floor)
-        products = self.monomials(torch.cat([state, torch.sin(angles), torch.cos(angles), inverse, v], dim=1))
+        products = self.basis(x, v)
         u = products @ self.u_weights
         if self.kind is None or self.kind == "structured-linear":
             return u
@@ -189,9 +162,7 @@ def law_difference(path: Path, controller: LinearizingController, x: np.ndarray,
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     ours = session.run(None, {"x": np.ascontiguousarray(x, dtype=np.float64), "v": v.astype(np.float64)})[0]
     expected = controller(x, v).u_cmd
-    offset = controller(x, np.zeros_like(v)).u_cmd
-    scale = np.maximum(1.0, np.abs(offset) + np.abs(expected - offset))
-    return float(np.nanmax(np.abs(ours - expected) / scale))
+    return float(np.nanmax(np.abs(ours - expected) / term_scale(controller, x, v)))
 
 
 def state_columns(width: int) -> list[str]:
@@ -215,6 +186,7 @@ def write_law(correction: Path | None, log_path: Path, out: Path, overwrite: boo
 
     from collectors.control.corrections import learned_controller
     from collectors.control.features import correction_state, has_lag_state, has_measured
+    from learners.direct_law import direct_law
     from learners.evaluate import controller_of, model_of
     from learners.learning_log import read_learning_log
     from lfbl_data.files import check_output
@@ -230,20 +202,31 @@ def write_law(correction: Path | None, log_path: Path, out: Path, overwrite: boo
     )  # fmt: skip
     x = correction_state(log.steps)
     v = log.steps.select("v.a_x", "v.a_y").to_numpy()
+    # direct's few-node law first (float64 throughout, so a hair from the controller's float32 policy),
+    # the generic law (the controller's own arithmetic) where it misses the tolerance
+    fused = None if spec is None else direct_law(config.speed_floor, spec, x.shape[1])
+    laws = [law for law in (fused, Law(model, config.speed_floor, spec, x.shape[1])) if law is not None]
     tmp = out.with_name(out.name + ".tmp")
     try:
-        export_law(Law(model, config.speed_floor, spec, x.shape[1]), x.shape[1], tmp)
-        difference = law_difference(tmp, controller, x, v)
-        if not difference <= TOLERANCE:
+        for law in laws:
+            export_law(law, x.shape[1], tmp)
+            difference = law_difference(tmp, controller, x, v)
+            if difference <= TOLERANCE:
+                break
+        else:
             raise CorrectionFileError(
                 f"the exported law differs from the Python controller by {difference:.3g} (relative) on the "
                 f"log's steps, over {TOLERANCE:g}: not written; report it with the correction"
             )
         graph = onnx.load(str(tmp))
+        nodes = len(graph.graph.node)
         graph.metadata_props.add(key="lfbl.columns", value=json.dumps(state_columns(x.shape[1])))
         graph.metadata_props.add(key="lfbl.model", value=json.dumps(vars(model)))
         onnx.save(graph, str(tmp))
         tmp.replace(out)
     finally:
         tmp.unlink(missing_ok=True)
-    return {"path": str(out), "steps": len(x), "largest_difference": difference, "columns": x.shape[1]}
+    return {
+        "path": str(out), "steps": len(x), "largest_difference": difference, "columns": x.shape[1],
+        "nodes": nodes, "graph": "direct" if law is fused else "generic",
+    }  # fmt: skip

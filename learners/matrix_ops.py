@@ -26,8 +26,8 @@ def matrix(rows: int, entries: dict[tuple[int, int], float], columns: int) -> to
 
 class Monomials(nn.Module):
     """Products of a basis' columns: column j of the output is Π_k basis[:, terms[j][k]] (1 for the
-    empty term), computed as Π_k (basis @ L_k + c_k): a matrix product, a sum and a product per factor,
-    whatever the number of terms."""
+    empty term), computed as Π_k (basis @ L_k + c_k): a matrix product with its sum (one Gemm) and a product
+    per factor, whatever the number of terms."""
 
     def __init__(self, width: int, terms: Sequence[tuple[int, ...]]) -> None:
         super().__init__()
@@ -43,8 +43,10 @@ class Monomials(nn.Module):
     def forward(self, basis: torch.Tensor) -> torch.Tensor:
         out = None
         for k, offset in enumerate(self.offsets):
-            factor = basis @ getattr(self, f"take{k}")
-            factor = factor + getattr(self, f"one{k}") if offset else factor
+            take = getattr(self, f"take{k}")
+            factor = (
+                torch.addmm(getattr(self, f"one{k}"), basis, take) if offset else basis @ take
+            )  # one Gemm
             out = factor if out is None else out * factor
         return out
 

@@ -15,9 +15,10 @@ import torch
 
 from collectors.control.corrections import CorrectionFileError, learned_controller
 from collectors.control.features import correction_state
+from collectors.plants.bicycle import BicycleParams
 from learners.direct_model import DirectConfig
 from learners.evaluate import controller_of, model_of
-from learners.law_export import TOLERANCE, write_law
+from learners.law_export import TOLERANCE, term_scale, write_law
 from learners.lstsq import LstsqConfig
 from learners.run_learner import run_direct, run_lstsq
 from lfbl_data import read_log
@@ -55,8 +56,7 @@ def test_the_onnx_law_is_the_python_controller(learned, tmp_path, name):
     session = onnxruntime.InferenceSession(str(tmp_path / "law.onnx"), providers=["CPUExecutionProvider"])
     x, v = _unseen_states(300)
     u = session.run(None, {"x": x, "v": v})[0]
-    expected = controller(x, v).u_cmd
-    scale = np.maximum(1.0, np.abs(expected))
+    expected, scale = controller(x, v).u_cmd, term_scale(controller, x, v)
     assert np.abs(expected).max() > 0.1 and (np.abs(u - expected) / scale).max() <= TOLERANCE
     one = session.run(None, {"x": x[:1], "v": v[:1]})[0]  # one row at a time, as a car calls it
     assert (np.abs(one - expected[:1]) / scale[:1]).max() <= TOLERANCE
@@ -92,23 +92,31 @@ def test_what_the_law_export_does_not_take_is_refused_in_one_line(learned, tmp_p
     assert not any(tmp_path.glob("*.onnx*"))
 
 
+PARAMS = BicycleParams(l_r=1.3, drag=0.2, accel_gain=2.0, slip_rate_gain=0.7)
+
+
+def _random_correction(model: str, gains: str, rng: np.random.Generator, size: float):
+    """A ForwardCorrection (float64) of PARAMS with every weight drawn at random, ``size`` its scale."""
+    from learners.direct_model import ForwardCorrection
+
+    config = DirectConfig(model=model, gains=gains, hidden_units=(8, 8))
+    module = ForwardCorrection(config, PARAMS, 0.1, rng.random(4), rng.random(4) + 0.5, [0.3, 2.0]).double()
+    torch.manual_seed(int(rng.integers(1000)))
+    with torch.no_grad():
+        for weight in module.parameters():
+            weight.copy_(torch.randn_like(weight) * size)
+    return module
+
+
 @pytest.mark.parametrize("model", ["linear+mlp", "mlp", "linear"])
 @pytest.mark.parametrize("gains", ["learned", "nominal"])
 def test_the_exported_direct_correction_is_the_trained_module(model, gains):
     """The whole-matrix program direct writes computes ForwardCorrection.forward (1e-12), at any
     speed (inside the V → 0 guard and backwards too) and with every weight nonzero."""
-    from collectors.plants.bicycle import BicycleParams
     from learners.direct_export import ExportedCorrection
-    from learners.direct_model import ForwardCorrection
 
     rng = np.random.default_rng(5)
-    params = BicycleParams(l_r=1.3, drag=0.2, accel_gain=2.0, slip_rate_gain=0.7)
-    config = DirectConfig(model=model, gains=gains, hidden_units=(8, 8))
-    module = ForwardCorrection(config, params, 0.1, rng.random(4), rng.random(4) + 0.5, [0.3, 2.0]).double()
-    torch.manual_seed(5)
-    with torch.no_grad():
-        for weight in module.parameters():
-            weight.copy_(torch.randn_like(weight))
+    module = _random_correction(model, gains, rng, 1.0)
     speed = np.concatenate([rng.uniform(-0.1, 0.1, 50), [0.0, -0.0], rng.uniform(-5, 40, 500)])
     beta, theta = rng.uniform(-0.6, 0.6, speed.size), rng.uniform(-np.pi, np.pi, speed.size)
     frame = [speed, np.sin(beta), np.cos(beta), np.cos(theta), np.sin(theta)]
@@ -122,12 +130,47 @@ def test_the_exported_direct_correction_is_the_trained_module(model, gains):
 
 
 def test_the_law_graph_stays_small(learned, tmp_path):
-    """At batch 1 a graph's latency is its node count (about 0.4 µs a node): the nominal law is a
-    handful of whole-matrix ops, and direct's correction adds its layers and a closed-form inverse,
-    not a node per column (its first graph had 169 nodes, 77 of them Gather/Unsqueeze/Concat)."""
+    """At batch 1 a graph's latency is its node count (about 0.85 µs a node): the nominal law is a
+    handful of whole-matrix ops, and direct's law its layers and a closed-form inverse sharing the
+    law's basis (its first graph had 169 nodes, 77 of them Gather/Unsqueeze/Concat; the generic
+    law of its program 73; now 40 on the tyre car)."""
     sizes = {}
     for name in (None, "lstsq", "direct"):
-        path = write_law(None if name is None else learned[name], LOG, tmp_path / f"{name}.onnx")["path"]
-        sizes[name] = [node.op_type for node in onnx.load(path).graph.node]
-    assert len(sizes[None]) <= 25 and len(sizes["lstsq"]) <= 25, sizes
-    assert len(sizes["direct"]) <= 80 and sizes["direct"].count("Unsqueeze") == 0, sizes["direct"]
+        result = write_law(None if name is None else learned[name], LOG, tmp_path / f"{name}.onnx")
+        sizes[name] = [node.op_type for node in onnx.load(result["path"]).graph.node]
+        assert result["graph"] == ("direct" if name == "direct" else "generic")
+    assert len(sizes[None]) <= 17 and len(sizes["lstsq"]) <= 17, sizes
+    assert len(sizes["direct"]) <= 41 and sizes["direct"].count("Unsqueeze") == 0, sizes["direct"]
+
+
+@pytest.mark.parametrize("model", ["linear+mlp", "mlp", "linear"])
+@pytest.mark.parametrize("gains", ["learned", "nominal"])
+def test_directs_few_node_law_is_the_generic_law_of_its_program(model, gains):
+    """DirectLaw, read from a direct program's weights, computes what the generic law computes with
+    that program (nominal law plus (Δβ, Δα)) in float64, to 1e-12, at any speed (inside the V → 0
+    guard and backwards too) and with every weight nonzero; a program it cannot read gives None."""
+    from learners.direct_export import ExportedCorrection
+    from learners.direct_law import direct_law
+    from learners.direct_model import FRAME
+    from learners.law_export import Law
+
+    rng = np.random.default_rng(6)
+    program = ExportedCorrection(_random_correction(model, gains, rng, 0.3)).eval()
+    names = (*FRAME, "V", "sin_beta", "V_sin_beta", "V2_sin_beta")
+    spec = {"kind": "structured-policy", "features": names, "module": program, "action_scale": [1.0] * 6}
+    speed = np.concatenate([rng.uniform(-0.1, 0.1, 50), [0.0, -0.0], rng.uniform(-5, 40, 500)])
+    x = np.column_stack([rng.normal(0, 10, (speed.size, 3)), speed, rng.uniform(-0.6, 0.6, speed.size)])
+    x, v = torch.as_tensor(x), torch.as_tensor(rng.normal(0, 3, (speed.size, 2)))
+    fused, generic = direct_law(0.1, spec, 5), Law(PARAMS, 0.1, spec, 5)
+    fused.float32_features = False  # the exact function (the file rounds the network's inputs)
+    with torch.no_grad():
+        products = generic.basis(x, v)
+        action = program.in_float64(products @ generic.features)
+        delta = (action * (v @ generic.spread + generic.ones)) @ generic.sums
+        expected, ours = products @ generic.u_weights + delta, fused(x, v)
+    assert delta.abs().max() > 0.5
+    np.testing.assert_allclose(
+        ours.numpy(), expected.numpy(), rtol=1e-12, atol=1e-12 * float(expected.abs().max())
+    )
+    assert direct_law(0.1, spec | {"action_scale": [2.0] * 6}, 5) is None
+    assert direct_law(0.1, spec | {"kind": "residual-policy"}, 5) is None
