@@ -55,9 +55,12 @@ class LapsConfig:
     """the law's step [s] (the import's grid: examples/import/ros2_tyre_car.toml's 50 Hz)"""
     top_speed: float = 30.0
     """the profile's top speed [m/s]"""
-    longitudinal: float = 0.5
+    longitudinal: float = 0.1
     """the friction ellipse's longitudinal axis as a fraction of its lateral one, for the speed profile
-    and the tracker's v alike"""
+    and the tracker's v alike: braking into a bend unloads the rear tyres and, with the steering
+    servo's lag, spins this car; chosen on development roads 900–907 for the nominal law alone (the
+    largest of 0.5, 0.35, 0.25, 0.15, 0.1, 0.05 at which it completes every lap up to 80 % of the grip:
+    0.5 completed 1 of 8 at 70 % and none at 80 %; docs/experiments/tyres.md)"""
     spin_slip: float = 0.5
     """a slip angle |β| [rad] beyond which the car has spun: the lap ends there"""
     abort_distance: float = 10.0
@@ -334,10 +337,13 @@ def drive_laps(laws: dict[str, OnnxLaw], config: LapsConfig, progress=None) -> l
         cars.lost[np.flatnonzero(run)[~np.isfinite(u).all(axis=1)]] = True
         u = np.nan_to_num(u)
         before = _command(cars, u, model, p, config.dt)
-        for j in range(substeps):
-            command = before + (j / substeps) * (cars.delta_cmd[run] - before)
-            cars.inputs[run] = np.column_stack([servo_rate(command, cars.x[run], p), u[:, 0]])
-            cars.x[run] = car.step(cars.x[run], cars.inputs[run], config.dt / substeps)
+        # a law that drives the car where the model cannot integrate it (the multi-body model
+        # overflows) leaves it NaN: the scorer ends that lap as a spin, without a warning per operation
+        with np.errstate(over="ignore", invalid="ignore"):
+            for j in range(substeps):
+                command = before + (j / substeps) * (cars.delta_cmd[run] - before)
+                cars.inputs[run] = np.column_stack([servo_rate(command, cars.x[run], p), u[:, 0]])
+                cars.x[run] = car.step(cars.x[run], cars.inputs[run], config.dt / substeps)
         cars.running &= ~cars.lost
         _score(cars, stacked, track, s_ref[:, k + 1], (k + 1) * config.dt, config)
         if progress is not None:

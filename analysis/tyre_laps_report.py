@@ -296,6 +296,11 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument("--laws", nargs="+", metavar="NAME", help="only these laws (RUN/laws/NAME.onnx)")
     parser.add_argument(
+        "--longitudinal", type=float, default=defaults.longitudinal, metavar="F",
+        help="the friction ellipse's longitudinal axis, a fraction of its lateral one, in (0, 1] (default "
+        "%(default)s: gentle braking, which keeps the car from spinning in bends)",
+    )  # fmt: skip
+    parser.add_argument(
         "--model", choices=MODELS, default=defaults.model,
         help="the tyre model the laps are driven on: std, single-track (default); mb, multi-body",
     )  # fmt: skip
@@ -312,7 +317,11 @@ def main(argv: list[str] | None = None) -> int:
             ) from None
         if not all(0 < g <= 1.2 for g in grips) or not 1 <= args.tracks <= 500:
             raise ConfigError("--grips must lie in (0, 1.2] and --tracks between 1 and 500")
-        config = LapsConfig(tracks=args.tracks, seed=args.seed, grips=grips, model=args.model)
+        if not 0 < args.longitudinal <= 1:
+            raise ConfigError(f"--longitudinal must lie in (0, 1], got {args.longitudinal}")
+        config = LapsConfig(
+            tracks=args.tracks, seed=args.seed, grips=grips, model=args.model, longitudinal=args.longitudinal
+        )
         write_laps(args.run, config, args.laws)
         print(Path(args.run / "laps" / "laps.md").read_text())
         print(f"wrote {args.run / 'laps'}: laps.csv, laps.json, laps.md, tracking_vs_grip.png")

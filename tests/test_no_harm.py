@@ -55,13 +55,14 @@ def test_sac_with_select_last_exports_its_last_policy_not_the_nominal(tmp_path):
     assert evaluation["training"]["selected_step"] == 20 and "exported" not in evaluation["training"]
 
 
-def test_the_laps_command_refuses_bad_grips_and_a_run_without_laws_in_one_line(tmp_path, capsys):
+def test_the_laps_command_refuses_bad_grips_braking_and_a_run_without_laws_in_one_line(tmp_path, capsys):
     from analysis.tyre_laps_report import main
 
     (tmp_path / "laws").mkdir()
     for argv, expected in (
         ([str(tmp_path), "--grips", "0.5,abc"], "give fractions separated by commas"),
         ([str(tmp_path), "--grips", "0,0.5"], "--grips must lie in (0, 1.2]"),
+        ([str(tmp_path), "--longitudinal", "0"], "--longitudinal must lie in (0, 1]"),
         ([str(tmp_path)], "no laws in"),
     ):
         assert main(argv) == 2, argv
