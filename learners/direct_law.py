@@ -3,11 +3,13 @@
 A direct program (:class:`learners.direct_export.ExportedCorrection`, the ``policy.pt2`` a direct run
 writes) gives (Δβ, Δα): its inverse model minus the nominal law's. The generic law
 (:class:`learners.law_export.Law`) adds them back to the nominal law, so its graph subtracts what it
-then adds, guards the speed twice and rounds through float32 four times (75 nodes). Read from the
-program's own weights, the same inverse model is about 40 nodes, with the law's basis shared: the
-network's first layers take the basis products directly (the feature selection folded into them),
-W = G⁻¹ D⁻¹ in closed form. The program's float32 rounding of its features and outputs is left out:
-write_law checks the result against the Python controller like any law.
+then adds, guards the speed twice and rounds through float32 four times (73 nodes). Read from the
+program's own weights, the same inverse model is 40 nodes, with the law's basis shared: the network's
+first layers take the basis products directly (the feature selection folded into them), W = G⁻¹ D⁻¹
+in closed form, and inside the V → 0 guard one term gives back what the nominal law's closed form
+does there. The network's inputs are rounded to float32 as the program reads them; its outputs'
+rounding is left out, so write_law checks the result against the Python controller like any law
+(about 1e-7 of the terms on the tyre car's logs).
 """
 
 from __future__ import annotations
