@@ -18,7 +18,8 @@ from lfbl_data.recover import recover
 def _parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="lfbl-collect",
-        description="Record plant episodes to MCAP logs (one /lfbl/step message per step).",
+        description="Record plant episodes to MCAP logs (one /lfbl/step message per step), or the tyre "
+        "car's drives as ROS 2 bags.",
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
