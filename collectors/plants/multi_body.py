@@ -23,6 +23,7 @@ import numpy as np
 from collectors.plants.single_track import (
     CarParams,
     car_params,
+    cos_atan,
     held_inputs,
     longitudinal_combined,
     magic_cos,
@@ -115,9 +116,9 @@ def _lateral(alpha, gamma, f_z, t: dict):
 
 
 def _lateral_combined(slip, alpha, gamma, mu, f_z, f0_y, t: dict):
-    b = t["r_by1"] * np.cos(np.arctan(t["r_by2"] * (alpha - t["r_by3"])))
+    b = t["r_by1"] * cos_atan(t["r_by2"] * (alpha - t["r_by3"]))
     c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
-    d_v = mu * f_z * (t["r_vy1"] + t["r_vy3"] * gamma) * np.cos(np.arctan(t["r_vy4"] * alpha))
+    d_v = mu * f_z * (t["r_vy1"] + t["r_vy3"] * gamma) * cos_atan(t["r_vy4"] * alpha)
     s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
     return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 

@@ -131,6 +131,12 @@ def _lateral(alpha: np.ndarray, f_z: np.ndarray, t: dict) -> np.ndarray:
     return d * np.sin(c * np.arctan(b * alpha - e * (b * alpha - np.arctan(b * alpha))))
 
 
+def cos_atan(z):
+    """cos(atan z) as 1/√(1 + z²): the same number without two transcendental functions (the plant
+    step is bound by them: docs/experiments/tyres.md)."""
+    return 1.0 / np.sqrt(1.0 + z * z)
+
+
 def magic_cos(b, c: float, e: float, z):
     """cos(C atan(B z − E (B z − atan(B z)))): the combined-slip weighting of the magic formula."""
     return np.cos(c * np.arctan(b * z - e * (b * z - np.arctan(b * z))))
@@ -138,16 +144,16 @@ def magic_cos(b, c: float, e: float, z):
 
 def longitudinal_combined(slip, alpha, f0_x, t: dict) -> np.ndarray:
     """The longitudinal force left when the tyre also slips sideways."""
-    b = t["r_bx1"] * np.cos(np.arctan(t["r_bx2"] * slip))
+    b = t["r_bx1"] * cos_atan(t["r_bx2"] * slip)
     c, e, shift = t["r_cx1"], t["r_ex1"], t["r_hx1"]
     return f0_x / magic_cos(b, c, e, shift) * magic_cos(b, c, e, alpha + shift)
 
 
 def _lateral_combined(slip, alpha, f_z, f0_y, t: dict) -> np.ndarray:
     """The lateral force left when the tyre also slips along its rolling direction."""
-    b = t["r_by1"] * np.cos(np.arctan(t["r_by2"] * (alpha - t["r_by3"])))
+    b = t["r_by1"] * cos_atan(t["r_by2"] * (alpha - t["r_by3"]))
     c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
-    d_v = t["p_dy1"] * f_z * t["r_vy1"] * np.cos(np.arctan(t["r_vy4"] * alpha))
+    d_v = t["p_dy1"] * f_z * t["r_vy1"] * cos_atan(t["r_vy4"] * alpha)
     s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
     return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 
@@ -185,7 +191,7 @@ def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     omega = np.maximum(0.0, omega)
     # the kinematic model the library blends in at low speed
     tan_d = np.tan(delta)
-    d_psi_ks = v * np.cos(np.arctan(tan_d * lr / wheelbase)) * tan_d / wheelbase
+    d_psi_ks = v * cos_atan(tan_d * lr / wheelbase) * tan_d / wheelbase
     d_beta_ks = (lr * rate) / (wheelbase * cos_d**2 * (1 + (tan_d**2 * lr / wheelbase) ** 2))
     dd_psi_ks = (accel * cos_b * tan_d - across * d_beta_ks * tan_d + along * rate / cos_d**2) / wheelbase
     w = 0.5 * (np.tanh((v - V_S) / V_B) + 1)
