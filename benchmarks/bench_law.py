@@ -100,9 +100,9 @@ def main() -> None:
             lag_state=has_lag_state(log.steps), measured=has_measured(log.steps),
         )  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
-            graphs = {name: write_law(correction, args.log, Path(tmp) / "law.onnx")["path"]}
-            if correction is not None and law_correction(correction)["kind"] == "structured-policy":
-                # the generic law of the same program (what direct's few-node law replaces)
+            written = write_law(correction, args.log, Path(tmp) / "law.onnx")
+            graphs = {name: written["path"]}
+            if written["graph"] == "direct":  # the generic law of the same program, which it replaces
                 law = Law(
                     model_of(log), controller_of(log).speed_floor, law_correction(correction), x.shape[1]
                 )

@@ -28,6 +28,12 @@ WEIGHTS = ("log_scale", "coupling", "b_scale", "q_gain", "q_one", "sin_beta", "d
 """the buffers of a direct program this law reads (besides its layers)"""
 
 
+def _mlp_layers(state: dict[str, torch.Tensor]) -> list[str]:
+    """The program's MLP weights (``mlp.0.weight``, ``mlp.2.weight``, …) in their order."""
+    names = [k for k in state if re.fullmatch(r"mlp\.\d+\.weight", k)]
+    return sorted(names, key=lambda k: int(k.split(".")[1]))
+
+
 def direct_program(correction: dict) -> dict[str, torch.Tensor] | None:
     """The weights of ``correction``'s policy if it is a direct program this law can read (its
     buffers by name, its layers ``linear`` and ``mlp.0, mlp.2, …`` with tanh between, unscaled
@@ -35,7 +41,7 @@ def direct_program(correction: dict) -> dict[str, torch.Tensor] | None:
     if correction["kind"] != "structured-policy" or any(float(s) != 1.0 for s in correction["action_scale"]):
         return None
     state = dict(correction["module"].state_dict())
-    layers = sorted(int(m[1]) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
+    layers = [int(k.split(".")[1]) for k in _mlp_layers(state)]
     if not all(k in state for k in WEIGHTS) or layers != list(range(0, 2 * len(layers), 2)):
         return None
     if not layers and "linear.weight" not in state:
@@ -72,9 +78,7 @@ class DirectLaw(nn.Module):
         self.register_buffer("guard", self.basis.weights(guard_terms, 2))
         # the network's first layers on the products: phi = products @ take, so W phi = (W takeᵀ) products
         take = self.basis.weights([(f, 1.0, factors) for f, factors in enumerate(features)], len(names))
-        layers = sorted(
-            (k for k in w if re.fullmatch(r"mlp\.\d+\.weight", k)), key=lambda k: int(k.split(".")[1])
-        )
+        layers = _mlp_layers(w)
         self.layers = len(layers)
         for i, k in enumerate(layers):
             weight = w[k] @ take.T if i == 0 else w[k]
