@@ -272,6 +272,52 @@ def write_laps(run: Path, config: LapsConfig, names: list[str] | None = None) ->
     return result
 
 
+def add_road_arguments(parser) -> None:
+    """The options that set the laps' roads, grips, braking and tyre model (:func:`laps_config`)."""
+    defaults = LapsConfig()
+    parser.add_argument("--tracks", type=int, default=defaults.tracks, help="roads (default %(default)s)")
+    parser.add_argument(
+        "--seed", type=int, default=defaults.seed, help="the first road's seed (default %(default)s)"
+    )
+    parser.add_argument(
+        "--grips", default=",".join(f"{g:g}" for g in defaults.grips), metavar="F,F,...",
+        help="fractions of the tyres' grip, each in (0, 1.2] (default %(default)s)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--longitudinal", type=float, default=defaults.longitudinal, metavar="F",
+        help="the friction ellipse's longitudinal axis, a fraction of its lateral one, in (0, 1] (default "
+        "%(default)s: gentle braking, which keeps the car from spinning in bends)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--model", choices=MODELS, default=defaults.model,
+        help="the tyre model the laps are driven on: std, single-track (default); mb, multi-body",
+    )  # fmt: skip
+
+
+def numbers(text: str, option: str, example: str) -> tuple[float, ...]:
+    """A comma-separated list of numbers, or a one-line ConfigError naming ``option``."""
+    from lfbl_data.config import ConfigError
+
+    try:
+        return tuple(float(g) for g in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{option} {text!r}: give numbers separated by commas, e.g. {example}") from None
+
+
+def laps_config(args) -> LapsConfig:
+    """The LapsConfig of :func:`add_road_arguments`' options, each checked (a one-line ConfigError)."""
+    from lfbl_data.config import ConfigError
+
+    grips = numbers(args.grips, "--grips", "0.5,0.8,1")
+    if not all(0 < g <= 1.2 for g in grips) or not 1 <= args.tracks <= 500:
+        raise ConfigError("--grips must lie in (0, 1.2] and --tracks between 1 and 500")
+    if not 0 < args.longitudinal <= 1:
+        raise ConfigError(f"--longitudinal must lie in (0, 1], got {args.longitudinal}")
+    return LapsConfig(
+        tracks=args.tracks, seed=args.seed, grips=grips, model=args.model, longitudinal=args.longitudinal
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     from lfbl_data.cli import Parser, run_command
 
@@ -283,45 +329,12 @@ def main(argv: list[str] | None = None) -> int:
         "correction lfbl-learn choose picked before it) and tracking_vs_grip.png.",
     )
     parser.add_argument("run", type=Path, metavar="RUN")
-    defaults = LapsConfig()
-    parser.add_argument(
-        "--tracks", type=int, default=defaults.tracks, help=f"roads (default {defaults.tracks})"
-    )
-    parser.add_argument(
-        "--seed", type=int, default=defaults.seed, help=f"the first road's seed (default {defaults.seed})"
-    )
-    parser.add_argument(
-        "--grips", default=",".join(f"{g:g}" for g in defaults.grips), metavar="F,F,...",
-        help="fractions of the tyres' grip, each in (0, 1.2] (default %(default)s)",
-    )  # fmt: skip
+    add_road_arguments(parser)
     parser.add_argument("--laws", nargs="+", metavar="NAME", help="only these laws (RUN/laws/NAME.onnx)")
-    parser.add_argument(
-        "--longitudinal", type=float, default=defaults.longitudinal, metavar="F",
-        help="the friction ellipse's longitudinal axis, a fraction of its lateral one, in (0, 1] (default "
-        "%(default)s: gentle braking, which keeps the car from spinning in bends)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--model", choices=MODELS, default=defaults.model,
-        help="the tyre model the laps are driven on: std, single-track (default); mb, multi-body",
-    )  # fmt: skip
     args = parser.parse_args(argv)
 
     def run() -> None:
-        from lfbl_data.config import ConfigError
-
-        try:
-            grips = tuple(float(g) for g in args.grips.split(","))
-        except ValueError:
-            raise ConfigError(
-                f"--grips {args.grips!r}: give fractions separated by commas, e.g. 0.5,0.8,1"
-            ) from None
-        if not all(0 < g <= 1.2 for g in grips) or not 1 <= args.tracks <= 500:
-            raise ConfigError("--grips must lie in (0, 1.2] and --tracks between 1 and 500")
-        if not 0 < args.longitudinal <= 1:
-            raise ConfigError(f"--longitudinal must lie in (0, 1], got {args.longitudinal}")
-        config = LapsConfig(
-            tracks=args.tracks, seed=args.seed, grips=grips, model=args.model, longitudinal=args.longitudinal
-        )
+        config = laps_config(args)
         write_laps(args.run, config, args.laws)
         print(Path(args.run / "laps" / "laps.md").read_text())
         print(f"wrote {args.run / 'laps'}: laps.csv, laps.json, laps.md, tracking_vs_grip.png")

@@ -60,7 +60,7 @@ def test_the_laps_command_refuses_bad_grips_braking_and_a_run_without_laws_in_on
 
     (tmp_path / "laws").mkdir()
     for argv, expected in (
-        ([str(tmp_path), "--grips", "0.5,abc"], "give fractions separated by commas"),
+        ([str(tmp_path), "--grips", "0.5,abc"], "give numbers separated by commas"),
         ([str(tmp_path), "--grips", "0,0.5"], "--grips must lie in (0, 1.2]"),
         ([str(tmp_path), "--longitudinal", "0"], "--longitudinal must lie in (0, 1]"),
         ([str(tmp_path)], "no laws in"),
