@@ -50,9 +50,10 @@ class DirectConfig:
     inputs: Annotated[tuple[str, ...] | None, Domain(min_length=1, unique=True)] = None
     """the features z the correction sees (names in collectors/control/features.py; heading-free ones
     keep it the same in every direction); None: V, sin β, V sin β, V² sin β, and on an imported log
-    every measured signal it holds but the car's own commands (yaw rate, lateral velocity, IMU
-    accelerations, wheel speeds, …) and V × yaw rate. Never by default the actuators' state
-    (FEEDBACK_FEATURES: CarRacing's lag, a recorded car's previous inputs and steering command),
+    every measured signal it holds but the car's own commands (yaw rate, lateral velocity, the IMU's
+    lateral acceleration, roll, wheel speeds, …) and V × yaw rate. Never by default the actuators'
+    state (FEEDBACK_FEATURES: CarRacing's lag, a recorded car's previous inputs and steering command,
+    and its longitudinal acceleration, which the last acceleration command sets),
     which the law's own commands set, so a correction on it feeds back on itself in closed loop (on
     CarRacing it cut the one-step loss 48 % against 12 % without, and spun the car:
     docs/experiments/know-before-you-drive.md); name them here to use them anyway (with a warning)"""

@@ -104,9 +104,12 @@ MEASURED_FEATURES = (*MEASURED, "V_yaw_rate")
 LAG_FEATURES = ("prev_gas", "prev_brake", "wheel_angle_lag", "rear_wheel_slip")
 """CarRacing's actuator lag as features."""
 
-FEEDBACK_MEASURED = ("prev_accel", "prev_slip_rate", "steering", "beta_steering")
-"""A recorded car's measured signals that are its own commands: the previous step's inputs, the
-commanded steering angle and its kinematic slip."""
+FEEDBACK_MEASURED = ("prev_accel", "prev_slip_rate", "steering", "beta_steering", "accel_x")
+"""A recorded car's measured signals that are its own commands, or that its last command sets within a
+step: the previous step's inputs, the commanded steering angle and its kinematic slip, and the IMU's
+longitudinal acceleration, the car's answer to the last acceleration command (on the tyre car a direct
+law on it alternated its commands every 20 ms step and lost the car; without it, it drove smoothly:
+docs/experiments/tyres.md)."""
 FEEDBACK_FEATURES = (*LAG_FEATURES, *FEEDBACK_MEASURED)
 """Features of the actuators' state, which the law's own recent commands set: a correction on them
 feeds back on its own output in closed loop, a loop that a log recorded under another law never
