@@ -110,7 +110,7 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (error_axis, laps_axis) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (error_axis, laps_axis) = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
     for law, by_grip in summary.items():
         grips = sorted(by_grip)
         rms = [np.nan if by_grip[g]["rms_lateral"] is None else by_grip[g]["rms_lateral"] for g in grips]
@@ -120,7 +120,6 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
     error_axis.set_yscale("log")
     error_axis.set_xlabel("target fraction of the tyres' grip [%]")
     error_axis.set_ylabel("RMS lateral tracking error [m]\n(mean over the laps completed)")
-    error_axis.legend()
     laps_axis.set_xlabel("target fraction of the tyres' grip [%]")
     laps_axis.set_ylabel(f"laps completed on the road (of {config.tracks})")
     laps_axis.set_ylim(-0.5, config.tracks + 0.5)
@@ -135,7 +134,7 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
         f"The tyre car ({MODELS[config.model]}) on {config.tracks} unseen roads "
         f"(seeds {config.seed}–{last}), each law an ONNX graph"
     )
-    fig.tight_layout()
+    fig.legend(loc="outside lower center", ncol=min(len(summary), 6))  # below both: no line hidden
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
