@@ -85,6 +85,17 @@ def test_the_bag_holds_each_stream_at_its_rate_with_jitter_and_a_dropout(recorde
     assert 0.5e-3 < np.std(odom[odom < 0.1]) < 3e-3  # the stamps' jitter (1 ms on each stamp)
 
 
+def test_the_bag_records_every_command_the_car_got(recorded):
+    """The driver sends a command at /drive's rate and the car holds it: between two messages the car's
+    command does not change, and each message holds the command of its step."""
+    commands, streams = recorded["states"]["commands"][0], recorded["streams"]["commands"]
+    period = round(1 / (CONFIG.command_rate * SIM_DT))
+    sent = np.arange(0, len(commands), period)
+    held = np.repeat(commands[sent], period, axis=0)[: len(commands)]
+    np.testing.assert_array_equal(commands, held)
+    np.testing.assert_array_equal(np.column_stack([streams["steer"], streams["accel"]]), commands[sent])
+
+
 def test_the_drive_stays_on_its_tyres(recorded):
     """Bends up to 7.5 m/s² of lateral acceleration and brakes eased in them: no spin (the same driver
     braking at 5 m/s² there spins this car), yet the tyres slip."""

@@ -114,6 +114,19 @@ def _targets(config: TyreDrive, t: np.ndarray, rng: np.random.Generator) -> tupl
     return speed, config.peak_lateral * lateral
 
 
+def _command(now: np.ndarray, car: TyreCar, speed_target: np.ndarray, lateral_target: np.ndarray):
+    """The driver's (steering angle, acceleration) for the cars' states ``now``: the kinematic steering
+    angle of the target lateral acceleration, on bends no tighter than a road's, and a gentle pedal
+    that holds the target speed, its brakes eased in a bend (braking hard there unloads the rear tyres
+    and spins the car)."""
+    speed = car.planar(now)["v"]
+    v = np.maximum(speed, 1.0)
+    curvature = np.clip(lateral_target / v**2, -MAX_CURVATURE, MAX_CURVATURE)
+    steer = np.arctan(car.params.wheelbase * curvature)
+    ease = np.clip(1.0 - (v**2 * np.abs(curvature) / GRIP_EASE) ** 2, 0.2, 1.0)
+    return steer, np.clip(1.5 * (speed_target - speed), PEDAL[0] * ease, PEDAL[1])
+
+
 def drive(config: TyreDrive, progress: bool = False) -> dict:
     """The cars' states (cars, n+1, the model's width) every :data:`SIM_DT`, the commands held over
     each step (cars, n, 2) as (steering angle, acceleration), the inputs the cars got as (steering
@@ -129,21 +142,18 @@ def drive(config: TyreDrive, progress: bool = False) -> dict:
     x[:, 0] = car.start(target_speed[:, 0], rng.uniform(-np.pi, np.pi, cars))
     commands, inputs = np.zeros((cars, n, 2)), np.zeros((cars, n, 2))
     steer_noise, accel_noise = rng.normal(0, 0.004, (cars, n)), rng.normal(0, 0.4, (cars, n))
+    # the driver sends a command every 1/command_rate s and the car holds it, so /drive records every
+    # command the car got (a command per 5 ms step, recorded at 100 Hz, lost half of them)
+    hold = _period(config.command_rate)
     seconds = round(config.seconds)
     bar = tqdm(total=seconds, unit="s", desc="driving (simulated s)", disable=not progress, file=sys.stderr)
     for k in range(n):
         if k % round(1 / SIM_DT) == 0 and k:
             bar.update()
         now = x[:, k]
-        speed = car.planar(now)["v"]
-        v = np.maximum(speed, 1.0)
-        # the kinematic steering angle of the target lateral acceleration, on bends no tighter than
-        # a road's, as a driver steers; speed held by a gentle pedal
-        curvature = np.clip(target_lateral[:, k] / v**2, -MAX_CURVATURE, MAX_CURVATURE)
-        steer = np.arctan(p.wheelbase * curvature) + steer_noise[:, k]
-        # the brakes eased in a bend (braking hard there unloads the rear tyres and spins the car)
-        ease = np.clip(1.0 - (v**2 * np.abs(curvature) / GRIP_EASE) ** 2, 0.2, 1.0)
-        accel = np.clip(1.5 * (target_speed[:, k] - speed), PEDAL[0] * ease, PEDAL[1]) + accel_noise[:, k]
+        if k % hold == 0:
+            steer, accel = _command(now, car, target_speed[:, k], target_lateral[:, k])
+            steer, accel = steer + steer_noise[:, k], accel + accel_noise[:, k]
         commands[:, k] = np.column_stack([steer, accel])
         rate = servo_rate(steer, now, p)  # the steering angle is column 2 of either model's state
         inputs[:, k] = np.column_stack([rate, accel])
@@ -153,9 +163,14 @@ def drive(config: TyreDrive, progress: bool = False) -> dict:
     return {"t": t, "x": x, "commands": commands, "inputs": inputs, "car": car}
 
 
+def _period(rate: float) -> int:
+    """The drive's steps between two samples of a stream at ``rate`` Hz."""
+    return max(1, round(1.0 / (rate * SIM_DT)))
+
+
 def _every(t: np.ndarray, rate: float) -> np.ndarray:
     """Indices of the drive's steps at ``rate`` Hz."""
-    return np.arange(0, len(t) - 1, max(1, round(1.0 / (rate * SIM_DT))))
+    return np.arange(0, len(t) - 1, _period(rate))
 
 
 def measurements(config: TyreDrive, states: dict, car: int) -> dict[str, dict[str, np.ndarray]]:
