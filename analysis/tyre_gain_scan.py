@@ -18,7 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from analysis.tyre_laps import LapsConfig, OnnxLaw, drive_laps
-from analysis.tyre_laps_report import add_road_arguments, grip_table, laps_config, laws_of, numbers, summarize
+from analysis.tyre_laps_report import (
+    add_road_arguments,
+    grip_table,
+    lap_progress,
+    laps_config,
+    laws_of,
+    numbers,
+    summarize,
+)
 from collectors.plants.tyre_car import MODELS
 from lfbl_data.config import ConfigError
 
@@ -149,14 +157,7 @@ def write_scan(run: Path, config: LapsConfig, law: str, factors: tuple[float, ..
     laws = scanned_laws(laws_of(run, [law])[law], factors)
     print(f"driving '{law}' with {len(laws)} gains on {config.tracks} roads at {len(config.grips)} grips: "
           f"{len(laws) * config.tracks * len(config.grips)} cars ...", flush=True)  # fmt: skip
-    shown = [-1]
-
-    def progress(done: int, total: int) -> None:
-        if (tenth := 10 * done // total) > shown[0]:
-            shown[0] = tenth
-            print(f"  {10 * tenth:3d} % of the longest lap", flush=True)
-
-    rows = drive_laps(laws, config, progress)
+    rows = drive_laps(laws, config, lap_progress())
     summary = summarize(rows, config)
     scan = by_factor(summary)
     out = run / "gain-scan"

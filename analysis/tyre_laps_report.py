@@ -228,6 +228,18 @@ def laws_of(run: Path, names: list[str] | None) -> dict[str, OnnxLaw]:
     return {p.stem: OnnxLaw(p) for p in paths}
 
 
+def lap_progress():
+    """A ``drive_laps`` progress callback that prints each tenth of the longest lap once."""
+    shown = [-1]
+
+    def progress(done: int, total: int) -> None:
+        if (tenth := 10 * done // total) > shown[0]:
+            shown[0] = tenth
+            print(f"  {10 * tenth:3d} % of the longest lap", flush=True)
+
+    return progress
+
+
 def write_laps(run: Path, config: LapsConfig, names: list[str] | None = None) -> dict:
     """Drive the run's laws (:func:`laws_of`) and write RUN/laps/; returns laps.json's content."""
     from lfbl_data.config import to_toml
@@ -242,15 +254,7 @@ def write_laps(run: Path, config: LapsConfig, names: list[str] | None = None) ->
         f"{len(config.grips)} grip fractions: {cars} cars ...",
         flush=True,
     )
-    shown = [-1]
-
-    def progress(done: int, total: int) -> None:
-        tenth = 10 * done // total
-        if tenth > shown[0]:
-            shown[0] = tenth
-            print(f"  {10 * tenth:3d} % of the longest lap", flush=True)
-
-    rows = drive_laps(laws, config, progress)
+    rows = drive_laps(laws, config, lap_progress())
     summary = summarize(rows, config)
     top, rho = headline(summary, choice, config), rank_agreement(summary, choice)
     out = run / "laps"
