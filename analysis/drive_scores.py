@@ -126,6 +126,7 @@ LABELS = {
     "feedback": "feedback",
     "gain": "input gain (× nominal)",
     "gain_distance": "|log input gain|",
+    "gain_saturation": "at gain bound (share of steps)",
 }
 
 
@@ -150,7 +151,9 @@ def offline_markdown(
         "the one-step LFBL loss, its 95 % quantile, the open-loop position error after 5, 25 and 50 "
         "steps, that error's 95 % quantile after 50, and the law's feedback on its actuators' own state "
         "(the change of its command, in its spread, for a spread's change of each actuator-state input "
-        "it reads; 0 where it reads none). Lower is better for each; ρ is Spearman's rank correlation "
+        "it reads; 0 where it reads none), its input gain against the nominal's, that gain's |log| and "
+        "the share of steps where it sits at its learner's gain bound (0 where the learner sets none). "
+        "Lower is better for each; ρ is Spearman's rank correlation "
         f"of −score with the {section['outcome']} (1: the score orders them as they drove).",
         "",
         "| controller | " + " | ".join(LABELS[s] for s in SCORES) + " | drive |",
@@ -162,8 +165,9 @@ def offline_markdown(
     lines.append("| ρ with the drive | " + " | ".join(_rho(rho[s]) for s in SCORES) + " | |")
     lines += [
         "",
-        f"The rule ranks by {LABELS[section['rule']]} among the laws that do not feed back on their "
-        f"actuators, then those that do, the least feedback first: ρ {_rho(rho.get('rule'))} (the "
+        f"The rule ranks by {LABELS[section['rule']]} among the laws that neither feed back on their "
+        "actuators nor sit at their gain bound on half the steps or more, then those at the bound, "
+        f"then those that feed back, the least feedback first: ρ {_rho(rho.get('rule'))} (the "
         f"one-step loss's {_rho(rho['one_step_loss'])}).",
     ]
     if section["chosen"] is None:

@@ -12,6 +12,7 @@ against drives.
 
 from __future__ import annotations
 
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ import polars as pl
 from scipy.stats import spearmanr
 
 from collectors.control.controller import LinearizingController
-from collectors.control.corrections import CorrectionFileError, learned_controller
+from collectors.control.corrections import CorrectionFileError, correction_path, learned_controller
 from collectors.control.features import (
     FEEDBACK_COLUMNS,
     correction_state,
@@ -29,7 +30,13 @@ from collectors.control.features import (
     has_lag_state,
     has_measured,
 )
-from learners.offline import GAIN_LIMIT, drive_predictors, gain_distance, input_gain
+from learners.offline import (
+    SATURATION_LIMIT,
+    drive_predictors,
+    gain_distance,
+    gain_saturation,
+    input_gain,
+)
 from lfbl_data import Log
 from lfbl_data.schema import columns
 
@@ -43,6 +50,7 @@ SCORES = (
     "feedback",
     "gain",
     "gain_distance",
+    "gain_saturation",
 )
 """The offline scores ranked against the drive (lower is better for each)."""
 RULE = "open_loop_25"
@@ -112,22 +120,33 @@ def offline_rows(
             "feedback": feedback_gain(controller, steps, spread),
             "gain": gain,
             "gain_distance": gain_distance(gain),
+            "gain_saturation": gain_saturation(controller, nominal, steps, gain_bound(drive.correction)),
         }
     return rows
 
 
+def gain_bound(correction: Path | None) -> float | None:
+    """The largest input gain the correction's learner allows (its file's ``gain_bound``), if any."""
+    if correction is None:
+        return None
+    spec = json.loads(correction_path(correction).read_text())
+    bound = spec.get("gain_bound") if isinstance(spec, dict) else None
+    return float(bound) if isinstance(bound, int | float) and bound > 0 else None
+
+
 def rule_key(row: dict, score: str = RULE) -> float:
     """What the rule ranks a controller by, lower first: its ``score`` where its law neither feeds back
-    on the actuators' own state nor drives an input :data:`GAIN_LIMIT` times as hard as the nominal;
-    after every such law, those that overdrive, by how much; last those that feed back."""
-    feedback, gain = row.get("feedback", 0.0), row.get("gain", 1.0)
+    on the actuators' own state nor sits at its learner's gain bound on :data:`SATURATION_LIMIT` of
+    the steps or more; after every such law, those at their bound, by how often; last those that
+    feed back."""
+    feedback, saturation = row.get("feedback", 0.0), row.get("gain_saturation", 0.0)
     if feedback > 0:
         return FEEDBACK_RANK + feedback
-    return GAIN_RANK + gain if gain >= GAIN_LIMIT else float(row.get(score, np.nan))
+    return GAIN_RANK + saturation if saturation >= SATURATION_LIMIT else float(row.get(score, np.nan))
 
 
 GAIN_RANK = 1e11
-"""Where :func:`rule_key` starts ranking the laws that overdrive an input (above any open-loop error)."""
+"""Where :func:`rule_key` starts ranking the laws at their gain bound (above any open-loop error)."""
 FEEDBACK_RANK = 1e12
 """Where :func:`rule_key` starts ranking the laws that feed back (above every other)."""
 
@@ -153,23 +172,23 @@ def rank_correlations(rows: dict[str, dict], outcome: dict[str, float]) -> dict[
 
 def choose(rows: dict[str, dict], score: str = RULE) -> tuple[str, str]:
     """(name, why) of the row the rule picks before any drive (the first by :func:`rule_key`): among
-    the controllers whose law neither reads the actuators' own state (``feedback`` 0) nor drives an
-    input :data:`GAIN_LIMIT` times as hard as the nominal's, the lowest ``score``."""
+    the controllers whose law neither reads the actuators' own state (``feedback`` 0) nor sits at its
+    gain bound (:data:`SATURATION_LIMIT`), the lowest ``score``."""
     keys = {n: rule_key(r, score) for n, r in rows.items()}
     safe = {n: k for n, k in keys.items() if k < GAIN_RANK}
     if not safe:
         raise ValueError(
-            "no controller to choose from: every one feeds back on its actuators' own state or overdrives "
-            "an input"
+            "no controller to choose from: every one feeds back on its actuators' own state or sits at "
+            "its gain bound"
         )
     best = min(safe, key=safe.get)
     why = f"the lowest {score.replace('_', ' ')} ({safe[best]:.4g})"
-    overdrive = sorted(n for n, k in keys.items() if GAIN_RANK <= k < FEEDBACK_RANK)
+    bounded = sorted(n for n, k in keys.items() if GAIN_RANK <= k < FEEDBACK_RANK)
     feedback = sorted(n for n, k in keys.items() if k >= FEEDBACK_RANK)
     reasons = [
         *(
-            [f"{', '.join(overdrive)} (drives an input ≥ {GAIN_LIMIT:g}× as hard as the nominal)"]
-            if overdrive
+            [f"{', '.join(bounded)} (at its gain bound on ≥ {SATURATION_LIMIT:.0%} of the steps)"]
+            if bounded
             else []
         ),
         *([f"{', '.join(feedback)} (feeds back on its actuators)"] if feedback else []),
@@ -186,7 +205,6 @@ def choose_correction(log_path: Path, candidates: list[Path]) -> dict:
     Raises:
         LfblError: no candidate, a candidate given twice, or one that is not a learner's folder.
     """
-    from collectors.control.corrections import correction_path
     from learners.evaluate import common_heldout
     from learners.learning_log import read_learning_log
     from lfbl_data.errors import LfblError

@@ -30,6 +30,7 @@ and an ONNX model (a ``structured-policy`` correction: features → (Δβ, Δα)
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -386,6 +387,13 @@ class DirectTrainer:
             return self.polished["state"], self.polished["loss"]
         return self.best["state"], self.best["loss"]
 
+    def gain_bound(self) -> dict:
+        """The largest input gain the law may have against the nominal's, e^gain_range (none when the
+        gains are the nominal's): ``lfbl-learn choose`` reads how often the law sits there."""
+        if self.config.gains == "nominal":
+            return {}
+        return {"gain_bound": math.exp(self.config.gain_range)}
+
     def export(self) -> dict:
         """Write the best epoch's correction (torch.export policy.pt2 and ONNX policy.onnx, with
         correction.json and correction-onnx.json naming them); return what the run did."""
@@ -403,6 +411,7 @@ class DirectTrainer:
                 "action_scale": [1.0] * 6,
                 "fitted_for": fitted_for(self.log),
                 "coverage": self.coverage.to_json(),
+                **self.gain_bound(),
             }
             self.run_dir.write_json(name, spec)
         with torch.no_grad():

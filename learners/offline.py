@@ -167,21 +167,24 @@ def drive_predictors(
     return scores
 
 
-GAIN_LIMIT = 3.0
-"""How many times as hard as the nominal law a law may drive an input for the same v before the rule
-ranks it after the others (:func:`input_gain`). A one-step fit on an input that acts through a lag
-(a steering servo, tyres that build their force over a few steps) finds the input's effect within
-one step small, and its inverse drives that input several times as hard: on the tyre car direct's
-law drove the steering 4.3× as hard and spun or left the road where the nominal lapped
-(docs/experiments/tyres.md); on the two IAC logs direct's reach 2.76× and 1.68× (held-out steps)."""
+SATURATION_LIMIT = 0.5
+"""The share of the scored steps on which a law may sit at its learner's gain bound
+(:func:`gain_saturation`) before the rule ranks it after the others. A fit held at its bound wanted
+more input gain than the bound allows and made up for the rest with its state-dependent drift, which
+in closed loop acts on the law's own consequences: of 14 direct laws driven on the tyre car's
+development roads it separated 13 (every law at its bound on more than half the steps, bar one
+learned from noise-free odometry, lapped fewer roads than the nominal; every law below it, more),
+where the input gain itself was not: laws at 3.2–4.0× lapped best and one held to 2.7× lost the car
+(docs/experiments/tyres.md, "Smoothing the odometry")."""
+AT_BOUND = 0.99
+"""A step's input gain at or above this fraction of the bound counts as on the bound."""
 
 
-def input_gain(
+def gain_ratios(
     controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame
-) -> float:
-    """How hard the law drives its inputs against the nominal law: per input, the median over
-    ``steps`` of ‖∂u_i/∂v‖ over the nominal's, and of the two the larger (1 for the nominal; the
-    difference quotient of a unit v, exact for the affine structured laws)."""
+) -> np.ndarray:
+    """Per step and input, ‖∂u_i/∂v‖ of the law over the nominal's (the difference quotient of a unit
+    v, exact for the affine structured laws): how hard the law drives each input, shape (N, 2)."""
     x = correction_state(steps)
     zero = np.zeros((len(x), 2))
 
@@ -189,10 +192,29 @@ def input_gain(
         at_zero = law(x, zero).u_cmd
         return np.stack([law(x, zero + np.eye(2)[j]).u_cmd - at_zero for j in range(2)], axis=-1)
 
-    ratio = np.linalg.norm(jacobian(controller), axis=2) / np.maximum(
+    return np.linalg.norm(jacobian(controller), axis=2) / np.maximum(
         np.linalg.norm(jacobian(nominal), axis=2), 1e-12
     )
-    return float(np.max(np.nanmedian(ratio, axis=0)))
+
+
+def input_gain(
+    controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame
+) -> float:
+    """How hard the law drives its inputs against the nominal law: per input, the median over
+    ``steps`` of :func:`gain_ratios`, and of the two the larger (1 for the nominal)."""
+    return float(np.max(np.nanmedian(gain_ratios(controller, nominal, steps), axis=0)))
+
+
+def gain_saturation(
+    controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame,
+    bound: float | None,
+) -> float:  # fmt: skip
+    """The share of ``steps`` on which some input's gain ratio reaches :data:`AT_BOUND` of ``bound``,
+    the largest gain the correction's learner allows (its file's ``gain_bound``); 0 for a learner that
+    sets none."""
+    if bound is None:
+        return 0.0
+    return float(np.mean((gain_ratios(controller, nominal, steps) >= AT_BOUND * bound).any(axis=1)))
 
 
 def gain_distance(gain: float) -> float:

@@ -18,7 +18,7 @@ from collectors.control.features import has_lag_state, has_measured
 from collectors.plants.registry import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
 from learners.learning_log import read_learning_log, streamed_log
-from learners.offline import GAIN_LIMIT, input_gain, offline_scores
+from learners.offline import SATURATION_LIMIT, gain_saturation, offline_scores
 from learners.streamed import MEMORY_GB
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
@@ -77,7 +77,6 @@ def run_lstsq(
             {**evaluate(learned, log, heldout, tasks), "fit": stats},
             *lstsq_warnings(stats),
             *feedback_warnings(learned),
-            *gain_warnings(learned, log),
         )
         loss = evaluation.get("heldout_loss", {}).get("learned", float("nan"))
         run.append_metrics(
@@ -206,25 +205,27 @@ def feedback_warnings(learned: LinearizingController) -> list[str]:
     ]
 
 
-def gain_warnings(learned: LinearizingController, log: Log) -> list[str]:
-    """A warning when the law drives an input :data:`learners.offline.GAIN_LIMIT` times as hard as the
-    nominal law for the same v, on the log's steps (every tenth)."""
+def gain_warnings(learned: LinearizingController, log: Log, correction: Path) -> list[str]:
+    """A warning when the law sits at its learner's gain bound (the correction file's ``gain_bound``)
+    on :data:`learners.offline.SATURATION_LIMIT` of the log's steps or more (every tenth)."""
+    from learners.choice import gain_bound
 
+    if (bound := gain_bound(correction)) is None:
+        return []
     steps = log.steps.gather_every(10)
     nominal = learned_controller(
         model_of(log), controller_of(log), None, plant=log.plant_kind,
         lag_state=has_lag_state(steps), measured=has_measured(steps),
     )  # fmt: skip
-    gain = input_gain(learned, nominal, steps)
-    if not gain >= GAIN_LIMIT:
+    share = gain_saturation(learned, nominal, steps, bound)
+    if not share >= SATURATION_LIMIT:
         return []
     return [
-        f"the law drives an input {gain:.3g}× as hard as the nominal law for the same v (on the log's "
-        "steps): a one-step fit finds an input that acts through a lag (a steering servo, tyres that "
-        "build their force) weak within one step, and its inverse overdrives it in closed loop (on the "
-        "tyre car such a law spun or left the road where the nominal lapped: docs/experiments/tyres.md); "
-        "lfbl-learn choose ranks it last. Refit with --set gains=nominal (direct), or drive it on "
-        "validation tracks first"
+        f"the law sits at its input-gain bound ({bound:.3g}× the nominal's) on {share:.0%} of the log's "
+        "steps: the fit wanted more gain than the bound allows and made up for it with its drift, which "
+        "in closed loop acts on the law's own consequences (on the tyre car every such law learned from "
+        "noisy odometry drove worse than the nominal: docs/experiments/tyres.md); lfbl-learn choose ranks "
+        "it last. Smooth the log's states at import (align.smooth), or drive it on validation tracks first"
     ]
 
 
@@ -429,7 +430,11 @@ def _evaluated(trainer, log: Log, tasks: tuple, result: dict, learner: str) -> d
     )
     scores = {**evaluate(learned, log, trainer.heldout_steps, tasks), "training": result}
     evaluation = with_warnings(
-        scores, *fallback, *feedback_warnings(learned), *gain_warnings(learned, log), learner=learner
+        scores,
+        *fallback,
+        *feedback_warnings(learned),
+        *gain_warnings(learned, log, trainer.run_dir.correction),
+        learner=learner,
     )
     trainer.run_dir.write_json("evaluation.json", evaluation)
     return evaluation

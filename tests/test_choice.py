@@ -14,7 +14,7 @@ from collectors.control.corrections import LinearStructuredCorrection
 from collectors.control.features import correction_state
 from collectors.plants.carracing import CARRACING_MODEL, LAG_STATE
 from learners.choice import choose, feedback_gain, rank_correlations
-from learners.offline import GAIN_LIMIT, input_gain
+from learners.offline import gain_saturation, input_gain
 from tests.helpers import run_cli
 
 
@@ -46,19 +46,21 @@ def test_the_rule_takes_the_lowest_error_among_laws_that_do_not_feed_back_on_the
         choose({"direct": rows["direct"]})
 
 
-def test_the_rule_ranks_a_law_that_overdrives_an_input_after_the_others():
+def test_the_rule_ranks_a_law_at_its_gain_bound_after_the_others():
+    """A law at its learner's gain bound on most steps goes after every law that is not, however far
+    its input gain (a law at 3.9× below its bound is ranked by its score)."""
     rows = {
-        "nominal": {"open_loop_25": 0.9, "feedback": 0.0, "gain": 1.0},
-        "direct": {"open_loop_25": 0.4, "feedback": 0.0, "gain": 4.3},
-        "gentle": {"open_loop_25": 0.7, "feedback": 0.0, "gain": 1.5},
-        "lagged": {"open_loop_25": 0.3, "feedback": 0.2, "gain": 1.0},
+        "nominal": {"open_loop_25": 0.9, "feedback": 0.0, "gain": 1.0, "gain_saturation": 0.0},
+        "direct": {"open_loop_25": 0.4, "feedback": 0.0, "gain": 4.05, "gain_saturation": 0.9},
+        "gentle": {"open_loop_25": 0.7, "feedback": 0.0, "gain": 3.9, "gain_saturation": 0.1},
+        "lagged": {"open_loop_25": 0.3, "feedback": 0.2, "gain": 1.0, "gain_saturation": 0.0},
     }
     chosen, why = choose(rows)
     assert chosen == "gentle"
-    assert "direct (drives an input ≥ 3× as hard" in why and "lagged (feeds back" in why
+    assert "direct (at its gain bound on ≥ 50% of the steps)" in why and "lagged (feeds back" in why
     chosen, _ = choose({"direct": rows["direct"], "nominal": rows["nominal"]})
     assert chosen == "nominal"
-    with pytest.raises(ValueError, match="overdrives"):
+    with pytest.raises(ValueError, match="gain bound"):
         choose({"direct": rows["direct"]})
 
 
@@ -133,8 +135,8 @@ def test_the_reports_table_and_figure_show_every_score_beside_the_drive_and_the_
     from learners.choice import SCORES
 
     rows = {
-        "nominal": dict.fromkeys(SCORES, 0.9) | {"feedback": 0.0},
-        "lstsq": dict.fromkeys(SCORES, 0.8) | {"feedback": 0.0},
+        "nominal": dict.fromkeys(SCORES, 0.9) | {"feedback": 0.0, "gain_saturation": 0.0},
+        "lstsq": dict.fromkeys(SCORES, 0.8) | {"feedback": 0.0, "gain_saturation": 0.0},
         "direct-lag": dict.fromkeys(SCORES, 0.5) | {"feedback": 1.2},
     }
     outcome = {"nominal": 935.0, "lstsq": 936.0, "direct-lag": 910.0}
@@ -179,7 +181,9 @@ def test_the_input_gain_is_how_many_times_as_hard_the_law_drives_an_input(k):
     nominal = LinearizingController(CARRACING_MODEL)
     assert input_gain(law, nominal, steps) == pytest.approx(max(k, 1.0), rel=1e-9)
     assert input_gain(nominal, nominal, steps) == pytest.approx(1.0)
-    assert (input_gain(law, nominal, steps) >= GAIN_LIMIT) == (k >= GAIN_LIMIT)
+    # at a learner's bound of 4×, the law with k = 4 sits on it at every step, the others at none
+    assert gain_saturation(law, nominal, steps, 4.0) == (1.0 if k == 4.0 else 0.0)
+    assert gain_saturation(law, nominal, steps, None) == 0.0
 
 
 def test_the_gain_distance_counts_half_as_far_off_as_twice():

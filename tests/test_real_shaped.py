@@ -114,9 +114,9 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     """With the acceleration logged one step before the car gets it, a direct correction that reads
     the previous inputs cuts far more of the held-out loss than the default inputs, and says, before
     anyone drives it, that it feeds back on its own commands; the default (every measured signal
-    but the car's own commands) reads none of them and still beats the nominal, and warns only that
-    its law drives the lagged input several times as hard as the nominal (a one-step fit finds it
-    weak: the lag no static law undoes)."""
+    but the car's own commands) reads none of them and still beats the nominal without a warning: its
+    law drives the lagged input about 3× as hard (a one-step fit finds it weak), but below the gain
+    bound its correction file records."""
     _import(tmp_path)
     quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
     default = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "default", quiet=True)
@@ -125,8 +125,9 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     read_by_default = json.loads((tmp_path / "default" / "correction.json").read_text())["features"]
     assert not set(read_by_default) & set(FEEDBACK_FEATURES) and "yaw_rate" in read_by_default
     assert default["loss_cut"]["learned"] > 0
-    (overdrive,) = default["warnings"]
-    assert overdrive.startswith("the law drives an input") and "as hard as the nominal" in overdrive
+    assert default["warnings"] == []
+    bound = json.loads((tmp_path / "default" / "correction.json").read_text())["gain_bound"]
+    assert bound == pytest.approx(np.exp(quick.gain_range))
     assert with_previous["loss_cut"]["learned"] > default["loss_cut"]["learned"] + 0.2
     feedback = [w for w in with_previous["warnings"] if w.startswith("the correction reads prev_accel")]
     assert len(feedback) == 1 and "feeds back" in feedback[0]

@@ -15,7 +15,15 @@ from collectors.cli import main as collect_main
 from collectors.plants.single_track import car_params
 from collectors.recorded.import_log import import_recording
 from collectors.recorded.mapping import ImportMap
-from collectors.recorded.tyre_drive import SIM_DT, TyreDrive, bag_mapping, drive, measurements, write_bag
+from collectors.recorded.tyre_drive import (
+    SIM_DT,
+    TyreDrive,
+    bag_mapping,
+    drive,
+    exact_mapping,
+    measurements,
+    write_bag,
+)
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from tests.helpers import ROOT
@@ -131,15 +139,37 @@ def test_the_import_recovers_the_cars_states_through_its_geometry(recorded):
     )
 
 
+def test_the_mappings_smoothing_brings_the_imported_states_closer_to_the_cars(recorded, tmp_path):
+    """The mapping's Savitzky–Golay window over the odometry: the imported speed and yaw rate lie
+    closer to the car's true ones (each step matched to the car's nearest position, 5 ms apart) than
+    the same bag imported without it."""
+    from scipy.spatial import cKDTree
+
+    x = recorded["states"]["x"][0]
+    mapping = load_config(ImportMap, MAP, [])
+    assert mapping.align.smooth > 0
+    import_recording("ros2", recorded["dir"] / "bag", exact_mapping(mapping), tmp_path / "raw.mcap")
+
+    def errors(path) -> np.ndarray:
+        steps = read_log(path).steps
+        _, nearest = cKDTree(x[:, :2]).query(steps.select(["x.p_x", "x.p_y"]).to_numpy())
+        # the single-track state's speed (3) and yaw rate (5) at the centre of gravity
+        wrong = steps.select(["x.V", "measured.yaw_rate"]).to_numpy() - x[nearest][:, [3, 5]]
+        return np.sqrt(np.mean(wrong**2, axis=0))
+
+    smoothed, raw = errors(recorded["dir"] / "drive.mcap"), errors(tmp_path / "raw.mcap")
+    assert (smoothed < 0.85 * raw).all(), (smoothed, raw)
+
+
 def test_the_simulators_own_log_of_the_drive_holds_its_true_states(recorded, tmp_path):
     """The lfbl log written beside the bag from the simulator's states (``--direct``): through the
-    same mapping, its speed at the centre of gravity is the plant's to rounding at every step it
-    keeps, and its IMU features are the car's unbiased accelerations."""
+    same mapping less its smoothing, its speed at the centre of gravity is the plant's to rounding at
+    every step it keeps, and its IMU features are the car's unbiased accelerations."""
     from collectors.recorded.import_log import write_recording
     from collectors.recorded.tyre_drive import true_recording
 
     states = recorded["states"]
-    mapping = load_config(ImportMap, MAP, [])
+    mapping = exact_mapping(load_config(ImportMap, MAP, []))
     write_recording(
         true_recording(states, 0), "ros2", recorded["dir"] / "bag", mapping, tmp_path / "sim.mcap"
     )
@@ -170,6 +200,8 @@ def test_the_multi_body_car_is_recorded_and_imported_the_same_way(tmp_path):
     speed = car.planar(x)["v"]
     imported = read_log(tmp_path / "drive.mcap").steps["x.V"].to_numpy()
     assert np.median(imported) == pytest.approx(np.median(speed[speed > 2.0]), rel=0.1)
-    write_recording(true_recording(states, 0), "ros2", tmp_path / "bag", mapping, tmp_path / "sim.mcap")
+    write_recording(
+        true_recording(states, 0), "ros2", tmp_path / "bag", exact_mapping(mapping), tmp_path / "sim.mcap"
+    )
     exact = read_log(tmp_path / "sim.mcap").steps["x.V"].to_numpy()
     assert np.quantile(np.abs(exact[:, None] - speed[None, ::4]).min(axis=1), 0.99) < 1e-3

@@ -25,6 +25,7 @@ transfer, wheel slip) and the steering's lag and rate limit, not an edited param
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -301,12 +302,20 @@ def true_recording(states: dict, car: int):
     return Recording(signals, [])
 
 
+SMOOTH = 5
+"""The bags' Savitzky–Golay window [grid steps] (0.1 s at 50 Hz): it cuts the imported speed's error
+against the car's by a quarter. Chosen on development roads 900–907 of 0, 5, 9, 15 and 25 (direct
+from the bags lapped 28, 38, 15, 5 and 37 of 40; docs/experiments/tyres.md, "Smoothing the odometry")."""
+
+
 def bag_mapping(p: CarParams) -> ImportMap:
     """``lfbl-import ros2``'s mapping of these bags for a car of geometry ``p`` (what
     ``examples/import/ros2_tyre_car.toml`` holds for vehicle 2): the odometry on the rear axle, the
     commands, the IMU's accelerations, and β the kinematic model's own, from the steering (with the
     measured slip angle as β the nominal law's steering winds up in a bend and spins the car at half
-    its grip: docs/experiments/tyres.md)."""
+    its grip: docs/experiments/tyres.md). The states are smoothed over :data:`SMOOTH` grid steps before
+    they are differentiated: the odometry's noise is what kept a law learned from these bags off
+    the one learned from the simulator's states."""
 
     def on(topic: str, field: str, unit: str) -> m.Signal:
         return m.Signal(topic=topic, field=field, unit=unit)
@@ -328,10 +337,15 @@ def bag_mapping(p: CarParams) -> ImportMap:
         signals=signals,
         vehicle=m.Vehicle(l_r=p.b, l_f=p.a, sensor_x=-p.b),
         time=m.Time(stamp="header"),
-        align=m.Align(rate=50.0, max_staleness=0.1),
+        align=m.Align(rate=50.0, max_staleness=0.1, smooth=SMOOTH),
         episodes=m.Episodes(min_speed=2.0, min_duration=4.0, max_duration=10.0),
         beta="steering",
     )
+
+
+def exact_mapping(mapping: ImportMap) -> ImportMap:
+    """``mapping`` without smoothing: the simulator's own states have no noise to filter."""
+    return dataclasses.replace(mapping, align=dataclasses.replace(mapping.align, smooth=0))
 
 
 MAPPING = "import.toml"
@@ -343,7 +357,7 @@ def collect_tyre(config: TyreDrive, out: Path, progress: bool = True, overwrite:
     mapping ``out/import.toml`` (the car's geometry, :func:`bag_mapping`), the resolved config
     ``out/config.toml`` and, with ``config.simulator_logs``, each drive as the lfbl log
     ``out/direct/car_NN.mcap`` from the simulator's own states (:func:`true_recording`, through that
-    mapping). Nothing is written before the drive is simulated; returns a summary."""
+    mapping less its smoothing). Nothing is written before the drive is simulated; returns a summary."""
     import shutil
     import time
 
@@ -358,6 +372,7 @@ def collect_tyre(config: TyreDrive, out: Path, progress: bool = True, overwrite:
     if (existing := [o for o in outputs if o.exists()]) and not overwrite:
         raise FileExistsError(f"{existing[0]} exists: give another folder, or --overwrite to replace it")
     mapping = bag_mapping(car_params(config.vehicle))
+    exact = exact_mapping(mapping)
     states = drive(config, progress)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / MAPPING, MAPPING_HEADER.format(vehicle=config.vehicle) + to_toml(mapping))
@@ -368,7 +383,7 @@ def collect_tyre(config: TyreDrive, out: Path, progress: bool = True, overwrite:
         if logs:
             command = f"lfbl-collect tyre (car {car}, the simulator's own states)"
             recording = true_recording(states, car)
-            write_recording(recording, "ros2", bag, mapping, logs[car], command=command, overwrite=overwrite)
+            write_recording(recording, "ros2", bag, exact, logs[car], command=command, overwrite=overwrite)
     seconds = time.perf_counter() - start
     return {"bags": len(bags), "path": str(out), "seconds": seconds}
 
