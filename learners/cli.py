@@ -115,13 +115,15 @@ def _law(args: argparse.Namespace) -> None:
 def _add_choose(commands: argparse._SubParsersAction) -> None:
     choose = commands.add_parser(
         "choose",
-        help="rank learned corrections offline and name the one to drive (writes nothing)",
+        help="rank learned corrections offline and name the one to drive (writes only --out)",
         description="Score the nominal law and each candidate on the log's episodes every candidate held "
-        "out (one-step loss, open-loop error after 5, 25 and 50 steps, their tails, and the law's "
-        "feedback on its actuators' own state), and name the one the rule picks: the lowest 25-step "
-        "open-loop error among the laws that do not read the actuators' own state (the nominal "
-        "included), then the others by how much they feed back. docs/experiments/know-before-you-drive.md "
-        "measures how well each score predicts the drive.",
+        "out (one-step loss, open-loop error after 5, 25 and 50 steps, their tails, the law's "
+        "feedback on its actuators' own state, its input gain and how often it sits at its learner's "
+        "gain bound), and name the one the rule picks: the lowest 25-step open-loop error among the "
+        "laws that neither read the actuators' own state nor sit at their gain bound on half the steps "
+        "(the nominal included), then those at the bound, then the others by how much they feed back. "
+        "docs/experiments/know-before-you-drive.md and docs/experiments/tyres.md measure how well each "
+        "score predicts the drive.",
     )
     choose.add_argument("--log", required=True, type=Path, metavar="PATH", help="the candidates' log")
     choose.add_argument(

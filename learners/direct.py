@@ -61,6 +61,7 @@ from learners.direct_model import (
 from learners.evaluate import controller_of, fitted_for, model_of, split_episodes, split_steps
 from learners.export import export_onnx, export_program, torch_write
 from learners.learner_folder import RunDir
+from learners.offline import AT_BOUND, SATURATION_LIMIT
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
 
@@ -375,15 +376,31 @@ class DirectTrainer:
             objective = float(self._objective(rows))
         self._metrics(objective, loss, float("nan"))
         if np.isfinite(loss) and loss < self.best["loss"]:
-            self.polished = {"loss": loss, "state": self._state_dict()}
+            self.polished = {"loss": loss, "state": self._state_dict(), "at_bound": self._at_bound()}
+            self.module.load_state_dict(self.best["state"])
+            self.polished["epoch_at_bound"] = self._at_bound()
         self.module.load_state_dict(adam)
         self.polish_done = True
         self._save()
 
+    def _at_bound(self) -> float:
+        """The share of the polish's steps on which the module's law sits at its gain bound."""
+        with torch.no_grad():
+            return self.module.at_bound(self.sample.phi, AT_BOUND)
+
+    def polish_onto_bound(self) -> bool:
+        """Whether the polish put a law that was off its gain bound onto it (on
+        :data:`learners.offline.SATURATION_LIMIT` of the steps or more). A noisy log's full-batch
+        one-step optimum can lie at the bound: on the tyre car every law polished onto it lost the car
+        where its best epoch's law, off it, lapped (docs/experiments/tyres.md)."""
+        polished = self.polished or {}
+        return polished.get("at_bound", 0.0) >= SATURATION_LIMIT > polished.get("epoch_at_bound", 0.0)
+
     def exported_state(self) -> tuple[dict, float]:
         """The weights the export writes and their validation loss: the polished ones where they
-        validated better than the best epoch's."""
-        if self.polished is not None and self.polished["loss"] < self.best["loss"]:
+        validated better than the best epoch's, unless the polish put the law onto its gain bound."""
+        better = self.polished is not None and self.polished["loss"] < self.best["loss"]
+        if better and not self.polish_onto_bound():
             return self.polished["state"], self.polished["loss"]
         return self.best["state"], self.best["loss"]
 
@@ -420,6 +437,7 @@ class DirectTrainer:
             "epochs": self.epoch,
             "selected_epoch": int(self.best["epoch"]),
             "polished": state is not self.best["state"],
+            "polish_onto_bound": self.polish_onto_bound(),
             "validation_loss_vs_nominal": float(loss),
             "wall_seconds": self.wall,
             "train_rows": self.train.rows,

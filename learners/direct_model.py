@@ -216,6 +216,20 @@ class ForwardCorrection(nn.Module):
         z = (phi[:, len(FRAME) :] - self.z_mean) / self.z_std
         return (self.mlp(z) ** 2).sum(dim=-1).mean()
 
+    def at_bound(self, phi: torch.Tensor, near: float) -> float:
+        """The share of ``phi``'s rows on which the law drives either input ``near`` times e^gain_range
+        as hard as the nominal law or harder (a row of α against α_m's, as
+        :func:`learners.offline.gain_ratios` measures it); 0 with the nominal's gains."""
+        if self.fixed_gains:
+            return 0.0
+        guarded, *_ = self.terms(phi)
+        c, s = phi[:, 3], phi[:, 4]
+        d1, d2 = self.k_a, self.k_b * guarded
+        alpha_m = torch.stack([torch.stack([c / d1, s / d1], -1), torch.stack([-s / d2, c / d2], -1)], -2)
+        alpha = alpha_m + self.forward(phi)[:, 2:].reshape(-1, 2, 2)
+        ratio = torch.linalg.norm(alpha, dim=2) / torch.linalg.norm(alpha_m, dim=2)
+        return float((ratio >= near * np.exp(self.gain_range)).any(dim=1).double().mean())
+
     def min_det(self, phi: torch.Tensor) -> float:
         """The smallest det α_p / det α_m = 1 / det G over ``phi``."""
         _, _, (g11, g12, g21, g22), *_ = self.terms(phi)

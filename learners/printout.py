@@ -23,7 +23,9 @@ def print_comparison(d: dict) -> None:
     if "selected_epoch" in training:
         polished = ", then polished by L-BFGS" if training["polished"] else ""
         chosen = f"epoch {training['selected_epoch']} of {training['epochs']}{polished}"
-        print(f"exported {chosen} (best on validation)")
+        left_out = "; its L-BFGS polish left out: it put the law at its gain bound"
+        note = left_out if training.get("polish_onto_bound") else ""
+        print(f"exported {chosen} (best on validation{note})")
     for warning in d.get("warnings", []):
         print(f"lfbl-learn: warning: {warning}", file=sys.stderr)
 

@@ -195,3 +195,26 @@ def test_nominal_terms_of_the_export_match_the_controllers(fixture_log, tmp_path
         assert np.abs(trainer.module(phi).numpy()).max() <= 1e-12
     _, _, guard = nominal_terms(x, model_of(log), controller_of(log).speed_floor)
     assert guard.tolist() == [True, True, False]
+
+
+def test_a_polish_that_puts_the_law_onto_its_gain_bound_is_left_out(fixture_log, tmp_path):
+    """The module's share of steps at its gain bound (the law's α against α_m, row by row): 0 at the
+    nominal model, every step once the slip rate's gain is pinned at the bound. A polish that puts a
+    law off its bound onto it is left out of the export; one from a best epoch already there stays."""
+    from learners.offline import AT_BOUND
+
+    log = read_log(fixture_log)
+    trainer = DirectTrainer(QUICK, log, tmp_path / "run")
+    module, phi = trainer.module, trainer.sample.phi
+    with torch.no_grad():
+        assert module.at_bound(phi, AT_BOUND) == 0.0
+        last = module.linear if module.linear is not None else module.mlp[-1]
+        # the model's slip-rate gain pinned at e^-gain_range: its inverse, the law, at e^gain_range
+        last.bias[3] = -50.0
+        assert module.at_bound(phi, AT_BOUND) == 1.0
+    best = trainer.best["state"]
+    half = trainer.best["loss"] / 2
+    trainer.polished = {"loss": half, "state": best, "at_bound": 1.0, "epoch_at_bound": 0.0}
+    assert trainer.polish_onto_bound() and trainer.exported_state() == (best, trainer.best["loss"])
+    trainer.polished["epoch_at_bound"] = 0.9  # the best epoch was on its bound already: the polish stays
+    assert not trainer.polish_onto_bound() and trainer.exported_state()[1] == half

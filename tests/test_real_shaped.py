@@ -116,7 +116,7 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     anyone drives it, that it feeds back on its own commands; the default (every measured signal
     but the car's own commands) reads none of them and still beats the nominal without a warning: its
     law drives the lagged input about 3× as hard (a one-step fit finds it weak), but below the gain
-    bound its correction file records."""
+    bound its correction file records; held to a lower bound, it sits there and warns."""
     _import(tmp_path)
     quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
     default = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "default", quiet=True)
@@ -128,6 +128,11 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     assert default["warnings"] == []
     bound = json.loads((tmp_path / "default" / "correction.json").read_text())["gain_bound"]
     assert bound == pytest.approx(np.exp(quick.gain_range))
+    # held to 1.65× where the fit wants about 3×, the law sits at its bound, and says so
+    held_config = dataclasses.replace(quick, gain_range=0.5)
+    held = run_direct(held_config, tmp_path / "drive.mcap", tmp_path / "held", quiet=True)
+    (at_bound,) = held["warnings"]
+    assert at_bound.startswith("the law sits at its input-gain bound (1.65× the nominal's) on ")
     assert with_previous["loss_cut"]["learned"] > default["loss_cut"]["learned"] + 0.2
     feedback = [w for w in with_previous["warnings"] if w.startswith("the correction reads prev_accel")]
     assert len(feedback) == 1 and "feeds back" in feedback[0]
