@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from collectors.recorded.series import Series
 from collectors.recorded.synthetic import SyntheticDrive, drive, measurements, write_csv
 from learners.direct_model import DEFAULT_INPUTS, DirectConfig
 from learners.lstsq import LstsqConfig
-from learners.run_learner import nominal_warnings, run_direct, run_lstsq
+from learners.run_learner import exported_controller, gain_warnings, nominal_warnings, run_direct, run_lstsq
 from lfbl_data import read_log
 from lfbl_data.config import load_config
 from lfbl_data.files import json_safe
@@ -116,7 +117,8 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     anyone drives it, that it feeds back on its own commands; the default (every measured signal
     but the car's own commands) reads none of them and still beats the nominal without a warning: its
     law drives the lagged input about 3× as hard (a one-step fit finds it weak), but below the gain
-    bound its correction file records; held to a lower bound, it sits there and warns."""
+    bound its correction file records; held to a lower bound, its polish onto the bound is left out;
+    a law at the bound its file declares warns."""
     _import(tmp_path)
     quick = DirectConfig(max_epochs=40, hidden_units=(32, 32))
     default = run_direct(quick, tmp_path / "drive.mcap", tmp_path / "default", quiet=True)
@@ -128,11 +130,18 @@ def test_the_previous_input_explains_an_actuator_lag_but_is_not_read_by_default(
     assert default["warnings"] == []
     bound = json.loads((tmp_path / "default" / "correction.json").read_text())["gain_bound"]
     assert bound == pytest.approx(np.exp(quick.gain_range))
-    # held to 1.65× where the fit wants about 3×, the law sits at its bound, and says so
+    # held to 1.65× where the fit wants about 3×: the polish that would put the law onto its bound is
+    # left out, and the law its best epoch gives (off the bound) needs no warning
     held_config = dataclasses.replace(quick, gain_range=0.5)
     held = run_direct(held_config, tmp_path / "drive.mcap", tmp_path / "held", quiet=True)
-    (at_bound,) = held["warnings"]
-    assert at_bound.startswith("the law sits at its input-gain bound (1.65× the nominal's) on ")
+    assert held["training"]["polish_onto_bound"] and held["warnings"] == []
+    # a law at the bound its correction file declares says so
+    shutil.copytree(tmp_path / "default", tmp_path / "declared")
+    declared = tmp_path / "declared" / "correction.json"
+    declared.write_text(json.dumps(json.loads(declared.read_text()) | {"gain_bound": 1.5}))
+    log = read_log(tmp_path / "drive.mcap")
+    (at_bound,) = gain_warnings(exported_controller(log, declared), log, declared)
+    assert at_bound.startswith("the law sits at its input-gain bound (1.5× the nominal's) on ")
     assert with_previous["loss_cut"]["learned"] > default["loss_cut"]["learned"] + 0.2
     feedback = [w for w in with_previous["warnings"] if w.startswith("the correction reads prev_accel")]
     assert len(feedback) == 1 and "feeds back" in feedback[0]
