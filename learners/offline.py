@@ -171,10 +171,10 @@ SATURATION_LIMIT = 0.5
 """The share of the scored steps on which a law may sit at its learner's gain bound
 (:func:`gain_saturation`) before the rule ranks it after the others. A fit held at its bound wanted
 more input gain than the bound allows and made up for the rest with its state-dependent drift, which
-in closed loop acts on the law's own consequences: of 14 direct laws driven on the tyre car's
-development roads it separated 13 (every law at its bound on more than half the steps, bar one
+in closed loop acts on the law's own consequences: of 15 direct laws driven on the tyre car's
+development roads it separated 14 (every law at its bound on more than half the steps, bar one
 learned from noise-free odometry, lapped fewer roads than the nominal; every law below it, more),
-where the input gain itself was not: laws at 3.2–4.0× lapped best and one held to 2.7× lost the car
+where the input gain itself did not: laws at 3.2–4.0× lapped best and one held to 2.7× lost the car
 (docs/experiments/tyres.md, "Smoothing the odometry")."""
 AT_BOUND = 0.99
 """A step's input gain at or above this fraction of the bound counts as on the bound."""
