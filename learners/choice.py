@@ -34,6 +34,7 @@ from learners.offline import (
     SATURATION_LIMIT,
     drive_predictors,
     gain_distance,
+    gain_ratios,
     gain_saturation,
     input_gain,
 )
@@ -115,12 +116,13 @@ def offline_rows(
                 raise
             continue
         scores = drive_predictors(controller, steps, log.episodes, log.dt)
-        gain = input_gain(controller, nominal, steps)
+        ratios = gain_ratios(controller, nominal, steps)
+        gain = input_gain(ratios)
         rows[name] = scores | {
             "feedback": feedback_gain(controller, steps, spread),
             "gain": gain,
             "gain_distance": gain_distance(gain),
-            "gain_saturation": gain_saturation(controller, nominal, steps, gain_bound(drive.correction)),
+            "gain_saturation": gain_saturation(ratios, gain_bound(drive.correction)),
         }
     return rows
 

@@ -202,7 +202,7 @@ class ForwardCorrection(nn.Module):
         w = w / det[:, None, None]
         rt = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)
         alpha = w @ rt
-        alpha_m = torch.stack([torch.stack([c / d1, s / d1], -1), torch.stack([-s / d2, c / d2], -1)], -2)
+        alpha_m = nominal_alpha(c, s, d1, d2)
         b_m = torch.stack([-self.drag * phi[:, 0], phi[:, 0] ** 2 * phi[:, 1] / self.l_r], dim=-1)
         beta = -(w @ b[:, :, None])[:, :, 0]
         beta_m = -torch.stack([b_m[:, 0] / d1, b_m[:, 1] / d2], dim=-1)
@@ -222,10 +222,9 @@ class ForwardCorrection(nn.Module):
         :func:`learners.offline.gain_ratios` measures it); 0 with the nominal's gains."""
         if self.fixed_gains:
             return 0.0
-        guarded, *_ = self.terms(phi)
-        c, s = phi[:, 3], phi[:, 4]
+        guarded, _, _, c, s, _ = self.terms(phi)
         d1, d2 = self.k_a, self.k_b * guarded
-        alpha_m = torch.stack([torch.stack([c / d1, s / d1], -1), torch.stack([-s / d2, c / d2], -1)], -2)
+        alpha_m = nominal_alpha(c, s, d1, d2)
         alpha = alpha_m + self.forward(phi)[:, 2:].reshape(-1, 2, 2)
         ratio = torch.linalg.norm(alpha, dim=2) / torch.linalg.norm(alpha_m, dim=2)
         return float((ratio >= near * np.exp(self.gain_range)).any(dim=1).double().mean())
@@ -234,6 +233,11 @@ class ForwardCorrection(nn.Module):
         """The smallest det α_p / det α_m = 1 / det G over ``phi``."""
         _, _, (g11, g12, g21, g22), *_ = self.terms(phi)
         return float((1.0 / (g11 * g22 - g12 * g21)).min())
+
+
+def nominal_alpha(c: torch.Tensor, s: torch.Tensor, d1, d2) -> torch.Tensor:
+    """α_m = D⁻¹ Rᵀ for the path angle's (cos θ, sin θ) and the model's input gains D = diag(d1, d2)."""
+    return torch.stack([torch.stack([c / d1, s / d1], -1), torch.stack([-s / d2, c / d2], -1)], -2)
 
 
 def _zero(layer: nn.Linear) -> nn.Linear:

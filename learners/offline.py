@@ -197,24 +197,19 @@ def gain_ratios(
     )
 
 
-def input_gain(
-    controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame
-) -> float:
-    """How hard the law drives its inputs against the nominal law: per input, the median over
-    ``steps`` of :func:`gain_ratios`, and of the two the larger (1 for the nominal)."""
-    return float(np.max(np.nanmedian(gain_ratios(controller, nominal, steps), axis=0)))
+def input_gain(ratios: np.ndarray) -> float:
+    """How hard the law drives its inputs against the nominal law, from its :func:`gain_ratios`: per
+    input the median over the steps, and of the two the larger (1 for the nominal)."""
+    return float(np.max(np.nanmedian(ratios, axis=0)))
 
 
-def gain_saturation(
-    controller: LinearizingController, nominal: LinearizingController, steps: pl.DataFrame,
-    bound: float | None,
-) -> float:  # fmt: skip
-    """The share of ``steps`` on which some input's gain ratio reaches :data:`AT_BOUND` of ``bound``,
-    the largest gain the correction's learner allows (its file's ``gain_bound``); 0 for a learner that
-    sets none."""
+def gain_saturation(ratios: np.ndarray, bound: float | None) -> float:
+    """The share of steps on which some input's gain ratio (:func:`gain_ratios`) reaches
+    :data:`AT_BOUND` of ``bound``, the largest gain the correction's learner allows (its file's
+    ``gain_bound``); 0 for a learner that sets none."""
     if bound is None:
         return 0.0
-    return float(np.mean((gain_ratios(controller, nominal, steps) >= AT_BOUND * bound).any(axis=1)))
+    return float(np.mean((ratios >= AT_BOUND * bound).any(axis=1)))
 
 
 def gain_distance(gain: float) -> float:

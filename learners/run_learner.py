@@ -18,7 +18,7 @@ from collectors.control.features import has_lag_state, has_measured
 from collectors.plants.registry import plant_kind
 from learners.evaluate import compare, controller_of, fitted_for, model_of, split_episodes
 from learners.learning_log import read_learning_log, streamed_log
-from learners.offline import SATURATION_LIMIT, gain_saturation, offline_scores
+from learners.offline import SATURATION_LIMIT, gain_ratios, gain_saturation, offline_scores
 from learners.streamed import MEMORY_GB
 from lfbl_data import Log
 from lfbl_data.errors import LfblError
@@ -217,7 +217,7 @@ def gain_warnings(learned: LinearizingController, log: Log, correction: Path) ->
         model_of(log), controller_of(log), None, plant=log.plant_kind,
         lag_state=has_lag_state(steps), measured=has_measured(steps),
     )  # fmt: skip
-    share = gain_saturation(learned, nominal, steps, bound)
+    share = gain_saturation(gain_ratios(learned, nominal, steps), bound)
     if not share >= SATURATION_LIMIT:
         return []
     return [

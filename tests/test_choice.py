@@ -14,7 +14,7 @@ from collectors.control.corrections import LinearStructuredCorrection
 from collectors.control.features import correction_state
 from collectors.plants.carracing import CARRACING_MODEL, LAG_STATE
 from learners.choice import choose, feedback_gain, rank_correlations
-from learners.offline import gain_saturation, input_gain
+from learners.offline import gain_ratios, gain_saturation, input_gain
 from tests.helpers import run_cli
 
 
@@ -179,11 +179,12 @@ def test_the_input_gain_is_how_many_times_as_hard_the_law_drives_an_input(k):
         CARRACING_MODEL, correction=LinearStructuredCorrection(names, np.zeros((2, 2)), gain)
     )
     nominal = LinearizingController(CARRACING_MODEL)
-    assert input_gain(law, nominal, steps) == pytest.approx(max(k, 1.0), rel=1e-9)
-    assert input_gain(nominal, nominal, steps) == pytest.approx(1.0)
+    ratios = gain_ratios(law, nominal, steps)
+    assert input_gain(ratios) == pytest.approx(max(k, 1.0), rel=1e-9)
+    assert input_gain(gain_ratios(nominal, nominal, steps)) == pytest.approx(1.0)
     # at a learner's bound of 4×, the law with k = 4 sits on it at every step, the others at none
-    assert gain_saturation(law, nominal, steps, 4.0) == (1.0 if k == 4.0 else 0.0)
-    assert gain_saturation(law, nominal, steps, None) == 0.0
+    assert gain_saturation(ratios, 4.0) == (1.0 if k == 4.0 else 0.0)
+    assert gain_saturation(ratios, None) == 0.0
 
 
 def test_the_gain_distance_counts_half_as_far_off_as_twice():
