@@ -13,6 +13,7 @@ against drives.
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,9 +132,20 @@ def gain_bound(correction: Path | None) -> float | None:
     """The largest input gain the correction's learner allows (its file's ``gain_bound``), if any."""
     if correction is None:
         return None
-    spec = json.loads(correction_path(correction).read_text())
-    bound = spec.get("gain_bound") if isinstance(spec, dict) else None
-    return float(bound) if isinstance(bound, int | float) and bound > 0 else None
+    path = correction_path(correction)
+    spec = json.loads(path.read_text())
+    if not isinstance(spec, dict) or "gain_bound" not in spec:
+        return None
+    bound = spec["gain_bound"]
+    # A bound that is not a gain would silently turn the rule's at-bound key off: refuse it.
+    number = isinstance(bound, int | float) and not isinstance(bound, bool)
+    if not number or not math.isfinite(bound) or bound <= 0:
+        raise CorrectionFileError(
+            f"'{path}' has gain_bound = {json.dumps(bound)}, which is not a positive number: it is the "
+            "largest input gain the learner allowed (direct writes e^gain_range); refit the correction "
+            "or delete the key if its learner sets no bound"
+        )
+    return float(bound)
 
 
 def rule_key(row: dict, score: str = RULE) -> float:

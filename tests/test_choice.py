@@ -127,6 +127,12 @@ def test_lfbl_learn_choose_names_the_candidate_the_rule_picks_and_refuses_a_fold
     refused = run_cli(*args, str(tmp_path / "plain"), str(lagged))
     assert refused.returncode == 2 and "CarRacing's lag features" in refused.stderr
     assert refused.stderr.count("\n") == 1
+    # A gain bound that is not a positive number would turn the at-bound key off unseen: refused.
+    for bound in (-2.0, "4", None):
+        (lagged / "correction.json").write_text(json.dumps({**spec, "gain_bound": bound}))
+        bad = run_cli(*args, str(lagged))
+        assert bad.returncode == 2 and "is not a positive number" in bad.stderr, bad.stderr
+        assert bad.stderr.count("\n") == 1
 
 
 def test_the_reports_table_and_figure_show_every_score_beside_the_drive_and_the_rules_choice(tmp_path):
