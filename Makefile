@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 RUN ?= runs/demo
 SEED ?= 0
 
-.PHONY: demo test test-fast lint bench e1 e2 e3 recorded tyres real-car sweep-e1 fixtures clean
+.PHONY: demo test test-fast lint bench e1 e2 e3 recorded tyres tyre-bags tyres-rank real-car sweep-e1 fixtures clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -140,11 +140,8 @@ LAPS ?= 20
 LAPS_SEED ?= 33000
 TYRE_LEARNERS = lstsq sac-offline direct
 tyres: $(BIN)/.installed
-	rm -rf $(TYRES)/source $(TYRES)/laws
-	$(BIN)/lfbl-collect tyre --out $(TYRES)/source --seed $(SEED) --set model=$(TYRE_MODEL)
-	@for bag in $(TYRES)/source/car_*; do \
-	  $(BIN)/lfbl-import ros2 $$bag --map $(TYRES)/source/import.toml \
-	    --out $(TYRES)/logs/drives/$$(basename $$bag).mcap --overwrite || exit 1; done
+	rm -rf $(TYRES)/laws
+	@$(MAKE) --no-print-directory tyre-bags BAGS=$(TYRES) BAGS_SEED=$(SEED) BAGS_SET="--set model=$(TYRE_MODEL)"
 	$(BIN)/lfbl-learn lstsq --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/lstsq --set seed=$(SEED)
 	$(BIN)/lfbl-learn sac --overwrite --log $(TYRES)/logs/drives --out $(TYRES)/learn/sac-offline --seed $(SEED) \
 	  --steps $(SAC_STEPS) --quiet
@@ -162,6 +159,55 @@ tyres: $(BIN)/.installed
 	  --out $(TYRES)/laws/direct-simulator.onnx
 	$(BIN)/python -m analysis.tyre_laps_report $(TYRES) --tracks $(LAPS) --seed $(LAPS_SEED) --model $(TYRE_MODEL)
 	$(BIN)/lfbl-report $(TYRES)
+
+# One collection of tyre-car drives (lfbl-collect tyre, settings BAGS_SET) in BAGS/source, each bag
+# imported through its own mapping into BAGS/logs/drives.
+tyre-bags: $(BIN)/.installed
+	rm -rf $(BAGS)/source
+	$(BIN)/lfbl-collect tyre --out $(BAGS)/source --seed $(BAGS_SEED) $(BAGS_SET)
+	@for bag in $(BAGS)/source/car_*; do \
+	  $(BIN)/lfbl-import ros2 $$bag --map $(BAGS)/source/import.toml \
+	    --out $(BAGS)/logs/drives/$$(basename $$bag).mcap --overwrite || exit 1; done
+
+# How far lfbl-learn choose ranks many laws of the tyre car as they drive (issue #38's study on this
+# plant): 13 corrections (learners, seeds, settings, half the drives, gentler exploration) fitted,
+# scored and chosen among before any drive, then every law driven once around LAPS unseen roads.
+# About 45 min on 2 cores; docs/experiments/tyres.md ("Fourteen laws").
+RANK ?= runs/tyres-rank
+RANK_SEED ?= 13
+RANK_LAPS_SEED ?= 45000
+RANK_LAWS = lstsq direct direct-s1 direct-s2 direct-g07 direct-g25 direct-linear direct-nominal-gains \
+  direct-simulator direct-half direct-gentle sac-offline sac-s1
+DIRECT = $(BIN)/lfbl-learn direct --overwrite --quiet
+tyres-rank: $(BIN)/.installed
+	@$(MAKE) --no-print-directory tyre-bags BAGS=$(RANK) BAGS_SEED=$(RANK_SEED)
+	@$(MAKE) --no-print-directory tyre-bags BAGS=$(RANK)/half BAGS_SEED=$$(($(RANK_SEED) + 1)) BAGS_SET="--set cars=8"
+	@$(MAKE) --no-print-directory tyre-bags BAGS=$(RANK)/gentle BAGS_SEED=$$(($(RANK_SEED) + 2)) \
+	  BAGS_SET="--set peak_lateral=5.5"
+	$(BIN)/lfbl-learn lstsq --overwrite --log $(RANK)/logs/drives --out $(RANK)/learn/lstsq --set seed=0
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct --seed 0
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-s1 --seed 1
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-s2 --seed 2
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-g07 --seed 0 --set gain_range=0.7
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-g25 --seed 0 --set gain_range=2.5
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-linear --seed 0 --set model=linear
+	$(DIRECT) --log $(RANK)/logs/drives --out $(RANK)/learn/direct-nominal-gains --seed 0 --set gains=nominal
+	$(DIRECT) --log $(RANK)/source/direct --out $(RANK)/learn/direct-simulator --seed 0
+	$(DIRECT) --log $(RANK)/half/logs/drives --out $(RANK)/learn/direct-half --seed 0
+	$(DIRECT) --log $(RANK)/gentle/logs/drives --out $(RANK)/learn/direct-gentle --seed 0
+	$(BIN)/lfbl-learn sac --overwrite --quiet --log $(RANK)/logs/drives --out $(RANK)/learn/sac-offline --seed 0 \
+	  --steps $(SAC_STEPS)
+	$(BIN)/lfbl-learn sac --overwrite --quiet --log $(RANK)/logs/drives --out $(RANK)/learn/sac-s1 --seed 1 \
+	  --steps $(SAC_STEPS)
+	$(BIN)/lfbl-learn choose --log $(RANK)/logs/drives --out $(RANK)/learn/choice.json \
+	  --candidates $(addprefix $(RANK)/learn/,$(RANK_LAWS))
+	rm -rf $(RANK)/laws
+	$(BIN)/lfbl-learn law --log $(RANK)/logs/drives --out $(RANK)/laws/nominal.onnx
+	@for name in $(RANK_LAWS); do \
+	  log=$(RANK)/logs/drives; [ $$name = direct-simulator ] && log=$(RANK)/source/direct; \
+	  $(BIN)/lfbl-learn law --log $$log --controller $(RANK)/learn/$$name --out $(RANK)/laws/$$name.onnx \
+	    || exit 1; done
+	$(BIN)/python -m analysis.tyre_laps_report $(RANK) --tracks $(LAPS) --seed $(RANK_LAPS_SEED)
 
 # Real racecar logs: the Indy Autonomous Challenge Dallara AV-21 CSVs of the public repository
 # linklab-uva/deep-dynamics (GPL-3.0, not in this project). REAL_DATA names its deep_dynamics/data

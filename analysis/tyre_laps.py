@@ -279,17 +279,22 @@ def _command(cars: Cars, u: np.ndarray, model: dict, p: CarParams, dt: float) ->
 def _score(cars: Cars, roads: Roads, track: np.ndarray, s_ref: np.ndarray, t: float, config: LapsConfig):
     """Score the running cars after a step at time ``t``: tracking errors, time off the road, and
     whether each has finished its lap, spun or got lost."""
-    lateral, along = where_on_road(cars, roads, track)
+    with np.errstate(invalid="ignore", over="ignore"):  # an overflowed car's inf and NaN end it below
+        lateral, along = where_on_road(cars, roads, track)
+        beta = cars.car.planar(cars.x)["beta"]
     run = cars.running
     error = along - s_ref
     cars.sums[run, :3] += np.column_stack([np.ones(run.sum()), lateral[run] ** 2, error[run] ** 2])
     cars.sums[run, 3] = np.maximum(cars.sums[run, 3], np.abs(lateral[run]))
     cars.sums[run, 4] = np.maximum(cars.sums[run, 4], np.abs(error[run]))
     cars.off_road[run & (np.abs(lateral) > roads.half_width - config.car_half_width)] += config.dt
-    done = run & (along >= roads.length[track])
+    # a state the model overflowed (inf, NaN) is a spin, never a finish: an inf position is "past" the line
+    finite = np.isfinite(cars.x).all(axis=1)
+    done = run & finite & (along >= roads.length[track])
     cars.finished |= done
     cars.lap_time[done] = t
-    cars.spun |= run & ~done & ~(np.abs(cars.car.planar(cars.x)["beta"]) <= config.spin_slip)
+    upright = np.abs(beta) <= config.spin_slip
+    cars.spun |= run & ~done & ~(finite & upright)
     cars.lost |= run & ~done & ~(np.abs(lateral) <= config.abort_distance)
     cars.running &= ~(cars.finished | cars.spun | cars.lost)
 

@@ -101,6 +101,18 @@ def rank_agreement(summary: dict, choice: dict | None) -> dict[str, float | None
     return rank_correlations(choice["scores"], {law: drive_outcome(s) for law, s in summary.items()})
 
 
+def law_styles(laws: list[str]) -> dict[str, dict]:
+    """A colour, line style and marker for each law, no two alike: the ten colours of matplotlib's
+    cycle, then again dashed with squares, then dotted with triangles (a run of 14 laws drew two in
+    each of four colours before)."""
+    colours = [f"C{i}" for i in range(10)]
+    looks = [("-", "o"), ("--", "s"), (":", "^"), ("-.", "D")]
+    return {
+        law: {"color": colours[i % 10], "linestyle": looks[i // 10 % 4][0], "marker": looks[i // 10 % 4][1]}
+        for i, law in enumerate(laws)
+    }
+
+
 def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
     """Tracking error against grip fraction per law (left: mean RMS lateral error of the laps
     completed on the road; right: those laps, of the roads)."""
@@ -111,12 +123,13 @@ def draw(summary: dict, config: LapsConfig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (error_axis, laps_axis) = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
+    styles = law_styles(list(summary))
     for law, by_grip in summary.items():
         grips = sorted(by_grip)
         rms = [np.nan if by_grip[g]["rms_lateral"] is None else by_grip[g]["rms_lateral"] for g in grips]
         percent = [100 * g for g in grips]
-        (line,) = error_axis.plot(percent, rms, marker="o", label=law)
-        laps_axis.plot(percent, [by_grip[g]["completed"] for g in grips], marker="o", color=line.get_color())
+        error_axis.plot(percent, rms, label=law, **styles[law])
+        laps_axis.plot(percent, [by_grip[g]["completed"] for g in grips], **styles[law])
     error_axis.set_yscale("log")
     error_axis.set_xlabel("target fraction of the tyres' grip [%]")
     error_axis.set_ylabel("RMS lateral tracking error [m]\n(mean over the laps completed)")

@@ -6,12 +6,13 @@ way as lost."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
 
 from analysis.tyre_laps import LapsConfig, OnnxLaw, drive_laps, within_grip
-from analysis.tyre_laps_report import completed, headline, markdown, nominal_limit, summarize
+from analysis.tyre_laps_report import completed, headline, law_styles, markdown, nominal_limit, summarize
 from collectors.racing.road import RoadConfig, lap_reference, road, speed_profile
 
 GRIP = 8.0
@@ -87,6 +88,13 @@ def _row(law, grip, rms, finished=True, off=0.0, spun=False):
     }  # fmt: skip
 
 
+@pytest.mark.parametrize("laws", [3, 14, 40])
+def test_every_law_in_the_figure_has_a_look_of_its_own(laws):
+    styles = law_styles([f"law-{i}" for i in range(laws)])
+    looks = {(s["color"], s["linestyle"], s["marker"]) for s in styles.values()}
+    assert len(styles) == laws and len(looks) == laws
+
+
 def test_the_summary_counts_a_lap_off_the_road_as_not_completed():
     config = LapsConfig(tracks=2, grips=(0.6, 0.8))
     rows = [
@@ -150,6 +158,26 @@ def test_the_nominal_law_laps_a_gentle_road_and_a_mirrored_one_is_lost(nominal_l
         nominal["reference_lap_time"], abs=0.2
     )
     assert not mirrored["finished"] and (mirrored["lost"] or mirrored["spun"])
+
+
+def test_a_car_the_model_overflowed_has_spun_and_not_finished():
+    from analysis.tyre_laps import Cars, Roads, _score, start_state
+    from collectors.plants.tyre_car import TyreCar
+
+    config, car = LapsConfig(), TyreCar.of("std", 2)
+    r = road(3)
+    x = car.from_planar(np.stack([start_state(r, 15.0, car.params)] * 2))
+    x[1, :2] = np.inf  # an inf position lies "past" the finish line
+    cars = Cars(
+        x=x, car=car, beta_cmd=np.zeros(2), delta_cmd=np.zeros(2), inputs=np.zeros((2, 2)),
+        prev_u=np.zeros((2, 2)), index=np.zeros(2, dtype=int), base=np.zeros(2),
+        running=np.ones(2, dtype=bool),
+    )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and without numpy's warnings about the inf on the way
+        _score(cars, Roads.of([r]), np.zeros(2, dtype=int), np.zeros(2), 0.02, config)
+    assert list(cars.finished) == [False, False] and list(cars.spun) == [False, True]
+    assert list(cars.running) == [True, False]
 
 
 def test_a_law_that_is_not_one_is_refused_in_one_line(tmp_path):
