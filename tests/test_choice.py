@@ -10,10 +10,10 @@ import polars as pl
 import pytest
 
 from collectors.control.controller import LinearizingController
-from collectors.control.corrections import LinearStructuredCorrection
+from collectors.control.corrections import CorrectionFileError, LinearStructuredCorrection
 from collectors.control.features import correction_state
 from collectors.plants.carracing import CARRACING_MODEL, LAG_STATE
-from learners.choice import choose, feedback_gain, rank_correlations
+from learners.choice import choose, feedback_gain, gain_bound, rank_correlations
 from learners.offline import gain_ratios, gain_saturation, input_gain
 from tests.helpers import run_cli
 
@@ -128,11 +128,19 @@ def test_lfbl_learn_choose_names_the_candidate_the_rule_picks_and_refuses_a_fold
     assert refused.returncode == 2 and "CarRacing's lag features" in refused.stderr
     assert refused.stderr.count("\n") == 1
     # A gain bound that is not a positive number would turn the at-bound key off unseen: refused.
-    for bound in (-2.0, "4", None):
-        (lagged / "correction.json").write_text(json.dumps({**spec, "gain_bound": bound}))
-        bad = run_cli(*args, str(lagged))
-        assert bad.returncode == 2 and "is not a positive number" in bad.stderr, bad.stderr
-        assert bad.stderr.count("\n") == 1
+    (lagged / "correction.json").write_text(json.dumps({**spec, "gain_bound": -2.0}))
+    bad = run_cli(*args, str(lagged))
+    assert bad.returncode == 2 and "gain_bound = -2.0, which is not a positive number" in bad.stderr
+    assert bad.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("bound", [-2.0, 0, "4", None, True, float("inf")])
+def test_a_gain_bound_that_is_not_a_positive_number_is_refused(tmp_path, bound):
+    (tmp_path / "correction.json").write_text(json.dumps({"kind": "structured-linear", "gain_bound": bound}))
+    with pytest.raises(CorrectionFileError, match="is not a positive number"):
+        gain_bound(tmp_path)
+    (tmp_path / "correction.json").write_text(json.dumps({"kind": "structured-linear", "gain_bound": 4.0}))
+    assert gain_bound(tmp_path) == 4.0
 
 
 def test_the_reports_table_and_figure_show_every_score_beside_the_drive_and_the_rules_choice(tmp_path):

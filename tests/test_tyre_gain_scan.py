@@ -12,7 +12,6 @@ from numpy.testing import assert_allclose
 from analysis.tyre_gain_scan import INPUTS, ScaledGain, by_factor, main, markdown, scanned_laws
 from analysis.tyre_laps import LapsConfig
 from analysis.tyre_laps_report import summarize
-from tests.test_tyre_laps import nominal_law  # noqa: F401  (the fixture)
 
 
 class _Affine:
@@ -83,7 +82,8 @@ def test_the_scan_refuses_bad_input_in_one_line(tmp_path, capsys, argv, expected
 
 
 @pytest.mark.slow
-def test_the_scan_writes_its_tables_and_figure(nominal_law, tmp_path, monkeypatch, capsys):  # noqa: F811
+@pytest.mark.xdist_group("tyre-law")  # shares the session's nominal_law with the laps' test
+def test_the_scan_writes_its_tables_and_figure(nominal_law, tmp_path, monkeypatch, capsys):
     import json
 
     import analysis.tyre_laps as laps

@@ -126,25 +126,8 @@ class _Mirrored:
         return self.law(signals, v) * np.array([1.0, -1.0])
 
 
-@pytest.fixture(scope="module")
-def nominal_law(tmp_path_factory):
-    from collectors.recorded.import_log import import_recording
-    from collectors.recorded.mapping import ImportMap
-    from collectors.recorded.tyre_drive import TyreDrive, drive, measurements, write_bag
-    from learners.law_export import write_law
-    from lfbl_data.config import load_config
-    from tests.helpers import ROOT
-
-    d = tmp_path_factory.mktemp("laps")
-    config = TyreDrive(cars=1, seconds=8.0, seed=5)
-    write_bag(d / "bag", measurements(config, drive(config), 0))
-    mapping = load_config(ImportMap, ROOT / "examples" / "import" / "ros2_tyre_car.toml", [])
-    import_recording("ros2", d / "bag", mapping, d / "drive.mcap")
-    write_law(None, d / "drive.mcap", d / "nominal.onnx")
-    return OnnxLaw(d / "nominal.onnx")
-
-
 @pytest.mark.slow
+@pytest.mark.xdist_group("tyre-law")  # shares the session's nominal_law with the gain scan's test
 def test_the_nominal_law_laps_a_gentle_road_and_a_mirrored_one_is_lost(nominal_law, monkeypatch):
     import analysis.tyre_laps as laps
 
