@@ -25,6 +25,8 @@ from lfbl_data import read_log
 from tests.helpers import FIXTURES
 from tests.test_bad_inputs import invoke
 
+pytestmark = pytest.mark.xdist_group("law-export")  # one worker builds its learned laws once
+
 LOG = FIXTURES / "bicycle_small.mcap"
 
 

@@ -28,6 +28,8 @@ from lfbl_data import read_log
 from lfbl_data.config import load_config
 from tests.helpers import ROOT
 
+pytestmark = pytest.mark.xdist_group("tyre-drive")  # one worker builds its recorded drive once
+
 MAP = ROOT / "examples" / "import" / "ros2_tyre_car.toml"
 CONFIG = TyreDrive(cars=1, seconds=12.0, seed=3)
 
