@@ -177,9 +177,14 @@ def test_killed_collector_leaves_every_finished_episode(tmp_path):
     fixed = tmp_path / "fixed.mcap"
     report = recover(part, fixed)
     assert not report.complete
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         again = read_log(fixed)
+    said = [str(w.message) for w in caught]
+    if report.dropped:  # the kill cut the last chunk mid-write (rarely): the file says it went without it
+        assert len(said) == 1 and f"without {report.dropped} damaged chunk(s)" in said[0], said
+    else:
+        assert said == []
     assert again.salvage.complete
     assert_frame_equal(again.steps, log.steps)
 
