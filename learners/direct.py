@@ -350,6 +350,7 @@ class DirectTrainer:
         began = time.perf_counter()
         adam = self._state_dict()  # what a resumed run continues from
         self.module.load_state_dict(self.best["state"])
+        epoch_at_bound = self._at_bound()
         optimizer = torch.optim.LBFGS(
             self.module.parameters(), max_iter=self.config.polish_iterations, history_size=50,
             line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-15,
@@ -376,9 +377,10 @@ class DirectTrainer:
             objective = float(self._objective(rows))
         self._metrics(objective, loss, float("nan"))
         if np.isfinite(loss) and loss < self.best["loss"]:
-            self.polished = {"loss": loss, "state": self._state_dict(), "at_bound": self._at_bound()}
-            self.module.load_state_dict(self.best["state"])
-            self.polished["epoch_at_bound"] = self._at_bound()
+            self.polished = {
+                "loss": loss, "state": self._state_dict(), "at_bound": self._at_bound(),
+                "epoch_at_bound": epoch_at_bound,
+            }  # fmt: skip
         self.module.load_state_dict(adam)
         self.polish_done = True
         self._save()
