@@ -134,7 +134,7 @@ class Roads:
 
 def grip_of(p: CarParams) -> float:
     """μ g [m/s²]: the tyres' peak lateral friction times gravity."""
-    return p.tire["p_dy1"] * 9.81
+    return p.tire.p_dy1 * 9.81
 
 
 def references(roads: list[Road], config: LapsConfig, p: CarParams) -> dict[tuple[int, float], LapReference]:

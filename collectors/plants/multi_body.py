@@ -22,6 +22,7 @@ import numpy as np
 
 from collectors.plants.single_track import (
     CarParams,
+    Tyre,
     car_params,
     cos_atan,
     held_inputs,
@@ -94,32 +95,32 @@ def body_params(vehicle_id: int = 2) -> BodyParams:
     return BodyParams(**{f.name: float(getattr(p, f.name)) for f in fields(BodyParams)})
 
 
-def _longitudinal(slip, gamma, f_z, t: dict):
+def _longitudinal(slip, gamma, f_z, t: Tyre):
     """Pacejka's pure-slip longitudinal force with camber (the library's formula_longitudinal)."""
-    kappa = -slip + t["p_hx1"]
-    c, d = t["p_cx1"], t["p_dx1"] * (1 - t["p_dx3"] * gamma**2) * f_z
-    b = f_z * t["p_kx1"] / (c * d)
-    e = t["p_ex1"]
-    return d * np.sin(c * np.arctan(b * kappa - e * (b * kappa - np.arctan(b * kappa))) + f_z * t["p_vx1"])
+    kappa = -slip + t.p_hx1
+    c, d = t.p_cx1, t.p_dx1 * (1 - t.p_dx3 * gamma**2) * f_z
+    b = f_z * t.p_kx1 / (c * d)
+    e = t.p_ex1
+    return d * np.sin(c * np.arctan(b * kappa - e * (b * kappa - np.arctan(b * kappa))) + f_z * t.p_vx1)
 
 
-def _lateral(alpha, gamma, f_z, t: dict):
+def _lateral(alpha, gamma, f_z, t: Tyre):
     """Pacejka's pure-slip lateral force with camber and its friction coefficient μ_y."""
     sign = np.sign(gamma)
-    alpha_y = alpha + sign * (t["p_hy1"] + t["p_hy3"] * np.abs(gamma))
-    s_v = sign * f_z * (t["p_vy1"] + t["p_vy3"] * np.abs(gamma))
-    mu = t["p_dy1"] * (1 - t["p_dy3"] * gamma**2)
-    c, d = t["p_cy1"], mu * f_z
-    b = f_z * t["p_ky1"] / (c * d)
-    e = t["p_ey1"]
+    alpha_y = alpha + sign * (t.p_hy1 + t.p_hy3 * np.abs(gamma))
+    s_v = sign * f_z * (t.p_vy1 + t.p_vy3 * np.abs(gamma))
+    mu = t.p_dy1 * (1 - t.p_dy3 * gamma**2)
+    c, d = t.p_cy1, mu * f_z
+    b = f_z * t.p_ky1 / (c * d)
+    e = t.p_ey1
     return d * np.sin(c * np.arctan(b * alpha_y - e * (b * alpha_y - np.arctan(b * alpha_y)))) + s_v, mu
 
 
-def _lateral_combined(slip, alpha, gamma, mu, f_z, f0_y, t: dict):
-    b = t["r_by1"] * cos_atan(t["r_by2"] * (alpha - t["r_by3"]))
-    c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
-    d_v = mu * f_z * (t["r_vy1"] + t["r_vy3"] * gamma) * cos_atan(t["r_vy4"] * alpha)
-    s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
+def _lateral_combined(slip, alpha, gamma, mu, f_z, f0_y, t: Tyre):
+    b = t.r_by1 * cos_atan(t.r_by2 * (alpha - t.r_by3))
+    c, e, shift = t.r_cy1, t.r_ey1, t.r_hy1
+    d_v = mu * f_z * (t.r_vy1 + t.r_vy3 * gamma) * cos_atan(t.r_vy4 * alpha)
+    s_v = d_v * np.sin(t.r_vy5 * np.arctan(t.r_vy6 * slip))
     return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 
 

@@ -3,9 +3,11 @@
 ``commonroad-vehicle-models`` (``vehiclemodels``, BSD) gives the right-hand side of its single-track
 model with Pacejka tyres, load transfer and wheel dynamics (``vehicle_dynamics_std``) for one state at
 a time in plain Python, and parameter sets of real cars (vehicle 2: a BMW 320i). :func:`derivative`
-is the same right-hand side for a batch of states in numpy, term for term, so that rollouts of
-hundreds of cars cost what one does there; the library's own function stays the oracle in the tests
-(equal to 1e-9 on random states and inputs, spinning and locked wheels included).
+is the same right-hand side, term for term, compiled by numba (``numba``, BSD) into a loop over a batch
+of cars, so that a car's 1 ms RK4 step costs a few microseconds whether it is driven alone or with
+hundreds (numpy cost about 140 µs a call whatever the batch, so a car driven alone ran 24× slower than
+the library's plain Python); the library's own function stays the oracle in the tests (equal to 1e-9 on
+random states and inputs, spinning and locked wheels included).
 
 State (the library's order, SI units): ``x, y`` position of the centre of gravity [m], ``delta`` the
 front wheels' steering angle [rad], ``v`` speed at the centre of gravity [m/s], ``psi`` yaw [rad],
@@ -16,10 +18,17 @@ acceleration [m/s²], each held to the parameter set's limits as the library hol
 
 from __future__ import annotations
 
+from collections import namedtuple
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
+from numba.extending import register_jitable
+
+compiled = njit(cache=True, error_model="numpy")
+"""numba's compiler for the model's loops: cached beside the source, and numpy's float semantics (a
+division by zero is inf or NaN, as in the numpy it replaced, not a ZeroDivisionError mid-batch)"""
 
 STATE = ("x", "y", "delta", "v", "psi", "r", "beta", "omega_f", "omega_r")
 INPUT = ("delta_rate", "accel")
@@ -41,9 +50,18 @@ wheel then runs 11 % fast at a 1 m/s² speed-up instead of 1 %), 2 ms errs by up
 braked wheel over 0.2 s, and 1 ms agrees with 0.1 ms to 1e-6 (tests/test_single_track.py)"""
 
 
-@dataclass(frozen=True)
-class CarParams:
-    """The numbers of a ``vehiclemodels`` parameter set this model reads (SI units)."""
+TYRE = (
+    "p_cx1", "p_cy1", "p_dx1", "p_dx3", "p_dy1", "p_dy3", "p_ex1", "p_ey1", "p_hx1", "p_hy1", "p_hy3",
+    "p_kx1", "p_ky1", "p_vx1", "p_vy1", "p_vy3", "r_bx1", "r_bx2", "r_by1", "r_by2", "r_by3", "r_cx1",
+    "r_cy1", "r_ex1", "r_ey1", "r_hx1", "r_hy1", "r_vy1", "r_vy3", "r_vy4", "r_vy5", "r_vy6",
+)  # fmt: skip
+"""the Pacejka coefficients of a ``vehiclemodels`` tyre (the library's names)"""
+Tyre = namedtuple("Tyre", TYRE)
+
+
+class CarParams(NamedTuple):
+    """The numbers of a ``vehiclemodels`` parameter set this model reads (SI units). A named tuple,
+    not a dataclass, so that the compiled model (numba) reads it as it is."""
 
     a: float
     """centre of gravity to front axle [m]"""
@@ -67,7 +85,7 @@ class CarParams:
     v_max: float
     v_switch: float
     a_max: float
-    tire: dict[str, float]
+    tire: Tyre
 
     @property
     def wheelbase(self) -> float:
@@ -89,131 +107,194 @@ def car_params(vehicle_id: int = 2) -> CarParams:
         v_max=float(p.longitudinal.v_max),
         v_switch=float(p.longitudinal.v_switch),
         a_max=float(p.longitudinal.a_max),
-        tire={k: float(v) for k, v in vars(p.tire).items()},
+        tire=Tyre(**{k: float(getattr(p.tire, k)) for k in TYRE}),
     )
 
 
-def engine_accel(v: np.ndarray, p: CarParams) -> np.ndarray:
+@register_jitable
+def engine_accel(v, p: CarParams):
     """The most the engine speeds the car up at speed ``v`` [m/s²]: a_max up to v_switch, then
     a_max · v_switch / v (the library's constraint)."""
-    return np.where(v > p.v_switch, p.a_max * p.v_switch / np.where(v > p.v_switch, v, 1.0), p.a_max)
+    return p.a_max * p.v_switch / np.maximum(v, p.v_switch)
 
 
-def held_inputs(x: np.ndarray, u: np.ndarray, p: CarParams) -> tuple[np.ndarray, np.ndarray]:
+@compiled
+def _held(delta: float, v: float, rate: float, accel: float, p: CarParams) -> tuple[float, float]:
     """(steering rate, acceleration) as the car takes them: the steering stops at its lock and its
     rate is bounded; the acceleration is bounded, the engine's part falls as a_max·v_switch/v above
     v_switch, and neither pushes the speed past its limits (the library's constraint functions)."""
-    delta, v = x[:, 2], x[:, 3]
-    rate = u[:, 0]
-    at_lock = ((delta <= p.steer_min) & (rate <= 0)) | ((delta >= p.steer_max) & (rate >= 0))
-    rate = np.where(at_lock, 0.0, np.clip(rate, p.steer_rate_min, p.steer_rate_max))
-    accel = u[:, 1]
-    engine = engine_accel(v, p)
-    at_limit = ((v <= p.v_min) & (accel <= 0)) | ((v >= p.v_max) & (accel >= 0))
-    accel = np.where(at_limit, 0.0, np.where(accel <= -p.a_max, -p.a_max, np.minimum(accel, engine)))
+    at_lock = (delta <= p.steer_min and rate <= 0) or (delta >= p.steer_max and rate >= 0)
+    rate = 0.0 if at_lock else min(max(rate, p.steer_rate_min), p.steer_rate_max)
+    at_limit = (v <= p.v_min and accel <= 0) or (v >= p.v_max and accel >= 0)
+    accel = 0.0 if at_limit else (-p.a_max if accel <= -p.a_max else min(accel, engine_accel(v, p)))
     return rate, accel
 
 
-def _longitudinal(slip: np.ndarray, f_z: np.ndarray, t: dict) -> np.ndarray:
+@compiled
+def _held_rows(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
+    out = np.empty_like(u)
+    for i in range(x.shape[0]):
+        out[i, 0], out[i, 1] = _held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
+    return out
+
+
+def held_inputs(x: np.ndarray, u: np.ndarray, p: CarParams) -> tuple[np.ndarray, np.ndarray]:
+    """(steering rate, acceleration) of each row as the car takes them (:func:`_held`)."""
+    held = _held_rows(_rows(x, x.shape[1]), _rows(u, len(INPUT)), p)
+    return held[:, 0], held[:, 1]
+
+
+@register_jitable
+def _longitudinal(slip, f_z, t: Tyre):
     """Pacejka's pure-slip longitudinal force (no camber; the library's sign and offsets)."""
-    kappa = -slip + t["p_hx1"]
-    c, d = t["p_cx1"], t["p_dx1"] * f_z
-    b = f_z * t["p_kx1"] / (c * d)
-    e = t["p_ex1"]
-    return d * np.sin(c * np.arctan(b * kappa - e * (b * kappa - np.arctan(b * kappa))) + f_z * t["p_vx1"])
+    kappa = -slip + t.p_hx1
+    c, d = t.p_cx1, t.p_dx1 * f_z
+    b = f_z * t.p_kx1 / (c * d)
+    e = t.p_ex1
+    return d * np.sin(c * np.arctan(b * kappa - e * (b * kappa - np.arctan(b * kappa))) + f_z * t.p_vx1)
 
 
-def _lateral(alpha: np.ndarray, f_z: np.ndarray, t: dict) -> np.ndarray:
+@register_jitable
+def _lateral(alpha, f_z, t: Tyre):
     """Pacejka's pure-slip lateral force (no camber, so no offsets)."""
-    c, d = t["p_cy1"], t["p_dy1"] * f_z
-    b = f_z * t["p_ky1"] / (c * d)
-    e = t["p_ey1"]
+    c, d = t.p_cy1, t.p_dy1 * f_z
+    b = f_z * t.p_ky1 / (c * d)
+    e = t.p_ey1
     return d * np.sin(c * np.arctan(b * alpha - e * (b * alpha - np.arctan(b * alpha))))
 
 
+@register_jitable
 def cos_atan(z):
-    """cos(atan z) as 1/√(1 + z²): the same number without two transcendental functions (the plant
-    step is bound by them: docs/experiments/tyres.md)."""
+    """cos(atan z) as 1/√(1 + z²): the same number without two transcendental functions."""
     return 1.0 / np.sqrt(1.0 + z * z)
 
 
+@register_jitable
 def magic_cos(b, c: float, e: float, z):
     """cos(C atan(B z − E (B z − atan(B z)))): the combined-slip weighting of the magic formula."""
     return np.cos(c * np.arctan(b * z - e * (b * z - np.arctan(b * z))))
 
 
-def longitudinal_combined(slip, alpha, f0_x, t: dict) -> np.ndarray:
+@register_jitable
+def longitudinal_combined(slip, alpha, f0_x, t: Tyre):
     """The longitudinal force left when the tyre also slips sideways."""
-    b = t["r_bx1"] * cos_atan(t["r_bx2"] * slip)
-    c, e, shift = t["r_cx1"], t["r_ex1"], t["r_hx1"]
+    b = t.r_bx1 * cos_atan(t.r_bx2 * slip)
+    c, e, shift = t.r_cx1, t.r_ex1, t.r_hx1
     return f0_x / magic_cos(b, c, e, shift) * magic_cos(b, c, e, alpha + shift)
 
 
-def _lateral_combined(slip, alpha, f_z, f0_y, t: dict) -> np.ndarray:
+@register_jitable
+def _lateral_combined(slip, alpha, f_z, f0_y, t: Tyre):
     """The lateral force left when the tyre also slips along its rolling direction."""
-    b = t["r_by1"] * cos_atan(t["r_by2"] * (alpha - t["r_by3"]))
-    c, e, shift = t["r_cy1"], t["r_ey1"], t["r_hy1"]
-    d_v = t["p_dy1"] * f_z * t["r_vy1"] * cos_atan(t["r_vy4"] * alpha)
-    s_v = d_v * np.sin(t["r_vy5"] * np.arctan(t["r_vy6"] * slip))
+    b = t.r_by1 * cos_atan(t.r_by2 * (alpha - t.r_by3))
+    c, e, shift = t.r_cy1, t.r_ey1, t.r_hy1
+    d_v = t.p_dy1 * f_z * t.r_vy1 * cos_atan(t.r_vy4 * alpha)
+    s_v = d_v * np.sin(t.r_vy5 * np.arctan(t.r_vy6 * slip))
     return f0_y / magic_cos(b, c, e, shift) * magic_cos(b, c, e, slip + shift) + s_v
 
 
-def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
-    """ẋ of the single-track drift model for rows of states ``x`` (N, 9) and inputs ``u`` (N, 2):
-    ``vehicle_dynamics_std`` for each row, blended into the kinematic model below 0.2 m/s as it is.
-    The two axles' tyres are evaluated together, as rows of (2, N) arrays (front, rear)."""
-    x = np.asarray(x, dtype=float)
-    rate, accel = held_inputs(x, np.asarray(u, dtype=float), p)
-    _, _, delta, v, psi, r, beta, omega_f, omega_r = x.T
-    lf, lr, wheelbase, t = p.a, p.b, p.wheelbase, p.tire
+@register_jitable
+def _tyre(slip, alpha, f_z, t: Tyre) -> tuple[float, float]:
+    """One tyre's (longitudinal, lateral) force under combined slip."""
+    f_x = longitudinal_combined(slip, alpha, _longitudinal(slip, f_z, t), t)
+    return f_x, _lateral_combined(slip, alpha, f_z, _lateral(alpha, f_z, t), t)
+
+
+@compiled
+def _rates_into(s: np.ndarray, rate: float, accel: float, p: CarParams, out: np.ndarray) -> None:
+    """ẋ of one car at state ``s`` under held inputs (``vehicle_dynamics_std`` term for term, blended
+    into the kinematic model below 0.2 m/s as it is), written into ``out``."""
+    delta, v, psi, r, beta, omega_f, omega_r = s[2], s[3], s[4], s[5], s[6], s[7], s[8]
+    lf, lr, t = p.a, p.b, p.tire
+    wheelbase = lf + lr
     moving = v > V_MIN
-    v_safe = np.where(moving, v, 1.0)  # the slips' guard, without dividing by a standing car's 0
+    v_safe = v if moving else 1.0  # the slips' guard, without dividing by a standing car's 0
     cos_b, sin_b, cos_d, sin_d = np.cos(beta), np.sin(beta), np.cos(delta), np.sin(delta)
     along, across = v * cos_b, v * sin_b
-    alpha = np.arctan(np.stack([across + r * lf, across - r * lr]) / (v_safe * cos_b))
-    alpha = np.where(moving, alpha - np.stack([delta, np.zeros_like(delta)]), 0.0)
-    f_z = (p.m / (lr + lf)) * np.stack([-accel * p.h_s + G * lr, accel * p.h_s + G * lf])  # load transfer
-    rolling = np.maximum(0.0, np.stack([along * cos_d + (across + p.a * r) * sin_d, along]))
-    omega = np.stack([omega_f, omega_r])
-    slip = 1 - p.R_w * omega / np.maximum(rolling, V_MIN)
-    (f_xf, f_xr) = longitudinal_combined(slip, alpha, _longitudinal(slip, f_z, t), t)
-    (f_yf, f_yr) = _lateral_combined(slip, alpha, f_z, _lateral(alpha, f_z, t), t)
+    alpha_f = np.arctan((across + r * lf) / (v_safe * cos_b)) - delta if moving else 0.0
+    alpha_r = np.arctan((across - r * lr) / (v_safe * cos_b)) if moving else 0.0
+    load = p.m / (lr + lf)  # the load transfer
+    f_zf, f_zr = load * (-accel * p.h_s + G * lr), load * (accel * p.h_s + G * lf)
+    rolling_f = max(0.0, along * cos_d + (across + lf * r) * sin_d)
+    rolling_r = max(0.0, along)
+    f_xf, f_yf = _tyre(1 - p.R_w * omega_f / max(rolling_f, V_MIN), alpha_f, f_zf, t)
+    f_xr, f_yr = _tyre(1 - p.R_w * omega_r / max(rolling_r, V_MIN), alpha_r, f_zr, t)
     cos_db, sin_db = np.cos(delta - beta), np.sin(delta - beta)
     d_v = (-f_yf * sin_db + f_yr * sin_b + f_xr * cos_b + f_xf * cos_db) / p.m
     dd_psi = (f_yf * cos_d * lf - f_yr * lr + f_xf * sin_d * lf) / p.I_z
     sideways = f_yf * cos_db + f_yr * cos_b - f_xr * sin_b + f_xf * sin_db
-    d_beta = np.where(moving, -r + sideways / (p.m * v_safe), 0.0)
+    d_beta = -r + sideways / (p.m * v_safe) if moving else 0.0
     torque = p.m * p.R_w * accel
-    brake, engine = np.where(accel > 0, 0.0, torque), np.where(accel > 0, torque, 0.0)
+    brake, engine = (0.0, torque) if accel > 0 else (torque, 0.0)
     front = -p.R_w * f_xf + p.T_sb * brake + p.T_se * engine
     rear = -p.R_w * f_xr + (1 - p.T_sb) * brake + (1 - p.T_se) * engine
-    d_omega = np.where(omega >= 0, np.stack([front, rear]) / p.I_y_w, 0.0)  # never spinning backwards
-    omega = np.maximum(0.0, omega)
+    d_omega_f = front / p.I_y_w if omega_f >= 0 else 0.0  # never spinning backwards
+    d_omega_r = rear / p.I_y_w if omega_r >= 0 else 0.0
     # the kinematic model the library blends in at low speed
     tan_d = np.tan(delta)
     d_psi_ks = v * cos_atan(tan_d * lr / wheelbase) * tan_d / wheelbase
     d_beta_ks = (lr * rate) / (wheelbase * cos_d**2 * (1 + (tan_d**2 * lr / wheelbase) ** 2))
     dd_psi_ks = (accel * cos_b * tan_d - across * d_beta_ks * tan_d + along * rate / cos_d**2) / wheelbase
     w = 0.5 * (np.tanh((v - V_S) / V_B) + 1)
-    d_omega_ks = (rolling / p.R_w - omega) / WHEEL_LAG
-    return np.column_stack(
-        [
-            v * np.cos(beta + psi),
-            v * np.sin(beta + psi),
-            rate,
-            w * d_v + (1 - w) * accel,
-            w * r + (1 - w) * d_psi_ks,
-            w * dd_psi + (1 - w) * dd_psi_ks,
-            w * d_beta + (1 - w) * d_beta_ks,
-            (w * d_omega + (1 - w) * d_omega_ks).T,
-        ]
-    )
+    out[0], out[1], out[2] = v * np.cos(beta + psi), v * np.sin(beta + psi), rate
+    out[3] = w * d_v + (1 - w) * accel
+    out[4] = w * r + (1 - w) * d_psi_ks
+    out[5] = w * dd_psi + (1 - w) * dd_psi_ks
+    out[6] = w * d_beta + (1 - w) * d_beta_ks
+    out[7] = w * d_omega_f + (1 - w) * (rolling_f / p.R_w - max(0.0, omega_f)) / WHEEL_LAG
+    out[8] = w * d_omega_r + (1 - w) * (rolling_r / p.R_w - max(0.0, omega_r)) / WHEEL_LAG
+
+
+@compiled
+def _derivative_rows(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
+    out = np.empty_like(x)
+    for i in range(x.shape[0]):
+        rate, accel = _held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
+        _rates_into(x[i], rate, accel, p, out[i])
+    return out
+
+
+def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
+    """ẋ of the single-track drift model for rows of states ``x`` (N, 9) and inputs ``u`` (N, 2):
+    ``vehicle_dynamics_std`` for each row, its inputs held to the car's limits first."""
+    return _derivative_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p)
+
+
+def _rows(a: np.ndarray, width: int) -> np.ndarray:
+    """``a`` as the compiled loops take it: C-ordered float rows of ``width``."""
+    return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(-1, width))
+
+
+@compiled
+def _step_rows(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float, n: int) -> np.ndarray:
+    """Each car ``n`` RK4 steps of ``dt`` with its inputs held (the arithmetic of :func:`rk4`,
+    element by element so that nothing is allocated inside the loop)."""
+    out = x.copy()
+    width = x.shape[1]
+    k = np.empty((4, width))
+    stage = np.empty(width)
+    for i in range(x.shape[0]):
+        s = out[i]
+        for _ in range(n):
+            for j in range(4):
+                at = s if j == 0 else stage
+                rate, accel = _held(at[2], at[3], u[i, 0], u[i, 1], p)
+                _rates_into(at, rate, accel, p, k[j])
+                if j < 3:
+                    h = 0.5 * dt if j < 2 else dt
+                    for c in range(width):
+                        stage[c] = s[c] + h * k[j, c]
+            for c in range(width):
+                s[c] = s[c] + dt / 6.0 * (k[0, c] + 2 * k[1, c] + 2 * k[2, c] + k[3, c])
+            s[7], s[8] = max(s[7], 0.0), max(s[8], 0.0)
+    return out
 
 
 def rk4(rate: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, wheels: slice) -> np.ndarray:
     """One classical Runge–Kutta step of ``dt`` seconds of ẋ = ``rate(x)``; the wheels' speeds (the
     columns ``wheels``) are kept at or above 0 (the library's rule, applied to the state and not only
-    inside its right-hand side). Both tyre models step this way."""
+    inside its right-hand side). The multi-body model steps this way; the single-track model's compiled
+    loop (:func:`_step_rows`) does the same arithmetic car by car."""
     k1 = rate(x)
     k2 = rate(x + 0.5 * dt * k1)
     k3 = rate(x + 0.5 * dt * k2)
@@ -229,16 +310,14 @@ def substeps(dt: float) -> int:
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
-    """One RK4 step of ``dt`` seconds with ``u`` held (:func:`rk4`)."""
-    return rk4(lambda s: derivative(s, u, p), x, dt, slice(7, 9))
+    """One RK4 step of ``dt`` seconds with ``u`` held (:func:`rk4`'s arithmetic, compiled)."""
+    return _step_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p, dt, 1)
 
 
 def step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
     """The state ``dt`` seconds on with ``u`` held, in RK4 steps of at most :data:`SUBSTEP`."""
     n = substeps(dt)
-    for _ in range(n):
-        x = rk4_step(x, u, p, dt / n)
-    return x
+    return _step_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p, dt / n, n)
 
 
 def servo_rate(command: np.ndarray, x: np.ndarray, p: CarParams) -> np.ndarray:
