@@ -1,11 +1,10 @@
 """The batched tyre models against CommonRoad's one-state functions, same run.
 
 One RK4 step of 1 ms (``collectors.plants.single_track.SUBSTEP``) for a batch of cars, by
-``rk4_step`` (the single-track model compiled by numba, the multi-body model in numpy, the whole batch
-in one call) and by the library's ``vehicle_dynamics_std`` (the
-single-track drift model) or ``vehicle_dynamics_mb`` (the multi-body model) called per car and per
-RK4 stage (the library's way: one state at a time in plain Python). Prints each time and the ratio,
-and the largest difference between the two (they are the same function).
+``rk4_step`` (the model compiled by numba into one loop over the batch) and by the library's
+``vehicle_dynamics_std`` (the single-track drift model) or ``vehicle_dynamics_mb`` (the multi-body
+model) called per car and per RK4 stage (the library's way: one state at a time in plain Python).
+Prints each time and the ratio, and the largest difference between the two (the same function).
 
     python benchmarks/bench_tyre_plant.py [--model std|mb] [--batch 256] [--repeats 5]
 """
@@ -77,8 +76,7 @@ def main() -> None:
     n, name = args.batch, dynamics.__name__
     print(f"one {SUBSTEP * 1e3:g} ms RK4 step of {n} cars (vehicle {args.vehicle}), best of {args.repeats}:")
     print(f"  {name + ', one state at a time':<42} {theirs * 1e3:9.2f} ms  (baseline)")
-    how = "compiled" if args.model == "std" else "in numpy"
-    print(f"  {'rk4_step, the batch ' + how:<42} {ours * 1e3:9.3f} ms  {theirs / ours:6.0f}× faster")
+    print(f"  {'rk4_step, the batch compiled':<42} {ours * 1e3:9.3f} ms  {theirs / ours:6.0f}× faster")
     per_car = f"{theirs / n * 1e6:.0f} µs against {ours / n * 1e6:.2f} µs"
     print(f"  per car and step: {per_car}; largest difference {difference:.1e}")
 

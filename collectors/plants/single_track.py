@@ -19,7 +19,6 @@ acceleration [m/s²], each held to the parameter set's limits as the library hol
 from __future__ import annotations
 
 from collections import namedtuple
-from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -119,7 +118,7 @@ def engine_accel(v, p: CarParams):
 
 
 @compiled
-def _held(delta: float, v: float, rate: float, accel: float, p: CarParams) -> tuple[float, float]:
+def held(delta: float, v: float, rate: float, accel: float, p: CarParams) -> tuple[float, float]:
     """(steering rate, acceleration) as the car takes them: the steering stops at its lock and its
     rate is bounded; the acceleration is bounded, the engine's part falls as a_max·v_switch/v above
     v_switch, and neither pushes the speed past its limits (the library's constraint functions)."""
@@ -134,14 +133,14 @@ def _held(delta: float, v: float, rate: float, accel: float, p: CarParams) -> tu
 def _held_rows(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     out = np.empty_like(u)
     for i in range(x.shape[0]):
-        out[i, 0], out[i, 1] = _held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
+        out[i, 0], out[i, 1] = held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
     return out
 
 
 def held_inputs(x: np.ndarray, u: np.ndarray, p: CarParams) -> tuple[np.ndarray, np.ndarray]:
-    """(steering rate, acceleration) of each row as the car takes them (:func:`_held`)."""
-    held = _held_rows(_rows(x, x.shape[1]), _rows(u, len(INPUT)), p)
-    return held[:, 0], held[:, 1]
+    """(steering rate, acceleration) of each row as the car takes them (:func:`held`)."""
+    taken = _held_rows(rows(x, x.shape[1]), rows(u, len(INPUT)), p)
+    return taken[:, 0], taken[:, 1]
 
 
 @register_jitable
@@ -249,7 +248,7 @@ def _rates_into(s: np.ndarray, rate: float, accel: float, p: CarParams, out: np.
 def _derivative_rows(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     out = np.empty_like(x)
     for i in range(x.shape[0]):
-        rate, accel = _held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
+        rate, accel = held(x[i, 2], x[i, 3], u[i, 0], u[i, 1], p)
         _rates_into(x[i], rate, accel, p, out[i])
     return out
 
@@ -257,50 +256,50 @@ def _derivative_rows(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
 def derivative(x: np.ndarray, u: np.ndarray, p: CarParams) -> np.ndarray:
     """ẋ of the single-track drift model for rows of states ``x`` (N, 9) and inputs ``u`` (N, 2):
     ``vehicle_dynamics_std`` for each row, its inputs held to the car's limits first."""
-    return _derivative_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p)
+    return _derivative_rows(rows(x, len(STATE)), rows(u, len(INPUT)), p)
 
 
-def _rows(a: np.ndarray, width: int) -> np.ndarray:
+def rows(a: np.ndarray, width: int) -> np.ndarray:
     """``a`` as the compiled loops take it: C-ordered float rows of ``width``."""
     return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(-1, width))
 
 
+@register_jitable
+def rk4_stage(s: np.ndarray, k: np.ndarray, j: int, dt: float, stage: np.ndarray) -> None:
+    """After RK4's ``j``-th slope ``k[j]`` at ``s``, the state its next slope is taken at (none after
+    the fourth)."""
+    if j < 3:
+        h = 0.5 * dt if j < 2 else dt
+        for c in range(s.shape[0]):
+            stage[c] = s[c] + h * k[j, c]
+
+
+@register_jitable
+def rk4_advance(s: np.ndarray, k: np.ndarray, dt: float, wheels_from: int, wheels_to: int) -> None:
+    """``s`` one classical RK4 step of ``dt`` on from its four slopes ``k``, the wheels' speeds (columns
+    ``wheels_from`` up to ``wheels_to``) kept at or above 0: the library's rule, applied to the state
+    and not only inside its right-hand side. Both tyre models step this way."""
+    for c in range(s.shape[0]):
+        s[c] = s[c] + dt / 6.0 * (k[0, c] + 2 * k[1, c] + 2 * k[2, c] + k[3, c])
+    for c in range(wheels_from, wheels_to):
+        s[c] = max(s[c], 0.0)
+
+
 @compiled
 def _step_rows(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float, n: int) -> np.ndarray:
-    """Each car ``n`` RK4 steps of ``dt`` with its inputs held (the arithmetic of :func:`rk4`,
-    element by element so that nothing is allocated inside the loop)."""
+    """Each car ``n`` RK4 steps of ``dt`` with its inputs held, element by element so that nothing is
+    allocated inside the loop."""
     out = x.copy()
-    width = x.shape[1]
-    k = np.empty((4, width))
-    stage = np.empty(width)
+    k, stage = np.empty((4, x.shape[1])), np.empty(x.shape[1])
     for i in range(x.shape[0]):
         s = out[i]
         for _ in range(n):
             for j in range(4):
                 at = s if j == 0 else stage
-                rate, accel = _held(at[2], at[3], u[i, 0], u[i, 1], p)
+                rate, accel = held(at[2], at[3], u[i, 0], u[i, 1], p)
                 _rates_into(at, rate, accel, p, k[j])
-                if j < 3:
-                    h = 0.5 * dt if j < 2 else dt
-                    for c in range(width):
-                        stage[c] = s[c] + h * k[j, c]
-            for c in range(width):
-                s[c] = s[c] + dt / 6.0 * (k[0, c] + 2 * k[1, c] + 2 * k[2, c] + k[3, c])
-            s[7], s[8] = max(s[7], 0.0), max(s[8], 0.0)
-    return out
-
-
-def rk4(rate: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, wheels: slice) -> np.ndarray:
-    """One classical Runge–Kutta step of ``dt`` seconds of ẋ = ``rate(x)``; the wheels' speeds (the
-    columns ``wheels``) are kept at or above 0 (the library's rule, applied to the state and not only
-    inside its right-hand side). The multi-body model steps this way; the single-track model's compiled
-    loop (:func:`_step_rows`) does the same arithmetic car by car."""
-    k1 = rate(x)
-    k2 = rate(x + 0.5 * dt * k1)
-    k3 = rate(x + 0.5 * dt * k2)
-    k4 = rate(x + dt * k3)
-    out = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    out[:, wheels] = np.maximum(out[:, wheels], 0.0)
+                rk4_stage(s, k, j, dt, stage)
+            rk4_advance(s, k, dt, 7, 9)
     return out
 
 
@@ -310,14 +309,14 @@ def substeps(dt: float) -> int:
 
 
 def rk4_step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
-    """One RK4 step of ``dt`` seconds with ``u`` held (:func:`rk4`'s arithmetic, compiled)."""
-    return _step_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p, dt, 1)
+    """One RK4 step of ``dt`` seconds with ``u`` held."""
+    return _step_rows(rows(x, len(STATE)), rows(u, len(INPUT)), p, dt, 1)
 
 
 def step(x: np.ndarray, u: np.ndarray, p: CarParams, dt: float) -> np.ndarray:
     """The state ``dt`` seconds on with ``u`` held, in RK4 steps of at most :data:`SUBSTEP`."""
     n = substeps(dt)
-    return _step_rows(_rows(x, len(STATE)), _rows(u, len(INPUT)), p, dt / n, n)
+    return _step_rows(rows(x, len(STATE)), rows(u, len(INPUT)), p, dt / n, n)
 
 
 def servo_rate(command: np.ndarray, x: np.ndarray, p: CarParams) -> np.ndarray:
