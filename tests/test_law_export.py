@@ -41,6 +41,15 @@ def learned(tmp_path_factory) -> dict:
     return {"dir": d, "lstsq": d / "lstsq", "direct": d / "direct", "sac": d / "sac"}
 
 
+@pytest.fixture(scope="module")
+def exported(learned) -> dict:
+    """Each law written once (None: the nominal), with what ``write_law`` said of it."""
+    laws = {}
+    for name in (None, "lstsq", "direct", "sac"):
+        laws[name] = write_law(None if name is None else learned[name], LOG, learned["dir"] / f"{name}.onnx")
+    return laws
+
+
 def _unseen_states(n: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(4)
     x = rng.uniform([-20, -20, -np.pi, -0.2, -0.6], [20, 20, np.pi, 4.0, 0.6], size=(n, 5))
@@ -49,22 +58,19 @@ def _unseen_states(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("name", [None, "lstsq", "direct", "sac"])
-def test_the_onnx_law_is_the_python_controller(learned, tmp_path, name):
-    correction = None if name is None else learned[name]
-    result = write_law(correction, LOG, tmp_path / "law.onnx")
+def test_the_onnx_law_is_the_python_controller(learned, exported, name):
+    correction, result = None if name is None else learned[name], exported[name]
     assert result["largest_difference"] <= TOLERANCE
     log = read_log(LOG)
     controller = learned_controller(model_of(log), controller_of(log), correction, plant="bicycle")
-    session = onnxruntime.InferenceSession(str(tmp_path / "law.onnx"), providers=["CPUExecutionProvider"])
+    session = onnxruntime.InferenceSession(result["path"], providers=["CPUExecutionProvider"])
     x, v = _unseen_states(300)
     u = session.run(None, {"x": x, "v": v})[0]
     expected, scale = controller(x, v).u_cmd, term_scale(controller, x, v)
     assert np.abs(expected).max() > 0.1 and (np.abs(u - expected) / scale).max() <= TOLERANCE
     one = session.run(None, {"x": x[:1], "v": v[:1]})[0]  # one row at a time, as a car calls it
     assert (np.abs(one - expected[:1]) / scale[:1]).max() <= TOLERANCE
-    columns = json.loads(
-        {p.key: p.value for p in onnx.load(str(tmp_path / "law.onnx")).metadata_props}["lfbl.columns"]
-    )
+    columns = json.loads({p.key: p.value for p in onnx.load(result["path"]).metadata_props}["lfbl.columns"])
     assert (
         columns[:5] == ["p_x", "p_y", "psi", "V", "beta"]
         and len(columns) == correction_state(log.steps).shape[1]
@@ -131,16 +137,15 @@ def test_the_exported_direct_correction_is_the_trained_module(model, gains):
     )
 
 
-def test_the_law_graph_stays_small(learned, tmp_path):
+def test_the_law_graph_stays_small(exported):
     """At batch 1 a graph's latency is its node count (about 0.85 µs a node): the nominal law is a
     handful of whole-matrix ops, and direct's law its layers and a closed-form inverse sharing the
     law's basis (its first graph had 169 nodes, 77 of them Gather/Unsqueeze/Concat; the generic
     law of its program 73; now 40 on the tyre car)."""
     sizes = {}
     for name in (None, "lstsq", "direct"):
-        result = write_law(None if name is None else learned[name], LOG, tmp_path / f"{name}.onnx")
-        sizes[name] = [node.op_type for node in onnx.load(result["path"]).graph.node]
-        assert result["graph"] == ("direct" if name == "direct" else "generic")
+        sizes[name] = [node.op_type for node in onnx.load(exported[name]["path"]).graph.node]
+        assert exported[name]["graph"] == ("direct" if name == "direct" else "generic")
     assert len(sizes[None]) <= 17 and len(sizes["lstsq"]) <= 17, sizes
     assert len(sizes["direct"]) <= 41 and sizes["direct"].count("Unsqueeze") == 0, sizes["direct"]
 
