@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
 from pathlib import Path
 
-import pytest
+# numba keys each compiled function's cache by its own file alone, and multi_body.py's compiled code
+# calls single_track.py's: after an edit to single_track.py the multi-body model would run from a
+# stale cache. The tests keep their cache under a digest of both files (set before numba is imported).
+_PLANTS = Path(__file__).parents[1] / "collectors" / "plants"
+_DIGEST = hashlib.sha256(b"".join((_PLANTS / f).read_bytes() for f in ("single_track.py", "multi_body.py")))
+os.environ["NUMBA_CACHE_DIR"] = str(Path(tempfile.gettempdir()) / f"lfbl-numba-{_DIGEST.hexdigest()[:16]}")
 
-from tests.helpers import FIXTURES
+import pytest  # noqa: E402
+
+from tests.helpers import FIXTURES  # noqa: E402
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -108,3 +108,16 @@ def test_either_tyre_model_starts_and_reads_the_same_planar_motion():
         assert along == pytest.approx(1.0, abs=0.1) and abs(across) < 0.05, (model, along, across)
     with pytest.raises(ValueError, match="std, mb"):
         TyreCar.of("bicycle")
+
+
+def test_a_tyre_without_load_fails_its_own_car_and_not_the_batch():
+    """The magic formula divides by a tyre's load (the library raises ZeroDivisionError there): the
+    compiled step keeps numpy's float semantics, so an unloaded front axle makes its own car NaN and
+    every other car of the batch steps as it does alone."""
+    p, q = car_params(2), body_params(2)
+    x = initial_state(np.array([[0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0]] * 2))
+    x[1, 13], x[1, 16] = 0.0, 0.0  # the front axle's roll and heave at zero: its tyres carry nothing
+    u = np.array([[0.1, 1.0], [0.1, 1.0]])
+    both = step(x, u, p, q, 0.01)
+    assert np.array_equal(both[0], step(x[:1], u[:1], p, q, 0.01)[0]) and np.isfinite(both[0]).all()
+    assert not np.isfinite(both[1]).all()

@@ -27,7 +27,10 @@ from numba.extending import register_jitable
 
 compiled = njit(cache=True, error_model="numpy")
 """numba's compiler for the model's loops: cached beside the source, and numpy's float semantics (a
-division by zero is inf or NaN, as in the numpy it replaced, not a ZeroDivisionError mid-batch)"""
+division by zero is inf or NaN, as in the numpy it replaced, not a ZeroDivisionError mid-batch). numba
+keys a function's cache by its own file: after editing a function here that multi_body.py's compiled
+code calls, delete collectors/plants/__pycache__/*.nb* (the tests keep their own cache, keyed by both
+files: tests/conftest.py)."""
 
 STATE = ("x", "y", "delta", "v", "psi", "r", "beta", "omega_f", "omega_r")
 INPUT = ("delta_rate", "accel")
