@@ -5,9 +5,9 @@ model with Pacejka tyres, load transfer and wheel dynamics (``vehicle_dynamics_s
 a time in plain Python, and parameter sets of real cars (vehicle 2: a BMW 320i). :func:`derivative`
 is the same right-hand side, term for term, compiled by numba (``numba``, BSD) into a loop over a batch
 of cars, so that a car's 1 ms RK4 step costs a few microseconds whether it is driven alone or with
-hundreds (numpy cost about 140 µs a call whatever the batch, so a car driven alone ran 24× slower than
-the library's plain Python); the library's own function stays the oracle in the tests (equal to 1e-9 on
-random states and inputs, spinning and locked wheels included).
+hundreds (numpy cost about 140 µs a call whatever the batch, so a car driven alone ran 7–11× slower
+than the library's plain Python: docs/benchmarks.md); the library's own function stays the oracle in
+the tests (equal to 1e-9 on random states and inputs, spinning and locked wheels included).
 
 State (the library's order, SI units): ``x, y`` position of the centre of gravity [m], ``delta`` the
 front wheels' steering angle [rad], ``v`` speed at the centre of gravity [m/s], ``psi`` yaw [rad],
